@@ -1,0 +1,6 @@
+//! Dynamics: the CR3BP model (SPEC 2), integrators, the corrected reference orbit
+//! (SPEC 3), state transition matrices and the chaser (SPEC 10).
+
+pub mod cr3bp;
+
+pub use cr3bp::Cr3bp;

@@ -1,0 +1,3 @@
+//! Relative entropy (SPEC 6, 8): the KLD growth bound of the reference, the Gaussian
+//! KLD of the Monte Carlo (surrogate truth) with its sampling floor, and the
+//! non-Gaussian part from particles.

@@ -1,0 +1,1 @@
+//! Reports: report.json, nodes.csv and figures of a finished run.

@@ -1,0 +1,6 @@
+//! Steering: first-order-hold discretization (SPEC 4) and the covariance-steering
+//! SDP (SPEC 5), producing a [`plan::Plan`].
+
+pub mod plan;
+
+pub use plan::{OrbitSummary, Plan, PlanNode, SdpSummary};
