@@ -1,0 +1,312 @@
+//! The payloads: `#[repr(C)]` structs of fixed-size fields only (no pointers, no
+//! padding: every field is 8 bytes or an array of 8-byte multiples), sent by value
+//! through iceoryx2 shared memory. Their iceoryx2 type names carry the layout version
+//! (`klguard::<Type>::v<N>`), because iceoryx2 compares the name, size and alignment
+//! but not the field order: a reordered layout must get a new name.
+//!
+//! Units are CR3BP normalized (LU, TU, VU = LU/TU), frame the rotating frame with the
+//! origin at the barycenter, Earth at (-mu, 0, 0), Moon at (1 - mu, 0, 0). States are
+//! `[x, y, z, vx, vy, vz]`. Matrices are row-major: `cov[6 * i + j]` = P_ij.
+//! `ipc/README.md` documents every field.
+
+use iceoryx2::prelude::ZeroCopySend;
+
+use crate::runid::RUN_ID_BYTES;
+
+/// Largest number of gammas a plan carries.
+pub const MAX_GAMMAS: usize = 16;
+/// Bytes of the fixed solver-status text in [`PlanHeader::sdp_status`].
+pub const STATUS_BYTES: usize = 32;
+
+/// Iceoryx2 type names (with the layout version) of every payload.
+pub mod type_names {
+    pub const PLAN_HEADER: &str = "klguard::PlanHeader::v1";
+    pub const PLAN_NODE: &str = "klguard::PlanNode::v1";
+    pub const NODE_STATS: &str = "klguard::NodeStats::v1";
+    pub const END_OF_STREAM: &str = "klguard::EndOfStream::v1";
+    pub const VERDICT: &str = "klguard::Verdict::v1";
+}
+
+/// The plan's header: everything about the run that is not per node. It travels as
+/// the iceoryx2 user header of the plan sample, whose payload is the `[PlanNode]`
+/// slice of all nodes (so a late joiner gets the whole plan, atomically, from history).
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("klguard::PlanHeader::v1")]
+#[repr(C)]
+pub struct PlanHeader {
+    /// Run id, ASCII, NUL-padded.
+    pub run_id: [u8; RUN_ID_BYTES],
+    /// SHA-256 of the canonical scenario (klguard's `Scenario::digest`).
+    pub scenario_digest: [u8; 32],
+    /// Number of nodes N; the payload slice holds exactly N `PlanNode`s, k = 0..N-1.
+    pub node_count: u64,
+    /// Number of valid entries in `gammas`.
+    pub gamma_count: u64,
+    /// Heuristic factors gamma of the relative-entropy bound; unused entries are 0.
+    pub gammas: [f64; MAX_GAMMAS],
+    /// CR3BP mass parameter m2 / (m1 + m2).
+    pub mu: f64,
+    /// Velocity random-walk intensity, normalized: over dt the velocity gains
+    /// N(0, sigma_n^2 dt I3) (VU^2).
+    pub sigma_n: f64,
+    /// Length unit, km.
+    pub lu_km: f64,
+    /// Time unit, s.
+    pub tu_s: f64,
+    /// Velocity unit, km/s.
+    pub vu_km_s: f64,
+    /// Keep-out radius r_min around the chaser, LU.
+    pub keep_out_lu: f64,
+    /// Chance-constraint tolerance eps.
+    pub tolerance: f64,
+    /// Initial relative entropy R0.
+    pub r0: f64,
+    /// Suggested number of particles (the scenario's, or the launcher's override).
+    pub particles: u64,
+    /// Suggested seed.
+    pub seed: u64,
+    /// Suggested fixed integration steps per interval.
+    pub substeps: u64,
+    /// Corrected initial state of the reference orbit.
+    pub orbit_x0: [f64; 6],
+    /// Corrected initial vy.
+    pub orbit_vy0: f64,
+    /// Corrected period, TU.
+    pub orbit_period_tu: f64,
+    /// Closure error of the published (rounded) initial state.
+    pub orbit_closure_error_uncorrected: f64,
+    /// Closure error after correction.
+    pub orbit_closure_error: f64,
+    /// Jacobi constant of the corrected orbit.
+    pub orbit_jacobi: f64,
+    /// SDP solver status, ASCII, NUL-padded ("Solved" on success).
+    pub sdp_status: [u8; STATUS_BYTES],
+    /// SDP iterations.
+    pub sdp_iterations: u64,
+    /// SDP objective (expected control energy).
+    pub sdp_objective: f64,
+    /// max_k ||Y_k - U_k P_k^-1 U_k^T|| / ||Y_k||.
+    pub sdp_relaxation_gap: f64,
+    /// max_k ||P_k(recursion) - P_k(SDP)|| / ||P_k(SDP)||.
+    pub sdp_recursion_consistency: f64,
+    /// Wall time of the SDP solve, s.
+    pub sdp_solve_seconds: f64,
+    /// Wall time of the whole planning stage (orbit, FOH, SDP), s.
+    pub plan_seconds: f64,
+}
+
+/// One reference node of the plan.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("klguard::PlanNode::v1")]
+#[repr(C)]
+pub struct PlanNode {
+    /// Run id, ASCII, NUL-padded (same as the header's).
+    pub run_id: [u8; RUN_ID_BYTES],
+    /// Node index k, 0..N-1; the slice is sorted by k and element i has k = i.
+    pub k: u64,
+    /// Node time t_k, TU (t_0 = 0, strictly increasing).
+    pub t: f64,
+    /// Reference mean mu_k (LU, VU).
+    pub mean: [f64; 6],
+    /// Planned covariance P_k, row-major 6x6, symmetric positive definite.
+    pub cov: [f64; 36],
+    /// Feedback gain K_k, row-major 3x6: u = K_k (x - mu_k), acceleration in VU/TU.
+    pub gain: [f64; 18],
+    /// The chaser's state at t_k (LU, VU): the keep-out sphere is centred at its
+    /// position.
+    pub chaser: [f64; 6],
+}
+
+/// The empirical statistics of the particles at one node, from one producer.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("klguard::NodeStats::v1")]
+#[repr(C)]
+pub struct NodeStats {
+    /// Run id, ASCII, NUL-padded.
+    pub run_id: [u8; RUN_ID_BYTES],
+    /// Producer id: chosen by the producer, unique per producer instance (e.g. its
+    /// pid, or a random number); a restarted producer uses a new one.
+    pub producer_id: u64,
+    /// Node index k, 0..N-1.
+    pub k: u64,
+    /// Particles launched by this producer (the same in every message of a stream).
+    pub particles: u64,
+    /// Particles that reached node k (2 <= count <= particles).
+    pub count: u64,
+    /// Particles inside the keep-out ball: ||r - r_c|| <= r_min.
+    pub violations_ball: u64,
+    /// Particles violating the tangent half-space: n^T (r - r_c) < r_min, with
+    /// n = (mu_r - r_c) / ||mu_r - r_c|| from the plan's mean.
+    pub violations_halfspace: u64,
+    /// Sample mean (LU, VU).
+    pub mean: [f64; 6],
+    /// Unbiased sample covariance (divisor count - 1), row-major 6x6.
+    pub cov: [f64; 36],
+}
+
+/// Sent by a producer after its last `NodeStats`, on the `end` service.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("klguard::EndOfStream::v1")]
+#[repr(C)]
+pub struct EndOfStream {
+    /// Run id, ASCII, NUL-padded.
+    pub run_id: [u8; RUN_ID_BYTES],
+    /// The producer whose stream ends.
+    pub producer_id: u64,
+    /// Number of `NodeStats` messages this producer sent.
+    pub nodes_sent: u64,
+    /// 0: the producer finished; 1: it gave up (its stream is incomplete).
+    pub status: u64,
+    /// Wall time of the producer's simulation, s.
+    pub elapsed_seconds: f64,
+}
+
+/// `EndOfStream::status`: the producer finished normally.
+pub const EOS_COMPLETE: u64 = 0;
+/// `EndOfStream::status`: the producer gave up.
+pub const EOS_ABORTED: u64 = 1;
+
+/// The monitor's verdict at one node (the main numbers of klguard's `Verdict`).
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("klguard::Verdict::v1")]
+#[repr(C)]
+pub struct Verdict {
+    /// Run id, ASCII, NUL-padded.
+    pub run_id: [u8; RUN_ID_BYTES],
+    /// Node index k.
+    pub k: u64,
+    /// Node time, TU.
+    pub t: f64,
+    /// Valid entries of the per-gamma arrays (= PlanHeader::gamma_count).
+    pub gamma_count: u64,
+    /// Flag bits, see [`flag_bits`].
+    pub flags: u64,
+    /// Relative-entropy bound per gamma, Euler at the nodes (nats).
+    pub kld_bound: [f64; MAX_GAMMAS],
+    /// Relative-entropy bound per gamma, fine integration (nats).
+    pub kld_bound_fine: [f64; MAX_GAMMAS],
+    /// Gaussian KLD of the Monte Carlo moments from the plan (surrogate truth), nats.
+    pub kld_surrogate: f64,
+    /// Expected surrogate under exact sampling (bias floor), nats.
+    pub kld_floor: f64,
+    /// Level above which the surrogate counts as exceeding a bound, nats.
+    pub kld_threshold: f64,
+    /// Nominal risk of the tangent half-space.
+    pub risk_nominal_halfspace: f64,
+    /// Nominal risk of the keep-out ball.
+    pub risk_nominal_ball: f64,
+    /// Ball risk under N(mean_MC, cov_MC).
+    pub risk_surrogate_ball: f64,
+    /// Fraction of particles inside the ball.
+    pub risk_empirical: f64,
+    /// Binomial confidence interval of `risk_empirical`.
+    pub risk_empirical_ci: [f64; 2],
+    /// Robust ball-risk bound per gamma, in [0, 1].
+    pub risk_bound_ball: [f64; MAX_GAMMAS],
+    /// lambda* per gamma; +infinity where there is no finite minimizer.
+    pub lambda_star_ball: [f64; MAX_GAMMAS],
+    /// Robust half-space bound per gamma, in [0, 1].
+    pub risk_bound_halfspace: [f64; MAX_GAMMAS],
+}
+
+/// Bits of [`Verdict::flags`], in the order of klguard's `verdict::Flag`.
+pub mod flag_bits {
+    pub const SURROGATE_EXCEEDS_BOUND: u64 = 1 << 0;
+    pub const ROBUST_BOUND_EXCEEDS_TOLERANCE: u64 = 1 << 1;
+    pub const NOMINAL_EXCEEDS_TOLERANCE: u64 = 1 << 2;
+    pub const SURROGATE_RISK_EXCEEDS_NOMINAL: u64 = 1 << 3;
+    pub const EMPIRICAL_RISK_EXCEEDS_NOMINAL: u64 = 1 << 4;
+    pub const EMPIRICAL_EXCEEDS_TOLERANCE: u64 = 1 << 5;
+}
+
+/// Fixed ASCII text, NUL-padded (truncated to leave one NUL).
+pub fn fixed_text<const N: usize>(s: &str) -> [u8; N] {
+    let mut b = [0u8; N];
+    let n = s.len().min(N - 1);
+    b[..n].copy_from_slice(&s.as_bytes()[..n]);
+    b
+}
+
+/// Text of a NUL-padded field.
+pub fn text_of(b: &[u8]) -> String {
+    let end = b.iter().position(|&x| x == 0).unwrap_or(b.len());
+    String::from_utf8_lossy(&b[..end]).into_owned()
+}
+
+macro_rules! zeroed_default {
+    ($($t:ty),*) => {$(
+        impl $t {
+            /// All fields zero (a starting point to fill in).
+            pub fn zeroed() -> Self {
+                // SAFETY: every field is an integer, a float or an array of them, for
+                // which the all-zero bit pattern is a valid value.
+                unsafe { core::mem::zeroed() }
+            }
+        }
+
+        impl Default for $t {
+            fn default() -> Self {
+                Self::zeroed()
+            }
+        }
+    )*};
+}
+zeroed_default!(PlanHeader, PlanNode, NodeStats, EndOfStream, Verdict);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use core::mem::{align_of, offset_of, size_of};
+
+    #[test]
+    fn type_names_carry_the_layout_version() {
+        // SAFETY: type_name only returns the static name.
+        unsafe {
+            assert_eq!(PlanHeader::type_name(), type_names::PLAN_HEADER);
+            assert_eq!(PlanNode::type_name(), type_names::PLAN_NODE);
+            assert_eq!(NodeStats::type_name(), type_names::NODE_STATS);
+            assert_eq!(EndOfStream::type_name(), type_names::END_OF_STREAM);
+            assert_eq!(Verdict::type_name(), type_names::VERDICT);
+        }
+    }
+
+    /// The sizes and offsets documented in README.md: the sum of the field sizes
+    /// (no padding anywhere), computed here from the field list independently.
+    #[test]
+    fn layouts_have_no_padding_and_match_the_readme() {
+        assert_eq!(size_of::<PlanNode>(), 64 + 8 + 8 + 8 * (6 + 36 + 18 + 6));
+        assert_eq!(size_of::<PlanNode>(), 608);
+        assert_eq!(offset_of!(PlanNode, k), 64);
+        assert_eq!(offset_of!(PlanNode, mean), 80);
+        assert_eq!(offset_of!(PlanNode, cov), 128);
+        assert_eq!(offset_of!(PlanNode, gain), 416);
+        assert_eq!(offset_of!(PlanNode, chaser), 560);
+        assert_eq!(size_of::<NodeStats>(), 64 + 6 * 8 + 8 * (6 + 36));
+        assert_eq!(size_of::<NodeStats>(), 448);
+        assert_eq!(offset_of!(NodeStats, mean), 112);
+        assert_eq!(offset_of!(NodeStats, cov), 160);
+        assert_eq!(size_of::<EndOfStream>(), 64 + 4 * 8);
+        let header_fields =
+            64 + 32 + 8 * 2 + 8 * MAX_GAMMAS + 8 * 8 + 8 * 3 + 8 * 6 + 8 * 5 + STATUS_BYTES + 8 * 6;
+        assert_eq!(size_of::<PlanHeader>(), header_fields);
+        let verdict_fields = 64 + 8 * 4 + 8 * MAX_GAMMAS * 2 + 8 * 7 + 8 * 2 + 8 * MAX_GAMMAS * 3;
+        assert_eq!(size_of::<Verdict>(), verdict_fields);
+        for a in [
+            align_of::<PlanHeader>(),
+            align_of::<PlanNode>(),
+            align_of::<NodeStats>(),
+            align_of::<EndOfStream>(),
+            align_of::<Verdict>(),
+        ] {
+            assert_eq!(a, 8);
+        }
+    }
+
+    #[test]
+    fn fixed_text_round_trip() {
+        let b: [u8; STATUS_BYTES] = fixed_text("Solved");
+        assert_eq!(text_of(&b), "Solved");
+        let long: [u8; 4] = fixed_text("abcdef");
+        assert_eq!(text_of(&long), "abc");
+    }
+}

@@ -1,0 +1,346 @@
+//! Checks every consumer runs on every message before believing it: run id, node
+//! index in range, finite numbers, symmetric positive-definite covariances, counts
+//! consistent with what the producer announced. Each failure names the node and the
+//! field (`cov[2][3]`, `count`, ...), so a rejection can be counted and reported.
+
+use crate::error::ContractError;
+use crate::messages::{EndOfStream, NodeStats, PlanHeader, PlanNode, EOS_ABORTED, MAX_GAMMAS};
+use crate::runid::{run_id_lossy, RunId};
+
+/// Relative asymmetry tolerated in a covariance: |P_ij - P_ji| <= SYM_TOL sqrt(P_ii P_jj).
+pub const SYM_TOL: f64 = 1e-8;
+
+/// Most nodes a plan may have (the scenario's own limit).
+pub const MAX_NODES: u64 = 100_000;
+
+fn err(k: Option<u64>, field: impl Into<String>, reason: impl Into<String>) -> ContractError {
+    ContractError::new(k, field, reason)
+}
+
+fn check_run(k: Option<u64>, run: &RunId, field: &[u8; 64]) -> Result<(), ContractError> {
+    if run.matches(field) {
+        Ok(())
+    } else {
+        Err(err(
+            k,
+            "run_id",
+            format!("`{}` is not this run `{run}`", run_id_lossy(field)),
+        ))
+    }
+}
+
+fn finite(k: Option<u64>, name: &str, v: &[f64]) -> Result<(), ContractError> {
+    match v.iter().position(|x| !x.is_finite()) {
+        None => Ok(()),
+        Some(i) if v.len() == 1 => Err(err(k, name, format!("{} is not finite", v[i]))),
+        Some(i) => Err(err(
+            k,
+            format!("{name}[{i}]"),
+            format!("{} is not finite", v[i]),
+        )),
+    }
+}
+
+fn positive(k: Option<u64>, name: &str, v: f64) -> Result<(), ContractError> {
+    if v.is_finite() && v > 0.0 {
+        Ok(())
+    } else {
+        Err(err(k, name, format!("{v} must be a finite number > 0")))
+    }
+}
+
+/// A 6x6 row-major covariance: finite, symmetric (to [`SYM_TOL`]), positive definite
+/// (a Cholesky factorization with positive pivots exists).
+pub fn check_covariance(k: Option<u64>, name: &str, c: &[f64; 36]) -> Result<(), ContractError> {
+    finite(k, name, c)?;
+    for i in 0..6 {
+        for j in (i + 1)..6 {
+            let (a, b) = (c[6 * i + j], c[6 * j + i]);
+            let scale = (c[7 * i].abs() * c[7 * j].abs()).sqrt();
+            if (a - b).abs() > SYM_TOL * scale {
+                return Err(err(
+                    k,
+                    format!("{name}[{i}][{j}]"),
+                    format!("not symmetric: {a:e} vs {name}[{j}][{i}] = {b:e}"),
+                ));
+            }
+        }
+    }
+    // Cholesky of the symmetric part, lower triangle, in place on a copy.
+    let mut l = [0.0f64; 36];
+    for i in 0..6 {
+        for j in 0..=i {
+            let mut s = 0.5 * (c[6 * i + j] + c[6 * j + i]);
+            for p in 0..j {
+                s -= l[6 * i + p] * l[6 * j + p];
+            }
+            if i == j {
+                if s.is_nan() || s <= 0.0 || !s.is_finite() {
+                    return Err(err(
+                        k,
+                        name.to_string(),
+                        format!("not positive definite (Cholesky pivot {i} = {s:e})"),
+                    ));
+                }
+                l[6 * i + i] = s.sqrt();
+            } else {
+                l[6 * i + j] = s / l[6 * j + j];
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The plan header: this run, sane counts, finite positive physics.
+pub fn check_header(h: &PlanHeader, run: &RunId) -> Result<(), ContractError> {
+    check_run(None, run, &h.run_id)?;
+    if h.node_count < 2 || h.node_count > MAX_NODES {
+        return Err(err(
+            None,
+            "node_count",
+            format!("{} must be in 2..={MAX_NODES}", h.node_count),
+        ));
+    }
+    let g = h.gamma_count as usize;
+    if g == 0 || g > MAX_GAMMAS {
+        return Err(err(
+            None,
+            "gamma_count",
+            format!("{g} must be in 1..={MAX_GAMMAS}"),
+        ));
+    }
+    for (i, v) in h.gammas[..g].iter().enumerate() {
+        positive(None, &format!("gammas[{i}]"), *v)?;
+    }
+    if !(h.mu > 0.0 && h.mu < 0.5) {
+        return Err(err(None, "mu", format!("{} must be in (0, 0.5)", h.mu)));
+    }
+    positive(None, "sigma_n", h.sigma_n)?;
+    positive(None, "lu_km", h.lu_km)?;
+    positive(None, "tu_s", h.tu_s)?;
+    positive(None, "vu_km_s", h.vu_km_s)?;
+    positive(None, "keep_out_lu", h.keep_out_lu)?;
+    if !(h.tolerance > 0.0 && h.tolerance < 1.0) {
+        return Err(err(
+            None,
+            "tolerance",
+            format!("{} must be in (0, 1)", h.tolerance),
+        ));
+    }
+    if !(h.r0.is_finite() && h.r0 >= 0.0) {
+        return Err(err(None, "r0", format!("{} must be finite and >= 0", h.r0)));
+    }
+    if h.particles < 2 {
+        return Err(err(
+            None,
+            "particles",
+            format!("{} must be >= 2", h.particles),
+        ));
+    }
+    if h.substeps < 1 {
+        return Err(err(None, "substeps", "0 must be >= 1"));
+    }
+    finite(None, "orbit_x0", &h.orbit_x0)?;
+    Ok(())
+}
+
+/// One plan node at slice position `i` of a plan of `node_count` nodes.
+pub fn check_plan_node(
+    n: &PlanNode,
+    run: &RunId,
+    i: u64,
+    node_count: u64,
+) -> Result<(), ContractError> {
+    let k = Some(n.k);
+    check_run(k, run, &n.run_id)?;
+    if n.k != i || n.k >= node_count {
+        return Err(err(
+            k,
+            "k",
+            format!(
+                "{} at slice position {i} of {node_count} nodes (must equal it)",
+                n.k
+            ),
+        ));
+    }
+    finite(k, "t", &[n.t])?;
+    finite(k, "mean", &n.mean)?;
+    check_covariance(k, "cov", &n.cov)?;
+    finite(k, "gain", &n.gain)?;
+    finite(k, "chaser", &n.chaser)?;
+    Ok(())
+}
+
+/// A whole plan: header, then every node, times strictly increasing from 0.
+pub fn check_plan(h: &PlanHeader, nodes: &[PlanNode], run: &RunId) -> Result<(), ContractError> {
+    check_header(h, run)?;
+    if nodes.len() as u64 != h.node_count {
+        return Err(err(
+            None,
+            "node_count",
+            format!(
+                "header says {} but the plan holds {} nodes",
+                h.node_count,
+                nodes.len()
+            ),
+        ));
+    }
+    for (i, n) in nodes.iter().enumerate() {
+        check_plan_node(n, run, i as u64, h.node_count)?;
+        if i == 0 && n.t != 0.0 {
+            return Err(err(
+                Some(0),
+                "t",
+                format!("{} must be 0 at the first node", n.t),
+            ));
+        }
+        if i > 0 && (n.t <= nodes[i - 1].t || n.t.is_nan()) {
+            return Err(err(
+                Some(n.k),
+                "t",
+                format!(
+                    "{} does not follow node {} at {}",
+                    n.t,
+                    i - 1,
+                    nodes[i - 1].t
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// One node's statistics for a plan of `node_count` nodes.
+pub fn check_stats(s: &NodeStats, run: &RunId, node_count: u64) -> Result<(), ContractError> {
+    let k = Some(s.k);
+    check_run(k, run, &s.run_id)?;
+    if s.k >= node_count {
+        return Err(err(
+            k,
+            "k",
+            format!(
+                "{} out of range: the plan has nodes 0..{}",
+                s.k,
+                node_count - 1
+            ),
+        ));
+    }
+    if s.particles < 2 {
+        return Err(err(k, "particles", format!("{} must be >= 2", s.particles)));
+    }
+    if s.count < 2 || s.count > s.particles {
+        return Err(err(
+            k,
+            "count",
+            format!(
+                "{} must be in 2..={} (the particles announced)",
+                s.count, s.particles
+            ),
+        ));
+    }
+    if s.violations_ball > s.count {
+        return Err(err(
+            k,
+            "violations_ball",
+            format!("{} exceeds count {}", s.violations_ball, s.count),
+        ));
+    }
+    if s.violations_halfspace > s.count {
+        return Err(err(
+            k,
+            "violations_halfspace",
+            format!("{} exceeds count {}", s.violations_halfspace, s.count),
+        ));
+    }
+    finite(k, "mean", &s.mean)?;
+    check_covariance(k, "cov", &s.cov)?;
+    Ok(())
+}
+
+/// An end-of-stream marker.
+pub fn check_end(e: &EndOfStream, run: &RunId) -> Result<(), ContractError> {
+    check_run(None, run, &e.run_id)?;
+    if e.status > EOS_ABORTED {
+        return Err(err(None, "status", format!("{} must be 0 or 1", e.status)));
+    }
+    if e.nodes_sent > MAX_NODES {
+        return Err(err(
+            None,
+            "nodes_sent",
+            format!("{} is implausible", e.nodes_sent),
+        ));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn run() -> RunId {
+        RunId::new("t1").unwrap()
+    }
+
+    fn diag(d: [f64; 6]) -> [f64; 36] {
+        let mut c = [0.0; 36];
+        for i in 0..6 {
+            c[7 * i] = d[i];
+        }
+        c
+    }
+
+    fn stats() -> NodeStats {
+        let mut s = NodeStats::zeroed();
+        s.run_id = run().to_bytes();
+        s.k = 3;
+        s.particles = 100;
+        s.count = 100;
+        s.cov = diag([1e-6, 1e-6, 1e-6, 3e-5, 3e-5, 3e-5]);
+        s
+    }
+
+    #[test]
+    fn good_stats_pass() {
+        check_stats(&stats(), &run(), 10).unwrap();
+    }
+
+    #[test]
+    fn each_bad_field_is_named_with_its_node() {
+        type Mutation = Box<dyn Fn(&mut NodeStats)>;
+        let cases: Vec<(Mutation, &str)> = vec![
+            (Box::new(|s| s.mean[2] = f64::NAN), "mean[2]"),
+            (Box::new(|s| s.cov[7] = f64::INFINITY), "cov[7]"),
+            (Box::new(|s| s.cov[6 + 4] = 1e-7), "cov[1][4]"),
+            (Box::new(|s| s.cov[7 * 3] = -1.0), "cov"),
+            (Box::new(|s| s.count = 0), "count"),
+            (Box::new(|s| s.count = 101), "count"),
+            (Box::new(|s| s.violations_ball = 101), "violations_ball"),
+            (Box::new(|s| s.k = 10), "k"),
+            (
+                Box::new(|s| s.run_id = RunId::new("t2").unwrap().to_bytes()),
+                "run_id",
+            ),
+        ];
+        for (mutate, field) in cases {
+            let mut s = stats();
+            mutate(&mut s);
+            let e = check_stats(&s, &run(), 10).unwrap_err();
+            assert_eq!(e.field, field, "{e}");
+            assert_eq!(e.k, Some(s.k), "{e}");
+        }
+    }
+
+    #[test]
+    fn positive_definiteness_is_decided_by_cholesky() {
+        // [[1, 2], [2, 1]] in the top-left block: symmetric, eigenvalues 3 and -1.
+        let mut c = diag([1.0; 6]);
+        c[1] = 2.0;
+        c[6] = 2.0;
+        let e = check_covariance(Some(0), "cov", &c).unwrap_err();
+        assert!(e.reason.contains("positive definite"), "{e}");
+        // [[1, 0.999], [0.999, 1]]: eigenvalues 1.999 and 0.001, positive definite.
+        c[1] = 0.999;
+        c[6] = 0.999;
+        check_covariance(Some(0), "cov", &c).unwrap();
+    }
+}
