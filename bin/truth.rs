@@ -1,1 +1,217 @@
-fn main() {}
+//! klguard-truth: waits for the plan on `klguard/<run-id>/plan`, runs the Monte Carlo
+//! of the nonlinear SDE (SPEC 9) through the library, publishes each node's
+//! statistics on `klguard/<run-id>/stats` as soon as the particles reach it, then an
+//! EndOfStream on `klguard/<run-id>/end`, and stays until the monitor announces the
+//! end of the run (so late subscribers still get the history).
+
+mod common;
+
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, Result};
+use clap::Parser;
+use iceoryx2::prelude::PortFactory as _;
+use klguard_ipc::messages::{EndOfStream, EOS_ABORTED, EOS_COMPLETE};
+use klguard_ipc::services::{event, leaf, qos, service_name};
+use klguard_ipc::{Endpoint, Events, Role, RunId};
+
+use common::{convert, exit, plan_wait, science, Failure};
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "klguard-truth",
+    about = "Monte Carlo truth simulator for a klguard run"
+)]
+struct Args {
+    /// Run id shared by the processes of this run.
+    #[arg(long, value_parser = common::run_id)]
+    run_id: RunId,
+    /// Particles (default: the plan's suggestion).
+    #[arg(long)]
+    particles: Option<u64>,
+    /// Seed (default: the plan's suggestion).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Integration steps per interval (default: the plan's suggestion).
+    #[arg(long)]
+    substeps: Option<u64>,
+    /// Worker threads (results do not depend on it).
+    #[arg(long, default_value_t = default_threads())]
+    threads: usize,
+    /// Give up waiting for the plan (and for the monitor) after this long, seconds.
+    #[arg(long, default_value = "60", value_parser = common::seconds)]
+    timeout: Duration,
+}
+
+fn default_threads() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+fn main() {
+    common::init("klguard-truth");
+    let args = Args::parse();
+    common::main_with(|| run(args))
+}
+
+fn run(args: Args) -> Result<()> {
+    let ep = Endpoint::new(&args.run_id, Role::Truth)?;
+    let events = ep.events()?;
+    let plan_sub = ep.plan_subscriber()?;
+    let stats_pub = ep.stats_publisher()?;
+    let end_pub = ep.end_publisher()?;
+    // Unique per producer instance: a restarted simulator gets a new one.
+    let producer_id = ((std::process::id() as u64) << 32)
+        ^ std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.subsec_nanos() as u64);
+
+    let received = plan_wait::wait_for_plan(&ep, &events, &plan_sub, args.timeout)?;
+    drop(plan_sub);
+    let h = received.header;
+    let (plan, chaser) = convert::plan_from_messages(&h, &received.nodes);
+    let cfg = science::TruthSettings {
+        particles: args.particles.unwrap_or(h.particles) as usize,
+        seed: args.seed.unwrap_or(h.seed),
+        substeps: args.substeps.unwrap_or(h.substeps) as usize,
+        threads: args.threads.max(1),
+    };
+    let n = plan.nodes.len();
+    if n > qos::STREAM_DEPTH {
+        // Beyond the history depth a late monitor would miss the first nodes: wait
+        // for its subscriber before producing anything.
+        wait_for_subscriber(&ep, &events, args.timeout)?;
+    }
+    log!(
+        "Monte Carlo: {} particles, seed {}, {} substeps, {} threads, {} nodes",
+        cfg.particles,
+        cfg.seed,
+        cfg.substeps,
+        cfg.threads,
+        n
+    );
+
+    let t0 = Instant::now();
+    let (tx, rx) = mpsc::channel();
+    let mut sent = 0u64;
+    let mut undelivered = 0u64;
+    let outcome = std::thread::scope(|s| {
+        let (plan, chaser, cfg) = (&plan, &chaser, &cfg);
+        let worker = s.spawn(move || {
+            science::simulate(plan, chaser, h.keep_out_lu, cfg, &mut |st| {
+                tx.send(st)
+                    .map_err(|_| anyhow!("the publishing thread has stopped"))
+            })
+        });
+        // Publish from this thread (iceoryx2 ports stay on the thread that made them).
+        // The channel closes when the worker returns.
+        loop {
+            let st = match rx.recv_timeout(args.timeout) {
+                Ok(st) => st,
+                Err(mpsc::RecvTimeoutError::Disconnected) => break,
+                Err(mpsc::RecvTimeoutError::Timeout) => return Err(Failure::new(
+                    exit::TIMEOUT,
+                    format!(
+                        "no node finished by the Monte Carlo within {:.0} s (after {sent} nodes)",
+                        args.timeout.as_secs_f64()
+                    ),
+                )
+                .into()),
+            };
+            let m = convert::stats_to_message(&ep.run, producer_id, cfg.particles as u64, &st);
+            match stats_pub.send_copy(m) {
+                Ok(_) => {}
+                Err(e) => {
+                    undelivered += 1;
+                    log!(
+                        "node {}: statistics not delivered to every subscriber: {e:?}",
+                        st.k
+                    );
+                }
+            }
+            sent += 1;
+            events.notify(event::STATS)?;
+        }
+        worker
+            .join()
+            .map_err(|_| anyhow!("the Monte Carlo thread panicked"))?
+    });
+    let elapsed = t0.elapsed().as_secs_f64();
+
+    let mut eos = EndOfStream::zeroed();
+    eos.run_id = ep.run.to_bytes();
+    eos.producer_id = producer_id;
+    eos.nodes_sent = sent;
+    eos.status = if outcome.is_ok() {
+        EOS_COMPLETE
+    } else {
+        EOS_ABORTED
+    };
+    eos.elapsed_seconds = elapsed;
+    end_pub.send_copy(eos)?;
+    events.notify(event::END_OF_STREAM)?;
+    outcome?;
+    log!(
+        "{sent} nodes published in {elapsed:.3} s{}",
+        if undelivered > 0 {
+            format!(" ({undelivered} not delivered to every subscriber)")
+        } else {
+            String::new()
+        }
+    );
+    linger(&ep, &events, args.timeout)
+}
+
+/// Wait until the stats service has a subscriber (the monitor).
+fn wait_for_subscriber(ep: &Endpoint, events: &Events, timeout: Duration) -> Result<()> {
+    let start = Instant::now();
+    let service = ep.stats_service()?;
+    while service.dynamic_config().number_of_subscribers() == 0 {
+        let elapsed = start.elapsed();
+        if elapsed >= timeout {
+            return Err(Failure::new(
+                exit::TIMEOUT,
+                format!(
+                    "timed out after {:.1} s waiting for a subscriber on {} (is klguard-monitor running?)",
+                    elapsed.as_secs_f64(),
+                    service_name(&ep.run, leaf::STATS)
+                ),
+            )
+            .into());
+        }
+        events.wait((timeout - elapsed).min(qos::LIVENESS_PERIOD))?;
+    }
+    Ok(())
+}
+
+/// Keep the stream's history available until the monitor is done with it.
+fn linger(ep: &Endpoint, events: &Events, timeout: Duration) -> Result<()> {
+    let start = Instant::now();
+    let mut monitor_seen = false;
+    loop {
+        let m = ep.peer_state(Role::Monitor)?;
+        if m.alive > 0 {
+            monitor_seen = true;
+        } else if m.dead > 0 {
+            return Err(Failure::new(
+                exit::PEER_DIED,
+                "klguard-monitor died before announcing the end of the run",
+            )
+            .into());
+        } else if monitor_seen {
+            return Ok(());
+        }
+        let elapsed = start.elapsed();
+        if elapsed >= timeout {
+            log!(
+                "no end of run announced within {:.0} s (awaited RUN_OVER from klguard-monitor); exiting",
+                timeout.as_secs_f64()
+            );
+            return Ok(());
+        }
+        let ids = events.wait((timeout - elapsed).min(qos::LIVENESS_PERIOD))?;
+        if ids.contains(&event::RUN_OVER) {
+            return Ok(());
+        }
+    }
+}

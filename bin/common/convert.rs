@@ -1,0 +1,255 @@
+//! Conversions between the library's types (`steering::Plan`, `montecarlo::NodeStats`,
+//! `verdict::Verdict`) and the IPC contract's fixed-layout messages. Lossless for
+//! every number that travels; matrices row-major.
+
+use anyhow::{bail, Result};
+use klguard::linalg::{rowmajor, Mat6, Vec6};
+use klguard::montecarlo::NodeStats;
+use klguard::scenario::Scenario;
+use klguard::steering::{OrbitSummary, Plan, PlanNode, SdpSummary};
+use klguard::units::Units;
+use klguard::verdict::{Flag, Verdict};
+use klguard_ipc::messages::{self as msg, fixed_text, flag_bits, text_of, MAX_GAMMAS};
+use klguard_ipc::RunId;
+
+/// What the truth side may be told to do, beyond the plan itself.
+#[derive(Debug, Clone, Copy)]
+pub struct Suggestions {
+    pub particles: u64,
+    pub seed: u64,
+    pub substeps: u64,
+}
+
+fn arr<const N: usize>(v: &[f64]) -> [f64; N] {
+    let mut a = [0.0; N];
+    a.copy_from_slice(&v[..N]);
+    a
+}
+
+/// The plan as messages: header and one `PlanNode` per node, with the chaser state
+/// (position, velocity) at each node.
+pub fn plan_to_messages(
+    run: &RunId,
+    scenario: &Scenario,
+    plan: &Plan,
+    chaser: &[[f64; 6]],
+    sugg: Suggestions,
+    plan_seconds: f64,
+) -> Result<(msg::PlanHeader, Vec<msg::PlanNode>)> {
+    if chaser.len() != plan.nodes.len() {
+        bail!(
+            "the chaser has {} states for {} plan nodes",
+            chaser.len(),
+            plan.nodes.len()
+        );
+    }
+    let gammas = &scenario.risk.gammas;
+    if gammas.is_empty() || gammas.len() > MAX_GAMMAS {
+        bail!(
+            "{} gammas: the contract carries 1 to {MAX_GAMMAS}",
+            gammas.len()
+        );
+    }
+    let mut h = msg::PlanHeader::zeroed();
+    h.run_id = run.to_bytes();
+    h.scenario_digest = scenario.digest();
+    h.node_count = plan.nodes.len() as u64;
+    h.gamma_count = gammas.len() as u64;
+    h.gammas[..gammas.len()].copy_from_slice(gammas);
+    h.mu = plan.mu;
+    h.sigma_n = plan.sigma_n;
+    h.lu_km = plan.units.lu_km;
+    h.tu_s = plan.units.tu_s;
+    h.vu_km_s = plan.units.vu_km_s;
+    h.keep_out_lu = scenario.keep_out_lu();
+    h.tolerance = scenario.risk.tolerance;
+    h.r0 = scenario.risk.r0;
+    h.particles = sugg.particles;
+    h.seed = sugg.seed;
+    h.substeps = sugg.substeps;
+    let o = &plan.orbit;
+    h.orbit_x0 = o.x0;
+    h.orbit_vy0 = o.vy0;
+    h.orbit_period_tu = o.period_tu;
+    h.orbit_closure_error_uncorrected = o.closure_error_uncorrected;
+    h.orbit_closure_error = o.closure_error;
+    h.orbit_jacobi = o.jacobi;
+    let s = &plan.sdp;
+    h.sdp_status = fixed_text(&s.status);
+    h.sdp_iterations = s.iterations as u64;
+    h.sdp_objective = s.objective;
+    h.sdp_relaxation_gap = s.relaxation_gap;
+    h.sdp_recursion_consistency = s.recursion_consistency;
+    h.sdp_solve_seconds = s.solve_seconds;
+    h.plan_seconds = plan_seconds;
+    let nodes = plan
+        .nodes
+        .iter()
+        .zip(chaser)
+        .map(|(n, c)| {
+            let mut m = msg::PlanNode::zeroed();
+            m.run_id = h.run_id;
+            m.k = n.k as u64;
+            m.t = n.t;
+            m.mean = arr(n.mean.as_slice());
+            m.cov = arr(&rowmajor::to_vec(&n.cov));
+            m.gain = arr(&rowmajor::to_vec(&n.gain));
+            m.chaser = *c;
+            m
+        })
+        .collect();
+    Ok((h, nodes))
+}
+
+/// The plan back from (validated) messages, with the chaser states.
+pub fn plan_from_messages(h: &msg::PlanHeader, nodes: &[msg::PlanNode]) -> (Plan, Vec<[f64; 6]>) {
+    let plan = Plan {
+        units: Units {
+            lu_km: h.lu_km,
+            tu_s: h.tu_s,
+            vu_km_s: h.vu_km_s,
+        },
+        mu: h.mu,
+        sigma_n: h.sigma_n,
+        orbit: OrbitSummary {
+            x0: h.orbit_x0,
+            vy0: h.orbit_vy0,
+            period_tu: h.orbit_period_tu,
+            closure_error_uncorrected: h.orbit_closure_error_uncorrected,
+            closure_error: h.orbit_closure_error,
+            jacobi: h.orbit_jacobi,
+        },
+        sdp: SdpSummary {
+            status: text_of(&h.sdp_status),
+            iterations: h.sdp_iterations as u32,
+            objective: h.sdp_objective,
+            relaxation_gap: h.sdp_relaxation_gap,
+            recursion_consistency: h.sdp_recursion_consistency,
+            solve_seconds: h.sdp_solve_seconds,
+        },
+        nodes: nodes
+            .iter()
+            .map(|m| PlanNode {
+                k: m.k as usize,
+                t: m.t,
+                mean: Vec6::from_column_slice(&m.mean),
+                cov: rowmajor::from_slice::<6, 6>(&m.cov).expect("36 numbers"),
+                gain: rowmajor::from_slice::<3, 6>(&m.gain).expect("18 numbers"),
+            })
+            .collect(),
+    };
+    let chaser = nodes.iter().map(|m| m.chaser).collect();
+    (plan, chaser)
+}
+
+/// Library statistics to the wire.
+pub fn stats_to_message(
+    run: &RunId,
+    producer: u64,
+    particles: u64,
+    s: &NodeStats,
+) -> msg::NodeStats {
+    let mut m = msg::NodeStats::zeroed();
+    m.run_id = run.to_bytes();
+    m.producer_id = producer;
+    m.k = s.k as u64;
+    m.particles = particles;
+    m.count = s.count;
+    m.violations_ball = s.violations_ball;
+    m.violations_halfspace = s.violations_halfspace;
+    m.mean = arr(s.mean.as_slice());
+    m.cov = arr(&rowmajor::to_vec(&s.cov));
+    m
+}
+
+/// Wire statistics (validated) to the library's type.
+pub fn stats_from_message(m: &msg::NodeStats) -> NodeStats {
+    NodeStats {
+        k: m.k as usize,
+        count: m.count,
+        mean: Vec6::from_column_slice(&m.mean),
+        cov: rowmajor::from_slice::<6, 6>(&m.cov).unwrap_or_else(Mat6::zeros),
+        violations_ball: m.violations_ball,
+        violations_halfspace: m.violations_halfspace,
+    }
+}
+
+/// The bit of each flag.
+pub fn flag_bit(f: Flag) -> u64 {
+    match f {
+        Flag::SurrogateExceedsBound => flag_bits::SURROGATE_EXCEEDS_BOUND,
+        Flag::RobustBoundExceedsTolerance => flag_bits::ROBUST_BOUND_EXCEEDS_TOLERANCE,
+        Flag::NominalExceedsTolerance => flag_bits::NOMINAL_EXCEEDS_TOLERANCE,
+        Flag::SurrogateRiskExceedsNominal => flag_bits::SURROGATE_RISK_EXCEEDS_NOMINAL,
+        Flag::EmpiricalRiskExceedsNominal => flag_bits::EMPIRICAL_RISK_EXCEEDS_NOMINAL,
+        Flag::EmpiricalExceedsTolerance => flag_bits::EMPIRICAL_EXCEEDS_TOLERANCE,
+    }
+}
+
+fn per_gamma(v: &[f64]) -> [f64; MAX_GAMMAS] {
+    let mut a = [0.0; MAX_GAMMAS];
+    for (o, x) in a.iter_mut().zip(v) {
+        *o = *x;
+    }
+    a
+}
+
+/// A verdict to the wire (lambda* = +inf where the library says None).
+pub fn verdict_to_message(run: &RunId, v: &Verdict) -> msg::Verdict {
+    let mut m = msg::Verdict::zeroed();
+    m.run_id = run.to_bytes();
+    m.k = v.k as u64;
+    m.t = v.t_tu;
+    m.gamma_count = v.kld_bound.len().min(MAX_GAMMAS) as u64;
+    m.flags = v.flags.iter().fold(0, |acc, f| acc | flag_bit(*f));
+    m.kld_bound = per_gamma(&v.kld_bound);
+    m.kld_bound_fine = per_gamma(&v.kld_bound_fine);
+    m.kld_surrogate = v.kld_surrogate;
+    m.kld_floor = v.kld_floor;
+    m.kld_threshold = v.kld_threshold;
+    m.risk_nominal_halfspace = v.risk_nominal_halfspace;
+    m.risk_nominal_ball = v.risk_nominal_ball;
+    m.risk_surrogate_ball = v.risk_surrogate_ball;
+    m.risk_empirical = v.risk_empirical;
+    m.risk_empirical_ci = v.risk_empirical_ci;
+    m.risk_bound_ball = per_gamma(&v.risk_bound_ball);
+    let lam: Vec<f64> = v
+        .lambda_star_ball
+        .iter()
+        .map(|l| l.unwrap_or(f64::INFINITY))
+        .collect();
+    m.lambda_star_ball = per_gamma(&lam);
+    m.risk_bound_halfspace = per_gamma(&v.risk_bound_halfspace);
+    m
+}
+
+/// Every flag, in report order.
+pub const ALL_FLAGS: [Flag; 6] = [
+    Flag::SurrogateExceedsBound,
+    Flag::RobustBoundExceedsTolerance,
+    Flag::NominalExceedsTolerance,
+    Flag::SurrogateRiskExceedsNominal,
+    Flag::EmpiricalRiskExceedsNominal,
+    Flag::EmpiricalExceedsTolerance,
+];
+
+/// The flag's name as it appears in report.json.
+pub fn flag_name(f: Flag) -> String {
+    serde_json::to_value(f)
+        .ok()
+        .and_then(|v| v.as_str().map(str::to_string))
+        .unwrap_or_else(|| format!("{f:?}"))
+}
+
+/// Count of every flag over the nodes (zeros included, for a stable schema).
+pub fn flag_counts(nodes: &[Verdict]) -> std::collections::BTreeMap<String, usize> {
+    ALL_FLAGS
+        .iter()
+        .map(|&f| {
+            (
+                flag_name(f),
+                nodes.iter().filter(|v| v.flags.contains(&f)).count(),
+            )
+        })
+        .collect()
+}
