@@ -251,6 +251,7 @@ fn collect(
     let mut last_data = Instant::now();
     let mut last_liveness = Instant::now();
     let mut truth_seen = false;
+    let mut last_announce = Instant::now();
     loop {
         // Statistics first, then end markers: a producer's stats precede its marker.
         let mut got = false;
@@ -279,6 +280,13 @@ fn collect(
         }
         if got {
             last_data = Instant::now();
+        } else if c.received_from.is_empty()
+            && last_announce.elapsed() >= Duration::from_millis(500)
+        {
+            // Nothing yet: a producer that finished before we subscribed delivers its
+            // history when it hears this.
+            let _ = events.notify(event::STATS_SUBSCRIBED);
+            last_announce = Instant::now();
         }
         while let Ok(Some(s)) = end_sub.receive() {
             let e = *s.payload();

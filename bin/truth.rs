@@ -11,9 +11,10 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Result};
 use clap::Parser;
+use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::PortFactory as _;
 use klguard_ipc::messages::{EndOfStream, EOS_ABORTED, EOS_COMPLETE};
-use klguard_ipc::services::{event, leaf, qos, service_name};
+use klguard_ipc::services::{event, leaf, qos, service_name, EndPublisher, StatsPublisher};
 use klguard_ipc::{Endpoint, Events, Role, RunId};
 
 use common::{convert, exit, plan_wait, science, Failure};
@@ -109,14 +110,16 @@ fn run(args: Args) -> Result<()> {
             let st = match rx.recv_timeout(args.timeout) {
                 Ok(st) => st,
                 Err(mpsc::RecvTimeoutError::Disconnected) => break,
-                Err(mpsc::RecvTimeoutError::Timeout) => return Err(Failure::new(
-                    exit::TIMEOUT,
-                    format!(
+                Err(mpsc::RecvTimeoutError::Timeout) => {
+                    return Err(Failure::new(
+                        exit::TIMEOUT,
+                        format!(
                         "no node finished by the Monte Carlo within {:.0} s (after {sent} nodes)",
                         args.timeout.as_secs_f64()
                     ),
-                )
-                .into()),
+                    )
+                    .into())
+                }
             };
             let m = convert::stats_to_message(&ep.run, producer_id, cfg.particles as u64, &st);
             match stats_pub.send_copy(m) {
@@ -159,7 +162,7 @@ fn run(args: Args) -> Result<()> {
             String::new()
         }
     );
-    linger(&ep, &events, args.timeout)
+    linger(&ep, &events, &stats_pub, &end_pub, args.timeout)
 }
 
 /// Wait until the stats service has a subscriber (the monitor).
@@ -184,11 +187,21 @@ fn wait_for_subscriber(ep: &Endpoint, events: &Events, timeout: Duration) -> Res
     Ok(())
 }
 
-/// Keep the stream's history available until the monitor is done with it.
-fn linger(ep: &Endpoint, events: &Events, timeout: Duration) -> Result<()> {
+/// Keep the stream's history available until the monitor is done with it: a
+/// subscriber that arrives now gets the history only when this publisher updates its
+/// connections, which it does on every wake-up (STATS_SUBSCRIBED above all).
+fn linger(
+    ep: &Endpoint,
+    events: &Events,
+    stats_pub: &StatsPublisher,
+    end_pub: &EndPublisher,
+    timeout: Duration,
+) -> Result<()> {
     let start = Instant::now();
     let mut monitor_seen = false;
     loop {
+        stats_pub.update_connections()?;
+        end_pub.update_connections()?;
         let m = ep.peer_state(Role::Monitor)?;
         if m.alive > 0 {
             monitor_seen = true;
@@ -212,6 +225,12 @@ fn linger(ep: &Endpoint, events: &Events, timeout: Duration) -> Result<()> {
         let ids = events.wait((timeout - elapsed).min(qos::LIVENESS_PERIOD))?;
         if ids.contains(&event::RUN_OVER) {
             return Ok(());
+        }
+        if ids.contains(&event::STATS_SUBSCRIBED) {
+            // A late subscriber: deliver the history now and wake it.
+            stats_pub.update_connections()?;
+            end_pub.update_connections()?;
+            events.notify(event::END_OF_STREAM)?;
         }
     }
 }
