@@ -289,8 +289,20 @@ mod tests {
         let header_fields =
             64 + 32 + 8 * 2 + 8 * MAX_GAMMAS + 8 * 8 + 8 * 3 + 8 * 6 + 8 * 5 + STATUS_BYTES + 8 * 6;
         assert_eq!(size_of::<PlanHeader>(), header_fields);
+        assert_eq!(size_of::<PlanHeader>(), 496);
+        assert_eq!(offset_of!(PlanHeader, gammas), 112);
+        assert_eq!(offset_of!(PlanHeader, mu), 240);
+        assert_eq!(offset_of!(PlanHeader, keep_out_lu), 280);
+        assert_eq!(offset_of!(PlanHeader, particles), 304);
+        assert_eq!(offset_of!(PlanHeader, sdp_status), 416);
+        assert_eq!(offset_of!(PlanHeader, plan_seconds), 488);
+        assert_eq!(offset_of!(EndOfStream, elapsed_seconds), 88);
         let verdict_fields = 64 + 8 * 4 + 8 * MAX_GAMMAS * 2 + 8 * 7 + 8 * 2 + 8 * MAX_GAMMAS * 3;
         assert_eq!(size_of::<Verdict>(), verdict_fields);
+        assert_eq!(size_of::<Verdict>(), 808);
+        assert_eq!(offset_of!(Verdict, kld_surrogate), 352);
+        assert_eq!(offset_of!(Verdict, risk_bound_ball), 424);
+        assert_eq!(offset_of!(Verdict, risk_bound_halfspace), 680);
         for a in [
             align_of::<PlanHeader>(),
             align_of::<PlanNode>(),
