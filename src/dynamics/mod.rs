@@ -2,5 +2,7 @@
 //! (SPEC 3), state transition matrices and the chaser (SPEC 10).
 
 pub mod cr3bp;
+pub mod integrate;
+pub mod orbit;
 
 pub use cr3bp::Cr3bp;
