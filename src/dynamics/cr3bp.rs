@@ -153,3 +153,225 @@ impl Cr3bp {
         Vec3::new(1.0 - self.mu, 0.0, 0.0)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    //! Closed-form derivatives against central finite differences, and the integrals
+    //! of motion the integrator must preserve.
+    //!
+    //! Step: h = 1e-5 d in each position coordinate, d the distance to the nearer
+    //! primary (the length scale of the gravity terms). The central-difference
+    //! truncation error is ~ (h/d)^2 = 1e-10 relative to the entries of the block (times a
+    //! power-law constant of order 10) and the rounding error ~ eps d/h = 2e-11, so a
+    //! relative tolerance of 1e-7 of the block's largest entry has a wide margin yet
+    //! catches any wrong term (which would be an O(1) relative error).
+    use super::*;
+    use crate::dynamics::orbit::{propagate_stm, states_at};
+    use crate::units::MU_EARTH_MOON;
+
+    /// splitmix64: a seeded, dependency-free generator for test states.
+    struct Rng(u64);
+    impl Rng {
+        fn next(&mut self) -> f64 {
+            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut z = self.0;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            z ^= z >> 31;
+            (z >> 11) as f64 / (1u64 << 53) as f64
+        }
+        fn uniform(&mut self, a: f64, b: f64) -> f64 {
+            a + (b - a) * self.next()
+        }
+        fn unit3(&mut self) -> Vec3 {
+            loop {
+                let v = Vec3::new(
+                    self.uniform(-1.0, 1.0),
+                    self.uniform(-1.0, 1.0),
+                    self.uniform(-1.0, 1.0),
+                );
+                let n = v.norm();
+                if n > 0.1 && n <= 1.0 {
+                    return v / n;
+                }
+            }
+        }
+    }
+
+    fn model() -> Cr3bp {
+        Cr3bp::new(MU_EARTH_MOON)
+    }
+
+    /// 120 states in a box around both primaries plus 60 at 0.01 LU from the Moon
+    /// and 20 at 0.01 LU from the Earth.
+    fn test_states() -> Vec<Vec6> {
+        let m = model();
+        let mut rng = Rng(0x6b6c_6775_6172_6421);
+        let mut out = Vec::new();
+        let vel = |rng: &mut Rng| {
+            Vec3::new(
+                rng.uniform(-1.0, 1.0),
+                rng.uniform(-1.0, 1.0),
+                rng.uniform(-1.0, 1.0),
+            )
+        };
+        while out.len() < 120 {
+            let r = Vec3::new(
+                rng.uniform(-1.5, 1.5),
+                rng.uniform(-1.5, 1.5),
+                rng.uniform(-0.5, 0.5),
+            );
+            let (d1, d2) = m.offsets(&r);
+            if d1.norm() < 0.005 || d2.norm() < 0.005 {
+                continue;
+            }
+            let v = vel(&mut rng);
+            out.push(Vec6::new(r[0], r[1], r[2], v[0], v[1], v[2]));
+        }
+        let earth = Vec3::new(-m.mu, 0.0, 0.0);
+        for (center, count) in [(m.moon(), 60), (earth, 20)] {
+            for _ in 0..count {
+                let r = center + 0.01 * rng.unit3();
+                let v = vel(&mut rng);
+                out.push(Vec6::new(r[0], r[1], r[2], v[0], v[1], v[2]));
+            }
+        }
+        out
+    }
+
+    fn step(m: &Cr3bp, x: &Vec6) -> f64 {
+        let r = Vec3::new(x[0], x[1], x[2]);
+        let (d1, d2) = m.offsets(&r);
+        1e-5 * d1.norm().min(d2.norm()).min(1.0)
+    }
+
+    fn close(what: &str, x: &Vec6, got: f64, fd: f64, scale: f64) {
+        let tol = 1e-7 * scale.max(1e-300);
+        assert!(
+            (got - fd).abs() <= tol,
+            "{what} at {:?}: closed form {got:e}, FD {fd:e}, tol {tol:e}",
+            x.as_slice()
+        );
+    }
+
+    #[test]
+    fn jacobian_matches_central_differences() {
+        let m = model();
+        let states = test_states();
+        assert!(states.len() >= 100);
+        for x in &states {
+            let a = m.jacobian(x);
+            let h = step(&m, x);
+            let scale = a.abs().max();
+            for j in 0..6 {
+                let mut xp = *x;
+                let mut xm = *x;
+                xp[j] += h;
+                xm[j] -= h;
+                let col = (m.drift(&xp) - m.drift(&xm)) / (2.0 * h);
+                for i in 0..6 {
+                    close(&format!("A[{i},{j}]"), x, a[(i, j)], col[i], scale);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn hessians_match_central_differences_of_the_jacobian() {
+        // H^i[j][k] = d A[i][j] / d x_k; A is itself checked against f above.
+        let m = model();
+        for x in &test_states() {
+            let hs = m.hessians(x);
+            let r = Vec3::new(x[0], x[1], x[2]);
+            let blocks = m.accel_hessians(&r);
+            let h = step(&m, x);
+            let scale = hs.iter().map(|hi| hi.abs().max()).fold(0.0, f64::max);
+            for k in 0..6 {
+                let mut xp = *x;
+                let mut xm = *x;
+                xp[k] += h;
+                xm[k] -= h;
+                let da = (m.jacobian(&xp) - m.jacobian(&xm)) / (2.0 * h);
+                for i in 0..6 {
+                    for j in 0..6 {
+                        close(
+                            &format!("H^{i}[{j},{k}]"),
+                            x,
+                            hs[i][(j, k)],
+                            da[(i, j)],
+                            scale,
+                        );
+                    }
+                }
+            }
+            for (i, hi) in hs.iter().enumerate() {
+                // Symmetric up to the rounding of d_i d_j d_k in different orders.
+                let asym = (hi - hi.transpose()).abs().max();
+                assert!(asym <= 1e-14 * scale, "H^{i} asymmetry {asym:e}");
+                if i < 3 {
+                    assert_eq!(*hi, Mat6::zeros());
+                } else {
+                    assert_eq!(hi.fixed_view::<3, 3>(0, 0), blocks[i - 3]);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn drift_is_gradient_of_potential_plus_coriolis() {
+        // Independent of the hand-written accelerations: a = grad U + [2vy, -2vx, 0].
+        let m = model();
+        for x in &test_states() {
+            let r = Vec3::new(x[0], x[1], x[2]);
+            let h = step(&m, x);
+            let f = m.drift(x);
+            let scale = f.abs().max();
+            for i in 0..3 {
+                let mut rp = r;
+                let mut rm = r;
+                rp[i] += h;
+                rm[i] -= h;
+                let g = (m.potential(&rp) - m.potential(&rm)) / (2.0 * h);
+                let cor = [2.0 * x[4], -2.0 * x[3], 0.0][i];
+                // Differencing U also loses eps U / h <= 1e-10 |a| to rounding here.
+                close(&format!("a[{i}]"), x, f[i + 3], g + cor, scale);
+                assert_eq!(f[i], x[i + 3]);
+            }
+        }
+    }
+
+    #[test]
+    fn trace_of_jacobian_is_zero() {
+        // Liouville: the flow preserves phase volume, so det(STM) = 1 (tested below).
+        let m = model();
+        for x in &test_states() {
+            assert!(m.jacobian(x).trace().abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn jacobi_constant_and_stm_determinant_are_conserved() {
+        let m = model();
+        // The paper's DRO (rounded digits: conservation does not need periodicity)
+        // and a 3D state that passes closer to the Moon.
+        let starts = [
+            Vec6::new(0.77819, 0.0, 0.0, 0.0, 0.55593, 0.0),
+            Vec6::new(0.9, 0.02, 0.05, 0.05, 0.4, -0.1),
+        ];
+        for x0 in &starts {
+            let c0 = m.jacobi(x0);
+            let times: Vec<f64> = (1..=40).map(|k| 0.1 * k as f64).collect();
+            let xs = states_at(&m, x0, 0.0, &times).unwrap();
+            for (x, t) in xs.iter().zip(&times) {
+                let dc = (m.jacobi(x) - c0).abs();
+                assert!(dc < 1e-11, "Jacobi drift {dc:e} at t = {t}");
+            }
+            for t in [0.5, 1.9, 3.7247] {
+                let (_, phi) = propagate_stm(&m, x0, 0.0, t).unwrap();
+                let d = phi.determinant();
+                // |Phi| grows to O(10^2) along these arcs; det is then exact to ~1e-9.
+                assert!((d - 1.0).abs() < 1e-8, "det STM = {d} at t = {t}");
+            }
+        }
+    }
+}
