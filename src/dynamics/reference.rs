@@ -1,0 +1,126 @@
+//! Everything guidance needs before the SDP, from a scenario: the corrected orbit
+//! (SPEC 3), the node times, the reference means and the FOH matrices (SPEC 4), and
+//! the chaser at the nodes (SPEC 10).
+//!
+//! Nodes are uniform over one corrected period (SPEC 4); the conjunction time is
+//! `chaser.conjunction_fraction` of the corrected period.
+
+use crate::dynamics::chaser::{chaser_states, Conjunction};
+use crate::dynamics::cr3bp::Cr3bp;
+use crate::dynamics::orbit::{correct_symmetric, uncorrected, CorrectedOrbit};
+use crate::error::Result;
+use crate::linalg::{Vec3, Vec6};
+use crate::scenario::Scenario;
+use crate::steering::foh::{discretize, uniform_times, FohInterval};
+use crate::steering::OrbitSummary;
+use crate::units::Units;
+
+/// The reference of a scenario, in normalized units.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Reference {
+    pub model: Cr3bp,
+    pub units: Units,
+    /// Diffusion intensity, normalized.
+    pub sigma_n: f64,
+    /// The corrected (or, if the scenario says so, uncorrected) orbit.
+    pub orbit: CorrectedOrbit,
+    /// Node times t_0 = 0 .. t_{N-1} = T, TU.
+    pub times: Vec<f64>,
+    /// Reference means at the nodes.
+    pub means: Vec<Vec6>,
+    /// FOH matrices of the N - 1 intervals.
+    pub intervals: Vec<FohInterval>,
+    /// The chaser's conjunction (normalized, local frame).
+    pub conjunction: Conjunction,
+    /// Chaser states at the nodes.
+    pub chaser: Vec<Vec6>,
+}
+
+impl Reference {
+    /// The orbit summary published with the plan.
+    pub fn orbit_summary(&self) -> OrbitSummary {
+        OrbitSummary::from(&self.orbit)
+    }
+}
+
+/// Build the reference of a scenario (validated first).
+pub fn reference(scenario: &Scenario) -> Result<Reference> {
+    scenario.validate()?;
+    let model = Cr3bp::new(scenario.system.mu);
+    let units = scenario.units();
+    let sigma_n = scenario.sigma_n();
+    let guess = Vec6::from_column_slice(&scenario.reference.initial_state);
+    let period_guess = scenario.reference.period_tu;
+    let orbit = if scenario.reference.correct {
+        correct_symmetric(&model, &guess, period_guess)?
+    } else {
+        uncorrected(&model, &guess, period_guess)?
+    };
+    let times = uniform_times(orbit.period, scenario.steering.nodes);
+    let (means, intervals) = discretize(&model, &orbit.x0, &times, sigma_n)?;
+    let ch = &scenario.chaser;
+    let conjunction = Conjunction {
+        t_c: ch.conjunction_fraction * orbit.period,
+        miss: Vec3::from_column_slice(&ch.miss_km) / units.lu_km,
+        rel_velocity: Vec3::from_column_slice(&ch.rel_velocity_km_s) / units.vu_km_s,
+    };
+    let chaser = chaser_states(&model, &orbit.x0, &conjunction, &times)?;
+    Ok(Reference {
+        model,
+        units,
+        sigma_n,
+        orbit,
+        times,
+        means,
+        intervals,
+        conjunction,
+        chaser,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const PAPER: &str = include_str!("../../scenarios/paper-sigma5e-6.toml");
+
+    #[test]
+    fn paper_reference_is_consistent() {
+        let s = Scenario::from_toml(PAPER, "paper").unwrap();
+        let r = reference(&s).unwrap();
+        let n = s.steering.nodes;
+        assert_eq!((r.times.len(), r.means.len(), r.chaser.len()), (n, n, n));
+        assert_eq!(r.intervals.len(), n - 1);
+        assert_eq!(r.times[n - 1], r.orbit.period);
+        let sum = r.orbit_summary();
+        assert!(sum.closure_error < 1e-10 && sum.closure_error_uncorrected > 1e-7);
+        // The orbit closes at the nodes too, and the chaser is 1500 km off near 0.85 T.
+        assert!((r.means[n - 1] - r.means[0]).norm() < 1e-10);
+        let d: Vec<f64> = r
+            .chaser
+            .iter()
+            .zip(&r.means)
+            .map(|(c, m)| (c - m).fixed_rows::<3>(0).norm() * r.units.lu_km)
+            .collect();
+        let kmin = (0..n).min_by(|&a, &b| d[a].total_cmp(&d[b])).unwrap();
+        let k_c = (0.85 * (n - 1) as f64).round() as usize;
+        assert!(
+            kmin.abs_diff(k_c) <= 1,
+            "closest node {kmin}, expected ~{k_c}"
+        );
+        assert!(d[kmin] >= 1500.0 - 1e-6 && d[kmin] < 1600.0, "{}", d[kmin]);
+        // The per-interval noise scales with sigma_n^2.
+        let q = r.intervals[0].q[(3, 3)] / (r.sigma_n * r.sigma_n * r.intervals[0].dt);
+        assert!((q - 1.0).abs() < 0.05);
+    }
+
+    #[test]
+    fn uncorrected_scenario_keeps_the_published_digits() {
+        let text = PAPER.replace("correct = true", "correct = false");
+        let s = Scenario::from_toml(&text, "t").unwrap();
+        let r = reference(&s).unwrap();
+        assert_eq!(r.orbit.period, 3.7247);
+        assert_eq!(r.orbit.iterations, 0);
+        assert!(r.orbit.closure > 1e-7);
+    }
+}
