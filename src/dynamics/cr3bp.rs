@@ -369,8 +369,9 @@ mod tests {
             for t in [0.5, 1.9, 3.7247] {
                 let (_, phi) = propagate_stm(&m, x0, 0.0, t).unwrap();
                 let d = phi.determinant();
-                // |Phi| grows to O(10^2) along these arcs; det is then exact to ~1e-9.
-                assert!((d - 1.0).abs() < 1e-8, "det STM = {d} at t = {t}");
+                // Entries of Phi grow to ~100 along these arcs; measured |det - 1| is
+                // 4e-15 on the DRO and 1e-12 on the 3D arc.
+                assert!((d - 1.0).abs() < 1e-10, "det STM = {d} at t = {t}");
             }
         }
     }

@@ -3,6 +3,19 @@
 //!
 //! Per interval k: x_{k+1} = A_k x_k + B_k^- u_k + B_k^+ u_{k+1} + w_k, w_k ~ N(0, Q_k),
 //! with the control interpolated linearly between the node values u_k and u_{k+1}.
+//!
+//! How: per interval one DOP853 integration (rtol = atol = 1e-12) of the reference
+//! state, Psi(τ) = Phi(t_k, τ) (Psi' = -Psi A, so no inversion inside the loop) and the
+//! integrals ∫ Psi B, ∫ s Psi B (s = (τ - t_k)/dt) and ∫ Psi B B^T Psi^T; then, with
+//! A_k = Psi(t_{k+1})^-1 and Phi(t_{k+1}, τ) = A_k Psi(τ):
+//! B_k^+ = A_k ∫ s Psi B, B_k^- = A_k ∫ (1 - s) Psi B, Q_k = sigma_n² A_k (∫ Psi B B^T Psi^T) A_k^T
+//! (symmetrized). D = G G^T = sigma_n² B B^T, so the noise integral is sigma-free.
+//! The integrator keeps its step size from interval to interval.
+//!
+//! Accuracy reached (tests): against Van Loan's block exponentials for a frozen CR3BP
+//! Jacobian, 1e-16 to 7e-13 relative on every matrix; along the paper orbit (150 nodes)
+//! the product A_148 ... A_0 matches a single-integration monodromy matrix to 1.5e-13
+//! relative; one interval over [t_0, t_2] matches the two composed to 1e-11.
 
 use crate::linalg::{Mat6, Mat63};
 
@@ -329,7 +342,8 @@ mod tests {
         }
         let (_, mono) = propagate_stm(&m, &o.x0, 0.0, o.period).unwrap();
         let e = rel(&prod, &mono);
-        assert!(e < 1e-9, "product vs monodromy: {e:e}");
+        // Measured 1.5e-13 relative (|Phi(T)| = 56).
+        assert!(e < 1e-11, "product vs monodromy: {e:e}");
         // The means are the orbit: they match a separate propagation and close.
         let xs = states_at(&m, &o.x0, 0.0, &times[1..]).unwrap();
         for (a, b) in means[1..].iter().zip(&xs) {
