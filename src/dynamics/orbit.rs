@@ -186,13 +186,16 @@ pub fn correct_symmetric(model: &Cr3bp, guess: &Vec6, period_guess: f64) -> Resu
     let mut x0 = *guess;
     let mut th = 0.5 * period_guess;
     let mut last_res = f64::INFINITY;
+    let mut stalled = false;
     for it in 1..=NEWTON_MAX_ITER {
         let (xh, phi) = propagate_stm(model, &x0, 0.0, th)?;
         let fx = model.drift(&xh);
         let (ry, rvx) = (xh[1], xh[3]);
         let res = ry.abs().max(rvx.abs());
         last_res = res;
-        if res < NEWTON_TOL {
+        // Converged, or the last Newton step was at the rounding level of the unknowns
+        // (the residual is then as small as the integration can make it).
+        if res < NEWTON_TOL || stalled {
             let (c, mono) = closure(model, &x0, 2.0 * th)?;
             return Ok(CorrectedOrbit {
                 x0,
@@ -217,6 +220,8 @@ pub fn correct_symmetric(model: &Cr3bp, guess: &Vec6, period_guess: f64) -> Resu
         let dth = (-j21 * ry + j11 * rvx) / det;
         x0[4] -= dvy;
         th -= dth;
+        stalled =
+            dvy.abs() <= 4.0 * f64::EPSILON * x0[4].abs() && dth.abs() <= 4.0 * f64::EPSILON * th;
         if !(th > 0.0 && th.is_finite() && x0[4].is_finite()) {
             return Err(Error::Convergence {
                 what: "DRO differential correction".into(),
