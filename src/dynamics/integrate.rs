@@ -15,7 +15,7 @@
 //!
 //! Accuracy reached (tests below): on the harmonic oscillator over 10 periods with
 //! rtol = atol = 1e-13 the error against the closed form is 1.6e-12 (432 steps); the
-//! differential-corrected DRO closes to ~1e-12 (see `orbit`).
+//! differential-corrected DRO closes to 1.3e-14 over one period (see `orbit`).
 
 // The tableau is typed with the published digits (more than f64 holds) so that it
 // can be checked against the source line by line.

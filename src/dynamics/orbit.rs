@@ -8,8 +8,9 @@
 //! zero and stay zero). Closure is measured as |x(T) - x(0)| (Euclidean over the six
 //! normalized components) by a full-period integration.
 //!
-//! Integration uses DOP853 at rtol = atol = 1e-13 (see `integrate`), which closes the
-//! corrected orbit to ~1e-12.
+//! Integration uses DOP853 at rtol = atol = 1e-13 (see `integrate`). Paper scenario:
+//! the published digits close to 2.5e-5; after 2 Newton iterations vy0 =
+//! 0.555928321619083, T = 3.724593305321273 TU and the closure is 1.3e-14.
 
 use crate::dynamics::cr3bp::Cr3bp;
 use crate::dynamics::integrate::{Integrator, Tolerances};
