@@ -1,3 +1,7 @@
 //! Relative entropy (SPEC 6, 8): the KLD growth bound of the reference, the Gaussian
 //! KLD of the Monte Carlo (surrogate truth) with its sampling floor, and the
 //! non-Gaussian part from particles.
+pub mod bound;
+pub mod gaussian;
+pub mod knn;
+pub mod special;
