@@ -35,7 +35,10 @@ const LADDER: [usize; 10] = [8, 12, 16, 24, 32, 48, 64, 96, 128, 160];
 /// Gauss–Legendre nodes and weights on [-1, 1], computed once per order.
 fn gauss_legendre(n: usize) -> &'static (Vec<f64>, Vec<f64>) {
     static TABLES: [OnceLock<(Vec<f64>, Vec<f64>)>; 10] = [const { OnceLock::new() }; 10];
-    let idx = LADDER.iter().position(|&m| m == n).expect("order on the ladder");
+    let idx = LADDER
+        .iter()
+        .position(|&m| m == n)
+        .expect("order on the ladder");
     TABLES[idx].get_or_init(|| {
         let mut x = vec![0.0; n];
         let mut w = vec![0.0; n];
@@ -90,13 +93,22 @@ pub fn ball_probability_with(
     resolution: f64,
 ) -> Result<Risk> {
     if !(radius.is_finite() && radius > 0.0) {
-        return Err(Error::input("keep-out ball", format!("radius {radius} must be finite and > 0")));
+        return Err(Error::input(
+            "keep-out ball",
+            format!("radius {radius} must be finite and > 0"),
+        ));
     }
     if !(mean.iter().all(|v| v.is_finite()) && center.iter().all(|v| v.is_finite())) {
-        return Err(Error::input("keep-out ball", "mean or center is not finite"));
+        return Err(Error::input(
+            "keep-out ball",
+            "mean or center is not finite",
+        ));
     }
     let chol = nalgebra::Cholesky::new(*cov).ok_or_else(|| {
-        Error::input("keep-out ball", "position covariance is not positive definite")
+        Error::input(
+            "keep-out ball",
+            "position covariance is not positive definite",
+        )
     })?;
     let pinv = chol.inverse();
     let ln_det_half: f64 = (0..3).map(|i| chol.l_dirty()[(i, i)].ln()).sum();
@@ -108,7 +120,11 @@ pub fn ball_probability_with(
 
     // Orthonormal frame (e1, e2, pole) with the pole along g.
     let pole = if kappa > 0.0 { g / kappa } else { Vec3::z() };
-    let trial = if pole[0].abs() < 0.9 { Vec3::x() } else { Vec3::y() };
+    let trial = if pole[0].abs() < 0.9 {
+        Vec3::x()
+    } else {
+        Vec3::y()
+    };
     let e1 = (trial - pole * pole.dot(&trial)).normalize();
     let e2 = pole.cross(&e1);
     let rot = Mat3::from_columns(&[e1, e2, pole]);
@@ -120,8 +136,16 @@ pub fn ball_probability_with(
     // is at least kappa rho - rho^2 q(pole)/2 >= kappa rho - qv.
     let t = 60.0 + qv;
     let kr = kappa * rho;
-    let u_min = if kr > t { (1.0 - 2.0 * t / kr).max(-1.0) } else { -1.0 };
-    let s_min = if kr > t { (rho - 2.0 * t / kappa).max(0.0) } else { 0.0 };
+    let u_min = if kr > t {
+        (1.0 - 2.0 * t / kr).max(-1.0)
+    } else {
+        -1.0
+    };
+    let s_min = if kr > t {
+        (rho - 2.0 * t / kappa).max(0.0)
+    } else {
+        0.0
+    };
     let lu = kr * (1.0 - u_min);
     let ls = kappa * (rho - s_min);
     let nu = ladder(resolution * (14.0 + 0.3 * lu + qv));
@@ -140,7 +164,14 @@ pub fn ball_probability_with(
     let cu = 0.5 * (1.0 + u_min);
     let dphi = 2.0 * PI / nphi as f64;
     // Azimuthal pieces of q: q = sin^2 (a cos^2 + 2 b sc + c sin^2) + 2 sin cos (d cos + f sin) + cos^2 h.
-    let (qa, qb, qc, qd, qf, qh) = (mq[(0, 0)], mq[(0, 1)], mq[(1, 1)], mq[(0, 2)], mq[(1, 2)], mq[(2, 2)]);
+    let (qa, qb, qc, qd, qf, qh) = (
+        mq[(0, 0)],
+        mq[(0, 1)],
+        mq[(1, 1)],
+        mq[(0, 2)],
+        mq[(1, 2)],
+        mq[(2, 2)],
+    );
 
     let mut total = 0.0;
     for (iu, &xu_i) in xu.iter().enumerate() {
@@ -168,8 +199,12 @@ pub fn ball_probability_with(
             format!("quadrature produced {integral_scaled} (covariance too ill-conditioned for the ball)"),
         ));
     }
-    let ln_p = (-1.5 * (2.0 * PI).ln() - ln_det_half - 0.5 * e + e_ref + integral_scaled.ln()).min(0.0);
-    Ok(Risk { p: ln_p.exp(), ln_p })
+    let ln_p =
+        (-1.5 * (2.0 * PI).ln() - ln_det_half - 0.5 * e + e_ref + integral_scaled.ln()).min(0.0);
+    Ok(Risk {
+        p: ln_p.exp(),
+        ln_p,
+    })
 }
 
 #[cfg(test)]
@@ -226,7 +261,11 @@ mod tests {
                 let mean = c + dir * a * sigma;
                 let got = ball_probability(&mean, &cov, &c, x * sigma).unwrap();
                 let want = iso_cdf(a, x);
-                assert!(((got.p - want) / want).abs() < 1e-9, "a={a} x={x}: {:e} vs {want:e}", got.p);
+                assert!(
+                    ((got.p - want) / want).abs() < 1e-9,
+                    "a={a} x={x}: {:e} vs {want:e}",
+                    got.p
+                );
             }
         }
     }
@@ -239,7 +278,11 @@ mod tests {
                 let mean = Vec3::new(a, 0.0, 0.0);
                 let got = ball_probability(&mean, &cov, &Vec3::zeros(), x).unwrap();
                 let want = iso_ln_cdf_far(a, x);
-                assert!((got.ln_p - want).abs() < 1e-8 * want.abs().max(1.0), "a={a} x={x}: {} vs {want}", got.ln_p);
+                assert!(
+                    (got.ln_p - want).abs() < 1e-8 * want.abs().max(1.0),
+                    "a={a} x={x}: {} vs {want}",
+                    got.ln_p
+                );
             }
         }
     }
@@ -263,7 +306,12 @@ mod tests {
         ] {
             let a = ball_probability(&mean, &cov, &c, rho).unwrap();
             let b = ball_probability_with(&mean, &cov, &c, rho, 2.0).unwrap();
-            assert!((a.ln_p - b.ln_p).abs() < 1e-9, "mean={mean:?}: {} vs {}", a.ln_p, b.ln_p);
+            assert!(
+                (a.ln_p - b.ln_p).abs() < 1e-9,
+                "mean={mean:?}: {} vs {}",
+                a.ln_p,
+                b.ln_p
+            );
         }
     }
 
@@ -286,8 +334,14 @@ mod tests {
         }
         let f = hits as f64 / n as f64;
         let se = (p * (1.0 - p) / n as f64).sqrt();
-        assert!(p > 0.01, "test should probe a non-trivial probability, got {p}");
-        assert!((f - p).abs() < 4.0 * se, "MC {f} vs quadrature {p} (se {se:e})");
+        assert!(
+            p > 0.01,
+            "test should probe a non-trivial probability, got {p}"
+        );
+        assert!(
+            (f - p).abs() < 4.0 * se,
+            "MC {f} vs quadrature {p} (se {se:e})"
+        );
     }
 
     #[test]
@@ -295,6 +349,8 @@ mod tests {
         let c = Vec3::zeros();
         assert!(ball_probability(&c, &Mat3::zeros(), &c, 1.0).is_err());
         assert!(ball_probability(&c, &Mat3::identity(), &c, 0.0).is_err());
-        assert!(ball_probability(&Vec3::new(f64::NAN, 0.0, 0.0), &Mat3::identity(), &c, 1.0).is_err());
+        assert!(
+            ball_probability(&Vec3::new(f64::NAN, 0.0, 0.0), &Mat3::identity(), &c, 1.0).is_err()
+        );
     }
 }

@@ -18,7 +18,10 @@ pub fn wilson_interval(k: u64, n: u64, alpha: f64) -> Result<[f64; 2]> {
         ));
     }
     if !(alpha > 0.0 && alpha < 1.0) {
-        return Err(Error::input("binomial interval", format!("alpha = {alpha} must be in (0, 1)")));
+        return Err(Error::input(
+            "binomial interval",
+            format!("alpha = {alpha} must be in (0, 1)"),
+        ));
     }
     let z = normal::upper_quantile(0.5 * alpha);
     let nf = n as f64;
@@ -27,8 +30,16 @@ pub fn wilson_interval(k: u64, n: u64, alpha: f64) -> Result<[f64; 2]> {
     let denom = 1.0 + z2 / nf;
     let centre = (p + z2 / (2.0 * nf)) / denom;
     let half = z * (p * (1.0 - p) / nf + z2 / (4.0 * nf * nf)).sqrt() / denom;
-    let lo = if k == 0 { 0.0 } else { (centre - half).max(0.0) };
-    let hi = if k == n { 1.0 } else { (centre + half).min(1.0) };
+    let lo = if k == 0 {
+        0.0
+    } else {
+        (centre - half).max(0.0)
+    };
+    let hi = if k == n {
+        1.0
+    } else {
+        (centre + half).min(1.0)
+    };
     Ok([lo, hi])
 }
 
@@ -42,7 +53,10 @@ mod tests {
     fn wilson_closed_form_value() {
         // k = 10, n = 100, 95%: the textbook interval [0.0552, 0.1744].
         let [lo, hi] = wilson_interval(10, 100, 0.05).unwrap();
-        assert!((lo - 0.05523).abs() < 5e-5 && (hi - 0.17437).abs() < 5e-5, "{lo} {hi}");
+        assert!(
+            (lo - 0.05523).abs() < 5e-5 && (hi - 0.17437).abs() < 5e-5,
+            "{lo} {hi}"
+        );
         let [lo, hi] = wilson_interval(0, 4000, 1e-3).unwrap();
         let z2 = normal::upper_quantile(5e-4).powi(2);
         assert_eq!(lo, 0.0);

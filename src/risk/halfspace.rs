@@ -45,7 +45,10 @@ mod tests {
     #[test]
     fn tangent_halfspace_risk_is_the_paper_formula() {
         // eps = Phi(-(d - r_min)/sqrt(n^T P n)) with n the unit vector from the chaser.
-        let ko = KeepOut { center: Vec3::new(1.0, 2.0, 0.5), radius: 0.3 };
+        let ko = KeepOut {
+            center: Vec3::new(1.0, 2.0, 0.5),
+            radius: 0.3,
+        };
         let mean = Vec3::new(2.0, 2.5, 0.0);
         let cov = Mat3::new(0.2, 0.05, 0.0, 0.05, 0.3, 0.01, 0.0, 0.01, 0.1);
         let hs = ko.tangent_halfspace(&mean).unwrap();
@@ -58,7 +61,10 @@ mod tests {
 
     #[test]
     fn far_tail_keeps_its_log_and_degenerate_input_is_an_error() {
-        let hs = HalfSpace { a: Vec3::new(1.0, 0.0, 0.0), b: 100.0 };
+        let hs = HalfSpace {
+            a: Vec3::new(1.0, 0.0, 0.0),
+            b: 100.0,
+        };
         let r = halfspace_risk(&hs, &Vec3::zeros(), &Mat3::identity()).unwrap();
         assert_eq!(r.p, 0.0);
         assert!((r.ln_p - normal::ln_upper_tail(100.0)).abs() < 1e-12 && r.ln_p < -5000.0);

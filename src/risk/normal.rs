@@ -146,7 +146,10 @@ mod tests {
             let q = upper_tail(z);
             let s = series(z, 12);
             assert!(q > 0.0, "Q({z}) underflowed");
-            assert!(((q - s) / s).abs() < 1e-12, "z={z}: erfc {q:e} vs series {s:e}");
+            assert!(
+                ((q - s) / s).abs() < 1e-12,
+                "z={z}: erfc {q:e} vs series {s:e}"
+            );
             z += 0.5;
         }
     }
@@ -173,9 +176,15 @@ mod tests {
         // (at z >= 40 the next term is below 1e-13 of the sum).
         for z in [40.0, 100.0, 1e3, 1e5] {
             let z2: f64 = z * z;
-            let want = -0.5 * z2 - (z as f64).ln() - LN_SQRT_2PI + (1.0 - 1.0 / z2 + 3.0 / (z2 * z2) - 15.0 / (z2 * z2 * z2) + 105.0 / (z2 * z2 * z2 * z2)).ln();
+            let want = -0.5 * z2 - (z as f64).ln() - LN_SQRT_2PI
+                + (1.0 - 1.0 / z2 + 3.0 / (z2 * z2) - 15.0 / (z2 * z2 * z2)
+                    + 105.0 / (z2 * z2 * z2 * z2))
+                    .ln();
             let got = ln_upper_tail(z);
-            assert!(((got - want) / want).abs() < 1e-14, "z={z}: {got} vs {want}");
+            assert!(
+                ((got - want) / want).abs() < 1e-14,
+                "z={z}: {got} vs {want}"
+            );
         }
         // Lower side: ln Q(-10) = ln(1 - Q(10)).
         assert!((ln_upper_tail(-10.0) - (-upper_tail(10.0))).abs() < 1e-30);
@@ -183,10 +192,24 @@ mod tests {
 
     #[test]
     fn quantile_inverts_tail() {
-        for p in [1e-300, 1e-100, 1e-12, 1e-3, 0.025, 0.3, 0.5, 0.7, 0.99, 1.0 - 1e-9] {
+        for p in [
+            1e-300,
+            1e-100,
+            1e-12,
+            1e-3,
+            0.025,
+            0.3,
+            0.5,
+            0.7,
+            0.99,
+            1.0 - 1e-9,
+        ] {
             let z = upper_quantile(p);
             let back = upper_tail(z);
-            assert!(((back - p) / p).abs() < 1e-12, "p={p:e}: z={z} Q(z)={back:e}");
+            assert!(
+                ((back - p) / p).abs() < 1e-12,
+                "p={p:e}: z={z} Q(z)={back:e}"
+            );
         }
     }
 }

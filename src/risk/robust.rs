@@ -213,7 +213,16 @@ mod tests {
     #[test]
     fn minimizer_matches_brute_force_scan() {
         let mut checked = 0;
-        for &ln_eps in &[-1e-3, -0.1, -1.0, -5.0, -(1e-4f64.ln().abs()), -50.0, -300.0, -690.7] {
+        for &ln_eps in &[
+            -1e-3,
+            -0.1,
+            -1.0,
+            -5.0,
+            -(1e-4f64.ln().abs()),
+            -50.0,
+            -300.0,
+            -690.7,
+        ] {
             for &r in &[1e-12, 1e-6, 1e-3, 0.01, 0.1, 1.0, 3.0, 30.0, 300.0, 1e3] {
                 let rb = robust_bound_ln(ln_eps, r).unwrap();
                 if r >= -ln_eps {
@@ -225,8 +234,15 @@ mod tests {
                 let lam = rb.lambda_star.unwrap();
                 // Never above the grid minimum (beyond rounding), never below the true
                 // infimum (it is a value of B).
-                assert!(rb.bound <= bmin.min(1.0) * (1.0 + 1e-9), "l={ln_eps} R={r}: {} > scan {bmin}", rb.bound);
-                assert!((bound_at(ln_eps, r, lam).min(1.0) - rb.bound).abs() <= 1e-12 * rb.bound.max(ln_eps.exp()));
+                assert!(
+                    rb.bound <= bmin.min(1.0) * (1.0 + 1e-9),
+                    "l={ln_eps} R={r}: {} > scan {bmin}",
+                    rb.bound
+                );
+                assert!(
+                    (bound_at(ln_eps, r, lam).min(1.0) - rb.bound).abs()
+                        <= 1e-12 * rb.bound.max(ln_eps.exp())
+                );
                 // Stationary: B at lambda*(1 ± 1e-3) is not lower.
                 for f in [0.999, 1.001] {
                     assert!(bound_at(ln_eps, r, lam * f) >= rb.bound * (1.0 - 1e-12));
@@ -258,7 +274,10 @@ mod tests {
         let (eps, r): (f64, f64) = (0.01, 1e-10);
         let want = eps + (2.0 * eps * (1.0 - eps) * r).sqrt();
         let got = robust_bound(eps, r).unwrap().bound;
-        assert!(((got - want) / (want - eps)).abs() < 1e-3, "{got} vs {want}");
+        assert!(
+            ((got - want) / (want - eps)).abs() < 1e-3,
+            "{got} vs {want}"
+        );
         // eps = 1e-300 with moderate R: finite, in (eps, 1).
         let rb = robust_bound(1e-300, 10.0).unwrap();
         assert!(rb.bound > 1e-300 && rb.bound < 1.0 && rb.lambda_star.unwrap() > 1.0);
@@ -274,12 +293,17 @@ mod tests {
 
     #[test]
     fn monotone_in_r_and_eps() {
-        let rs: Vec<f64> = (0..=60).map(|i| 10f64.powf(-12.0 + 15.0 * i as f64 / 60.0)).collect();
+        let rs: Vec<f64> = (0..=60)
+            .map(|i| 10f64.powf(-12.0 + 15.0 * i as f64 / 60.0))
+            .collect();
         for ln_eps in [-690.0, -100.0, -9.2, -2.0, -0.01] {
             let mut prev = 0.0;
             for &r in &rs {
                 let b = robust_bound_ln(ln_eps, r).unwrap().bound;
-                assert!(b >= prev * (1.0 - 1e-12), "not monotone in R at l={ln_eps} R={r}");
+                assert!(
+                    b >= prev * (1.0 - 1e-12),
+                    "not monotone in R at l={ln_eps} R={r}"
+                );
                 assert!(b >= ln_eps.exp() * (1.0 - 1e-12));
                 prev = b;
             }
@@ -289,7 +313,10 @@ mod tests {
             for i in 0..=60 {
                 let ln_eps = -690.0 + 690.0 * i as f64 / 60.0 - 1e-6;
                 let b = robust_bound_ln(ln_eps, r).unwrap().bound;
-                assert!(b >= prev * (1.0 - 1e-12), "not monotone in eps at R={r} l={ln_eps}");
+                assert!(
+                    b >= prev * (1.0 - 1e-12),
+                    "not monotone in eps at R={r} l={ln_eps}"
+                );
                 prev = b;
             }
         }
