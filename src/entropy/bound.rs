@@ -1,1 +1,518 @@
+//! The relative-entropy growth bound of the Gaussian reference (SPEC 6,
+//! [eqn:rate_final_form_discrete]).
+//!
+//! With spherical velocity diffusion D_v = sigma_n^2 I3 and Hessians at the reference
+//! mean, the Gaussian expectation of g = ||D^-1/2 (f - f_hat)||^2 (quadratic Taylor
+//! remainder, velocity rows only) is, by the Gaussian fourth-moment identity,
+//!
+//!     E[g] = 1/(4 sigma_n^2) sum_{i=4..6} [ tr(H^i P)^2 + 2 tr((H^i P)^2) ],
+//!
+//! and the bound's rate is rate = E[g]/2. Only the position block P_rr enters (H^i is
+//! nonzero only there). The bound Rbar obeys
+//!
+//!     dRbar/dt = rate(t) (1 + c sqrt(Rbar)),   c = (1 + gamma)/sqrt 2,   Rbar(0) = R0.
+//!
+//! Two integrations are offered, both per gamma:
+//! - the paper's explicit Euler at the nodes with the node rates;
+//! - a finer one: on each interval, from the node's mean and covariance, the mean
+//!   follows the CR3BP drift and the covariance the closed-loop Lyapunov equation
+//!   dP/dt = (A + B K(t)) P + P (A + B K(t))^T + G G^T with K(t) interpolated linearly
+//!   between the node gains (the truth model's realization of the plan, SPEC 9); the
+//!   rate is evaluated along (mu(t), P(t)) and the Rbar ODE integrated with the same
+//!   RK4 steps (classical RK4 on the coupled system, `substeps` per interval).
+//!
+//! For a constant rate a the ODE has a closed form in s = sqrt(Rbar): 2 s ds/dt =
+//! a (1 + c s) integrates to a t / 2 = (s - s0)/c - ln((1 + c s)/(1 + c s0))/c^2,
+//! which the tests use.
 
+use crate::dynamics::Cr3bp;
+use crate::error::{Error, Result};
+use crate::linalg::{Mat3, Mat6, Vec3, Vec6};
+use crate::steering::Plan;
+
+/// sum_{i=4..6} [ tr(H^i P)^2 + 2 tr((H^i P)^2) ] at the reference mean.
+pub fn trace_sum(model: &Cr3bp, mean: &Vec6, cov: &Mat6) -> f64 {
+    let r = Vec3::new(mean[0], mean[1], mean[2]);
+    let prr: Mat3 = cov.fixed_view::<3, 3>(0, 0).into_owned();
+    model
+        .accel_hessians(&r)
+        .iter()
+        .map(|h| {
+            let hp = h * prr;
+            let t = hp.trace();
+            t * t + 2.0 * (hp * hp).trace()
+        })
+        .sum()
+}
+
+/// E[g] under the reference: trace_sum / (4 sigma_n^2).
+pub fn expected_g(model: &Cr3bp, mean: &Vec6, cov: &Mat6, sigma_n: f64) -> f64 {
+    trace_sum(model, mean, cov) / (4.0 * sigma_n * sigma_n)
+}
+
+/// The rate E[g]/2 = trace_sum / (8 sigma_n^2).
+pub fn rate(model: &Cr3bp, mean: &Vec6, cov: &Mat6, sigma_n: f64) -> f64 {
+    trace_sum(model, mean, cov) / (8.0 * sigma_n * sigma_n)
+}
+
+/// c = (1 + gamma)/sqrt(2).
+#[inline]
+pub fn gamma_factor(gamma: f64) -> f64 {
+    (1.0 + gamma) / std::f64::consts::SQRT_2
+}
+
+/// Right-hand side of the Rbar ODE.
+#[inline]
+pub fn rbar_rhs(rate: f64, rbar: f64, c: f64) -> f64 {
+    rate * (1.0 + c * rbar.max(0.0).sqrt())
+}
+
+/// One explicit Euler step (the paper's scheme).
+#[inline]
+pub fn euler_step(rbar: f64, dt: f64, rate: f64, c: f64) -> f64 {
+    rbar + dt * rbar_rhs(rate, rbar, c)
+}
+
+/// One RK4 step of the Rbar ODE given the rate at the four RK4 stages
+/// (start, first midpoint, second midpoint, end) of the coupled system.
+#[inline]
+pub fn rbar_rk4_step(rbar: f64, h: f64, rates: [f64; 4], c: f64) -> f64 {
+    let k1 = rbar_rhs(rates[0], rbar, c);
+    let k2 = rbar_rhs(rates[1], rbar + 0.5 * h * k1, c);
+    let k3 = rbar_rhs(rates[2], rbar + 0.5 * h * k2, c);
+    let k4 = rbar_rhs(rates[3], rbar + h * k3, c);
+    rbar + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+}
+
+/// Time for the constant-rate ODE to take sqrt(Rbar) from s0 to s (closed form).
+pub fn constant_rate_time(s0: f64, s: f64, rate: f64, c: f64) -> f64 {
+    2.0 / rate * ((s - s0) / c - ((1.0 + c * s) / (1.0 + c * s0)).ln() / (c * c))
+}
+
+/// One RK4 step of the noiseless, uncontrolled mean.
+pub fn rk4_drift(model: &Cr3bp, x: &Vec6, h: f64) -> Vec6 {
+    let k1 = model.drift(x);
+    let k2 = model.drift(&(x + 0.5 * h * k1));
+    let k3 = model.drift(&(x + 0.5 * h * k2));
+    let k4 = model.drift(&(x + h * k3));
+    x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+}
+
+/// The bounds along a plan, per gamma.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BoundTable {
+    pub gammas: Vec<f64>,
+    pub r0: f64,
+    /// RK4 substeps per interval of the fine integration.
+    pub substeps: usize,
+    /// Node times, TU.
+    pub t: Vec<f64>,
+    /// The rate at each node (gamma-independent part).
+    pub rate: Vec<f64>,
+    /// Euler-at-nodes bound, [gamma][node].
+    pub euler: Vec<Vec<f64>>,
+    /// Fine bound along P(t), [gamma][node].
+    pub fine: Vec<Vec<f64>>,
+}
+
+impl BoundTable {
+    /// max over gammas and nodes of |fine - euler| / max(fine, euler): how much the
+    /// paper's integration differs from the finer one.
+    pub fn max_relative_difference(&self) -> f64 {
+        let mut d: f64 = 0.0;
+        for (e, f) in self.euler.iter().zip(&self.fine) {
+            for (a, b) in e.iter().zip(f) {
+                let s = a.abs().max(b.abs());
+                if s > 0.0 {
+                    d = d.max((a - b).abs() / s);
+                }
+            }
+        }
+        d
+    }
+}
+
+/// Closed-loop drift of (mean, P) at time fraction tau of an interval.
+#[inline]
+fn lyapunov_rhs(
+    model: &Cr3bp,
+    mean: &Vec6,
+    p: &Mat6,
+    gain: &crate::linalg::Mat36,
+    q_v: f64,
+) -> (Vec6, Mat6) {
+    let mut a = model.jacobian(mean);
+    for i in 0..3 {
+        for j in 0..6 {
+            a[(i + 3, j)] += gain[(i, j)];
+        }
+    }
+    let ap = a * p;
+    let mut dp = ap + ap.transpose();
+    for i in 3..6 {
+        dp[(i, i)] += q_v;
+    }
+    (model.drift(mean), dp)
+}
+
+fn check_inputs(plan: &Plan, gammas: &[f64], r0: f64, substeps: usize) -> Result<()> {
+    if plan.nodes.len() < 2 {
+        return Err(Error::input(
+            "plan.nodes",
+            format!("{} nodes, need at least 2", plan.nodes.len()),
+        ));
+    }
+    if !(plan.sigma_n.is_finite() && plan.sigma_n > 0.0) {
+        return Err(Error::input(
+            "plan.sigma_n",
+            format!("{} must be finite and > 0", plan.sigma_n),
+        ));
+    }
+    if !(plan.mu.is_finite() && plan.mu > 0.0 && plan.mu < 0.5) {
+        return Err(Error::input(
+            "plan.mu",
+            format!("{} must be in (0, 0.5)", plan.mu),
+        ));
+    }
+    if gammas.is_empty() {
+        return Err(Error::input("gammas", "empty list"));
+    }
+    for (i, g) in gammas.iter().enumerate() {
+        if !(g.is_finite() && *g > 0.0) {
+            return Err(Error::input(
+                format!("gammas[{i}]"),
+                format!("{g} must be finite and > 0"),
+            ));
+        }
+    }
+    if !(r0.is_finite() && r0 >= 0.0) {
+        return Err(Error::input("r0", format!("{r0} must be finite and >= 0")));
+    }
+    if substeps == 0 {
+        return Err(Error::input("substeps", "must be at least 1"));
+    }
+    for (i, n) in plan.nodes.iter().enumerate() {
+        let finite = n.t.is_finite()
+            && n.mean.iter().all(|v| v.is_finite())
+            && n.cov.iter().all(|v| v.is_finite())
+            && n.gain.iter().all(|v| v.is_finite());
+        if !finite {
+            return Err(Error::input(
+                format!("plan.nodes[{i}]"),
+                "time, mean, cov or gain is not finite",
+            ));
+        }
+        if n.k != i {
+            return Err(Error::input(
+                format!("plan.nodes[{i}].k"),
+                format!("is {}, expected {i}", n.k),
+            ));
+        }
+        if i > 0 && !(n.t > plan.nodes[i - 1].t) {
+            return Err(Error::input(
+                format!("plan.nodes[{i}].t_tu"),
+                "node times must increase strictly",
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Both integrations of the bound along a plan, for every gamma.
+pub fn bound_table(plan: &Plan, gammas: &[f64], r0: f64, substeps: usize) -> Result<BoundTable> {
+    check_inputs(plan, gammas, r0, substeps)?;
+    let model = Cr3bp::new(plan.mu);
+    let s = plan.sigma_n;
+    let q_v = s * s;
+    let nodes = &plan.nodes;
+    let n = nodes.len();
+    let rates: Vec<f64> = nodes
+        .iter()
+        .map(|nd| rate(&model, &nd.mean, &nd.cov, s))
+        .collect();
+    let cs: Vec<f64> = gammas.iter().map(|&g| gamma_factor(g)).collect();
+
+    let mut euler = vec![vec![0.0; n]; gammas.len()];
+    let mut fine = vec![vec![0.0; n]; gammas.len()];
+    for g in 0..gammas.len() {
+        euler[g][0] = r0;
+        fine[g][0] = r0;
+        for k in 0..n - 1 {
+            let dt = nodes[k + 1].t - nodes[k].t;
+            euler[g][k + 1] = euler_step(euler[g][k], dt, rates[k], cs[g]);
+        }
+    }
+
+    let mut rbar: Vec<f64> = vec![r0; gammas.len()];
+    for k in 0..n - 1 {
+        let (a, b) = (&nodes[k], &nodes[k + 1]);
+        let dt = b.t - a.t;
+        let h = dt / substeps as f64;
+        let mut mean = a.mean;
+        let mut p = a.cov;
+        let gain_at = |tau: f64| a.gain + (b.gain - a.gain) * tau;
+        for j in 0..substeps {
+            let tau0 = j as f64 / substeps as f64;
+            let taum = (j as f64 + 0.5) / substeps as f64;
+            let tau1 = (j as f64 + 1.0) / substeps as f64;
+            let r1 = rate(&model, &mean, &p, s);
+            let (dm1, dp1) = lyapunov_rhs(&model, &mean, &p, &gain_at(tau0), q_v);
+            let (m2, p2) = (mean + 0.5 * h * dm1, p + 0.5 * h * dp1);
+            let r2 = rate(&model, &m2, &p2, s);
+            let (dm2, dp2) = lyapunov_rhs(&model, &m2, &p2, &gain_at(taum), q_v);
+            let (m3, p3) = (mean + 0.5 * h * dm2, p + 0.5 * h * dp2);
+            let r3 = rate(&model, &m3, &p3, s);
+            let (dm3, dp3) = lyapunov_rhs(&model, &m3, &p3, &gain_at(taum), q_v);
+            let (m4, p4) = (mean + h * dm3, p + h * dp3);
+            let r4 = rate(&model, &m4, &p4, s);
+            let (dm4, dp4) = lyapunov_rhs(&model, &m4, &p4, &gain_at(tau1), q_v);
+            for (g, rb) in rbar.iter_mut().enumerate() {
+                *rb = rbar_rk4_step(*rb, h, [r1, r2, r3, r4], cs[g]);
+            }
+            mean += h / 6.0 * (dm1 + 2.0 * dm2 + 2.0 * dm3 + dm4);
+            p += h / 6.0 * (dp1 + 2.0 * dp2 + 2.0 * dp3 + dp4);
+        }
+        for g in 0..gammas.len() {
+            fine[g][k + 1] = rbar[g];
+        }
+    }
+    Ok(BoundTable {
+        gammas: gammas.to_vec(),
+        r0,
+        substeps,
+        t: nodes.iter().map(|nd| nd.t).collect(),
+        rate: rates,
+        euler,
+        fine,
+    })
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::linalg::Mat36;
+    use crate::scenario::Scenario;
+    use crate::steering::{OrbitSummary, PlanNode, SdpSummary};
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, StandardNormal};
+    use rand_xoshiro::Xoshiro256PlusPlus;
+
+    pub(crate) const PAPER: &str = include_str!("../../scenarios/paper-sigma5e-6.toml");
+
+    /// A synthetic plan: node means from RK4 of the drift from the scenario's initial
+    /// state over one period, constant covariance P0, zero gains.
+    pub(crate) fn synthetic_plan(sc: &Scenario, nodes: usize) -> Plan {
+        let model = Cr3bp::new(sc.system.mu);
+        let t_end = sc.reference.period_tu;
+        let mut x = Vec6::from_column_slice(&sc.reference.initial_state);
+        let sub = 20;
+        let dt = t_end / (nodes - 1) as f64;
+        let mut out = Vec::with_capacity(nodes);
+        for k in 0..nodes {
+            out.push(PlanNode {
+                k,
+                t: k as f64 * dt,
+                mean: x,
+                cov: sc.p0(),
+                gain: Mat36::zeros(),
+            });
+            for _ in 0..sub {
+                x = rk4_drift(&model, &x, dt / sub as f64);
+            }
+        }
+        Plan {
+            units: sc.units(),
+            mu: sc.system.mu,
+            sigma_n: sc.sigma_n(),
+            orbit: OrbitSummary {
+                x0: sc.reference.initial_state,
+                vy0: sc.reference.initial_state[4],
+                period_tu: t_end,
+                closure_error_uncorrected: f64::NAN,
+                closure_error: f64::NAN,
+                jacobi: model.jacobi(&Vec6::from_column_slice(&sc.reference.initial_state)),
+            },
+            sdp: SdpSummary {
+                status: "synthetic".into(),
+                iterations: 0,
+                objective: 0.0,
+                relaxation_gap: 0.0,
+                recursion_consistency: 0.0,
+                solve_seconds: 0.0,
+            },
+            nodes: out,
+        }
+    }
+
+    fn dro_point() -> (Cr3bp, Vec6, Mat6) {
+        let model = Cr3bp::new(0.012151);
+        let mean = Vec6::new(0.77819, 0.0, 0.0, 0.0, 0.55593, 0.0);
+        let l = Mat6::from_fn(|i, j| {
+            if i >= j {
+                1.0 + 0.3 * ((i + 2 * j) % 3) as f64
+            } else {
+                0.0
+            }
+        });
+        let mut p = l * l.transpose();
+        // Position block ~ (1e-3 LU)^2, velocity block smaller.
+        for i in 0..6 {
+            for j in 0..6 {
+                let si = if i < 3 { 1e-3 } else { 1e-4 };
+                let sj = if j < 3 { 1e-3 } else { 1e-4 };
+                p[(i, j)] *= si * sj;
+            }
+        }
+        (model, mean, p)
+    }
+
+    #[test]
+    fn trace_formula_matches_sampling_of_the_quadratic_remainder() {
+        // g = (1/sigma^2) sum_i (dx^T H^i dx / 2)^2 sampled under N(0, P); its mean
+        // equals the closed form within 4 standard errors.
+        let (model, mean, p) = dro_point();
+        let sigma = 1e-3;
+        let want = expected_g(&model, &mean, &p, sigma);
+        let l = p.cholesky().unwrap().l();
+        let hs = model.hessians(&mean);
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(5);
+        let n = 400_000;
+        let (mut s1, mut s2) = (0.0, 0.0);
+        for _ in 0..n {
+            let dx = l * Vec6::from_fn(|_, _| StandardNormal.sample(&mut rng));
+            let g: f64 = hs
+                .iter()
+                .map(|h| (0.5 * dx.dot(&(h * dx))).powi(2))
+                .sum::<f64>()
+                / (sigma * sigma);
+            s1 += g;
+            s2 += g * g;
+        }
+        let m = s1 / n as f64;
+        let se = ((s2 / n as f64 - m * m) / n as f64).sqrt();
+        assert!(
+            (m - want).abs() < 4.0 * se,
+            "sampled {m} vs formula {want} (se {se})"
+        );
+        assert!(se < 0.05 * want, "test too weak: se {se} vs {want}");
+    }
+
+    #[test]
+    fn quadratic_remainder_is_the_true_linearization_error_for_small_spread() {
+        // The actual residual f(mu + dx) - f(mu) - A dx (velocity rows) has
+        // E||.||^2/sigma^2 ≈ E[g] when the spread is small (cubic terms are
+        // O(|dx|/|r - r_moon|) relative: ~1% here), within sampling error.
+        let (model, mean, mut p) = dro_point();
+        p *= 0.01; // 1e-4 LU ≈ 38 km position sigma
+        let sigma = 1e-3;
+        let want = expected_g(&model, &mean, &p, sigma);
+        let l = p.cholesky().unwrap().l();
+        let a = model.jacobian(&mean);
+        let f0 = model.drift(&mean);
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(6);
+        let n = 200_000;
+        let (mut s1, mut s2) = (0.0, 0.0);
+        for _ in 0..n {
+            let dx = l * Vec6::from_fn(|_, _| StandardNormal.sample(&mut rng));
+            let res = model.drift(&(mean + dx)) - f0 - a * dx;
+            assert!(
+                res.fixed_rows::<3>(0).norm() < 1e-15,
+                "position rows are linear"
+            );
+            let g = res.fixed_rows::<3>(3).norm_squared() / (sigma * sigma);
+            s1 += g;
+            s2 += g * g;
+        }
+        let m = s1 / n as f64;
+        let se = ((s2 / n as f64 - m * m) / n as f64).sqrt();
+        assert!(
+            (m - want).abs() < 4.0 * se + 0.03 * want,
+            "residual {m} vs quadratic {want}"
+        );
+    }
+
+    #[test]
+    fn constant_rate_matches_the_closed_form_with_and_without_r0() {
+        let (a, c) = (0.3, gamma_factor(2.0));
+        for r0 in [0.0, 0.05, 2.0] {
+            let t_end = 5.0;
+            // RK4 (constant rates at the stages) converges to 4th order.
+            let steps = 2000;
+            let h = t_end / steps as f64;
+            let mut r = r0;
+            for _ in 0..steps {
+                r = rbar_rk4_step(r, h, [a; 4], c);
+            }
+            let t_cf = constant_rate_time(r0.sqrt(), r.sqrt(), a, c);
+            // From R0 = 0 the right-hand side is not Lipschitz (sqrt R), which costs RK4
+            // its order on the first step only: a looser, still tight, tolerance.
+            let tol = if r0 == 0.0 { 1e-5 } else { 1e-8 };
+            assert!(
+                (t_cf - t_end).abs() < tol,
+                "R0={r0}: RK4 reaches R={r} at t={t_cf}"
+            );
+            // Euler converges at first order: halving the step halves the error.
+            let euler = |steps: usize| {
+                let h = t_end / steps as f64;
+                (0..steps).fold(r0, |r, _| euler_step(r, h, a, c))
+            };
+            let (e1, e2) = ((euler(4000) - r).abs(), (euler(8000) - r).abs());
+            assert!(
+                (e1 / e2 - 2.0).abs() < 0.1,
+                "R0={r0}: Euler errors {e1} {e2}"
+            );
+            // R0 > 0 grows faster than the rate alone (the sqrt(R) feedback term).
+            assert!(r - r0 > a * t_end);
+        }
+    }
+
+    #[test]
+    fn bound_vanishes_as_sigma_grows_like_one_over_sigma_squared() {
+        let sc = Scenario::from_toml(PAPER, "paper").unwrap();
+        let mut plan = synthetic_plan(&sc, 40);
+        let gam = [2.0];
+        let base = plan.sigma_n;
+        // Linear-in-1/sigma^2 limit: Rbar_N sigma^2 -> sum_k dt trace_sum / 8.
+        let model = Cr3bp::new(plan.mu);
+        let lim: f64 = plan
+            .nodes
+            .windows(2)
+            .map(|w| (w[1].t - w[0].t) * trace_sum(&model, &w[0].mean, &w[0].cov) / 8.0)
+            .sum();
+        let mut prev_err = f64::INFINITY;
+        for f in [1.0, 10.0, 100.0, 1000.0] {
+            plan.sigma_n = base * f;
+            let t = bound_table(&plan, &gam, 0.0, 2).unwrap();
+            let last = *t.euler[0].last().unwrap();
+            let err = (last * plan.sigma_n.powi(2) / lim - 1.0).abs();
+            assert!(
+                err < prev_err || err < 1e-12,
+                "not converging: {err} after {prev_err}"
+            );
+            prev_err = err;
+        }
+        assert!(prev_err < 1e-2, "limit not reached: {prev_err}");
+    }
+
+    #[test]
+    fn fine_integration_of_a_plan_is_close_to_euler_and_converges() {
+        let sc = Scenario::from_toml(PAPER, "paper").unwrap();
+        let plan = synthetic_plan(&sc, 150);
+        let g = sc.risk.gammas.clone();
+        let t4 = bound_table(&plan, &g, 0.0, 4).unwrap();
+        let t8 = bound_table(&plan, &g, 0.0, 8).unwrap();
+        for gi in 0..g.len() {
+            let (a, b) = (t4.fine[gi].last().unwrap(), t8.fine[gi].last().unwrap());
+            assert!((a - b).abs() < 1e-6 * b, "fine not converged: {a} vs {b}");
+            // Monotone in time and in gamma.
+            assert!(t8.euler[gi].windows(2).all(|w| w[1] >= w[0]));
+            if gi > 0 {
+                assert!(t8.euler[gi].last() >= t8.euler[gi - 1].last());
+            }
+        }
+        // Same order of magnitude as Euler (the finer one captures P(t) growth).
+        let d = t8.max_relative_difference();
+        assert!(d < 0.9, "Euler and fine differ by {d}");
+        assert!(bound_table(&plan, &[-1.0], 0.0, 4).is_err());
+    }
+}
