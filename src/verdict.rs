@@ -1,8 +1,57 @@
 //! The monitor's verdict for one node (SPEC 6 to 8): relative-entropy bounds per
 //! gamma, the surrogate truth and its sampling floor, nominal / surrogate / empirical
 //! risks, the distributionally robust risk bounds with their optimal lambda, and flags.
+//!
+//! [`Monitor`] is built once per plan: it integrates the bounds (both schemes, every
+//! gamma), fixes the keep-out geometry per node (the chaser's ball and its tangent
+//! half-space facing the reference mean) and the nominal and robust risks, which
+//! depend on the plan alone. [`Monitor::evaluate`] then turns one node's empirical
+//! statistics into a [`Verdict`] in microseconds.
+//!
+//! # Flags (each at the scenario's per-node false-alarm rate alpha where sampling enters)
+//!
+//! - `SurrogateExceedsBound`: R_MC > Rbar + q_{1-alpha}, Rbar the smallest Euler bound
+//!   over the gammas and q_{1-alpha} the upper quantile of R_MC's exact null law for
+//!   this particle count (`entropy::gaussian`). `kld_threshold` is that q.
+//! - `RobustBoundExceedsTolerance`: nominal ball risk <= tolerance but the robust
+//!   ball bound exceeds it for some gamma (the largest gamma's bound is the largest).
+//! - `NominalExceedsTolerance`: nominal ball risk > tolerance.
+//! - `SurrogateRiskExceedsNominal`: the ball risk under N(mu_MC, P_MC) exceeds
+//!   inf_lambda B(lambda) at radius q_{1-alpha}: the largest risk any law within the
+//!   sampling noise of the reference (in KL) can have. Under exact sampling R_MC <= q
+//!   with probability 1 - alpha and then, by the Donsker–Varadhan bound, the
+//!   surrogate risk cannot exceed it: the false-alarm rate is at most alpha. (Comparing
+//!   surrogate and nominal risks directly would flag half of all exact samples.)
+//! - `EmpiricalRiskExceedsNominal`: the lower end of the Wilson interval (confidence
+//!   1 - alpha, two-sided) of the empirical ball fraction exceeds the nominal risk.
+//! - `EmpiricalExceedsTolerance`: the same lower end exceeds the tolerance.
+//!
+//! The keep-out flags use the exact ball (the tangent half-space is the paper's
+//! conservative linearization, reported alongside). Where the reference mean sits
+//! exactly on the chaser the tangent half-space is undefined and its risk is
+//! reported as 1 (conservative).
 
+use std::sync::Mutex;
+
+use nalgebra::{Cholesky, U6};
 use serde::{Deserialize, Serialize};
+
+use crate::entropy::bound::{bound_table, BoundTable};
+use crate::entropy::gaussian::{gaussian_kld_chol, spd_cholesky, NullLaw};
+use crate::error::{Error, Result};
+use crate::linalg::{Mat3, Vec3, Vec6};
+use crate::montecarlo::NodeStats;
+use crate::risk::ball::ball_probability;
+use crate::risk::binomial::wilson_interval;
+use crate::risk::halfspace::{halfspace_risk, Risk};
+use crate::risk::keepout::{HalfSpace, KeepOut};
+use crate::risk::robust::{robust_bound_ln, RobustBound};
+use crate::scenario::Scenario;
+use crate::steering::Plan;
+
+/// RK4 substeps per interval of the fine bound integration (converged to ~1e-6
+/// relative on the paper grid; see `entropy::bound` tests).
+pub const FINE_SUBSTEPS: usize = 8;
 
 /// Named conditions the monitor raises at a node.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
@@ -59,4 +108,511 @@ pub struct Verdict {
     pub risk_bound_halfspace: Vec<f64>,
     /// Conditions raised at this node.
     pub flags: Vec<Flag>,
+}
+
+/// What the monitor precomputes at one node.
+#[derive(Debug, Clone)]
+struct NodeRef {
+    t: f64,
+    mean: Vec6,
+    chol: Cholesky<f64, U6>,
+    keepout: KeepOut,
+    tangent: Option<HalfSpace>,
+    nominal_ball: Risk,
+    nominal_halfspace: Risk,
+    robust_ball: Vec<RobustBound>,
+    robust_halfspace: Vec<RobustBound>,
+}
+
+/// The null law's summary for one particle count.
+#[derive(Debug, Clone, Copy)]
+struct NullSummary {
+    count: u64,
+    floor: f64,
+    quantile: f64,
+}
+
+/// The monitor for one plan and scenario.
+#[derive(Debug)]
+pub struct Monitor {
+    gammas: Vec<f64>,
+    tolerance: f64,
+    false_alarm: f64,
+    bounds: BoundTable,
+    nodes: Vec<NodeRef>,
+    /// Null-law summaries by particle count (the law's quantile costs ~1 ms to
+    /// invert; counts rarely change between nodes).
+    null_cache: Mutex<Vec<NullSummary>>,
+}
+
+fn tangent_risk(tangent: &Option<HalfSpace>, mean_r: &Vec3, prr: &Mat3) -> Result<Risk> {
+    match tangent {
+        Some(hs) => halfspace_risk(hs, mean_r, prr),
+        None => Ok(Risk { p: 1.0, ln_p: 0.0 }),
+    }
+}
+
+fn position(x: &Vec6) -> Vec3 {
+    Vec3::new(x[0], x[1], x[2])
+}
+
+fn prr(p: &crate::linalg::Mat6) -> Mat3 {
+    p.fixed_view::<3, 3>(0, 0).into_owned()
+}
+
+impl Monitor {
+    /// Precompute everything that depends on the plan alone. `chaser` holds the
+    /// chaser's position (LU) at each node time.
+    pub fn new(plan: &Plan, scenario: &Scenario, chaser: &[Vec3]) -> Result<Self> {
+        let n = plan.nodes.len();
+        if chaser.len() != n {
+            return Err(Error::input(
+                "chaser positions",
+                format!("{} positions for {n} plan nodes", chaser.len()),
+            ));
+        }
+        if let Some(i) = chaser.iter().position(|c| !c.iter().all(|v| v.is_finite())) {
+            return Err(Error::input(
+                format!("chaser position at node {i}"),
+                "not finite",
+            ));
+        }
+        let gammas = scenario.risk.gammas.clone();
+        let bounds = bound_table(plan, &gammas, scenario.risk.r0, FINE_SUBSTEPS)?;
+        let radius = scenario.keep_out_lu();
+        let mut nodes = Vec::with_capacity(n);
+        for (k, nd) in plan.nodes.iter().enumerate() {
+            let chol = spd_cholesky(&format!("plan node {k} covariance"), &nd.cov)?;
+            let keepout = KeepOut {
+                center: chaser[k],
+                radius,
+            };
+            let mr = position(&nd.mean);
+            let p = prr(&nd.cov);
+            let tangent = keepout.tangent_halfspace(&mr);
+            let nominal_ball = ball_probability(&mr, &p, &keepout.center, radius)
+                .map_err(|e| Error::input(format!("plan node {k} ball risk"), e.to_string()))?;
+            let nominal_halfspace = tangent_risk(&tangent, &mr, &p)?;
+            let mut robust_ball = Vec::with_capacity(gammas.len());
+            let mut robust_halfspace = Vec::with_capacity(gammas.len());
+            for g in 0..gammas.len() {
+                let r = bounds.euler[g][k];
+                robust_ball.push(robust_bound_ln(nominal_ball.ln_p, r)?);
+                robust_halfspace.push(robust_bound_ln(nominal_halfspace.ln_p, r)?);
+            }
+            nodes.push(NodeRef {
+                t: nd.t,
+                mean: nd.mean,
+                chol,
+                keepout,
+                tangent,
+                nominal_ball,
+                nominal_halfspace,
+                robust_ball,
+                robust_halfspace,
+            });
+        }
+        let monitor = Monitor {
+            gammas,
+            tolerance: scenario.risk.tolerance,
+            false_alarm: scenario.monitor.false_alarm,
+            bounds,
+            nodes,
+            null_cache: Mutex::new(Vec::new()),
+        };
+        // Warm the cache for the scenario's particle count.
+        if scenario.montecarlo.particles > crate::linalg::N {
+            monitor.null_summary(scenario.montecarlo.particles as u64)?;
+        }
+        Ok(monitor)
+    }
+
+    /// The bound table (both integrations, every gamma).
+    pub fn bounds(&self) -> &BoundTable {
+        &self.bounds
+    }
+
+    /// Number of nodes.
+    pub fn len(&self) -> usize {
+        self.nodes.len()
+    }
+
+    /// True when the plan had no nodes (never: `new` rejects it).
+    pub fn is_empty(&self) -> bool {
+        self.nodes.is_empty()
+    }
+
+    /// The keep-out ball at node k.
+    pub fn keepout(&self, k: usize) -> Option<KeepOut> {
+        self.nodes.get(k).map(|n| n.keepout)
+    }
+
+    fn null_summary(&self, count: u64) -> Result<NullSummary> {
+        if let Ok(cache) = self.null_cache.lock() {
+            if let Some(s) = cache.iter().find(|s| s.count == count) {
+                return Ok(*s);
+            }
+        }
+        let law = NullLaw::new(crate::linalg::N, count)?;
+        let s = NullSummary {
+            count,
+            floor: law.mean(),
+            quantile: law.upper_quantile(self.false_alarm)?,
+        };
+        if let Ok(mut cache) = self.null_cache.lock() {
+            if cache.len() >= 64 {
+                cache.remove(0);
+            }
+            cache.push(s);
+        }
+        Ok(s)
+    }
+
+    /// The verdict at one node from its empirical statistics.
+    pub fn evaluate(&self, stats: &NodeStats) -> Result<Verdict> {
+        let k = stats.k;
+        let nd = self.nodes.get(k).ok_or_else(|| {
+            Error::input(
+                "node stats `k`",
+                format!(
+                    "node index {k} out of range (plan has {} nodes)",
+                    self.nodes.len()
+                ),
+            )
+        })?;
+        let field = |f: &str| format!("node stats `{f}` at node {k}");
+        if stats.count <= crate::linalg::N as u64 {
+            return Err(Error::input(
+                field("count"),
+                format!(
+                    "{} particles; need more than {} for a nonsingular covariance",
+                    stats.count,
+                    crate::linalg::N
+                ),
+            ));
+        }
+        if let Some(i) = stats.mean.iter().position(|v| !v.is_finite()) {
+            return Err(Error::input(
+                field("mean"),
+                format!("component {i} = {} is not finite", stats.mean[i]),
+            ));
+        }
+        let chol_mc = spd_cholesky(&field("cov"), &stats.cov)?;
+        for (name, v) in [
+            ("violations_ball", stats.violations_ball),
+            ("violations_halfspace", stats.violations_halfspace),
+        ] {
+            if v > stats.count {
+                return Err(Error::input(
+                    field(name),
+                    format!("{v} exceeds count {}", stats.count),
+                ));
+            }
+        }
+
+        let null = self.null_summary(stats.count)?;
+        let kld_surrogate = gaussian_kld_chol(&stats.mean, &chol_mc, &nd.mean, &nd.chol);
+
+        let g = self.gammas.len();
+        let kld_bound: Vec<f64> = (0..g).map(|i| self.bounds.euler[i][k]).collect();
+        let kld_bound_fine: Vec<f64> = (0..g).map(|i| self.bounds.fine[i][k]).collect();
+
+        let mr_mc = position(&stats.mean);
+        let p_mc = prr(&(0.5 * (stats.cov + stats.cov.transpose())));
+        let surrogate_ball = ball_probability(&mr_mc, &p_mc, &nd.keepout.center, nd.keepout.radius)
+            .map_err(|e| Error::input(field("cov"), e.to_string()))?;
+        let risk_empirical = stats.violations_ball as f64 / stats.count as f64;
+        let ci = wilson_interval(stats.violations_ball, stats.count, self.false_alarm)?;
+
+        let mut flags = Vec::new();
+        let min_bound = kld_bound.iter().copied().fold(f64::INFINITY, f64::min);
+        if crate::entropy::gaussian::exceeds_beyond_noise(kld_surrogate, min_bound, null.quantile) {
+            flags.push(Flag::SurrogateExceedsBound);
+        }
+        let nominal = nd.nominal_ball.p;
+        let max_robust = nd.robust_ball.iter().map(|r| r.bound).fold(0.0, f64::max);
+        if nominal <= self.tolerance && max_robust > self.tolerance {
+            flags.push(Flag::RobustBoundExceedsTolerance);
+        }
+        if nominal > self.tolerance {
+            flags.push(Flag::NominalExceedsTolerance);
+        }
+        let noise_ceiling = robust_bound_ln(nd.nominal_ball.ln_p, null.quantile)?.bound;
+        if surrogate_ball.p > noise_ceiling {
+            flags.push(Flag::SurrogateRiskExceedsNominal);
+        }
+        if ci[0] > nominal {
+            flags.push(Flag::EmpiricalRiskExceedsNominal);
+        }
+        if ci[0] > self.tolerance {
+            flags.push(Flag::EmpiricalExceedsTolerance);
+        }
+
+        Ok(Verdict {
+            k,
+            t_tu: nd.t,
+            kld_bound,
+            kld_bound_fine,
+            kld_surrogate,
+            kld_floor: null.floor,
+            kld_threshold: null.quantile,
+            risk_nominal_halfspace: nd.nominal_halfspace.p,
+            risk_nominal_ball: nominal,
+            risk_surrogate_ball: surrogate_ball.p,
+            risk_empirical,
+            risk_empirical_ci: ci,
+            risk_bound_ball: nd.robust_ball.iter().map(|r| r.bound).collect(),
+            lambda_star_ball: nd.robust_ball.iter().map(|r| r.lambda_star).collect(),
+            risk_bound_halfspace: nd.robust_halfspace.iter().map(|r| r.bound).collect(),
+            flags,
+        })
+    }
+
+    /// The tangent half-space at node k (None where undefined).
+    pub fn tangent_halfspace(&self, k: usize) -> Option<HalfSpace> {
+        self.nodes.get(k).and_then(|n| n.tangent)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::entropy::bound::tests::{synthetic_plan, PAPER};
+    use crate::linalg::Mat6;
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, StandardNormal};
+    use rand_xoshiro::Xoshiro256PlusPlus;
+
+    /// A chaser 1500 km from the reference (in-plane normal) at node 127, the gap
+    /// growing by 300 km per node away from it.
+    fn chaser(plan: &Plan, lu_km: f64) -> Vec<Vec3> {
+        plan.nodes
+            .iter()
+            .map(|nd| {
+                let v = Vec3::new(nd.mean[3], nd.mean[4], 0.0);
+                let nrm = Vec3::z().cross(&v).normalize();
+                let gap = 1500.0 + 300.0 * (nd.k as f64 - 127.0).abs();
+                position(&nd.mean) + nrm * gap / lu_km
+            })
+            .collect()
+    }
+
+    /// Empirical statistics of `n` draws from N(mean + shift, scale * P) at node k.
+    fn draw_stats(
+        m: &Monitor,
+        plan: &Plan,
+        k: usize,
+        n: usize,
+        shift: &Vec6,
+        scale: f64,
+        seed: u64,
+    ) -> NodeStats {
+        let nd = &plan.nodes[k];
+        let l = (nd.cov * scale).cholesky().unwrap().l();
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
+        let ko = m.keepout(k).unwrap();
+        let hs = m.tangent_halfspace(k).unwrap();
+        let xs: Vec<Vec6> = (0..n)
+            .map(|_| nd.mean + shift + l * Vec6::from_fn(|_, _| StandardNormal.sample(&mut rng)))
+            .collect();
+        let mean = xs.iter().fold(Vec6::zeros(), |a, x| a + x) / n as f64;
+        let cov = xs.iter().fold(Mat6::zeros(), |a, x| {
+            a + (x - mean) * (x - mean).transpose()
+        }) / (n - 1) as f64;
+        let vb = xs.iter().filter(|x| ko.violates_ball(&position(x))).count() as u64;
+        let vh = xs.iter().filter(|x| hs.violates(&position(x))).count() as u64;
+        NodeStats {
+            k,
+            count: n as u64,
+            mean,
+            cov,
+            violations_ball: vb,
+            violations_halfspace: vh,
+        }
+    }
+
+    const SAMPLING_FLAGS: [Flag; 4] = [
+        Flag::SurrogateExceedsBound,
+        Flag::SurrogateRiskExceedsNominal,
+        Flag::EmpiricalRiskExceedsNominal,
+        Flag::EmpiricalExceedsTolerance,
+    ];
+
+    fn all_finite(v: &Verdict) -> bool {
+        let mut xs = vec![
+            v.t_tu,
+            v.kld_surrogate,
+            v.kld_floor,
+            v.kld_threshold,
+            v.risk_nominal_halfspace,
+            v.risk_nominal_ball,
+            v.risk_surrogate_ball,
+            v.risk_empirical,
+            v.risk_empirical_ci[0],
+            v.risk_empirical_ci[1],
+        ];
+        xs.extend(&v.kld_bound);
+        xs.extend(&v.kld_bound_fine);
+        xs.extend(&v.risk_bound_ball);
+        xs.extend(&v.risk_bound_halfspace);
+        xs.extend(v.lambda_star_ball.iter().flatten());
+        xs.iter().all(|x| x.is_finite())
+    }
+
+    fn setup(keep_out_km: f64) -> (Scenario, Plan, Monitor) {
+        let mut sc = Scenario::from_toml(PAPER, "paper").unwrap();
+        sc.chaser.keep_out_km = keep_out_km;
+        let plan = synthetic_plan(&sc, 150);
+        let ch = chaser(&plan, sc.units().lu_km);
+        let m = Monitor::new(&plan, &sc, &ch).unwrap();
+        (sc, plan, m)
+    }
+
+    #[test]
+    fn exact_samples_raise_no_more_flags_than_the_false_alarm_rate() {
+        // Keep-out radius 600 km so the ball risks near the conjunction are sizeable
+        // (~1e-2) and the risk flags are exercised, not vacuous.
+        let (sc, plan, m) = setup(600.0);
+        let mut sampling_flags = 0;
+        let mut max_ball: f64 = 0.0;
+        for k in 0..plan.nodes.len() {
+            let st = draw_stats(&m, &plan, k, 4000, &Vec6::zeros(), 1.0, 1000 + k as u64);
+            let v = m.evaluate(&st).unwrap();
+            assert!(all_finite(&v), "node {k}: {v:?}");
+            assert_eq!(v.kld_bound.len(), sc.risk.gammas.len());
+            sampling_flags += v
+                .flags
+                .iter()
+                .filter(|f| SAMPLING_FLAGS.contains(f))
+                .count();
+            max_ball = max_ball.max(v.risk_nominal_ball);
+            // The robust bound dominates the nominal risk; the surrogate is near its floor.
+            assert!(v.risk_bound_ball.iter().all(|&b| b >= v.risk_nominal_ball));
+            assert!(
+                v.kld_surrogate < v.kld_threshold + v.kld_bound[0] + 1e-3 || !v.flags.is_empty()
+            );
+        }
+        assert!(
+            max_ball > 1e-3,
+            "the test should probe a non-trivial risk, got {max_ball}"
+        );
+        // 150 nodes x 4 sampling flags at alpha = 1e-3 (or less): expected < 0.6.
+        assert!(
+            sampling_flags <= 3,
+            "{sampling_flags} sampling flags on exact samples"
+        );
+    }
+
+    #[test]
+    fn shifted_samples_are_flagged() {
+        let (sc, plan, m) = setup(600.0);
+        let lu = sc.units().lu_km;
+        let mut flagged_kld = 0;
+        let mut flagged_risk = 0;
+        let ks: std::collections::BTreeSet<usize> =
+            (0..plan.nodes.len()).step_by(5).chain(120..135).collect();
+        for &k in &ks {
+            // Shift 900 km toward the chaser, covariance inflated by 1.3.
+            let nd = &plan.nodes[k];
+            let to_chaser =
+                (m.keepout(k).unwrap().center - position(&nd.mean)).normalize() * 900.0 / lu;
+            let shift = Vec6::new(to_chaser[0], to_chaser[1], to_chaser[2], 0.0, 0.0, 0.0);
+            let st = draw_stats(&m, &plan, k, 4000, &shift, 1.3, 5000 + k as u64);
+            let v = m.evaluate(&st).unwrap();
+            assert!(all_finite(&v));
+            flagged_kld += v.flags.contains(&Flag::SurrogateExceedsBound) as usize;
+            if (125..=129).contains(&k) {
+                assert!(
+                    v.risk_surrogate_ball > v.risk_nominal_ball
+                        && v.risk_empirical > v.risk_nominal_ball,
+                    "{v:?}"
+                );
+                flagged_risk += (v.flags.contains(&Flag::SurrogateRiskExceedsNominal)
+                    && v.flags.contains(&Flag::EmpiricalRiskExceedsNominal))
+                    as usize;
+            }
+        }
+        assert_eq!(
+            flagged_kld,
+            ks.len(),
+            "every shifted node exceeds the bound"
+        );
+        assert_eq!(flagged_risk, 5);
+    }
+
+    #[test]
+    fn bad_stats_are_errors_naming_field_and_node() {
+        let (_, plan, m) = setup(100.0);
+        let good = draw_stats(&m, &plan, 3, 500, &Vec6::zeros(), 1.0, 1);
+        assert!(m.evaluate(&good).is_ok());
+        let cases: Vec<(NodeStats, &str)> = vec![
+            (
+                NodeStats {
+                    k: 150,
+                    ..good.clone()
+                },
+                "`k`",
+            ),
+            (
+                NodeStats {
+                    count: 1,
+                    ..good.clone()
+                },
+                "`count` at node 3",
+            ),
+            (
+                NodeStats {
+                    violations_ball: 501,
+                    ..good.clone()
+                },
+                "`violations_ball` at node 3",
+            ),
+            (
+                NodeStats {
+                    violations_halfspace: 501,
+                    ..good.clone()
+                },
+                "`violations_halfspace` at node 3",
+            ),
+            (
+                {
+                    let mut s = good.clone();
+                    s.mean[4] = f64::NAN;
+                    s
+                },
+                "`mean` at node 3",
+            ),
+            (
+                {
+                    let mut s = good.clone();
+                    s.cov[(1, 2)] *= 1.1;
+                    s
+                },
+                "`cov` at node 3",
+            ),
+            (
+                {
+                    let mut s = good.clone();
+                    s.cov[(0, 0)] = -1.0;
+                    s
+                },
+                "`cov` at node 3",
+            ),
+            (
+                {
+                    let mut s = good.clone();
+                    s.cov[(5, 5)] = f64::INFINITY;
+                    s
+                },
+                "`cov` at node 3",
+            ),
+        ];
+        for (st, want) in cases {
+            let e = m.evaluate(&st).unwrap_err().to_string();
+            assert!(e.contains(want), "`{e}` does not name {want}");
+        }
+        // Chaser list of the wrong length.
+        let sc = Scenario::from_toml(PAPER, "paper").unwrap();
+        assert!(Monitor::new(&plan, &sc, &[Vec3::zeros(); 3]).is_err());
+    }
 }
