@@ -208,7 +208,7 @@ fn check_inputs(plan: &Plan, gammas: &[f64], r0: f64, substeps: usize) -> Result
                 format!("is {}, expected {i}", n.k),
             ));
         }
-        if i > 0 && !(n.t > plan.nodes[i - 1].t) {
+        if i > 0 && n.t <= plan.nodes[i - 1].t {
             return Err(Error::input(
                 format!("plan.nodes[{i}].t_tu"),
                 "node times must increase strictly",

@@ -30,11 +30,11 @@ use crate::error::{Error, Result};
 use crate::linalg::{Mat3, Vec3};
 
 /// Supported Gauss–Legendre orders (node counts are rounded up to one of these).
-const LADDER: [usize; 10] = [8, 12, 16, 24, 32, 48, 64, 96, 128, 160];
+const LADDER: [usize; 12] = [8, 12, 16, 20, 24, 32, 40, 48, 64, 96, 128, 160];
 
 /// Gauss–Legendre nodes and weights on [-1, 1], computed once per order.
 fn gauss_legendre(n: usize) -> &'static (Vec<f64>, Vec<f64>) {
-    static TABLES: [OnceLock<(Vec<f64>, Vec<f64>)>; 10] = [const { OnceLock::new() }; 10];
+    static TABLES: [OnceLock<(Vec<f64>, Vec<f64>)>; 12] = [const { OnceLock::new() }; 12];
     let idx = LADDER
         .iter()
         .position(|&m| m == n)
@@ -148,8 +148,10 @@ pub fn ball_probability_with(
     };
     let lu = kr * (1.0 - u_min);
     let ls = kappa * (rho - s_min);
-    let nu = ladder(resolution * (14.0 + 0.3 * lu + qv));
-    let ns = ladder(resolution * (14.0 + 0.3 * ls + qv));
+    // Gauss–Legendre on e^{c x} errs by ~ c^{2n} (n!)^4 / ((2n)!)^3: 8 nodes are
+    // exact to 1e-16 for c <= 1, and each unit of c needs ~1/2 node more.
+    let nu = ladder(resolution * (8.0 + 0.35 * lu + 1.5 * qv));
+    let ns = ladder(resolution * (8.0 + 0.35 * ls + 1.5 * qv));
     let nphi = ((resolution * (12.0 + 2.0 * qv)).ceil() as usize).clamp(8, 512);
 
     // Shift: the exponent at (s = rho, u = 1), bounded above by the true maximum;

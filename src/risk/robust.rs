@@ -11,7 +11,7 @@
 //!
 //! Minimizer: B'(lambda) = (psi(lambda) - R)/lambda^2 with psi = lambda h' - h and
 //! h(lambda) = ln(1 - eps + eps e^lambda). h is convex (h'' > 0), so psi' = lambda h''
-//! > 0: psi rises monotonically from 0 (lambda -> 0) to ln(1/eps) (lambda -> inf), and
+//! is positive: psi rises monotonically from 0 (lambda -> 0) to ln(1/eps) (lambda -> inf), and
 //! B is quasi-convex with a unique stationary point iff 0 < R < ln(1/eps). We bracket
 //! the root of psi(lambda) = R in ln(lambda) and bisect to full precision (no
 //! derivative is needed and bisection cannot diverge).
@@ -203,9 +203,9 @@ mod tests {
     #[test]
     fn log_form_equals_paper_form_where_both_are_accurate() {
         // Paper: 1 + (ln(1 - (1 - e^-l)(1 - eps)) + R)/l.
-        for (eps, r, l) in [(0.3, 0.1, 2.0), (0.01, 0.5, 5.0), (0.2, 1.0, 0.7)] {
-            let paper: f64 = 1.0 + ((1.0 - (1.0 - (-l as f64).exp()) * (1.0 - eps)).ln() + r) / l;
-            let ours = bound_at((eps as f64).ln(), r, l);
+        for (eps, r, l) in [(0.3f64, 0.1, 2.0f64), (0.01, 0.5, 5.0), (0.2, 1.0, 0.7)] {
+            let paper: f64 = 1.0 + ((1.0 - (1.0 - (-l).exp()) * (1.0 - eps)).ln() + r) / l;
+            let ours = bound_at(eps.ln(), r, l);
             assert!((paper - ours).abs() < 1e-14, "{paper} vs {ours}");
         }
     }

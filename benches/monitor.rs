@@ -1,0 +1,122 @@
+//! Monitor speed: one node's verdict (all gammas, exact ball probability included)
+//! and the per-plan precomputation (bounds by both integrations, keep-out geometry,
+//! nominal and robust risks) for the paper's 150 nodes.
+//!
+//! The plan is synthetic (node means from RK4 of the CR3BP drift over one period,
+//! constant P0, zero gains), which exercises exactly the same code as a solved plan.
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use klguard::dynamics::Cr3bp;
+use klguard::entropy::bound::rk4_drift;
+use klguard::linalg::{Mat36, Mat6, Vec3, Vec6};
+use klguard::montecarlo::NodeStats;
+use klguard::scenario::Scenario;
+use klguard::steering::{OrbitSummary, Plan, PlanNode, SdpSummary};
+use klguard::verdict::Monitor;
+use std::hint::black_box;
+
+const PAPER: &str = include_str!("../scenarios/paper-sigma5e-6.toml");
+
+fn plan(sc: &Scenario) -> Plan {
+    let model = Cr3bp::new(sc.system.mu);
+    let n = sc.steering.nodes;
+    let dt = sc.reference.period_tu / (n - 1) as f64;
+    let mut x = Vec6::from_column_slice(&sc.reference.initial_state);
+    let mut nodes = Vec::with_capacity(n);
+    for k in 0..n {
+        nodes.push(PlanNode {
+            k,
+            t: k as f64 * dt,
+            mean: x,
+            cov: sc.p0(),
+            gain: Mat36::zeros(),
+        });
+        for _ in 0..20 {
+            x = rk4_drift(&model, &x, dt / 20.0);
+        }
+    }
+    Plan {
+        units: sc.units(),
+        mu: sc.system.mu,
+        sigma_n: sc.sigma_n(),
+        orbit: OrbitSummary {
+            x0: sc.reference.initial_state,
+            vy0: sc.reference.initial_state[4],
+            period_tu: sc.reference.period_tu,
+            closure_error_uncorrected: 0.0,
+            closure_error: 0.0,
+            jacobi: 0.0,
+        },
+        sdp: SdpSummary {
+            status: "synthetic".into(),
+            iterations: 0,
+            objective: 0.0,
+            relaxation_gap: 0.0,
+            recursion_consistency: 0.0,
+            solve_seconds: 0.0,
+        },
+        nodes,
+    }
+}
+
+/// Chaser 1500 km off the reference at node 127 (0.85 T), drifting 300 km per node.
+fn chaser(plan: &Plan, lu_km: f64) -> Vec<Vec3> {
+    plan.nodes
+        .iter()
+        .map(|nd| {
+            let v = Vec3::new(nd.mean[3], nd.mean[4], 0.0);
+            let nrm = Vec3::z().cross(&v).normalize();
+            let gap = 1500.0 + 300.0 * (nd.k as f64 - 127.0).abs();
+            Vec3::new(nd.mean[0], nd.mean[1], nd.mean[2]) + nrm * gap / lu_km
+        })
+        .collect()
+}
+
+fn benches(c: &mut Criterion) {
+    let sc = Scenario::from_toml(PAPER, "paper").unwrap();
+    let plan = plan(&sc);
+    let ch = chaser(&plan, sc.units().lu_km);
+    let monitor = Monitor::new(&plan, &sc, &ch).unwrap();
+
+    // Statistics near the conjunction and far from it (moments slightly off the plan).
+    for (label, k) in [("conjunction_node", 127usize), ("far_node", 40)] {
+        let nd = &plan.nodes[k];
+        let stats = NodeStats {
+            k,
+            count: 4000,
+            mean: nd.mean + Vec6::new(1e-4, -5e-5, 2e-5, 1e-6, 0.0, 0.0),
+            cov: nd.cov * 1.05 + Mat6::from_diagonal_element(1e-12),
+            violations_ball: 1,
+            violations_halfspace: 3,
+        };
+        monitor.evaluate(&stats).unwrap();
+        c.bench_function(&format!("verdict_one_node_{label}"), |b| {
+            b.iter(|| monitor.evaluate(black_box(&stats)).unwrap())
+        });
+    }
+    // The pieces of one verdict.
+    for (label, k) in [("conjunction_node", 127usize), ("far_node", 40)] {
+        let nd = &plan.nodes[k];
+        let ko = monitor.keepout(k).unwrap();
+        let r = Vec3::new(nd.mean[0], nd.mean[1], nd.mean[2]);
+        let prr = nd.cov.fixed_view::<3, 3>(0, 0).into_owned();
+        c.bench_function(&format!("ball_probability_{label}"), |b| {
+            b.iter(|| {
+                klguard::risk::ball::ball_probability(black_box(&r), &prr, &ko.center, ko.radius)
+                    .unwrap()
+            })
+        });
+        let lp = klguard::risk::ball::ball_probability(&r, &prr, &ko.center, ko.radius)
+            .unwrap()
+            .ln_p;
+        c.bench_function(&format!("robust_bound_{label}"), |b| {
+            b.iter(|| klguard::risk::robust::robust_bound_ln(black_box(lp), 7e-3).unwrap())
+        });
+    }
+    c.bench_function("monitor_new_150_nodes", |b| {
+        b.iter(|| Monitor::new(black_box(&plan), &sc, &ch).unwrap())
+    });
+}
+
+criterion_group!(monitor_benches, benches);
+criterion_main!(monitor_benches);
