@@ -5,12 +5,16 @@
 //! mean, the Gaussian expectation of g = ||D^-1/2 (f - f_hat)||^2 (quadratic Taylor
 //! remainder, velocity rows only) is, by the Gaussian fourth-moment identity,
 //!
-//!     E[g] = 1/(4 sigma_n^2) sum_{i=4..6} [ tr(H^i P)^2 + 2 tr((H^i P)^2) ],
+//! ```text
+//! E[g] = 1/(4 sigma_n^2) sum_{i=4..6} [ tr(H^i P)^2 + 2 tr((H^i P)^2) ],
+//! ```
 //!
 //! and the bound's rate is rate = E[g]/2. Only the position block P_rr enters (H^i is
 //! nonzero only there). The bound Rbar obeys
 //!
-//!     dRbar/dt = rate(t) (1 + c sqrt(Rbar)),   c = (1 + gamma)/sqrt 2,   Rbar(0) = R0.
+//! ```text
+//! dRbar/dt = rate(t) (1 + c sqrt(Rbar)),   c = (1 + gamma)/sqrt 2,   Rbar(0) = R0.
+//! ```
 //!
 //! Two integrations are offered, both per gamma:
 //! - the paper's explicit Euler at the nodes with the node rates;

@@ -1,7 +1,9 @@
 //! The surrogate truth (SPEC 8): the Gaussian relative entropy of the Monte Carlo
 //! moments from the reference,
 //!
-//!     R_MC = 1/2 ( ln det P - ln det P_MC + tr(P^-1 P_MC) + (mu - mu_MC)^T P^-1 (mu - mu_MC) - n ),
+//! ```text
+//! R_MC = 1/2 ( ln det P - ln det P_MC + tr(P^-1 P_MC) + (mu - mu_MC)^T P^-1 (mu - mu_MC) - n ),
+//! ```
 //!
 //! (with the "- n" the paper drops), computed from Cholesky factors (log-dets from
 //! their diagonals, the trace and the quadratic form by triangular solves, no explicit
@@ -14,12 +16,16 @@
 //! Whitening by P and the Bartlett decomposition m W = T T^T (T lower triangular,
 //! T_ii^2 ~ chi^2_{m-i+1}, T_ij ~ N(0,1) below the diagonal, all independent) give
 //!
-//!     R_MC = 1/2 sum_{i=1..n} (X_i/m - ln(X_i/m) - 1) + Y/(2m) + Z/(2N),
-//!     X_i ~ chi^2_{m-i+1},  Y ~ chi^2_{n(n-1)/2},  Z ~ chi^2_n,  all independent,
+//! ```text
+//! R_MC = 1/2 sum_{i=1..n} (X_i/m - ln(X_i/m) - 1) + Y/(2m) + Z/(2N),
+//! X_i ~ chi^2_{m-i+1},  Y ~ chi^2_{n(n-1)/2},  Z ~ chi^2_n,  all independent,
+//! ```
 //!
 //! whatever mu and P are. Its mean (the floor) is exact in digammas:
 //!
-//!     E[R_MC] = 1/2 ( n ln(m/2) - sum_i psi((m-i+1)/2) + n/N ),
+//! ```text
+//! E[R_MC] = 1/2 ( n ln(m/2) - sum_i psi((m-i+1)/2) + n/N ),
+//! ```
 //!
 //! which expands to (n + n(n+1)/2)/(2N) + O(N^-2), SPEC 8's approximation (3.37e-3
 //! for n = 6, N = 4000; the exact value differs by under 1%). Its cumulant generating

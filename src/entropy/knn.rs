@@ -2,7 +2,9 @@
 //! KL(pi || N_pi) = H(N_pi) - H(pi), with H(pi) by the Kozachenko–Leonenko k-nearest-
 //! neighbour estimator on whitened particles,
 //!
-//!     H_hat = psi(N) - psi(k) + ln V_d + (d/N) sum_i ln eps_i,
+//! ```text
+//! H_hat = psi(N) - psi(k) + ln V_d + (d/N) sum_i ln eps_i,
+//! ```
 //!
 //! eps_i the Euclidean distance from particle i to its k-th neighbour and V_d the
 //! volume of the unit d-ball. Whitening by the particles' own mean and (unbiased)

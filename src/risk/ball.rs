@@ -3,7 +3,9 @@
 //!
 //! With m = mu_r - r_c, g = P^-1 m and x = r - r_c,
 //!
-//!     P = (2 pi)^{-3/2} det(P)^{-1/2} e^{-m^T P^-1 m / 2} ∫_{|x|<=rho} e^{g·x - x^T P^-1 x / 2} dx.
+//! ```text
+//! P = (2 pi)^{-3/2} det(P)^{-1/2} e^{-m^T P^-1 m / 2} ∫_{|x|<=rho} e^{g·x - x^T P^-1 x / 2} dx.
+//! ```
 //!
 //! The integral is taken in spherical coordinates about the chaser with the pole along
 //! g, so the dominant factor e^{kappa s cos(theta)} (kappa = |g|) does not depend on

@@ -2,8 +2,10 @@
 //! for any law within relative entropy R of the reference, whose violation
 //! probability is eps_hat,
 //!
-//!     P[violation] <= inf_{lambda > 0} B(lambda),
-//!     B(lambda) = ( log1p(eps_hat * expm1(lambda)) + R ) / lambda.
+//! ```text
+//! P[violation] <= inf_{lambda > 0} B(lambda),
+//! B(lambda) = ( log1p(eps_hat * expm1(lambda)) + R ) / lambda.
+//! ```
 //!
 //! Everything is computed from l = ln eps_hat, so eps_hat far below the smallest f64
 //! (a keep-out ball thousands of sigmas away) still gives a meaningful bound:
