@@ -260,7 +260,7 @@ mod tests {
         let cov = Mat3::identity() * sigma * sigma;
         let c = Vec3::new(0.1, -0.2, 0.05);
         for &a in &[0.0, 0.5, 2.0, 5.0, 10.0, 30.0] {
-            for &x in &[0.1, 0.5, 1.0, 3.0] {
+            for &x in &[0.1, 0.5, 1.0, 3.0, 10.0] {
                 let dir = Vec3::new(1.0, 2.0, -0.5).normalize();
                 let mean = c + dir * a * sigma;
                 let got = ball_probability(&mean, &cov, &c, x * sigma).unwrap();
@@ -307,6 +307,9 @@ mod tests {
             (Vec3::new(5.0, 3.0, -2.0), 0.3),
             (Vec3::new(0.0, 0.0, 0.0), 0.5),
             (Vec3::new(40.0, 0.0, 10.0), 0.05),
+            // rho / sqrt(lambda_min) = 10, the edge of the stated domain.
+            (Vec3::new(0.3, 0.2, 0.1), 1.0),
+            (Vec3::new(2.0, 0.0, 0.0), 1.0),
         ] {
             let a = ball_probability(&mean, &cov, &c, rho).unwrap();
             let b = ball_probability_with(&mean, &cov, &c, rho, 2.0).unwrap();
