@@ -14,6 +14,7 @@ use std::time::{Duration, Instant};
 use anyhow::Result;
 use clap::Parser;
 use klguard::report::{PlanSummary, Rejection, Report, Summary};
+use klguard::scenario::Scenario;
 use klguard::verdict::Verdict;
 use klguard_ipc::messages::{self as msg, EOS_ABORTED};
 use klguard_ipc::services::{event, leaf, qos, service_name};
@@ -42,6 +43,10 @@ struct Args {
     /// Give up when no statistics arrive for this long, seconds.
     #[arg(long, default_value = "30", value_parser = common::seconds)]
     stall: Duration,
+    /// When the truth simulator dies, write the partial report and wait this long for
+    /// a restarted one to complete the run (0: exit at once), seconds.
+    #[arg(long, default_value = "0", value_parser = common::seconds_or_zero)]
+    restart_grace: Duration,
 }
 
 fn main() {
@@ -132,7 +137,8 @@ impl Collector {
                 Some(v)
             }
             Err(e) => {
-                self.reject(ContractError::new(Some(m.k), "stats", format!("{e:#}")));
+                let (field, reason) = convert::field_of(&e);
+                self.reject(ContractError::new(Some(m.k), field, reason));
                 None
             }
         }
@@ -181,6 +187,18 @@ fn run(args: Args) -> Result<()> {
         montecarlo_seconds: None,
     };
 
+    let base = ReportBase {
+        run_id: ep.run.to_string(),
+        scenario: scenario.clone(),
+        plan: PlanSummary {
+            units: plan.units,
+            orbit: plan.orbit.clone(),
+            sdp: plan.sdp.clone(),
+        },
+        plan_seconds: h.plan_seconds,
+        started,
+        out: args.out.clone(),
+    };
     let ending = collect(
         &ep,
         &events,
@@ -190,37 +208,16 @@ fn run(args: Args) -> Result<()> {
         &mut eval,
         &mut c,
         &args,
+        &base,
     );
     let complete = matches!(ending, Ending::Complete);
-    let mut stage_seconds = BTreeMap::new();
-    stage_seconds.insert("plan".to_string(), h.plan_seconds);
-    if let Some(s) = c.montecarlo_seconds {
-        stage_seconds.insert("montecarlo".to_string(), s);
+    if c.superseded > 0 {
+        log!(
+            "{} repeated node(s) from a restarted producer ignored",
+            c.superseded
+        );
     }
-    stage_seconds.insert("monitor_evaluate".to_string(), c.evaluate_seconds);
-    stage_seconds.insert("monitor_wall".to_string(), started.elapsed().as_secs_f64());
-    let nodes: Vec<Verdict> = c.verdicts.iter().flatten().cloned().collect();
-    let report = Report {
-        run_id: ep.run.to_string(),
-        scenario: scenario.clone(),
-        gammas: scenario.risk.gammas.clone(),
-        plan: PlanSummary {
-            units: plan.units,
-            orbit: plan.orbit.clone(),
-            sdp: plan.sdp.clone(),
-        },
-        summary: Summary {
-            nodes_expected: n,
-            nodes_received: nodes.len(),
-            missing_nodes: c.missing(),
-            flag_counts: convert::flag_counts(&nodes),
-            rejected: std::mem::take(&mut c.rejected),
-            stage_seconds,
-            complete,
-        },
-        nodes,
-    };
-    science::write_report(&args.out, &report)?;
+    let report = base.write(&c, complete)?;
     events.notify(event::RUN_OVER)?;
     log!(
         "report written to {}: {}/{} nodes, {} rejected{}",
@@ -236,6 +233,51 @@ fn run(args: Args) -> Result<()> {
     }
 }
 
+/// What every report of this run shares.
+struct ReportBase {
+    run_id: String,
+    scenario: Scenario,
+    plan: PlanSummary,
+    plan_seconds: f64,
+    started: Instant,
+    out: PathBuf,
+}
+
+impl ReportBase {
+    /// Write DIR/report.json from what has been collected so far.
+    fn write(&self, c: &Collector, complete: bool) -> Result<Report> {
+        let mut stage_seconds = BTreeMap::new();
+        stage_seconds.insert("plan".to_string(), self.plan_seconds);
+        if let Some(s) = c.montecarlo_seconds {
+            stage_seconds.insert("montecarlo".to_string(), s);
+        }
+        stage_seconds.insert("monitor_evaluate".to_string(), c.evaluate_seconds);
+        stage_seconds.insert(
+            "monitor_wall".to_string(),
+            self.started.elapsed().as_secs_f64(),
+        );
+        let nodes: Vec<Verdict> = c.verdicts.iter().flatten().cloned().collect();
+        let report = Report {
+            run_id: self.run_id.clone(),
+            scenario: self.scenario.clone(),
+            gammas: self.scenario.risk.gammas.clone(),
+            plan: self.plan.clone(),
+            summary: Summary {
+                nodes_expected: c.n,
+                nodes_received: nodes.len(),
+                missing_nodes: c.missing(),
+                flag_counts: convert::flag_counts(&nodes),
+                rejected: c.rejected.clone(),
+                stage_seconds,
+                complete,
+            },
+            nodes,
+        };
+        science::write_report(&self.out, &report)?;
+        Ok(report)
+    }
+}
+
 #[allow(clippy::too_many_arguments)]
 fn collect(
     ep: &Endpoint,
@@ -246,12 +288,14 @@ fn collect(
     eval: &mut science::Evaluator,
     c: &mut Collector,
     args: &Args,
+    base: &ReportBase,
 ) -> Ending {
     let start = Instant::now();
     let mut last_data = Instant::now();
     let mut last_liveness = Instant::now();
     let mut truth_seen = false;
     let mut last_announce = Instant::now();
+    let mut restart_deadline: Option<(Instant, String)> = None;
     loop {
         // Statistics first, then end markers: a producer's stats precede its marker.
         let mut got = false;
@@ -312,39 +356,54 @@ fn collect(
             }
         }
         if c.received() == c.n {
-            if c.superseded > 0 {
-                log!(
-                    "{} repeated node(s) from a restarted producer ignored",
-                    c.superseded
-                );
-            }
             return Ending::Complete;
         }
-        if !c.ended.is_empty() {
+        if !c.ended.is_empty() && restart_deadline.is_none() {
             return Ending::Failed(Failure::new(
                 exit::INCOMPLETE,
                 format!(
-                    "the statistics stream ended with nodes missing: {:?}",
-                    c.missing()
+                    "the statistics stream ended with nodes missing: {}",
+                    common::ranges(&c.missing())
                 ),
             ));
         }
         if last_liveness.elapsed() >= qos::LIVENESS_PERIOD {
             last_liveness = Instant::now();
             match ep.peer_state(Role::Truth) {
-                Ok(t) if t.alive > 0 => truth_seen = true,
-                Ok(t) if t.dead > 0 || truth_seen => {
-                    return Ending::Failed(Failure::new(
-                        exit::PEER_DIED,
-                        format!(
-                            "the truth simulator {} without ending its stream; missing nodes: {:?}",
-                            if t.dead > 0 { "died" } else { "exited" },
-                            c.missing()
-                        ),
-                    ))
+                Ok(t) if t.alive > 0 => {
+                    truth_seen = true;
+                    if restart_deadline.take().is_some() {
+                        log!("a truth simulator is back; continuing the run");
+                    }
+                }
+                Ok(t) if (t.dead > 0 || truth_seen) && restart_deadline.is_none() => {
+                    let why = format!(
+                        "the truth simulator {} without ending its stream; missing nodes: {}",
+                        if t.dead > 0 { "died" } else { "exited" },
+                        common::ranges(&c.missing())
+                    );
+                    if args.restart_grace.is_zero() {
+                        return Ending::Failed(Failure::new(exit::PEER_DIED, why));
+                    }
+                    // Leave the partial result on disk now, then give a restarted
+                    // producer the grace period to complete the run.
+                    log!(
+                        "{why}; waiting up to {:.1} s for a restart",
+                        args.restart_grace.as_secs_f64()
+                    );
+                    if let Err(e) = base.write(c, false) {
+                        log!("partial report not written: {e:#}");
+                    }
+                    truth_seen = false;
+                    restart_deadline = Some((Instant::now() + args.restart_grace, why));
                 }
                 Ok(_) => {}
                 Err(e) => log!("liveness check failed: {e}"),
+            }
+            if let Some((deadline, why)) = &restart_deadline {
+                if Instant::now() >= *deadline {
+                    return Ending::Failed(Failure::new(exit::PEER_DIED, why.clone()));
+                }
             }
         }
         let (total, stalled) = (start.elapsed(), last_data.elapsed());
@@ -353,11 +412,11 @@ fn collect(
                 exit::TIMEOUT,
                 format!(
                     "timed out after {:.1} s ({:.1} s without data) waiting for statistics on {}; \
-                     missing nodes: {:?}",
+                     missing nodes: {}",
                     total.as_secs_f64(),
                     stalled.as_secs_f64(),
                     service_name(&ep.run, leaf::STATS),
-                    c.missing()
+                    common::ranges(&c.missing())
                 ),
             ));
         }

@@ -253,3 +253,18 @@ pub fn flag_counts(nodes: &[Verdict]) -> std::collections::BTreeMap<String, usiz
         })
         .collect()
 }
+
+/// The field a library error names (the first `quoted` word of its subject), and the
+/// reason, for a report rejection.
+pub fn field_of(e: &klguard::error::Error) -> (String, String) {
+    match e {
+        klguard::error::Error::Input { what, reason } => {
+            let field = what
+                .split('`')
+                .nth(1)
+                .map_or_else(|| what.clone(), str::to_string);
+            (field, format!("{what}: {reason}"))
+        }
+        other => ("stats".to_string(), other.to_string()),
+    }
+}

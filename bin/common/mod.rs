@@ -119,6 +119,16 @@ pub fn seconds(s: &str) -> Result<Duration, String> {
     }
 }
 
+/// Parse a duration in seconds that may be zero.
+pub fn seconds_or_zero(s: &str) -> Result<Duration, String> {
+    let v: f64 = s.parse().map_err(|e| format!("`{s}`: {e}"))?;
+    if v.is_finite() && v >= 0.0 {
+        Ok(Duration::from_secs_f64(v))
+    } else {
+        Err(format!("`{s}` must be a number of seconds >= 0"))
+    }
+}
+
 /// Parse and validate a run id on the command line.
 pub fn run_id(s: &str) -> Result<klguard_ipc::RunId, String> {
     klguard_ipc::RunId::new(s).map_err(|e| e.to_string())
@@ -127,4 +137,27 @@ pub fn run_id(s: &str) -> Result<klguard_ipc::RunId, String> {
 /// Read and validate a scenario, as an error naming the field.
 pub fn read_scenario(path: &Path) -> anyhow::Result<klguard::scenario::Scenario> {
     Ok(klguard::scenario::Scenario::from_file(path)?)
+}
+
+/// Node indices as compact ranges: [0, 1, 2, 5, 7, 8] -> "0-2, 5, 7-8".
+pub fn ranges(ks: &[usize]) -> String {
+    let mut out: Vec<String> = Vec::new();
+    let mut i = 0;
+    while i < ks.len() {
+        let mut j = i;
+        while j + 1 < ks.len() && ks[j + 1] == ks[j] + 1 {
+            j += 1;
+        }
+        out.push(if i == j {
+            ks[i].to_string()
+        } else {
+            format!("{}-{}", ks[i], ks[j])
+        });
+        i = j + 1;
+    }
+    if out.is_empty() {
+        "none".into()
+    } else {
+        out.join(", ")
+    }
 }

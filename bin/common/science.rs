@@ -1,11 +1,11 @@
 //! The binaries' only door to the library's numerics: planning, the Monte Carlo, the
 //! per-node verdict and the report writers.
 //!
-//! INTERIM (replaced at the merge of the library branches): until `steering::planner`,
-//! `montecarlo::run`, `verdict::Monitor` and the report writers land on main, these
-//! functions compute a crude stand-in (uncorrected orbit, constant covariance, zero
-//! gain, open-loop particles, a surrogate-only verdict) so that the plumbing can be
-//! exercised end to end. Nothing here may survive the merge.
+//! The reference (corrected orbit, chaser) and the verdict are the library's.
+//! INTERIM (replaced at the merge of the SDP and Monte Carlo branches): until
+//! `steering::planner` and `montecarlo::run` land on main, `plan` puts P0 and a zero
+//! gain at every node and `simulate` runs open-loop particles, so that the plumbing
+//! can be exercised end to end. Nothing interim may survive the merge.
 
 use std::path::Path;
 
@@ -16,7 +16,7 @@ use klguard::montecarlo::NodeStats;
 use klguard::report::Report;
 use klguard::risk::keepout::KeepOut;
 use klguard::scenario::Scenario;
-use klguard::steering::{OrbitSummary, Plan, PlanNode, SdpSummary};
+use klguard::steering::{Plan, PlanNode, SdpSummary};
 use klguard::verdict::Verdict;
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
@@ -40,39 +40,25 @@ fn rk4(m: &Cr3bp, x: &Vec6, h: f64) -> Vec6 {
 
 /// Plan the run (SPEC 3 to 5).
 pub fn plan(s: &Scenario) -> Result<Planned> {
-    let m = Cr3bp::new(s.system.mu);
-    let n = s.steering.nodes;
-    let period = s.reference.period_tu;
-    let dt = period / (n - 1) as f64;
-    let mut x = Vec6::from_column_slice(&s.reference.initial_state);
-    let mut nodes = Vec::with_capacity(n);
-    let offset = s.chaser.miss_km[1] / s.units().lu_km;
-    let mut chaser = Vec::with_capacity(n);
-    for k in 0..n {
-        nodes.push(PlanNode {
+    let r = klguard::dynamics::reference(s)?;
+    let nodes = r
+        .times
+        .iter()
+        .zip(&r.means)
+        .enumerate()
+        .map(|(k, (t, m))| PlanNode {
             k,
-            t: k as f64 * dt,
-            mean: x,
+            t: *t,
+            mean: *m,
             cov: s.p0(),
             gain: Mat36::zeros(),
-        });
-        chaser.push([x[0] + offset, x[1], x[2], x[3], x[4], x[5]]);
-        for _ in 0..20 {
-            x = rk4(&m, &x, dt / 20.0);
-        }
-    }
+        })
+        .collect();
     let plan = Plan {
-        units: s.units(),
-        mu: s.system.mu,
-        sigma_n: s.sigma_n(),
-        orbit: OrbitSummary {
-            x0: s.reference.initial_state,
-            vy0: s.reference.initial_state[4],
-            period_tu: period,
-            closure_error_uncorrected: 0.0,
-            closure_error: 0.0,
-            jacobi: 0.0,
-        },
+        units: r.units,
+        mu: r.model.mu,
+        sigma_n: r.sigma_n,
+        orbit: r.orbit_summary(),
         sdp: SdpSummary {
             status: "Interim".into(),
             iterations: 0,
@@ -83,6 +69,11 @@ pub fn plan(s: &Scenario) -> Result<Planned> {
         },
         nodes,
     };
+    let chaser = r
+        .chaser
+        .iter()
+        .map(|c| std::array::from_fn(|i| c[i]))
+        .collect();
     Ok(Planned { plan, chaser })
 }
 
@@ -168,51 +159,20 @@ pub fn simulate(
     Ok(())
 }
 
-/// The per-node verdict (SPEC 6 to 8).
-pub struct Evaluator {
-    plan: Plan,
-    gammas: usize,
-}
+/// The per-node verdict (SPEC 6 to 8): the library's monitor.
+pub struct Evaluator(klguard::verdict::Monitor);
 
 impl Evaluator {
-    pub fn new(plan: &Plan, scenario: &Scenario, _chaser: &[[f64; 6]]) -> Result<Self> {
-        Ok(Evaluator {
-            plan: plan.clone(),
-            gammas: scenario.risk.gammas.len(),
-        })
+    pub fn new(plan: &Plan, scenario: &Scenario, chaser: &[[f64; 6]]) -> Result<Self> {
+        let pos: Vec<Vec3> = chaser.iter().map(|c| Vec3::new(c[0], c[1], c[2])).collect();
+        Ok(Evaluator(klguard::verdict::Monitor::new(
+            plan, scenario, &pos,
+        )?))
     }
 
-    pub fn evaluate(&mut self, s: &NodeStats) -> Result<Verdict> {
-        let node = &self.plan.nodes[s.k];
-        let pinv = node
-            .cov
-            .try_inverse()
-            .ok_or_else(|| anyhow::anyhow!("plan covariance at node {} singular", s.k))?;
-        let d = node.mean - s.mean;
-        let kld = 0.5
-            * ((node.cov.determinant() / s.cov.determinant()).ln()
-                + (pinv * s.cov).trace()
-                + (d.transpose() * pinv * d)[0]
-                - 6.0);
-        let g = self.gammas;
-        Ok(Verdict {
-            k: s.k,
-            t_tu: node.t,
-            kld_bound: vec![0.0; g],
-            kld_bound_fine: vec![0.0; g],
-            kld_surrogate: kld,
-            kld_floor: 0.0,
-            kld_threshold: 0.0,
-            risk_nominal_halfspace: 0.0,
-            risk_nominal_ball: 0.0,
-            risk_surrogate_ball: 0.0,
-            risk_empirical: s.violations_ball as f64 / s.count as f64,
-            risk_empirical_ci: [0.0, 1.0],
-            risk_bound_ball: vec![0.0; g],
-            lambda_star_ball: vec![None; g],
-            risk_bound_halfspace: vec![0.0; g],
-            flags: vec![],
-        })
+    /// The verdict at one node; a library error names the field it refused.
+    pub fn evaluate(&self, s: &NodeStats) -> klguard::error::Result<Verdict> {
+        self.0.evaluate(s)
     }
 }
 

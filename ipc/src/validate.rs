@@ -10,6 +10,9 @@ use crate::runid::{run_id_lossy, RunId};
 /// Relative asymmetry tolerated in a covariance: |P_ij - P_ji| <= SYM_TOL sqrt(P_ii P_jj).
 pub const SYM_TOL: f64 = 1e-8;
 
+/// Fewest particles that give a nonsingular 6x6 sample covariance.
+pub const MIN_COUNT: u64 = 7;
+
 /// Most nodes a plan may have (the scenario's own limit).
 pub const MAX_NODES: u64 = 100_000;
 
@@ -225,15 +228,19 @@ pub fn check_stats(s: &NodeStats, run: &RunId, node_count: u64) -> Result<(), Co
             ),
         ));
     }
-    if s.particles < 2 {
-        return Err(err(k, "particles", format!("{} must be >= 2", s.particles)));
+    if s.particles < MIN_COUNT {
+        return Err(err(
+            k,
+            "particles",
+            format!("{} must be >= {MIN_COUNT}", s.particles),
+        ));
     }
-    if s.count < 2 || s.count > s.particles {
+    if s.count < MIN_COUNT || s.count > s.particles {
         return Err(err(
             k,
             "count",
             format!(
-                "{} must be in 2..={} (the particles announced)",
+                "{} must be in {MIN_COUNT}..={} (the particles announced)",
                 s.count, s.particles
             ),
         ));
