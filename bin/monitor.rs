@@ -73,6 +73,9 @@ struct Collector {
     /// Per producer: its end-of-stream marker.
     ended: HashMap<u64, msg::EndOfStream>,
     superseded: u64,
+    /// Particle positions at the snapshot nodes (first valid per node).
+    snapshots: BTreeMap<u64, Vec<[f64; 3]>>,
+    header: msg::PlanHeader,
     evaluate_seconds: f64,
     montecarlo_seconds: Option<f64>,
 }
@@ -155,6 +158,7 @@ fn run(args: Args) -> Result<()> {
     let stats_sub = ep.stats_subscriber()?;
     let end_sub = ep.end_subscriber()?;
     let verdict_pub = ep.verdict_publisher()?;
+    let snap_sub = ep.snapshot_subscriber()?;
     events.notify(event::STATS_SUBSCRIBED)?;
 
     let received = plan_wait::wait_for_plan(&ep, &events, &plan_sub, args.timeout)?;
@@ -183,6 +187,8 @@ fn run(args: Args) -> Result<()> {
         received_from: HashMap::new(),
         ended: HashMap::new(),
         superseded: 0,
+        snapshots: BTreeMap::new(),
+        header: h,
         evaluate_seconds: 0.0,
         montecarlo_seconds: None,
     };
@@ -198,12 +204,15 @@ fn run(args: Args) -> Result<()> {
         plan_seconds: h.plan_seconds,
         started,
         out: args.out.clone(),
+        full_plan: plan.clone(),
+        chaser: chaser.iter().map(|c| [c[0], c[1], c[2]]).collect(),
     };
     let ending = collect(
         &ep,
         &events,
         &stats_sub,
         &end_sub,
+        &snap_sub,
         &verdict_pub,
         &mut eval,
         &mut c,
@@ -241,6 +250,9 @@ struct ReportBase {
     plan_seconds: f64,
     started: Instant,
     out: PathBuf,
+    /// For the figures: the plan as received and the chaser positions.
+    full_plan: klguard::steering::Plan,
+    chaser: Vec<[f64; 3]>,
 }
 
 impl ReportBase {
@@ -273,7 +285,12 @@ impl ReportBase {
             },
             nodes,
         };
-        science::write_report(&self.out, &report)?;
+        let snapshots: Vec<(usize, Vec<[f64; 3]>)> = c
+            .snapshots
+            .iter()
+            .map(|(k, p)| (*k as usize, p.clone()))
+            .collect();
+        science::write_report(&self.out, &report, &self.full_plan, &self.chaser, snapshots)?;
         Ok(report)
     }
 }
@@ -284,6 +301,7 @@ fn collect(
     events: &Events,
     stats_sub: &klguard_ipc::services::StatsSubscriber,
     end_sub: &klguard_ipc::services::EndSubscriber,
+    snap_sub: &klguard_ipc::services::SnapshotSubscriber,
     verdict_pub: &klguard_ipc::services::VerdictPublisher,
     eval: &mut science::Evaluator,
     c: &mut Collector,
@@ -297,7 +315,17 @@ fn collect(
     let mut last_announce = Instant::now();
     let mut restart_deadline: Option<(Instant, String)> = None;
     loop {
-        // Statistics first, then end markers: a producer's stats precede its marker.
+        // Snapshots, statistics, then end markers: a producer sends in that order.
+        while let Ok(Some(sample)) = snap_sub.receive() {
+            let sh = *sample.user_header();
+            match validate::check_snapshot(&sh, sample.payload(), &ep.run, &c.header) {
+                Err(e) => c.reject(e),
+                Ok(()) => {
+                    let points = sample.payload().iter().map(|p| p.r).collect();
+                    c.snapshots.entry(sh.k).or_insert(points);
+                }
+            }
+        }
         let mut got = false;
         loop {
             let m = match stats_sub.receive() {

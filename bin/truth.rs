@@ -13,8 +13,12 @@ use anyhow::{anyhow, Result};
 use clap::Parser;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::PortFactory as _;
-use klguard_ipc::messages::{EndOfStream, EOS_ABORTED, EOS_COMPLETE};
-use klguard_ipc::services::{event, leaf, qos, service_name, EndPublisher, StatsPublisher};
+use klguard_ipc::messages::{
+    EndOfStream, SnapshotHeader, SnapshotPoint, EOS_ABORTED, EOS_COMPLETE,
+};
+use klguard_ipc::services::{
+    event, leaf, qos, service_name, EndPublisher, SnapshotPublisher, StatsPublisher,
+};
 use klguard_ipc::{Endpoint, Events, Role, RunId};
 
 use common::{convert, exit, plan_wait, science, Failure};
@@ -76,7 +80,13 @@ fn run(args: Args) -> Result<()> {
         seed: args.seed.unwrap_or(h.seed),
         substeps: args.substeps.unwrap_or(h.substeps) as usize,
         threads: args.threads.max(1),
+        snapshot_nodes: h.snapshot_nodes[..h.snapshot_count as usize]
+            .iter()
+            .map(|&k| k as usize)
+            .collect(),
+        snapshot_cap: h.snapshot_cap as usize,
     };
+    let snap_pub = ep.snapshot_publisher(cfg.snapshot_cap)?;
     let n = plan.nodes.len();
     if n > qos::STREAM_DEPTH {
         // Beyond the history depth a late monitor would miss the first nodes: wait
@@ -99,8 +109,8 @@ fn run(args: Args) -> Result<()> {
     let outcome = std::thread::scope(|s| {
         let (plan, chaser, cfg) = (&plan, &chaser, &cfg);
         let worker = s.spawn(move || {
-            science::simulate(plan, chaser, h.keep_out_lu, cfg, &mut |st| {
-                tx.send(st)
+            science::simulate(plan, chaser, h.keep_out_lu, cfg, &mut |st, snap| {
+                tx.send((st, snap))
                     .map_err(|_| anyhow!("the publishing thread has stopped"))
             })
         });
@@ -121,6 +131,14 @@ fn run(args: Args) -> Result<()> {
                     .into())
                 }
             };
+            let (st, snap) = st;
+            if let Some(points) = snap {
+                // Before the node's statistics: a monitor that has every node has
+                // every snapshot too.
+                if let Err(e) = send_snapshot(&snap_pub, &ep.run, producer_id, st.k, &points) {
+                    log!("node {}: snapshot not delivered: {e:#}", st.k);
+                }
+            }
             let m = convert::stats_to_message(&ep.run, producer_id, cfg.particles as u64, &st);
             match stats_pub.send_copy(m) {
                 Ok(_) => {}
@@ -163,6 +181,26 @@ fn run(args: Args) -> Result<()> {
         }
     );
     linger(&ep, &events, &stats_pub, &end_pub, args.timeout)
+}
+
+/// Publish the particle positions of node k.
+fn send_snapshot(
+    publisher: &SnapshotPublisher,
+    run: &RunId,
+    producer_id: u64,
+    k: usize,
+    points: &[[f64; 3]],
+) -> Result<()> {
+    let mut sample = publisher.loan_slice_uninit(points.len())?;
+    *sample.user_header_mut() = SnapshotHeader {
+        run_id: run.to_bytes(),
+        producer_id,
+        k: k as u64,
+        count: points.len() as u64,
+    };
+    let sample = sample.write_from_fn(|i| SnapshotPoint { r: points[i] });
+    sample.send()?;
+    Ok(())
 }
 
 /// Wait until the stats service has a subscriber (the monitor).

@@ -12,6 +12,9 @@ use klguard::verdict::{Flag, Verdict};
 use klguard_ipc::messages::{self as msg, fixed_text, flag_bits, text_of, MAX_GAMMAS};
 use klguard_ipc::RunId;
 
+/// Most particle positions per snapshot (enough for a figure).
+pub const SNAPSHOT_CAP: u64 = 2000;
+
 /// What the truth side may be told to do, beyond the plan itself.
 #[derive(Debug, Clone, Copy)]
 pub struct Suggestions {
@@ -82,6 +85,22 @@ pub fn plan_to_messages(
     h.sdp_recursion_consistency = s.recursion_consistency;
     h.sdp_solve_seconds = s.solve_seconds;
     h.plan_seconds = plan_seconds;
+    let snaps = &scenario.montecarlo.snapshot_nodes;
+    if snaps.len() > msg::MAX_SNAPSHOTS {
+        bail!(
+            "montecarlo.snapshot_nodes lists {} nodes: the contract carries at most {}",
+            snaps.len(),
+            msg::MAX_SNAPSHOTS
+        );
+    }
+    let mut sorted = snaps.clone();
+    sorted.sort_unstable();
+    sorted.dedup();
+    h.snapshot_count = sorted.len() as u64;
+    for (o, k) in h.snapshot_nodes.iter_mut().zip(&sorted) {
+        *o = *k as u64;
+    }
+    h.snapshot_cap = SNAPSHOT_CAP;
     let nodes = plan
         .nodes
         .iter()

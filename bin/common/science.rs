@@ -78,13 +78,19 @@ pub fn plan(s: &Scenario) -> Result<Planned> {
 }
 
 /// Monte Carlo settings.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct TruthSettings {
     pub particles: usize,
     pub seed: u64,
     pub substeps: usize,
     pub threads: usize,
+    /// Nodes at which to return particle positions, and how many at most.
+    pub snapshot_nodes: Vec<usize>,
+    pub snapshot_cap: usize,
 }
+
+/// Particle positions at one node (LU).
+pub type Positions = Vec<[f64; 3]>;
 
 /// Run the Monte Carlo (SPEC 9); `on_node` is called once per node, in node order,
 /// as soon as every particle has reached it.
@@ -94,7 +100,7 @@ pub fn simulate(
     chaser: &[[f64; 6]],
     r_min: f64,
     cfg: &TruthSettings,
-    on_node: &mut dyn FnMut(NodeStats) -> Result<()>,
+    on_node: &mut (dyn FnMut(NodeStats, Option<Positions>) -> Result<()> + Send),
 ) -> Result<()> {
     if cfg.particles < 2 {
         bail!("particles = {}: need at least 2", cfg.particles);
@@ -136,14 +142,23 @@ pub fn simulate(
             vb += ko.violates_ball(&r) as u64;
             vh += hs.is_some_and(|h| h.violates(&r)) as u64;
         }
-        on_node(NodeStats {
-            k,
-            count: xs.len() as u64,
-            mean,
-            cov,
-            violations_ball: vb,
-            violations_halfspace: vh,
-        })?;
+        let snap = cfg.snapshot_nodes.contains(&k).then(|| {
+            xs.iter()
+                .take(cfg.snapshot_cap)
+                .map(|x| [x[0], x[1], x[2]])
+                .collect()
+        });
+        on_node(
+            NodeStats {
+                k,
+                count: xs.len() as u64,
+                mean,
+                cov,
+                violations_ball: vb,
+                violations_halfspace: vh,
+            },
+            snap,
+        )?;
         if k + 1 < plan.nodes.len() {
             let h = (plan.nodes[k + 1].t - plan.nodes[k].t) / cfg.substeps as f64;
             let sub = cfg.substeps;
@@ -176,8 +191,15 @@ impl Evaluator {
     }
 }
 
-/// DIR/report.json (and the report engineer's other outputs once they land).
-pub fn write_report(dir: &Path, report: &Report) -> Result<()> {
+/// DIR/report.json (and the report engineer's other outputs once they land: nodes.csv,
+/// figdata.json with the plan, chaser and particle snapshots, figures).
+pub fn write_report(
+    dir: &Path,
+    report: &Report,
+    _plan: &Plan,
+    _chaser: &[[f64; 3]],
+    _snapshots: Vec<(usize, Vec<[f64; 3]>)>,
+) -> Result<()> {
     write_atomic(
         &dir.join("report.json"),
         &serde_json::to_vec_pretty(report)?,

@@ -17,6 +17,8 @@ use crate::runid::RUN_ID_BYTES;
 pub const MAX_GAMMAS: usize = 16;
 /// Bytes of the fixed solver-status text in [`PlanHeader::sdp_status`].
 pub const STATUS_BYTES: usize = 32;
+/// Largest number of snapshot nodes a plan asks for.
+pub const MAX_SNAPSHOTS: usize = 8;
 
 /// Iceoryx2 type names (with the layout version) of every payload.
 pub mod type_names {
@@ -25,6 +27,8 @@ pub mod type_names {
     pub const NODE_STATS: &str = "klguard::NodeStats::v1";
     pub const END_OF_STREAM: &str = "klguard::EndOfStream::v1";
     pub const VERDICT: &str = "klguard::Verdict::v1";
+    pub const SNAPSHOT_HEADER: &str = "klguard::SnapshotHeader::v1";
+    pub const SNAPSHOT_POINT: &str = "klguard::SnapshotPoint::v1";
 }
 
 /// The plan's header: everything about the run that is not per node. It travels as
@@ -93,6 +97,13 @@ pub struct PlanHeader {
     pub sdp_solve_seconds: f64,
     /// Wall time of the whole planning stage (orbit, FOH, SDP), s.
     pub plan_seconds: f64,
+    /// Number of valid entries in `snapshot_nodes`.
+    pub snapshot_count: u64,
+    /// Nodes at which the truth side should publish particle positions (for the
+    /// figures), increasing; unused entries are 0.
+    pub snapshot_nodes: [u64; MAX_SNAPSHOTS],
+    /// Most particle positions per snapshot.
+    pub snapshot_cap: u64,
 }
 
 /// One reference node of the plan.
@@ -159,6 +170,29 @@ pub struct EndOfStream {
     pub status: u64,
     /// Wall time of the producer's simulation, s.
     pub elapsed_seconds: f64,
+}
+
+/// User header of a snapshot sample (payload: `[SnapshotPoint]`, one per particle).
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("klguard::SnapshotHeader::v1")]
+#[repr(C)]
+pub struct SnapshotHeader {
+    /// Run id, ASCII, NUL-padded.
+    pub run_id: [u8; RUN_ID_BYTES],
+    /// The producer (as in its NodeStats).
+    pub producer_id: u64,
+    /// Node index k (one of the plan's snapshot nodes).
+    pub k: u64,
+    /// Number of points in the payload slice.
+    pub count: u64,
+}
+
+/// One particle's position at a snapshot node (LU, rotating frame, barycentric).
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("klguard::SnapshotPoint::v1")]
+#[repr(C)]
+pub struct SnapshotPoint {
+    pub r: [f64; 3],
 }
 
 /// `EndOfStream::status`: the producer finished normally.
@@ -251,7 +285,14 @@ macro_rules! zeroed_default {
         }
     )*};
 }
-zeroed_default!(PlanHeader, PlanNode, NodeStats, EndOfStream, Verdict);
+zeroed_default!(
+    PlanHeader,
+    PlanNode,
+    NodeStats,
+    EndOfStream,
+    Verdict,
+    SnapshotHeader
+);
 
 #[cfg(test)]
 mod tests {
@@ -267,6 +308,8 @@ mod tests {
             assert_eq!(NodeStats::type_name(), type_names::NODE_STATS);
             assert_eq!(EndOfStream::type_name(), type_names::END_OF_STREAM);
             assert_eq!(Verdict::type_name(), type_names::VERDICT);
+            assert_eq!(SnapshotHeader::type_name(), type_names::SNAPSHOT_HEADER);
+            assert_eq!(SnapshotPoint::type_name(), type_names::SNAPSHOT_POINT);
         }
     }
 
@@ -288,8 +331,12 @@ mod tests {
         assert_eq!(size_of::<EndOfStream>(), 64 + 4 * 8);
         let header_fields =
             64 + 32 + 8 * 2 + 8 * MAX_GAMMAS + 8 * 8 + 8 * 3 + 8 * 6 + 8 * 5 + STATUS_BYTES + 8 * 6;
+        let header_fields = header_fields + 8 + 8 * MAX_SNAPSHOTS + 8;
         assert_eq!(size_of::<PlanHeader>(), header_fields);
-        assert_eq!(size_of::<PlanHeader>(), 496);
+        assert_eq!(size_of::<PlanHeader>(), 576);
+        assert_eq!(offset_of!(PlanHeader, snapshot_nodes), 504);
+        assert_eq!(size_of::<SnapshotHeader>(), 88);
+        assert_eq!(size_of::<SnapshotPoint>(), 24);
         assert_eq!(offset_of!(PlanHeader, gammas), 112);
         assert_eq!(offset_of!(PlanHeader, mu), 240);
         assert_eq!(offset_of!(PlanHeader, keep_out_lu), 280);

@@ -10,6 +10,7 @@
 //! | `stats`   | pub/sub | `NodeStats`                    | truth      |
 //! | `end`     | pub/sub | `EndOfStream`                  | truth      |
 //! | `verdict` | pub/sub | `Verdict`                      | monitor    |
+//! | `snapshot`| pub/sub | `[SnapshotPoint]` + `SnapshotHeader` | truth |
 //! | `events`  | event   | event ids in [`event`]         | everybody  |
 //!
 //! Liveness: each process names its iceoryx2 node `klguard/<run-id>/<role>`; peers
@@ -29,7 +30,10 @@ use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event as ev_factory, publish_subscribe as ps_factory};
 
 use crate::error::{Context, IpcError};
-use crate::messages::{EndOfStream, NodeStats, PlanHeader, PlanNode, Verdict};
+use crate::messages::{
+    EndOfStream, NodeStats, PlanHeader, PlanNode, SnapshotHeader, SnapshotPoint, Verdict,
+    MAX_SNAPSHOTS,
+};
 use crate::runid::RunId;
 
 /// The iceoryx2 service variant every klguard process uses (inter-process, shared
@@ -42,6 +46,7 @@ pub mod leaf {
     pub const STATS: &str = "stats";
     pub const END: &str = "end";
     pub const VERDICT: &str = "verdict";
+    pub const SNAPSHOT: &str = "snapshot";
     pub const EVENTS: &str = "events";
 }
 
@@ -113,6 +118,8 @@ pub mod qos {
     pub const STREAM_DEPTH: usize = 1024;
     /// End-of-stream markers kept for late subscribers.
     pub const END_DEPTH: usize = 8;
+    /// Snapshots kept for late subscribers (all a plan may ask for).
+    pub const SNAPSHOT_DEPTH: usize = super::MAX_SNAPSHOTS;
     pub const MAX_PUBLISHERS: usize = 4;
     pub const MAX_SUBSCRIBERS: usize = 4;
     pub const MAX_NODES: usize = 16;
@@ -148,6 +155,8 @@ pub type EndPublisher = Publisher<Svc, EndOfStream, ()>;
 pub type EndSubscriber = Subscriber<Svc, EndOfStream, ()>;
 pub type VerdictPublisher = Publisher<Svc, Verdict, ()>;
 pub type VerdictSubscriber = Subscriber<Svc, Verdict, ()>;
+pub type SnapshotPublisher = Publisher<Svc, [SnapshotPoint], SnapshotHeader>;
+pub type SnapshotSubscriber = Subscriber<Svc, [SnapshotPoint], SnapshotHeader>;
 
 /// One process's presence in a run: its node and the run's services, opened with the
 /// contract's QoS.
@@ -233,6 +242,56 @@ impl Endpoint {
 
     pub fn verdict_service(&self) -> Result<ps_factory::PortFactory<Svc, Verdict, ()>, IpcError> {
         self.stream_service(leaf::VERDICT, qos::STREAM_DEPTH)
+    }
+
+    /// `snapshot`: particle positions at a few nodes, one sample per node.
+    pub fn snapshot_service(
+        &self,
+    ) -> Result<ps_factory::PortFactory<Svc, [SnapshotPoint], SnapshotHeader>, IpcError> {
+        let name = self.name(leaf::SNAPSHOT)?;
+        self.node
+            .service_builder(&name)
+            .publish_subscribe::<[SnapshotPoint]>()
+            .user_header::<SnapshotHeader>()
+            .history_size(qos::SNAPSHOT_DEPTH)
+            .subscriber_max_buffer_size(qos::SNAPSHOT_DEPTH)
+            .enable_safe_overflow(false)
+            .max_publishers(qos::MAX_PUBLISHERS)
+            .max_subscribers(qos::MAX_SUBSCRIBERS)
+            .max_nodes(qos::MAX_NODES)
+            .open_or_create()
+            .context(|| format!("open or create service {name}"))
+    }
+
+    /// The snapshot publisher, sized for `cap` points per snapshot.
+    pub fn snapshot_publisher(&self, cap: usize) -> Result<SnapshotPublisher, IpcError> {
+        self.snapshot_service()?
+            .publisher_builder()
+            .initial_max_slice_len(cap.max(1))
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .set_backpressure_handler(backpressure)
+            .create()
+            .context(|| {
+                format!(
+                    "create publisher on {}",
+                    service_name(&self.run, leaf::SNAPSHOT)
+                )
+            })
+    }
+
+    pub fn snapshot_subscriber(&self) -> Result<SnapshotSubscriber, IpcError> {
+        self.snapshot_service()?
+            .subscriber_builder()
+            .buffer_size(qos::SNAPSHOT_DEPTH)
+            .history_request(qos::SNAPSHOT_DEPTH)
+            .create()
+            .context(|| {
+                format!(
+                    "create subscriber on {}",
+                    service_name(&self.run, leaf::SNAPSHOT)
+                )
+            })
     }
 
     /// `events`: the wake-up channel. A dead notifier's cleanup emits PEER_DIED.

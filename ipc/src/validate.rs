@@ -4,7 +4,10 @@
 //! field (`cov[2][3]`, `count`, ...), so a rejection can be counted and reported.
 
 use crate::error::ContractError;
-use crate::messages::{EndOfStream, NodeStats, PlanHeader, PlanNode, EOS_ABORTED, MAX_GAMMAS};
+use crate::messages::{
+    EndOfStream, NodeStats, PlanHeader, PlanNode, SnapshotHeader, SnapshotPoint, EOS_ABORTED,
+    MAX_GAMMAS, MAX_SNAPSHOTS,
+};
 use crate::runid::{run_id_lossy, RunId};
 
 /// Relative asymmetry tolerated in a covariance: |P_ij - P_ji| <= SYM_TOL sqrt(P_ii P_jj).
@@ -144,6 +147,62 @@ pub fn check_header(h: &PlanHeader, run: &RunId) -> Result<(), ContractError> {
         return Err(err(None, "substeps", "0 must be >= 1"));
     }
     finite(None, "orbit_x0", &h.orbit_x0)?;
+    let sc = h.snapshot_count as usize;
+    if sc > MAX_SNAPSHOTS {
+        return Err(err(
+            None,
+            "snapshot_count",
+            format!("{sc} must be at most {MAX_SNAPSHOTS}"),
+        ));
+    }
+    for i in 0..sc {
+        let k = h.snapshot_nodes[i];
+        if k >= h.node_count || (i > 0 && k <= h.snapshot_nodes[i - 1]) {
+            return Err(err(
+                None,
+                format!("snapshot_nodes[{i}]"),
+                format!("{k} must be a node index, increasing"),
+            ));
+        }
+    }
+    if sc > 0 && h.snapshot_cap == 0 {
+        return Err(err(None, "snapshot_cap", "0 must be >= 1"));
+    }
+    Ok(())
+}
+
+/// A snapshot of particle positions against the plan header.
+pub fn check_snapshot(
+    s: &SnapshotHeader,
+    points: &[SnapshotPoint],
+    run: &RunId,
+    plan: &PlanHeader,
+) -> Result<(), ContractError> {
+    let k = Some(s.k);
+    check_run(k, run, &s.run_id)?;
+    let asked = &plan.snapshot_nodes[..(plan.snapshot_count as usize).min(MAX_SNAPSHOTS)];
+    if !asked.contains(&s.k) {
+        return Err(err(
+            k,
+            "k",
+            format!("{} is not a snapshot node of the plan ({asked:?})", s.k),
+        ));
+    }
+    if s.count != points.len() as u64 || s.count > plan.snapshot_cap {
+        return Err(err(
+            k,
+            "count",
+            format!(
+                "{} (payload holds {}, cap {})",
+                s.count,
+                points.len(),
+                plan.snapshot_cap
+            ),
+        ));
+    }
+    for (i, p) in points.iter().enumerate() {
+        finite(k, &format!("points[{i}].r"), &p.r)?;
+    }
     Ok(())
 }
 
