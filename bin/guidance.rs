@@ -52,6 +52,17 @@ fn run(args: Args) -> Result<()> {
     let scenario = common::read_scenario(&args.scenario)?;
     let ep = Endpoint::new(&args.run_id, Role::Guidance)?;
     let events = ep.events()?;
+    common::announce_failure(&events, Role::Guidance, || {
+        publish_and_serve(&args, &scenario, &ep, &events)
+    })
+}
+
+fn publish_and_serve(
+    args: &Args,
+    scenario: &klguard::scenario::Scenario,
+    ep: &Endpoint,
+    events: &klguard_ipc::Events,
+) -> Result<()> {
     let publisher = ep.plan_publisher(scenario.steering.nodes)?;
     log!(
         "run {}: planning {} ({} nodes)",
@@ -61,7 +72,7 @@ fn run(args: Args) -> Result<()> {
     );
 
     let t0 = Instant::now();
-    let planned = science::plan(&scenario)?;
+    let planned = science::plan(scenario)?;
     let plan_seconds = t0.elapsed().as_secs_f64();
     log!(
         "plan: SDP status {}, {} iterations, {:.3} s",
@@ -81,7 +92,7 @@ fn run(args: Args) -> Result<()> {
     };
     let (header, nodes) = convert::plan_to_messages(
         &ep.run,
-        &scenario,
+        scenario,
         &planned.plan,
         &planned.chaser,
         sugg,
@@ -101,7 +112,7 @@ fn run(args: Args) -> Result<()> {
         delivered
     );
 
-    serve(&ep, &events, &publisher, args.linger)
+    serve(ep, events, &publisher, args.linger)
 }
 
 /// Deliver the plan's history to every new subscriber until the run is over.
@@ -128,6 +139,9 @@ fn serve(
         if ids.contains(&event::RUN_OVER) {
             log!("run over");
             return Ok(());
+        }
+        if ids.contains(&event::MONITOR_FAILED) {
+            return Err(Failure::new(exit::PEER_DIED, "klguard-monitor gave up").into());
         }
         // Any wake-up (a PLAN_REQUEST above all) may mean a new subscriber: connect to
         // it and deliver the history. Cheap when nothing changed.

@@ -296,17 +296,20 @@ fn run(
         )
         .into());
     }
-    // Name the failures, those killed by a signal (the likely cause) first.
-    let mut failed: Vec<(&Proc, bool)> = procs
+    // Name the failures, likely causes first: killed by a signal, then plain failures
+    // (status 1 or 2), then the consequences (3 peer died, 4 timeout, 5 incomplete).
+    let rank = |p: &Proc| -> u8 {
+        use std::os::unix::process::ExitStatusExt;
+        match p.status {
+            Some(s) if s.signal().is_some() && !p.killed => 0,
+            Some(s) if matches!(s.code(), Some(exit::FAILURE) | Some(exit::USAGE)) => 1,
+            _ => 2,
+        }
+    };
+    let mut failed: Vec<(&Proc, u8)> = procs
         .iter()
         .filter(|p| !p.status.is_some_and(|s| s.success()))
-        .map(|p| {
-            use std::os::unix::process::ExitStatusExt;
-            (
-                p,
-                p.status.is_some_and(|s| s.signal().is_some()) && !p.killed,
-            )
-        })
+        .map(|p| (p, rank(p)))
         .collect();
     if failed.is_empty() {
         log!(
@@ -315,7 +318,7 @@ fn run(
         );
         return Ok(());
     }
-    failed.sort_by_key(|(_, signalled)| !signalled);
+    failed.sort_by_key(|(_, r)| *r);
     let what: Vec<String> = failed
         .iter()
         .map(|(p, _)| {
@@ -327,7 +330,7 @@ fn run(
             }
         })
         .collect();
-    let code = if failed[0].1 {
+    let code = if failed[0].1 == 0 {
         exit::PEER_DIED
     } else {
         failed[0]

@@ -153,6 +153,18 @@ fn run(args: Args) -> Result<()> {
     let started = Instant::now();
     let ep = Endpoint::new(&args.run_id, Role::Monitor)?;
     let events = ep.events()?;
+    common::announce_failure(&events, Role::Monitor, || {
+        monitor(&args, &scenario, started, &ep, &events)
+    })
+}
+
+fn monitor(
+    args: &Args,
+    scenario: &Scenario,
+    started: Instant,
+    ep: &Endpoint,
+    events: &Events,
+) -> Result<()> {
     // Subscribe to everything first, so nothing can be missed while we wait.
     let plan_sub = ep.plan_subscriber()?;
     let stats_sub = ep.stats_subscriber()?;
@@ -314,6 +326,8 @@ fn collect(
     let mut truth_seen = false;
     let mut last_announce = Instant::now();
     let mut restart_deadline: Option<(Instant, String)> = None;
+    let mut force_liveness = false;
+    let mut truth_gave_up = false;
     loop {
         // Snapshots, statistics, then end markers: a producer sends in that order.
         while let Ok(Some(sample)) = snap_sub.receive() {
@@ -395,8 +409,9 @@ fn collect(
                 ),
             ));
         }
-        if last_liveness.elapsed() >= qos::LIVENESS_PERIOD {
+        if force_liveness || last_liveness.elapsed() >= qos::LIVENESS_PERIOD {
             last_liveness = Instant::now();
+            force_liveness = false;
             match ep.peer_state(Role::Truth) {
                 Ok(t) if t.alive > 0 => {
                     truth_seen = true;
@@ -404,7 +419,11 @@ fn collect(
                         log!("a truth simulator is back; continuing the run");
                     }
                 }
-                Ok(t) if (t.dead > 0 || truth_seen) && restart_deadline.is_none() => {
+                Ok(t)
+                    if (t.dead > 0 || truth_seen || truth_gave_up)
+                        && restart_deadline.is_none() =>
+                {
+                    truth_gave_up = false;
                     let why = format!(
                         "the truth simulator {} without ending its stream; missing nodes: {}",
                         if t.dead > 0 { "died" } else { "exited" },
@@ -451,8 +470,15 @@ fn collect(
         let wait = (args.timeout - total)
             .min(args.stall - stalled)
             .min(qos::LIVENESS_PERIOD);
-        if let Err(e) = events.wait(wait) {
-            return Ending::Failed(Failure::new(exit::FAILURE, e.to_string()));
+        match events.wait(wait) {
+            Err(e) => return Ending::Failed(Failure::new(exit::FAILURE, e.to_string())),
+            // The producer said it gave up: its liveness ends the same way, but this
+            // says so at once (it may linger a moment before exiting).
+            Ok(ids) if ids.contains(&event::TRUTH_FAILED) && restart_deadline.is_none() => {
+                force_liveness = true;
+                truth_gave_up = true;
+            }
+            Ok(_) => {}
         }
     }
 }

@@ -62,6 +62,10 @@ fn main() {
 fn run(args: Args) -> Result<()> {
     let ep = Endpoint::new(&args.run_id, Role::Truth)?;
     let events = ep.events()?;
+    common::announce_failure(&events, Role::Truth, || work(&args, &ep, &events))
+}
+
+fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
     let plan_sub = ep.plan_subscriber()?;
     let stats_pub = ep.stats_publisher()?;
     let end_pub = ep.end_publisher()?;
@@ -180,7 +184,7 @@ fn run(args: Args) -> Result<()> {
             String::new()
         }
     );
-    linger(&ep, &events, &stats_pub, &end_pub, args.timeout)
+    linger(ep, events, &stats_pub, &end_pub, args.timeout)
 }
 
 /// Publish the particle positions of node k.
@@ -220,7 +224,12 @@ fn wait_for_subscriber(ep: &Endpoint, events: &Events, timeout: Duration) -> Res
             )
             .into());
         }
-        events.wait((timeout - elapsed).min(qos::LIVENESS_PERIOD))?;
+        if events
+            .wait((timeout - elapsed).min(qos::LIVENESS_PERIOD))?
+            .contains(&event::MONITOR_FAILED)
+        {
+            return Err(Failure::new(exit::PEER_DIED, "klguard-monitor gave up").into());
+        }
     }
     Ok(())
 }
@@ -263,6 +272,9 @@ fn linger(
         let ids = events.wait((timeout - elapsed).min(qos::LIVENESS_PERIOD))?;
         if ids.contains(&event::RUN_OVER) {
             return Ok(());
+        }
+        if ids.contains(&event::MONITOR_FAILED) {
+            return Err(Failure::new(exit::PEER_DIED, "klguard-monitor gave up").into());
         }
         if ids.contains(&event::STATS_SUBSCRIBED) {
             // A late subscriber: deliver the history now and wake it.

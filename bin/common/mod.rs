@@ -87,6 +87,22 @@ pub fn main_with(body: impl FnOnce() -> anyhow::Result<()>) -> ! {
     }
 }
 
+/// Run `body`; if it fails, tell the run (this role's FAILED event) before returning
+/// the error, so that peers waiting on this process stop at once.
+pub fn announce_failure(
+    events: &klguard_ipc::Events,
+    role: klguard_ipc::Role,
+    body: impl FnOnce() -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
+    let r = body();
+    if r.is_err() {
+        if let Some(id) = klguard_ipc::services::event::failed(role) {
+            let _ = events.notify(id);
+        }
+    }
+    r
+}
+
 /// Write a file atomically (temporary file in the same directory, then rename), so a
 /// crash never leaves a half-written output.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {

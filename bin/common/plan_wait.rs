@@ -87,6 +87,15 @@ pub fn wait_for_plan(
             .into());
         }
         let wait = (timeout - elapsed).min(qos::LIVENESS_PERIOD);
-        events.wait(wait)?;
+        if events.wait(wait)?.contains(&event::GUIDANCE_FAILED) {
+            return Err(Failure::new(
+                exit::PEER_DIED,
+                format!(
+                    "klguard-guidance of run {} gave up before publishing the plan",
+                    ep.run
+                ),
+            )
+            .into());
+        }
     }
 }

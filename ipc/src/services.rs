@@ -100,6 +100,22 @@ pub mod event {
     pub const RUN_OVER: usize = 7;
     /// iceoryx2: a notifier's process died and its resources were cleaned.
     pub const PEER_DIED: usize = 8;
+    /// Guidance gave up (bad scenario, solver failure): no plan will come.
+    pub const GUIDANCE_FAILED: usize = 9;
+    /// The truth simulator gave up: its stream will not complete.
+    pub const TRUTH_FAILED: usize = 10;
+    /// The monitor gave up: nobody will announce RUN_OVER.
+    pub const MONITOR_FAILED: usize = 11;
+
+    /// The failure event a role sends when it gives up.
+    pub fn failed(role: super::Role) -> Option<usize> {
+        match role {
+            super::Role::Guidance => Some(GUIDANCE_FAILED),
+            super::Role::Truth => Some(TRUTH_FAILED),
+            super::Role::Monitor => Some(MONITOR_FAILED),
+            super::Role::Launcher => None,
+        }
+    }
     /// Largest event id in use.
     pub const MAX: usize = 15;
 }
