@@ -173,7 +173,7 @@ fn monitor(
     let snap_sub = ep.snapshot_subscriber()?;
     events.notify(event::STATS_SUBSCRIBED)?;
 
-    let received = plan_wait::wait_for_plan(&ep, &events, &plan_sub, args.timeout)?;
+    let received = plan_wait::wait_for_plan(ep, events, &plan_sub, args.timeout)?;
     drop(plan_sub);
     let h = received.header;
     if h.scenario_digest != scenario.digest() {
@@ -188,7 +188,7 @@ fn monitor(
         .into());
     }
     let (plan, chaser) = convert::plan_from_messages(&h, &received.nodes);
-    let mut eval = science::Evaluator::new(&plan, &scenario, &chaser)?;
+    let mut eval = science::Evaluator::new(&plan, scenario, &chaser)?;
     let n = plan.nodes.len();
     let mut c = Collector {
         run: ep.run.clone(),
@@ -220,15 +220,15 @@ fn monitor(
         chaser: chaser.iter().map(|c| [c[0], c[1], c[2]]).collect(),
     };
     let ending = collect(
-        &ep,
-        &events,
+        ep,
+        events,
         &stats_sub,
         &end_sub,
         &snap_sub,
         &verdict_pub,
         &mut eval,
         &mut c,
-        &args,
+        args,
         &base,
     );
     let complete = matches!(ending, Ending::Complete);

@@ -75,7 +75,7 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| d.subsec_nanos() as u64);
 
-    let received = plan_wait::wait_for_plan(&ep, &events, &plan_sub, args.timeout)?;
+    let received = plan_wait::wait_for_plan(ep, events, &plan_sub, args.timeout)?;
     drop(plan_sub);
     let h = received.header;
     let (plan, chaser) = convert::plan_from_messages(&h, &received.nodes);
@@ -95,7 +95,7 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
     if n > qos::STREAM_DEPTH {
         // Beyond the history depth a late monitor would miss the first nodes: wait
         // for its subscriber before producing anything.
-        wait_for_subscriber(&ep, &events, args.timeout)?;
+        wait_for_subscriber(ep, events, args.timeout)?;
     }
     log!(
         "Monte Carlo: {} particles, seed {}, {} substeps, {} threads, {} nodes",
