@@ -3,6 +3,7 @@
 
 pub mod foh;
 pub mod plan;
+pub mod planner;
 pub mod sdp;
 
 pub use foh::FohInterval;

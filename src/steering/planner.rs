@@ -1,0 +1,100 @@
+//! The planner: scenario -> [`Plan`] (SPEC 3 to 5). It glues the reference (corrected
+//! orbit, node times, means and FOH matrices, [`crate::dynamics::reference`]) to the
+//! covariance-steering SDP ([`crate::steering::sdp`]) with the scenario's boundary
+//! covariances P0* and PN*.
+
+use crate::dynamics::{reference, Reference};
+use crate::error::Result;
+use crate::scenario::Scenario;
+use crate::steering::sdp::{self, SdpOptions, SdpSolution};
+use crate::steering::{Plan, PlanNode};
+
+/// Plan a scenario with the default SDP options.
+pub fn plan(scenario: &Scenario) -> Result<Plan> {
+    plan_with(scenario, &SdpOptions::default()).map(|(plan, _, _)| plan)
+}
+
+/// Plan a scenario, returning also the reference and the full SDP solution (U_k, Y_k,
+/// phase timings) for diagnostics and benchmarks.
+pub fn plan_with(
+    scenario: &Scenario,
+    options: &SdpOptions,
+) -> Result<(Plan, Reference, SdpSolution)> {
+    let r = reference(scenario)?;
+    let sol = sdp::solve(&r.intervals, &scenario.p0(), &scenario.pn(), options)?;
+    let plan = assemble_plan(&r, &sol);
+    Ok((plan, r, sol))
+}
+
+/// The plan of a reference and its SDP solution.
+pub fn assemble_plan(r: &Reference, sol: &SdpSolution) -> Plan {
+    let nodes = r
+        .times
+        .iter()
+        .zip(&r.means)
+        .zip(sol.p.iter().zip(&sol.gains))
+        .enumerate()
+        .map(|(k, ((t, mean), (cov, gain)))| PlanNode {
+            k,
+            t: *t,
+            mean: *mean,
+            cov: *cov,
+            gain: *gain,
+        })
+        .collect();
+    Plan {
+        units: r.units,
+        mu: r.model.mu,
+        sigma_n: r.sigma_n,
+        orbit: r.orbit_summary(),
+        sdp: sol.summary.clone(),
+        nodes,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const PAPER_5E6: &str = include_str!("../../scenarios/paper-sigma5e-6.toml");
+    const PAPER_1E6: &str = include_str!("../../scenarios/paper-sigma1e-6.toml");
+
+    fn check_paper_plan(text: &str) -> Plan {
+        let s = Scenario::from_toml(text, "paper").unwrap();
+        let (plan, r, sol) = plan_with(&s, &SdpOptions::default()).unwrap();
+        let sd = &plan.sdp;
+        eprintln!("{}: {sd:?} timing {:?}", s.name, sol.timing);
+        assert_eq!(sd.status, "Solved");
+        assert!(sd.objective > 0.0 && sd.objective.is_finite());
+        assert!(
+            sd.relaxation_gap < 1e-3,
+            "relaxation gap {:e}",
+            sd.relaxation_gap
+        );
+        assert!(
+            sd.recursion_consistency < 1e-4,
+            "recursion consistency {:e}",
+            sd.recursion_consistency
+        );
+        let n = s.steering.nodes;
+        assert_eq!(plan.nodes.len(), n);
+        assert_eq!(plan.nodes[0].cov, s.p0());
+        assert_eq!(plan.nodes[n - 1].cov, s.pn());
+        for (k, node) in plan.nodes.iter().enumerate() {
+            assert_eq!(node.k, k);
+            assert_eq!(node.t, r.times[k]);
+            assert_eq!(node.mean, r.means[k]);
+            let p = node.cov;
+            assert!((p - p.transpose()).abs().max() <= 1e-14 * p.abs().max());
+            let ev = p.symmetric_eigen().eigenvalues;
+            assert!(ev.min() > 0.0, "P_{k} eigenvalues {ev:?}");
+        }
+        plan
+    }
+
+    #[test]
+    fn paper_plans_solve_with_a_tight_relaxation() {
+        check_paper_plan(PAPER_5E6);
+        check_paper_plan(PAPER_1E6);
+    }
+}
