@@ -57,15 +57,6 @@ fn single_threaded_blas() {
     ONCE.call_once(|| unsafe { openblas_set_num_threads(1) });
 }
 
-/// Entries of the upper triangle of a symmetric 6x6 matrix.
-const NP: usize = 21;
-/// Entries of U (3x6).
-const NU: usize = 18;
-/// Entries of the upper triangle of a symmetric 3x3 matrix.
-const NY: usize = 6;
-/// Entries of the scaled svec of the 9x9 cone matrix.
-const NZ: usize = 45;
-
 /// Position in the upper-triangle, column-by-column order of entry (i, j), i <= j.
 #[inline]
 const fn tri(i: usize, j: usize) -> usize {
@@ -115,6 +106,9 @@ pub struct SdpOptions {
     pub tol_feas: f64,
     /// Let clarabel print its iteration log.
     pub verbose: bool,
+    /// Solve independent blocks of the data as separate cones ([`coupling_groups`]);
+    /// `false` forces the full 9x9 cones.
+    pub decouple: bool,
 }
 
 impl Default for SdpOptions {
@@ -125,6 +119,7 @@ impl Default for SdpOptions {
             tol_gap: 1e-8,
             tol_feas: 1e-8,
             verbose: false,
+            decouple: true,
         }
     }
 }
@@ -169,36 +164,192 @@ pub struct SdpSolution {
     pub timing: SdpTiming,
 }
 
-/// Where each node's variables sit in the variable vector.
+/// A set of state and control components coupled to each other by the data, and to
+/// no other component (see [`coupling_groups`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Group {
+    /// State indices (0..6), increasing.
+    pub state: Vec<usize>,
+    /// Control indices (0..3), increasing.
+    pub control: Vec<usize>,
+}
+
+impl Group {
+    fn ns(&self) -> usize {
+        self.state.len()
+    }
+    fn nc(&self) -> usize {
+        self.control.len()
+    }
+    /// Entries of the upper triangle of the group's P block.
+    fn np(&self) -> usize {
+        self.ns() * (self.ns() + 1) / 2
+    }
+    /// Entries of the group's U block.
+    fn nu(&self) -> usize {
+        self.nc() * self.ns()
+    }
+    /// Entries of the upper triangle of the group's Y block.
+    fn ny(&self) -> usize {
+        self.nc() * (self.nc() + 1) / 2
+    }
+    /// Side of the group's cone matrix [[P, U^T], [U, Y]].
+    fn nz(&self) -> usize {
+        self.ns() + self.nc()
+    }
+}
+
+/// The connected components of the coupling graph on the 6 state and 3 control
+/// components: i and j are coupled when some A_k, B_k^-, B_k^+, Q_k, P0* or PN* has a
+/// nonzero (i, j) or (j, i) entry. Components without a state component are dropped
+/// (their optimal control is zero).
+///
+/// If the data never couple two groups, the problem is invariant under flipping the
+/// sign of one group's state and control; the average of an optimal solution and its
+/// flip is optimal and has zero cross blocks. So nothing is lost by solving for
+/// block-diagonal P_k, U_k, Y_k: one smaller cone per group and node. For a planar
+/// orbit the out-of-plane motion (z, vz, uz) separates exactly, and the in-plane cone
+/// is 6x6 instead of 9x9.
+pub fn coupling_groups(intervals: &[FohInterval], p0: &Mat6, pn: &Mat6) -> Vec<Group> {
+    let mut parent: [usize; 9] = std::array::from_fn(|i| i);
+    fn root(parent: &mut [usize; 9], mut i: usize) -> usize {
+        while parent[i] != i {
+            parent[i] = parent[parent[i]];
+            i = parent[i];
+        }
+        i
+    }
+    let mut join = |i: usize, j: usize| {
+        let (ri, rj) = (root(&mut parent, i), root(&mut parent, j));
+        parent[ri.max(rj)] = ri.min(rj);
+    };
+    let couple_sym = |m: &Mat6, join: &mut dyn FnMut(usize, usize)| {
+        for i in 0..6 {
+            for j in 0..6 {
+                if m[(i, j)] != 0.0 {
+                    join(i, j);
+                }
+            }
+        }
+    };
+    couple_sym(p0, &mut join);
+    couple_sym(pn, &mut join);
+    for iv in intervals {
+        couple_sym(&iv.a, &mut join);
+        couple_sym(&iv.q, &mut join);
+        for i in 0..6 {
+            for c in 0..3 {
+                if iv.bm[(i, c)] != 0.0 || iv.bp[(i, c)] != 0.0 {
+                    join(i, 6 + c);
+                }
+            }
+        }
+    }
+    let mut groups: Vec<Group> = Vec::new();
+    let mut roots: Vec<usize> = Vec::new();
+    for i in 0..9 {
+        let r = root(&mut parent, i);
+        let g = match roots.iter().position(|&x| x == r) {
+            Some(g) => g,
+            None => {
+                roots.push(r);
+                groups.push(Group {
+                    state: Vec::new(),
+                    control: Vec::new(),
+                });
+                groups.len() - 1
+            }
+        };
+        if i < 6 {
+            groups[g].state.push(i);
+        } else {
+            groups[g].control.push(i - 6);
+        }
+    }
+    groups.retain(|g| !g.state.is_empty());
+    groups
+}
+
+/// Where one group's variables sit in the variable vector.
 #[derive(Debug, Clone)]
-struct Layout {
-    /// Offset of P_k's upper triangle; `None` for the fixed boundary nodes.
+struct GroupLayout {
+    group: Group,
+    /// Offset of P_k's upper triangle (local indices); `None` at the fixed boundary.
     p: Vec<Option<usize>>,
-    /// Offset of U_k (entry (c, d) at `u + 3 d + c`).
+    /// Offset of U_k (local entry (c, d) at `u + nc d + c`).
     u: Vec<usize>,
     /// Offset of Y_k's upper triangle.
     y: Vec<usize>,
+}
+
+/// Where each node's variables sit in the variable vector: group by group, node by node
+/// [P_k (interior nodes only), U_k, Y_k].
+#[derive(Debug, Clone)]
+struct Layout {
+    groups: Vec<GroupLayout>,
     /// Number of variables.
     n: usize,
 }
 
 impl Layout {
-    fn new(nodes: usize) -> Self {
+    fn new(groups: &[Group], nodes: usize) -> Self {
         let mut off = 0;
-        let (mut p, mut u, mut y) = (Vec::new(), Vec::new(), Vec::new());
-        for k in 0..nodes {
-            if k == 0 || k == nodes - 1 {
-                p.push(None);
-            } else {
-                p.push(Some(off));
-                off += NP;
+        let mut out = Vec::with_capacity(groups.len());
+        for g in groups {
+            let (mut p, mut u, mut y) = (Vec::new(), Vec::new(), Vec::new());
+            for k in 0..nodes {
+                if k == 0 || k == nodes - 1 {
+                    p.push(None);
+                } else {
+                    p.push(Some(off));
+                    off += g.np();
+                }
+                u.push(off);
+                off += g.nu();
+                y.push(off);
+                off += g.ny();
             }
-            u.push(off);
-            off += NU;
-            y.push(off);
-            off += NY;
+            out.push(GroupLayout {
+                group: g.clone(),
+                p,
+                u,
+                y,
+            });
         }
-        Layout { p, u, y, n: off }
+        Layout {
+            groups: out,
+            n: off,
+        }
+    }
+
+    /// (P_k, U_k, Y_k) of node k from the variables (P_k's fixed value passed in).
+    fn read(&self, x: &[f64], k: usize, p_fixed: Option<&Mat6>) -> (Mat6, Mat36, Mat3) {
+        let mut p = p_fixed.copied().unwrap_or_else(Mat6::zeros);
+        let mut u = Mat36::zeros();
+        let mut y = Mat3::zeros();
+        for gl in &self.groups {
+            let (st, ct) = (&gl.group.state, &gl.group.control);
+            if let Some(o) = gl.p[k] {
+                for (jj, &j) in st.iter().enumerate() {
+                    for (ii, &i) in st.iter().enumerate().take(jj + 1) {
+                        p[(i, j)] = x[o + tri(ii, jj)];
+                        p[(j, i)] = x[o + tri(ii, jj)];
+                    }
+                }
+            }
+            for (dd, &d) in st.iter().enumerate() {
+                for (cc, &c) in ct.iter().enumerate() {
+                    u[(c, d)] = x[gl.u[k] + ct.len() * dd + cc];
+                }
+            }
+            for (bb, &b) in ct.iter().enumerate() {
+                for (aa, &a) in ct.iter().enumerate().take(bb + 1) {
+                    y[(a, b)] = x[gl.y[k] + tri(aa, bb)];
+                    y[(b, a)] = x[gl.y[k] + tri(aa, bb)];
+                }
+            }
+        }
+        (p, u, y)
     }
 }
 
@@ -222,7 +373,7 @@ struct Conic {
 }
 
 /// Coefficient of the symmetric unit matrix E_ab (E_ab = e_a e_b^T + e_b e_a^T for
-/// a != b, e_a e_a^T for a = b) pushed through X -> L X R^T, at entry (i, j).
+/// a != b, e_a e_a^T for a = b) pushed through X -> L X L^T, at entry (i, j).
 #[inline]
 fn congruence<const N: usize>(
     l: &nalgebra::SMatrix<f64, 6, N>,
@@ -276,14 +427,11 @@ impl CscBuilder {
 }
 
 /// Assemble the scaled conic program. `iv` are scaled intervals, `p0`, `pn` the scaled
-/// boundary covariances.
-fn assemble(iv: &[Scaled], p0: &Mat6, pn: &Mat6) -> Conic {
+/// boundary covariances, `groups` the independent blocks (one group of all nine
+/// components for fully coupled data).
+fn assemble(iv: &[Scaled], p0: &Mat6, pn: &Mat6, groups: &[Group]) -> Conic {
     let nodes = iv.len() + 1;
-    let layout = Layout::new(nodes);
-    let n_eq = NP * iv.len();
-    let m = n_eq + NZ * nodes;
-    let eq_row = |k: usize| NP * k;
-    let psd_row = |k: usize| n_eq + NZ * k;
+    let layout = Layout::new(groups, nodes);
     let sqrt2 = std::f64::consts::SQRT_2;
     let fixed = |k: usize| -> Option<&Mat6> {
         if k == 0 {
@@ -294,131 +442,158 @@ fn assemble(iv: &[Scaled], p0: &Mat6, pn: &Mat6) -> Conic {
             None
         }
     };
-
-    // Right-hand side: Q_k + A_k P_k* A_k^T (fixed P_k) - P_{k+1}* (fixed P_{k+1}) for
-    // the recursion; the fixed P blocks of the boundary cones.
+    let m: usize = groups
+        .iter()
+        .map(|g| g.np() * iv.len() + g.nz() * (g.nz() + 1) / 2 * nodes)
+        .sum();
+    let nnz: usize = groups
+        .iter()
+        .map(|g| {
+            iv.len() * g.np() * (g.np() + 2 * g.nu() + 2 * g.ny() + 1)
+                + nodes * g.nz() * (g.nz() + 1) / 2
+        })
+        .sum();
     let mut b = vec![0.0; m];
-    for (k, s) in iv.iter().enumerate() {
-        let mut rhs = s.q;
-        if let Some(pk) = fixed(k) {
-            rhs += s.a * pk * s.a.transpose();
-        }
-        if let Some(pk1) = fixed(k + 1) {
-            rhs -= pk1;
-        }
-        for j in 0..6 {
-            for i in 0..=j {
-                b[eq_row(k) + tri(i, j)] = rhs[(i, j)];
-            }
-        }
-    }
-    for k in [0, nodes - 1] {
-        let pk = fixed(k).expect("boundary node");
-        for j in 0..6 {
-            for i in 0..=j {
-                let w = if i == j { 1.0 } else { sqrt2 };
-                b[psd_row(k) + tri(i, j)] = w * pk[(i, j)];
-            }
-        }
-    }
-
-    // Objective: node k's tr Y_k carries the trapezoid weight (dt_{k-1} + dt_k) / 2.
     let mut c = vec![0.0; layout.n];
-    for k in 0..nodes {
-        let w = 0.5
-            * (if k > 0 { iv[k - 1].dt } else { 0.0 } + if k < iv.len() { iv[k].dt } else { 0.0 });
-        for a in 0..3 {
-            c[layout.y[k] + tri(a, a)] = w;
-        }
-    }
-
-    // Constraint matrix, column by column. For a variable of node k the rows are, in
-    // order: interval k-1's recursion (where node k is the later node), interval k's
-    // recursion (earlier node), node k's cone.
-    let nnz = iv.len() * NP * (NP + 2 * NU + 2 * NY + 1) + nodes * NZ;
+    let mut cones = Vec::new();
     let mut csc = CscBuilder::with_capacity(layout.n, nnz);
-    for k in 0..nodes {
-        let prev = (k > 0).then(|| &iv[k - 1]);
-        let next = (k < iv.len()).then(|| &iv[k]);
-        if layout.p[k].is_some() {
-            // P_{k}: +I in interval k-1 (P_{k+1} - ... = Q), -A P A^T in interval k.
-            for bb in 0..6 {
-                for aa in 0..=bb {
-                    if prev.is_some() {
-                        csc.push(eq_row(k - 1) + tri(aa, bb), 1.0);
+
+    // Rows of a group: its recursion rows (np per interval, zero cone), then its cones.
+    let mut row0 = 0;
+    for gl in &layout.groups {
+        let g = &gl.group;
+        let (st, ct) = (&g.state, &g.control);
+        let (np, nzv) = (g.np(), g.nz() * (g.nz() + 1) / 2);
+        let n_eq = np * iv.len();
+        let eq_row = |k: usize| row0 + np * k;
+        let psd_row = |k: usize| row0 + n_eq + nzv * k;
+
+        // Right-hand side: Q_k + A_k P_k* A_k^T (fixed P_k) - P_{k+1}* (fixed P_{k+1})
+        // for the recursion; the fixed P blocks of the boundary cones.
+        for (k, s) in iv.iter().enumerate() {
+            let mut rhs = s.q;
+            if let Some(pk) = fixed(k) {
+                rhs += s.a * pk * s.a.transpose();
+            }
+            if let Some(pk1) = fixed(k + 1) {
+                rhs -= pk1;
+            }
+            for (jj, &j) in st.iter().enumerate() {
+                for (ii, &i) in st.iter().enumerate().take(jj + 1) {
+                    b[eq_row(k) + tri(ii, jj)] = rhs[(i, j)];
+                }
+            }
+        }
+        for k in [0, nodes - 1] {
+            let pk = fixed(k).expect("boundary node");
+            for (jj, &j) in st.iter().enumerate() {
+                for (ii, &i) in st.iter().enumerate().take(jj + 1) {
+                    let w = if ii == jj { 1.0 } else { sqrt2 };
+                    b[psd_row(k) + tri(ii, jj)] = w * pk[(i, j)];
+                }
+            }
+        }
+
+        // Objective: node k's tr Y_k carries the trapezoid weight (dt_{k-1} + dt_k) / 2.
+        for k in 0..nodes {
+            let w = 0.5
+                * (if k > 0 { iv[k - 1].dt } else { 0.0 }
+                    + if k < iv.len() { iv[k].dt } else { 0.0 });
+            for aa in 0..ct.len() {
+                c[gl.y[k] + tri(aa, aa)] = w;
+            }
+        }
+
+        // Constraint matrix, column by column. For a variable of node k the rows are,
+        // in order: interval k-1's recursion (where node k is the later node), interval
+        // k's recursion (earlier node), node k's cone.
+        for k in 0..nodes {
+            let prev = (k > 0).then(|| &iv[k - 1]);
+            let next = (k < iv.len()).then(|| &iv[k]);
+            if gl.p[k].is_some() {
+                // P_k: +I in interval k-1 (P_{k+1} - ... = Q), -A P A^T in interval k.
+                for (bb, &gb) in st.iter().enumerate() {
+                    for (aa, &ga) in st.iter().enumerate().take(bb + 1) {
+                        if prev.is_some() {
+                            csc.push(eq_row(k - 1) + tri(aa, bb), 1.0);
+                        }
+                        if let Some(s) = next {
+                            for (jj, &j) in st.iter().enumerate() {
+                                for (ii, &i) in st.iter().enumerate().take(jj + 1) {
+                                    let v = congruence(&s.a, ga, gb, i, j);
+                                    csc.push(eq_row(k) + tri(ii, jj), -v);
+                                }
+                            }
+                        }
+                        let w = if aa == bb { 1.0 } else { sqrt2 };
+                        csc.push(psd_row(k) + tri(aa, bb), -w);
+                        csc.end_column();
+                    }
+                }
+            }
+            // U_k entry (c, d): interval k-1 gets -(B+ U + U^T B+^T), interval k gets
+            // -(A U^T B-^T + B- U A^T); the cone entry is Z(d, ns + c).
+            for (dd, &d) in st.iter().enumerate() {
+                for (cc, &gc) in ct.iter().enumerate() {
+                    if let Some(s) = prev {
+                        for (jj, &j) in st.iter().enumerate() {
+                            for (ii, &i) in st.iter().enumerate().take(jj + 1) {
+                                let mut v = 0.0;
+                                if j == d {
+                                    v += s.bp[(i, gc)];
+                                }
+                                if i == d {
+                                    v += s.bp[(j, gc)];
+                                }
+                                csc.push(eq_row(k - 1) + tri(ii, jj), -v);
+                            }
+                        }
                     }
                     if let Some(s) = next {
-                        for j in 0..6 {
-                            for i in 0..=j {
-                                csc.push(eq_row(k) + tri(i, j), -congruence(&s.a, aa, bb, i, j));
+                        for (jj, &j) in st.iter().enumerate() {
+                            for (ii, &i) in st.iter().enumerate().take(jj + 1) {
+                                let v = s.bm[(i, gc)] * s.a[(j, d)] + s.a[(i, d)] * s.bm[(j, gc)];
+                                csc.push(eq_row(k) + tri(ii, jj), -v);
+                            }
+                        }
+                    }
+                    csc.push(psd_row(k) + tri(dd, st.len() + cc), -sqrt2);
+                    csc.end_column();
+                }
+            }
+            // Y_k entry (a, b): interval k-1 gets +B+ Y B+^T, interval k gets -B- Y B-^T.
+            for (bb, &gb) in ct.iter().enumerate() {
+                for (aa, &ga) in ct.iter().enumerate().take(bb + 1) {
+                    if let Some(s) = prev {
+                        for (jj, &j) in st.iter().enumerate() {
+                            for (ii, &i) in st.iter().enumerate().take(jj + 1) {
+                                let v = congruence(&s.bp, ga, gb, i, j);
+                                csc.push(eq_row(k - 1) + tri(ii, jj), v);
+                            }
+                        }
+                    }
+                    if let Some(s) = next {
+                        for (jj, &j) in st.iter().enumerate() {
+                            for (ii, &i) in st.iter().enumerate().take(jj + 1) {
+                                let v = congruence(&s.bm, ga, gb, i, j);
+                                csc.push(eq_row(k) + tri(ii, jj), -v);
                             }
                         }
                     }
                     let w = if aa == bb { 1.0 } else { sqrt2 };
-                    csc.push(psd_row(k) + tri(aa, bb), -w);
+                    csc.push(psd_row(k) + tri(st.len() + aa, st.len() + bb), -w);
                     csc.end_column();
                 }
             }
         }
-        // U_k entry (cc, d): interval k-1 gets -(B+ U + U^T B+^T), interval k gets
-        // -(A U^T B-^T + B- U A^T); the cone entry is Z(d, 6 + cc).
-        for d in 0..6 {
-            for cc in 0..3 {
-                if let Some(s) = prev {
-                    for j in 0..6 {
-                        for i in 0..=j {
-                            let mut v = 0.0;
-                            if j == d {
-                                v += s.bp[(i, cc)];
-                            }
-                            if i == d {
-                                v += s.bp[(j, cc)];
-                            }
-                            csc.push(eq_row(k - 1) + tri(i, j), -v);
-                        }
-                    }
-                }
-                if let Some(s) = next {
-                    for j in 0..6 {
-                        for i in 0..=j {
-                            let v = s.bm[(i, cc)] * s.a[(j, d)] + s.a[(i, d)] * s.bm[(j, cc)];
-                            csc.push(eq_row(k) + tri(i, j), -v);
-                        }
-                    }
-                }
-                csc.push(psd_row(k) + tri(d, 6 + cc), -sqrt2);
-                csc.end_column();
-            }
-        }
-        // Y_k entry (aa, bb): interval k-1 gets +B+ Y B+^T, interval k gets -B- Y B-^T.
-        for bb in 0..3 {
-            for aa in 0..=bb {
-                if let Some(s) = prev {
-                    for j in 0..6 {
-                        for i in 0..=j {
-                            csc.push(eq_row(k - 1) + tri(i, j), congruence(&s.bp, aa, bb, i, j));
-                        }
-                    }
-                }
-                if let Some(s) = next {
-                    for j in 0..6 {
-                        for i in 0..=j {
-                            csc.push(eq_row(k) + tri(i, j), -congruence(&s.bm, aa, bb, i, j));
-                        }
-                    }
-                }
-                let w = if aa == bb { 1.0 } else { sqrt2 };
-                csc.push(psd_row(k) + tri(6 + aa, 6 + bb), -w);
-                csc.end_column();
-            }
-        }
+        cones.push(SupportedConeT::ZeroConeT(n_eq));
+        cones.extend(std::iter::repeat_n(
+            SupportedConeT::PSDTriangleConeT(g.nz()),
+            nodes,
+        ));
+        row0 += n_eq + nzv * nodes;
     }
-
-    let mut cones = vec![SupportedConeT::ZeroConeT(n_eq)];
-    cones.extend(std::iter::repeat_n(
-        SupportedConeT::PSDTriangleConeT(9),
-        nodes,
-    ));
+    debug_assert_eq!(row0, m);
     Conic {
         a: csc.finish(m),
         b,
@@ -478,14 +653,6 @@ fn check_inputs(intervals: &[FohInterval], p0: &Mat6, pn: &Mat6) -> Result<()> {
     check_spd("PN* (target covariance)", pn)
 }
 
-fn sym6(x: &[f64]) -> Mat6 {
-    Mat6::from_fn(|i, j| x[tri(i.min(j), i.max(j))])
-}
-
-fn sym3(x: &[f64]) -> Mat3 {
-    Mat3::from_fn(|i, j| x[tri(i.min(j), i.max(j))])
-}
-
 fn frob_rel(num: f64, den: f64) -> f64 {
     if num == 0.0 {
         0.0
@@ -534,7 +701,15 @@ pub fn solve(
         .collect();
     let p0s = to_scaled_cov(p0);
     let pns = to_scaled_cov(pn);
-    let conic = assemble(&scaled, &p0s, &pns);
+    let groups = if options.decouple {
+        coupling_groups(intervals, p0, pn)
+    } else {
+        vec![Group {
+            state: (0..6).collect(),
+            control: (0..3).collect(),
+        }]
+    };
+    let conic = assemble(&scaled, &p0s, &pns, &groups);
     let t_assembled = Instant::now();
 
     single_threaded_blas();
@@ -581,13 +756,14 @@ pub fn solve(
     let mut ys = Vec::with_capacity(nodes);
     let mut ks = Vec::with_capacity(nodes);
     for k in 0..nodes {
-        let pk = match lay.p[k] {
-            Some(o) => sym6(&sol.x[o..o + NP]),
-            None if k == 0 => p0s,
-            None => pns,
+        let fixed = if k == 0 {
+            Some(&p0s)
+        } else if k == nodes - 1 {
+            Some(&pns)
+        } else {
+            None
         };
-        let uk = Mat36::from_column_slice(&sol.x[lay.u[k]..lay.u[k] + NU]);
-        let yk = sym3(&sol.x[lay.y[k]..lay.y[k] + NY]);
+        let (pk, uk, yk) = lay.read(&sol.x, k, fixed);
         let chol = pk.cholesky().ok_or_else(|| Error::Solver {
             status: "Solved".into(),
             iterations: sol.iterations,
@@ -834,9 +1010,14 @@ mod tests {
                 q: iv.q,
             })
             .collect();
-        let conic = assemble(&scaled, &p[0], &p[4]);
-        let lay = &conic.layout;
-        let mut x = vec![0.0; lay.n];
+        let all = Group {
+            state: (0..6).collect(),
+            control: (0..3).collect(),
+        };
+        assert_eq!(coupling_groups(&ivs, &p[0], &p[4]), vec![all.clone()]);
+        let conic = assemble(&scaled, &p[0], &p[4], &[all]);
+        let lay = &conic.layout.groups[0];
+        let mut x = vec![0.0; conic.layout.n];
         let mut zs = Vec::new();
         for k in 0..5 {
             let u = gains[k] * p[k];
@@ -848,7 +1029,7 @@ mod tests {
                     }
                 }
             }
-            x[lay.u[k]..lay.u[k] + NU].copy_from_slice(u.as_slice());
+            x[lay.u[k]..lay.u[k] + 18].copy_from_slice(u.as_slice());
             for j in 0..3 {
                 for i in 0..=j {
                     x[lay.y[k] + tri(i, j)] = y[(i, j)];
@@ -869,12 +1050,12 @@ mod tests {
                 ax[a.rowval[idx]] += a.nzval[idx] * xc;
             }
         }
-        let n_eq = NP * 4;
+        let n_eq = 21 * 4;
         for (r, (axr, br)) in ax.iter().zip(&conic.b).take(n_eq).enumerate() {
             assert!((axr - br).abs() < 1e-12, "recursion row {r}: {axr} vs {br}");
         }
         for (k, z) in zs.iter().enumerate() {
-            let mut idx = n_eq + NZ * k;
+            let mut idx = n_eq + 45 * k;
             for col in 0..9 {
                 for row in 0..=col {
                     let want = if row == col {
@@ -986,12 +1167,19 @@ mod tests {
             .collect();
         let p0 = diag([1.0, 1.0, 1.0], [0.1, 0.1, 0.1]);
         let pn = diag([0.25, 0.5, 0.25], [0.02, 0.05, 0.02]);
-        let sol = solve(&ivs, &p0, &pn, &SdpOptions::default()).unwrap();
+        // The residual gap is the interior point's distance from the cone boundary,
+        // which shrinks with the tolerance (about 1e-4 at 1e-8, 1e-6 at 1e-10).
+        let options = SdpOptions {
+            tol_gap: 1e-10,
+            tol_feas: 1e-10,
+            ..SdpOptions::default()
+        };
+        let sol = solve(&ivs, &p0, &pn, &options).unwrap();
         let s = &sol.summary;
         assert_eq!(s.status, "Solved");
         assert!(s.objective > 0.0);
         assert!(
-            s.relaxation_gap < 1e-4,
+            s.relaxation_gap < 2e-5,
             "relaxation gap {:e}",
             s.relaxation_gap
         );
@@ -1009,6 +1197,50 @@ mod tests {
         for k in 0..nodes {
             let err = (sol.gains[k] * sol.p[k] - sol.u[k]).norm() / sol.u[k].norm();
             assert!(err < 1e-9, "K_{k} P_{k} != U_{k}: {err:e}");
+        }
+    }
+
+    #[test]
+    fn separable_blocks_solve_as_the_coupled_problem() {
+        // Hill's out-of-plane motion (z, vz, uz) is decoupled from the in-plane one, so
+        // the block-diagonal problem (6x6 and 3x3 cones) must reproduce the full one.
+        let dt = 2.0 * std::f64::consts::PI / 30.0;
+        let ivs: Vec<FohInterval> = (0..30)
+            .map(|_| constant_foh(&hill(1.0), dt, 0.05))
+            .collect();
+        let p0 = diag([1.0, 1.0, 1.0], [0.1, 0.1, 0.1]);
+        let pn = diag([0.25, 0.5, 0.25], [0.02, 0.05, 0.02]);
+        let groups = coupling_groups(&ivs, &p0, &pn);
+        assert_eq!(
+            groups,
+            vec![
+                Group {
+                    state: vec![0, 1, 3, 4],
+                    control: vec![0, 1]
+                },
+                Group {
+                    state: vec![2, 5],
+                    control: vec![2]
+                },
+            ]
+        );
+        let split = solve(&ivs, &p0, &pn, &SdpOptions::default()).unwrap();
+        let full = solve(
+            &ivs,
+            &p0,
+            &pn,
+            &SdpOptions {
+                decouple: false,
+                ..SdpOptions::default()
+            },
+        )
+        .unwrap();
+        let (js, jf) = (split.summary.objective, full.summary.objective);
+        assert!((js - jf).abs() < 1e-6 * jf, "objectives {js} vs {jf}");
+        for k in 0..31 {
+            let err = (split.p[k] - full.p[k]).norm() / full.p[k].norm();
+            assert!(err < 1e-5, "P_{k} differs by {err:e}");
+            assert_eq!(split.p[k][(0, 2)], 0.0);
         }
     }
 
