@@ -94,7 +94,59 @@ mod tests {
 
     #[test]
     fn paper_plans_solve_with_a_tight_relaxation() {
-        check_paper_plan(PAPER_5E6);
         check_paper_plan(PAPER_1E6);
+        let plan = check_paper_plan(PAPER_5E6);
+
+        // The plan.json schema of issue 2 item 7, row-major matrices.
+        let v = serde_json::to_value(&plan).unwrap();
+        for key in ["lu_km", "tu_s", "vu_km_s"] {
+            assert!(v["units"][key].is_f64(), "units.{key}");
+        }
+        for key in [
+            "vy0",
+            "period_tu",
+            "closure_error_uncorrected",
+            "closure_error",
+        ] {
+            assert!(v["orbit"][key].is_f64(), "orbit.{key}");
+        }
+        assert!(v["orbit"]["closure_error"].as_f64().unwrap() < 1e-10);
+        assert_eq!(v["sdp"]["status"], "Solved");
+        assert!(v["sdp"]["iterations"].is_u64());
+        for key in [
+            "objective",
+            "relaxation_gap",
+            "recursion_consistency",
+            "solve_seconds",
+        ] {
+            assert!(v["sdp"][key].is_f64(), "sdp.{key}");
+        }
+        let nodes = v["nodes"].as_array().unwrap();
+        assert_eq!(nodes.len(), plan.nodes.len());
+        let k = 37;
+        let (node, json) = (&plan.nodes[k], &nodes[k]);
+        assert_eq!(json["k"], k);
+        assert_eq!(json["t_tu"].as_f64().unwrap(), node.t);
+        let num = |x: &serde_json::Value, i: usize| x.as_array().unwrap()[i].as_f64().unwrap();
+        assert_eq!(json["mean"].as_array().unwrap().len(), 6);
+        assert_eq!(json["cov"].as_array().unwrap().len(), 36);
+        assert_eq!(json["gain"].as_array().unwrap().len(), 18);
+        for i in 0..6 {
+            assert_eq!(num(&json["mean"], i), node.mean[i]);
+            for j in 0..6 {
+                assert_eq!(num(&json["cov"], 6 * i + j), node.cov[(i, j)]);
+            }
+        }
+        for c in 0..3 {
+            for d in 0..6 {
+                assert_eq!(num(&json["gain"], 6 * c + d), node.gain[(c, d)]);
+            }
+        }
+        // The gain is not symmetric, so row-major is distinguishable from column-major.
+        assert_ne!(node.gain[(0, 1)], node.gain[(1, 0)]);
+        // JSON and bincode round trips.
+        let back: Plan = serde_json::from_value(v).unwrap();
+        assert_eq!(back, plan);
+        assert_eq!(Plan::from_bincode(&plan.to_bincode()).unwrap(), plan);
     }
 }

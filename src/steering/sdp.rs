@@ -109,6 +109,11 @@ pub struct SdpOptions {
     /// Solve independent blocks of the data as separate cones ([`coupling_groups`]);
     /// `false` forces the full 9x9 cones.
     pub decouple: bool,
+    /// Iterative refinement of each KKT solve. On by default: turning it off saves
+    /// about 25 % of the solve on the paper problem but degrades the final iterate
+    /// beyond the nominal tolerance (objective off by ~2e-6 relative, recursion
+    /// consistency 2e-8 instead of 6e-10).
+    pub iterative_refinement: bool,
 }
 
 impl Default for SdpOptions {
@@ -120,18 +125,25 @@ impl Default for SdpOptions {
             tol_feas: 1e-8,
             verbose: false,
             decouple: true,
+            iterative_refinement: true,
         }
     }
 }
 
 impl SdpOptions {
-    fn settings(&self) -> DefaultSettings<f64> {
+    /// The clarabel settings these options stand for.
+    pub fn settings(&self) -> DefaultSettings<f64> {
         DefaultSettings {
             max_iter: self.max_iter,
             verbose: self.verbose,
             tol_gap_abs: self.tol_gap,
             tol_gap_rel: self.tol_gap,
             tol_feas: self.tol_feas,
+            // The cones are at most 9x9 and dense: chordal decomposition finds nothing
+            // worth splitting (only the fixed boundary blocks look sparse) and costs
+            // its analysis.
+            chordal_decomposition_enable: false,
+            iterative_refinement_enable: self.iterative_refinement,
             ..DefaultSettings::default()
         }
     }
@@ -669,6 +681,18 @@ pub fn solve(
     pn: &Mat6,
     options: &SdpOptions,
 ) -> Result<SdpSolution> {
+    solve_with_settings(intervals, p0, pn, options, options.settings())
+}
+
+/// [`solve`] with explicit clarabel settings (start from [`SdpOptions::settings`]);
+/// `options` still supplies the scaling and the decoupling.
+pub fn solve_with_settings(
+    intervals: &[FohInterval],
+    p0: &Mat6,
+    pn: &Mat6,
+    options: &SdpOptions,
+    settings: DefaultSettings<f64>,
+) -> Result<SdpSolution> {
     let t_start = Instant::now();
     check_inputs(intervals, p0, pn)?;
     let horizon: f64 = intervals.iter().map(|iv| iv.dt).sum();
@@ -720,7 +744,7 @@ pub fn solve(
         &conic.a,
         &conic.b,
         &conic.cones,
-        options.settings(),
+        settings,
     )
     .map_err(|e| Error::Solver {
         status: "SetupError".into(),
