@@ -16,11 +16,15 @@
 //!   order one. The solution is unscaled before it is returned.
 //! - **Fixed boundary nodes.** P_0 and P_{N-1} are constants, not variables: they move
 //!   to the right-hand side of the recursion and of their PSD cones.
-//! - **Layout.** Variables are the raw (unscaled-by-sqrt 2) entries, node by node:
-//!   [P_k upper triangle (interior nodes only), U_k, Y_k upper triangle]. Rows are the
-//!   21 upper-triangle entries of each interval's recursion (zero cone), then the 45
-//!   scaled-svec entries of each node's 9x9 cone. The matrix is written column by column
-//!   in row order, so no sort and no dense intermediate of the whole problem exists.
+//! - **Uncoupled blocks.** When the data never couple some state/control components
+//!   to the others (the planar DRO: z, vz, uz), each block gets its own, smaller cones
+//!   ([`coupling_groups`]); by the sign-flip symmetry this is exact, and on the paper
+//!   problem it is 4-5x faster than the full 9x9 cones.
+//! - **Layout.** Variables are the raw (not sqrt 2-scaled) entries, block by block and
+//!   node by node: [P_k upper triangle (interior nodes only), U_k, Y_k upper triangle].
+//!   A block's rows are the upper-triangle entries of each interval's recursion (zero
+//!   cone), then the scaled-svec entries of each node's cone. The matrix is written
+//!   column by column in row order: no sort, no dense intermediate of the whole problem.
 //! - **Svec convention (clarabel `PSDTriangleConeT`).** The cone vector of a symmetric
 //!   n x n matrix Z lists its upper triangle column by column, (0,0), (0,1), (1,1),
 //!   (0,2), ..., with off-diagonal entries multiplied by sqrt 2; the slack is
@@ -33,6 +37,11 @@
 //!   (I - B+ K_{k+1}) P_{k+1} (I - B+ K_{k+1})^T = (A + B- K_k) P_k (A + B- K_k)^T + Q,
 //!   from P0*, and compares with the SDP's P_k in Frobenius norm in the scaled
 //!   coordinates, where position and velocity count in units of their own sigma.
+//!   `solve_seconds` is the wall time of the whole [`solve`] (checks, assembly,
+//!   clarabel, recovery); [`SdpTiming`] splits it.
+//! - **Solver settings.** clarabel's defaults (tolerances 1e-8, equilibration, iterative
+//!   refinement) except chordal decomposition, which is off: the cones are small and
+//!   dense. OpenBLAS runs single-threaded.
 
 use std::time::Instant;
 
