@@ -8,8 +8,9 @@
 //! zero and stay zero). Closure is measured as |x(T) - x(0)| (Euclidean over the six
 //! normalized components) by a full-period integration.
 //!
-//! Integration uses DOP853 at rtol = atol = 1e-13 (see `integrate`), which closes the
-//! corrected orbit to ~1e-12.
+//! Integration uses DOP853 at rtol = atol = 1e-13 (see `integrate`). Paper scenario:
+//! the published digits close to 2.5e-5; after 2 Newton iterations vy0 =
+//! 0.555928321619083, T = 3.724593305321273 TU and the closure is 1.3e-14.
 
 use crate::dynamics::cr3bp::Cr3bp;
 use crate::dynamics::integrate::{Integrator, Tolerances};
@@ -186,13 +187,16 @@ pub fn correct_symmetric(model: &Cr3bp, guess: &Vec6, period_guess: f64) -> Resu
     let mut x0 = *guess;
     let mut th = 0.5 * period_guess;
     let mut last_res = f64::INFINITY;
+    let mut stalled = false;
     for it in 1..=NEWTON_MAX_ITER {
         let (xh, phi) = propagate_stm(model, &x0, 0.0, th)?;
         let fx = model.drift(&xh);
         let (ry, rvx) = (xh[1], xh[3]);
         let res = ry.abs().max(rvx.abs());
         last_res = res;
-        if res < NEWTON_TOL {
+        // Converged, or the last Newton step was at the rounding level of the unknowns
+        // (the residual is then as small as the integration can make it).
+        if res < NEWTON_TOL || stalled {
             let (c, mono) = closure(model, &x0, 2.0 * th)?;
             return Ok(CorrectedOrbit {
                 x0,
@@ -217,6 +221,8 @@ pub fn correct_symmetric(model: &Cr3bp, guess: &Vec6, period_guess: f64) -> Resu
         let dth = (-j21 * ry + j11 * rvx) / det;
         x0[4] -= dvy;
         th -= dth;
+        stalled =
+            dvy.abs() <= 4.0 * f64::EPSILON * x0[4].abs() && dth.abs() <= 4.0 * f64::EPSILON * th;
         if !(th > 0.0 && th.is_finite() && x0[4].is_finite()) {
             return Err(Error::Convergence {
                 what: "DRO differential correction".into(),
