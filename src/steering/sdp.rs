@@ -39,9 +39,9 @@
 //!   coordinates, where position and velocity count in units of their own sigma.
 //!   `solve_seconds` is the wall time of the whole [`solve`] (checks, assembly,
 //!   clarabel, recovery); [`SdpTiming`] splits it.
-//! - **Solver settings.** clarabel's defaults (tolerances 1e-8, equilibration, iterative
-//!   refinement) except chordal decomposition, which is off: the cones are small and
-//!   dense. OpenBLAS runs single-threaded.
+//! - **Solver settings.** clarabel's defaults (tolerances 1e-8, equilibration) except:
+//!   chordal decomposition off (the cones are small and dense), one iterative
+//!   refinement step instead of up to ten. OpenBLAS runs single-threaded.
 
 use std::time::Instant;
 
@@ -118,10 +118,10 @@ pub struct SdpOptions {
     /// Solve independent blocks of the data as separate cones ([`coupling_groups`]);
     /// `false` forces the full 9x9 cones.
     pub decouple: bool,
-    /// Iterative refinement of each KKT solve. On by default: turning it off saves
-    /// about 25 % of the solve on the paper problem but degrades the final iterate
-    /// beyond the nominal tolerance (objective off by ~2e-6 relative, recursion
-    /// consistency 2e-8 instead of 6e-10).
+    /// One step of iterative refinement of each KKT solve. On by default: turning it
+    /// off saves about 10 % more of the solve on the paper problem but degrades the
+    /// final iterate beyond the nominal tolerance (objective off by ~2e-6 relative on
+    /// a Hill test problem, recursion consistency 2e-8 instead of 6e-10).
     pub iterative_refinement: bool,
 }
 
@@ -153,6 +153,9 @@ impl SdpOptions {
             // its analysis.
             chordal_decomposition_enable: false,
             iterative_refinement_enable: self.iterative_refinement,
+            // One refinement step already reaches the accuracy of clarabel's default
+            // (up to 10): same objective to 1e-11 on the paper problem, ~12 % faster.
+            iterative_refinement_max_iter: 1,
             ..DefaultSettings::default()
         }
     }
