@@ -76,6 +76,15 @@ mod tests {
             "recursion consistency {:e}",
             sd.recursion_consistency
         );
+        // The planar DRO separates exactly into in-plane and out-of-plane blocks (the
+        // 4-5x speed-up of the SDP depends on it).
+        let groups = sdp::coupling_groups(&r.intervals, &s.p0(), &s.pn());
+        let blocks: Vec<(Vec<usize>, Vec<usize>)> =
+            groups.into_iter().map(|g| (g.state, g.control)).collect();
+        assert_eq!(
+            blocks,
+            vec![(vec![0, 1, 3, 4], vec![0, 1]), (vec![2, 5], vec![2])]
+        );
         let n = s.steering.nodes;
         assert_eq!(plan.nodes.len(), n);
         assert_eq!(plan.nodes[0].cov, s.p0());
