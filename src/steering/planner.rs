@@ -1,5 +1,5 @@
 //! The planner: scenario -> [`Plan`] (SPEC 3 to 5). It glues the reference (corrected
-//! orbit, node times, means and FOH matrices, [`crate::dynamics::reference`]) to the
+//! orbit, node times, means and FOH matrices, [`crate::dynamics::reference()`]) to the
 //! covariance-steering SDP ([`crate::steering::sdp`]) with the scenario's boundary
 //! covariances P0* and PN*.
 

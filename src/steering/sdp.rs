@@ -1,5 +1,5 @@
-//! The covariance-steering SDP (SPEC 5, [eqn:convex_covariance_evolution],
-//! [eqn:psd_constraint]) assembled directly as a clarabel conic program, and the
+//! The covariance-steering SDP (SPEC 5, \[eqn:convex_covariance_evolution\],
+//! \[eqn:psd_constraint\]) assembled directly as a clarabel conic program, and the
 //! recovery of the feedback gains K_k = U_k P_k^-1.
 //!
 //! Decision variables per node k = 0..N-1: P_k (6x6 symmetric), U_k = E[u x^T] (3x6),
@@ -33,7 +33,7 @@
 //!   is [`Error::Solver`] naming the status.
 //! - **Diagnostics.** The relaxation gap uses Frobenius norms (it is invariant to the
 //!   scalings). The recursion consistency pushes the recovered gains through the exact
-//!   FOH recursion [eqn:covariance_evolution],
+//!   FOH recursion \[eqn:covariance_evolution\],
 //!   (I - B+ K_{k+1}) P_{k+1} (I - B+ K_{k+1})^T = (A + B- K_k) P_k (A + B- K_k)^T + Q,
 //!   from P0*, and compares with the SDP's P_k in Frobenius norm in the scaled
 //!   coordinates, where position and velocity count in units of their own sigma.
