@@ -1,6 +1,22 @@
 //! Monte Carlo truth (SPEC 9): particles from N(mu0, P0) through the nonlinear SDE
 //! under the plan's feedback, with merge-able per-node statistics.
+//!
+//! - [`rng`]: per-particle random streams, a function of (seed, index) only;
+//! - [`sde`]: the stochastic step (half kick, RK4 drift, half kick) on blocks of
+//!   particles laid out to vectorize;
+//! - [`sums`]: exact fixed-point moment sums that shards merge bit-identically;
+//! - [`engine`]: the run, streaming each node's statistics as particles reach it;
+//! - [`openloop`]: a zero-gain plan with the linearized covariance propagated by
+//!   RK4, the reference against which the engine is checked and benchmarked.
 
+pub mod engine;
+pub mod openloop;
+pub mod rng;
+pub mod sde;
 pub mod stats;
+pub mod sums;
 
+pub use engine::{merge_shards, run, Divergence, McConfig, McSummary, NodeReport};
+pub use sde::Dynamics;
 pub use stats::NodeStats;
+pub use sums::NodeSums;

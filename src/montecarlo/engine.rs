@@ -1,0 +1,522 @@
+//! The Monte Carlo run (SPEC 9): particles from N(mu0, P0) through the SDE of
+//! [`super::sde`] under the plan's feedback, node by node, with exact merge-able
+//! statistics ([`super::sums`]) streamed out as soon as the particles reach a node.
+//!
+//! Choices where SPEC is silent:
+//! - Gains: K(t) linear in time between the node gains K_k and K_{k+1} (SPEC 9).
+//! - Reference: within interval k, mu(t) is integrated by the same RK4 (augmented
+//!   with the particles) from the plan's mean at node k, so each interval restarts
+//!   on the plan and the feedback sees the reference the plan assumed.
+//! - Statistics: at node k the particles are centred on the plan's mean and scaled
+//!   by the plan's standard deviations before the exact fixed-point sums.
+//! - Violations: the ball ||r - r_c,k|| <= r_min and the tangent half-space of that
+//!   ball facing the plan's mean position at node k (the half-space the Gaussian
+//!   plan linearizes about, so the monitor compares like with like). When the plan's
+//!   mean sits exactly on the chaser no half-space exists and its count is zero.
+//! - Divergence: a particle whose deviation leaves 2^20 planned sigmas or becomes
+//!   non-finite at a node is counted as diverged from then on, stops contributing
+//!   and is listed in the summary; it never poisons the statistics.
+//! - Reproducibility: particle i's random stream depends on (seed, i) only
+//!   ([`super::rng`]); the sums are exact integers; so any thread count and any split
+//!   into shards (`shard` ranges whose sums are merged with [`NodeSums::merge`])
+//!   give bit-identical statistics.
+//! - Snapshots: positions of the in-range particles among the shard's first
+//!   `snapshot_cap` particles, at the nodes listed in `snapshot_nodes`.
+//! - `brownian_refine` = r draws each substep's increment as the sum of r
+//!   independent N(0, h/r) increments: a run with s substeps and r = 2 follows
+//!   exactly the Brownian paths of a run with 2s substeps and r = 1 (convergence
+//!   check). Production runs use r = 1.
+
+use std::ops::Range;
+
+use rand_xoshiro::Xoshiro256PlusPlus;
+use rayon::prelude::*;
+
+use crate::dynamics::Cr3bp;
+use crate::error::{Error, Result};
+use crate::linalg::{Vec3, Vec6};
+use crate::montecarlo::rng::{normal, particle_stream};
+use crate::montecarlo::sde::{interval_stages, substep, Dynamics, Soa, Stage, LANES};
+use crate::montecarlo::sums::{quantize, NodeSums, MAX_PARTICLES};
+use crate::montecarlo::NodeStats;
+use crate::risk::keepout::{HalfSpace, KeepOut};
+use crate::steering::Plan;
+
+/// Blocks of particles per parallel task.
+const CHUNK_BLOCKS: usize = 16;
+/// Diverged particles listed individually in the summary.
+const MAX_LISTED: usize = 1000;
+
+/// Settings of one run (or of one shard of a run).
+#[derive(Debug, Clone, PartialEq)]
+pub struct McConfig {
+    /// Particles in the whole run (all shards).
+    pub particles: usize,
+    /// Seed of the run; particle i's stream depends on (seed, i) only.
+    pub seed: u64,
+    /// RK4 substeps per interval.
+    pub substeps: usize,
+    /// Gaussian draws summed per substep increment (1 in production, see module docs).
+    pub brownian_refine: usize,
+    /// Drift the particles follow.
+    pub dynamics: Dynamics,
+    /// Nodes at which to return particle positions.
+    pub snapshot_nodes: Vec<usize>,
+    /// Most particles per snapshot (the shard's first ones).
+    pub snapshot_cap: usize,
+    /// Particle indices this call simulates, within 0..particles.
+    pub shard: Range<usize>,
+}
+
+impl McConfig {
+    /// A whole run: 8 substeps, nonlinear dynamics, no snapshots, cap 2000.
+    pub fn new(particles: usize, seed: u64) -> Self {
+        McConfig {
+            particles,
+            seed,
+            substeps: 8,
+            brownian_refine: 1,
+            dynamics: Dynamics::Nonlinear,
+            snapshot_nodes: Vec::new(),
+            snapshot_cap: 2000,
+            shard: 0..particles,
+        }
+    }
+}
+
+/// What a run delivers at each node, as soon as the particles reach it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NodeReport {
+    /// Mean, covariance and violation counts of this shard's particles.
+    pub stats: NodeStats,
+    /// The exact sums behind `stats`, to merge with other shards.
+    pub sums: NodeSums,
+    /// Particle positions, at the requested nodes.
+    pub snapshot: Option<Vec<Vec3>>,
+}
+
+/// A particle that left the range of the statistics.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Divergence {
+    /// Particle index in the run.
+    pub particle: usize,
+    /// First node at which it was out of range or non-finite.
+    pub node: usize,
+}
+
+/// The end of a run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct McSummary {
+    /// Particles simulated by this call (the shard).
+    pub particles: usize,
+    pub nodes: usize,
+    pub substeps: usize,
+    /// Particle-substeps computed (particles x intervals x substeps).
+    pub particle_substeps: u64,
+    /// Particles diverged by the last node.
+    pub diverged: u64,
+    /// The first diverged particles (at most 1000), by particle index.
+    pub divergences: Vec<Divergence>,
+}
+
+/// A block of particles with their random streams.
+struct Block {
+    x: Soa,
+    rng: [Xoshiro256PlusPlus; LANES],
+    live: [bool; LANES],
+    died: [u32; LANES],
+    /// Run index of lane 0.
+    first: usize,
+    /// Lanes holding real particles (the last block may be partial).
+    real: usize,
+}
+
+/// What the tally at one node needs.
+struct NodeFrame {
+    k: usize,
+    center: [f64; 6],
+    inv_scale: [f64; 6],
+    keepout: KeepOut,
+    half: Option<HalfSpace>,
+}
+
+/// The interval being integrated.
+struct Interval<'a> {
+    stages: &'a [[Stage; 4]],
+    h: f64,
+    kick: f64,
+    refine: usize,
+    dynamics: Dynamics,
+    mu: f64,
+}
+
+impl Block {
+    fn new(first: usize, real: usize, seed: u64, mean0: &Vec6, chol: &crate::linalg::Mat6) -> Self {
+        let mut x = [[0.0; LANES]; 6];
+        let mut live = [false; LANES];
+        let rng = std::array::from_fn(|l| particle_stream(seed, (first + l) as u64));
+        let mut b = Block {
+            x,
+            rng,
+            live,
+            died: [u32::MAX; LANES],
+            first,
+            real,
+        };
+        for l in 0..LANES {
+            let dx = if l < real {
+                live[l] = true;
+                let xi = Vec6::from_fn(|_, _| normal(&mut b.rng[l]));
+                chol * xi
+            } else {
+                Vec6::zeros()
+            };
+            for i in 0..6 {
+                x[i][l] = mean0[i] + dx[i];
+            }
+        }
+        b.x = x;
+        b.live = live;
+        b
+    }
+
+    /// Integrate the block over one interval.
+    #[inline]
+    #[allow(clippy::needless_range_loop)] // lane index into several arrays
+    fn advance(&mut self, iv: &Interval) {
+        for st in iv.stages {
+            let mut kick = [[0.0; LANES]; 3];
+            for l in 0..self.real {
+                if self.live[l] {
+                    let mut s = [0.0; 3];
+                    for _ in 0..iv.refine {
+                        for sa in s.iter_mut() {
+                            *sa += normal(&mut self.rng[l]);
+                        }
+                    }
+                    for a in 0..3 {
+                        kick[a][l] = iv.kick * s[a];
+                    }
+                }
+            }
+            substep(iv.dynamics, iv.mu, st, iv.h, &kick, &mut self.x);
+        }
+    }
+
+    /// Add the block's particles to the node's sums; retire the out-of-range ones.
+    #[inline]
+    fn tally(&mut self, f: &NodeFrame, acc: &mut NodeSums) {
+        for l in 0..self.real {
+            if !self.live[l] {
+                acc.diverged += 1;
+                continue;
+            }
+            let x: [f64; 6] = std::array::from_fn(|i| self.x[i][l]);
+            match quantize(&x, &f.center, &f.inv_scale) {
+                Some(q) => {
+                    let r = Vec3::new(x[0], x[1], x[2]);
+                    let ball = f.keepout.violates_ball(&r);
+                    let half = f.half.is_some_and(|h| h.violates(&r));
+                    acc.add(&q, ball, half);
+                }
+                None => {
+                    self.live[l] = false;
+                    self.died[l] = f.k as u32;
+                    acc.diverged += 1;
+                    // A harmless finite state, so the lane computes nothing odd.
+                    for i in 0..6 {
+                        self.x[i][l] = f.center[i];
+                    }
+                }
+            }
+        }
+    }
+}
+
+fn bad(what: impl Into<String>, reason: impl Into<String>) -> Error {
+    Error::input(what, reason)
+}
+
+/// Check everything the run relies on; returns the Cholesky factor of P0.
+fn validate(
+    plan: &Plan,
+    chaser: &[Vec3],
+    r_min: f64,
+    cfg: &McConfig,
+) -> Result<crate::linalg::Mat6> {
+    let n = plan.nodes.len();
+    if n < 2 {
+        return Err(bad(
+            "plan.nodes",
+            format!("{n} node(s): a run needs at least 2"),
+        ));
+    }
+    if !(plan.mu > 0.0 && plan.mu <= 0.5) {
+        return Err(bad("plan.mu", format!("{} is not in (0, 0.5]", plan.mu)));
+    }
+    if !(plan.sigma_n >= 0.0 && plan.sigma_n.is_finite()) {
+        return Err(bad(
+            "plan.sigma_n",
+            format!("{} is not finite and >= 0", plan.sigma_n),
+        ));
+    }
+    for (k, node) in plan.nodes.iter().enumerate() {
+        let w = |f: &str| format!("plan.nodes[{k}].{f}");
+        if node.k != k {
+            return Err(bad(w("k"), format!("is {}, expected {k}", node.k)));
+        }
+        if !node.t.is_finite() || (k > 0 && node.t <= plan.nodes[k - 1].t) {
+            return Err(bad(
+                w("t"),
+                format!("{} is not finite and increasing", node.t),
+            ));
+        }
+        if node.mean.iter().any(|v| !v.is_finite()) {
+            return Err(bad(w("mean"), "has a non-finite entry"));
+        }
+        if node.gain.iter().any(|v| !v.is_finite()) {
+            return Err(bad(w("gain"), "has a non-finite entry"));
+        }
+        if node.cov.iter().any(|v| !v.is_finite()) {
+            return Err(bad(w("cov"), "has a non-finite entry"));
+        }
+        if let Some(i) = (0..6).find(|&i| node.cov[(i, i)] <= 0.0) {
+            return Err(bad(
+                w("cov"),
+                format!("diagonal entry {i} is {} (must be > 0)", node.cov[(i, i)]),
+            ));
+        }
+    }
+    if chaser.len() != n {
+        return Err(bad(
+            "chaser",
+            format!("{} positions for {n} nodes", chaser.len()),
+        ));
+    }
+    if let Some(k) = chaser.iter().position(|c| c.iter().any(|v| !v.is_finite())) {
+        return Err(bad(format!("chaser[{k}]"), "has a non-finite entry"));
+    }
+    if !(r_min > 0.0 && r_min.is_finite()) {
+        return Err(bad("r_min", format!("{r_min} is not finite and > 0")));
+    }
+    if cfg.particles < 2 || cfg.particles as u64 > MAX_PARTICLES {
+        return Err(bad(
+            "particles",
+            format!("{} is not in 2..={MAX_PARTICLES}", cfg.particles),
+        ));
+    }
+    if cfg.shard.end > cfg.particles || cfg.shard.len() < 2 {
+        return Err(bad(
+            "shard",
+            format!(
+                "{:?} must hold at least 2 particles within 0..{}",
+                cfg.shard, cfg.particles
+            ),
+        ));
+    }
+    if cfg.substeps == 0 {
+        return Err(bad("substeps", "must be at least 1"));
+    }
+    if cfg.brownian_refine == 0 {
+        return Err(bad("brownian_refine", "must be at least 1"));
+    }
+    if let Some(&k) = cfg.snapshot_nodes.iter().find(|&&k| k >= n) {
+        return Err(bad(
+            "snapshot_nodes",
+            format!("node {k} is beyond the last node {}", n - 1),
+        ));
+    }
+    let p0 = plan.nodes[0].cov;
+    if (p0 - p0.transpose()).amax() > 1e-12 * p0.amax() {
+        return Err(bad("plan.nodes[0].cov", "is not symmetric"));
+    }
+    p0.cholesky().map(|c| c.l()).ok_or_else(|| {
+        bad(
+            "plan.nodes[0].cov",
+            "is not positive definite (no Cholesky factor)",
+        )
+    })
+}
+
+fn frame(plan: &Plan, k: usize, chaser: &[Vec3], r_min: f64) -> (NodeFrame, NodeSums) {
+    let node = &plan.nodes[k];
+    let scale: [f64; 6] = std::array::from_fn(|i| node.cov[(i, i)].sqrt());
+    let keepout = KeepOut {
+        center: chaser[k],
+        radius: r_min,
+    };
+    let mean_r = Vec3::new(node.mean[0], node.mean[1], node.mean[2]);
+    let f = NodeFrame {
+        k,
+        center: std::array::from_fn(|i| node.mean[i]),
+        inv_scale: std::array::from_fn(|i| 1.0 / scale[i]),
+        keepout,
+        half: keepout.tangent_halfspace(&mean_r),
+    };
+    (f, NodeSums::empty(k, node.mean, scale))
+}
+
+/// Run the Monte Carlo of `plan` (or the shard `cfg.shard` of it) against the chaser
+/// positions `chaser` (one per node, LU) and keep-out radius `r_min` (LU).
+///
+/// `on_node` receives node k's report as soon as all particles reached it, in
+/// order k = 0..N-1; `on_progress(done, total)` follows each node. Runs on the
+/// current rayon pool (install a pool to choose the thread count).
+pub fn run(
+    plan: &Plan,
+    chaser: &[Vec3],
+    r_min: f64,
+    cfg: &McConfig,
+    mut on_node: impl FnMut(NodeReport),
+    mut on_progress: impl FnMut(usize, usize),
+) -> Result<McSummary> {
+    let chol = validate(plan, chaser, r_min, cfg)?;
+    let n_nodes = plan.nodes.len();
+    let model = Cr3bp::new(plan.mu);
+    let shard = cfg.shard.clone();
+    let n_part = shard.len();
+    let mean0 = plan.nodes[0].mean;
+    let mut blocks: Vec<Block> = (0..n_part.div_ceil(LANES))
+        .into_par_iter()
+        .map(|b| {
+            let first = shard.start + b * LANES;
+            Block::new(
+                first,
+                (shard.end - first).min(LANES),
+                cfg.seed,
+                &mean0,
+                &chol,
+            )
+        })
+        .collect();
+
+    let mut emit = |k: usize, sums: NodeSums, blocks: &[Block]| -> Result<()> {
+        let stats = sums.stats()?;
+        let snapshot = cfg.snapshot_nodes.contains(&k).then(|| {
+            let cap = cfg.snapshot_cap.min(n_part);
+            let mut pos = Vec::with_capacity(cap);
+            for b in blocks.iter().take(cap.div_ceil(LANES)) {
+                for l in 0..b.real.min(cap - (b.first - shard.start)) {
+                    if b.live[l] {
+                        pos.push(Vec3::new(b.x[0][l], b.x[1][l], b.x[2][l]));
+                    }
+                }
+            }
+            pos
+        });
+        on_node(NodeReport {
+            stats,
+            sums,
+            snapshot,
+        });
+        on_progress(k + 1, n_nodes);
+        Ok(())
+    };
+
+    let (f0, empty0) = frame(plan, 0, chaser, r_min);
+    let sums0 = blocks
+        .par_chunks_mut(CHUNK_BLOCKS)
+        .map(|chunk| {
+            let mut acc = empty0;
+            for b in chunk.iter_mut() {
+                b.tally(&f0, &mut acc);
+            }
+            acc
+        })
+        .reduce(
+            || empty0,
+            |mut a, b| {
+                a.absorb(&b);
+                a
+            },
+        );
+    emit(0, sums0, &blocks)?;
+
+    let mut stages: Vec<[Stage; 4]> = Vec::with_capacity(cfg.substeps);
+    for k in 0..n_nodes - 1 {
+        let (a, b) = (&plan.nodes[k], &plan.nodes[k + 1]);
+        let h = (b.t - a.t) / cfg.substeps as f64;
+        interval_stages(
+            &model,
+            &a.mean,
+            &a.gain,
+            &b.gain,
+            cfg.substeps,
+            h,
+            &mut stages,
+        );
+        let iv = Interval {
+            stages: &stages,
+            h,
+            kick: 0.5 * plan.sigma_n * (h / cfg.brownian_refine as f64).sqrt(),
+            refine: cfg.brownian_refine,
+            dynamics: cfg.dynamics,
+            mu: plan.mu,
+        };
+        let (f, empty) = frame(plan, k + 1, chaser, r_min);
+        let sums = blocks
+            .par_chunks_mut(CHUNK_BLOCKS)
+            .map(|chunk| {
+                let mut acc = empty;
+                for blk in chunk.iter_mut() {
+                    blk.advance(&iv);
+                    blk.tally(&f, &mut acc);
+                }
+                acc
+            })
+            .reduce(
+                || empty,
+                |mut a, b| {
+                    a.absorb(&b);
+                    a
+                },
+            );
+        emit(k + 1, sums, &blocks)?;
+    }
+
+    let mut divergences = Vec::new();
+    let mut diverged = 0u64;
+    for b in &blocks {
+        for l in 0..b.real {
+            if !b.live[l] {
+                diverged += 1;
+                if divergences.len() < MAX_LISTED {
+                    divergences.push(Divergence {
+                        particle: b.first + l,
+                        node: b.died[l] as usize,
+                    });
+                }
+            }
+        }
+    }
+    Ok(McSummary {
+        particles: n_part,
+        nodes: n_nodes,
+        substeps: cfg.substeps,
+        particle_substeps: (n_part * (n_nodes - 1) * cfg.substeps) as u64,
+        diverged,
+        divergences,
+    })
+}
+
+/// Merge the per-node sums of several shards (each a full list over the nodes, in
+/// node order) into the whole run's sums; exact, so the result is bit-identical to
+/// an unsharded run.
+pub fn merge_shards(shards: &[Vec<NodeSums>]) -> Result<Vec<NodeSums>> {
+    let Some((first, rest)) = shards.split_first() else {
+        return Err(bad("shards", "no shard to merge"));
+    };
+    let mut total = first.clone();
+    for (s, shard) in rest.iter().enumerate() {
+        if shard.len() != total.len() {
+            return Err(bad(
+                format!("shards[{}]", s + 1),
+                format!("{} nodes, expected {}", shard.len(), total.len()),
+            ));
+        }
+        for (t, x) in total.iter_mut().zip(shard) {
+            t.merge(x)?;
+        }
+    }
+    Ok(total)
+}

@@ -1,0 +1,317 @@
+//! The stochastic step of SPEC 9 for a block of particles:
+//! dx = [f(x) + B K(t) (x - mu(t))] dt + G dW, B = [0; I3], G = [0; sigma_n I3].
+//!
+//! Scheme (per substep of length h, increment dW ~ N(0, h I3)):
+//!
+//! 1. half kick: v += sigma_n dW / 2,
+//! 2. one classical RK4 step of the deterministic drift, with the reference mean
+//!    integrated alongside by the same RK4 (the augmented system (x, mu)), so every
+//!    stage sees the reference's own stage value and the gain interpolated linearly
+//!    in time to the stage time,
+//! 3. half kick with the same increment.
+//!
+//! Why this scheme: the noise is additive, so the splitting treats it exactly and
+//! the only stochastic error is the missing integral of W over the step, O(h^1.5)
+//! locally: strong order 1 (Euler-Maruyama's order for additive noise), with the
+//! drift at order 4 and one Gaussian per axis and step. An order-1.5 scheme would
+//! need a second Gaussian per axis for the integral of W; the convergence test in
+//! `engine` shows the splitting error already far below sampling error at 8
+//! substeps, so the extra draws would buy nothing.
+//!
+//! Layout: particles in blocks of [`LANES`], structure of arrays ([component][lane]),
+//! so each line of the drift is a loop over lanes that the compiler vectorizes
+//! (sqrt and division included). No heap allocation: all temporaries are arrays on
+//! the stack. No fused multiply-add is used, so results are the same IEEE operations
+//! on every x86-64 (and therefore bit-identical for a seed).
+//!
+//! [`Dynamics::Linearized`] replaces f by f(mu) + A(mu)(x - mu) (SPEC 9's
+//! consistency check); the rotating-frame terms are linear already, so only the
+//! gravity is linearized.
+
+use serde::{Deserialize, Serialize};
+
+use crate::dynamics::Cr3bp;
+use crate::linalg::{Mat36, Vec3, Vec6};
+
+/// Particles per block.
+pub const LANES: usize = 8;
+
+/// State of a block, [component][lane].
+pub type Soa = [[f64; LANES]; 6];
+
+/// Which drift the particles follow.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum Dynamics {
+    /// The CR3BP (the truth model).
+    #[default]
+    Nonlinear,
+    /// Its linearization about the reference mean (for the consistency check).
+    Linearized,
+}
+
+/// What every particle needs at one RK4 stage.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Stage {
+    /// Reference mean at the stage.
+    pub m: [f64; 6],
+    /// Gain at the stage time.
+    pub k: [[f64; 6]; 3],
+    /// Acceleration of the reference (linearized dynamics only).
+    pub am: [f64; 3],
+    /// Gravity gradient at the reference, incl. centrifugal (linearized only).
+    pub gg: [[f64; 3]; 3],
+}
+
+/// Fill `out` with the stages of one interval [t0, t1] split into `substeps` RK4
+/// steps, starting the reference from `mean0`; returns the reference at t1.
+pub fn interval_stages(
+    model: &Cr3bp,
+    mean0: &Vec6,
+    gain0: &Mat36,
+    gain1: &Mat36,
+    substeps: usize,
+    h: f64,
+    out: &mut Vec<[Stage; 4]>,
+) -> Vec6 {
+    out.clear();
+    let mut m = *mean0;
+    let n = substeps as f64;
+    let stage = |x: &Vec6, theta: f64| -> Stage {
+        let gain = gain0 + (gain1 - gain0) * theta;
+        let r = Vec3::new(x[0], x[1], x[2]);
+        let v = Vec3::new(x[3], x[4], x[5]);
+        let a = model.accel(&r, &v);
+        let g = model.gravity_gradient(&r);
+        Stage {
+            m: std::array::from_fn(|i| x[i]),
+            k: std::array::from_fn(|i| std::array::from_fn(|j| gain[(i, j)])),
+            am: std::array::from_fn(|i| a[i]),
+            gg: std::array::from_fn(|i| std::array::from_fn(|j| g[(i, j)])),
+        }
+    };
+    for j in 0..substeps {
+        let jf = j as f64;
+        let k1 = model.drift(&m);
+        let m2 = m + k1 * (0.5 * h);
+        let k2 = model.drift(&m2);
+        let m3 = m + k2 * (0.5 * h);
+        let k3 = model.drift(&m3);
+        let m4 = m + k3 * h;
+        let k4 = model.drift(&m4);
+        out.push([
+            stage(&m, jf / n),
+            stage(&m2, (jf + 0.5) / n),
+            stage(&m3, (jf + 0.5) / n),
+            stage(&m4, (jf + 1.0) / n),
+        ]);
+        m += (k1 + (k2 + k3) * 2.0 + k4) * (h / 6.0);
+    }
+    m
+}
+
+/// Drift of a block at one stage.
+#[inline(always)]
+fn drift<const LIN: bool>(mu: f64, s: &Stage, x: &Soa, out: &mut Soa) {
+    let m1 = 1.0 - mu;
+    for l in 0..LANES {
+        let p = [x[0][l], x[1][l], x[2][l], x[3][l], x[4][l], x[5][l]];
+        let d = [
+            p[0] - s.m[0],
+            p[1] - s.m[1],
+            p[2] - s.m[2],
+            p[3] - s.m[3],
+            p[4] - s.m[4],
+            p[5] - s.m[5],
+        ];
+        let mut u = [0.0; 3];
+        for (ui, ki) in u.iter_mut().zip(&s.k) {
+            *ui = ki[0] * d[0]
+                + ki[1] * d[1]
+                + ki[2] * d[2]
+                + ki[3] * d[3]
+                + ki[4] * d[4]
+                + ki[5] * d[5];
+        }
+        let a = if LIN {
+            let g = &s.gg;
+            [
+                s.am[0] + g[0][0] * d[0] + g[0][1] * d[1] + g[0][2] * d[2] + 2.0 * d[4],
+                s.am[1] + g[1][0] * d[0] + g[1][1] * d[1] + g[1][2] * d[2] - 2.0 * d[3],
+                s.am[2] + g[2][0] * d[0] + g[2][1] * d[1] + g[2][2] * d[2],
+            ]
+        } else {
+            let dx1 = p[0] + mu;
+            let dx2 = dx1 - 1.0;
+            let yz = p[1] * p[1] + p[2] * p[2];
+            let r1s = dx1 * dx1 + yz;
+            let r2s = dx2 * dx2 + yz;
+            let c1 = m1 / (r1s * r1s.sqrt());
+            let c2 = mu / (r2s * r2s.sqrt());
+            let cs = c1 + c2;
+            [
+                2.0 * p[4] + p[0] - c1 * dx1 - c2 * dx2,
+                -2.0 * p[3] + p[1] - cs * p[1],
+                -cs * p[2],
+            ]
+        };
+        out[0][l] = p[3];
+        out[1][l] = p[4];
+        out[2][l] = p[5];
+        out[3][l] = a[0] + u[0];
+        out[4][l] = a[1] + u[1];
+        out[5][l] = a[2] + u[2];
+    }
+}
+
+/// y = x + c k.
+#[inline(always)]
+fn axpy(x: &Soa, c: f64, k: &Soa, y: &mut Soa) {
+    for i in 0..6 {
+        for l in 0..LANES {
+            y[i][l] = x[i][l] + c * k[i][l];
+        }
+    }
+}
+
+/// One RK4 step of the drift.
+#[inline(always)]
+fn rk4<const LIN: bool>(mu: f64, st: &[Stage; 4], h: f64, x: &mut Soa) {
+    let mut k = [[0.0; LANES]; 6];
+    let mut y = [[0.0; LANES]; 6];
+    drift::<LIN>(mu, &st[0], x, &mut k);
+    let mut acc = k;
+    axpy(x, 0.5 * h, &k, &mut y);
+    drift::<LIN>(mu, &st[1], &y, &mut k);
+    for i in 0..6 {
+        for l in 0..LANES {
+            acc[i][l] += 2.0 * k[i][l];
+        }
+    }
+    axpy(x, 0.5 * h, &k, &mut y);
+    drift::<LIN>(mu, &st[2], &y, &mut k);
+    for i in 0..6 {
+        for l in 0..LANES {
+            acc[i][l] += 2.0 * k[i][l];
+        }
+    }
+    axpy(x, h, &k, &mut y);
+    drift::<LIN>(mu, &st[3], &y, &mut k);
+    let c = h / 6.0;
+    for i in 0..6 {
+        for l in 0..LANES {
+            x[i][l] += c * (acc[i][l] + k[i][l]);
+        }
+    }
+}
+
+/// One substep: half kick, RK4 drift, half kick. `kick[a][l]` = sigma_n dW_a / 2.
+#[inline(always)]
+pub fn substep(
+    dynamics: Dynamics,
+    mu: f64,
+    st: &[Stage; 4],
+    h: f64,
+    kick: &[[f64; LANES]; 3],
+    x: &mut Soa,
+) {
+    for a in 0..3 {
+        for l in 0..LANES {
+            x[3 + a][l] += kick[a][l];
+        }
+    }
+    match dynamics {
+        Dynamics::Nonlinear => rk4::<false>(mu, st, h, x),
+        Dynamics::Linearized => rk4::<true>(mu, st, h, x),
+    }
+    for a in 0..3 {
+        for l in 0..LANES {
+            x[3 + a][l] += kick[a][l];
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn block_of(x: &Vec6) -> Soa {
+        std::array::from_fn(|i| [x[i]; LANES])
+    }
+
+    #[test]
+    fn lane_drift_matches_the_model() {
+        // Independent check: the block drift with zero gain against Cr3bp::drift,
+        // and the linearized drift against f(m) + A(m)(x - m) built from the
+        // closed-form Jacobian.
+        let model = Cr3bp::new(0.012151);
+        let m = Vec6::new(0.77819, 0.01, 0.002, 0.003, 0.55593, -0.001);
+        let dx = Vec6::new(1e-3, -2e-3, 5e-4, 3e-3, -1e-3, 2e-3);
+        let x = m + dx;
+        let z = Mat36::zeros();
+        let mut st = Vec::new();
+        interval_stages(&model, &m, &z, &z, 1, 0.01, &mut st);
+        let s = st[0][0];
+        let mut out = [[0.0; LANES]; 6];
+        drift::<false>(model.mu, &s, &block_of(&x), &mut out);
+        let f = model.drift(&x);
+        let mut lin = [[0.0; LANES]; 6];
+        drift::<true>(model.mu, &s, &block_of(&x), &mut lin);
+        let fl = model.drift(&m) + model.jacobian(&m) * dx;
+        for i in 0..6 {
+            assert!((out[i][3] - f[i]).abs() < 1e-13, "nonlinear {i}");
+            assert!((lin[i][5] - fl[i]).abs() < 1e-13, "linearized {i}");
+        }
+    }
+
+    #[test]
+    fn feedback_enters_the_velocity_rows() {
+        let model = Cr3bp::new(0.012151);
+        let m = Vec6::new(0.8, 0.0, 0.0, 0.0, 0.5, 0.0);
+        let dx = Vec6::new(1e-3, 2e-3, -1e-3, 1e-3, 0.0, 4e-3);
+        let g = Mat36::from_fn(|i, j| (i as f64 + 1.0) * 0.1 + j as f64 * 0.01);
+        let mut st = Vec::new();
+        interval_stages(&model, &m, &g, &g, 1, 0.01, &mut st);
+        let mut with = [[0.0; LANES]; 6];
+        let mut without = [[0.0; LANES]; 6];
+        drift::<false>(model.mu, &st[0][0], &block_of(&(m + dx)), &mut with);
+        let mut s0 = st[0][0];
+        s0.k = [[0.0; 6]; 3];
+        drift::<false>(model.mu, &s0, &block_of(&(m + dx)), &mut without);
+        let u = g * dx;
+        for i in 0..3 {
+            assert_eq!(with[i][0], without[i][0]);
+            assert!((with[3 + i][0] - without[3 + i][0] - u[i]).abs() < 1e-15);
+        }
+    }
+
+    #[test]
+    fn noiseless_particle_on_the_reference_stays_on_it() {
+        // With zero noise and x = mu the augmented RK4 makes x follow the reference
+        // stage for stage: the deviation stays exactly zero (here to 1e-15).
+        let model = Cr3bp::new(0.012151);
+        let m = Vec6::new(0.77819, 0.0, 0.0, 0.0, 0.55593, 0.0);
+        let g = Mat36::from_fn(|i, j| 0.3 * (i + j) as f64);
+        let h = 0.025 / 8.0;
+        let mut st = Vec::new();
+        let end = interval_stages(&model, &m, &g, &g, 8, h, &mut st);
+        let mut x = block_of(&m);
+        for s in &st {
+            substep(
+                Dynamics::Nonlinear,
+                model.mu,
+                s,
+                h,
+                &[[0.0; LANES]; 3],
+                &mut x,
+            );
+        }
+        for i in 0..6 {
+            assert!((x[i][2] - end[i]).abs() < 1e-15);
+        }
+        // And the reference itself is a 4th-order solution: halving h changes the
+        // end state by ~(1/16) of the (tiny) error; both agree to 1e-12.
+        let mut st2 = Vec::new();
+        let end2 = interval_stages(&model, &m, &g, &g, 16, h / 2.0, &mut st2);
+        assert!((end - end2).norm() < 1e-12);
+    }
+}

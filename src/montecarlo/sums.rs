@@ -1,0 +1,275 @@
+//! Exact, merge-able moment sums of the particles at one node (SPEC 8, 9).
+//!
+//! Each particle contributes z = (x - c) / s, with c the plan's mean at the node and
+//! s_i = sqrt(P_k,ii) the planned standard deviations, rounded to fixed point with
+//! 2^-28 resolution (products 2^-56). Count, sums of z and sums of z z^T are kept as
+//! integers (i128), so adding particles is associative and exact: any split into
+//! shards, chunks or threads gives bit-identical sums, and therefore bit-identical
+//! mean and covariance, which are formed in f64 from the sums only at the end.
+//!
+//! Range: |z_i| < 2^20 (a million planned sigmas); a particle outside it, or with a
+//! non-finite component, is counted as diverged and contributes nothing else. With
+//! |q_i| < 2^48 each product is below 2^96, so up to 2^31 particles cannot overflow.
+//! The rounding (uniform, variance 2^-56/12 in z units) is far below sampling error.
+//!
+//! Covariance from the sums: cov_z = (S2/n - m m^T) n/(n-1). The subtraction loses
+//! about |m|^2 / var relative digits; with the mean within a few planned sigmas of
+//! the plan that costs at most two or three of sixteen digits.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::linalg::{flatvec, Mat6, Vec6};
+use crate::montecarlo::NodeStats;
+
+/// Fractional bits of the fixed-point deviations.
+pub const FRAC_BITS: u32 = 28;
+/// |z| (in planned sigmas) at or beyond which a particle counts as diverged.
+pub const Z_LIMIT: f64 = (1u64 << 20) as f64;
+/// Most particles one set of sums may hold without any risk of overflow.
+pub const MAX_PARTICLES: u64 = 1 << 31;
+
+const ONE: f64 = (1u64 << FRAC_BITS) as f64;
+
+/// Number of distinct entries of a symmetric 6x6 matrix (upper triangle, row-major).
+pub const N_OUTER: usize = 21;
+
+/// Index of (i, j), i <= j, in the packed upper triangle.
+#[inline(always)]
+pub const fn packed(i: usize, j: usize) -> usize {
+    // Rows 0..i hold 6 + 5 + ... entries.
+    i * 6 - i * (i + 1) / 2 + j
+}
+
+/// A particle's deviation in fixed point, or `None` when out of range or non-finite.
+#[inline(always)]
+pub fn quantize(x: &[f64; 6], center: &[f64; 6], inv_scale: &[f64; 6]) -> Option<[i64; 6]> {
+    let mut q = [0i64; 6];
+    for i in 0..6 {
+        let z = (x[i] - center[i]) * inv_scale[i];
+        if z.is_nan() || z.abs() >= Z_LIMIT {
+            return None;
+        }
+        q[i] = (z * ONE).round() as i64;
+    }
+    Some(q)
+}
+
+/// Exact sums of the particles at node `k` (one shard's, or merged).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct NodeSums {
+    /// Node index.
+    pub k: usize,
+    /// Centre c of the deviations (the plan's mean at the node).
+    #[serde(with = "flatvec")]
+    pub center: Vec6,
+    /// Scales s (the plan's standard deviations at the node).
+    pub scale: [f64; 6],
+    /// Particles in range at the node.
+    pub count: u64,
+    /// Particles that left the range (or became non-finite) at this node or earlier.
+    pub diverged: u64,
+    /// Sum of q = round(z 2^28).
+    pub sum: [i128; 6],
+    /// Sum of q q^T, packed upper triangle (see [`packed`]).
+    pub sum_outer: [i128; N_OUTER],
+    /// Particles inside the keep-out ball.
+    pub violations_ball: u64,
+    /// Particles beyond the tangent half-space.
+    pub violations_halfspace: u64,
+}
+
+impl NodeSums {
+    /// Empty sums for node `k` with the given centre and scales.
+    pub fn empty(k: usize, center: Vec6, scale: [f64; 6]) -> Self {
+        NodeSums {
+            k,
+            center,
+            scale,
+            count: 0,
+            diverged: 0,
+            sum: [0; 6],
+            sum_outer: [0; N_OUTER],
+            violations_ball: 0,
+            violations_halfspace: 0,
+        }
+    }
+
+    /// Add one in-range particle.
+    #[inline(always)]
+    pub fn add(&mut self, q: &[i64; 6], ball: bool, halfspace: bool) {
+        self.count += 1;
+        self.violations_ball += u64::from(ball);
+        self.violations_halfspace += u64::from(halfspace);
+        let mut p = 0;
+        for i in 0..6 {
+            self.sum[i] += i128::from(q[i]);
+            for j in i..6 {
+                self.sum_outer[p] += i128::from(q[i]) * i128::from(q[j]);
+                p += 1;
+            }
+        }
+    }
+
+    /// Add the counts and sums of `other` (same node, same centre and scales).
+    /// Infallible for sums built by one run; use [`NodeSums::merge`] for outside input.
+    #[inline]
+    pub(crate) fn absorb(&mut self, other: &NodeSums) {
+        self.count += other.count;
+        self.diverged += other.diverged;
+        self.violations_ball += other.violations_ball;
+        self.violations_halfspace += other.violations_halfspace;
+        for i in 0..6 {
+            self.sum[i] += other.sum[i];
+        }
+        for p in 0..N_OUTER {
+            self.sum_outer[p] += other.sum_outer[p];
+        }
+    }
+
+    /// Merge the sums of another shard of the same run into these (exact).
+    pub fn merge(&mut self, other: &NodeSums) -> Result<()> {
+        if other.k != self.k {
+            return Err(Error::input(
+                "node sums",
+                format!("cannot merge node {} into node {}", other.k, self.k),
+            ));
+        }
+        if other.center != self.center || other.scale != self.scale {
+            return Err(Error::input(
+                format!("node sums at node {}", self.k),
+                "shards were centred or scaled differently (not the same plan)",
+            ));
+        }
+        let total = self.count + other.count + self.diverged + other.diverged;
+        if total > MAX_PARTICLES {
+            return Err(Error::input(
+                format!("node sums at node {}", self.k),
+                format!("{total} particles exceed the exact-sum capacity {MAX_PARTICLES}"),
+            ));
+        }
+        self.absorb(other);
+        Ok(())
+    }
+
+    /// Sample mean and unbiased covariance, with the violation counts.
+    /// Needs at least two particles in range.
+    pub fn stats(&self) -> Result<NodeStats> {
+        if self.count < 2 {
+            return Err(Error::input(
+                format!("node sums at node {}", self.k),
+                format!(
+                    "{} particle(s) in range ({} diverged): a covariance needs at least 2",
+                    self.count, self.diverged
+                ),
+            ));
+        }
+        let n = self.count as f64;
+        let mut mz = [0.0; 6];
+        for (m, s) in mz.iter_mut().zip(&self.sum) {
+            *m = (*s as f64) / ONE / n;
+        }
+        let mut mean = Vec6::zeros();
+        let mut cov = Mat6::zeros();
+        for i in 0..6 {
+            mean[i] = self.center[i] + self.scale[i] * mz[i];
+            for j in i..6 {
+                let s2 = (self.sum_outer[packed(i, j)] as f64) / (ONE * ONE);
+                let cz = (s2 / n - mz[i] * mz[j]) * (n / (n - 1.0));
+                let c = self.scale[i] * self.scale[j] * cz;
+                cov[(i, j)] = c;
+                cov[(j, i)] = c;
+            }
+        }
+        Ok(NodeStats {
+            k: self.k,
+            count: self.count,
+            mean,
+            cov,
+            violations_ball: self.violations_ball,
+            violations_halfspace: self.violations_halfspace,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn packed_index_enumerates_the_upper_triangle() {
+        let mut p = 0;
+        for i in 0..6 {
+            for j in i..6 {
+                assert_eq!(packed(i, j), p);
+                p += 1;
+            }
+        }
+        assert_eq!(p, N_OUTER);
+    }
+
+    #[test]
+    fn stats_match_two_pass_moments() {
+        // Independent check: the classic two-pass mean and covariance in f64.
+        let center = Vec6::new(1.0, -2.0, 0.5, 0.1, 0.2, -0.3);
+        let scale = [1e-3, 2e-3, 5e-4, 1e-2, 3e-3, 7e-3];
+        let inv: [f64; 6] = std::array::from_fn(|i| 1.0 / scale[i]);
+        let c: [f64; 6] = std::array::from_fn(|i| center[i]);
+        let mut sums = NodeSums::empty(3, center, scale);
+        let mut xs = Vec::new();
+        for p in 0..500u32 {
+            let t = f64::from(p);
+            let x: [f64; 6] = std::array::from_fn(|i| {
+                c[i] + scale[i] * ((t * (0.37 + i as f64)).sin() * 2.0 + 0.3 * i as f64)
+            });
+            sums.add(&quantize(&x, &c, &inv).unwrap(), false, p % 7 == 0);
+            xs.push(Vec6::from_column_slice(&x));
+        }
+        let st = sums.stats().unwrap();
+        let n = xs.len() as f64;
+        let m = xs.iter().sum::<Vec6>() / n;
+        let cov = xs
+            .iter()
+            .map(|x| (x - m) * (x - m).transpose())
+            .sum::<Mat6>()
+            / (n - 1.0);
+        for i in 0..6 {
+            // Fixed-point rounding is 2^-29 sigma at most per particle.
+            assert!((st.mean[i] - m[i]).abs() < 1e-8 * scale[i], "mean {i}");
+            for j in 0..6 {
+                let tol = 1e-8 * scale[i] * scale[j];
+                assert!((st.cov[(i, j)] - cov[(i, j)]).abs() < tol, "cov {i}{j}");
+            }
+        }
+        assert_eq!(st.violations_halfspace, 72);
+        assert_eq!(st.count, 500);
+    }
+
+    #[test]
+    fn out_of_range_and_nan_are_refused() {
+        let c = [0.0; 6];
+        let inv = [1.0; 6];
+        let mut x = [0.0; 6];
+        x[4] = f64::NAN;
+        assert!(quantize(&x, &c, &inv).is_none());
+        x[4] = Z_LIMIT;
+        assert!(quantize(&x, &c, &inv).is_none());
+        x[4] = -Z_LIMIT * 0.99;
+        assert!(quantize(&x, &c, &inv).is_some());
+    }
+
+    #[test]
+    fn merge_checks_node_and_centre_and_stats_need_two() {
+        let a = NodeSums::empty(1, Vec6::zeros(), [1.0; 6]);
+        let mut b = NodeSums::empty(2, Vec6::zeros(), [1.0; 6]);
+        assert!(b.merge(&a).is_err());
+        let mut c = NodeSums::empty(1, Vec6::repeat(1.0), [1.0; 6]);
+        assert!(c.merge(&a).is_err());
+        let mut d = NodeSums::empty(1, Vec6::zeros(), [1.0; 6]);
+        d.add(&[1; 6], false, false);
+        assert!(d.stats().is_err());
+        let json = serde_json::to_string(&d).unwrap();
+        let back: NodeSums = serde_json::from_str(&json).unwrap();
+        assert_eq!(back, d);
+    }
+}
