@@ -66,6 +66,9 @@ pub struct McConfig {
     pub snapshot_cap: usize,
     /// Particle indices this call simulates, within 0..particles.
     pub shard: Range<usize>,
+    /// Use the AVX2 build of the step when the CPU has it (bit-identical results;
+    /// off only to compare the two builds).
+    pub simd: bool,
 }
 
 impl McConfig {
@@ -80,6 +83,7 @@ impl McConfig {
             snapshot_nodes: Vec::new(),
             snapshot_cap: 2000,
             shard: 0..particles,
+            simd: true,
         }
     }
 }
@@ -148,6 +152,20 @@ struct Interval<'a> {
     refine: usize,
     dynamics: Dynamics,
     mu: f64,
+    /// Use the AVX2 build of the step (same results, faster).
+    avx2: bool,
+}
+
+/// Whether the running CPU can take the AVX2 path.
+pub(crate) fn avx2_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
 }
 
 impl Block {
@@ -180,10 +198,30 @@ impl Block {
         b
     }
 
-    /// Integrate the block over one interval.
+    /// Integrate the block over one interval, with AVX2 when the CPU has it.
     #[inline]
-    #[allow(clippy::needless_range_loop)] // lane index into several arrays
     fn advance(&mut self, iv: &Interval) {
+        #[cfg(target_arch = "x86_64")]
+        if iv.avx2 {
+            // SAFETY: `iv.avx2` is set only when the running CPU reports AVX2.
+            unsafe { self.advance_avx2(iv) };
+            return;
+        }
+        self.advance_body(iv);
+    }
+
+    /// The same code compiled for AVX2 (4 lanes per instruction instead of 2). No
+    /// FMA is enabled, so every operation and therefore every result is the same
+    /// as on the portable path.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn advance_avx2(&mut self, iv: &Interval) {
+        self.advance_body(iv);
+    }
+
+    #[inline(always)]
+    #[allow(clippy::needless_range_loop)] // lane index into several arrays
+    fn advance_body(&mut self, iv: &Interval) {
         for st in iv.stages {
             let mut kick = [[0.0; LANES]; 3];
             for l in 0..self.real {
@@ -452,6 +490,7 @@ pub fn run(
             refine: cfg.brownian_refine,
             dynamics: cfg.dynamics,
             mu: plan.mu,
+            avx2: cfg.simd && avx2_available(),
         };
         let (f, empty) = frame(plan, k + 1, chaser, r_min);
         let sums = blocks

@@ -20,3 +20,6 @@ pub use engine::{merge_shards, run, Divergence, McConfig, McSummary, NodeReport}
 pub use sde::Dynamics;
 pub use stats::NodeStats;
 pub use sums::NodeSums;
+
+#[cfg(test)]
+mod tests;

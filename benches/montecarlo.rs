@@ -1,0 +1,104 @@
+//! Speed of the Monte Carlo truth engine (SPEC 9, issue 4).
+//!
+//! - `paper_4000`: the paper's run, 4000 particles over the 149 intervals of the
+//!   150-node plan, 8 RK4 substeps per interval (the converged step), nonlinear
+//!   dynamics; and the same at 2 substeps (within 1 % of a standard error of the
+//!   halved step at N = 2000, but not for larger N).
+//! - `million_9_intervals`: a million particles over the first 9 intervals, the
+//!   per-particle-substep cost at scale (a full run is 149/9 times this).
+//!
+//! The plan is the open-loop plan of the paper scenario (zero gains): the engine
+//! never skips the feedback, so the cost per particle-substep is that of any plan.
+//!
+//! One-shot mode for wall time and peak memory of a full run:
+//! `KLGUARD_MC_ONESHOT=1000000 /usr/bin/time -v target/release/deps/montecarlo-*`
+//! runs the whole plan once with that many particles and prints the timing.
+
+use std::hint::black_box;
+use std::time::Instant;
+
+use criterion::{Criterion, Throughput};
+use klguard::linalg::Vec3;
+use klguard::montecarlo::openloop::OpenLoop;
+use klguard::montecarlo::{run, McConfig};
+use klguard::scenario::Scenario;
+use klguard::steering::Plan;
+
+const PAPER: &str = include_str!("../scenarios/paper-sigma5e-6.toml");
+
+fn setup() -> (Plan, Vec<Vec3>, f64) {
+    let sc = Scenario::from_toml(PAPER, "paper").expect("the paper scenario parses");
+    let plan = OpenLoop::from_scenario(&sc, 8)
+        .plan()
+        .expect("open-loop plan");
+    let r_min = sc.keep_out_lu();
+    // A chaser 10 keep-out radii off the reference: some work in the violation test.
+    let chaser = plan
+        .nodes
+        .iter()
+        .map(|n| Vec3::new(n.mean[0] + 10.0 * r_min, n.mean[1], n.mean[2]))
+        .collect();
+    (plan, chaser, r_min)
+}
+
+fn once(plan: &Plan, chaser: &[Vec3], r_min: f64, cfg: &McConfig) -> u64 {
+    let mut last = 0u64;
+    let s = run(
+        plan,
+        chaser,
+        r_min,
+        cfg,
+        |r| last = r.stats.count,
+        |_, _| {},
+    )
+    .expect("the benchmark run succeeds");
+    black_box(s.particle_substeps + last)
+}
+
+fn bench(c: &mut Criterion) {
+    let (plan, chaser, r_min) = setup();
+    let mut g = c.benchmark_group("paper_4000");
+    g.sample_size(10);
+    for substeps in [8usize, 2] {
+        let mut cfg = McConfig::new(4000, 20261213);
+        cfg.substeps = substeps;
+        g.throughput(Throughput::Elements((4000 * 149 * substeps) as u64));
+        g.bench_function(format!("substeps_{substeps}"), |b| {
+            b.iter(|| once(&plan, &chaser, r_min, &cfg))
+        });
+    }
+    g.finish();
+
+    let mut short = plan.clone();
+    short.nodes.truncate(10);
+    let mut g = c.benchmark_group("million_9_intervals");
+    g.sample_size(10);
+    let cfg = McConfig::new(1_000_000, 20261213);
+    g.throughput(Throughput::Elements(1_000_000 * 9 * 8));
+    g.bench_function("substeps_8", |b| {
+        b.iter(|| once(&short, &chaser[..10], r_min, &cfg))
+    });
+    g.finish();
+}
+
+fn main() {
+    if let Some(n) = std::env::var("KLGUARD_MC_ONESHOT")
+        .ok()
+        .and_then(|v| v.parse().ok())
+    {
+        let (plan, chaser, r_min) = setup();
+        let cfg = McConfig::new(n, 20261213);
+        let t = Instant::now();
+        let ps = once(&plan, &chaser, r_min, &cfg);
+        let s = t.elapsed().as_secs_f64();
+        println!(
+            "{n} particles, 149 intervals x 8 substeps: {s:.3} s, {:.1} ns per particle-substep ({} threads)",
+            s * 1e9 / ps as f64,
+            rayon::current_num_threads()
+        );
+        return;
+    }
+    let mut c = Criterion::default().configure_from_args();
+    bench(&mut c);
+    c.final_summary();
+}

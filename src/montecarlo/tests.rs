@@ -1,0 +1,358 @@
+//! Tests of the whole Monte Carlo run: reproducibility across threads and shards,
+//! convergence in the step, consistency with the linearized covariance (SPEC 9),
+//! violation counts and divergence handling.
+
+use super::engine::{merge_shards, run, McConfig, NodeReport};
+use super::openloop::OpenLoop;
+use super::sde::{interval_stages, Dynamics};
+use super::NodeSums;
+use crate::dynamics::Cr3bp;
+use crate::linalg::{Mat36, Mat6, Vec3};
+use crate::scenario::Scenario;
+use crate::steering::Plan;
+
+const PAPER: &str = include_str!("../../scenarios/paper-sigma5e-6.toml");
+
+fn paper_plan(substeps: usize) -> Plan {
+    let sc = Scenario::from_toml(PAPER, "paper").unwrap();
+    OpenLoop::from_scenario(&sc, substeps).plan().unwrap()
+}
+
+/// A chaser 1.5 initial position sigmas off the reference along x, keep-out radius
+/// one initial sigma: violations are neither rare nor certain.
+fn chaser(plan: &Plan) -> (Vec<Vec3>, f64) {
+    let r0 = plan.nodes[0].cov[(0, 0)].sqrt();
+    let c = plan
+        .nodes
+        .iter()
+        .map(|n| Vec3::new(n.mean[0] + 1.5 * r0, n.mean[1], n.mean[2]))
+        .collect();
+    (c, r0)
+}
+
+/// A varying, nonzero feedback so that the gain interpolation is exercised.
+fn with_gains(mut plan: Plan) -> Plan {
+    for n in &mut plan.nodes {
+        let s = 0.5 + 0.3 * (n.k as f64 * 0.1).sin();
+        n.gain = Mat36::from_fn(|i, j| {
+            if j == i {
+                -s
+            } else if j == i + 3 {
+                -0.5 * s
+            } else {
+                0.0
+            }
+        });
+    }
+    plan
+}
+
+fn collect(plan: &Plan, cfg: &McConfig) -> (Vec<NodeReport>, super::McSummary) {
+    let (c, r) = chaser(plan);
+    let mut out = Vec::new();
+    let mut progress = Vec::new();
+    let s = run(
+        plan,
+        &c,
+        r,
+        cfg,
+        |r| out.push(r),
+        |d, t| progress.push((d, t)),
+    )
+    .unwrap();
+    assert_eq!(out.len(), plan.nodes.len());
+    assert_eq!(progress.last(), Some(&(plan.nodes.len(), plan.nodes.len())));
+    assert!(out
+        .iter()
+        .enumerate()
+        .all(|(k, r)| r.stats.k == k && r.sums.k == k));
+    (out, s)
+}
+
+fn in_pool<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> T {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .unwrap()
+        .install(f)
+}
+
+#[test]
+fn threads_and_shards_give_bit_identical_results() {
+    let plan = with_gains(paper_plan(8));
+    let mut cfg = McConfig::new(1000, 42);
+    cfg.snapshot_nodes = vec![0, 74, 149];
+    let (one, _) = in_pool(1, || collect(&plan, &cfg));
+    let (two, _) = in_pool(2, || collect(&plan, &cfg));
+    assert_eq!(one, two, "1 vs 2 threads");
+    // The AVX2 and the portable builds of the step compute the same operations.
+    let mut portable = cfg.clone();
+    portable.simd = false;
+    let (p, _) = in_pool(2, || collect(&plan, &portable));
+    assert_eq!(one, p, "AVX2 vs portable");
+
+    let sums = |cuts: &[usize]| -> Vec<Vec<NodeSums>> {
+        cuts.windows(2)
+            .map(|w| {
+                let mut c = cfg.clone();
+                c.shard = w[0]..w[1];
+                collect(&plan, &c).0.into_iter().map(|r| r.sums).collect()
+            })
+            .collect()
+    };
+    let whole: Vec<NodeSums> = one.iter().map(|r| r.sums).collect();
+    let ab = merge_shards(&sums(&[0, 389, 1000])).unwrap();
+    let three = in_pool(2, || merge_shards(&sums(&[0, 333, 667, 1000])).unwrap());
+    assert_eq!(ab, whole, "shard A + shard B = whole");
+    assert_eq!(three, whole, "3 shards = 1");
+    for (s, r) in three.iter().zip(&one) {
+        assert_eq!(s.stats().unwrap(), r.stats, "stats from merged sums");
+    }
+    // The statistics are not degenerate: particles spread and the counts move.
+    assert!(one[149].stats.cov[(0, 0)] > 0.0);
+    assert!(one.iter().any(|r| r.stats.violations_ball > 0));
+    assert_eq!(one[74].snapshot.as_ref().map(Vec::len), Some(1000));
+}
+
+/// Largest |difference| / standard error of the means and covariance entries over
+/// all nodes, the standard errors from the covariance `se_cov` and the Wishart variance
+/// var(S_ij) = (P_ii P_jj + P_ij^2) / (N - 1).
+fn max_z(
+    a: &[NodeReport],
+    b: impl Fn(usize) -> (crate::linalg::Vec6, Mat6),
+    se_cov: impl Fn(usize) -> Mat6,
+) -> (f64, f64) {
+    let (mut zm, mut zc) = (0.0f64, 0.0f64);
+    for (k, r) in a.iter().enumerate() {
+        let p = se_cov(k);
+        let n = r.stats.count as f64;
+        let (mb, cb) = b(k);
+        for i in 0..6 {
+            zm = zm.max((r.stats.mean[i] - mb[i]).abs() / (p[(i, i)] / n).sqrt());
+            for j in 0..6 {
+                let se = ((p[(i, i)] * p[(j, j)] + p[(i, j)] * p[(i, j)]) / (n - 1.0)).sqrt();
+                zc = zc.max((r.stats.cov[(i, j)] - cb[(i, j)]).abs() / se);
+            }
+        }
+    }
+    (zm, zc)
+}
+
+#[test]
+fn halving_the_step_changes_the_moments_far_less_than_sampling_error() {
+    // Same Brownian paths: 8 substeps whose increments are the sums of two draws,
+    // against 16 substeps of one draw each. Nonlinear dynamics with feedback.
+    let plan = with_gains(paper_plan(8));
+    let mut coarse = McConfig::new(2000, 7);
+    coarse.brownian_refine = 2;
+    let mut fine = coarse.clone();
+    fine.substeps = 16;
+    fine.brownian_refine = 1;
+    let (c, _) = collect(&plan, &coarse);
+    let (f, _) = collect(&plan, &fine);
+    let (zm, zc) = max_z(
+        &c,
+        |k| (f[k].stats.mean, f[k].stats.cov),
+        |k| f[k].stats.cov,
+    );
+    // "Far less": under 2 % of a standard error anywhere over the 150 nodes (measured:
+    // 0.15 % for the means, 0.3 % for the covariances; 1 % at 2 against 4 substeps,
+    // 2.5 % at 1 against 2, i.e. first order in h, as the scheme's strong order).
+    eprintln!("halving: means {zm} SE, cov {zc} SE");
+    assert!(
+        zm < 0.02 && zc < 0.02,
+        "step halving moved means by {zm} SE, covariances by {zc} SE"
+    );
+    // And the check can fail: different seeds differ by order one standard error.
+    let mut other = fine.clone();
+    other.seed = 8;
+    let (o, _) = collect(&plan, &other);
+    let (om, oc) = max_z(
+        &o,
+        |k| (f[k].stats.mean, f[k].stats.cov),
+        |k| f[k].stats.cov,
+    );
+    eprintln!("other seed: {om} {oc}");
+    assert!(
+        om > 1.0 && oc > 1.0,
+        "independent runs differ by {om}, {oc} SE"
+    );
+}
+
+/// The covariance the discrete scheme itself propagates under the linearized
+/// dynamics with zero gains: per substep d' = R (d + g/2) + g/2, R the RK4
+/// propagator of d' = A(mu(t)) d with the reference's stage values, cov g = Q h.
+fn scheme_covariance(plan: &Plan, substeps: usize) -> Vec<Mat6> {
+    let model = Cr3bp::new(plan.mu);
+    let mut q = Mat6::zeros();
+    for i in 3..6 {
+        q[(i, i)] = plan.sigma_n * plan.sigma_n;
+    }
+    let i6 = Mat6::identity();
+    let mut p = plan.nodes[0].cov;
+    let mut out = vec![p];
+    let mut st = Vec::new();
+    for w in plan.nodes.windows(2) {
+        let h = (w[1].t - w[0].t) / substeps as f64;
+        interval_stages(
+            &model, &w[0].mean, &w[0].gain, &w[1].gain, substeps, h, &mut st,
+        );
+        for s in &st {
+            let a: [Mat6; 4] = std::array::from_fn(|j| {
+                model.jacobian(&crate::linalg::Vec6::from_column_slice(&s[j].m))
+            });
+            let k1 = a[0];
+            let k2 = a[1] * (i6 + k1 * (0.5 * h));
+            let k3 = a[2] * (i6 + k2 * (0.5 * h));
+            let k4 = a[3] * (i6 + k3 * h);
+            let r = i6 + (k1 + (k2 + k3) * 2.0 + k4) * (h / 6.0);
+            let rp = r + i6;
+            p = r * p * r.transpose() + rp * q * rp.transpose() * (h / 4.0);
+        }
+        out.push(p);
+    }
+    out
+}
+
+#[test]
+fn linearized_monte_carlo_reproduces_the_planned_covariances() {
+    let plan = paper_plan(8);
+    let mut cfg = McConfig::new(4000, 2026);
+    cfg.dynamics = Dynamics::Linearized;
+    let (mc, _) = collect(&plan, &cfg);
+
+    // The discretization mismatch, quantified: the scheme's exact covariance
+    // against the covariance ODE, in Wishart standard errors for N = 4000.
+    let sch = scheme_covariance(&plan, 8);
+    let n = 4000.0;
+    let mut mismatch = 0.0f64;
+    for (k, node) in plan.nodes.iter().enumerate() {
+        let p = node.cov;
+        for i in 0..6 {
+            for j in 0..6 {
+                let se = ((p[(i, i)] * p[(j, j)] + p[(i, j)] * p[(i, j)]) / (n - 1.0)).sqrt();
+                mismatch = mismatch.max((sch[k][(i, j)] - p[(i, j)]).abs() / se);
+            }
+        }
+    }
+    eprintln!("mismatch {mismatch} SE");
+    assert!(mismatch < 1e-3, "scheme vs covariance ODE: {mismatch} SE");
+
+    // Sampling error only: each entry within 5 standard errors of the plan (3150
+    // correlated comparisons; even independent ones exceed 5 SE with p < 2e-3),
+    // plus the mismatch.
+    let (zm, zc) = max_z(
+        &mc,
+        |k| (plan.nodes[k].mean, plan.nodes[k].cov),
+        |k| plan.nodes[k].cov,
+    );
+    eprintln!("linearized: means {zm} SE, cov {zc} SE");
+    assert!(zm < 5.0, "means off the plan by {zm} SE");
+    assert!(zc < 5.0 + mismatch, "covariances off the plan by {zc} SE");
+    // Not suspiciously good either: real sampling noise shows up.
+    assert!(zc > 1.0 && zm > 1.0);
+}
+
+/// Standard normal CDF.
+fn phi(x: f64) -> f64 {
+    0.5 * libm::erfc(-x / std::f64::consts::SQRT_2)
+}
+
+#[test]
+fn violation_counts_match_the_gaussian_and_the_snapshots() {
+    // Linearized dynamics: positions are exactly Gaussian N(mu_k, P_k), so the
+    // half-space violation probability is Phi((r_min - d) / sqrt(n^T P n)) with d the
+    // distance from the mean to the chaser (the tangent plane faces the mean).
+    let plan = paper_plan(8);
+    let (c, r_min) = chaser(&plan);
+    let n = 4000usize;
+    let mut cfg = McConfig::new(n, 11);
+    cfg.dynamics = Dynamics::Linearized;
+    cfg.snapshot_nodes = vec![0, 40, 100, 149];
+    cfg.snapshot_cap = n;
+    let (mc, _) = collect(&plan, &cfg);
+    for r in &mc {
+        let node = &plan.nodes[r.stats.k];
+        let m = Vec3::new(node.mean[0], node.mean[1], node.mean[2]);
+        let d = m - c[r.stats.k];
+        let u = d / d.norm();
+        let prr = node.cov.fixed_view::<3, 3>(0, 0);
+        let p = phi((r_min - d.norm()) / (u.transpose() * prr * u)[0].sqrt());
+        let se = (p * (1.0 - p) / n as f64).sqrt();
+        let frac = r.stats.violations_halfspace as f64 / n as f64;
+        assert!(
+            (frac - p).abs() < 5.0 * se + 1e-12,
+            "node {}: {frac} vs {p}",
+            r.stats.k
+        );
+        assert!(r.stats.violations_ball <= r.stats.violations_halfspace);
+        if let Some(pos) = &r.snapshot {
+            let ball = pos
+                .iter()
+                .filter(|x| (*x - c[r.stats.k]).norm() <= r_min)
+                .count();
+            assert_eq!(ball as u64, r.stats.violations_ball, "node {}", r.stats.k);
+        }
+    }
+    assert!(mc[0].stats.violations_halfspace > 100);
+}
+
+#[test]
+fn out_of_range_particles_are_counted_as_diverged_not_averaged() {
+    // Make node 5's planned x-sigma 2^-20 of the true spread: particles beyond one
+    // true sigma in x are then beyond 2^20 planned sigmas, i.e. diverged, a
+    // fraction 2 Phi(-1) = 0.3173 of them.
+    let mut plan = paper_plan(8);
+    let (c, r_min) = chaser(&plan);
+    let mut cfg = McConfig::new(4000, 5);
+    cfg.dynamics = Dynamics::Linearized;
+    let (good, _) = collect(&plan, &cfg);
+    let true_var = good[5].stats.cov[(0, 0)];
+    plan.nodes[5].cov[(0, 0)] = true_var / (1u64 << 40) as f64;
+    let mut out = Vec::new();
+    let s = run(&plan, &c, r_min, &cfg, |r| out.push(r), |_, _| {}).unwrap();
+    let frac = s.diverged as f64 / 4000.0;
+    let p = 2.0 * phi(-1.0);
+    assert!(
+        (frac - p).abs() < 5.0 * (p * (1.0 - p) / 4000.0).sqrt(),
+        "{frac}"
+    );
+    assert_eq!(out[4].sums.diverged, 0);
+    assert_eq!(out[5].sums.diverged, s.diverged);
+    assert_eq!(out[149].sums.count + s.diverged, 4000);
+    assert!(s.divergences.iter().all(|d| d.node == 5));
+    assert!(out
+        .iter()
+        .all(|r| r.stats.cov.iter().all(|v| v.is_finite())));
+}
+
+#[test]
+fn bad_input_is_refused_with_its_name() {
+    let plan = paper_plan(2);
+    let (c, r) = chaser(&plan);
+    let cfg = McConfig::new(100, 1);
+    let err = |plan: &Plan, c: &[Vec3], r: f64, cfg: &McConfig| {
+        run(plan, c, r, cfg, |_| {}, |_, _| {})
+            .unwrap_err()
+            .to_string()
+    };
+    assert!(err(&plan, &c, r, &McConfig::new(0, 1)).contains("particles"));
+    assert!(err(&plan, &c[1..], r, &cfg).contains("chaser"));
+    assert!(err(&plan, &c, f64::NAN, &cfg).contains("r_min"));
+    let mut bad = cfg.clone();
+    bad.snapshot_nodes = vec![150];
+    assert!(err(&plan, &c, r, &bad).contains("snapshot_nodes"));
+    bad = cfg.clone();
+    bad.shard = 50..101;
+    assert!(err(&plan, &c, r, &bad).contains("shard"));
+    let mut p = plan.clone();
+    p.nodes[3].cov[(2, 2)] = f64::NAN;
+    assert!(err(&p, &c, r, &cfg).contains("plan.nodes[3].cov"));
+    p = plan.clone();
+    p.nodes[0].cov[(0, 1)] = 1.0;
+    p.nodes[0].cov[(1, 0)] = 1.0;
+    assert!(err(&p, &c, r, &cfg).contains("plan.nodes[0].cov"));
+    p = plan.clone();
+    p.nodes[7].t = p.nodes[6].t;
+    assert!(err(&p, &c, r, &cfg).contains("plan.nodes[7].t"));
+}
