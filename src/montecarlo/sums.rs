@@ -30,6 +30,7 @@ pub const Z_LIMIT: f64 = (1u64 << 20) as f64;
 pub const MAX_PARTICLES: u64 = 1 << 31;
 
 const ONE: f64 = (1u64 << FRAC_BITS) as f64;
+const ROUND_SHIFT: f64 = 6_755_399_441_055_744.0;
 
 /// Number of distinct entries of a symmetric 6x6 matrix (upper triangle, row-major).
 pub const N_OUTER: usize = 21;
@@ -50,7 +51,9 @@ pub fn quantize(x: &[f64; 6], center: &[f64; 6], inv_scale: &[f64; 6]) -> Option
         if z.is_nan() || z.abs() >= Z_LIMIT {
             return None;
         }
-        q[i] = (z * ONE).round() as i64;
+        // Round to nearest (ties to even) by the 1.5 * 2^52 shift: exact for
+        // |z 2^28| < 2^48, and plain adds instead of a libm call.
+        q[i] = ((z * ONE + ROUND_SHIFT) - ROUND_SHIFT) as i64;
     }
     Some(q)
 }
@@ -256,6 +259,13 @@ mod tests {
         assert!(quantize(&x, &c, &inv).is_none());
         x[4] = -Z_LIMIT * 0.99;
         assert!(quantize(&x, &c, &inv).is_some());
+        // Rounding to nearest, ties to even, at the 2^-28 resolution.
+        let lsb = 1.0 / ONE;
+        for (z, q) in [(2.4 * lsb, 2), (2.6 * lsb, 3), (2.5 * lsb, 2), (3.5 * lsb, 4), (-2.6 * lsb, -3)] {
+            x = [0.0; 6];
+            x[0] = z;
+            assert_eq!(quantize(&x, &c, &inv).unwrap()[0], q, "{z}");
+        }
     }
 
     #[test]
