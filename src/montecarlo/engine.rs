@@ -66,8 +66,9 @@ pub struct McConfig {
     pub snapshot_cap: usize,
     /// Particle indices this call simulates, within 0..particles.
     pub shard: Range<usize>,
-    /// Use the AVX2 build of the step when the CPU has it (bit-identical results;
-    /// off only to compare the two builds).
+    /// Use the AVX2+FMA build of the step when the CPU has it (bit-identical
+    /// results; off only to compare the two builds: the portable one is slow,
+    /// its fma being software).
     pub simd: bool,
 }
 
@@ -152,15 +153,15 @@ struct Interval<'a> {
     refine: usize,
     dynamics: Dynamics,
     mu: f64,
-    /// Use the AVX2 build of the step (same results, faster).
+    /// Use the AVX2+FMA build of the step (same results, faster).
     avx2: bool,
 }
 
-/// Whether the running CPU can take the AVX2 path.
+/// Whether the running CPU can take the AVX2+FMA path.
 pub(crate) fn avx2_available() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        std::arch::is_x86_feature_detected!("avx2")
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -203,18 +204,18 @@ impl Block {
     fn advance(&mut self, iv: &Interval) {
         #[cfg(target_arch = "x86_64")]
         if iv.avx2 {
-            // SAFETY: `iv.avx2` is set only when the running CPU reports AVX2.
+            // SAFETY: `iv.avx2` is set only when the running CPU reports AVX2 and FMA.
             unsafe { self.advance_avx2(iv) };
             return;
         }
         self.advance_body(iv);
     }
 
-    /// The same code compiled for AVX2 (4 lanes per instruction instead of 2). No
-    /// FMA is enabled, so every operation and therefore every result is the same
-    /// as on the portable path.
+    /// The same code compiled for AVX2 and FMA (4 lanes per instruction instead of
+    /// 2, hardware fma). The step uses only correctly rounded operations (fma
+    /// included), so every result is the same as on the portable path.
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
+    #[target_feature(enable = "avx2,fma")]
     fn advance_avx2(&mut self, iv: &Interval) {
         self.advance_body(iv);
     }

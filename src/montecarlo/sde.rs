@@ -21,8 +21,9 @@
 //! Layout: particles in blocks of [`LANES`], structure of arrays ([component][lane]),
 //! so each line of the drift is a loop over lanes that the compiler vectorizes
 //! (sqrt and division included). No heap allocation: all temporaries are arrays on
-//! the stack. No fused multiply-add is used, so results are the same IEEE operations
-//! on every x86-64 (and therefore bit-identical for a seed).
+//! the stack. Multiply-adds are written as `f64::mul_add` (IEEE fma, one rounding):
+//! the AVX2+FMA build of the engine turns them into `vfmadd`, the portable build
+//! into the exact software fma, so both give the same bits for a seed (a test checks).
 //!
 //! [`Dynamics::Linearized`] replaces f by f(mu) + A(mu)(x - mu) (SPEC 9's
 //! consistency check); the rotating-frame terms are linear already, so only the
@@ -125,12 +126,11 @@ fn drift<const LIN: bool>(mu: f64, s: &Stage, x: &Soa, out: &mut Soa) {
         ];
         let mut u = [0.0; 3];
         for (ui, ki) in u.iter_mut().zip(&s.k) {
-            *ui = ki[0] * d[0]
-                + ki[1] * d[1]
-                + ki[2] * d[2]
-                + ki[3] * d[3]
-                + ki[4] * d[4]
-                + ki[5] * d[5];
+            let mut acc = ki[0] * d[0];
+            for j in 1..6 {
+                acc = ki[j].mul_add(d[j], acc);
+            }
+            *ui = acc;
         }
         let a = if LIN {
             let g = &s.gg;
@@ -142,15 +142,15 @@ fn drift<const LIN: bool>(mu: f64, s: &Stage, x: &Soa, out: &mut Soa) {
         } else {
             let dx1 = p[0] + mu;
             let dx2 = dx1 - 1.0;
-            let yz = p[1] * p[1] + p[2] * p[2];
-            let r1s = dx1 * dx1 + yz;
-            let r2s = dx2 * dx2 + yz;
+            let yz = p[1].mul_add(p[1], p[2] * p[2]);
+            let r1s = dx1.mul_add(dx1, yz);
+            let r2s = dx2.mul_add(dx2, yz);
             let c1 = m1 / (r1s * r1s.sqrt());
             let c2 = mu / (r2s * r2s.sqrt());
             let cs = c1 + c2;
             [
-                2.0 * p[4] + p[0] - c1 * dx1 - c2 * dx2,
-                -2.0 * p[3] + p[1] - cs * p[1],
+                (-c2).mul_add(dx2, (-c1).mul_add(dx1, 2.0f64.mul_add(p[4], p[0]))),
+                (-cs).mul_add(p[1], (-2.0f64).mul_add(p[3], p[1])),
                 -cs * p[2],
             ]
         };
@@ -168,7 +168,7 @@ fn drift<const LIN: bool>(mu: f64, s: &Stage, x: &Soa, out: &mut Soa) {
 fn axpy(x: &Soa, c: f64, k: &Soa, y: &mut Soa) {
     for i in 0..6 {
         for l in 0..LANES {
-            y[i][l] = x[i][l] + c * k[i][l];
+            y[i][l] = c.mul_add(k[i][l], x[i][l]);
         }
     }
 }
@@ -184,14 +184,14 @@ fn rk4<const LIN: bool>(mu: f64, st: &[Stage; 4], h: f64, x: &mut Soa) {
     drift::<LIN>(mu, &st[1], &y, &mut k);
     for i in 0..6 {
         for l in 0..LANES {
-            acc[i][l] += 2.0 * k[i][l];
+            acc[i][l] = 2.0f64.mul_add(k[i][l], acc[i][l]);
         }
     }
     axpy(x, 0.5 * h, &k, &mut y);
     drift::<LIN>(mu, &st[2], &y, &mut k);
     for i in 0..6 {
         for l in 0..LANES {
-            acc[i][l] += 2.0 * k[i][l];
+            acc[i][l] = 2.0f64.mul_add(k[i][l], acc[i][l]);
         }
     }
     axpy(x, h, &k, &mut y);
@@ -199,7 +199,7 @@ fn rk4<const LIN: bool>(mu: f64, st: &[Stage; 4], h: f64, x: &mut Soa) {
     let c = h / 6.0;
     for i in 0..6 {
         for l in 0..LANES {
-            x[i][l] += c * (acc[i][l] + k[i][l]);
+            x[i][l] = c.mul_add(acc[i][l] + k[i][l], x[i][l]);
         }
     }
 }

@@ -261,7 +261,13 @@ mod tests {
         assert!(quantize(&x, &c, &inv).is_some());
         // Rounding to nearest, ties to even, at the 2^-28 resolution.
         let lsb = 1.0 / ONE;
-        for (z, q) in [(2.4 * lsb, 2), (2.6 * lsb, 3), (2.5 * lsb, 2), (3.5 * lsb, 4), (-2.6 * lsb, -3)] {
+        for (z, q) in [
+            (2.4 * lsb, 2),
+            (2.6 * lsb, 3),
+            (2.5 * lsb, 2),
+            (3.5 * lsb, 4),
+            (-2.6 * lsb, -3),
+        ] {
             x = [0.0; 6];
             x[0] = z;
             assert_eq!(quantize(&x, &c, &inv).unwrap()[0], q, "{z}");

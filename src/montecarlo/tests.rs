@@ -85,7 +85,7 @@ fn threads_and_shards_give_bit_identical_results() {
     let (one, _) = in_pool(1, || collect(&plan, &cfg));
     let (two, _) = in_pool(2, || collect(&plan, &cfg));
     assert_eq!(one, two, "1 vs 2 threads");
-    // The AVX2 and the portable builds of the step compute the same operations.
+    // The AVX2+FMA and the portable builds of the step compute the same operations.
     let mut portable = cfg.clone();
     portable.simd = false;
     let (p, _) = in_pool(2, || collect(&plan, &portable));
