@@ -57,6 +57,8 @@ pub struct Stage {
     pub m: [f64; 6],
     /// Gain at the stage time.
     pub k: [[f64; 6]; 3],
+    /// Gain times reference mean, K m.
+    pub km: [f64; 3],
     /// Acceleration of the reference (linearized dynamics only).
     pub am: [f64; 3],
     /// Gravity gradient at the reference, incl. centrifugal (linearized only).
@@ -86,6 +88,7 @@ pub fn interval_stages(
         Stage {
             m: std::array::from_fn(|i| x[i]),
             k: std::array::from_fn(|i| std::array::from_fn(|j| gain[(i, j)])),
+            km: std::array::from_fn(|i| (gain * x)[i]),
             am: std::array::from_fn(|i| a[i]),
             gg: std::array::from_fn(|i| std::array::from_fn(|j| g[(i, j)])),
         }
@@ -124,11 +127,13 @@ fn drift<const LIN: bool>(mu: f64, s: &Stage, x: &Soa, out: &mut Soa) {
             p[4] - s.m[4],
             p[5] - s.m[5],
         ];
+        // u = K (x - m) as K x - (K m): one fma per gain entry and no subtraction;
+        // the cancellation costs eps |K| |x|, 1e-13 of u for |x - m| ~ 1e-3.
         let mut u = [0.0; 3];
-        for (ui, ki) in u.iter_mut().zip(&s.k) {
-            let mut acc = ki[0] * d[0];
-            for j in 1..6 {
-                acc = ki[j].mul_add(d[j], acc);
+        for ((ui, ki), kmi) in u.iter_mut().zip(&s.k).zip(&s.km) {
+            let mut acc = -kmi;
+            for j in 0..6 {
+                acc = ki[j].mul_add(p[j], acc);
             }
             *ui = acc;
         }
@@ -276,6 +281,7 @@ mod tests {
         drift::<false>(model.mu, &st[0][0], &block_of(&(m + dx)), &mut with);
         let mut s0 = st[0][0];
         s0.k = [[0.0; 6]; 3];
+        s0.km = [0.0; 3];
         drift::<false>(model.mu, &s0, &block_of(&(m + dx)), &mut without);
         let u = g * dx;
         for i in 0..3 {
