@@ -10,6 +10,22 @@
 //! The plan is the open-loop plan of the paper scenario (zero gains): the engine
 //! never skips the feedback, so the cost per particle-substep is that of any plan.
 //!
+//! Measured on this 2-core AMD EPYC (Zen 1, 2.0 GHz), shared with other jobs
+//! (load average 5 to 8 during the runs, so wall times are inflated; CPU times
+//! from `perf stat` / `time -v` are the better guide):
+//! - one thread, 4000 particles x 149 x 8: 0.29 s CPU, 60 ns per particle-substep
+//!   (of which about 17 ns draw the three normal deviates); on two free cores the
+//!   paper run would take about 0.15 s at 8 substeps, 0.04 s at 2;
+//! - a million particles x 149 x 8: 73.6 s CPU (111 s wall under load), peak RSS
+//!   88.5 MB (about 87 bytes per particle: state, stream, flags).
+//!
+//! Arithmetic floor: a particle-substep costs 4 drift evaluations (8 sqrt, 8 div,
+//! about 120 fma/mul, 30 adds) and the RK4 combinations (about 40 fma, 20 adds).
+//! Measured here, `sqrtpd` and `divpd` take about 2 ns per 2-lane instruction, so
+//! the 16 of them alone cost about 16 ns per particle-substep per core; with the
+//! fma work overlapping, the floor is about 20 to 25 ns, against 43 ns for our
+//! step without the random draws.
+//!
 //! One-shot mode for wall time and peak memory of a full run:
 //! `KLGUARD_MC_ONESHOT=1000000 /usr/bin/time -v target/release/deps/montecarlo-*`
 //! runs the whole plan once with that many particles and prints the timing.

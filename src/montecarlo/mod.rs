@@ -8,6 +8,13 @@
 //! - [`engine`]: the run, streaming each node's statistics as particles reach it;
 //! - [`openloop`]: a zero-gain plan with the linearized covariance propagated by
 //!   RK4, the reference against which the engine is checked and benchmarked.
+//!
+//! Usage: `run(&plan, &chaser, r_min, &McConfig::new(4000, seed), on_node, on_progress)`
+//! calls `on_node` with each node's [`NodeReport`] (`stats`, exact `sums`, optional
+//! `snapshot`) in node order as soon as the particles reach it, then
+//! `on_progress(done, total)`, and returns a [`McSummary`]. Shards of one run
+//! (`McConfig::shard`, on one machine or many) combine exactly with
+//! [`merge_shards`] or [`NodeSums::merge`]; `NodeSums::stats` gives the merged moments.
 
 pub mod engine;
 pub mod openloop;

@@ -14,11 +14,16 @@
 //! the only stochastic error is the missing integral of W over the step, O(h^1.5)
 //! locally: strong order 1 (Euler-Maruyama's order for additive noise), with the
 //! drift at order 4 and one Gaussian per axis and step. An order-1.5 scheme would
-//! need a second Gaussian per axis for the integral of W; the convergence test in
-//! `engine` shows the splitting error already far below sampling error at 8
-//! substeps, so the extra draws would buy nothing.
+//! need a second Gaussian per axis for the integral of W; the convergence test
+//! (`montecarlo::tests`, same Brownian paths) shows that halving the step from 8
+//! to 16 substeps per interval (h = 3.1e-3 TU) moves every node's moments by under
+//! 0.3 % of their standard error at N = 2000 (1 % from 2 to 4 substeps, 2.5 % from
+//! 1 to 2: first order in h), so the extra draws would buy nothing. Because the
+//! standard error shrinks as 1/sqrt(N), larger runs need the finer step: at 8
+//! substeps the step error stays under about 7 % of the standard error up to a
+//! million particles, at 2 substeps it would reach about 25 %.
 //!
-//! Layout: particles in blocks of [`LANES`], structure of arrays ([component][lane]),
+//! Layout: particles in blocks of [`LANES`], structure of arrays (`[component][lane]`),
 //! so each line of the drift is a loop over lanes that the compiler vectorizes
 //! (sqrt and division included). No heap allocation: all temporaries are arrays on
 //! the stack. Multiply-adds are written as `f64::mul_add` (IEEE fma, one rounding):
@@ -37,7 +42,7 @@ use crate::linalg::{Mat36, Vec3, Vec6};
 /// Particles per block.
 pub const LANES: usize = 8;
 
-/// State of a block, [component][lane].
+/// State of a block, `[component][lane]`.
 pub type Soa = [[f64; LANES]; 6];
 
 /// Which drift the particles follow.
