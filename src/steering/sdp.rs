@@ -52,7 +52,7 @@ use crate::error::{Error, Result};
 use crate::linalg::{Mat3, Mat36, Mat6, Mat63, Vec6};
 use crate::steering::{FohInterval, SdpSummary};
 
-// The distribution's OpenBLAS (linked through clarabel's `sdp-openblas`).
+// The distribution's OpenBLAS (linked by build.rs for clarabel's `sdp` cones).
 extern "C" {
     fn openblas_set_num_threads(n: std::os::raw::c_int);
 }
