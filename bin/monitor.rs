@@ -327,6 +327,7 @@ fn collect(
     let mut last_announce = Instant::now();
     let mut restart_deadline: Option<(Instant, String)> = None;
     let mut force_liveness = false;
+    let mut grace_for_end: Option<Instant> = None;
     let mut truth_gave_up = false;
     loop {
         // Snapshots, statistics, then end markers: a producer sends in that order.
@@ -398,7 +399,16 @@ fn collect(
             }
         }
         if c.received() == c.n {
-            return Ending::Complete;
+            // The producer's marker (with its timing) follows its last node within
+            // microseconds; wait for it briefly, for the report's stage times only.
+            if c.ended.is_empty() && grace_for_end.is_none() {
+                grace_for_end = Some(Instant::now() + Duration::from_millis(200));
+            }
+            if !c.ended.is_empty() || grace_for_end.is_some_and(|t| Instant::now() >= t) {
+                return Ending::Complete;
+            }
+            let _ = events.wait(Duration::from_millis(20));
+            continue;
         }
         if !c.ended.is_empty() && restart_deadline.is_none() {
             return Ending::Failed(Failure::new(

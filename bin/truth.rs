@@ -175,7 +175,14 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
     eos.elapsed_seconds = elapsed;
     end_pub.send_copy(eos)?;
     events.notify(event::END_OF_STREAM)?;
-    outcome?;
+    let summary = outcome?;
+    if summary.diverged > 0 {
+        log!(
+            "{} of {} particles diverged (left the statistics from their first bad node on)",
+            summary.diverged,
+            summary.particles
+        );
+    }
     log!(
         "{sent} nodes published in {elapsed:.3} s{}",
         if undelivered > 0 {

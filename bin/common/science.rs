@@ -1,26 +1,20 @@
 //! The binaries' only door to the library's numerics: planning, the Monte Carlo, the
-//! per-node verdict and the report writers.
+//! per-node verdict and the report writers. Thin: each function calls the library and
+//! converts between its types and what the binaries pass around.
 //!
-//! The reference (corrected orbit, chaser) and the verdict are the library's.
-//! INTERIM (replaced at the merge of the SDP and Monte Carlo branches): until
-//! `steering::planner` and `montecarlo::run` land on main, `plan` puts P0 and a zero
-//! gain at every node and `simulate` runs open-loop particles, so that the plumbing
-//! can be exercised end to end. Nothing interim may survive the merge.
+//! INTERIM (until the report writers land on main): `write_report` writes report.json
+//! only, with serde_json.
 
 use std::path::Path;
 
-use anyhow::{bail, Result};
-use klguard::dynamics::Cr3bp;
-use klguard::linalg::{Mat36, Mat6, Vec3, Vec6};
-use klguard::montecarlo::NodeStats;
+use anyhow::Result;
+use klguard::linalg::Vec3;
+use klguard::montecarlo::{McConfig, McSummary, NodeStats};
 use klguard::report::Report;
-use klguard::risk::keepout::KeepOut;
 use klguard::scenario::Scenario;
-use klguard::steering::{Plan, PlanNode, SdpSummary};
+use klguard::steering::sdp::SdpOptions;
+use klguard::steering::Plan;
 use klguard::verdict::Verdict;
-use rand::SeedableRng;
-use rand_distr::{Distribution, StandardNormal};
-use rayon::prelude::*;
 
 use super::write_atomic;
 
@@ -30,46 +24,11 @@ pub struct Planned {
     pub chaser: Vec<[f64; 6]>,
 }
 
-fn rk4(m: &Cr3bp, x: &Vec6, h: f64) -> Vec6 {
-    let k1 = m.drift(x);
-    let k2 = m.drift(&(x + 0.5 * h * k1));
-    let k3 = m.drift(&(x + 0.5 * h * k2));
-    let k4 = m.drift(&(x + h * k3));
-    x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-}
-
-/// Plan the run (SPEC 3 to 5).
+/// Plan the run (SPEC 3 to 5): corrected orbit, FOH, covariance-steering SDP, and
+/// the chaser's state at each node.
 pub fn plan(s: &Scenario) -> Result<Planned> {
-    let r = klguard::dynamics::reference(s)?;
-    let nodes = r
-        .times
-        .iter()
-        .zip(&r.means)
-        .enumerate()
-        .map(|(k, (t, m))| PlanNode {
-            k,
-            t: *t,
-            mean: *m,
-            cov: s.p0(),
-            gain: Mat36::zeros(),
-        })
-        .collect();
-    let plan = Plan {
-        units: r.units,
-        mu: r.model.mu,
-        sigma_n: r.sigma_n,
-        orbit: r.orbit_summary(),
-        sdp: SdpSummary {
-            status: "Interim".into(),
-            iterations: 0,
-            objective: 0.0,
-            relaxation_gap: 0.0,
-            recursion_consistency: 0.0,
-            solve_seconds: 0.0,
-        },
-        nodes,
-    };
-    let chaser = r
+    let (plan, reference, _) = klguard::steering::planner::plan_with(s, &SdpOptions::default())?;
+    let chaser = reference
         .chaser
         .iter()
         .map(|c| std::array::from_fn(|i| c[i]))
@@ -92,86 +51,48 @@ pub struct TruthSettings {
 /// Particle positions at one node (LU).
 pub type Positions = Vec<[f64; 3]>;
 
-/// Run the Monte Carlo (SPEC 9); `on_node` is called once per node, in node order,
-/// as soon as every particle has reached it.
-#[allow(clippy::needless_range_loop)]
+/// Run the Monte Carlo (SPEC 9) on `threads` threads (the statistics do not depend
+/// on it); `on_node` is called once per node, in node order, as soon as every
+/// particle has reached it. The first error of `on_node` is returned after the run.
 pub fn simulate(
     plan: &Plan,
     chaser: &[[f64; 6]],
     r_min: f64,
     cfg: &TruthSettings,
     on_node: &mut (dyn FnMut(NodeStats, Option<Positions>) -> Result<()> + Send),
-) -> Result<()> {
-    if cfg.particles < 2 {
-        bail!("particles = {}: need at least 2", cfg.particles);
-    }
+) -> Result<McSummary> {
+    let pos: Vec<Vec3> = chaser.iter().map(|c| Vec3::new(c[0], c[1], c[2])).collect();
+    let mut mc = McConfig::new(cfg.particles, cfg.seed);
+    mc.substeps = cfg.substeps;
+    mc.snapshot_nodes = cfg.snapshot_nodes.clone();
+    mc.snapshot_cap = cfg.snapshot_cap;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(cfg.threads)
         .build()?;
-    let m = Cr3bp::new(plan.mu);
-    let p0 = plan.nodes[0].cov;
-    let l = p0
-        .cholesky()
-        .ok_or_else(|| anyhow::anyhow!("P0 not positive definite"))?
-        .l();
-    let mu0 = plan.nodes[0].mean;
-    let mut xs: Vec<Vec6> = (0..cfg.particles)
-        .map(|i| {
-            let mut rng =
-                rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(cfg.seed ^ (i as u64) << 1);
-            let z = Vec6::from_fn(|_, _| StandardNormal.sample(&mut rng));
-            mu0 + l * z
-        })
-        .collect();
-    for k in 0..plan.nodes.len() {
-        let c = chaser[k];
-        let ko = KeepOut {
-            center: Vec3::new(c[0], c[1], c[2]),
-            radius: r_min,
-        };
-        let n = xs.len() as f64;
-        let mean = xs.iter().fold(Vec6::zeros(), |a, x| a + x) / n;
-        let cov = xs.iter().fold(Mat6::zeros(), |a, x| {
-            a + (x - mean) * (x - mean).transpose()
-        }) / (n - 1.0);
-        let hs = ko.tangent_halfspace(&plan.nodes[k].mean.fixed_rows::<3>(0).into());
-        let mut vb = 0;
-        let mut vh = 0;
-        for x in &xs {
-            let r: Vec3 = x.fixed_rows::<3>(0).into();
-            vb += ko.violates_ball(&r) as u64;
-            vh += hs.is_some_and(|h| h.violates(&r)) as u64;
-        }
-        let snap = cfg.snapshot_nodes.contains(&k).then(|| {
-            xs.iter()
-                .take(cfg.snapshot_cap)
-                .map(|x| [x[0], x[1], x[2]])
-                .collect()
-        });
-        on_node(
-            NodeStats {
-                k,
-                count: xs.len() as u64,
-                mean,
-                cov,
-                violations_ball: vb,
-                violations_halfspace: vh,
-            },
-            snap,
-        )?;
-        if k + 1 < plan.nodes.len() {
-            let h = (plan.nodes[k + 1].t - plan.nodes[k].t) / cfg.substeps as f64;
-            let sub = cfg.substeps;
-            pool.install(|| {
-                xs.par_iter_mut().for_each(|x| {
-                    for _ in 0..sub {
-                        *x = rk4(&m, x, h);
+    let mut failed: Option<anyhow::Error> = None;
+    let summary = pool.install(|| {
+        klguard::montecarlo::run(
+            plan,
+            &pos,
+            r_min,
+            &mc,
+            |rep| {
+                if failed.is_none() {
+                    let snap = rep
+                        .snapshot
+                        .map(|v| v.iter().map(|p| [p[0], p[1], p[2]]).collect());
+                    if let Err(e) = on_node(rep.stats, snap) {
+                        failed = Some(e);
                     }
-                })
-            });
-        }
+                }
+            },
+            |_, _| {},
+        )
+    })?;
+    match failed {
+        Some(e) => Err(e),
+        None => Ok(summary),
     }
-    Ok(())
 }
 
 /// The per-node verdict (SPEC 6 to 8): the library's monitor.
