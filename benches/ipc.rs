@@ -9,6 +9,9 @@
 //! - `throughput/burst`: 1000 messages back to back, the receiver polls, one ack.
 //! - `throughput/notified`: the same with a notification per message (what truth does).
 //!
+//! - `pipeline/paper_4000`: the whole paper scenario through `klguard run` (three
+//!   processes: plan, Monte Carlo of 4000 particles, monitor, report), wall time.
+//!
 //! Run briefly: `cargo bench --bench ipc -- --warm-up-time 1 --measurement-time 3`.
 
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -209,5 +212,29 @@ fn throughput(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, latency, throughput);
+fn pipeline(c: &mut Criterion) {
+    let mut g = c.benchmark_group("pipeline");
+    g.sample_size(10);
+    let scenario = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/scenarios/paper-sigma5e-6.toml"
+    );
+    let dir = std::env::temp_dir().join(format!("klguard-bench-{}", std::process::id()));
+    g.bench_function("paper_4000", |b| {
+        b.iter(|| {
+            let st = std::process::Command::new(env!("CARGO_BIN_EXE_klguard"))
+                .args(["run", "--scenario", scenario, "--out"])
+                .arg(&dir)
+                .args(["--timeout", "60"])
+                .stderr(std::process::Stdio::null())
+                .status()
+                .unwrap();
+            assert!(st.success());
+        })
+    });
+    g.finish();
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+criterion_group!(benches, latency, throughput, pipeline);
 criterion_main!(benches);
