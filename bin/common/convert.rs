@@ -287,3 +287,99 @@ pub fn field_of(e: &klguard::error::Error) -> (String, String) {
         other => ("stats".to_string(), other.to_string()),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use klguard::linalg::Mat36;
+
+    const PAPER: &str = include_str!("../../scenarios/paper-sigma5e-6.toml");
+
+    fn plan(n: usize) -> Plan {
+        let s = Scenario::from_toml(PAPER, "paper").unwrap();
+        Plan {
+            units: s.units(),
+            mu: s.system.mu,
+            sigma_n: s.sigma_n(),
+            orbit: OrbitSummary {
+                x0: [0.1, 0.2, 0.3, 0.4, 0.5, 0.6],
+                vy0: 0.5,
+                period_tu: 3.7,
+                closure_error_uncorrected: 1e-7,
+                closure_error: 1e-12,
+                jacobi: 2.9,
+            },
+            sdp: SdpSummary {
+                status: "Solved".into(),
+                iterations: 12,
+                objective: 1.5e-3,
+                relaxation_gap: 1e-9,
+                recursion_consistency: 6e-10,
+                solve_seconds: 0.4,
+            },
+            nodes: (0..n)
+                .map(|k| PlanNode {
+                    k,
+                    t: k as f64 * 0.25,
+                    mean: Vec6::from_fn(|i, _| k as f64 + i as f64 / 10.0),
+                    cov: {
+                        let a = Mat6::from_fn(|i, j| ((i * 7 + j * 3 + k) % 5) as f64 * 1e-4);
+                        a * a.transpose() + Mat6::identity() * 1e-6
+                    },
+                    gain: Mat36::from_fn(|i, j| (10 * i + j) as f64 + k as f64 / 100.0),
+                })
+                .collect(),
+        }
+    }
+
+    #[test]
+    fn plan_survives_the_contract_bit_for_bit_and_row_major() {
+        let s = Scenario::from_toml(PAPER, "paper").unwrap();
+        let p = plan(150);
+        let chaser: Vec<[f64; 6]> = (0..150).map(|k| [k as f64; 6]).collect();
+        let run = RunId::new("conv").unwrap();
+        let sugg = Suggestions {
+            particles: 1000,
+            seed: 7,
+            substeps: 8,
+        };
+        let (h, m) = plan_to_messages(&run, &s, &p, &chaser, sugg, 0.5).unwrap();
+        klguard_ipc::validate::check_plan(&h, &m, &run).unwrap();
+        // Row-major: K_(1,4) sits at 6*1 + 4 = 10, and K_ij = 10 i + j + k/100.
+        assert_eq!(m[2].gain[10], 14.02);
+        assert_eq!(m[3].cov[6 * 2 + 5], p.nodes[3].cov[(2, 5)]);
+        assert_eq!(h.gamma_count as usize, s.risk.gammas.len());
+        assert_eq!(h.snapshot_count, 3);
+        assert_eq!(&h.snapshot_nodes[..3], &[0, 74, 127]);
+        let (back, ch) = plan_from_messages(&h, &m);
+        assert_eq!(back, p);
+        assert_eq!(ch, chaser);
+    }
+
+    #[test]
+    fn stats_and_flags_round_trip() {
+        let run = RunId::new("conv").unwrap();
+        let p = plan(2);
+        let st = NodeStats {
+            k: 1,
+            count: 990,
+            mean: p.nodes[1].mean,
+            cov: p.nodes[1].cov,
+            violations_ball: 3,
+            violations_halfspace: 9,
+        };
+        let m = stats_to_message(&run, 42, 1000, &st);
+        klguard_ipc::validate::check_stats(&m, &run, 2).unwrap();
+        assert_eq!(stats_from_message(&m), st);
+        // Six flags, six distinct bits.
+        let bits: u64 = ALL_FLAGS.iter().map(|f| flag_bit(*f)).fold(0, |a, b| {
+            assert_eq!(a & b, 0);
+            a | b
+        });
+        assert_eq!(bits, 0b11_1111);
+        assert_eq!(
+            flag_name(Flag::SurrogateExceedsBound),
+            "surrogate_exceeds_bound"
+        );
+    }
+}
