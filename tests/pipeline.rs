@@ -497,3 +497,160 @@ fn the_launcher_names_a_bad_scenario_field_and_starts_nothing() {
         "output directory created for a rejected scenario"
     );
 }
+
+/// A producer written against the contract by hand (this test), misbehaving on
+/// purpose: every bad message is rejected with the field it broke, counted in the
+/// report, and changes nothing else; a second producer fills the node the first one
+/// lost to an out-of-order send.
+#[test]
+fn a_misbehaving_producer_is_rejected_field_by_field() {
+    use klguard_ipc::services::event;
+    use klguard_ipc::{Endpoint, NodeStats, Role, RunId};
+
+    let dir = tempfile::tempdir().unwrap();
+    let run_id = unique_run("bad");
+    let s = scenario();
+    let s = s.to_str().unwrap();
+    let d = dir.path().to_str().unwrap();
+    let mut w = Watchdog::new(Duration::from_secs(20));
+    w.spawn(
+        "guidance",
+        GUIDANCE,
+        &["--scenario", s, "--run-id", &run_id, "--out", d],
+    );
+    w.spawn(
+        "monitor",
+        MONITOR,
+        &["--run-id", &run_id, "--scenario", s, "--out", d],
+    );
+
+    let run = RunId::new(&run_id).unwrap();
+    let ep = Endpoint::new(&run, Role::Truth).unwrap();
+    let events = ep.events().unwrap();
+    let plan_sub = ep.plan_subscriber().unwrap();
+    let stats = ep.stats_publisher().unwrap();
+    let end = ep.end_publisher().unwrap();
+    let t0 = Instant::now();
+    let nodes = loop {
+        if let Some(sample) = plan_sub.receive().unwrap() {
+            break sample.payload().to_vec();
+        }
+        assert!(t0.elapsed() < Duration::from_secs(15), "no plan");
+        events.notify(event::PLAN_REQUEST).unwrap();
+        events.wait(Duration::from_millis(100)).unwrap();
+    };
+    assert_eq!(nodes.len(), 150);
+    // The plan's own moments are valid statistics (a surrogate of zero).
+    let good = |k: usize, producer: u64| {
+        let mut m = NodeStats::zeroed();
+        m.run_id = run.to_bytes();
+        m.producer_id = producer;
+        m.k = k as u64;
+        m.particles = 1000;
+        m.count = 1000;
+        m.mean = nodes[k].mean;
+        m.cov = nodes[k].cov;
+        m
+    };
+    let send = |m: NodeStats| {
+        stats.send_copy(m).unwrap();
+        events.notify(event::STATS).unwrap();
+    };
+    send(good(0, 1));
+    send(good(1, 1));
+    send(NodeStats {
+        mean: [f64::NAN; 6],
+        ..good(2, 1)
+    });
+    send(good(2, 1));
+    send(good(2, 1));
+    let mut asym = good(3, 1);
+    // P_01 off from P_10 by 1e-3 of the scale: beyond the 1e-8 tolerance.
+    asym.cov[1] += 1e-3 * (asym.cov[0] * asym.cov[7]).sqrt();
+    send(asym);
+    send(NodeStats {
+        count: 0,
+        ..good(3, 1)
+    });
+    send(NodeStats {
+        count: 2000,
+        ..good(3, 1)
+    });
+    send(NodeStats {
+        k: 999,
+        ..good(3, 1)
+    });
+    send(NodeStats {
+        run_id: RunId::new("someone-else").unwrap().to_bytes(),
+        ..good(3, 1)
+    });
+    send(good(3, 1));
+    send(good(5, 1));
+    send(good(4, 1)); // out of order: lost for producer 1
+    send(good(4, 2)); // a second producer delivers it
+    for k in 6..150 {
+        send(good(k, 1));
+    }
+    let mut eos = klguard_ipc::EndOfStream::zeroed();
+    eos.run_id = run.to_bytes();
+    eos.producer_id = 1;
+    eos.nodes_sent = 150 + 10;
+    end.send_copy(eos).unwrap();
+    events.notify(event::END_OF_STREAM).unwrap();
+
+    for (name, st, log) in w.wait_all() {
+        assert!(st.success(), "{name} failed ({st}):\n{log}");
+    }
+    let report = check_complete_report_with_rejections(dir.path());
+    let fields: Vec<(u64, String)> = report["summary"]["rejected"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| {
+            (
+                r["k"].as_u64().unwrap(),
+                r["field"].as_str().unwrap().to_string(),
+            )
+        })
+        .collect();
+    let expected: Vec<(u64, String)> = [
+        (2, "mean[0]"),
+        (2, "k"),
+        (3, "cov[0][1]"),
+        (3, "count"),
+        (3, "count"),
+        (999, "k"),
+        (3, "run_id"),
+        (4, "k"),
+    ]
+    .iter()
+    .map(|(k, f)| (*k, f.to_string()))
+    .collect();
+    assert_eq!(fields, expected, "{}", report["summary"]["rejected"]);
+    // Every node's verdict is the one of its valid message: the surrogate of the plan's
+    // own moments is zero (to rounding) at every node, the rejected ones included.
+    for n in report["nodes"].as_array().unwrap() {
+        assert!(
+            f(&n["kld_surrogate"]).abs() < 1e-9,
+            "node {}: {}",
+            n["k"],
+            n["kld_surrogate"]
+        );
+    }
+}
+
+/// Like `check_complete_report`, but rejections are expected.
+fn check_complete_report_with_rejections(dir: &Path) -> Value {
+    let report = read_json(&dir.join("report.json"));
+    let summary = &report["summary"];
+    assert_eq!(summary["complete"], true, "{summary}");
+    assert_eq!(summary["nodes_received"], 150, "{summary}");
+    let ks: Vec<u64> = report["nodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|n| n["k"].as_u64().unwrap())
+        .collect();
+    assert_eq!(ks, (0..150).collect::<Vec<_>>());
+    report
+}

@@ -484,6 +484,7 @@ mod tests {
     use iceoryx2::port::update_connections::UpdateConnections;
 
     fn unique_run(tag: &str) -> RunId {
+        crate::init_iceoryx_logging();
         let nanos = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .unwrap()
@@ -580,5 +581,38 @@ mod tests {
             ks.push(s.k);
         }
         assert_eq!(ks, (0..200).collect::<Vec<_>>());
+    }
+
+    /// A peer built against another layout version cannot even open the service:
+    /// iceoryx2 compares the type name (same size and alignment here).
+    #[test]
+    fn another_layout_version_cannot_connect() {
+        #[derive(Debug, Clone, Copy, ZeroCopySend)]
+        #[type_name("klguard::NodeStats::v2")]
+        #[repr(C)]
+        struct NodeStatsV2 {
+            bytes: [u64; 56],
+        }
+        assert_eq!(
+            core::mem::size_of::<NodeStatsV2>(),
+            core::mem::size_of::<NodeStats>()
+        );
+        let run = unique_run("ver");
+        let ep = Endpoint::new(&run, Role::Truth).unwrap();
+        let _ours = ep.stats_publisher().unwrap();
+        let name = ServiceName::new(&service_name(&run, leaf::STATS)).unwrap();
+        let theirs = ep
+            .node()
+            .service_builder(&name)
+            .publish_subscribe::<NodeStatsV2>()
+            .history_size(qos::STREAM_DEPTH)
+            .subscriber_max_buffer_size(qos::STREAM_DEPTH)
+            .enable_safe_overflow(false)
+            .max_publishers(qos::MAX_PUBLISHERS)
+            .max_subscribers(qos::MAX_SUBSCRIBERS)
+            .max_nodes(qos::MAX_NODES)
+            .open_or_create();
+        let e = format!("{:?}", theirs.err().expect("a v2 peer must not connect"));
+        assert!(e.contains("IncompatibleTypes"), "{e}");
     }
 }
