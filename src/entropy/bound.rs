@@ -23,7 +23,9 @@
 //!   dP/dt = (A + B K(t)) P + P (A + B K(t))^T + G G^T with K(t) interpolated linearly
 //!   between the node gains (the truth model's realization of the plan, SPEC 9); the
 //!   rate is evaluated along (mu(t), P(t)) and the Rbar ODE integrated with the same
-//!   RK4 steps (classical RK4 on the coupled system, `substeps` per interval).
+//!   RK4 steps (classical RK4 on the coupled system, `substeps` per interval; the
+//!   step is [`crate::steering::closed_loop::rk4_step`], shared with the causal
+//!   closed-loop covariance).
 //!
 //! For a constant rate a the ODE has a closed form in s = sqrt(Rbar): 2 s ds/dt =
 //! a (1 + c s) integrates to a t / 2 = (s - s0)/c - ln((1 + c s)/(1 + c s0))/c^2,
@@ -32,6 +34,7 @@
 use crate::dynamics::Cr3bp;
 use crate::error::{Error, Result};
 use crate::linalg::{Mat3, Mat6, Vec3, Vec6};
+use crate::steering::closed_loop::rk4_step;
 use crate::steering::Plan;
 
 /// sum_{i=4..6} [ tr(H^i P)^2 + 2 tr((H^i P)^2) ] at the reference mean.
@@ -136,29 +139,6 @@ impl BoundTable {
     }
 }
 
-/// Closed-loop drift of (mean, P) at time fraction tau of an interval.
-#[inline]
-fn lyapunov_rhs(
-    model: &Cr3bp,
-    mean: &Vec6,
-    p: &Mat6,
-    gain: &crate::linalg::Mat36,
-    q_v: f64,
-) -> (Vec6, Mat6) {
-    let mut a = model.jacobian(mean);
-    for i in 0..3 {
-        for j in 0..6 {
-            a[(i + 3, j)] += gain[(i, j)];
-        }
-    }
-    let ap = a * p;
-    let mut dp = ap + ap.transpose();
-    for i in 3..6 {
-        dp[(i, i)] += q_v;
-    }
-    (model.drift(mean), dp)
-}
-
 fn check_inputs(plan: &Plan, gammas: &[f64], r0: f64, substeps: usize) -> Result<()> {
     if plan.nodes.len() < 2 {
         return Err(Error::input(
@@ -254,27 +234,14 @@ pub fn bound_table(plan: &Plan, gammas: &[f64], r0: f64, substeps: usize) -> Res
         let h = dt / substeps as f64;
         let mut mean = a.mean;
         let mut p = a.cov;
-        let gain_at = |tau: f64| a.gain + (b.gain - a.gain) * tau;
         for j in 0..substeps {
-            let tau0 = j as f64 / substeps as f64;
-            let taum = (j as f64 + 0.5) / substeps as f64;
-            let tau1 = (j as f64 + 1.0) / substeps as f64;
-            let r1 = rate(&model, &mean, &p, s);
-            let (dm1, dp1) = lyapunov_rhs(&model, &mean, &p, &gain_at(tau0), q_v);
-            let (m2, p2) = (mean + 0.5 * h * dm1, p + 0.5 * h * dp1);
-            let r2 = rate(&model, &m2, &p2, s);
-            let (dm2, dp2) = lyapunov_rhs(&model, &m2, &p2, &gain_at(taum), q_v);
-            let (m3, p3) = (mean + 0.5 * h * dm2, p + 0.5 * h * dp2);
-            let r3 = rate(&model, &m3, &p3, s);
-            let (dm3, dp3) = lyapunov_rhs(&model, &m3, &p3, &gain_at(taum), q_v);
-            let (m4, p4) = (mean + h * dm3, p + h * dp3);
-            let r4 = rate(&model, &m4, &p4, s);
-            let (dm4, dp4) = lyapunov_rhs(&model, &m4, &p4, &gain_at(tau1), q_v);
+            let st = rk4_step(&model, q_v, &a.gain, &b.gain, j, substeps, &mean, &p, h);
+            let r = st.stages.map(|(m, c)| rate(&model, &m, &c, s));
             for (g, rb) in rbar.iter_mut().enumerate() {
-                *rb = rbar_rk4_step(*rb, h, [r1, r2, r3, r4], cs[g]);
+                *rb = rbar_rk4_step(*rb, h, r, cs[g]);
             }
-            mean += h / 6.0 * (dm1 + 2.0 * dm2 + 2.0 * dm3 + dm4);
-            p += h / 6.0 * (dp1 + 2.0 * dp2 + 2.0 * dp3 + dp4);
+            mean = st.mean;
+            p = st.cov;
         }
         for g in 0..gammas.len() {
             fine[g][k + 1] = rbar[g];
