@@ -9,9 +9,28 @@ use super::NodeSums;
 use crate::dynamics::Cr3bp;
 use crate::linalg::{Mat36, Mat6, Vec3};
 use crate::scenario::Scenario;
+use crate::steering::closed_loop;
+use crate::steering::planner::plan_with;
+use crate::steering::sdp::SdpOptions;
 use crate::steering::Plan;
 
 const PAPER: &str = include_str!("../../scenarios/paper-sigma5e-6.toml");
+
+/// The real plan of the paper scenario (sigma = 5e-6), its chaser positions, keep-out
+/// radius and Monte Carlo substeps, solved once for all the tests that need it.
+fn real_plan() -> &'static (Plan, Vec<Vec3>, f64, usize) {
+    static PLAN: std::sync::OnceLock<(Plan, Vec<Vec3>, f64, usize)> = std::sync::OnceLock::new();
+    PLAN.get_or_init(|| {
+        let sc = Scenario::from_toml(PAPER, "paper").unwrap();
+        let (plan, r, _) = plan_with(&sc, &SdpOptions::default()).unwrap();
+        let chaser = r
+            .chaser
+            .iter()
+            .map(|c| Vec3::new(c[0], c[1], c[2]))
+            .collect();
+        (plan, chaser, sc.keep_out_lu(), sc.montecarlo.substeps)
+    })
+}
 
 fn paper_plan(substeps: usize) -> Plan {
     let sc = Scenario::from_toml(PAPER, "paper").unwrap();
@@ -49,11 +68,20 @@ fn with_gains(mut plan: Plan) -> Plan {
 
 fn collect(plan: &Plan, cfg: &McConfig) -> (Vec<NodeReport>, super::McSummary) {
     let (c, r) = chaser(plan);
+    collect_with(plan, &c, r, cfg)
+}
+
+fn collect_with(
+    plan: &Plan,
+    c: &[Vec3],
+    r: f64,
+    cfg: &McConfig,
+) -> (Vec<NodeReport>, super::McSummary) {
     let mut out = Vec::new();
     let mut progress = Vec::new();
     let s = run(
         plan,
-        &c,
+        c,
         r,
         cfg,
         |r| out.push(r),
@@ -138,35 +166,55 @@ fn max_z(
     (zm, zc)
 }
 
-#[test]
-fn halving_the_step_changes_the_moments_far_less_than_sampling_error() {
-    // Same Brownian paths: 8 substeps whose increments are the sums of two draws,
-    // against 16 substeps of one draw each. Nonlinear dynamics with feedback.
-    let plan = with_gains(paper_plan(8));
-    let mut coarse = McConfig::new(2000, 7);
+/// Max step-halving change on the real plan, nonlinear dynamics, same Brownian paths:
+/// `s` substeps whose increments are the sums of two draws against `2 s` substeps of
+/// one draw each, in standard errors of the finer run.
+fn halving_change(n: usize, seed: u64, s: usize) -> ((f64, f64), Vec<NodeReport>) {
+    let (plan, c, r_min, _) = real_plan();
+    let mut coarse = McConfig::new(n, seed);
+    coarse.substeps = s;
     coarse.brownian_refine = 2;
     let mut fine = coarse.clone();
-    fine.substeps = 16;
+    fine.substeps = 2 * s;
     fine.brownian_refine = 1;
-    let (c, _) = collect(&plan, &coarse);
-    let (f, _) = collect(&plan, &fine);
-    let (zm, zc) = max_z(
-        &c,
+    let (a, _) = collect_with(plan, c, *r_min, &coarse);
+    let (f, _) = collect_with(plan, c, *r_min, &fine);
+    let z = max_z(
+        &a,
         |k| (f[k].stats.mean, f[k].stats.cov),
         |k| f[k].stats.cov,
     );
-    // "Far less": under 2 % of a standard error anywhere over the 150 nodes (measured:
-    // 0.15 % for the means, 0.3 % for the covariances; 1 % at 2 against 4 substeps,
-    // 2.5 % at 1 against 2, i.e. first order in h, as the scheme's strong order).
-    eprintln!("halving: means {zm} SE, cov {zc} SE");
+    (z, f)
+}
+
+#[test]
+fn halving_the_scenario_step_changes_the_moments_far_less_than_sampling_error() {
+    // The scenario's step (4 substeps per interval) on the real plan of the paper
+    // scenario, N = 4000 as in the paper.
+    let (plan, c, r_min, substeps) = real_plan();
+    let ((zm, zc), f) = halving_change(4000, 7, *substeps);
+    // "Far less": under 5 % of a standard error at every node (measured at 4 -> 8
+    // substeps: 0.5 % for the means, 1.0 % for the covariances; see the scenario files).
+    eprintln!(
+        "halving {substeps} -> {}: means {zm} SE, cov {zc} SE",
+        2 * substeps
+    );
     assert!(
-        zm < 0.02 && zc < 0.02,
+        zm < 0.05 && zc < 0.05,
         "step halving moved means by {zm} SE, covariances by {zc} SE"
     );
+    // The comparison sees the step error: one halving coarser it is larger (first
+    // order in h; measured 2.0 % and 3.6 % at 2 -> 4 substeps).
+    let ((cm, cc), _) = halving_change(4000, 7, substeps / 2);
+    eprintln!(
+        "halving {} -> {substeps}: means {cm} SE, cov {cc} SE",
+        substeps / 2
+    );
+    assert!(cm > 1.5 * zm && cc > 1.5 * zc, "{cm} {cc} vs {zm} {zc}");
     // And the check can fail: different seeds differ by order one standard error.
-    let mut other = fine.clone();
-    other.seed = 8;
-    let (o, _) = collect(&plan, &other);
+    let mut other = McConfig::new(4000, 8);
+    other.substeps = 2 * substeps;
+    let (o, _) = collect_with(plan, c, *r_min, &other);
     let (om, oc) = max_z(
         &o,
         |k| (f[k].stats.mean, f[k].stats.cov),
@@ -180,8 +228,9 @@ fn halving_the_step_changes_the_moments_far_less_than_sampling_error() {
 }
 
 /// The covariance the discrete scheme itself propagates under the linearized
-/// dynamics with zero gains: per substep d' = R (d + g/2) + g/2, R the RK4
-/// propagator of d' = A(mu(t)) d with the reference's stage values, cov g = Q h.
+/// dynamics: per substep d' = R (d + g/2) + g/2, R the RK4 propagator of
+/// d' = (A(mu(t)) + B K(t)) d with the reference's and the gain's stage values,
+/// cov g = Q h.
 fn scheme_covariance(plan: &Plan, substeps: usize) -> Vec<Mat6> {
     let model = Cr3bp::new(plan.mu);
     let mut q = Mat6::zeros();
@@ -199,7 +248,13 @@ fn scheme_covariance(plan: &Plan, substeps: usize) -> Vec<Mat6> {
         );
         for s in &st {
             let a: [Mat6; 4] = std::array::from_fn(|j| {
-                model.jacobian(&crate::linalg::Vec6::from_column_slice(&s[j].m))
+                let mut a = model.jacobian(&crate::linalg::Vec6::from_column_slice(&s[j].m));
+                for r in 0..3 {
+                    for c in 0..6 {
+                        a[(3 + r, c)] += s[j].k[r][c];
+                    }
+                }
+                a
             });
             let k1 = a[0];
             let k2 = a[1] * (i6 + k1 * (0.5 * h));
@@ -249,6 +304,81 @@ fn linearized_monte_carlo_reproduces_the_planned_covariances() {
     eprintln!("linearized: means {zm} SE, cov {zc} SE");
     assert!(zm < 5.0, "means off the plan by {zm} SE");
     assert!(zc < 5.0 + mismatch, "covariances off the plan by {zc} SE");
+    // Not suspiciously good either: real sampling noise shows up.
+    assert!(zc > 1.0 && zm > 1.0);
+}
+
+/// Largest |a - b| / se over nodes and entries, se the Wishart standard error for
+/// N = `n` draws from the plan's P_k.
+fn max_cov_se(plan: &Plan, a: &[Mat6], b: &[Mat6], n: f64) -> f64 {
+    let mut z = 0.0f64;
+    for (k, node) in plan.nodes.iter().enumerate() {
+        let p = node.cov;
+        for i in 0..6 {
+            for j in 0..6 {
+                let se = ((p[(i, i)] * p[(j, j)] + p[(i, j)] * p[(i, j)]) / (n - 1.0)).sqrt();
+                z = z.max((a[k][(i, j)] - b[k][(i, j)]).abs() / se);
+            }
+        }
+    }
+    z
+}
+
+#[test]
+fn linearized_monte_carlo_on_the_real_plan_reproduces_the_causal_covariance() {
+    // SPEC 9's consistency check on the guidance plan. Three covariances:
+    // - P_k(SDP), the plan's, which assumes the first-order-hold control between
+    //   u_k = K_k (x_k - mu_k) and u_{k+1};
+    // - P_k(causal), what the realizable u = K(t)(x - mu(t)) gives under the
+    //   linearized dynamics (closed-loop Lyapunov ODE, `steering::closed_loop`);
+    // - P_k(scheme), what the engine's discrete step propagates exactly.
+    let (plan, c, r_min, substeps) = real_plan();
+    let n = 4000usize;
+    let causal = closed_loop::covariances(plan, 32).unwrap();
+    let scheme = scheme_covariance(plan, *substeps);
+    let sdp: Vec<Mat6> = plan.nodes.iter().map(|nd| nd.cov).collect();
+
+    // The discretization mismatch, quantified (also in relative Frobenius norm:
+    // 1.5e-3, and 3.6e-3 for sigma = 1e-6, where it is 0.35 SE).
+    let (rel, at) = closed_loop::relative_mismatch(plan, &causal).unwrap();
+    let mismatch = max_cov_se(plan, &causal, &sdp, n as f64);
+    let step = max_cov_se(plan, &scheme, &causal, n as f64);
+    eprintln!(
+        "causal vs SDP: {rel:e} relative (node {at}), {mismatch} SE; scheme vs causal {step} SE"
+    );
+    // Real but below the sampling error of 4000 particles (0.21 SE measured); the
+    // engine's own step error is far smaller still.
+    assert!(mismatch > 0.02 && mismatch < 1.0, "{mismatch} SE");
+    assert!(step < 0.01, "scheme vs closed-loop ODE: {step} SE");
+    // Deterministically, the engine's scheme realizes the causal policy, not the
+    // first-order hold: it is 100 times closer to P(causal) than to P(SDP).
+    let off = max_cov_se(plan, &scheme, &sdp, n as f64);
+    assert!(
+        step < 0.05 * off,
+        "scheme: {step} SE from causal, {off} SE from SDP"
+    );
+
+    let mut cfg = McConfig::new(n, 2027);
+    cfg.substeps = *substeps;
+    cfg.dynamics = Dynamics::Linearized;
+    let (mc, _) = collect_with(plan, c, *r_min, &cfg);
+    // Sampling error only: each entry within 5 standard errors (3150 correlated
+    // comparisons; even independent ones exceed 5 SE with p < 2e-3) of the causal
+    // covariance, plus the scheme's step error.
+    let (zm, zc) = max_z(&mc, |k| (plan.nodes[k].mean, causal[k]), |k| causal[k]);
+    eprintln!("linearized vs causal: means {zm} SE, cov {zc} SE");
+    assert!(zm < 5.0, "means off the reference by {zm} SE");
+    assert!(
+        zc < 5.0 + step,
+        "covariances off the causal ones by {zc} SE"
+    );
+    // And of the plan's, within sampling error plus the quantified mismatch.
+    let (_, zs) = max_z(&mc, |k| (plan.nodes[k].mean, sdp[k]), |k| sdp[k]);
+    eprintln!("linearized vs SDP: cov {zs} SE");
+    assert!(
+        zs < 5.0 + step + mismatch,
+        "covariances off the plan by {zs} SE"
+    );
     // Not suspiciously good either: real sampling noise shows up.
     assert!(zc > 1.0 && zm > 1.0);
 }
