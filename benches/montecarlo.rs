@@ -1,9 +1,9 @@
 //! Speed of the Monte Carlo truth engine (SPEC 9, issue 4).
 //!
 //! - `paper_4000`: the paper's run, 4000 particles over the 149 intervals of the
-//!   150-node plan, 8 RK4 substeps per interval (the converged step), nonlinear
-//!   dynamics; and the same at 2 substeps (within 1 % of a standard error of the
-//!   halved step at N = 2000, but not for larger N).
+//!   150-node plan, nonlinear dynamics, at the scenario's step (4 RK4 substeps per
+//!   interval: halving it moves every node's moments by about 1 % of their standard
+//!   error at N = 4000 on the real plan, `examples/mc_step_check.rs`) and at 8.
 //! - `million_9_intervals`: a million particles over the first 9 intervals, the
 //!   per-particle-substep cost at scale (a full run is 149/9 times this).
 //!
@@ -75,7 +75,11 @@ fn bench(c: &mut Criterion) {
     let (plan, chaser, r_min) = setup();
     let mut g = c.benchmark_group("paper_4000");
     g.sample_size(10);
-    for substeps in [8usize, 2] {
+    let scenario_substeps = Scenario::from_toml(PAPER, "paper")
+        .expect("the paper scenario parses")
+        .montecarlo
+        .substeps;
+    for substeps in [scenario_substeps, 8] {
         let mut cfg = McConfig::new(4000, 20261213);
         cfg.substeps = substeps;
         g.throughput(Throughput::Elements((4000 * 149 * substeps) as u64));

@@ -14,14 +14,24 @@
 //! the only stochastic error is the missing integral of W over the step, O(h^1.5)
 //! locally: strong order 1 (Euler-Maruyama's order for additive noise), with the
 //! drift at order 4 and one Gaussian per axis and step. An order-1.5 scheme would
-//! need a second Gaussian per axis for the integral of W; the convergence test
-//! (`montecarlo::tests`, same Brownian paths) shows that halving the step from 8
-//! to 16 substeps per interval (h = 3.1e-3 TU) moves every node's moments by under
-//! 0.3 % of their standard error at N = 2000 (1 % from 2 to 4 substeps, 2.5 % from
-//! 1 to 2: first order in h), so the extra draws would buy nothing. Because the
-//! standard error shrinks as 1/sqrt(N), larger runs need the finer step: at 8
-//! substeps the step error stays under about 7 % of the standard error up to a
-//! million particles, at 2 substeps it would reach about 25 %.
+//! need a second Gaussian per axis for the integral of W; the convergence
+//! measurement (`examples/mc_step_check.rs`: real plan, nonlinear dynamics, same
+//! Brownian paths, paper scenario sigma = 5e-6) shows the extra draws would buy
+//! nothing: halving the step moves every node's moments by at most, in standard
+//! errors at N = 4000 (means, covariances),
+//!
+//! ```text
+//! substeps   1 -> 2    2 -> 4    4 -> 8    8 -> 16
+//! N = 4000   1.8, 5.9  2.0, 3.6  0.5, 1.0  0.3, 0.4   (% of SE)
+//! N = 64000  1.9, 8.7  1.1, 3.2  0.4, 1.3  0.3, 0.5
+//! ```
+//!
+//! The scenarios use 4 substeps per interval (h = 6.3e-3 TU; the test
+//! `halving_the_scenario_step_changes_the_moments_far_less_than_sampling_error`
+//! asserts it). The standard error shrinks as 1/sqrt(N) but the change, mostly the
+//! particles' own pathwise error, barely grows with N (4 -> 8: 2.1 % at N = 256000),
+//! so 4 substeps stay under about 5 % of a standard error up to a million particles
+//! (16 % if all of the change at N = 4000 were a bias, which the larger runs rule out).
 //!
 //! Layout: particles in blocks of [`LANES`], structure of arrays (`[component][lane]`),
 //! so each line of the drift is a loop over lanes that the compiler vectorizes
