@@ -16,6 +16,12 @@
 //! - one thread, 4000 particles x 149 x 8: 0.29 s CPU, 60 ns per particle-substep
 //!   (of which about 17 ns draw the three normal deviates); on two free cores the
 //!   paper run would take about 0.15 s at 8 substeps, 0.04 s at 2;
+//! - at the scenarios' 4 substeps (one thread, `KLGUARD_MC_SUBSTEPS`, CPU time):
+//!   1, 2, 4, 8 substeps cost 0.07, 0.10, 0.16, 0.28 s, i.e. 0.03 s per substep
+//!   plus 0.04 s of particle setup and node tallies (about 65 ns per particle and
+//!   node, a quarter of the 4-substep run); on two free cores the converged paper
+//!   run thus takes about 0.08 s, within the 0.1 s target (criterion wall times at
+//!   load average 8.7: 193 ms at 4 substeps, 329 ms at 8);
 //! - a million particles x 149 x 8: 73.6 s CPU (111 s wall under load), peak RSS
 //!   88.5 MB (about 87 bytes per particle: state, stream, flags).
 //!
@@ -28,7 +34,8 @@
 //!
 //! One-shot mode for wall time and peak memory of a full run:
 //! `KLGUARD_MC_ONESHOT=1000000 /usr/bin/time -v target/release/deps/montecarlo-*`
-//! runs the whole plan once with that many particles and prints the timing.
+//! runs the whole plan once with that many particles and prints the timing
+//! (`KLGUARD_MC_SUBSTEPS=4` sets the step, default 8).
 
 use std::hint::black_box;
 use std::time::Instant;
@@ -107,12 +114,17 @@ fn main() {
         .and_then(|v| v.parse().ok())
     {
         let (plan, chaser, r_min) = setup();
-        let cfg = McConfig::new(n, 20261213);
+        let mut cfg = McConfig::new(n, 20261213);
+        cfg.substeps = std::env::var("KLGUARD_MC_SUBSTEPS")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(cfg.substeps);
         let t = Instant::now();
         let ps = once(&plan, &chaser, r_min, &cfg);
         let s = t.elapsed().as_secs_f64();
         println!(
-            "{n} particles, 149 intervals x 8 substeps: {s:.3} s, {:.1} ns per particle-substep ({} threads)",
+            "{n} particles, 149 intervals x {} substeps: {s:.3} s, {:.1} ns per particle-substep ({} threads)",
+            cfg.substeps,
             s * 1e9 / ps as f64,
             rayon::current_num_threads()
         );
