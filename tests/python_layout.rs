@@ -1,0 +1,281 @@
+//! The Python mirrors of the IPC contract (`examples/python_truth/klguard_contract.py`)
+//! agree with the Rust crate `klguard-ipc`: iceoryx2 type names, sizes, alignments,
+//! every field's offset, size and type, the byte image of a message filled field by
+//! field on both sides, and the QoS constants, event ids and names that decide whether
+//! a Python peer can open the Rust side's services at all.
+//!
+//! The Python side is run as a subprocess (`KLGUARD_PYTHON`, default `python3`, with
+//! iceoryx2 0.10 and numpy) that prints its view as JSON.
+
+mod python_support;
+
+use std::mem::{align_of, offset_of, size_of, size_of_val};
+use std::process::Command;
+
+use iceoryx2::prelude::ZeroCopySend;
+use klguard_ipc::messages::{self, EndOfStream, NodeStats, PlanHeader, PlanNode, Verdict};
+use klguard_ipc::runid::{RUN_ID_BYTES, RUN_ID_MAX};
+use klguard_ipc::services::{event, leaf, node_name, qos, service_name};
+use klguard_ipc::{Role, RunId};
+use serde_json::{json, Value};
+
+/// A value that both sides can fill deterministically from (field index, element
+/// index), so that equal byte images mean equal field placement.
+trait Fill {
+    fn fill(&mut self, field: usize, element: &mut usize);
+}
+
+impl Fill for u8 {
+    fn fill(&mut self, field: usize, element: &mut usize) {
+        *self = ((field * 7 + *element) % 251) as u8;
+        *element += 1;
+    }
+}
+
+impl Fill for u64 {
+    fn fill(&mut self, field: usize, element: &mut usize) {
+        *self = (field as u64) << 40 | (*element as u64) << 8 | 0xA5;
+        *element += 1;
+    }
+}
+
+impl Fill for f64 {
+    fn fill(&mut self, field: usize, element: &mut usize) {
+        *self = field as f64 + *element as f64 / 64.0 + 0.5;
+        *element += 1;
+    }
+}
+
+impl<T: Fill, const N: usize> Fill for [T; N] {
+    fn fill(&mut self, field: usize, element: &mut usize) {
+        for x in self.iter_mut() {
+            x.fill(field, element);
+        }
+    }
+}
+
+fn type_of<T>(_: &T) -> &'static str {
+    std::any::type_name::<T>()
+}
+
+fn bytes_of<T>(v: &T) -> String {
+    // SAFETY: the payloads are repr(C) without padding (checked below: the field
+    // sizes add up to the struct size), so every byte is initialized.
+    let b = unsafe { std::slice::from_raw_parts(v as *const T as *const u8, size_of::<T>()) };
+    b.iter().map(|x| format!("{x:02x}")).collect()
+}
+
+/// The Rust view of one payload: type name, size, alignment, fields, filled image.
+macro_rules! layout {
+    ($t:ty; $($f:ident),+ $(,)?) => {{
+        let mut z = <$t>::zeroed();
+        let mut fields = Vec::new();
+        let mut index = 0usize;
+        $(
+            z.$f.fill(index, &mut 0);
+            fields.push(json!({
+                "name": stringify!($f),
+                "offset": offset_of!($t, $f),
+                "size": size_of_val(&z.$f),
+                "type": type_of(&z.$f),
+            }));
+            index += 1;
+        )+
+        let _ = index;
+        // SAFETY: type_name only returns the static name given in #[type_name].
+        let name = unsafe { <$t as ZeroCopySend>::type_name() };
+        let total: usize = fields.iter().map(|f| f["size"].as_u64().unwrap() as usize).sum();
+        assert_eq!(
+            total,
+            size_of::<$t>(),
+            "{}: the fields listed in this test do not cover the struct (a field was added?)",
+            stringify!($t)
+        );
+        (
+            stringify!($t),
+            json!({
+                "type_name": name,
+                "size": size_of::<$t>(),
+                "align": align_of::<$t>(),
+                "fields": fields,
+            }),
+            bytes_of(&z),
+        )
+    }};
+}
+
+fn rust_layouts() -> Vec<(&'static str, Value, String)> {
+    vec![
+        layout!(PlanHeader; run_id, scenario_digest, node_count, gamma_count, gammas, mu,
+            sigma_n, lu_km, tu_s, vu_km_s, keep_out_lu, tolerance, r0, particles, seed,
+            substeps, orbit_x0, orbit_vy0, orbit_period_tu, orbit_closure_error_uncorrected,
+            orbit_closure_error, orbit_jacobi, sdp_status, sdp_iterations, sdp_objective,
+            sdp_relaxation_gap, sdp_recursion_consistency, sdp_solve_seconds, plan_seconds),
+        layout!(PlanNode; run_id, k, t, mean, cov, gain, chaser),
+        layout!(NodeStats; run_id, producer_id, k, particles, count, violations_ball,
+            violations_halfspace, mean, cov),
+        layout!(EndOfStream; run_id, producer_id, nodes_sent, status, elapsed_seconds),
+        layout!(Verdict; run_id, k, t, gamma_count, flags, kld_bound, kld_bound_fine,
+            kld_surrogate, kld_floor, kld_threshold, risk_nominal_halfspace, risk_nominal_ball,
+            risk_surrogate_ball, risk_empirical, risk_empirical_ci, risk_bound_ball,
+            lambda_star_ball, risk_bound_halfspace),
+    ]
+}
+
+/// The Python side fills each field with the same rule as [`Fill`], by name.
+const PY_SNIPPET: &str = r#"
+import ctypes, json, sys
+sys.path.insert(0, sys.argv[1])
+import klguard_contract as kc
+
+def fill(obj, t):
+    for fi, (name, ft) in enumerate(t._fields_):
+        base = ft._type_ if issubclass(ft, ctypes.Array) else ft
+        n = ft._length_ if issubclass(ft, ctypes.Array) else 1
+        if base is ctypes.c_uint8:
+            vals = [(fi * 7 + j) % 251 for j in range(n)]
+        elif base is ctypes.c_uint64:
+            vals = [(fi << 40) | (j << 8) | 0xA5 for j in range(n)]
+        else:
+            vals = [fi + j / 64.0 + 0.5 for j in range(n)]
+        if n == 1:
+            setattr(obj, name, vals[0])
+        else:
+            getattr(obj, name)[:] = vals
+
+out = kc.layout()
+images = {}
+for t in kc.PAYLOADS:
+    v = t()
+    fill(v, t)
+    images[t.__name__] = bytes(v).hex()
+out["images"] = images
+print(json.dumps(out))
+"#;
+
+fn python_view() -> Value {
+    let py = python_support::require();
+    let out = Command::new(&py)
+        .arg("-c")
+        .arg(PY_SNIPPET)
+        .arg(python_support::example_dir())
+        .output()
+        .expect("run the Python layout snippet");
+    assert!(
+        out.status.success(),
+        "the Python layout snippet failed ({}): {}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!(
+            "the Python layout snippet printed no JSON ({e}): {}",
+            String::from_utf8_lossy(&out.stdout)
+        )
+    })
+}
+
+#[test]
+fn python_and_rust_payload_layouts_agree() {
+    let py = python_view();
+    let layouts = rust_layouts();
+    assert_eq!(
+        py["types"].as_object().unwrap().len(),
+        layouts.len(),
+        "Python mirrors {:?}",
+        py["types"].as_object().unwrap().keys().collect::<Vec<_>>()
+    );
+    for (name, rust, image) in &layouts {
+        let p = &py["types"][name];
+        assert!(p.is_object(), "klguard_contract.py has no mirror of {name}");
+        for key in ["type_name", "size", "align"] {
+            assert_eq!(p[key], rust[key], "{name}: {key} differs (Python vs Rust)");
+        }
+        let (pf, rf) = (
+            p["fields"].as_array().unwrap(),
+            rust["fields"].as_array().unwrap(),
+        );
+        for (i, r) in rf.iter().enumerate() {
+            assert_eq!(
+                pf.get(i),
+                Some(r),
+                "{name}: field {i} differs (Python vs Rust)"
+            );
+        }
+        assert_eq!(
+            pf.len(),
+            rf.len(),
+            "{name}: Python has extra fields {:?}",
+            &pf[rf.len()..]
+        );
+        assert_eq!(
+            py["images"][name].as_str(),
+            Some(image.as_str()),
+            "{name}: the byte image of a message filled field by field differs"
+        );
+    }
+}
+
+#[test]
+fn python_and_rust_qos_names_and_constants_agree() {
+    let py = python_view();
+    let q = &py["qos"];
+    let rust_qos = json!({
+        "PLAN_HISTORY": qos::PLAN_HISTORY,
+        "PLAN_BUFFER": qos::PLAN_BUFFER,
+        "STREAM_DEPTH": qos::STREAM_DEPTH,
+        "END_DEPTH": qos::END_DEPTH,
+        "MAX_PUBLISHERS": qos::MAX_PUBLISHERS,
+        "MAX_SUBSCRIBERS": qos::MAX_SUBSCRIBERS,
+        "MAX_NODES": qos::MAX_NODES,
+        "MAX_NOTIFIERS": qos::MAX_NOTIFIERS,
+        "MAX_LISTENERS": qos::MAX_LISTENERS,
+        "BACKPRESSURE_TIMEOUT_S": qos::BACKPRESSURE_TIMEOUT.as_secs_f64(),
+        "LIVENESS_PERIOD_S": qos::LIVENESS_PERIOD.as_secs_f64(),
+    });
+    assert_eq!(*q, rust_qos, "QoS differs (Python vs Rust)");
+    let rust_events = json!({
+        "PLAN_PUBLISHED": event::PLAN_PUBLISHED,
+        "PLAN_REQUEST": event::PLAN_REQUEST,
+        "STATS_SUBSCRIBED": event::STATS_SUBSCRIBED,
+        "STATS": event::STATS,
+        "END_OF_STREAM": event::END_OF_STREAM,
+        "VERDICT": event::VERDICT,
+        "RUN_OVER": event::RUN_OVER,
+        "PEER_DIED": event::PEER_DIED,
+        "MAX": event::MAX,
+    });
+    assert_eq!(
+        py["events"], rust_events,
+        "event ids differ (Python vs Rust)"
+    );
+    assert_eq!(py["run_id_bytes"], json!(RUN_ID_BYTES));
+    assert_eq!(py["run_id_max"], json!(RUN_ID_MAX));
+    assert_eq!(py["max_gammas"], json!(messages::MAX_GAMMAS));
+    assert_eq!(py["status_bytes"], json!(messages::STATUS_BYTES));
+    assert_eq!(
+        py["eos"],
+        json!({"complete": messages::EOS_COMPLETE, "aborted": messages::EOS_ABORTED})
+    );
+    let run = RunId::new("RUN").unwrap();
+    for l in [
+        leaf::PLAN,
+        leaf::STATS,
+        leaf::END,
+        leaf::VERDICT,
+        leaf::EVENTS,
+    ] {
+        assert_eq!(
+            py["service_names"][l].as_str(),
+            Some(service_name(&run, l).as_str()),
+            "service name of `{l}`"
+        );
+    }
+    for r in [Role::Guidance, Role::Truth, Role::Monitor, Role::Launcher] {
+        assert_eq!(
+            py["node_names"][r.as_str()].as_str(),
+            Some(node_name(&run, r).as_str()),
+            "node name of {r:?}"
+        );
+    }
+}

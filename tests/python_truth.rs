@@ -1,0 +1,352 @@
+//! The Python truth simulator (`examples/python_truth/truth_sim.py`) in place of
+//! klguard-truth: the real klguard-guidance and klguard-monitor binaries, the paper
+//! scenario, 1000 particles, every process under a watchdog.
+//!
+//! The Python simulator starts first, so it creates the run's services and the Rust
+//! processes must open them (which iceoryx2 refuses unless the Python side's type
+//! names, sizes and QoS are exactly the Rust ones); the monitor comes next and
+//! guidance last (the plan reaches two late subscribers).
+//!
+//! Independent check of the numbers: the same scenario is run with the Rust
+//! klguard-truth, and the two Monte Carlo implementations (different integrator code,
+//! different random streams) must agree within sampling error. The surrogate KLD of
+//! N particles is, to first order, a scaled noncentral chi-square: 2 N R_MC ~
+//! chi'^2(k = n + n(n+1)/2 = 27, lambda = 2 N R) for a true Gaussian divergence R,
+//! so its standard deviation is sqrt(2 (k + 2 lambda)) / (2 N) (0.0037 nats at R = 0
+//! and N = 1000; its mean is the floor k/(2N) = 0.0135). Two independent runs differ
+//! by sqrt(2) times that; the test allows 5 of those standard deviations, with R
+//! taken (conservatively) as the larger of the two estimates, both for the average
+//! over the nodes (correlated in time, so no credit is taken for averaging) and for
+//! the largest node value.
+
+mod python_support;
+
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+const SCENARIO: &str = "scenarios/paper-sigma5e-6.toml";
+const PARTICLES: u64 = 1000;
+/// Longest a whole pipeline may take before the watchdog kills it.
+const WATCHDOG: Duration = Duration::from_secs(90);
+/// Timeouts handed to the processes themselves (all shorter than the watchdog).
+const PROCESS_TIMEOUT_S: &str = "40";
+
+struct Proc {
+    name: &'static str,
+    child: Child,
+    log: PathBuf,
+    status: Option<ExitStatus>,
+}
+
+fn spawn(name: &'static str, mut cmd: Command, dir: &Path) -> Proc {
+    let log = dir.join(format!("{name}.log"));
+    let f = File::create(&log).expect("create log file");
+    cmd.stdout(Stdio::from(f.try_clone().unwrap()))
+        .stderr(Stdio::from(f))
+        .stdin(Stdio::null());
+    let child = cmd
+        .spawn()
+        .unwrap_or_else(|e| panic!("cannot start {name}: {e}"));
+    Proc {
+        name,
+        child,
+        log,
+        status: None,
+    }
+}
+
+fn logs(procs: &[Proc]) -> String {
+    procs
+        .iter()
+        .map(|p| {
+            format!(
+                "--- {} ({:?}):\n{}",
+                p.name,
+                p.status,
+                std::fs::read_to_string(&p.log).unwrap_or_default()
+            )
+        })
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+fn kill_all(procs: &mut [Proc]) {
+    for p in procs.iter_mut().filter(|p| p.status.is_none()) {
+        let _ = p.child.kill();
+        p.status = p.child.wait().ok();
+    }
+}
+
+/// Wait until every process has exited; past `deadline` kill them all and fail.
+fn wait_all(procs: &mut [Proc], deadline: Instant) {
+    loop {
+        for p in procs.iter_mut().filter(|p| p.status.is_none()) {
+            p.status = p.child.try_wait().expect("wait for a child");
+        }
+        if procs.iter().all(|p| p.status.is_some()) {
+            return;
+        }
+        if Instant::now() >= deadline {
+            kill_all(procs);
+            panic!(
+                "watchdog: the run did not finish in {WATCHDOG:?}\n{}",
+                logs(procs)
+            );
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Block until `line` appears in a process's log (or it exits, or the deadline).
+fn wait_for_log(procs: &mut [Proc], i: usize, line: &str, deadline: Instant) {
+    loop {
+        if std::fs::read_to_string(&procs[i].log).is_ok_and(|s| s.contains(line)) {
+            return;
+        }
+        if let Some(st) = procs[i].child.try_wait().expect("wait for a child") {
+            procs[i].status = Some(st);
+            kill_all(procs);
+            panic!(
+                "{} exited before logging `{line}`\n{}",
+                procs[i].name,
+                logs(procs)
+            );
+        }
+        if Instant::now() >= deadline {
+            kill_all(procs);
+            panic!(
+                "watchdog: {} never logged `{line}`\n{}",
+                procs[i].name,
+                logs(procs)
+            );
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn unique_run(tag: &str) -> String {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .subsec_nanos();
+    format!("{tag}-{}-{nanos}", std::process::id())
+}
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn guidance(run: &str, out: &Path) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_klguard-guidance"));
+    c.arg("--scenario")
+        .arg(root().join(SCENARIO))
+        .args(["--run-id", run, "--linger", PROCESS_TIMEOUT_S])
+        .arg("--out")
+        .arg(out);
+    c
+}
+
+fn monitor(run: &str, out: &Path) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_klguard-monitor"));
+    c.arg("--scenario")
+        .arg(root().join(SCENARIO))
+        .args(["--run-id", run, "--timeout", PROCESS_TIMEOUT_S])
+        .arg("--out")
+        .arg(out);
+    c
+}
+
+enum Truth {
+    Python(String),
+    Rust,
+}
+
+/// One run of the three processes; the monitor's report.
+fn run_pipeline(truth: Truth, tag: &str, dir: &Path) -> Value {
+    let run = unique_run(tag);
+    let deadline = Instant::now() + WATCHDOG;
+    let mut procs = Vec::new();
+    match truth {
+        Truth::Python(py) => {
+            let mut c = Command::new(py);
+            c.arg(python_support::example_dir().join("truth_sim.py"))
+                .args(["--run-id", &run, "--timeout", PROCESS_TIMEOUT_S])
+                .args(["--particles", &PARTICLES.to_string()]);
+            procs.push(spawn("python-truth", c, dir));
+            // Its services exist once it says it waits for the plan.
+            wait_for_log(&mut procs, 0, "waiting for the plan", deadline);
+            procs.push(spawn("monitor", monitor(&run, dir), dir));
+            procs.push(spawn("guidance", guidance(&run, dir), dir));
+        }
+        Truth::Rust => {
+            procs.push(spawn("guidance", guidance(&run, dir), dir));
+            procs.push(spawn("monitor", monitor(&run, dir), dir));
+            let mut c = Command::new(env!("CARGO_BIN_EXE_klguard-truth"));
+            c.args(["--run-id", &run, "--timeout", PROCESS_TIMEOUT_S])
+                .args(["--particles", &PARTICLES.to_string()]);
+            procs.push(spawn("rust-truth", c, dir));
+        }
+    }
+    wait_all(&mut procs, deadline);
+    for p in &procs {
+        assert!(
+            p.status.is_some_and(|s| s.success()),
+            "{} failed\n{}",
+            p.name,
+            logs(&procs)
+        );
+    }
+    let text = std::fs::read_to_string(dir.join("report.json"))
+        .unwrap_or_else(|e| panic!("no report.json ({e})\n{}", logs(&procs)));
+    serde_json::from_str(&text).expect("report.json is JSON")
+}
+
+fn num(v: &Value, key: &str, k: usize) -> f64 {
+    v[key]
+        .as_f64()
+        .unwrap_or_else(|| panic!("node {k}: `{key}` is not a number: {}", v[key]))
+}
+
+/// Complete, every node once and in order, all numbers sane; the per-node surrogate
+/// KLDs and floors.
+fn check_report(r: &Value, label: &str) -> (Vec<f64>, Vec<f64>) {
+    let s = &r["summary"];
+    let nodes = r["nodes"].as_array().expect("nodes");
+    let expected = s["nodes_expected"].as_u64().expect("nodes_expected") as usize;
+    assert_eq!(expected, 150, "{label}: the paper scenario has 150 nodes");
+    assert_eq!(
+        s["nodes_received"].as_u64(),
+        Some(expected as u64),
+        "{label}: {s}"
+    );
+    assert_eq!(s["complete"], Value::Bool(true), "{label}: {s}");
+    assert_eq!(
+        s["missing_nodes"].as_array().map(Vec::len),
+        Some(0),
+        "{label}: {s}"
+    );
+    assert_eq!(
+        s["rejected"].as_array().map(Vec::len),
+        Some(0),
+        "{label}: {s}"
+    );
+    assert_eq!(nodes.len(), expected, "{label}");
+    let gammas = r["gammas"].as_array().expect("gammas").len();
+    let (mut kld, mut floor) = (Vec::new(), Vec::new());
+    let mut t_prev = f64::NEG_INFINITY;
+    for (k, n) in nodes.iter().enumerate() {
+        assert_eq!(
+            n["k"].as_u64(),
+            Some(k as u64),
+            "{label}: nodes out of order"
+        );
+        let t = num(n, "t_tu", k);
+        assert!(t > t_prev, "{label}: node {k} time {t} after {t_prev}");
+        t_prev = t;
+        let d = num(n, "kld_surrogate", k);
+        // A Kullback-Leibler divergence is >= 0; the estimator is too (it is the exact
+        // divergence between two Gaussians).
+        assert!(
+            d.is_finite() && d >= 0.0,
+            "{label}: node {k}: kld_surrogate {d}"
+        );
+        kld.push(d);
+        floor.push(num(n, "kld_floor", k));
+        for key in [
+            "risk_nominal_halfspace",
+            "risk_nominal_ball",
+            "risk_surrogate_ball",
+            "risk_empirical",
+        ] {
+            let p = num(n, key, k);
+            assert!((0.0..=1.0).contains(&p), "{label}: node {k}: {key} = {p}");
+        }
+        // Every particle survives the paper scenario, so the empirical risk is a count
+        // out of PARTICLES.
+        let hits = num(n, "risk_empirical", k) * PARTICLES as f64;
+        assert!(
+            (hits - hits.round()).abs() < 1e-6,
+            "{label}: node {k}: risk_empirical {} is not a count out of {PARTICLES}",
+            n["risk_empirical"]
+        );
+        for key in ["risk_bound_ball", "risk_bound_halfspace"] {
+            let v = n[key]
+                .as_array()
+                .unwrap_or_else(|| panic!("node {k}: {key}"));
+            assert_eq!(v.len(), gammas, "{label}: node {k}: {key} per gamma");
+            for (g, p) in v.iter().enumerate() {
+                let p = p.as_f64().unwrap_or(f64::NAN);
+                assert!(
+                    (0.0..=1.0).contains(&p),
+                    "{label}: node {k}: {key}[{g}] = {p}"
+                );
+            }
+        }
+        let b = n["kld_bound"].as_array().expect("kld_bound");
+        assert_eq!(b.len(), gammas, "{label}: node {k}: kld_bound per gamma");
+        assert!(
+            b.iter()
+                .all(|x| x.as_f64().is_some_and(|x| x.is_finite() && x >= 0.0)),
+            "{label}: node {k}: kld_bound {b:?}"
+        );
+    }
+    (kld, floor)
+}
+
+/// Five standard deviations of the difference of two independent surrogate-KLD
+/// estimates of divergence `r` from PARTICLES particles (see the module docs).
+fn tolerance(r: f64) -> f64 {
+    let n = PARTICLES as f64;
+    let k = 27.0;
+    let lambda = 2.0 * n * r;
+    5.0 * 2f64.sqrt() * (2.0 * (k + 2.0 * lambda)).sqrt() / (2.0 * n)
+}
+
+fn mean(v: &[f64]) -> f64 {
+    v.iter().sum::<f64>() / v.len() as f64
+}
+
+#[test]
+fn python_truth_replaces_klguard_truth_on_the_paper_scenario() {
+    let py = python_support::require();
+    let dir_py = tempfile::tempdir().unwrap();
+    let dir_rs = tempfile::tempdir().unwrap();
+    let report_py = run_pipeline(Truth::Python(py), "pytruth", dir_py.path());
+    let (kld_py, floor_py) = check_report(&report_py, "python truth");
+    let report_rs = run_pipeline(Truth::Rust, "rstruth", dir_rs.path());
+    let (kld_rs, _) = check_report(&report_rs, "rust truth");
+
+    // Sampling floor of the estimator for 1000 particles, from SPEC 8's formula.
+    let floor = (6.0 + 21.0) / (2.0 * PARTICLES as f64);
+    assert!(
+        floor_py.iter().all(|f| (f - floor).abs() < 1e-3 * floor),
+        "kld_floor {:?} vs (n + n(n+1)/2)/(2N) = {floor}",
+        &floor_py[..3]
+    );
+    let (m_py, m_rs) = (mean(&kld_py), mean(&kld_rs));
+    let max_rs = kld_rs.iter().cloned().fold(0.0, f64::max);
+    let (k_max, max_py) = kld_py
+        .iter()
+        .cloned()
+        .enumerate()
+        .fold((0, 0.0), |a, (k, v)| if v > a.1 { (k, v) } else { a });
+    eprintln!(
+        "surrogate KLD, mean over nodes: python {m_py:.4e}, rust {m_rs:.4e}; \
+         max: python {max_py:.4e} (node {k_max}), rust {max_rs:.4e}; floor {floor:.4e}"
+    );
+    let tol_mean = tolerance(m_py.max(m_rs));
+    assert!(
+        (m_py - m_rs).abs() <= tol_mean,
+        "node-averaged surrogate KLD: python {m_py:e} vs rust {m_rs:e} (allowed {tol_mean:e})"
+    );
+    let tol_max = tolerance(max_py.max(max_rs));
+    assert!(
+        (max_py - max_rs).abs() <= tol_max,
+        "largest surrogate KLD: python {max_py:e} (node {k_max}) vs rust {max_rs:e} \
+         (allowed {tol_max:e})"
+    );
+}
