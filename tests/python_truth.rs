@@ -74,6 +74,16 @@ fn logs(procs: &[Proc]) -> String {
         .join("\n")
 }
 
+/// The processes of one run, killed when this drops (a failed assertion included), so
+/// no test leaves a process behind.
+struct Procs(Vec<Proc>);
+
+impl Drop for Procs {
+    fn drop(&mut self) {
+        kill_all(&mut self.0);
+    }
+}
+
 fn kill_all(procs: &mut [Proc]) {
     for p in procs.iter_mut().filter(|p| p.status.is_none()) {
         let _ = p.child.kill();
@@ -161,26 +171,42 @@ fn monitor(run: &str, out: &Path) -> Command {
 }
 
 enum Truth {
+    /// The Python simulator first, then the monitor, then guidance.
     Python(String),
+    /// Guidance and the Python simulator; the monitor only once the simulator has
+    /// published every node (it must get the stream from history).
+    PythonLateMonitor(String),
+    /// klguard-truth, started with the others.
     Rust,
+}
+
+fn python_truth(py: &str, run: &str) -> Command {
+    let mut c = Command::new(py);
+    c.arg(python_support::example_dir().join("truth_sim.py"))
+        .args(["--run-id", run, "--timeout", PROCESS_TIMEOUT_S])
+        .args(["--particles", &PARTICLES.to_string()]);
+    c
 }
 
 /// One run of the three processes; the monitor's report.
 fn run_pipeline(truth: Truth, tag: &str, dir: &Path) -> Value {
     let run = unique_run(tag);
     let deadline = Instant::now() + WATCHDOG;
-    let mut procs = Vec::new();
+    let mut guard = Procs(Vec::new());
+    let procs = &mut guard.0;
     match truth {
         Truth::Python(py) => {
-            let mut c = Command::new(py);
-            c.arg(python_support::example_dir().join("truth_sim.py"))
-                .args(["--run-id", &run, "--timeout", PROCESS_TIMEOUT_S])
-                .args(["--particles", &PARTICLES.to_string()]);
-            procs.push(spawn("python-truth", c, dir));
+            procs.push(spawn("python-truth", python_truth(&py, &run), dir));
             // Its services exist once it says it waits for the plan.
-            wait_for_log(&mut procs, 0, "waiting for the plan", deadline);
+            wait_for_log(procs, 0, "waiting for the plan", deadline);
             procs.push(spawn("monitor", monitor(&run, dir), dir));
             procs.push(spawn("guidance", guidance(&run, dir), dir));
+        }
+        Truth::PythonLateMonitor(py) => {
+            procs.push(spawn("guidance", guidance(&run, dir), dir));
+            procs.push(spawn("python-truth", python_truth(&py, &run), dir));
+            wait_for_log(procs, 1, "nodes published", deadline);
+            procs.push(spawn("monitor", monitor(&run, dir), dir));
         }
         Truth::Rust => {
             procs.push(spawn("guidance", guidance(&run, dir), dir));
@@ -191,17 +217,17 @@ fn run_pipeline(truth: Truth, tag: &str, dir: &Path) -> Value {
             procs.push(spawn("rust-truth", c, dir));
         }
     }
-    wait_all(&mut procs, deadline);
-    for p in &procs {
+    wait_all(procs, deadline);
+    for p in procs.iter() {
         assert!(
             p.status.is_some_and(|s| s.success()),
             "{} failed\n{}",
             p.name,
-            logs(&procs)
+            logs(procs)
         );
     }
     let text = std::fs::read_to_string(dir.join("report.json"))
-        .unwrap_or_else(|e| panic!("no report.json ({e})\n{}", logs(&procs)));
+        .unwrap_or_else(|e| panic!("no report.json ({e})\n{}", logs(procs)));
     serde_json::from_str(&text).expect("report.json is JSON")
 }
 
@@ -320,13 +346,9 @@ fn python_truth_replaces_klguard_truth_on_the_paper_scenario() {
     let report_rs = run_pipeline(Truth::Rust, "rstruth", dir_rs.path());
     let (kld_rs, _) = check_report(&report_rs, "rust truth");
 
-    // Sampling floor of the estimator for 1000 particles, from SPEC 8's formula.
+    // Sampling floor of the estimator for 1000 particles, SPEC 8's approximation
+    // (the monitor's exact value differs by O(1/N^2): under 2% at N = 1000).
     let floor = (6.0 + 21.0) / (2.0 * PARTICLES as f64);
-    assert!(
-        floor_py.iter().all(|f| (f - floor).abs() < 1e-3 * floor),
-        "kld_floor {:?} vs (n + n(n+1)/2)/(2N) = {floor}",
-        &floor_py[..3]
-    );
     let (m_py, m_rs) = (mean(&kld_py), mean(&kld_rs));
     let max_rs = kld_rs.iter().cloned().fold(0.0, f64::max);
     let (k_max, max_py) = kld_py
@@ -338,6 +360,11 @@ fn python_truth_replaces_klguard_truth_on_the_paper_scenario() {
         "surrogate KLD, mean over nodes: python {m_py:.4e}, rust {m_rs:.4e}; \
          max: python {max_py:.4e} (node {k_max}), rust {max_rs:.4e}; floor {floor:.4e}"
     );
+    assert!(
+        floor_py.iter().all(|f| (f - floor).abs() < 0.02 * floor),
+        "kld_floor {:?} is not the floor of {PARTICLES} particles, (n + n(n+1)/2)/(2N) = {floor}",
+        &floor_py[..3]
+    );
     let tol_mean = tolerance(m_py.max(m_rs));
     assert!(
         (m_py - m_rs).abs() <= tol_mean,
@@ -348,5 +375,30 @@ fn python_truth_replaces_klguard_truth_on_the_paper_scenario() {
         (max_py - max_rs).abs() <= tol_max,
         "largest surrogate KLD: python {max_py:e} (node {k_max}) vs rust {max_rs:e} \
          (allowed {tol_max:e})"
+    );
+}
+
+/// A monitor that subscribes after the Python simulator has sent its whole stream
+/// still gets every node: the simulator re-delivers its history when the monitor
+/// announces itself (STATS_SUBSCRIBED), as the contract requires of a producer.
+#[test]
+fn a_late_monitor_gets_the_python_stream_from_history() {
+    let py = python_support::require();
+    let dir = tempfile::tempdir().unwrap();
+    let report = run_pipeline(Truth::PythonLateMonitor(py), "pylate", dir.path());
+    let (kld, floor) = check_report(&report, "late monitor");
+    // The stream is the Python one: floors of 1000 particles, and a surrogate KLD of
+    // the same size as in the other test (the floor's order, not the open-loop
+    // thousands of a simulator that ignored the gains).
+    let f = (6.0 + 21.0) / (2.0 * PARTICLES as f64);
+    assert!(
+        floor.iter().all(|x| (x - f).abs() < 0.02 * f),
+        "kld_floor {:?}",
+        &floor[..3]
+    );
+    assert!(
+        kld.iter().all(|d| *d < 1.0),
+        "surrogate KLD up to {:e}",
+        kld.iter().cloned().fold(0.0, f64::max)
     );
 }
