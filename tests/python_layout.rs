@@ -16,7 +16,7 @@ use iceoryx2::prelude::ZeroCopySend;
 use klguard_ipc::messages::{self, EndOfStream, NodeStats, PlanHeader, PlanNode, Verdict};
 use klguard_ipc::runid::{RUN_ID_BYTES, RUN_ID_MAX};
 use klguard_ipc::services::{event, leaf, node_name, qos, service_name};
-use klguard_ipc::{Role, RunId};
+use klguard_ipc::{validate, Role, RunId};
 use serde_json::{json, Value};
 
 /// A value that both sides can fill deterministically from (field index, element
@@ -253,6 +253,7 @@ fn python_and_rust_qos_names_and_constants_agree() {
     assert_eq!(py["run_id_max"], json!(RUN_ID_MAX));
     assert_eq!(py["max_gammas"], json!(messages::MAX_GAMMAS));
     assert_eq!(py["status_bytes"], json!(messages::STATUS_BYTES));
+    assert_eq!(py["min_count"], json!(validate::MIN_COUNT));
     assert_eq!(
         py["eos"],
         json!({"complete": messages::EOS_COMPLETE, "aborted": messages::EOS_ABORTED})
