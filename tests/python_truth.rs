@@ -18,6 +18,12 @@
 //! taken (conservatively) as the larger of the two estimates, both for the average
 //! over the nodes (correlated in time, so no credit is taken for averaging) and for
 //! the largest node value.
+//!
+//! Measured (seeds 1 to 4, 1000 particles, sigma = 5e-6): node-averaged surrogate KLD
+//! 0.038 to 0.048 (Python) and 0.043 to 0.057 (Rust), largest node value 0.11 to 0.17
+//! near perilune for both; the allowance at R = 0.05 is 0.07 for the average. A
+//! simulator whose noise is 30% too strong gives an average of 0.28 and fails (allowed
+//! 0.17 there); one that ignores the gains gives thousands.
 
 mod python_support;
 
@@ -388,8 +394,8 @@ fn a_late_monitor_gets_the_python_stream_from_history() {
     let report = run_pipeline(Truth::PythonLateMonitor(py), "pylate", dir.path());
     let (kld, floor) = check_report(&report, "late monitor");
     // The stream is the Python one: floors of 1000 particles, and a surrogate KLD of
-    // the same size as in the other test (the floor's order, not the open-loop
-    // thousands of a simulator that ignored the gains).
+    // the size measured in the other test (largest node value 0.11 to 0.17 for both
+    // simulators), far below a nat; a simulator that ignored the gains gives thousands.
     let f = (6.0 + 21.0) / (2.0 * PARTICLES as f64);
     assert!(
         floor.iter().all(|x| (x - f).abs() < 0.02 * f),
