@@ -13,7 +13,9 @@ use std::mem::{align_of, offset_of, size_of, size_of_val};
 use std::process::Command;
 
 use iceoryx2::prelude::ZeroCopySend;
-use klguard_ipc::messages::{self, EndOfStream, NodeStats, PlanHeader, PlanNode, Verdict};
+use klguard_ipc::messages::{
+    self, EndOfStream, NodeStats, PlanHeader, PlanNode, SnapshotHeader, SnapshotPoint, Verdict,
+};
 use klguard_ipc::runid::{RUN_ID_BYTES, RUN_ID_MAX};
 use klguard_ipc::services::{event, leaf, node_name, qos, service_name};
 use klguard_ipc::{validate, Role, RunId};
@@ -68,7 +70,9 @@ fn bytes_of<T>(v: &T) -> String {
 /// The Rust view of one payload: type name, size, alignment, fields, filled image.
 macro_rules! layout {
     ($t:ty; $($f:ident),+ $(,)?) => {{
-        let mut z = <$t>::zeroed();
+        // SAFETY: every payload field is an integer, a float or an array of them, for
+        // which all-zero bytes are a valid value.
+        let mut z: $t = unsafe { core::mem::zeroed() };
         let mut fields = Vec::new();
         let mut index = 0usize;
         $(
@@ -110,11 +114,14 @@ fn rust_layouts() -> Vec<(&'static str, Value, String)> {
             sigma_n, lu_km, tu_s, vu_km_s, keep_out_lu, tolerance, r0, particles, seed,
             substeps, orbit_x0, orbit_vy0, orbit_period_tu, orbit_closure_error_uncorrected,
             orbit_closure_error, orbit_jacobi, sdp_status, sdp_iterations, sdp_objective,
-            sdp_relaxation_gap, sdp_recursion_consistency, sdp_solve_seconds, plan_seconds),
+            sdp_relaxation_gap, sdp_recursion_consistency, sdp_solve_seconds, plan_seconds,
+            snapshot_count, snapshot_nodes, snapshot_cap),
         layout!(PlanNode; run_id, k, t, mean, cov, gain, chaser),
         layout!(NodeStats; run_id, producer_id, k, particles, count, violations_ball,
             violations_halfspace, mean, cov),
         layout!(EndOfStream; run_id, producer_id, nodes_sent, status, elapsed_seconds),
+        layout!(SnapshotHeader; run_id, producer_id, k, count),
+        layout!(SnapshotPoint; r),
         layout!(Verdict; run_id, k, t, gamma_count, flags, kld_bound, kld_bound_fine,
             kld_surrogate, kld_floor, kld_threshold, risk_nominal_halfspace, risk_nominal_ball,
             risk_surrogate_ball, risk_empirical, risk_empirical_ci, risk_bound_ball,
@@ -225,6 +232,7 @@ fn python_and_rust_qos_names_and_constants_agree() {
         "PLAN_BUFFER": qos::PLAN_BUFFER,
         "STREAM_DEPTH": qos::STREAM_DEPTH,
         "END_DEPTH": qos::END_DEPTH,
+        "SNAPSHOT_DEPTH": qos::SNAPSHOT_DEPTH,
         "MAX_PUBLISHERS": qos::MAX_PUBLISHERS,
         "MAX_SUBSCRIBERS": qos::MAX_SUBSCRIBERS,
         "MAX_NODES": qos::MAX_NODES,
@@ -252,6 +260,7 @@ fn python_and_rust_qos_names_and_constants_agree() {
     assert_eq!(py["run_id_bytes"], json!(RUN_ID_BYTES));
     assert_eq!(py["run_id_max"], json!(RUN_ID_MAX));
     assert_eq!(py["max_gammas"], json!(messages::MAX_GAMMAS));
+    assert_eq!(py["max_snapshots"], json!(messages::MAX_SNAPSHOTS));
     assert_eq!(py["status_bytes"], json!(messages::STATUS_BYTES));
     assert_eq!(py["min_count"], json!(validate::MIN_COUNT));
     assert_eq!(
@@ -264,6 +273,7 @@ fn python_and_rust_qos_names_and_constants_agree() {
         leaf::STATS,
         leaf::END,
         leaf::VERDICT,
+        leaf::SNAPSHOT,
         leaf::EVENTS,
     ] {
         assert_eq!(

@@ -3,7 +3,7 @@
 Everything a Python peer of a klguard run needs to talk to the Rust processes over
 iceoryx2 (PyPI package ``iceoryx2`` 0.10):
 
-- the five payload types, ``ctypes.Structure`` mirrors of the ``#[repr(C)]`` Rust
+- the payload types, ``ctypes.Structure`` mirrors of the ``#[repr(C)]`` Rust
   structs in ``ipc/src/messages.rs``, field for field, each with a ``type_name()``
   classmethod returning the versioned iceoryx2 type name of the Rust side (iceoryx2
   compares type name, size and alignment; the name carries the layout version because
@@ -38,6 +38,7 @@ RUN_ID_BYTES = 64
 RUN_ID_MAX = 48
 MAX_GAMMAS = 16
 STATUS_BYTES = 32
+MAX_SNAPSHOTS = 8
 
 u8 = ctypes.c_uint8
 u64 = ctypes.c_uint64
@@ -97,6 +98,9 @@ class PlanHeader(_Payload):
         ("sdp_recursion_consistency", f64),
         ("sdp_solve_seconds", f64),
         ("plan_seconds", f64),
+        ("snapshot_count", u64),
+        ("snapshot_nodes", _arr(u64, MAX_SNAPSHOTS)),
+        ("snapshot_cap", u64),
     ]
 
 
@@ -145,6 +149,25 @@ class EndOfStream(_Payload):
     ]
 
 
+class SnapshotHeader(_Payload):
+    """User header of a snapshot sample (payload: the slice of ``SnapshotPoint``)."""
+
+    TYPE_NAME = "klguard::SnapshotHeader::v1"
+    _fields_ = [
+        ("run_id", _arr(u8, RUN_ID_BYTES)),
+        ("producer_id", u64),
+        ("k", u64),
+        ("count", u64),
+    ]
+
+
+class SnapshotPoint(_Payload):
+    """One particle's position at a snapshot node (LU, rotating frame, barycentric)."""
+
+    TYPE_NAME = "klguard::SnapshotPoint::v1"
+    _fields_ = [("r", _arr(f64, 3))]
+
+
 class Verdict(_Payload):
     """The monitor's verdict at one node."""
 
@@ -171,7 +194,7 @@ class Verdict(_Payload):
     ]
 
 
-PAYLOADS = (PlanHeader, PlanNode, NodeStats, EndOfStream, Verdict)
+PAYLOADS = (PlanHeader, PlanNode, NodeStats, EndOfStream, SnapshotHeader, SnapshotPoint, Verdict)
 
 # Fewest particles a NodeStats may count (a nonsingular 6x6 sample covariance needs 7).
 MIN_COUNT = 7
@@ -186,6 +209,7 @@ LEAF_PLAN = "plan"
 LEAF_STATS = "stats"
 LEAF_END = "end"
 LEAF_VERDICT = "verdict"
+LEAF_SNAPSHOT = "snapshot"
 LEAF_EVENTS = "events"
 
 ROLE_GUIDANCE = "guidance"
@@ -216,6 +240,7 @@ class Qos:
     PLAN_BUFFER = 1
     STREAM_DEPTH = 1024
     END_DEPTH = 8
+    SNAPSHOT_DEPTH = MAX_SNAPSHOTS
     MAX_PUBLISHERS = 4
     MAX_SUBSCRIBERS = 4
     MAX_NODES = 16
@@ -328,6 +353,20 @@ class Endpoint:
     def verdict_service(self) -> Any:
         return self._stream_service(LEAF_VERDICT, Verdict, Qos.STREAM_DEPTH)
 
+    def snapshot_service(self) -> Any:
+        return (
+            self._builder(LEAF_SNAPSHOT)
+            .publish_subscribe(iox2.Slice[SnapshotPoint])
+            .user_header(SnapshotHeader)
+            .history_size(Qos.SNAPSHOT_DEPTH)
+            .subscriber_max_buffer_size(Qos.SNAPSHOT_DEPTH)
+            .enable_safe_overflow(False)
+            .max_publishers(Qos.MAX_PUBLISHERS)
+            .max_subscribers(Qos.MAX_SUBSCRIBERS)
+            .max_nodes(Qos.MAX_NODES)
+            .open_or_create()
+        )
+
     def events_service(self) -> Any:
         return (
             self._builder(LEAF_EVENTS)
@@ -367,6 +406,17 @@ class Endpoint:
 
     def end_publisher(self) -> Any:
         return self._stream_publisher(self.end_service())
+
+    def snapshot_publisher(self, cap: int) -> Any:
+        """Sized for ``cap`` points per snapshot (grows by powers of two if needed)."""
+        return (
+            self.snapshot_service()
+            .publisher_builder()
+            .initial_max_slice_len(max(cap, 1))
+            .allocation_strategy(iox2.AllocationStrategy.PowerOfTwo)
+            .backpressure_strategy(iox2.BackpressureStrategy.DiscardData)
+            .create()
+        )
 
     def events(self) -> "Events":
         f = self.events_service()
@@ -452,10 +502,14 @@ def layout() -> Dict[str, Any]:
         "run_id_bytes": RUN_ID_BYTES,
         "run_id_max": RUN_ID_MAX,
         "max_gammas": MAX_GAMMAS,
+        "max_snapshots": MAX_SNAPSHOTS,
         "status_bytes": STATUS_BYTES,
         "eos": {"complete": EOS_COMPLETE, "aborted": EOS_ABORTED},
         "min_count": MIN_COUNT,
-        "service_names": {leaf: service_name("RUN", leaf) for leaf in (LEAF_PLAN, LEAF_STATS, LEAF_END, LEAF_VERDICT, LEAF_EVENTS)},
+        "service_names": {
+            leaf: service_name("RUN", leaf)
+            for leaf in (LEAF_PLAN, LEAF_STATS, LEAF_END, LEAF_VERDICT, LEAF_SNAPSHOT, LEAF_EVENTS)
+        },
         "node_names": {r: node_name("RUN", r) for r in (ROLE_GUIDANCE, ROLE_TRUTH, ROLE_MONITOR, ROLE_LAUNCHER)},
     }
 

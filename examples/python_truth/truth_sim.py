@@ -28,6 +28,9 @@ Numerics (vectorized across particles with NumPy; state array (6, particles + 1)
   the plan's mean, violated when (-n).r > -(n.r_c + r_min); none when mu_r = r_c.
 - Divergence: a particle whose state becomes non-finite, or leaves 2^20 planned
   standard deviations, stops contributing (count drops below particles).
+- Snapshots: at the nodes the plan header asks for, the positions of the first
+  ``snapshot_cap`` live particles go out on ``klguard/<run-id>/snapshot`` before that
+  node's statistics (for the figures).
 - Randomness: one NumPy PCG64 stream from ``--seed`` (default: the plan's suggestion);
   reproducible for a given seed and particle count, not bit-identical to the Rust one.
 
@@ -147,6 +150,14 @@ def plan_from_sample(sample, run_bytes: bytes) -> Plan:
         raise _contract_error(None, "particles", f"{h.particles} must be >= 2")
     if h.substeps < 1:
         raise _contract_error(None, "substeps", "0 must be >= 1")
+    if h.snapshot_count > kc.MAX_SNAPSHOTS:
+        raise _contract_error(None, "snapshot_count", f"{h.snapshot_count} must be at most {kc.MAX_SNAPSHOTS}")
+    snaps = list(h.snapshot_nodes[: h.snapshot_count])
+    for i, k in enumerate(snaps):
+        if k >= count or (i > 0 and k <= snaps[i - 1]):
+            raise _contract_error(None, f"snapshot_nodes[{i}]", f"{k} must be a node index, increasing")
+    if snaps and h.snapshot_cap == 0:
+        raise _contract_error(None, "snapshot_cap", "0 must be >= 1")
 
     t = np.empty(count)
     mean = np.empty((count, 6))
@@ -291,10 +302,10 @@ def simulate(
     particles: int,
     seed: int,
     substeps: int,
-    on_node: Callable[[Stats], None],
+    on_node: Callable[[Stats, np.ndarray], None],
 ) -> float:
-    """Run the Monte Carlo; call ``on_node`` once per node, in order, as soon as every
-    particle has reached it. Returns the largest distance between the reference
+    """Run the Monte Carlo; call ``on_node(stats, particles)`` once per node, in order,
+    as soon as every particle has reached it (``particles``: the live states, 6 x n). Returns the largest distance between the reference
     integrated over an interval and the plan's mean at its end (a check that the
     plan's means lie on the natural orbit the truth integrates)."""
     rng = np.random.Generator(np.random.PCG64(seed))
@@ -322,7 +333,7 @@ def simulate(
                     EXIT_FAILURE,
                     f"node {k}: {P.shape[1]} particles left, fewer than {kc.MIN_COUNT} (diverged)",
                 )
-            on_node(node_stats(plan, k, P))
+            on_node(node_stats(plan, k, P), P)
             if k + 1 == plan.n:
                 break
             h = (plan.t[k + 1] - plan.t[k]) / substeps
@@ -356,6 +367,21 @@ def stats_message(run_bytes: bytes, producer_id: int, particles: int, s: Stats) 
     m.mean[:] = s.mean.tolist()
     m.cov[:] = s.cov.ravel().tolist()
     return m
+
+
+def send_snapshot(publisher, run_bytes: bytes, producer_id: int, k: int, r: np.ndarray) -> int:
+    """Publish particle positions r (n x 3, LU) of node k; the number of subscribers
+    reached."""
+    n = r.shape[0]
+    sample = publisher.loan_slice_uninit(n)
+    hdr = sample.user_header().contents
+    ctypes.memmove(hdr.run_id, run_bytes, kc.RUN_ID_BYTES)
+    hdr.producer_id = producer_id
+    hdr.k = k
+    hdr.count = n
+    data = np.ascontiguousarray(r, dtype=np.float64)
+    ctypes.memmove(sample.payload().as_ptr(), data.ctypes.data, data.nbytes)
+    return sample.assume_init().send()
 
 
 def wait_for_subscriber(ep: kc.Endpoint, events: kc.Events, service, timeout_s: float) -> None:
@@ -411,6 +437,7 @@ def run(args: argparse.Namespace) -> None:
     stats_service = ep.stats_service()
     stats_pub = ep.stats_publisher()
     end_pub = ep.end_publisher()
+    snapshot_service = ep.snapshot_service()
     # Unique per producer instance: a restarted simulator gets a new one.
     producer_id = ((os.getpid() << 32) ^ (time.time_ns() % 1_000_000_000)) & (2**64 - 1)
     log(f"node {ep.name}: waiting for the plan on {kc.service_name(ep.run_id, kc.LEAF_PLAN)}")
@@ -428,13 +455,25 @@ def run(args: argparse.Namespace) -> None:
     if plan.n > kc.Qos.STREAM_DEPTH:
         # Beyond the history depth a late monitor would miss the first nodes.
         wait_for_subscriber(ep, events, stats_service, args.timeout)
-    log(f"Monte Carlo: {particles} particles, seed {seed}, {substeps} substeps, {plan.n} nodes")
+    snapshot_nodes = set(h.snapshot_nodes[: min(h.snapshot_count, kc.MAX_SNAPSHOTS)])
+    snap_pub = ep.snapshot_publisher(h.snapshot_cap)
+    log(
+        f"Monte Carlo: {particles} particles, seed {seed}, {substeps} substeps, {plan.n} nodes, "
+        f"snapshots at {sorted(snapshot_nodes)}"
+    )
 
     sent = 0
     undelivered = 0
 
-    def publish(s: Stats) -> None:
+    def publish(s: Stats, P: np.ndarray) -> None:
         nonlocal sent, undelivered
+        if s.k in snapshot_nodes:
+            # Before the node's statistics: a monitor with every node has every snapshot.
+            cap = min(h.snapshot_cap, P.shape[1])
+            reached = send_snapshot(snap_pub, ep.run_bytes, producer_id, s.k, P[0:3, :cap].T)
+            wanted = snapshot_service.dynamic_config.number_of_subscribers
+            if reached < wanted:
+                log(f"node {s.k}: snapshot delivered to {reached} of {wanted} subscribers")
         subscribers = stats_service.dynamic_config.number_of_subscribers
         delivered = stats_pub.send_copy(stats_message(ep.run_bytes, producer_id, particles, s))
         if delivered < subscribers:
@@ -467,7 +506,7 @@ def run(args: argparse.Namespace) -> None:
         f"{sent} nodes published in {elapsed:.3f} s{extra}; reference vs plan means: "
         f"max gap {ref_gap:.2e} over an interval"
     )
-    linger(ep, events, (stats_pub, end_pub), args.timeout)
+    linger(ep, events, (stats_pub, end_pub, snap_pub), args.timeout)
 
 
 def _positive_seconds(s: str) -> float:
