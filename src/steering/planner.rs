@@ -1,0 +1,161 @@
+//! The planner: scenario -> [`Plan`] (SPEC 3 to 5). It glues the reference (corrected
+//! orbit, node times, means and FOH matrices, [`crate::dynamics::reference()`]) to the
+//! covariance-steering SDP ([`crate::steering::sdp`]) with the scenario's boundary
+//! covariances P0* and PN*.
+
+use crate::dynamics::{reference, Reference};
+use crate::error::Result;
+use crate::scenario::Scenario;
+use crate::steering::sdp::{self, SdpOptions, SdpSolution};
+use crate::steering::{Plan, PlanNode};
+
+/// Plan a scenario with the default SDP options.
+pub fn plan(scenario: &Scenario) -> Result<Plan> {
+    plan_with(scenario, &SdpOptions::default()).map(|(plan, _, _)| plan)
+}
+
+/// Plan a scenario, returning also the reference and the full SDP solution (U_k, Y_k,
+/// phase timings) for diagnostics and benchmarks.
+pub fn plan_with(
+    scenario: &Scenario,
+    options: &SdpOptions,
+) -> Result<(Plan, Reference, SdpSolution)> {
+    let r = reference(scenario)?;
+    let sol = sdp::solve(&r.intervals, &scenario.p0(), &scenario.pn(), options)?;
+    let plan = assemble_plan(&r, &sol);
+    Ok((plan, r, sol))
+}
+
+/// The plan of a reference and its SDP solution.
+pub fn assemble_plan(r: &Reference, sol: &SdpSolution) -> Plan {
+    let nodes = r
+        .times
+        .iter()
+        .zip(&r.means)
+        .zip(sol.p.iter().zip(&sol.gains))
+        .enumerate()
+        .map(|(k, ((t, mean), (cov, gain)))| PlanNode {
+            k,
+            t: *t,
+            mean: *mean,
+            cov: *cov,
+            gain: *gain,
+        })
+        .collect();
+    Plan {
+        units: r.units,
+        mu: r.model.mu,
+        sigma_n: r.sigma_n,
+        orbit: r.orbit_summary(),
+        sdp: sol.summary.clone(),
+        nodes,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const PAPER_5E6: &str = include_str!("../../scenarios/paper-sigma5e-6.toml");
+    const PAPER_1E6: &str = include_str!("../../scenarios/paper-sigma1e-6.toml");
+
+    fn check_paper_plan(text: &str) -> Plan {
+        let s = Scenario::from_toml(text, "paper").unwrap();
+        let (plan, r, sol) = plan_with(&s, &SdpOptions::default()).unwrap();
+        let sd = &plan.sdp;
+        eprintln!("{}: {sd:?} timing {:?}", s.name, sol.timing);
+        assert_eq!(sd.status, "Solved");
+        assert!(sd.objective > 0.0 && sd.objective.is_finite());
+        assert!(
+            sd.relaxation_gap < 1e-3,
+            "relaxation gap {:e}",
+            sd.relaxation_gap
+        );
+        assert!(
+            sd.recursion_consistency < 1e-4,
+            "recursion consistency {:e}",
+            sd.recursion_consistency
+        );
+        // The planar DRO separates exactly into in-plane and out-of-plane blocks (the
+        // 4-5x speed-up of the SDP depends on it).
+        let groups = sdp::coupling_groups(&r.intervals, &s.p0(), &s.pn());
+        let blocks: Vec<(Vec<usize>, Vec<usize>)> =
+            groups.into_iter().map(|g| (g.state, g.control)).collect();
+        assert_eq!(
+            blocks,
+            vec![(vec![0, 1, 3, 4], vec![0, 1]), (vec![2, 5], vec![2])]
+        );
+        let n = s.steering.nodes;
+        assert_eq!(plan.nodes.len(), n);
+        assert_eq!(plan.nodes[0].cov, s.p0());
+        assert_eq!(plan.nodes[n - 1].cov, s.pn());
+        for (k, node) in plan.nodes.iter().enumerate() {
+            assert_eq!(node.k, k);
+            assert_eq!(node.t, r.times[k]);
+            assert_eq!(node.mean, r.means[k]);
+            let p = node.cov;
+            assert!((p - p.transpose()).abs().max() <= 1e-14 * p.abs().max());
+            let ev = p.symmetric_eigen().eigenvalues;
+            assert!(ev.min() > 0.0, "P_{k} eigenvalues {ev:?}");
+        }
+        plan
+    }
+
+    #[test]
+    fn paper_plans_solve_with_a_tight_relaxation() {
+        check_paper_plan(PAPER_1E6);
+        let plan = check_paper_plan(PAPER_5E6);
+
+        // The plan.json schema of issue 2 item 7, row-major matrices.
+        let v = serde_json::to_value(&plan).unwrap();
+        for key in ["lu_km", "tu_s", "vu_km_s"] {
+            assert!(v["units"][key].is_f64(), "units.{key}");
+        }
+        for key in [
+            "vy0",
+            "period_tu",
+            "closure_error_uncorrected",
+            "closure_error",
+        ] {
+            assert!(v["orbit"][key].is_f64(), "orbit.{key}");
+        }
+        assert!(v["orbit"]["closure_error"].as_f64().unwrap() < 1e-10);
+        assert_eq!(v["sdp"]["status"], "Solved");
+        assert!(v["sdp"]["iterations"].is_u64());
+        for key in [
+            "objective",
+            "relaxation_gap",
+            "recursion_consistency",
+            "solve_seconds",
+        ] {
+            assert!(v["sdp"][key].is_f64(), "sdp.{key}");
+        }
+        let nodes = v["nodes"].as_array().unwrap();
+        assert_eq!(nodes.len(), plan.nodes.len());
+        let k = 37;
+        let (node, json) = (&plan.nodes[k], &nodes[k]);
+        assert_eq!(json["k"], k);
+        assert_eq!(json["t_tu"].as_f64().unwrap(), node.t);
+        let num = |x: &serde_json::Value, i: usize| x.as_array().unwrap()[i].as_f64().unwrap();
+        assert_eq!(json["mean"].as_array().unwrap().len(), 6);
+        assert_eq!(json["cov"].as_array().unwrap().len(), 36);
+        assert_eq!(json["gain"].as_array().unwrap().len(), 18);
+        for i in 0..6 {
+            assert_eq!(num(&json["mean"], i), node.mean[i]);
+            for j in 0..6 {
+                assert_eq!(num(&json["cov"], 6 * i + j), node.cov[(i, j)]);
+            }
+        }
+        for c in 0..3 {
+            for d in 0..6 {
+                assert_eq!(num(&json["gain"], 6 * c + d), node.gain[(c, d)]);
+            }
+        }
+        // The gain is not symmetric, so row-major is distinguishable from column-major.
+        assert_ne!(node.gain[(0, 1)], node.gain[(1, 0)]);
+        // JSON and bincode round trips.
+        let back: Plan = serde_json::from_value(v).unwrap();
+        assert_eq!(back, plan);
+        assert_eq!(Plan::from_bincode(&plan.to_bincode()).unwrap(), plan);
+    }
+}
