@@ -251,6 +251,9 @@ fn python_and_rust_qos_names_and_constants_agree() {
         "VERDICT": event::VERDICT,
         "RUN_OVER": event::RUN_OVER,
         "PEER_DIED": event::PEER_DIED,
+        "GUIDANCE_FAILED": event::GUIDANCE_FAILED,
+        "TRUTH_FAILED": event::TRUTH_FAILED,
+        "MONITOR_FAILED": event::MONITOR_FAILED,
         "MAX": event::MAX,
     });
     assert_eq!(

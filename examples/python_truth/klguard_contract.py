@@ -230,6 +230,9 @@ class Event:
     VERDICT = 6
     RUN_OVER = 7
     PEER_DIED = 8
+    GUIDANCE_FAILED = 9
+    TRUTH_FAILED = 10
+    MONITOR_FAILED = 11
     MAX = 15
 
 

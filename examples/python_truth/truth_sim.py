@@ -226,7 +226,10 @@ def wait_for_plan(ep: kc.Endpoint, events: kc.Events, sub, timeout_s: float) -> 
                 f"{kc.service_name(ep.run_id, kc.LEAF_PLAN)} "
                 f"(is klguard-guidance running with --run-id {ep.run_id}?)",
             )
-        events.wait(min(timeout_s - elapsed, kc.Qos.LIVENESS_PERIOD_S))
+        if kc.Event.GUIDANCE_FAILED in events.wait(min(timeout_s - elapsed, kc.Qos.LIVENESS_PERIOD_S)):
+            raise Failure(
+                EXIT_PEER_DIED, f"klguard-guidance of run {ep.run_id} gave up before publishing the plan"
+            )
 
 
 # --- the Monte Carlo ---------------------------------------------------------------
@@ -395,7 +398,8 @@ def wait_for_subscriber(ep: kc.Endpoint, events: kc.Events, service, timeout_s: 
                 f"timed out after {elapsed:.1f} s waiting for a subscriber on "
                 f"{kc.service_name(ep.run_id, kc.LEAF_STATS)} (is klguard-monitor running?)",
             )
-        events.wait(min(timeout_s - elapsed, kc.Qos.LIVENESS_PERIOD_S))
+        if kc.Event.MONITOR_FAILED in events.wait(min(timeout_s - elapsed, kc.Qos.LIVENESS_PERIOD_S)):
+            raise Failure(EXIT_PEER_DIED, "klguard-monitor gave up")
 
 
 def linger(ep: kc.Endpoint, events: kc.Events, publishers, timeout_s: float) -> None:
@@ -423,6 +427,8 @@ def linger(ep: kc.Endpoint, events: kc.Events, publishers, timeout_s: float) -> 
         ids = events.wait(min(timeout_s - elapsed, kc.Qos.LIVENESS_PERIOD_S))
         if kc.Event.RUN_OVER in ids:
             return
+        if kc.Event.MONITOR_FAILED in ids:
+            raise Failure(EXIT_PEER_DIED, "klguard-monitor gave up")
         if kc.Event.STATS_SUBSCRIBED in ids:
             # A late monitor: deliver the history now and tell it to look.
             for p in publishers:
@@ -433,6 +439,21 @@ def linger(ep: kc.Endpoint, events: kc.Events, publishers, timeout_s: float) -> 
 def run(args: argparse.Namespace) -> None:
     ep = kc.Endpoint(args.run_id, kc.ROLE_TRUTH, "python")
     events = ep.events()
+    done = {"stream_complete": False}
+    try:
+        produce(ep, events, args, done)
+    except BaseException:
+        # Giving up before the stream was complete: say so, so that peers waiting on
+        # this stream stop at once (a failure while lingering concerns nobody else).
+        if not done["stream_complete"]:
+            try:
+                events.notify(kc.Event.TRUTH_FAILED)
+            except Exception:
+                pass
+        raise
+
+
+def produce(ep: kc.Endpoint, events: kc.Events, args: argparse.Namespace, done: dict) -> None:
     plan_sub = ep.plan_subscriber()
     stats_service = ep.stats_service()
     stats_pub = ep.stats_publisher()
@@ -501,6 +522,7 @@ def run(args: argparse.Namespace) -> None:
     events.notify(kc.Event.END_OF_STREAM)
     if outcome is not None:
         raise outcome
+    done["stream_complete"] = True
     extra = f" ({undelivered} not delivered to every subscriber)" if undelivered else ""
     log(
         f"{sent} nodes published in {elapsed:.3f} s{extra}; reference vs plan means: "
