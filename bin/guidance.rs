@@ -143,6 +143,9 @@ fn serve(
         if ids.contains(&event::MONITOR_FAILED) {
             return Err(Failure::new(exit::PEER_DIED, "klguard-monitor gave up").into());
         }
+        // Only the monitor announces a stats subscriber: it exists, even if its node
+        // is cleaned up before a liveness check sees it.
+        monitor_seen |= ids.contains(&event::STATS_SUBSCRIBED);
         // Any wake-up (a PLAN_REQUEST above all) may mean a new subscriber: connect to
         // it and deliver the history. Cheap when nothing changed.
         publisher.update_connections()?;

@@ -322,7 +322,7 @@ fn collect(
 ) -> Ending {
     let start = Instant::now();
     let mut last_data = Instant::now();
-    let mut last_liveness = Instant::now();
+    let mut last_liveness = Instant::now() - qos::LIVENESS_PERIOD;
     let mut truth_seen = false;
     let mut last_announce = Instant::now();
     let mut restart_deadline: Option<(Instant, String)> = None;
@@ -367,6 +367,10 @@ fn collect(
         }
         if got {
             last_data = Instant::now();
+            // Statistics prove a producer lived, even if its node was cleaned up
+            // (iceoryx2 removes dead nodes whenever any process creates one) before
+            // a liveness check saw it.
+            truth_seen = true;
         } else if c.received_from.is_empty()
             && last_announce.elapsed() >= Duration::from_millis(500)
         {

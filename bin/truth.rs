@@ -110,6 +110,10 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
     let (tx, rx) = mpsc::channel();
     let mut sent = 0u64;
     let mut undelivered = 0u64;
+    // A subscriber took our statistics: a monitor was there, even if its node is
+    // cleaned up (iceoryx2 removes dead nodes whenever a node is created) before a
+    // liveness check sees it.
+    let mut delivered_any = false;
     let outcome = std::thread::scope(|s| {
         let (plan, chaser, cfg) = (&plan, &chaser, &cfg);
         let worker = s.spawn(move || {
@@ -145,7 +149,7 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
             }
             let m = convert::stats_to_message(&ep.run, producer_id, cfg.particles as u64, &st);
             match stats_pub.send_copy(m) {
-                Ok(_) => {}
+                Ok(n) => delivered_any |= n > 0,
                 Err(e) => {
                     undelivered += 1;
                     log!(
@@ -191,7 +195,14 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
             String::new()
         }
     );
-    linger(ep, events, &stats_pub, &end_pub, args.timeout)
+    linger(
+        ep,
+        events,
+        &stats_pub,
+        &end_pub,
+        args.timeout,
+        delivered_any,
+    )
 }
 
 /// Publish the particle positions of node k.
@@ -250,9 +261,10 @@ fn linger(
     stats_pub: &StatsPublisher,
     end_pub: &EndPublisher,
     timeout: Duration,
+    monitor_seen: bool,
 ) -> Result<()> {
     let start = Instant::now();
-    let mut monitor_seen = false;
+    let mut monitor_seen = monitor_seen;
     loop {
         stats_pub.update_connections()?;
         end_pub.update_connections()?;

@@ -27,99 +27,130 @@ fn unique_run(tag: &str) -> String {
     format!("t-{tag}-{}-{nanos}", std::process::id())
 }
 
+/// A child under the watchdog: its stderr is drained on a thread from the start.
+struct Kid {
+    name: String,
+    child: Child,
+    log: Option<std::thread::JoinHandle<String>>,
+    status: Option<ExitStatus>,
+}
+
 /// Children that are killed when the guard drops (a failed assertion included).
 struct Watchdog {
-    children: Vec<(String, Child)>,
+    kids: Vec<Kid>,
     deadline: Instant,
 }
 
 impl Watchdog {
     fn new(limit: Duration) -> Self {
         Watchdog {
-            children: Vec::new(),
+            kids: Vec::new(),
             deadline: Instant::now() + limit,
         }
     }
 
     fn spawn(&mut self, name: &str, exe: &str, args: &[&str]) {
-        let child = Command::new(exe)
+        let mut child = Command::new(exe)
             .args(args)
             .stdin(Stdio::null())
-            .stdout(Stdio::piped())
+            .stdout(Stdio::null())
             .stderr(Stdio::piped())
             .spawn()
             .unwrap_or_else(|e| panic!("start {exe}: {e}"));
-        self.children.push((name.to_string(), child));
+        let mut err = child.stderr.take().unwrap();
+        let log = std::thread::spawn(move || {
+            let mut s = String::new();
+            std::io::Read::read_to_string(&mut err, &mut s).ok();
+            s
+        });
+        self.kids.push(Kid {
+            name: name.to_string(),
+            child,
+            log: Some(log),
+            status: None,
+        });
+    }
+
+    fn kid(&mut self, name: &str) -> &mut Kid {
+        self.kids
+            .iter_mut()
+            .find(|k| k.name == name)
+            .unwrap_or_else(|| panic!("no child {name}"))
+    }
+
+    /// SIGKILL one child.
+    fn kill(&mut self, name: &str) {
+        let k = self.kid(name);
+        k.child.kill().unwrap();
+        k.status = Some(k.child.wait().unwrap());
+    }
+
+    /// Wait for one child, at most `limit`; its status and when it ended.
+    fn wait_for(&mut self, name: &str, limit: Duration) -> (ExitStatus, Instant) {
+        let until = (Instant::now() + limit).min(self.deadline);
+        loop {
+            let k = self.kid(name);
+            if let Some(st) = k.child.try_wait().unwrap() {
+                k.status = Some(st);
+                return (st, Instant::now());
+            }
+            if Instant::now() > until {
+                let logs = self.take_logs();
+                panic!("watchdog: {name} still running after {limit:?}\n{logs}");
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
+    fn take_logs(&mut self) -> String {
+        for k in &mut self.kids {
+            let _ = k.child.kill();
+        }
+        self.kids
+            .iter_mut()
+            .filter_map(|k| k.log.take().map(|l| l.join().unwrap()))
+            .collect::<Vec<_>>()
+            .join("\n")
     }
 
     /// Wait for every child; on the deadline kill them all and fail naming who hung.
     fn wait_all(mut self) -> Vec<(String, ExitStatus, String)> {
-        let mut done: Vec<Option<(ExitStatus, String)>> = vec![None; self.children.len()];
-        // Drain stderr on threads so that a chatty child cannot block on a full pipe.
-        let readers: Vec<_> = self
-            .children
-            .iter_mut()
-            .map(|(_, c)| {
-                let mut err = c.stderr.take().unwrap();
-                std::thread::spawn(move || {
-                    let mut s = String::new();
-                    std::io::Read::read_to_string(&mut err, &mut s).ok();
-                    s
-                })
-            })
-            .collect();
-        let mut readers: Vec<_> = readers.into_iter().map(Some).collect();
-        while done.iter().any(Option::is_none) {
+        while self.kids.iter().any(|k| k.status.is_none()) {
             if Instant::now() > self.deadline {
                 let hung: Vec<String> = self
-                    .children
+                    .kids
                     .iter()
-                    .zip(&done)
-                    .filter(|(_, d)| d.is_none())
-                    .map(|((n, _), _)| n.clone())
+                    .filter(|k| k.status.is_none())
+                    .map(|k| k.name.clone())
                     .collect();
-                for (_, c) in &mut self.children {
-                    let _ = c.kill();
-                }
-                let logs: Vec<String> = readers
-                    .iter_mut()
-                    .filter_map(|r| r.take())
-                    .map(|r| r.join().unwrap())
-                    .collect();
-                panic!(
-                    "watchdog: still running at the deadline: {hung:?}\n{}",
-                    logs.join("\n")
-                );
+                let logs = self.take_logs();
+                panic!("watchdog: still running at the deadline: {hung:?}\n{logs}");
             }
-            for (i, (_, c)) in self.children.iter_mut().enumerate() {
-                if done[i].is_none() {
-                    if let Some(st) = c.try_wait().unwrap() {
-                        let log = readers[i].take().unwrap().join().unwrap();
-                        done[i] = Some((st, log));
-                    }
+            for k in &mut self.kids {
+                if k.status.is_none() {
+                    k.status = k.child.try_wait().unwrap();
                 }
             }
             std::thread::sleep(Duration::from_millis(10));
         }
         let out = self
-            .children
-            .iter()
-            .zip(done)
-            .map(|((n, _), d)| {
-                let (st, log) = d.unwrap();
-                (n.clone(), st, log)
+            .kids
+            .iter_mut()
+            .map(|k| {
+                let log = k.log.take().unwrap().join().unwrap();
+                (k.name.clone(), k.status.unwrap(), log)
             })
             .collect();
-        self.children.clear();
+        self.kids.clear();
         out
     }
 }
 
 impl Drop for Watchdog {
     fn drop(&mut self) {
-        for (_, c) in &mut self.children {
-            let _ = c.kill();
-            let _ = c.wait();
+        for k in &mut self.kids {
+            let _ = k.child.kill();
+            let _ = k.child.wait();
         }
     }
 }
@@ -653,4 +684,127 @@ fn check_complete_report_with_rejections(dir: &Path) -> Value {
         .collect();
     assert_eq!(ks, (0..150).collect::<Vec<_>>());
     report
+}
+
+/// Start guidance (with `particles`), monitor (with `monitor_extra`) and truth, and
+/// return once the first verdict is out (the Monte Carlo is then under way).
+fn start_and_wait_for_first_verdict(
+    dir: &Path,
+    run_id: &str,
+    particles: &str,
+    monitor_extra: &[&str],
+) -> Watchdog {
+    use klguard_ipc::{Endpoint, Role, RunId};
+    let s = scenario();
+    let s = s.to_str().unwrap();
+    let d = dir.to_str().unwrap();
+    let mut w = Watchdog::new(Duration::from_secs(25));
+    w.spawn(
+        "guidance",
+        GUIDANCE,
+        &[
+            "--scenario",
+            s,
+            "--run-id",
+            run_id,
+            "--out",
+            d,
+            "--particles",
+            particles,
+        ],
+    );
+    let mut margs = vec!["--run-id", run_id, "--scenario", s, "--out", d];
+    margs.extend_from_slice(monitor_extra);
+    w.spawn("monitor", MONITOR, &margs);
+    w.spawn("truth", TRUTH, &["--run-id", run_id]);
+    let run = RunId::new(run_id).unwrap();
+    let ep = Endpoint::new(&run, Role::Launcher).unwrap();
+    let events = ep.events().unwrap();
+    let verdicts = ep.verdict_subscriber().unwrap();
+    let t0 = Instant::now();
+    while verdicts.receive().unwrap().is_none() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(15),
+            "no verdict within 15 s"
+        );
+        events.wait(Duration::from_millis(50)).unwrap();
+    }
+    w
+}
+
+#[test]
+fn a_killed_truth_simulator_is_noticed_and_the_partial_report_names_the_missing_nodes() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_id = unique_run("kill");
+    // 100000 particles: the Monte Carlo lasts seconds, so the kill lands mid-run.
+    let mut w = start_and_wait_for_first_verdict(dir.path(), &run_id, "100000", &[]);
+    w.kill("truth");
+    let killed = Instant::now();
+    let (st, ended) = w.wait_for("monitor", Duration::from_secs(10));
+    assert_eq!(st.code(), Some(3), "monitor status {st}");
+    assert!(
+        ended - killed < Duration::from_secs(2),
+        "noticed after {:?}",
+        ended - killed
+    );
+    let results = w.wait_all();
+    let log: String = results.iter().map(|r| r.2.clone()).collect();
+    // "died" when its node is seen Dead, "exited" when another process cleaned the
+    // dead node first (iceoryx2 does so whenever a node is created).
+    assert!(log.contains("without ending its stream"), "{log}");
+    let report = read_json(&dir.path().join("report.json"));
+    let summary = &report["summary"];
+    assert_eq!(summary["complete"], false);
+    let received = summary["nodes_received"].as_u64().unwrap();
+    let missing = summary["missing_nodes"].as_array().unwrap();
+    assert!(received >= 1 && !missing.is_empty(), "{summary}");
+    assert_eq!(received + missing.len() as u64, 150);
+    // The nodes present are exactly the ones not listed missing.
+    let ks: Vec<u64> = report["nodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|n| n["k"].as_u64().unwrap())
+        .collect();
+    assert!(missing.iter().all(|m| !ks.contains(&m.as_u64().unwrap())));
+}
+
+#[test]
+fn a_restarted_truth_simulator_completes_the_run_without_duplicates() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_id = unique_run("restart");
+    let mut w =
+        start_and_wait_for_first_verdict(dir.path(), &run_id, "100000", &["--restart-grace", "15"]);
+    w.kill("truth");
+    // The partial report appears while the monitor waits for a restart.
+    let t0 = Instant::now();
+    while !dir.path().join("report.json").exists() {
+        assert!(t0.elapsed() < Duration::from_secs(5), "no partial report");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let partial = read_json(&dir.path().join("report.json"));
+    assert_eq!(partial["summary"]["complete"], false);
+    let first = partial["summary"]["nodes_received"].as_u64().unwrap();
+    w.spawn(
+        "truth2",
+        TRUTH,
+        &["--run-id", &run_id, "--particles", "1000"],
+    );
+    for (name, st, log) in w.wait_all() {
+        if name != "truth" {
+            assert!(st.success(), "{name} failed ({st}):\n{log}");
+        }
+    }
+    let report = check_complete_report_with_rejections(dir.path());
+    assert_eq!(report["summary"]["rejected"].as_array().unwrap().len(), 0);
+    // The first producer's nodes were kept: same verdicts as in the partial report.
+    for (p, r) in partial["nodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(report["nodes"].as_array().unwrap())
+    {
+        assert_eq!(p, r);
+    }
+    assert!(first >= 1);
 }
