@@ -244,8 +244,8 @@ fn run(
     }
     drop(done_tx);
 
-    // Wait for the children; after the first failure give the others a grace period
-    // to write partial output and stop on their own, then kill what is left.
+    // Wait for the children; after the first failure stop the others (after a grace
+    // period when the monitor may still write a partial report).
     const GRACE: Duration = Duration::from_secs(5);
     let deadline = started + timeout;
     let mut kill_at = deadline;
@@ -269,7 +269,15 @@ fn run(
                     .wait()
                     .with_context(|| format!("wait for {}", p.name))?;
                 if !st.success() {
-                    kill_at = kill_at.min(Instant::now() + GRACE);
+                    // Without guidance (no plan) or the monitor (no report) the others
+                    // have nothing left to do; a failed truth simulator leaves the
+                    // monitor its partial report to write.
+                    let grace = if p.name == "klguard-truth" {
+                        GRACE
+                    } else {
+                        Duration::ZERO
+                    };
+                    kill_at = kill_at.min(Instant::now() + grace);
                 }
                 p.status = Some(st);
             }

@@ -808,3 +808,47 @@ fn a_restarted_truth_simulator_completes_the_run_without_duplicates() {
     }
     assert!(first >= 1);
 }
+
+#[test]
+fn a_guidance_that_gives_up_stops_its_peers_at_once_and_is_named_first() {
+    let dir = tempfile::tempdir().unwrap();
+    // A valid scenario whose orbit correction diverges (vy0 far off the DRO).
+    let text = std::fs::read_to_string(scenario()).unwrap().replace(
+        "initial_state = [0.77819, 0.0, 0.0, 0.0, 0.55593, 0.0]",
+        "initial_state = [0.77819, 0.0, 0.0, 0.0, 3.0, 0.0]",
+    );
+    let bad = dir.path().join("diverges.toml");
+    std::fs::write(&bad, text).unwrap();
+    let out = dir.path().join("out");
+    let t0 = Instant::now();
+    let o = run_one(
+        LAUNCHER,
+        &[
+            "run",
+            "--scenario",
+            bad.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        Duration::from_secs(20),
+    );
+    let log = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{log}");
+    // Peers stop at once (GUIDANCE_FAILED if they were listening already, else the
+    // launcher stops them), not after the 5 s grace left to a monitor.
+    assert!(
+        t0.elapsed() < Duration::from_secs(4),
+        "took {:?}\n{log}",
+        t0.elapsed()
+    );
+    let last = log.lines().last().unwrap();
+    assert!(
+        last.contains("failed: klguard-guidance (exit status 1)"),
+        "{last}"
+    );
+    assert!(
+        log.contains("DRO differential correction did not converge"),
+        "{log}"
+    );
+    assert!(!out.join("report.json").exists() && !out.join("plan.json").exists());
+}
