@@ -318,8 +318,15 @@ fn paper_scenario_end_to_end_through_the_launcher() {
     assert_eq!(plan, json);
 }
 
-/// Start the three processes of one run in the given order, `gap` apart.
-fn start_in_order(order: [usize; 3], dir: &Path, run_id: &str, gap: Duration) -> Watchdog {
+/// Start the three processes of one run in the given order, `gap` apart, truth on
+/// `threads` threads.
+fn start_in_order(
+    order: [usize; 3],
+    dir: &Path,
+    run_id: &str,
+    gap: Duration,
+    threads: &str,
+) -> Watchdog {
     let s = scenario();
     let s = s.to_str().unwrap();
     let d = dir.to_str().unwrap();
@@ -343,7 +350,7 @@ fn start_in_order(order: [usize; 3], dir: &Path, run_id: &str, gap: Duration) ->
                     "1000",
                 ],
             ),
-            1 => w.spawn("truth", TRUTH, &["--run-id", run_id, "--threads", "1"]),
+            1 => w.spawn("truth", TRUTH, &["--run-id", run_id, "--threads", threads]),
             _ => w.spawn(
                 "monitor",
                 MONITOR,
@@ -367,10 +374,13 @@ fn every_start_order_completes_with_the_same_result() {
     let dir = tempfile::tempdir().unwrap();
     let mut reports = Vec::new();
     // Two runs at a time: six sequential runs would take too long on two cores.
+    // Truth on one thread in one run of each pair, two in the other: the statistics
+    // must not depend on it either.
     for pair in ORDERS.chunks(2) {
         let started: Vec<_> = pair
             .iter()
-            .map(|order| {
+            .zip(["1", "2"])
+            .map(|(order, threads)| {
                 let name = format!("{}{}{}", order[0], order[1], order[2]);
                 let out = dir.path().join(&name);
                 let run_id = unique_run(&format!("order{name}"));
@@ -378,7 +388,7 @@ fn every_start_order_completes_with_the_same_result() {
                     name,
                     out.clone(),
                     run_id.clone(),
-                    start_in_order(*order, &out, &run_id, Duration::from_millis(150)),
+                    start_in_order(*order, &out, &run_id, Duration::from_millis(150), threads),
                 )
             })
             .collect();
