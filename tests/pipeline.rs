@@ -862,3 +862,34 @@ fn a_guidance_that_gives_up_stops_its_peers_at_once_and_is_named_first() {
     );
     assert!(!out.join("report.json").exists() && !out.join("plan.json").exists());
 }
+
+#[test]
+fn a_run_after_a_killed_run_of_the_same_id_starts_clean() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_id = unique_run("stale");
+    let mut w = start_and_wait_for_first_verdict(dir.path(), &run_id, "100000", &[]);
+    for name in ["guidance", "monitor", "truth"] {
+        w.kill(name);
+    }
+    drop(w);
+    // The same run id again: the dead run's services and shared memory are stale;
+    // iceoryx2 removes them when the new nodes are created.
+    let out = dir.path().join("again");
+    let o = run_one(
+        LAUNCHER,
+        &[
+            "run",
+            "--scenario",
+            scenario().to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--run-id",
+            &run_id,
+            "--particles",
+            "1000",
+        ],
+        Duration::from_secs(20),
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    check_complete_report(&out, Some(&run_id));
+}
