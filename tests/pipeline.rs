@@ -893,3 +893,34 @@ fn a_run_after_a_killed_run_of_the_same_id_starts_clean() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     check_complete_report(&out, Some(&run_id));
 }
+
+#[test]
+fn a_runs_shared_memory_is_private_to_its_user() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = tempfile::tempdir().unwrap();
+    let run_id = unique_run("perm");
+    let started = std::time::SystemTime::now();
+    let mut w = start_and_wait_for_first_verdict(dir.path(), &run_id, "20000", &[]);
+    // While the run is live: its segments are among the iceoryx2 files created since
+    // the test started (file names are hashes, so take them all).
+    let mut seen = 0;
+    for e in std::fs::read_dir("/dev/shm").unwrap().flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let Ok(meta) = e.metadata() else { continue };
+        if name.starts_with("iox2_") && meta.modified().unwrap() >= started {
+            seen += 1;
+            let mode = meta.permissions().mode() & 0o777;
+            assert_eq!(mode & 0o077, 0, "/dev/shm/{name} has mode {mode:o}");
+        }
+    }
+    assert!(seen > 0, "no iceoryx2 segment found in /dev/shm");
+    let mode = std::fs::metadata("/tmp/iceoryx2")
+        .unwrap()
+        .permissions()
+        .mode()
+        & 0o777;
+    assert_eq!(mode & 0o007, 0, "/tmp/iceoryx2 has mode {mode:o}");
+    for name in ["guidance", "monitor", "truth"] {
+        w.kill(name);
+    }
+}
