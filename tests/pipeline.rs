@@ -924,3 +924,30 @@ fn a_runs_shared_memory_is_private_to_its_user() {
         w.kill(name);
     }
 }
+
+#[test]
+fn a_killed_monitor_leaves_nobody_hanging() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_id = unique_run("killmon");
+    let mut w = start_and_wait_for_first_verdict(dir.path(), &run_id, "20000", &[]);
+    w.kill("monitor");
+    let killed = Instant::now();
+    // Guidance stops serving the plan at its next liveness check.
+    let (_, g_end) = w.wait_for("guidance", Duration::from_secs(5));
+    assert!(
+        g_end - killed < Duration::from_secs(2),
+        "guidance took {:?}",
+        g_end - killed
+    );
+    // Truth finishes its Monte Carlo (a restarted monitor could still use the
+    // history), then sees the monitor gone instead of waiting for RUN_OVER.
+    let (_, t_end) = w.wait_for("truth", Duration::from_secs(15));
+    let results = w.wait_all();
+    let log: String = results.iter().map(|r| r.2.clone()).collect();
+    assert!(
+        !log.contains("no end of run announced"),
+        "someone waited for its timeout:\n{log}"
+    );
+    assert!(t_end - killed < Duration::from_secs(15));
+    assert!(!dir.path().join("report.json").exists());
+}
