@@ -271,6 +271,9 @@ fn linger(
         let m = ep.peer_state(Role::Monitor)?;
         if m.alive > 0 {
             monitor_seen = true;
+        } else if events.drain()?.contains(&event::RUN_OVER) {
+            // A monitor that has just announced the end may look dead while it exits.
+            return Ok(());
         } else if m.dead > 0 {
             return Err(Failure::new(
                 exit::PEER_DIED,
