@@ -1,6 +1,23 @@
-//! Reports: report.json, nodes.csv and figures of a finished run.
+//! Reports of a run (SPEC 6 to 11): DIR/report.json ([`json`]), DIR/nodes.csv
+//! ([`csv`]), DIR/figdata.json ([`figdata`]), the figures in DIR/figures/
+//! ([`figures`]) and the live per-node table for terminals ([`table`]).
+//!
+//! [`write_all`] writes everything of a finished run; [`redraw`] redraws the figures
+//! from the files alone (what `klguard report DIR` does).
+
+pub mod csv;
+pub mod figdata;
+pub mod figures;
+pub mod json;
+pub mod table;
+
+#[cfg(test)]
+mod synthetic;
+#[cfg(test)]
+mod tests;
 
 use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
@@ -58,4 +75,45 @@ pub struct Report {
     pub plan: PlanSummary,
     pub nodes: Vec<Verdict>,
     pub summary: Summary,
+}
+
+/// File names inside a run directory.
+pub const REPORT_JSON: &str = "report.json";
+pub const FIGDATA_JSON: &str = "figdata.json";
+pub const NODES_CSV: &str = "nodes.csv";
+pub const FIGURES_DIR: &str = "figures";
+
+pub use figdata::{FigureData, Snapshot};
+pub use figures::FigureOptions;
+
+/// Write report.json, nodes.csv, figdata.json (when given) and the figures into
+/// `dir`; returns every file written.
+pub fn write_all(
+    dir: &Path,
+    report: &Report,
+    data: Option<&FigureData>,
+) -> crate::error::Result<Vec<PathBuf>> {
+    let mut files = vec![
+        json::write_report(dir, report)?,
+        csv::write_nodes_csv(dir, report)?,
+    ];
+    if let Some(d) = data {
+        files.push(json::write_figdata(dir, d)?);
+    }
+    files.extend(figures::draw_all(
+        report,
+        data,
+        dir,
+        &FigureOptions::default(),
+    )?);
+    Ok(files)
+}
+
+/// Redraw the figures of a finished run from DIR/report.json and, when present,
+/// DIR/figdata.json (without it the orbit figure is skipped).
+pub fn redraw(dir: &Path) -> crate::error::Result<()> {
+    let report = json::read_report(dir)?;
+    let data = json::read_figdata(dir)?;
+    figures::draw_all(&report, data.as_ref(), dir, &FigureOptions::default())?;
+    Ok(())
 }

@@ -1,0 +1,83 @@
+//! DIR/figdata.json: what the figures need beyond report.json — the plan (reference
+//! means and planned covariances, SPEC 3 to 5), the chaser's track (SPEC 10) and
+//! particle positions at a few nodes (SPEC 9). All in normalized units, rotating frame.
+//!
+//! The monitor writes it next to report.json so that `klguard report DIR` can redraw
+//! every figure from files alone.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::steering::Plan;
+
+/// Particle positions at one node.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Snapshot {
+    /// Node index.
+    pub k: usize,
+    /// Particle positions [x, y, z], LU (rotating frame, barycentric).
+    pub positions: Vec<[f64; 3]>,
+}
+
+/// Input of the orbit figure (paper Fig. 1).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FigureData {
+    /// The plan: per node time, reference mean and planned covariance.
+    pub plan: Plan,
+    /// Chaser position per node, LU (barycentric); empty when there is no chaser.
+    #[serde(default)]
+    pub chaser: Vec<[f64; 3]>,
+    /// Particle positions at a few nodes, in increasing node order.
+    #[serde(default)]
+    pub snapshots: Vec<Snapshot>,
+}
+
+fn finite3(what: impl FnOnce() -> String, p: &[f64; 3]) -> Result<()> {
+    if p.iter().all(|v| v.is_finite()) {
+        Ok(())
+    } else {
+        Err(Error::input(what(), format!("{p:?} is not finite")))
+    }
+}
+
+impl FigureData {
+    /// Check sizes and finiteness; names the first bad entry.
+    pub fn validate(&self) -> Result<()> {
+        let n = self.plan.nodes.len();
+        if n == 0 {
+            return Err(Error::input("figdata.plan.nodes", "is empty"));
+        }
+        for (i, node) in self.plan.nodes.iter().enumerate() {
+            if !node.t.is_finite()
+                || node.mean.iter().any(|v| !v.is_finite())
+                || node.cov.iter().any(|v| !v.is_finite())
+            {
+                return Err(Error::input(
+                    format!("figdata.plan.nodes[{i}]"),
+                    "time, mean or covariance is not finite",
+                ));
+            }
+        }
+        if !self.chaser.is_empty() && self.chaser.len() != n {
+            return Err(Error::input(
+                "figdata.chaser",
+                format!("has {} positions for {n} plan nodes", self.chaser.len()),
+            ));
+        }
+        for (i, p) in self.chaser.iter().enumerate() {
+            finite3(|| format!("figdata.chaser[{i}]"), p)?;
+        }
+        for (s, snap) in self.snapshots.iter().enumerate() {
+            if snap.k >= n {
+                return Err(Error::input(
+                    format!("figdata.snapshots[{s}].k"),
+                    format!("node {} is beyond the plan's {n} nodes", snap.k),
+                ));
+            }
+            for (i, p) in snap.positions.iter().enumerate() {
+                finite3(|| format!("figdata.snapshots[{s}].positions[{i}]"), p)?;
+            }
+        }
+        Ok(())
+    }
+}

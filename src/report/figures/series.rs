@@ -1,0 +1,373 @@
+//! Time histories of the monitor's verdicts (the paper's Fig. 2, 3 and 4):
+//! relative-entropy bounds against the surrogate truth (SPEC 6, 8), risks with the
+//! robust bound (SPEC 7, 8) and the optimal lambda* (SPEC 7). Time in days.
+//!
+//! Log axes cannot show zero: values below the axis floor (the bound's R0 = 0 at
+//! t = 0, an empirical fraction of zero, nominal risks of 1e-200 far from the
+//! conjunction) are drawn on the floor, and the figure says so in a note.
+
+use plotters::coord::Shift;
+use plotters::prelude::*;
+
+use super::style::{self, entry, Ctx, DResult, Entry, LogAxis, Mark};
+use crate::report::Report;
+
+fn days(r: &Report) -> impl Fn(f64) -> f64 {
+    let d = r.plan.units.tu_days();
+    move |t| t * d
+}
+
+fn t_range(r: &Report) -> std::ops::Range<f64> {
+    let d = days(r);
+    let t1 = r.nodes.iter().map(|v| d(v.t_tu)).fold(0.0, f64::max);
+    0.0..if t1 > 0.0 { t1 } else { 1.0 }
+}
+
+/// "σ = 5×10⁻⁶ km/s^1.5" for titles.
+pub(crate) fn sigma_text(r: &Report) -> String {
+    format!(
+        "σ = {} km/s^1.5",
+        style::pretty_num(r.scenario.noise.sigma_km_s32)
+    )
+}
+
+fn gamma_text(g: f64) -> String {
+    format!("γ = {g}")
+}
+
+fn clamp_note(axis: &LogAxis) -> String {
+    format!(
+        "Log axis: values below {} (including zeros) are drawn on the bottom edge.",
+        style::pow10_label(axis.lo)
+    )
+}
+
+/// Fig. 2: relative-entropy bound per gamma against the surrogate truth.
+pub(crate) struct KldFigure<'a>(pub &'a Report);
+
+impl super::Figure for KldFigure<'_> {
+    fn stem(&self) -> &'static str {
+        "fig2_kld"
+    }
+    fn size(&self) -> (u32, u32) {
+        (800, 560)
+    }
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DResult<()> {
+        let r = self.0;
+        let d = days(r);
+        let ng = r.gammas.len();
+        let vals = r.nodes.iter().flat_map(|v| {
+            v.kld_bound.iter().chain(&v.kld_bound_fine).copied().chain([
+                v.kld_surrogate,
+                v.kld_floor,
+                v.kld_threshold,
+            ])
+        });
+        let axis = LogAxis::fit(vals.clone(), 3.0, 8.0, None);
+        let clamped = axis.clamps(vals);
+
+        let mut entries: Vec<Entry> = r
+            .gammas
+            .iter()
+            .enumerate()
+            .map(|(i, g)| {
+                entry(
+                    Mark::Line(style::ramp(i, ng), 2),
+                    format!("bound, {}", gamma_text(*g)),
+                )
+            })
+            .collect();
+        entries.push(entry(
+            Mark::Dashed(style::INK, 1),
+            "bound, finer integration",
+        ));
+        entries.push(entry(
+            Mark::Line(style::VERMILLION, 3),
+            "surrogate truth R_MC",
+        ));
+        entries.push(entry(
+            Mark::Dashed(style::GREY, 2),
+            "sampling floor of R_MC",
+        ));
+        entries.push(entry(Mark::Dotted(style::GREY), "alarm threshold"));
+        let mut notes = vec![
+            "Bound: Euler at nodes (solid), finer integration along P(t) (dashed, same colour)."
+                .to_string(),
+        ];
+        if clamped {
+            notes.push(clamp_note(&axis));
+        }
+
+        let title = format!(
+            "Relative entropy: bound vs surrogate truth ({})",
+            sigma_text(r)
+        );
+        let (area, legend) = style::frame(root, &title, &entries, &notes)?;
+        let mut chart = style::log_chart(
+            &area,
+            t_range(r),
+            &axis,
+            "time [days]",
+            "relative entropy [nats]",
+            false,
+        )?;
+        let series = |f: &dyn Fn(&crate::verdict::Verdict) -> Option<f64>| {
+            style::runs(
+                r.nodes
+                    .iter()
+                    .map(|v| (v.k, d(v.t_tu), f(v).map(|y| axis.y(y)))),
+            )
+        };
+        for i in 0..ng {
+            let c = style::ramp(i, ng);
+            let fine = series(&|v| v.kld_bound_fine.get(i).copied());
+            style::draw_runs(&mut chart, &fine, c.stroke_width(1), true)?;
+            let euler = series(&|v| v.kld_bound.get(i).copied());
+            style::draw_runs(&mut chart, &euler, c.stroke_width(2), false)?;
+        }
+        let floor = series(&|v| Some(v.kld_floor));
+        style::draw_runs(&mut chart, &floor, style::GREY.stroke_width(2), true)?;
+        for run in series(&|v| Some(v.kld_threshold)) {
+            chart
+                .draw_series(run.iter().map(|p| Circle::new(*p, 1, style::GREY.filled())))
+                .ctx()?;
+        }
+        let sur = series(&|v| Some(v.kld_surrogate));
+        style::draw_runs(&mut chart, &sur, style::VERMILLION.stroke_width(3), false)?;
+        style::draw_legend(&legend, &entries, &notes)
+    }
+}
+
+/// Fig. 3: keep-out risks over time with the robust bound per gamma.
+pub(crate) struct RiskFigure<'a>(pub &'a Report);
+
+impl super::Figure for RiskFigure<'_> {
+    fn stem(&self) -> &'static str {
+        "fig3_risk"
+    }
+    fn size(&self) -> (u32, u32) {
+        (800, 600)
+    }
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DResult<()> {
+        let r = self.0;
+        let d = days(r);
+        let ng = r.gammas.len();
+        let tol = r.scenario.risk.tolerance;
+        // The axis is fitted to the risks that matter: eight decades below the peak
+        // of the nominal and surrogate risks (far from the conjunction they fall to
+        // 1e-200 and would flatten everything else).
+        let peak = r
+            .nodes
+            .iter()
+            .flat_map(|v| {
+                [
+                    v.risk_nominal_ball,
+                    v.risk_surrogate_ball,
+                    v.risk_empirical_ci[1],
+                ]
+            })
+            .chain([tol])
+            .fold(0.0, f64::max);
+        let vals: Vec<f64> = r
+            .nodes
+            .iter()
+            .flat_map(|v| {
+                [
+                    v.risk_nominal_ball,
+                    v.risk_nominal_halfspace,
+                    v.risk_surrogate_ball,
+                    v.risk_empirical,
+                ]
+                .into_iter()
+                .chain(v.risk_bound_ball.iter().copied())
+            })
+            .chain([tol])
+            .collect();
+        let mut axis = LogAxis::fit(vals.iter().copied(), 3.0, 40.0, Some(0.0));
+        axis.lo = axis.lo.max((peak.log10().ceil() - 8.0).min(-1.0));
+        // Headroom above 1 so the bound's cap at 1 is visible, not hidden by the frame.
+        axis.hi = 0.25;
+        let clamped = axis.clamps(vals.iter().copied());
+
+        let mut entries = vec![
+            entry(Mark::Line(style::INK, 2), "nominal (ball)"),
+            entry(Mark::Dashed(style::INK, 2), "nominal (tangent half-space)"),
+            entry(Mark::Line(style::VERMILLION, 2), "surrogate truth (ball)"),
+            entry(Mark::Dots(style::BLUE), "empirical fraction, with its CI"),
+            entry(Mark::Line(style::SKY, 2), "upper limit of the empirical CI"),
+        ];
+        for (i, g) in r.gammas.iter().enumerate() {
+            entries.push(entry(
+                Mark::Line(style::ramp(i, ng), 2),
+                format!("robust bound, {}", gamma_text(*g)),
+            ));
+        }
+        entries.push(entry(
+            Mark::Dashed(style::PURPLE, 2),
+            format!("tolerance ε = {}", style::pretty_num(tol)),
+        ));
+        let mut notes = vec![format!(
+            "Keep-out ball of {} km around the chaser. Robust bound: min(B(λ*), 1) with R = the KLD bound.",
+            style::pretty_num(r.scenario.chaser.keep_out_km)
+        )];
+        if clamped {
+            notes.push(clamp_note(&axis));
+        }
+        let title = format!(
+            "Keep-out risk: nominal, truth and robust bound ({})",
+            sigma_text(r)
+        );
+        let (area, legend) = style::frame(root, &title, &entries, &notes)?;
+        let tr = t_range(r);
+        let mut chart = style::log_chart(
+            &area,
+            tr.clone(),
+            &axis,
+            "time [days]",
+            "probability of violation",
+            false,
+        )?;
+        let series = |f: &dyn Fn(&crate::verdict::Verdict) -> Option<f64>| {
+            style::runs(
+                r.nodes
+                    .iter()
+                    .map(|v| (v.k, d(v.t_tu), f(v).map(|y| axis.y(y)))),
+            )
+        };
+        // The empirical confidence interval: its upper limit as a line at every node
+        // (with zero particles inside, the interval is [0, upper] and only the upper
+        // limit can be drawn on a log axis).
+        let ci_hi = series(&|v| Some(v.risk_empirical_ci[1]));
+        style::draw_runs(&mut chart, &ci_hi, style::SKY.stroke_width(2), false)?;
+        chart
+            .draw_series(DashedLineSeries::new(
+                [(tr.start, axis.y(tol)), (tr.end, axis.y(tol))],
+                8,
+                5,
+                style::PURPLE.stroke_width(2),
+            ))
+            .ctx()?;
+        for i in 0..ng {
+            let b = series(&|v| v.risk_bound_ball.get(i).copied());
+            style::draw_runs(&mut chart, &b, style::ramp(i, ng).stroke_width(2), false)?;
+        }
+        let hs = series(&|v| Some(v.risk_nominal_halfspace));
+        style::draw_runs(&mut chart, &hs, style::INK.stroke_width(2), true)?;
+        let nb = series(&|v| Some(v.risk_nominal_ball));
+        style::draw_runs(&mut chart, &nb, style::INK.stroke_width(2), false)?;
+        let sb = series(&|v| Some(v.risk_surrogate_ball));
+        style::draw_runs(&mut chart, &sb, style::VERMILLION.stroke_width(2), false)?;
+        // Empirical fractions: only the non-zero ones (a zero has no place on a log
+        // axis; the upper-limit line still shows what the particles can resolve), each
+        // with its interval as an error bar.
+        let hit: Vec<_> = r.nodes.iter().filter(|v| v.risk_empirical > 0.0).collect();
+        chart
+            .draw_series(hit.iter().map(|v| {
+                let t = d(v.t_tu);
+                PathElement::new(
+                    vec![
+                        (t, axis.y(v.risk_empirical_ci[0])),
+                        (t, axis.y(v.risk_empirical_ci[1])),
+                    ],
+                    style::BLUE.stroke_width(1),
+                )
+            }))
+            .ctx()?;
+        chart
+            .draw_series(hit.iter().map(|v| {
+                Circle::new(
+                    (d(v.t_tu), axis.y(v.risk_empirical)),
+                    3,
+                    style::BLUE.filled(),
+                )
+            }))
+            .ctx()?;
+        style::draw_legend(&legend, &entries, &notes)
+    }
+}
+
+/// Fig. 4: lambda* over time per gamma; gaps (and triangles on the top edge) where
+/// no finite minimizer exists.
+pub(crate) struct LambdaFigure<'a>(pub &'a Report);
+
+impl super::Figure for LambdaFigure<'_> {
+    fn stem(&self) -> &'static str {
+        "fig4_lambda"
+    }
+    fn size(&self) -> (u32, u32) {
+        (800, 520)
+    }
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DResult<()> {
+        let r = self.0;
+        let d = days(r);
+        let ng = r.gammas.len();
+        let vals = r
+            .nodes
+            .iter()
+            .flat_map(|v| v.lambda_star_ball.iter().flatten().copied());
+        let mut axis = LogAxis::fit(vals.clone(), 1.0, 12.0, None);
+        let clamped = axis.clamps(vals);
+        let any_inf = r
+            .nodes
+            .iter()
+            .any(|v| v.lambda_star_ball.iter().any(|l| l.is_none()));
+        if any_inf {
+            // Room for the "infinite" markers above the largest finite value.
+            axis.hi += 0.3;
+        }
+        let mut entries: Vec<Entry> = r
+            .gammas
+            .iter()
+            .enumerate()
+            .map(|(i, g)| entry(Mark::Line(style::ramp(i, ng), 2), gamma_text(*g)))
+            .collect();
+        let mut notes = vec![
+            "λ* minimizes B(λ) = (ln(1 + p(e^λ − 1)) + R)/λ, p the nominal keep-out risk, R the KLD bound."
+                .to_string(),
+        ];
+        if clamped {
+            notes.push(clamp_note(&axis));
+        }
+        if any_inf {
+            entries.push(entry(
+                Mark::Triangle(style::GREY),
+                "λ* = ∞ (R ≥ ln 1/p, bound = 1)",
+            ));
+            notes.push(
+                "Gaps in a line: no finite minimizer at those nodes (triangles on the top edge)."
+                    .into(),
+            );
+        }
+        let title = format!(
+            "Optimal λ* of the robust keep-out bound ({})",
+            sigma_text(r)
+        );
+        let (area, legend) = style::frame(root, &title, &entries, &notes)?;
+        let mut chart = style::log_chart(
+            &area,
+            t_range(r),
+            &axis,
+            "time [days]",
+            "λ* [dimensionless]",
+            false,
+        )?;
+        let top = axis.hi - 0.12;
+        for i in 0..ng {
+            let c = style::ramp(i, ng);
+            let runs = style::runs(r.nodes.iter().map(|v| {
+                let l = v.lambda_star_ball.get(i).copied().flatten();
+                (v.k, d(v.t_tu), l.map(|l| axis.y(l)))
+            }));
+            style::draw_runs(&mut chart, &runs, c.stroke_width(2), false)?;
+            chart
+                .draw_series(
+                    r.nodes
+                        .iter()
+                        .filter(|v| matches!(v.lambda_star_ball.get(i), Some(None)))
+                        .map(|v| TriangleMarker::new((d(v.t_tu), top), 5, c.filled())),
+                )
+                .ctx()?;
+        }
+        style::draw_legend(&legend, &entries, &notes)
+    }
+}

@@ -1,0 +1,178 @@
+//! DIR/report.json and DIR/figdata.json: writing and reading (SPEC 6 to 8 results).
+//!
+//! The files are pretty-printed JSON. They are deterministic: the same report gives
+//! the same bytes (struct fields in declaration order, maps are `BTreeMap`s, floats in
+//! their shortest round-trip form), and reading gives back exactly the numbers
+//! written (serde_json's `float_roundtrip`). JSON has no representation of NaN or
+//! infinity (serde_json would silently write `null`), so every number is checked to
+//! be finite before anything is written, and the first offender is named by node and
+//! field. An infinite lambda* is `null` by design (`None`), not a number.
+
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use serde::de::DeserializeOwned;
+use serde::Serialize;
+
+use super::figdata::FigureData;
+use super::{Report, FIGDATA_JSON, REPORT_JSON};
+use crate::error::{Error, Result};
+use crate::verdict::Verdict;
+
+/// Serialize `value` as pretty JSON to `path` (written to a sibling temporary file
+/// first and renamed, so a reader never sees half a file).
+pub(crate) fn write_pretty<T: Serialize>(path: &Path, value: &T) -> Result<()> {
+    let mut text = serde_json::to_string_pretty(value)
+        .map_err(|e| Error::input(path.display().to_string(), format!("cannot encode: {e}")))?;
+    text.push('\n');
+    write_atomic(path, text.as_bytes())
+}
+
+/// Write bytes to `path` through a temporary sibling and a rename.
+pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    if let Some(parent) = path.parent() {
+        if !parent.as_os_str().is_empty() {
+            fs::create_dir_all(parent).map_err(|e| {
+                Error::input(
+                    parent.display().to_string(),
+                    format!("cannot create directory: {e}"),
+                )
+            })?;
+        }
+    }
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = PathBuf::from(tmp);
+    fs::write(&tmp, bytes)
+        .map_err(|e| Error::input(tmp.display().to_string(), format!("cannot write: {e}")))?;
+    fs::rename(&tmp, path).map_err(|e| {
+        Error::input(
+            path.display().to_string(),
+            format!("cannot move {} into place: {e}", tmp.display()),
+        )
+    })
+}
+
+/// Read and decode a JSON file, naming the file (and line) on failure.
+pub(crate) fn read_json<T: DeserializeOwned>(path: &Path) -> Result<T> {
+    let text = fs::read_to_string(path)
+        .map_err(|e| Error::input(path.display().to_string(), format!("cannot read: {e}")))?;
+    serde_json::from_str(&text).map_err(|e| {
+        Error::input(
+            path.display().to_string(),
+            format!("not a valid file of this kind: {e}"),
+        )
+    })
+}
+
+fn check(what: impl FnOnce() -> String, v: f64) -> Result<()> {
+    if v.is_finite() {
+        Ok(())
+    } else {
+        Err(Error::input(
+            what(),
+            format!("{v} cannot be written to JSON"),
+        ))
+    }
+}
+
+fn check_all(k: usize, field: &str, vs: &[f64]) -> Result<()> {
+    for (i, v) in vs.iter().enumerate() {
+        check(|| format!("report.nodes[k={k}].{field}[{i}]"), *v)?;
+    }
+    Ok(())
+}
+
+/// Every number of a verdict must be finite (lambda*: finite or `None`).
+pub fn check_verdict(v: &Verdict) -> Result<()> {
+    let k = v.k;
+    check(|| format!("report.nodes[k={k}].t_tu"), v.t_tu)?;
+    check_all(k, "kld_bound", &v.kld_bound)?;
+    check_all(k, "kld_bound_fine", &v.kld_bound_fine)?;
+    let scalars = [
+        ("kld_surrogate", v.kld_surrogate),
+        ("kld_floor", v.kld_floor),
+        ("kld_threshold", v.kld_threshold),
+        ("risk_nominal_halfspace", v.risk_nominal_halfspace),
+        ("risk_nominal_ball", v.risk_nominal_ball),
+        ("risk_surrogate_ball", v.risk_surrogate_ball),
+        ("risk_empirical", v.risk_empirical),
+    ];
+    for (name, x) in scalars {
+        check(|| format!("report.nodes[k={k}].{name}"), x)?;
+    }
+    check_all(k, "risk_empirical_ci", &v.risk_empirical_ci)?;
+    check_all(k, "risk_bound_ball", &v.risk_bound_ball)?;
+    for (i, l) in v.lambda_star_ball.iter().enumerate() {
+        if let Some(l) = l {
+            check(|| format!("report.nodes[k={k}].lambda_star_ball[{i}]"), *l)?;
+        }
+    }
+    check_all(k, "risk_bound_halfspace", &v.risk_bound_halfspace)
+}
+
+/// Check that every per-gamma vector has one entry per gamma, and all numbers are finite.
+pub fn check_report(r: &Report) -> Result<()> {
+    for (i, g) in r.gammas.iter().enumerate() {
+        check(|| format!("report.gammas[{i}]"), *g)?;
+    }
+    let ng = r.gammas.len();
+    for v in &r.nodes {
+        let lens = [
+            ("kld_bound", v.kld_bound.len()),
+            ("kld_bound_fine", v.kld_bound_fine.len()),
+            ("risk_bound_ball", v.risk_bound_ball.len()),
+            ("lambda_star_ball", v.lambda_star_ball.len()),
+            ("risk_bound_halfspace", v.risk_bound_halfspace.len()),
+        ];
+        for (name, n) in lens {
+            if n != ng {
+                return Err(Error::input(
+                    format!("report.nodes[k={}].{name}", v.k),
+                    format!("has {n} entries for {ng} gammas"),
+                ));
+            }
+        }
+        check_verdict(v)?;
+    }
+    for (name, s) in &r.summary.stage_seconds {
+        check(|| format!("report.summary.stage_seconds[{name}]"), *s)?;
+    }
+    Ok(())
+}
+
+/// Write DIR/report.json (validated first); returns its path.
+pub fn write_report(dir: &Path, report: &Report) -> Result<PathBuf> {
+    check_report(report)?;
+    let path = dir.join(REPORT_JSON);
+    write_pretty(&path, report)?;
+    Ok(path)
+}
+
+/// Read DIR/report.json and check it as the writer does.
+pub fn read_report(dir: &Path) -> Result<Report> {
+    let path = dir.join(REPORT_JSON);
+    let r: Report = read_json(&path)?;
+    check_report(&r).map_err(|e| Error::input(path.display().to_string(), e.to_string()))?;
+    Ok(r)
+}
+
+/// Write DIR/figdata.json (validated first); returns its path.
+pub fn write_figdata(dir: &Path, data: &FigureData) -> Result<PathBuf> {
+    data.validate()?;
+    let path = dir.join(FIGDATA_JSON);
+    write_pretty(&path, data)?;
+    Ok(path)
+}
+
+/// Read DIR/figdata.json; `Ok(None)` when the file does not exist.
+pub fn read_figdata(dir: &Path) -> Result<Option<FigureData>> {
+    let path = dir.join(FIGDATA_JSON);
+    if !path.exists() {
+        return Ok(None);
+    }
+    let d: FigureData = read_json(&path)?;
+    d.validate()
+        .map_err(|e| Error::input(path.display().to_string(), e.to_string()))?;
+    Ok(Some(d))
+}

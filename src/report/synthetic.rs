@@ -1,0 +1,342 @@
+//! A synthetic but well-formed run of the paper scenario, for the report's tests:
+//! the reference is the CR3BP integrated (RK4) from the scenario's initial state, the
+//! chaser is placed by SPEC 10's conjunction and propagated both ways, the KLD bound
+//! is SPEC 6's recursion with the real Hessians, and the robust bounds are SPEC 7's
+//! B(λ) minimized numerically. What is invented: the planned covariance (a smooth
+//! breathing ellipse along the velocity instead of an SDP solution), the surrogate
+//! KLD (sampling noise plus a fraction of the bound), the ball risk (small-ball
+//! approximation: density at the chaser times the ball's volume) and the particles.
+
+use std::collections::BTreeMap;
+
+use rand::{RngExt, SeedableRng};
+use rand_distr::{Distribution, StandardNormal};
+use rand_xoshiro::Xoshiro256PlusPlus;
+
+use super::figdata::{FigureData, Snapshot};
+use super::figures::robust_bound;
+use super::{PlanSummary, Report, Summary};
+use crate::dynamics::Cr3bp;
+use crate::linalg::{Mat3, Mat36, Mat6, Vec3, Vec6};
+use crate::scenario::Scenario;
+use crate::steering::{OrbitSummary, Plan, PlanNode, SdpSummary};
+use crate::verdict::{Flag, Verdict};
+
+pub(crate) const PAPER: &str = include_str!("../../scenarios/paper-sigma5e-6.toml");
+
+fn rk4(sys: &Cr3bp, x: &Vec6, h: f64) -> Vec6 {
+    let k1 = sys.drift(x);
+    let k2 = sys.drift(&(x + 0.5 * h * k1));
+    let k3 = sys.drift(&(x + 0.5 * h * k2));
+    let k4 = sys.drift(&(x + h * k3));
+    x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+}
+
+fn propagate(sys: &Cr3bp, x: &Vec6, dt: f64, sub: usize) -> Vec6 {
+    let mut y = *x;
+    for _ in 0..sub {
+        y = rk4(sys, &y, dt / sub as f64);
+    }
+    y
+}
+
+fn r3(x: &Vec6) -> Vec3 {
+    Vec3::new(x[0], x[1], x[2])
+}
+
+/// 0.5 erfc(x / sqrt 2): the standard normal upper tail.
+fn upper_tail(x: f64) -> f64 {
+    0.5 * libm::erfc(x / std::f64::consts::SQRT_2)
+}
+
+/// Minimize B(λ) (grid on log λ, then golden section); None where no finite
+/// minimizer exists (R >= ln 1/eps).
+fn min_bound(eps: f64, r: f64) -> (f64, Option<f64>) {
+    let eps = eps.max(1e-300);
+    if r >= (1.0 / eps).ln() {
+        return (1.0, None);
+    }
+    if r == 0.0 {
+        // SPEC 7: the infimum eps is approached as lambda -> 0.
+        return (eps, Some(0.0));
+    }
+    let f = |u: f64| robust_bound(eps, r, u.exp());
+    let (mut best_u, mut best) = (0.0, f64::INFINITY);
+    for i in 0..=600 {
+        let u = -15.0 + 22.0 * i as f64 / 600.0;
+        let b = f(u);
+        if b < best {
+            best = b;
+            best_u = u;
+        }
+    }
+    let (mut a, mut b) = (best_u - 22.0 / 600.0, best_u + 22.0 / 600.0);
+    let g = 0.5 * (5f64.sqrt() - 1.0);
+    for _ in 0..80 {
+        let (c, d) = (b - g * (b - a), a + g * (b - a));
+        if f(c) < f(d) {
+            b = d;
+        } else {
+            a = c;
+        }
+    }
+    let u = 0.5 * (a + b);
+    (f(u).min(1.0), Some(u.exp()))
+}
+
+/// The synthetic report and figure data.
+pub(crate) fn paper_run() -> (Report, FigureData) {
+    let scenario = Scenario::from_toml(PAPER, "paper").expect("paper scenario");
+    let units = scenario.units();
+    let sys = Cr3bp::new(scenario.system.mu);
+    let n = scenario.steering.nodes;
+    let period = scenario.reference.period_tu;
+    let dt = period / (n - 1) as f64;
+    let sigma_n = scenario.sigma_n();
+    let lu = units.lu_km;
+    let sr0 = scenario.steering.initial_sigma_pos_km / lu;
+    let sv0 = scenario.steering.initial_sigma_vel_km_s / units.vu_km_s;
+
+    let x0 = Vec6::from_column_slice(&scenario.reference.initial_state);
+    let mut means = vec![x0];
+    for k in 1..n {
+        let next = propagate(&sys, &means[k - 1], dt, 20);
+        means.push(next);
+    }
+    let cov = |k: usize| -> Mat6 {
+        let s = (std::f64::consts::PI * k as f64 / (n - 1) as f64)
+            .sin()
+            .powi(2);
+        let v = Vec3::new(means[k][3], means[k][4], 0.0).normalize();
+        let nrm = Vec3::new(-v[1], v[0], 0.0);
+        let (sa, sc) = (sr0 * (1.0 + 1.5 * s), sr0 * (1.0 + 0.4 * s));
+        let prr = sa * sa * v * v.transpose()
+            + sc * sc * nrm * nrm.transpose()
+            + sr0 * sr0 * Vec3::z() * Vec3::z().transpose();
+        let mut p = Mat6::zeros();
+        p.fixed_view_mut::<3, 3>(0, 0).copy_from(&prr);
+        p.fixed_view_mut::<3, 3>(3, 3)
+            .copy_from(&(Mat3::identity() * (sv0 * sv0 * (1.0 + s))));
+        p
+    };
+    let covs: Vec<Mat6> = (0..n).map(cov).collect();
+
+    // Chaser: SPEC 10 conjunction at 0.85 T, propagated both ways from t_c.
+    let kc = (scenario.chaser.conjunction_fraction * (n - 1) as f64).round() as usize;
+    let xr = means[kc];
+    let v = Vec3::new(xr[3], xr[4], xr[5]);
+    let t_hat = v.normalize();
+    let n_hat = Vec3::z().cross(&v).normalize();
+    let miss = scenario.chaser.miss_km;
+    let dv = scenario.chaser.rel_velocity_km_s;
+    let dr = (miss[0] * t_hat + miss[1] * n_hat + miss[2] * Vec3::z()) / lu;
+    let dvv = (dv[0] * t_hat + dv[1] * n_hat + dv[2] * Vec3::z()) / units.vu_km_s;
+    let xc = xr + Vec6::new(dr[0], dr[1], dr[2], dvv[0], dvv[1], dvv[2]);
+    let mut chaser = vec![Vec6::zeros(); n];
+    chaser[kc] = xc;
+    for k in (0..kc).rev() {
+        chaser[k] = propagate(&sys, &chaser[k + 1], -dt, 20);
+    }
+    for k in kc + 1..n {
+        chaser[k] = propagate(&sys, &chaser[k - 1], dt, 20);
+    }
+
+    // SPEC 6 recursion with the real Hessians.
+    let gammas = scenario.risk.gammas.clone();
+    let rate = |k: usize| -> f64 {
+        let h = sys.hessians(&means[k]);
+        let mut s = 0.0;
+        for hi in &h[3..6] {
+            let hp = hi * covs[k];
+            s += hp.trace().powi(2) + 2.0 * (hp * hp).trace();
+        }
+        s / (8.0 * sigma_n * sigma_n)
+    };
+    let rates: Vec<f64> = (0..n).map(rate).collect();
+    let mut bound = vec![vec![0.0f64; gammas.len()]; n];
+    let mut fine = vec![vec![0.0f64; gammas.len()]; n];
+    for k in 0..n - 1 {
+        for (j, g) in gammas.iter().enumerate() {
+            let c = (1.0 + g) / std::f64::consts::SQRT_2;
+            let rb = bound[k][j];
+            bound[k + 1][j] = rb + dt * rates[k] * (1.0 + c * rb.sqrt());
+            let rf = fine[k][j];
+            let rm = 0.5 * (rates[k] + rates[k + 1]);
+            fine[k + 1][j] = rf + dt * rm * (1.0 + c * rf.sqrt());
+        }
+    }
+
+    let np = scenario.montecarlo.particles;
+    let nf = np as f64;
+    let floor = 27.0 / (2.0 * nf);
+    let threshold = 55.5 / (2.0 * nf);
+    let tol = scenario.risk.tolerance;
+    let r_min = scenario.keep_out_lu();
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(7);
+    let mut nodes = Vec::with_capacity(n);
+    let mut flag_counts: BTreeMap<String, usize> = BTreeMap::new();
+    for k in 0..n {
+        let chi2: f64 = (0..27)
+            .map(|_| {
+                let z: f64 = StandardNormal.sample(&mut rng);
+                z * z
+            })
+            .sum();
+        let sur = chi2 / (2.0 * nf) + 0.3 * bound[k][0];
+        let prr = covs[k].fixed_view::<3, 3>(0, 0).into_owned();
+        let d = r3(&means[k]) - r3(&chaser[k]);
+        let ball = |p: &Mat3| -> f64 {
+            let inv = p.try_inverse().expect("SPD");
+            let m2 = d.dot(&(inv * d));
+            let dens = (-0.5 * m2).exp()
+                / ((2.0 * std::f64::consts::PI).powf(1.5) * p.determinant().sqrt());
+            (dens * 4.0 / 3.0 * std::f64::consts::PI * r_min.powi(3)).min(1.0)
+        };
+        let nominal = ball(&prr);
+        let dn = d.norm();
+        let nh = d / dn;
+        let hs = upper_tail((dn - r_min) / (nh.dot(&(prr * nh))).sqrt());
+        let infl = 1.0 + 20.0 * (sur - floor).max(0.0);
+        let surrogate = ball(&(prr * infl));
+        let hits = (0..np).filter(|_| rng.random::<f64>() < surrogate).count();
+        let p_emp = hits as f64 / nf;
+        let z2 = 1.96f64 * 1.96;
+        let centre = (hits as f64 + z2 / 2.0) / (nf + z2);
+        let half = 1.96 / (nf + z2) * (hits as f64 * (nf - hits as f64) / nf + z2 / 4.0).sqrt();
+        let ci = [(centre - half).max(0.0), (centre + half).min(1.0)];
+        let (rb, ls): (Vec<f64>, Vec<Option<f64>>) =
+            bound[k].iter().map(|r| min_bound(nominal, *r)).unzip();
+        let rbh: Vec<f64> = bound[k].iter().map(|r| min_bound(hs, *r).0).collect();
+        let mut flags = Vec::new();
+        let bmin = bound[k].iter().copied().fold(f64::INFINITY, f64::min);
+        if sur > bmin + (threshold - floor) {
+            flags.push(Flag::SurrogateExceedsBound);
+        }
+        if nominal <= tol && rb.iter().any(|b| *b > tol) {
+            flags.push(Flag::RobustBoundExceedsTolerance);
+        }
+        if nominal > tol {
+            flags.push(Flag::NominalExceedsTolerance);
+        }
+        if surrogate > nominal {
+            flags.push(Flag::SurrogateRiskExceedsNominal);
+        }
+        if ci[0] > nominal {
+            flags.push(Flag::EmpiricalRiskExceedsNominal);
+        }
+        if ci[0] > tol {
+            flags.push(Flag::EmpiricalExceedsTolerance);
+        }
+        for f in &flags {
+            *flag_counts
+                .entry(super::csv::flag_name(*f).to_string())
+                .or_default() += 1;
+        }
+        nodes.push(Verdict {
+            k,
+            t_tu: k as f64 * dt,
+            kld_bound: bound[k].clone(),
+            kld_bound_fine: fine[k].clone(),
+            kld_surrogate: sur,
+            kld_floor: floor,
+            kld_threshold: threshold,
+            risk_nominal_halfspace: hs,
+            risk_nominal_ball: nominal,
+            risk_surrogate_ball: surrogate,
+            risk_empirical: p_emp,
+            risk_empirical_ci: ci,
+            risk_bound_ball: rb,
+            lambda_star_ball: ls,
+            risk_bound_halfspace: rbh,
+            flags,
+        });
+    }
+
+    let orbit = OrbitSummary {
+        x0: scenario.reference.initial_state,
+        vy0: x0[4],
+        period_tu: period,
+        closure_error_uncorrected: (means[n - 1] - x0).norm(),
+        closure_error: (means[n - 1] - x0).norm(),
+        jacobi: sys.jacobi(&x0),
+    };
+    let sdp = SdpSummary {
+        status: "Solved".into(),
+        iterations: 31,
+        objective: 1.25e-3,
+        relaxation_gap: 2e-7,
+        recursion_consistency: 3e-6,
+        solve_seconds: 1.5,
+    };
+    let plan = Plan {
+        units,
+        mu: sys.mu,
+        sigma_n,
+        orbit: orbit.clone(),
+        sdp: sdp.clone(),
+        nodes: (0..n)
+            .map(|k| PlanNode {
+                k,
+                t: k as f64 * dt,
+                mean: means[k],
+                cov: covs[k],
+                gain: Mat36::zeros(),
+            })
+            .collect(),
+    };
+
+    // Particles at the snapshot nodes, with a curvature along track that grows in
+    // time (a caricature of the nonlinear banana).
+    let snapshots = scenario
+        .montecarlo
+        .snapshot_nodes
+        .iter()
+        .map(|&k| {
+            let infl = 1.0 + 20.0 * (nodes[k].kld_surrogate - floor).max(0.0);
+            let l = (covs[k].fixed_view::<3, 3>(0, 0) * infl)
+                .into_owned()
+                .cholesky()
+                .expect("SPD")
+                .l();
+            let v = Vec3::new(means[k][3], means[k][4], 0.0).normalize();
+            let nrm = Vec3::new(-v[1], v[0], 0.0);
+            let kappa = 0.4 * (k as f64 / (n - 1) as f64) / sr0;
+            let positions = (0..np)
+                .map(|_| {
+                    let z = Vec3::from_fn(|_, _| StandardNormal.sample(&mut rng));
+                    let dr = l * z;
+                    let c = nrm.dot(&dr);
+                    let p = r3(&means[k]) + dr - kappa * c * c * v;
+                    [p[0], p[1], p[2]]
+                })
+                .collect();
+            Snapshot { k, positions }
+        })
+        .collect();
+
+    let report = Report {
+        run_id: "synthetic-paper-sigma5e-6".into(),
+        gammas,
+        plan: PlanSummary { units, orbit, sdp },
+        nodes,
+        summary: Summary {
+            nodes_expected: n,
+            nodes_received: n,
+            missing_nodes: vec![],
+            flag_counts,
+            rejected: vec![],
+            stage_seconds: BTreeMap::from([
+                ("plan".to_string(), 1.5),
+                ("montecarlo".to_string(), 4.25),
+            ]),
+            complete: true,
+        },
+        scenario,
+    };
+    let data = FigureData {
+        plan,
+        chaser: chaser.iter().map(|x| [x[0], x[1], x[2]]).collect(),
+        snapshots,
+    };
+    (report, data)
+}

@@ -1,0 +1,138 @@
+//! The monitor's live per-node table for terminals (SPEC 6 to 8), 80 columns wide.
+//!
+//! One line per node: node, time in days, the largest relative-entropy bound over
+//! the gammas, the surrogate KLD, the keep-out ball risk nominal / surrogate /
+//! empirical, the worst robust ball bound over the gammas, and two-letter flags.
+//! Numbers use a fixed 7-character scientific form (`1.2e-05`); magnitudes outside
+//! 1e-99..1e99 print as `<1e-99` / `>1e+99`, zero as `0`, so columns never shift.
+//! Plain text, no colour or cursor control: it reads the same in a log file.
+
+use super::csv::ALL_FLAGS;
+use crate::units::Units;
+use crate::verdict::{Flag, Verdict};
+
+/// Width of every line the table prints.
+pub const TABLE_WIDTH: usize = 80;
+
+/// Two-letter abbreviation of a flag.
+pub fn flag_abbrev(f: Flag) -> &'static str {
+    match f {
+        Flag::SurrogateExceedsBound => "SB",
+        Flag::RobustBoundExceedsTolerance => "RB",
+        Flag::NominalExceedsTolerance => "NT",
+        Flag::SurrogateRiskExceedsNominal => "SN",
+        Flag::EmpiricalRiskExceedsNominal => "EN",
+        Flag::EmpiricalExceedsTolerance => "ET",
+    }
+}
+
+fn flag_meaning(f: Flag) -> &'static str {
+    match f {
+        Flag::SurrogateExceedsBound => "surrogate KLD above a bound (beyond sampling)",
+        Flag::RobustBoundExceedsTolerance => "robust bound above tolerance",
+        Flag::NominalExceedsTolerance => "nominal risk above tolerance",
+        Flag::SurrogateRiskExceedsNominal => "surrogate risk above nominal",
+        Flag::EmpiricalRiskExceedsNominal => "empirical risk above nominal (beyond CI)",
+        Flag::EmpiricalExceedsTolerance => "empirical risk above tolerance (beyond CI)",
+    }
+}
+
+/// A number in exactly 7 characters or fewer (right-aligned by the caller).
+pub fn sci7(x: f64) -> String {
+    if x == 0.0 {
+        return "0".into();
+    }
+    if !x.is_finite() {
+        return format!("{x}");
+    }
+    let a = x.abs();
+    let sign = if x < 0.0 { "-" } else { "" };
+    if a < 1e-99 {
+        return format!("{sign}<1e-99");
+    }
+    if a >= 9.95e99 {
+        return format!("{sign}>1e+99");
+    }
+    // Round to 2 significant digits (1 for negatives, which need the sign's column)
+    // before splitting, so 9.96e-5 prints as 1.0e-04, not 10.0e-05.
+    let s = if x < 0.0 {
+        format!("{a:.0e}")
+    } else {
+        format!("{a:.1e}")
+    };
+    let (m, e) = s.split_once('e').unwrap_or((&s, "0"));
+    let e: i32 = e.parse().unwrap_or(0);
+    let esign = if e < 0 { '-' } else { '+' };
+    format!("{sign}{m}e{esign}{:02}", e.abs())
+}
+
+fn max_of(xs: &[f64]) -> f64 {
+    xs.iter().copied().fold(f64::NEG_INFINITY, f64::max)
+}
+
+/// The header line.
+pub fn table_header() -> String {
+    format!(
+        "{:>4} {:>6} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {}",
+        "k", "t[d]", "R_bnd", "R_sur", "P_nom", "P_sur", "P_emp", "B_rob", "flags"
+    )
+}
+
+/// One node's line. `gammas` names the bound columns' gamma when they disagree in
+/// length with the verdict (a malformed verdict prints `?` rather than a wrong number).
+pub fn table_row(v: &Verdict, units: &Units, gammas: &[f64]) -> String {
+    let per_gamma = |xs: &[f64]| {
+        if xs.is_empty() || xs.len() != gammas.len() {
+            "?".to_string()
+        } else {
+            sci7(max_of(xs))
+        }
+    };
+    let flags: Vec<&str> = ALL_FLAGS
+        .iter()
+        .filter(|f| v.flags.contains(f))
+        .map(|f| flag_abbrev(*f))
+        .collect();
+    let days = v.t_tu * units.tu_days();
+    let t = if (0.0..1e3).contains(&days) {
+        format!("{days:.2}")
+    } else {
+        sci7(days)
+    };
+    format!(
+        "{:>4} {:>6} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {}",
+        v.k,
+        t,
+        per_gamma(&v.kld_bound),
+        sci7(v.kld_surrogate),
+        sci7(v.risk_nominal_ball),
+        sci7(v.risk_surrogate_ball),
+        sci7(v.risk_empirical),
+        per_gamma(&v.risk_bound_ball),
+        flags.join(" ")
+    )
+    .trim_end()
+    .to_string()
+}
+
+/// The legend: what the columns and the flag abbreviations mean (several lines,
+/// each at most 80 columns).
+pub fn table_legend() -> String {
+    let mut lines = vec![
+        "R_bnd: largest KLD bound over gammas  R_sur: surrogate KLD (Gaussian fit of MC)"
+            .to_string(),
+        "P_nom/P_sur/P_emp: keep-out risk nominal/surrogate/empirical  B_rob: worst bound"
+            .to_string(),
+    ];
+    let mut line = String::from("flags:");
+    for f in ALL_FLAGS {
+        let item = format!(" {} {};", flag_abbrev(f), flag_meaning(f));
+        if line.len() + item.len() > TABLE_WIDTH {
+            lines.push(line);
+            line = String::from("      ");
+        }
+        line.push_str(&item);
+    }
+    lines.push(line.trim_end_matches(';').to_string());
+    lines.join("\n")
+}

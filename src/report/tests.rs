@@ -1,0 +1,386 @@
+//! Tests of the report: files round-trip exactly, the CSV has the documented columns,
+//! the figures are real images of the documented size with their labels, the font
+//! error names what to install, and the table fits 80 columns.
+
+use std::path::{Path, PathBuf};
+
+use super::csv::{columns, from_csv, to_csv};
+use super::figures::{draw_all, load_font, robust_bound, FigureOptions, FONT_PACKAGE};
+use super::json::{read_figdata, read_report, write_figdata, write_report};
+use super::synthetic::paper_run;
+use super::table::{sci7, table_header, table_legend, table_row, TABLE_WIDTH};
+use super::*;
+
+/// A scratch directory; with KLGUARD_KEEP_FIGURES=DIR the figures test writes there
+/// instead (to look at them).
+fn scratch() -> (Option<tempfile::TempDir>, PathBuf) {
+    match std::env::var_os("KLGUARD_KEEP_FIGURES") {
+        Some(d) if !d.is_empty() => (None, PathBuf::from(d)),
+        _ => {
+            let t = tempfile::tempdir().expect("tempdir");
+            let p = t.path().to_path_buf();
+            (Some(t), p)
+        }
+    }
+}
+
+#[test]
+fn report_json_round_trips_exactly_and_deterministically() {
+    let (report, data) = paper_run();
+    let dir = tempfile::tempdir().unwrap();
+    let path = write_report(dir.path(), &report).unwrap();
+    let first = std::fs::read(&path).unwrap();
+    let back = read_report(dir.path()).unwrap();
+    assert_eq!(back, report, "report.json must give back the exact report");
+    write_report(dir.path(), &back).unwrap();
+    assert_eq!(
+        std::fs::read(&path).unwrap(),
+        first,
+        "same report, same bytes"
+    );
+    // An infinite lambda* is written as null, never as a number.
+    let text = String::from_utf8(first).unwrap();
+    let n_inf: usize = report
+        .nodes
+        .iter()
+        .map(|v| v.lambda_star_ball.iter().filter(|l| l.is_none()).count())
+        .sum();
+    assert!(n_inf > 0, "the fixture should exercise infinite lambda*");
+    assert!(text.contains("null"));
+
+    write_figdata(dir.path(), &data).unwrap();
+    assert_eq!(read_figdata(dir.path()).unwrap().as_ref(), Some(&data));
+    let empty = tempfile::tempdir().unwrap();
+    assert_eq!(read_figdata(empty.path()).unwrap(), None);
+}
+
+#[test]
+fn non_finite_numbers_are_refused_by_name() {
+    let (mut report, _) = paper_run();
+    report.nodes[17].risk_surrogate_ball = f64::NAN;
+    let dir = tempfile::tempdir().unwrap();
+    let err = write_report(dir.path(), &report).unwrap_err().to_string();
+    assert!(
+        err.contains("k=17") && err.contains("risk_surrogate_ball"),
+        "{err}"
+    );
+    assert!(!dir.path().join(REPORT_JSON).exists());
+
+    let (mut report, _) = paper_run();
+    report.nodes[3].kld_bound.pop();
+    let err = to_csv(&report).unwrap_err().to_string();
+    assert!(err.contains("k=3") && err.contains("kld_bound"), "{err}");
+
+    let (_, mut data) = paper_run();
+    data.snapshots[1].positions[5][2] = f64::INFINITY;
+    let err = write_figdata(dir.path(), &data).unwrap_err().to_string();
+    assert!(err.contains("snapshots[1].positions[5]"), "{err}");
+}
+
+#[test]
+fn nodes_csv_has_the_documented_columns_and_round_trips() {
+    let (report, _) = paper_run();
+    let ng = report.gammas.len();
+    let text = to_csv(&report).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines.len(), report.nodes.len() + 1);
+    // k, t_tu, t_days + 2 per-gamma KLD blocks + 9 scalars + 3 per-gamma risk blocks + flags.
+    let ncol = 3 + 2 * ng + 9 + 3 * ng + 1;
+    assert_eq!(columns(&report.gammas).len(), ncol);
+    for (i, l) in lines.iter().enumerate() {
+        assert_eq!(l.split(',').count(), ncol, "line {}", i + 1);
+    }
+    let header: Vec<&str> = lines[0].split(',').collect();
+    for name in [
+        "kld_bound_g1.5",
+        "kld_bound_g2",
+        "kld_bound_g10",
+        "kld_bound_fine_g5",
+        "risk_bound_ball_g1.5",
+        "lambda_star_ball_g10",
+        "risk_bound_halfspace_g2",
+        "risk_empirical_ci_high",
+    ] {
+        assert!(header.contains(&name), "missing column {name}");
+    }
+    // t_days is t_tu in days.
+    let k = 40;
+    let f: Vec<&str> = lines[k + 1].split(',').collect();
+    let t_days: f64 = f[2].parse().unwrap();
+    let expect = report.nodes[k].t_tu * report.plan.units.tu_s / 86_400.0;
+    assert!((t_days - expect).abs() <= 1e-12 * expect);
+
+    let (gammas, back) = from_csv(&text, "nodes.csv").unwrap();
+    assert_eq!(gammas, report.gammas);
+    assert_eq!(
+        back, report.nodes,
+        "nodes.csv must give back the exact verdicts"
+    );
+    assert!(text.contains(",inf,") || text.contains(",inf\n"));
+
+    let bad = text.replacen(",inf,", ",oops,", 1);
+    let err = from_csv(&bad, "nodes.csv").unwrap_err().to_string();
+    assert!(
+        err.contains("nodes.csv:") && err.contains("lambda_star_ball"),
+        "{err}"
+    );
+}
+
+/// Width, height and RGB(A) pixels of a PNG, by decoding it.
+fn decode_png(path: &Path) -> (u32, u32, usize, Vec<u8>) {
+    let f = std::fs::File::open(path).unwrap();
+    let mut r = png::Decoder::new(std::io::BufReader::new(f))
+        .read_info()
+        .unwrap();
+    let mut buf = vec![0; r.output_buffer_size()];
+    let info = r.next_frame(&mut buf).unwrap();
+    buf.truncate(info.buffer_size());
+    (info.width, info.height, info.color_type.samples(), buf)
+}
+
+fn has_colour(px: &[u8], ch: usize, c: (u8, u8, u8)) -> usize {
+    px.chunks(ch)
+        .filter(|p| p[0] == c.0 && p[1] == c.1 && p[2] == c.2)
+        .count()
+}
+
+#[test]
+fn figures_are_real_images_with_labels() {
+    let (report, data) = paper_run();
+    let (_keep, dir) = scratch();
+    let files = write_all(&dir, &report, Some(&data)).unwrap();
+    let figs = dir.join(FIGURES_DIR);
+    let expected = [
+        ("fig1_orbit", (800, 920)),
+        ("fig2_kld", (800, 560)),
+        ("fig3_risk", (800, 600)),
+        ("fig4_lambda", (800, 520)),
+        ("fig5_bound_vs_lambda", (800, 540)),
+    ];
+    for (stem, (w, h)) in expected {
+        let png = figs.join(format!("{stem}.png"));
+        assert!(files.contains(&png), "{stem}.png not reported as written");
+        let bytes = std::fs::read(&png).unwrap();
+        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{stem}: not a PNG");
+        let (pw, ph, ch, px) = decode_png(&png);
+        assert_eq!((pw, ph), (w, h), "{stem}: size");
+        // Non-trivial: a white page with a real amount of ink, and many colours
+        // (antialiased text and lines), not a blank or a solid fill.
+        let n = (pw * ph) as usize;
+        let white = has_colour(&px, ch, (255, 255, 255));
+        let ink = n - white;
+        assert!(white > n / 3, "{stem}: background is not white");
+        assert!(ink > n / 50, "{stem}: almost nothing drawn ({ink} px)");
+        let mut colours: Vec<[u8; 3]> = px.chunks(ch).map(|p| [p[0], p[1], p[2]]).collect();
+        colours.sort_unstable();
+        colours.dedup();
+        assert!(colours.len() > 50, "{stem}: only {} colours", colours.len());
+    }
+    // The series that must be there, by their exact colours.
+    let (_, _, ch, px) = decode_png(&figs.join("fig2_kld.png"));
+    assert!(
+        has_colour(&px, ch, (213, 94, 0)) > 200,
+        "surrogate line missing"
+    );
+    let (_, _, ch, px) = decode_png(&figs.join("fig3_risk.png"));
+    assert!(
+        has_colour(&px, ch, (204, 121, 167)) > 200,
+        "tolerance line missing"
+    );
+    let (_, _, ch, px) = decode_png(&figs.join("fig1_orbit.png"));
+    assert!(
+        has_colour(&px, ch, (0, 114, 178)) > 200,
+        "chaser track missing"
+    );
+
+    let labels = [
+        (
+            "fig1_orbit",
+            &[
+                "x from the Moon [10³ km]",
+                "y [10³ km]",
+                "Δx [km]",
+                "Δy [km]",
+            ][..],
+        ),
+        (
+            "fig2_kld",
+            &[
+                "time [days]",
+                "relative entropy [nats]",
+                "γ = 1.5",
+                "surrogate truth",
+            ],
+        ),
+        (
+            "fig3_risk",
+            &[
+                "time [days]",
+                "probability of violation",
+                "tolerance ε = 0.01",
+            ],
+        ),
+        (
+            "fig4_lambda",
+            &["time [days]", "λ* [dimensionless]", "γ = 10"],
+        ),
+        (
+            "fig5_bound_vs_lambda",
+            &["λ [dimensionless]", "risk bound B(λ)", "R = 10⁻¹"],
+        ),
+    ];
+    for (stem, want) in labels {
+        let svg = std::fs::read_to_string(figs.join(format!("{stem}.svg"))).unwrap();
+        assert!(svg.starts_with("<svg"), "{stem}.svg");
+        for l in want {
+            assert!(svg.contains(l), "{stem}.svg lacks the label `{l}`");
+        }
+    }
+
+    // Redrawing from the files alone gives the same pictures.
+    let first = std::fs::read(figs.join("fig3_risk.png")).unwrap();
+    std::fs::remove_dir_all(&figs).unwrap();
+    redraw(&dir).unwrap();
+    assert_eq!(std::fs::read(figs.join("fig3_risk.png")).unwrap(), first);
+    assert!(figs.join("fig1_orbit.svg").exists());
+}
+
+#[test]
+fn missing_font_is_named_with_its_package() {
+    let missing = Path::new("/nonexistent/fonts/DejaVuSans.ttf");
+    let err = load_font(missing).unwrap_err().to_string();
+    assert!(err.contains("/nonexistent/fonts/DejaVuSans.ttf"), "{err}");
+    assert!(err.contains(FONT_PACKAGE), "{err}");
+    let (report, _) = paper_run();
+    let dir = tempfile::tempdir().unwrap();
+    let opts = FigureOptions {
+        font: missing.to_path_buf(),
+    };
+    let err = draw_all(&report, None, dir.path(), &opts)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("fonts-dejavu-core"), "{err}");
+    // A file that is not a font is refused too.
+    let junk = dir.path().join("junk.ttf");
+    std::fs::write(&junk, b"not a font").unwrap();
+    let err = load_font(&junk).unwrap_err().to_string();
+    assert!(
+        err.contains("junk.ttf") && err.contains("not a TrueType"),
+        "{err}"
+    );
+}
+
+#[test]
+fn table_fits_80_columns_and_shows_the_flags() {
+    let (report, _) = paper_run();
+    let u = report.plan.units;
+    let header = table_header();
+    assert!(header.chars().count() <= TABLE_WIDTH, "{header}");
+    for line in table_legend().lines() {
+        assert!(line.chars().count() <= TABLE_WIDTH, "legend: {line}");
+    }
+    // A node with every flag set is the widest possible row.
+    let mut v = report.nodes[127].clone();
+    v.flags = super::csv::ALL_FLAGS.to_vec();
+    v.kld_surrogate = -1.234e-300;
+    let row = table_row(&v, &u, &report.gammas);
+    assert!(row.chars().count() <= TABLE_WIDTH, "{row}");
+    assert!(row.ends_with("SB RB NT SN EN ET"), "{row}");
+    for v in &report.nodes {
+        let row = table_row(v, &u, &report.gammas);
+        assert!(row.chars().count() <= TABLE_WIDTH, "{row}");
+        // Time column is the node's time in days.
+        let t: f64 = row.split_whitespace().nth(1).unwrap().parse().unwrap();
+        assert!((t - v.t_tu * u.tu_days()).abs() <= 0.005 + 1e-12, "{row}");
+    }
+    // The eight number columns end where their headings end.
+    let ends = |s: &str| -> Vec<usize> {
+        let b = s.as_bytes();
+        (0..b.len())
+            .filter(|&i| b[i] != b' ' && (i + 1 == b.len() || b[i + 1] == b' '))
+            .take(8)
+            .collect()
+    };
+    for v in &report.nodes {
+        let row = table_row(v, &u, &report.gammas);
+        assert_eq!(ends(&row), ends(&header), "{row}");
+    }
+}
+
+#[test]
+fn sci7_is_fixed_width_and_reads_back() {
+    for x in [
+        1.0, 9.96e-5, 1.234e-12, 5.5e3, -2.5e-7, 3.3e-99, 0.999, 9.949e99,
+    ] {
+        let s = sci7(x);
+        assert!(s.chars().count() <= 7, "{x}: `{s}`");
+        let y: f64 = s.parse().unwrap();
+        // Two significant digits (one for negatives).
+        let tol = if x < 0.0 { 0.21 } else { 0.051 };
+        assert!(((y - x) / x).abs() < tol, "{x} printed as {s}");
+    }
+    assert_eq!(sci7(0.0), "0");
+    assert_eq!(sci7(1e-200), "<1e-99");
+    assert_eq!(sci7(9.96e-5), "1.0e-04");
+}
+
+#[test]
+fn robust_bound_matches_the_papers_form_and_its_limits() {
+    // SPEC 7: B = 1 + (1/λ)(ln(1 − (1 − e^−λ)(1 − ε̂)) + R), direct where it is accurate.
+    for &eps in &[1e-6f64, 1e-3, 0.2] {
+        for &r in &[0.0, 1e-2, 1.0] {
+            for &l in &[0.1f64, 1.0, 10.0] {
+                let paper = 1.0 + ((1.0 - (1.0 - (-l).exp()) * (1.0 - eps)).ln() + r) / l;
+                let b = robust_bound(eps, r, l);
+                assert!(
+                    (b - paper).abs() <= 1e-12 * paper.abs().max(1.0),
+                    "{eps} {r} {l}"
+                );
+            }
+        }
+    }
+    // λ → 0 with R = 0: B → ε̂, even at ε̂ = 1e-300 (no cancellation).
+    let b = robust_bound(1e-300, 0.0, 1e-8);
+    assert!((b / 1e-300 - 1.0).abs() < 1e-7, "{b:e}");
+    // The two branches agree where they meet (λ = 700).
+    let (lo, hi) = (
+        robust_bound(1e-5, 0.3, 699.999_999),
+        robust_bound(1e-5, 0.3, 700.0),
+    );
+    assert!((lo - hi).abs() < 1e-9, "{lo} {hi}");
+    // λ → ∞: B → 1 from below when R < ln 1/ε̂.
+    let b = robust_bound(1e-5, 1.0, 1e5);
+    let expect = 1.0 + ((1e-5f64).ln() + 1.0) / 1e5;
+    assert!((b - expect).abs() < 1e-12, "{b}");
+}
+
+#[test]
+fn ellipse_is_the_three_sigma_contour() {
+    let (a, b, c) = (4.0e6, -1.2e6, 1.0e6);
+    let det = a * c - b * b;
+    for (x, y) in super::figures::test_ellipse((10.0, -5.0), a, b, c, 3.0) {
+        let (dx, dy) = (x - 10.0, y + 5.0);
+        // Mahalanobis distance squared with the inverse [[c, -b], [-b, a]] / det.
+        let m2 = (c * dx * dx - 2.0 * b * dx * dy + a * dy * dy) / det;
+        assert!((m2 - 9.0).abs() < 1e-9, "{m2}");
+    }
+}
+
+#[test]
+fn log_axis_clamps_and_line_runs_break_at_gaps() {
+    let ax = super::figures::test_log_axis([0.0, 1e-300, 3e-5, 2e-2], 3.0, 8.0, Some(0.0));
+    // Top decade 10⁻¹ (from 2e-2), eight decades below it; 1e-300 and 0 clamp.
+    assert_eq!((ax.0, ax.1), (-9.0, -1.0));
+    let runs = super::figures::test_runs(vec![
+        (0, 0.0, Some(1.0)),
+        (1, 1.0, Some(2.0)),
+        (2, 2.0, None),
+        (3, 3.0, Some(3.0)),
+        (5, 5.0, Some(4.0)),
+        (6, 6.0, Some(5.0)),
+    ]);
+    assert_eq!(
+        runs.iter().map(|r| r.len()).collect::<Vec<_>>(),
+        vec![2, 1, 2]
+    );
+}
