@@ -24,9 +24,21 @@ fn scratch() -> (Option<tempfile::TempDir>, PathBuf) {
     }
 }
 
+/// The synthetic run, with lambda* infinite (bound 1) for the largest gamma at nodes
+/// 60..64, as happens where R >= ln 1/p: exercises the `None` path everywhere.
+fn run_with_infinite_lambda() -> (Report, FigureData) {
+    let (mut report, data) = paper_run();
+    let g = report.gammas.len() - 1;
+    for v in &mut report.nodes[60..64] {
+        v.lambda_star_ball[g] = None;
+        v.risk_bound_ball[g] = 1.0;
+    }
+    (report, data)
+}
+
 #[test]
 fn report_json_round_trips_exactly_and_deterministically() {
-    let (report, data) = paper_run();
+    let (report, data) = run_with_infinite_lambda();
     let dir = tempfile::tempdir().unwrap();
     let path = write_report(dir.path(), &report).unwrap();
     let first = std::fs::read(&path).unwrap();
@@ -79,7 +91,7 @@ fn non_finite_numbers_are_refused_by_name() {
 
 #[test]
 fn nodes_csv_has_the_documented_columns_and_round_trips() {
-    let (report, _) = paper_run();
+    let (report, _) = run_with_infinite_lambda();
     let ng = report.gammas.len();
     let text = to_csv(&report).unwrap();
     let lines: Vec<&str> = text.lines().collect();
@@ -146,7 +158,7 @@ fn has_colour(px: &[u8], ch: usize, c: (u8, u8, u8)) -> usize {
 
 #[test]
 fn figures_are_real_images_with_labels() {
-    let (report, data) = paper_run();
+    let (report, data) = run_with_infinite_lambda();
     let (_keep, dir) = scratch();
     let files = write_all(&dir, &report, Some(&data)).unwrap();
     let figs = dir.join(FIGURES_DIR);
