@@ -1,6 +1,6 @@
 //! A synthetic but well-formed run of the paper scenario, for the report's tests:
-//! the reference is the CR3BP integrated (RK4) from the scenario's initial state, the
-//! chaser is placed by SPEC 10's conjunction and propagated both ways, the KLD bound
+//! the reference (corrected orbit, node means, chaser) is the real one of
+//! `dynamics::reference` (SPEC 3, 4, 10), the KLD bound
 //! is SPEC 6's recursion with the real Hessians, and the robust bounds are SPEC 7's
 //! B(λ) minimized numerically. What is invented: the planned covariance (a smooth
 //! breathing ellipse along the velocity instead of an SDP solution), the surrogate
@@ -16,29 +16,13 @@ use rand_xoshiro::Xoshiro256PlusPlus;
 use super::figdata::{FigureData, Snapshot};
 use super::figures::robust_bound;
 use super::{PlanSummary, Report, Summary};
-use crate::dynamics::Cr3bp;
+use crate::dynamics::reference::reference;
 use crate::linalg::{Mat3, Mat36, Mat6, Vec3, Vec6};
 use crate::scenario::Scenario;
-use crate::steering::{OrbitSummary, Plan, PlanNode, SdpSummary};
+use crate::steering::{Plan, PlanNode, SdpSummary};
 use crate::verdict::{Flag, Verdict};
 
 pub(crate) const PAPER: &str = include_str!("../../scenarios/paper-sigma5e-6.toml");
-
-fn rk4(sys: &Cr3bp, x: &Vec6, h: f64) -> Vec6 {
-    let k1 = sys.drift(x);
-    let k2 = sys.drift(&(x + 0.5 * h * k1));
-    let k3 = sys.drift(&(x + 0.5 * h * k2));
-    let k4 = sys.drift(&(x + h * k3));
-    x + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-}
-
-fn propagate(sys: &Cr3bp, x: &Vec6, dt: f64, sub: usize) -> Vec6 {
-    let mut y = *x;
-    for _ in 0..sub {
-        y = rk4(sys, &y, dt / sub as f64);
-    }
-    y
-}
 
 fn r3(x: &Vec6) -> Vec3 {
     Vec3::new(x[0], x[1], x[2])
@@ -87,22 +71,18 @@ fn min_bound(eps: f64, r: f64) -> (f64, Option<f64>) {
 /// The synthetic report and figure data.
 pub(crate) fn paper_run() -> (Report, FigureData) {
     let scenario = Scenario::from_toml(PAPER, "paper").expect("paper scenario");
-    let units = scenario.units();
-    let sys = Cr3bp::new(scenario.system.mu);
+    let refr = reference(&scenario).expect("paper reference");
+    let units = refr.units;
+    let sys = refr.model;
     let n = scenario.steering.nodes;
-    let period = scenario.reference.period_tu;
+    let period = refr.orbit.period;
     let dt = period / (n - 1) as f64;
-    let sigma_n = scenario.sigma_n();
+    let sigma_n = refr.sigma_n;
     let lu = units.lu_km;
     let sr0 = scenario.steering.initial_sigma_pos_km / lu;
     let sv0 = scenario.steering.initial_sigma_vel_km_s / units.vu_km_s;
-
-    let x0 = Vec6::from_column_slice(&scenario.reference.initial_state);
-    let mut means = vec![x0];
-    for k in 1..n {
-        let next = propagate(&sys, &means[k - 1], dt, 20);
-        means.push(next);
-    }
+    let means = refr.means.clone();
+    let chaser = refr.chaser.clone();
     let cov = |k: usize| -> Mat6 {
         let s = (std::f64::consts::PI * k as f64 / (n - 1) as f64)
             .sin()
@@ -120,26 +100,6 @@ pub(crate) fn paper_run() -> (Report, FigureData) {
         p
     };
     let covs: Vec<Mat6> = (0..n).map(cov).collect();
-
-    // Chaser: SPEC 10 conjunction at 0.85 T, propagated both ways from t_c.
-    let kc = (scenario.chaser.conjunction_fraction * (n - 1) as f64).round() as usize;
-    let xr = means[kc];
-    let v = Vec3::new(xr[3], xr[4], xr[5]);
-    let t_hat = v.normalize();
-    let n_hat = Vec3::z().cross(&v).normalize();
-    let miss = scenario.chaser.miss_km;
-    let dv = scenario.chaser.rel_velocity_km_s;
-    let dr = (miss[0] * t_hat + miss[1] * n_hat + miss[2] * Vec3::z()) / lu;
-    let dvv = (dv[0] * t_hat + dv[1] * n_hat + dv[2] * Vec3::z()) / units.vu_km_s;
-    let xc = xr + Vec6::new(dr[0], dr[1], dr[2], dvv[0], dvv[1], dvv[2]);
-    let mut chaser = vec![Vec6::zeros(); n];
-    chaser[kc] = xc;
-    for k in (0..kc).rev() {
-        chaser[k] = propagate(&sys, &chaser[k + 1], -dt, 20);
-    }
-    for k in kc + 1..n {
-        chaser[k] = propagate(&sys, &chaser[k - 1], dt, 20);
-    }
 
     // SPEC 6 recursion with the real Hessians.
     let gammas = scenario.risk.gammas.clone();
@@ -234,7 +194,7 @@ pub(crate) fn paper_run() -> (Report, FigureData) {
         }
         nodes.push(Verdict {
             k,
-            t_tu: k as f64 * dt,
+            t_tu: refr.times[k],
             kld_bound: bound[k].clone(),
             kld_bound_fine: fine[k].clone(),
             kld_surrogate: sur,
@@ -252,14 +212,7 @@ pub(crate) fn paper_run() -> (Report, FigureData) {
         });
     }
 
-    let orbit = OrbitSummary {
-        x0: scenario.reference.initial_state,
-        vy0: x0[4],
-        period_tu: period,
-        closure_error_uncorrected: (means[n - 1] - x0).norm(),
-        closure_error: (means[n - 1] - x0).norm(),
-        jacobi: sys.jacobi(&x0),
-    };
+    let orbit = refr.orbit_summary();
     let sdp = SdpSummary {
         status: "Solved".into(),
         iterations: 31,
@@ -277,7 +230,7 @@ pub(crate) fn paper_run() -> (Report, FigureData) {
         nodes: (0..n)
             .map(|k| PlanNode {
                 k,
-                t: k as f64 * dt,
+                t: refr.times[k],
                 mean: means[k],
                 cov: covs[k],
                 gain: Mat36::zeros(),
