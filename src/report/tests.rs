@@ -244,6 +244,10 @@ fn figures_are_real_images_with_labels() {
     for (stem, want) in labels {
         let svg = std::fs::read_to_string(figs.join(format!("{stem}.svg"))).unwrap();
         assert!(svg.starts_with("<svg"), "{stem}.svg");
+        assert!(
+            svg.contains(r#"font-family="DejaVu Sans, sans-serif""#),
+            "{stem}.svg"
+        );
         for l in want {
             assert!(svg.contains(l), "{stem}.svg lacks the label `{l}`");
         }

@@ -7,7 +7,7 @@
 //! the figures' font is read at run time from [`DEFAULT_FONT`] (DejaVu Sans, package
 //! `fonts-dejavu-core`), or from the file named by the `KLGUARD_FONT` environment
 //! variable. A missing font is an error naming the path and the package. SVG files
-//! name the family "sans-serif" and leave the glyphs to the viewer.
+//! keep text as text, with the font list "DejaVu Sans, sans-serif".
 
 mod bound;
 mod orbit;

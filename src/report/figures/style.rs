@@ -37,7 +37,12 @@ impl<T, E: std::fmt::Display> Ctx<T> for std::result::Result<T, E> {
 /// `&'static [u8]`, so each file is read and leaked once per process, not per figure.
 static FONTS: Mutex<Option<HashMap<PathBuf, &'static [u8]>>> = Mutex::new(None);
 
-/// Read the TrueType font at `path` and register it as plotters' "sans-serif".
+/// The family name the font is registered under. It doubles as the CSS font list the
+/// SVG files carry, so a viewer uses DejaVu Sans when it has it (the metrics the
+/// layout was computed with) and its own sans-serif otherwise.
+pub(crate) const FAMILY: &str = "DejaVu Sans, sans-serif";
+
+/// Read the TrueType font at `path` and register it as [`FAMILY`].
 /// A missing or unreadable file is an error naming the path and the package.
 pub fn load_font(path: &Path) -> Result<()> {
     let mut guard = FONTS.lock().unwrap_or_else(|p| p.into_inner());
@@ -59,7 +64,7 @@ pub fn load_font(path: &Path) -> Result<()> {
             leaked
         }
     };
-    register_font("sans-serif", FontStyle::Normal, bytes).map_err(|_| {
+    register_font(FAMILY, FontStyle::Normal, bytes).map_err(|_| {
         Error::input(
             format!("figure font {}", path.display()),
             format!("is not a TrueType/OpenType font (expected DejaVu Sans from {FONT_PACKAGE})"),
@@ -69,7 +74,7 @@ pub fn load_font(path: &Path) -> Result<()> {
 
 /// A text style of the registered font.
 pub(crate) fn font(size: u32) -> TextStyle<'static> {
-    FontDesc::new(FontFamily::SansSerif, size as f64, FontStyle::Normal).into()
+    FontDesc::new(FontFamily::Name(FAMILY), size as f64, FontStyle::Normal).into()
 }
 
 /// Text sizes (pixels) chosen to read at 800 px figure width.
@@ -187,7 +192,8 @@ impl LogAxis {
             lo = -3.0;
             hi = 0.0;
         }
-        let mut hi = hi.ceil();
+        // A little headroom so the largest value is not drawn on the frame.
+        let mut hi = (hi + 0.05).ceil();
         if let Some(t) = top {
             hi = hi.min(t);
         }
