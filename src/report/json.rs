@@ -15,8 +15,9 @@ use serde::de::DeserializeOwned;
 use serde::Serialize;
 
 use super::figdata::FigureData;
-use super::{Report, FIGDATA_JSON, REPORT_JSON};
+use super::{Report, FIGDATA_JSON, PLAN_JSON, REPORT_JSON};
 use crate::error::{Error, Result};
+use crate::steering::Plan;
 use crate::verdict::Verdict;
 
 /// Serialize `value` as pretty JSON to `path` (written to a sibling temporary file
@@ -165,11 +166,25 @@ pub fn write_figdata(dir: &Path, data: &FigureData) -> Result<PathBuf> {
     Ok(path)
 }
 
-/// Read DIR/figdata.json; `Ok(None)` when the file does not exist.
+/// Read DIR/figdata.json; without it, fall back to DIR/plan.json (the plan guidance
+/// writes: the orbit figure then lacks the chaser and the particles); `Ok(None)` when
+/// neither exists.
 pub fn read_figdata(dir: &Path) -> Result<Option<FigureData>> {
     let path = dir.join(FIGDATA_JSON);
     if !path.exists() {
-        return Ok(None);
+        let plan_path = dir.join(PLAN_JSON);
+        if !plan_path.exists() {
+            return Ok(None);
+        }
+        let plan: Plan = read_json(&plan_path)?;
+        let d = FigureData {
+            plan,
+            chaser: Vec::new(),
+            snapshots: Vec::new(),
+        };
+        d.validate()
+            .map_err(|e| Error::input(plan_path.display().to_string(), e.to_string()))?;
+        return Ok(Some(d));
     }
     let d: FigureData = read_json(&path)?;
     d.validate()

@@ -81,6 +81,8 @@ pub struct Report {
 pub const REPORT_JSON: &str = "report.json";
 pub const FIGDATA_JSON: &str = "figdata.json";
 pub const NODES_CSV: &str = "nodes.csv";
+/// The plan as guidance writes it (the fallback input of the orbit figure).
+pub const PLAN_JSON: &str = "plan.json";
 pub const FIGURES_DIR: &str = "figures";
 
 pub use figdata::{FigureData, Snapshot};
@@ -110,7 +112,8 @@ pub fn write_all(
 }
 
 /// Redraw the figures of a finished run from DIR/report.json and, when present,
-/// DIR/figdata.json (without it the orbit figure is skipped).
+/// DIR/figdata.json (or, failing that, DIR/plan.json: the orbit figure without the
+/// chaser and particles; with neither, the orbit figure is skipped).
 pub fn redraw(dir: &Path) -> crate::error::Result<()> {
     let report = json::read_report(dir)?;
     let data = json::read_figdata(dir)?;

@@ -64,6 +64,11 @@ fn report_json_round_trips_exactly_and_deterministically() {
     assert_eq!(read_figdata(dir.path()).unwrap().as_ref(), Some(&data));
     let empty = tempfile::tempdir().unwrap();
     assert_eq!(read_figdata(empty.path()).unwrap(), None);
+    // Fallback: the plan alone, as guidance writes it.
+    json::write_pretty(&empty.path().join(PLAN_JSON), &data.plan).unwrap();
+    let d = read_figdata(empty.path()).unwrap().unwrap();
+    assert_eq!(d.plan, data.plan);
+    assert!(d.chaser.is_empty() && d.snapshots.is_empty());
 }
 
 #[test]
@@ -259,6 +264,27 @@ fn figures_are_real_images_with_labels() {
     redraw(&dir).unwrap();
     assert_eq!(std::fs::read(figs.join("fig3_risk.png")).unwrap(), first);
     assert!(figs.join("fig1_orbit.svg").exists());
+}
+
+#[test]
+fn orbit_figure_without_chaser_or_particles() {
+    let (report, mut data) = paper_run();
+    data.chaser.clear();
+    data.snapshots.clear();
+    let (_keep, dir) = scratch();
+    let dir = dir.join("plan-only");
+    draw_all(&report, Some(&data), &dir, &FigureOptions::default()).unwrap();
+    let png = dir.join(FIGURES_DIR).join("fig1_orbit.png");
+    let (w, h, ch, px) = decode_png(&png);
+    assert_eq!((w, h), (800, 600));
+    // The reference is drawn (black), the chaser colour is absent.
+    assert!(has_colour(&px, ch, (0, 0, 0)) > 500);
+    assert_eq!(has_colour(&px, ch, (0, 114, 178)), 0);
+    let svg = std::fs::read_to_string(png.with_extension("svg")).unwrap();
+    assert!(
+        !svg.contains("Δx [km]"),
+        "no particle panels without particles"
+    );
 }
 
 #[test]

@@ -146,7 +146,11 @@ impl super::Figure for OrbitFigure<'_> {
         "fig1_orbit"
     }
     fn size(&self) -> (u32, u32) {
-        (800, 920)
+        if self.data.snapshots.is_empty() {
+            (800, 600)
+        } else {
+            (800, 920)
+        }
     }
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DResult<()> {
         let plan = &self.data.plan;
@@ -198,27 +202,32 @@ impl super::Figure for OrbitFigure<'_> {
 
         let snaps: Vec<_> = self.data.snapshots.iter().take(3).collect();
 
-        let mut entries: Vec<Entry> = vec![
-            entry(Mark::Line(style::INK, 2), "reference mean"),
-            entry(Mark::Line(style::BLUE, 2), "chaser"),
-            entry(
-                Mark::Line(style::GREY, 1),
-                if mag > 1.0 {
-                    format!("planned 3σ (top: ×{mag})")
-                } else {
-                    "planned 3σ ellipse".into()
-                },
-            ),
-            entry(
+        let has_chaser = !chaser.is_empty();
+        let mut entries: Vec<Entry> = vec![entry(Mark::Line(style::INK, 2), "reference mean")];
+        if has_chaser {
+            entries.push(entry(Mark::Line(style::BLUE, 2), "chaser"));
+        }
+        entries.push(entry(
+            Mark::Line(style::GREY, 1),
+            if mag > 1.0 {
+                format!("planned 3σ (top: ×{mag})")
+            } else {
+                "planned 3σ ellipse".into()
+            },
+        ));
+        if !snaps.is_empty() {
+            entries.push(entry(
                 Mark::Dashed(style::VERMILLION, 2),
                 "Monte Carlo 3σ (sample)",
-            ),
-            entry(Mark::Dots(style::SKY), "Monte Carlo particles"),
-            entry(Mark::Disc(style::PURPLE), "chaser (keep-out)"),
-            entry(Mark::Disc(style::ORANGE), "snapshot times 1-3"),
-        ];
-        if snaps.is_empty() {
-            entries.truncate(3);
+            ));
+            entries.push(entry(Mark::Dots(style::SKY), "Monte Carlo particles"));
+            if has_chaser {
+                entries.push(entry(Mark::Disc(style::PURPLE), "chaser (keep-out)"));
+            }
+            entries.push(entry(
+                Mark::Disc(style::ORANGE),
+                format!("snapshot times 1-{}", snaps.len()),
+            ));
         }
         // Sense of motion from the signed area swept around the Moon.
         let swept: f64 = orbit
@@ -230,17 +239,16 @@ impl super::Figure for OrbitFigure<'_> {
         } else {
             "counter-clockwise"
         };
-        let notes = vec![
-            format!(
-                "Rotating frame, Moon-centred; the Earth is at x = −{:.0} km. Motion {sense} (arrows). Moon marker not to scale.",
-                lu
-            ),
-            format!(
+        let mut notes = vec![format!(
+            "Rotating frame, Moon-centred; the Earth is at x = −{:.0} km. Motion {sense} (arrows). Moon marker not to scale.",
+            lu
+        )];
+        if !snaps.is_empty() {
+            notes.push(format!(
                 "Lower panels: offsets from the reference mean, to scale; keep-out radius {} km.",
                 style::pretty_num(keep_out_km)
-            ),
-        ];
-
+            ));
+        }
         root.fill(&WHITE).ctx()?;
         let (w, h) = root.dim_in_pixel();
         let title_h = style::TITLE + 16;
@@ -248,7 +256,12 @@ impl super::Figure for OrbitFigure<'_> {
         title
             .draw(&Text::new(
                 format!(
-                    "Reference orbit, chaser and uncertainty ({})",
+                    "Reference orbit, {}uncertainty ({})",
+                    if has_chaser {
+                        "chaser and "
+                    } else {
+                        "planned "
+                    },
                     super::series::sigma_text(self.report)
                 ),
                 (w as i32 / 2, 8),
