@@ -8,6 +8,7 @@
 //! Plain text, no colour or cursor control: it reads the same in a log file.
 
 use super::csv::ALL_FLAGS;
+use super::Report;
 use crate::units::Units;
 use crate::verdict::{Flag, Verdict};
 
@@ -28,12 +29,12 @@ pub fn flag_abbrev(f: Flag) -> &'static str {
 
 fn flag_meaning(f: Flag) -> &'static str {
     match f {
-        Flag::SurrogateExceedsBound => "surrogate KLD above a bound (beyond sampling)",
+        Flag::SurrogateExceedsBound => "surrogate KLD above bound",
         Flag::RobustBoundExceedsTolerance => "robust bound above tolerance",
         Flag::NominalExceedsTolerance => "nominal risk above tolerance",
         Flag::SurrogateRiskExceedsNominal => "surrogate risk above nominal",
-        Flag::EmpiricalRiskExceedsNominal => "empirical risk above nominal (beyond CI)",
-        Flag::EmpiricalExceedsTolerance => "empirical risk above tolerance (beyond CI)",
+        Flag::EmpiricalRiskExceedsNominal => "empirical risk above nominal",
+        Flag::EmpiricalExceedsTolerance => "empirical risk above tolerance",
     }
 }
 
@@ -124,15 +125,68 @@ pub fn table_legend() -> String {
         "P_nom/P_sur/P_emp: keep-out risk nominal/surrogate/empirical  B_rob: worst bound"
             .to_string(),
     ];
-    let mut line = String::from("flags:");
-    for f in ALL_FLAGS {
-        let item = format!(" {} {};", flag_abbrev(f), flag_meaning(f));
-        if line.len() + item.len() > TABLE_WIDTH {
-            lines.push(line);
-            line = String::from("      ");
-        }
-        line.push_str(&item);
+    for (i, pair) in ALL_FLAGS.chunks(2).enumerate() {
+        let lead = if i == 0 { "flags:" } else { "" };
+        let cells: Vec<String> = pair
+            .iter()
+            .map(|f| format!("{} {:<31}", flag_abbrev(*f), flag_meaning(*f)))
+            .collect();
+        lines.push(
+            format!("{lead:<6} {}", cells.join(" "))
+                .trim_end()
+                .to_string(),
+        );
     }
-    lines.push(line.trim_end_matches(';').to_string());
+    lines.push("       (SB beyond sampling noise; EN and ET beyond the empirical CI)".into());
+    lines.join("\n")
+}
+
+/// The run's closing lines (each at most 80 columns): nodes received, flag counts,
+/// and where the largest KLD bound, nominal risk and robust bound occur.
+pub fn summary_lines(report: &Report) -> String {
+    let s = &report.summary;
+    let d = report.plan.units.tu_days();
+    let mut lines = vec![format!(
+        "nodes {}/{}{}{}",
+        s.nodes_received,
+        s.nodes_expected,
+        if s.complete {
+            ", complete"
+        } else {
+            ", INCOMPLETE"
+        },
+        if s.rejected.is_empty() {
+            String::new()
+        } else {
+            format!(", {} messages rejected", s.rejected.len())
+        }
+    )];
+    let counts: Vec<String> = ALL_FLAGS
+        .iter()
+        .map(|f| {
+            let n = report.nodes.iter().filter(|v| v.flags.contains(f)).count();
+            format!("{} {n}", flag_abbrev(*f))
+        })
+        .collect();
+    lines.push(format!("flags (nodes): {}", counts.join(", ")));
+    let argmax = |f: &dyn Fn(&Verdict) -> f64| {
+        report
+            .nodes
+            .iter()
+            .map(|v| (f(v), v.t_tu * d))
+            .filter(|(x, _)| x.is_finite())
+            .max_by(|a, b| a.0.total_cmp(&b.0))
+    };
+    let items: [(&str, &dyn Fn(&Verdict) -> f64); 4] = [
+        ("largest KLD bound", &|v| max_of(&v.kld_bound)),
+        ("largest surrogate KLD", &|v| v.kld_surrogate),
+        ("largest nominal ball risk", &|v| v.risk_nominal_ball),
+        ("largest robust ball bound", &|v| max_of(&v.risk_bound_ball)),
+    ];
+    for (name, f) in items {
+        if let Some((x, t)) = argmax(f) {
+            lines.push(format!("{name:<26} {:>7} at t = {t:.2} d", sci7(x)));
+        }
+    }
     lines.join("\n")
 }

@@ -350,6 +350,48 @@ fn table_fits_80_columns_and_shows_the_flags() {
 }
 
 #[test]
+fn summary_lines_count_the_flags_and_fit() {
+    let (report, _) = paper_run();
+    let text = super::table::summary_lines(&report);
+    for l in text.lines() {
+        assert!(l.chars().count() <= TABLE_WIDTH, "{l}");
+    }
+    assert!(text.starts_with("nodes 150/150, complete"), "{text}");
+    // Flag counts agree with the report's own summary.
+    for f in super::csv::ALL_FLAGS {
+        let n = report
+            .summary
+            .flag_counts
+            .get(super::csv::flag_name(f))
+            .copied()
+            .unwrap_or(0);
+        let item = format!("{} {n}", super::table::flag_abbrev(f));
+        assert!(text.contains(&item), "{item} missing in {text}");
+    }
+    // The peak nominal risk is the conjunction's, late in the period.
+    let line = text
+        .lines()
+        .find(|l| l.contains("nominal ball risk"))
+        .unwrap();
+    let t: f64 = line
+        .split("t = ")
+        .nth(1)
+        .unwrap()
+        .trim_end_matches(" d")
+        .parse()
+        .unwrap();
+    let peak = report
+        .nodes
+        .iter()
+        .max_by(|a, b| a.risk_nominal_ball.total_cmp(&b.risk_nominal_ball))
+        .unwrap();
+    assert!(
+        (t - peak.t_tu * report.plan.units.tu_days()).abs() < 0.006,
+        "{line}"
+    );
+}
+
+#[test]
 fn sci7_is_fixed_width_and_reads_back() {
     for x in [
         1.0, 9.96e-5, 1.234e-12, 5.5e3, -2.5e-7, 3.3e-99, 0.999, 9.949e99,
