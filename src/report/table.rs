@@ -177,14 +177,14 @@ pub fn summary_lines(report: &Report) -> String {
             .filter(|(x, _)| x.is_finite())
             .max_by(|a, b| a.0.total_cmp(&b.0))
     };
-    let items: [(&str, &dyn Fn(&Verdict) -> f64); 4] = [
-        ("largest KLD bound", &|v| max_of(&v.kld_bound)),
-        ("largest surrogate KLD", &|v| v.kld_surrogate),
-        ("largest nominal ball risk", &|v| v.risk_nominal_ball),
-        ("largest robust ball bound", &|v| max_of(&v.risk_bound_ball)),
+    let items: [(&str, fn(&Verdict) -> f64); 4] = [
+        ("largest KLD bound", |v| max_of(&v.kld_bound)),
+        ("largest surrogate KLD", |v| v.kld_surrogate),
+        ("largest nominal ball risk", |v| v.risk_nominal_ball),
+        ("largest robust ball bound", |v| max_of(&v.risk_bound_ball)),
     ];
     for (name, f) in items {
-        if let Some((x, t)) = argmax(f) {
+        if let Some((x, t)) = argmax(&f) {
             lines.push(format!("{name:<26} {:>7} at t = {t:.2} d", sci7(x)));
         }
     }
