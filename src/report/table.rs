@@ -141,6 +141,9 @@ pub fn table_legend() -> String {
     lines.join("\n")
 }
 
+/// A per-node quantity summarized over the run.
+type Metric = fn(&Verdict) -> f64;
+
 /// The run's closing lines (each at most 80 columns): nodes received, flag counts,
 /// and where the largest KLD bound, nominal risk and robust bound occur.
 pub fn summary_lines(report: &Report) -> String {
@@ -177,7 +180,7 @@ pub fn summary_lines(report: &Report) -> String {
             .filter(|(x, _)| x.is_finite())
             .max_by(|a, b| a.0.total_cmp(&b.0))
     };
-    let items: [(&str, fn(&Verdict) -> f64); 4] = [
+    let items: [(&str, Metric); 4] = [
         ("largest KLD bound", |v| max_of(&v.kld_bound)),
         ("largest surrogate KLD", |v| v.kld_surrogate),
         ("largest nominal ball risk", |v| v.risk_nominal_ball),
