@@ -8,6 +8,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+use crate::linalg::{Vec3, Vec6};
 use crate::steering::Plan;
 
 /// Particle positions at one node.
@@ -30,6 +31,21 @@ pub struct FigureData {
     /// Particle positions at a few nodes, in increasing node order.
     #[serde(default)]
     pub snapshots: Vec<Snapshot>,
+}
+
+impl Snapshot {
+    /// A snapshot from particle positions (LU), e.g. a Monte Carlo node's `snapshot`.
+    pub fn from_positions(k: usize, positions: &[Vec3]) -> Self {
+        Snapshot {
+            k,
+            positions: positions.iter().map(|p| [p[0], p[1], p[2]]).collect(),
+        }
+    }
+}
+
+/// Chaser positions (LU) from its states at the nodes.
+pub fn chaser_positions(states: &[Vec6]) -> Vec<[f64; 3]> {
+    states.iter().map(|x| [x[0], x[1], x[2]]).collect()
 }
 
 fn finite3(what: impl FnOnce() -> String, p: &[f64; 3]) -> Result<()> {

@@ -254,16 +254,15 @@ pub(crate) fn paper_run() -> (Report, FigureData) {
             let v = Vec3::new(means[k][3], means[k][4], 0.0).normalize();
             let nrm = Vec3::new(-v[1], v[0], 0.0);
             let kappa = 0.4 * (k as f64 / (n - 1) as f64) / sr0;
-            let positions = (0..np)
+            let positions: Vec<Vec3> = (0..np)
                 .map(|_| {
                     let z = Vec3::from_fn(|_, _| StandardNormal.sample(&mut rng));
                     let dr = l * z;
                     let c = nrm.dot(&dr);
-                    let p = r3(&means[k]) + dr - kappa * c * c * v;
-                    [p[0], p[1], p[2]]
+                    r3(&means[k]) + dr - kappa * c * c * v
                 })
                 .collect();
-            Snapshot { k, positions }
+            Snapshot::from_positions(k, &positions)
         })
         .collect();
 
@@ -288,7 +287,7 @@ pub(crate) fn paper_run() -> (Report, FigureData) {
     };
     let data = FigureData {
         plan,
-        chaser: chaser.iter().map(|x| [x[0], x[1], x[2]]).collect(),
+        chaser: super::figdata::chaser_positions(&chaser),
         snapshots,
     };
     (report, data)
