@@ -3,6 +3,8 @@
 
 pub mod foh;
 pub mod plan;
+pub mod planner;
+pub mod sdp;
 
 pub use foh::FohInterval;
 pub use plan::{OrbitSummary, Plan, PlanNode, SdpSummary};
