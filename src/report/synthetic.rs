@@ -14,10 +14,10 @@ use rand_distr::{Distribution, StandardNormal};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
 use super::figdata::{FigureData, Snapshot};
-use super::figures::robust_bound;
 use super::{PlanSummary, Report, Summary};
 use crate::dynamics::reference::reference;
 use crate::linalg::{Mat3, Mat36, Mat6, Vec3, Vec6};
+use crate::risk::robust::robust_bound;
 use crate::scenario::Scenario;
 use crate::steering::{Plan, PlanNode, SdpSummary};
 use crate::verdict::{Flag, Verdict};
@@ -33,39 +33,10 @@ fn upper_tail(x: f64) -> f64 {
     0.5 * libm::erfc(x / std::f64::consts::SQRT_2)
 }
 
-/// Minimize B(λ) (grid on log λ, then golden section); None where no finite
-/// minimizer exists (R >= ln 1/eps).
+/// SPEC 7's robust bound and lambda* (the monitor's own function).
 fn min_bound(eps: f64, r: f64) -> (f64, Option<f64>) {
-    let eps = eps.max(1e-300);
-    if r >= (1.0 / eps).ln() {
-        return (1.0, None);
-    }
-    if r == 0.0 {
-        // SPEC 7: the infimum eps is approached as lambda -> 0.
-        return (eps, Some(0.0));
-    }
-    let f = |u: f64| robust_bound(eps, r, u.exp());
-    let (mut best_u, mut best) = (0.0, f64::INFINITY);
-    for i in 0..=600 {
-        let u = -15.0 + 22.0 * i as f64 / 600.0;
-        let b = f(u);
-        if b < best {
-            best = b;
-            best_u = u;
-        }
-    }
-    let (mut a, mut b) = (best_u - 22.0 / 600.0, best_u + 22.0 / 600.0);
-    let g = 0.5 * (5f64.sqrt() - 1.0);
-    for _ in 0..80 {
-        let (c, d) = (b - g * (b - a), a + g * (b - a));
-        if f(c) < f(d) {
-            b = d;
-        } else {
-            a = c;
-        }
-    }
-    let u = 0.5 * (a + b);
-    (f(u).min(1.0), Some(u.exp()))
+    let rb = robust_bound(eps, r).expect("valid eps and R");
+    (rb.bound, rb.lambda_star)
 }
 
 /// The synthetic report and figure data.

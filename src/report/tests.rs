@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use super::csv::{columns, from_csv, to_csv};
-use super::figures::{draw_all, load_font, robust_bound, FigureOptions, FONT_PACKAGE};
+use super::figures::{draw_all, load_font, FigureOptions, FONT_PACKAGE};
 use super::json::{read_figdata, read_report, write_figdata, write_report};
 use super::synthetic::paper_run;
 use super::table::{sci7, table_header, table_legend, table_row, TABLE_WIDTH};
@@ -406,36 +406,6 @@ fn sci7_is_fixed_width_and_reads_back() {
     assert_eq!(sci7(0.0), "0");
     assert_eq!(sci7(1e-200), "<1e-99");
     assert_eq!(sci7(9.96e-5), "1.0e-04");
-}
-
-#[test]
-fn robust_bound_matches_the_papers_form_and_its_limits() {
-    // SPEC 7: B = 1 + (1/λ)(ln(1 − (1 − e^−λ)(1 − ε̂)) + R), direct where it is accurate.
-    for &eps in &[1e-6f64, 1e-3, 0.2] {
-        for &r in &[0.0, 1e-2, 1.0] {
-            for &l in &[0.1f64, 1.0, 10.0] {
-                let paper = 1.0 + ((1.0 - (1.0 - (-l).exp()) * (1.0 - eps)).ln() + r) / l;
-                let b = robust_bound(eps, r, l);
-                assert!(
-                    (b - paper).abs() <= 1e-12 * paper.abs().max(1.0),
-                    "{eps} {r} {l}"
-                );
-            }
-        }
-    }
-    // λ → 0 with R = 0: B → ε̂, even at ε̂ = 1e-300 (no cancellation).
-    let b = robust_bound(1e-300, 0.0, 1e-8);
-    assert!((b / 1e-300 - 1.0).abs() < 1e-7, "{b:e}");
-    // The two branches agree where they meet (λ = 700).
-    let (lo, hi) = (
-        robust_bound(1e-5, 0.3, 699.999_999),
-        robust_bound(1e-5, 0.3, 700.0),
-    );
-    assert!((lo - hi).abs() < 1e-9, "{lo} {hi}");
-    // λ → ∞: B → 1 from below when R < ln 1/ε̂.
-    let b = robust_bound(1e-5, 1.0, 1e5);
-    let expect = 1.0 + ((1e-5f64).ln() + 1.0) / 1e5;
-    assert!((b - expect).abs() < 1e-12, "{b}");
 }
 
 #[test]

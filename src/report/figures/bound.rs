@@ -6,31 +6,22 @@
 //! conjunction), so the figure explains the bounds of Fig. 3. If the run never has a
 //! positive nominal risk, the scenario's tolerance is used and the title says so.
 //!
-//! Merge note: [`robust_bound`] is a local copy of SPEC 7's formula for drawing only;
-//! switch it to `crate::risk::robust` once that module is on main. The marked minimum
-//! is the minimum over the plotted grid (2000 points per curve), adequate for a dot.
+//! The curves are `risk::robust::bound_at` (computed from ln p, so no cancellation),
+//! the dots the exact minimizer of `risk::robust::robust_bound`: the same numbers the
+//! monitor reports.
 
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
 use super::style::{self, entry, Ctx, DResult, Entry, LogAxis, Mark};
 use crate::report::Report;
-
-/// B(λ) of SPEC 7, computed without cancellation: log1p(p expm1(λ)) for moderate λ,
-/// and ln(p e^λ + 1 − p) = λ + ln p + log1p((1 − p) e^−λ / p) where e^λ would overflow.
-pub fn robust_bound(eps_hat: f64, r: f64, lambda: f64) -> f64 {
-    let l = if lambda < 700.0 {
-        (eps_hat * lambda.exp_m1()).ln_1p()
-    } else {
-        lambda + eps_hat.ln() + ((1.0 - eps_hat).ln() - eps_hat.ln() - lambda).exp().ln_1p()
-    };
-    (l + r) / lambda
-}
+use crate::risk::robust::{bound_at, robust_bound};
 
 /// The radii drawn: one curve per decade.
 const RADII: [f64; 7] = [1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0];
 /// λ range, decades.
 const LOG_LAMBDA: (f64, f64) = (-3.0, 3.0);
+/// Points per curve.
 const GRID: usize = 2000;
 
 /// Fig. 5.
@@ -129,7 +120,7 @@ impl super::Figure for BoundFigure<'_> {
             let pts: Vec<(f64, f64)> = (0..GRID)
                 .map(|j| {
                     let x = l0 + (l1 - l0) * j as f64 / (GRID - 1) as f64;
-                    (x, robust_bound(eps, rad, 10f64.powf(x)))
+                    (x, bound_at(eps.ln(), rad, 10f64.powf(x)))
                 })
                 .collect();
             // Above the top of the axis the curve is clipped rather than drawn on the frame.
@@ -139,15 +130,18 @@ impl super::Figure for BoundFigure<'_> {
                     .map(|(j, &(x, b))| (j, x, (b.log10() <= axis.hi).then(|| axis.y(b)))),
             );
             style::draw_runs(&mut chart, &runs, c.stroke_width(2), false)?;
-            if rad < (1.0 / eps).ln() {
-                if let Some(&(x, b)) = pts.iter().min_by(|a, b| a.1.total_cmp(&b.1)) {
-                    chart
-                        .draw_series(std::iter::once(Circle::new(
-                            (x, axis.y(b)),
-                            5,
-                            style::INK.filled(),
-                        )))
-                        .ctx()?;
+            if let Ok(rb) = robust_bound(eps, rad) {
+                if let Some(l) = rb.lambda_star.filter(|l| *l > 0.0) {
+                    let x = l.log10();
+                    if (l0..=l1).contains(&x) {
+                        chart
+                            .draw_series(std::iter::once(Circle::new(
+                                (x, axis.y(rb.bound)),
+                                5,
+                                style::INK.filled(),
+                            )))
+                            .ctx()?;
+                    }
                 }
             }
         }

@@ -19,7 +19,6 @@ use std::path::{Path, PathBuf};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-pub use bound::robust_bound;
 pub use style::{load_font, DEFAULT_FONT, FONT_PACKAGE};
 
 use super::figdata::FigureData;

@@ -463,12 +463,18 @@ impl super::Figure for OrbitFigure<'_> {
                     ch.draw_series(std::iter::once(Circle::new(q, 4, style::PURPLE.filled())))
                         .ctx()?;
                 }
-                let np = s.positions.len();
+                // The run's particle count, of which the snapshot holds a subset.
+                let total = self
+                    .report
+                    .scenario
+                    .montecarlo
+                    .particles
+                    .max(s.positions.len());
                 let shown = rel.iter().step_by(stride).count();
-                let label = if shown < np {
-                    format!("{shown} of {np} particles")
+                let label = if shown < total {
+                    format!("{shown} of {total} particles")
                 } else {
-                    format!("{np} particles")
+                    format!("{total} particles")
                 };
                 ch.draw_series(std::iter::once(Text::new(
                     label,

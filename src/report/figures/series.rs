@@ -301,19 +301,29 @@ impl super::Figure for LambdaFigure<'_> {
         let r = self.0;
         let d = days(r);
         let ng = r.gammas.len();
+        // lambda* = 0 (R = 0, e.g. at t = 0: the bound is p itself, approached as
+        // lambda -> 0) has no place on a log axis: left out of the lines, and said so.
         let vals = r
             .nodes
             .iter()
-            .flat_map(|v| v.lambda_star_ball.iter().flatten().copied());
+            .flat_map(|v| v.lambda_star_ball.iter().flatten().copied())
+            .filter(|l| *l > 0.0);
         let mut axis = LogAxis::fit(vals.clone(), 1.0, 12.0, None);
         let clamped = axis.clamps(vals);
+        let zero_times: Vec<f64> = r
+            .nodes
+            .iter()
+            .filter(|v| v.lambda_star_ball.contains(&Some(0.0)))
+            .map(|v| d(v.t_tu))
+            .collect();
         let any_inf = r
             .nodes
             .iter()
             .any(|v| v.lambda_star_ball.iter().any(|l| l.is_none()));
         if any_inf {
-            // Room for the "infinite" markers above the largest finite value.
-            axis.hi += 0.3;
+            // Room for the "infinite" markers above the largest finite value: one row
+            // per gamma, so that no gamma's markers hide another's.
+            axis.hi += 0.15 + 0.08 * ng as f64;
         }
         let mut entries: Vec<Entry> = r
             .gammas
@@ -327,6 +337,16 @@ impl super::Figure for LambdaFigure<'_> {
         ];
         if clamped {
             notes.push(clamp_note(&axis));
+        }
+        if let (Some(a), Some(b)) = (zero_times.first(), zero_times.last()) {
+            let when = if a == b {
+                format!("t = {a:.2} d")
+            } else {
+                format!("{} nodes in {a:.2} to {b:.2} d", zero_times.len())
+            };
+            notes.push(format!(
+                "λ* = 0 at {when} (R = 0: the bound is p, approached as λ → 0), not drawn."
+            ));
         }
         if any_inf {
             entries.push(entry(
@@ -351,12 +371,12 @@ impl super::Figure for LambdaFigure<'_> {
             "λ* [dimensionless]",
             false,
         )?;
-        let top = axis.hi - 0.12;
         for i in 0..ng {
+            let top = axis.hi - 0.08 - 0.08 * i as f64;
             let c = style::ramp(i, ng);
             let runs = style::runs(r.nodes.iter().map(|v| {
                 let l = v.lambda_star_ball.get(i).copied().flatten();
-                (v.k, d(v.t_tu), l.map(|l| axis.y(l)))
+                (v.k, d(v.t_tu), l.filter(|l| *l > 0.0).map(|l| axis.y(l)))
             }));
             style::draw_runs(&mut chart, &runs, c.stroke_width(2), false)?;
             chart
