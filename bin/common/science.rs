@@ -1,0 +1,133 @@
+//! The binaries' only door to the library's numerics: planning, the Monte Carlo, the
+//! per-node verdict and the report writers. Thin: each function calls the library and
+//! converts between its types and what the binaries pass around.
+//!
+//! INTERIM (until the report writers land on main): `write_report` writes report.json
+//! only, with serde_json.
+
+use std::path::Path;
+
+use anyhow::Result;
+use klguard::linalg::Vec3;
+use klguard::montecarlo::{McConfig, McSummary, NodeStats};
+use klguard::report::Report;
+use klguard::scenario::Scenario;
+use klguard::steering::sdp::SdpOptions;
+use klguard::steering::Plan;
+use klguard::verdict::Verdict;
+
+use super::write_atomic;
+
+/// A plan with the chaser's state at every node.
+pub struct Planned {
+    pub plan: Plan,
+    pub chaser: Vec<[f64; 6]>,
+}
+
+/// Plan the run (SPEC 3 to 5): corrected orbit, FOH, covariance-steering SDP, and
+/// the chaser's state at each node.
+pub fn plan(s: &Scenario) -> Result<Planned> {
+    let (plan, reference, _) = klguard::steering::planner::plan_with(s, &SdpOptions::default())?;
+    let chaser = reference
+        .chaser
+        .iter()
+        .map(|c| std::array::from_fn(|i| c[i]))
+        .collect();
+    Ok(Planned { plan, chaser })
+}
+
+/// Monte Carlo settings.
+#[derive(Debug, Clone)]
+pub struct TruthSettings {
+    pub particles: usize,
+    pub seed: u64,
+    pub substeps: usize,
+    pub threads: usize,
+    /// Nodes at which to return particle positions, and how many at most.
+    pub snapshot_nodes: Vec<usize>,
+    pub snapshot_cap: usize,
+}
+
+/// Particle positions at one node (LU).
+pub type Positions = Vec<[f64; 3]>;
+
+/// Run the Monte Carlo (SPEC 9) on `threads` threads (the statistics do not depend
+/// on it); `on_node` is called once per node, in node order, as soon as every
+/// particle has reached it. The first error of `on_node` is returned after the run.
+pub fn simulate(
+    plan: &Plan,
+    chaser: &[[f64; 6]],
+    r_min: f64,
+    cfg: &TruthSettings,
+    on_node: &mut (dyn FnMut(NodeStats, Option<Positions>) -> Result<()> + Send),
+) -> Result<McSummary> {
+    let pos: Vec<Vec3> = chaser.iter().map(|c| Vec3::new(c[0], c[1], c[2])).collect();
+    let mut mc = McConfig::new(cfg.particles, cfg.seed);
+    mc.substeps = cfg.substeps;
+    mc.snapshot_nodes = cfg.snapshot_nodes.clone();
+    mc.snapshot_cap = cfg.snapshot_cap;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(cfg.threads)
+        .build()?;
+    let mut failed: Option<anyhow::Error> = None;
+    let summary = pool.install(|| {
+        klguard::montecarlo::run(
+            plan,
+            &pos,
+            r_min,
+            &mc,
+            |rep| {
+                if failed.is_none() {
+                    let snap = rep
+                        .snapshot
+                        .map(|v| v.iter().map(|p| [p[0], p[1], p[2]]).collect());
+                    if let Err(e) = on_node(rep.stats, snap) {
+                        failed = Some(e);
+                    }
+                }
+            },
+            |_, _| {},
+        )
+    })?;
+    match failed {
+        Some(e) => Err(e),
+        None => Ok(summary),
+    }
+}
+
+/// The per-node verdict (SPEC 6 to 8): the library's monitor.
+pub struct Evaluator(klguard::verdict::Monitor);
+
+impl Evaluator {
+    pub fn new(plan: &Plan, scenario: &Scenario, chaser: &[[f64; 6]]) -> Result<Self> {
+        let pos: Vec<Vec3> = chaser.iter().map(|c| Vec3::new(c[0], c[1], c[2])).collect();
+        Ok(Evaluator(klguard::verdict::Monitor::new(
+            plan, scenario, &pos,
+        )?))
+    }
+
+    /// The verdict at one node; a library error names the field it refused.
+    pub fn evaluate(&self, s: &NodeStats) -> klguard::error::Result<Verdict> {
+        self.0.evaluate(s)
+    }
+}
+
+/// DIR/report.json (and the report engineer's other outputs once they land: nodes.csv,
+/// figdata.json with the plan, chaser and particle snapshots, figures).
+pub fn write_report(
+    dir: &Path,
+    report: &Report,
+    _plan: &Plan,
+    _chaser: &[[f64; 3]],
+    _snapshots: Vec<(usize, Vec<[f64; 3]>)>,
+) -> Result<()> {
+    write_atomic(
+        &dir.join("report.json"),
+        &serde_json::to_vec_pretty(report)?,
+    )
+}
+
+/// DIR/plan.json.
+pub fn write_plan_json(dir: &Path, plan: &Plan) -> Result<()> {
+    write_atomic(&dir.join("plan.json"), &serde_json::to_vec_pretty(plan)?)
+}
