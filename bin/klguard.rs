@@ -1,6 +1,7 @@
 //! klguard: the launcher. `klguard run` starts klguard-guidance, klguard-truth and
 //! klguard-monitor as separate processes on a fresh run id, relays their logs, and
-//! exits non-zero naming the process that failed; `klguard plan` only plans (no IPC).
+//! exits non-zero naming the process that failed; `klguard plan` only plans (no IPC);
+//! `klguard report DIR` redraws a finished run's figures.
 
 mod common;
 
@@ -60,6 +61,11 @@ enum Cmd {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Redraw the figures of a finished run from DIR/report.json and DIR/figdata.json.
+    Report {
+        /// The run's output directory.
+        dir: PathBuf,
+    },
 }
 
 fn main() {
@@ -75,6 +81,11 @@ fn main() {
                 out.join("plan.json").display(),
                 planned.plan.sdp.status
             );
+            Ok(())
+        }
+        Cmd::Report { dir } => {
+            science::redraw(&dir)?;
+            log!("figures redrawn in {}", dir.join("figures").display());
             Ok(())
         }
         Cmd::Run {

@@ -310,6 +310,24 @@ fn paper_scenario_end_to_end_through_the_launcher() {
     }
     let report = check_complete_report(&out, Some(&run_id));
     check_paper_science(&report);
+    // The report writers' other outputs; the particle snapshots crossed the IPC.
+    let csv = std::fs::read_to_string(out.join("nodes.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 151, "header + 150 nodes");
+    let fig = read_json(&out.join("figdata.json"));
+    let snaps: Vec<(u64, usize)> = fig["snapshots"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| {
+            (
+                s["k"].as_u64().unwrap(),
+                s["positions"].as_array().unwrap().len(),
+            )
+        })
+        .collect();
+    assert_eq!(snaps, vec![(0, 2000), (74, 2000), (127, 2000)]);
+    assert_eq!(fig["chaser"].as_array().unwrap().len(), 150);
+    assert!(out.join("figures").read_dir().unwrap().count() > 0);
     // plan.bin holds the same plan as plan.json.
     let bin = std::fs::read(out.join("plan.bin")).unwrap();
     let plan = klguard::steering::Plan::from_bincode(&bin).unwrap();

@@ -1,16 +1,13 @@
 //! The binaries' only door to the library's numerics: planning, the Monte Carlo, the
 //! per-node verdict and the report writers. Thin: each function calls the library and
 //! converts between its types and what the binaries pass around.
-//!
-//! INTERIM (until the report writers land on main): `write_report` writes report.json
-//! only, with serde_json.
 
 use std::path::Path;
 
 use anyhow::Result;
 use klguard::linalg::Vec3;
 use klguard::montecarlo::{McConfig, McSummary, NodeStats};
-use klguard::report::Report;
+use klguard::report::{FigureData, Report, Snapshot};
 use klguard::scenario::Scenario;
 use klguard::steering::sdp::SdpOptions;
 use klguard::steering::Plan;
@@ -112,19 +109,31 @@ impl Evaluator {
     }
 }
 
-/// DIR/report.json (and the report engineer's other outputs once they land: nodes.csv,
-/// figdata.json with the plan, chaser and particle snapshots, figures).
+/// DIR/report.json, nodes.csv, figdata.json (the plan, the chaser track and the
+/// particle snapshots) and the figures, through the report writers.
 pub fn write_report(
     dir: &Path,
     report: &Report,
-    _plan: &Plan,
-    _chaser: &[[f64; 3]],
-    _snapshots: Vec<(usize, Vec<[f64; 3]>)>,
+    plan: &Plan,
+    chaser: &[[f64; 3]],
+    snapshots: Vec<(usize, Vec<[f64; 3]>)>,
 ) -> Result<()> {
-    write_atomic(
-        &dir.join("report.json"),
-        &serde_json::to_vec_pretty(report)?,
-    )
+    let data = FigureData {
+        plan: plan.clone(),
+        chaser: chaser.to_vec(),
+        snapshots: snapshots
+            .into_iter()
+            .map(|(k, positions)| Snapshot { k, positions })
+            .collect(),
+    };
+    klguard::report::write_all(dir, report, Some(&data))?;
+    Ok(())
+}
+
+/// Redraw the figures of a finished run.
+pub fn redraw(dir: &Path) -> Result<()> {
+    klguard::report::redraw(dir)?;
+    Ok(())
 }
 
 /// DIR/plan.json.
