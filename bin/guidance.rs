@@ -143,9 +143,7 @@ fn serve(
         if ids.contains(&event::MONITOR_FAILED) {
             return Err(Failure::new(exit::PEER_DIED, "klguard-monitor gave up").into());
         }
-        // Only the monitor announces a stats subscriber: it exists, even if its node
-        // is cleaned up before a liveness check sees it.
-        monitor_seen |= ids.contains(&event::STATS_SUBSCRIBED);
+        monitor_seen |= from_monitor(&ids);
         // Any wake-up (a PLAN_REQUEST above all) may mean a new subscriber: connect to
         // it and deliver the history. Cheap when nothing changed.
         publisher.update_connections()?;
@@ -157,7 +155,11 @@ fn serve(
             let m = ep.peer_state(Role::Monitor)?;
             if m.alive > 0 {
                 monitor_seen = true;
-            } else if events.drain()?.contains(&event::RUN_OVER) {
+                continue;
+            }
+            let pending = events.drain()?;
+            monitor_seen |= from_monitor(&pending);
+            if pending.contains(&event::RUN_OVER) {
                 // A monitor that has just announced the end may look dead while it exits.
                 log!("run over");
                 return Ok(());
@@ -173,4 +175,12 @@ fn serve(
             }
         }
     }
+}
+
+/// Events only the monitor sends (a stats subscription, a verdict): it exists, even if
+/// its node is cleaned up (iceoryx2 removes dead nodes whenever any process creates a
+/// node) before a liveness check sees it.
+fn from_monitor(ids: &[usize]) -> bool {
+    ids.iter()
+        .any(|&i| i == event::STATS_SUBSCRIBED || i == event::VERDICT)
 }

@@ -283,10 +283,15 @@ fn run(
                     // Without guidance (no plan) or the monitor (no report) the others
                     // have nothing left to do; a failed truth simulator leaves the
                     // monitor its partial report to write.
-                    let grace = if p.name == "klguard-truth" {
-                        GRACE
-                    } else {
+                    // A status 3 to 5 is a consequence of another's failure: leave
+                    // that one the time to exit (and be named) on its own.
+                    use std::os::unix::process::ExitStatusExt;
+                    let cause = st.signal().is_some()
+                        || matches!(st.code(), Some(exit::FAILURE) | Some(exit::USAGE));
+                    let grace = if p.name != "klguard-truth" && cause {
                         Duration::ZERO
+                    } else {
+                        GRACE
                     };
                     kill_at = kill_at.min(Instant::now() + grace);
                 }
