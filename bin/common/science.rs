@@ -27,7 +27,20 @@ pub struct Planned {
 /// Plan the run (SPEC 3 to 5): corrected orbit, FOH, covariance-steering SDP, and
 /// the chaser's state at each node.
 pub fn plan(s: &Scenario) -> Result<Planned> {
-    let (plan, reference, _) = klguard::steering::planner::plan_with(s, &SdpOptions::default())?;
+    let (plan, reference, _) = klguard::steering::planner::plan_with(s, &SdpOptions::default())
+        .map_err(|e| match e {
+            // The solver cannot say which input made the problem unsolvable; the
+            // targets are what a user sets and can relax, so name them.
+            klguard::error::Error::Solver { .. } => anyhow::Error::new(e).context(format!(
+                "the steering targets (steering.target_sigma_pos_km = {}, \
+                 steering.target_sigma_vel_km_s = {}, with noise.sigma_km_s32 = {}) \
+                 could not be met",
+                s.steering.target_sigma_pos_km,
+                s.steering.target_sigma_vel_km_s,
+                s.noise.sigma_km_s32
+            )),
+            other => other.into(),
+        })?;
     let chaser = reference
         .chaser
         .iter()
