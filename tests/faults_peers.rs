@@ -358,7 +358,12 @@ fn monitor_killed_mid_run_lets_guidance_and_truth_exit() {
         "{logs}"
     );
     for i in [gd, t] {
-        assert!(g.p(i).log().contains("klguard-monitor died"), "{logs}");
+        assert!(
+            g.p(i)
+                .log()
+                .contains("before announcing the end of the run"),
+            "{logs}"
+        );
     }
     assert!(!dir.path().join("report.json").exists());
     assert_no_panic(&logs);
