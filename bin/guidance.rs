@@ -64,6 +64,9 @@ fn publish_and_serve(
     events: &klguard_ipc::Events,
 ) -> Result<()> {
     let publisher = ep.plan_publisher(scenario.steering.nodes)?;
+    // Seen alive before planning: a monitor that dies and is cleaned by another
+    // process before serve's first check still counts as gone, not as not yet come.
+    let monitor_seen = ep.peer_state(Role::Monitor)?.alive > 0;
     log!(
         "run {}: planning {} ({} nodes)",
         ep.run,
@@ -112,7 +115,7 @@ fn publish_and_serve(
         delivered
     );
 
-    serve(ep, events, &publisher, args.linger)
+    serve(ep, events, &publisher, args.linger, monitor_seen)
 }
 
 /// Deliver the plan's history to every new subscriber until the run is over.
@@ -121,10 +124,11 @@ fn serve(
     events: &klguard_ipc::Events,
     publisher: &klguard_ipc::services::PlanPublisher,
     linger: Duration,
+    mut monitor_seen: bool,
 ) -> Result<()> {
     let start = Instant::now();
     let mut last_liveness = Instant::now();
-    let mut monitor_seen = false;
+    monitor_seen |= ep.peer_state(Role::Monitor)?.alive > 0;
     loop {
         let elapsed = start.elapsed();
         if elapsed >= linger {
@@ -161,8 +165,18 @@ fn serve(
                 )
                 .into());
             } else if monitor_seen {
-                log!("klguard-monitor has exited; stopping to serve the plan");
-                return Ok(());
+                // Gone: fine if it announced the end of the run (the event precedes
+                // its exit), a dead peer otherwise (a killed node that another
+                // process cleaned looks the same as one that exited).
+                if events.drain()?.contains(&event::RUN_OVER) {
+                    log!("run over");
+                    return Ok(());
+                }
+                return Err(Failure::new(
+                    exit::PEER_DIED,
+                    "klguard-monitor is gone (killed or exited) before announcing the end of the run",
+                )
+                .into());
             }
         }
     }

@@ -430,7 +430,9 @@ fn collect(
                     }
                 }
                 Ok(t)
-                    if (t.dead > 0 || truth_seen || truth_gave_up)
+                    // Statistics received also prove a producer existed: its dead
+                    // node may have been cleaned by another process before we looked.
+                    if (t.dead > 0 || truth_seen || truth_gave_up || !c.received_from.is_empty())
                         && restart_deadline.is_none() =>
                 {
                     truth_gave_up = false;

@@ -106,6 +106,11 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
         n
     );
 
+    // Whether the monitor was ever seen alive: if it dies while we simulate and
+    // somebody else (any new iceoryx2 node) cleans its dead node before linger looks,
+    // linger would otherwise take it for a monitor not yet started and wait it out.
+    let mut monitor_seen = ep.peer_state(Role::Monitor)?.alive > 0;
+    let mut last_check = Instant::now();
     let t0 = Instant::now();
     let (tx, rx) = mpsc::channel();
     let mut sent = 0u64;
@@ -156,6 +161,10 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
             }
             sent += 1;
             events.notify(event::STATS)?;
+            if !monitor_seen && last_check.elapsed() >= qos::LIVENESS_PERIOD {
+                last_check = Instant::now();
+                monitor_seen = ep.peer_state(Role::Monitor).is_ok_and(|m| m.alive > 0);
+            }
         }
         worker
             .join()
@@ -191,7 +200,7 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
             String::new()
         }
     );
-    linger(ep, events, &stats_pub, &end_pub, args.timeout)
+    linger(ep, events, &stats_pub, &end_pub, args.timeout, monitor_seen)
 }
 
 /// Publish the particle positions of node k.
@@ -250,9 +259,9 @@ fn linger(
     stats_pub: &StatsPublisher,
     end_pub: &EndPublisher,
     timeout: Duration,
+    mut monitor_seen: bool,
 ) -> Result<()> {
     let start = Instant::now();
-    let mut monitor_seen = false;
     loop {
         stats_pub.update_connections()?;
         end_pub.update_connections()?;
@@ -266,7 +275,15 @@ fn linger(
             )
             .into());
         } else if monitor_seen {
-            return Ok(());
+            // Gone: fine only if it announced the end of the run (see guidance).
+            if events.drain()?.contains(&event::RUN_OVER) {
+                return Ok(());
+            }
+            return Err(Failure::new(
+                exit::PEER_DIED,
+                "klguard-monitor is gone (killed or exited) before announcing the end of the run",
+            )
+            .into());
         }
         let elapsed = start.elapsed();
         if elapsed >= timeout {
