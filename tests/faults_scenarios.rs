@@ -9,9 +9,12 @@ use std::time::Duration;
 
 use faults::*;
 
-/// (what, edit of the paper scenario's text, words the error must contain)
-fn cases() -> Vec<(&'static str, Box<dyn Fn(&str) -> String>, Vec<&'static str>)> {
-    let rep = |a: &'static str, b: &'static str| -> Box<dyn Fn(&str) -> String> {
+/// An edit of the paper scenario's text.
+type Edit = Box<dyn Fn(&str) -> String>;
+
+/// (what, edit, words the error must contain)
+fn cases() -> Vec<(&'static str, Edit, Vec<&'static str>)> {
+    let rep = |a: &'static str, b: &'static str| -> Edit {
         Box::new(move |t: &str| {
             assert!(t.contains(a), "scenario has no `{a}`");
             t.replacen(a, b, 1)
