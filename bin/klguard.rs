@@ -272,7 +272,10 @@ fn run(
                     // Without guidance (no plan) or the monitor (no report) the others
                     // have nothing left to do; a failed truth simulator leaves the
                     // monitor its partial report to write.
-                    let grace = if p.name == "klguard-truth" {
+                    // Status 3 is a consequence (a peer died or gave up): that peer,
+                    // the root cause, must keep its grace to say why before it exits.
+                    let consequence = st.code() == Some(exit::PEER_DIED);
+                    let grace = if p.name == "klguard-truth" || consequence {
                         GRACE
                     } else {
                         Duration::ZERO
