@@ -862,3 +862,92 @@ fn a_guidance_that_gives_up_stops_its_peers_at_once_and_is_named_first() {
     );
     assert!(!out.join("report.json").exists() && !out.join("plan.json").exists());
 }
+
+#[test]
+fn a_run_after_a_killed_run_of_the_same_id_starts_clean() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_id = unique_run("stale");
+    let mut w = start_and_wait_for_first_verdict(dir.path(), &run_id, "100000", &[]);
+    for name in ["guidance", "monitor", "truth"] {
+        w.kill(name);
+    }
+    drop(w);
+    // The same run id again: the dead run's services and shared memory are stale;
+    // iceoryx2 removes them when the new nodes are created.
+    let out = dir.path().join("again");
+    let o = run_one(
+        LAUNCHER,
+        &[
+            "run",
+            "--scenario",
+            scenario().to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--run-id",
+            &run_id,
+            "--particles",
+            "1000",
+        ],
+        Duration::from_secs(20),
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    check_complete_report(&out, Some(&run_id));
+}
+
+#[test]
+fn a_runs_shared_memory_is_private_to_its_user() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = tempfile::tempdir().unwrap();
+    let run_id = unique_run("perm");
+    let started = std::time::SystemTime::now();
+    let mut w = start_and_wait_for_first_verdict(dir.path(), &run_id, "20000", &[]);
+    // While the run is live: its segments are among the iceoryx2 files created since
+    // the test started (file names are hashes, so take them all).
+    let mut seen = 0;
+    for e in std::fs::read_dir("/dev/shm").unwrap().flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let Ok(meta) = e.metadata() else { continue };
+        if name.starts_with("iox2_") && meta.modified().unwrap() >= started {
+            seen += 1;
+            let mode = meta.permissions().mode() & 0o777;
+            assert_eq!(mode & 0o077, 0, "/dev/shm/{name} has mode {mode:o}");
+        }
+    }
+    assert!(seen > 0, "no iceoryx2 segment found in /dev/shm");
+    let mode = std::fs::metadata("/tmp/iceoryx2")
+        .unwrap()
+        .permissions()
+        .mode()
+        & 0o777;
+    assert_eq!(mode & 0o007, 0, "/tmp/iceoryx2 has mode {mode:o}");
+    for name in ["guidance", "monitor", "truth"] {
+        w.kill(name);
+    }
+}
+
+#[test]
+fn a_killed_monitor_leaves_nobody_hanging() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_id = unique_run("killmon");
+    let mut w = start_and_wait_for_first_verdict(dir.path(), &run_id, "20000", &[]);
+    w.kill("monitor");
+    let killed = Instant::now();
+    // Guidance stops serving the plan at its next liveness check.
+    let (_, g_end) = w.wait_for("guidance", Duration::from_secs(5));
+    assert!(
+        g_end - killed < Duration::from_secs(2),
+        "guidance took {:?}",
+        g_end - killed
+    );
+    // Truth finishes its Monte Carlo (a restarted monitor could still use the
+    // history), then sees the monitor gone instead of waiting for RUN_OVER.
+    let (_, t_end) = w.wait_for("truth", Duration::from_secs(15));
+    let results = w.wait_all();
+    let log: String = results.iter().map(|r| r.2.clone()).collect();
+    assert!(
+        !log.contains("no end of run announced"),
+        "someone waited for its timeout:\n{log}"
+    );
+    assert!(t_end - killed < Duration::from_secs(15));
+    assert!(!dir.path().join("report.json").exists());
+}
