@@ -75,7 +75,10 @@ fn publish_and_serve(
     );
 
     let t0 = Instant::now();
-    let planned = science::plan(scenario)?;
+    common::progress("solve", format_args!("start"));
+    let planned = science::plan(scenario);
+    common::progress("solve", format_args!("end"));
+    let planned = planned?;
     let plan_seconds = t0.elapsed().as_secs_f64();
     log!(
         "plan: SDP status {}, {} iterations, {:.3} s",

@@ -2,10 +2,14 @@
 //! klguard-monitor as separate processes on a fresh run id, relays their logs, and
 //! exits non-zero naming the process that failed; `klguard plan` only plans (no IPC);
 //! `klguard report DIR` redraws a finished run's figures.
+//!
+//! The live view (progress bars on a terminal, plain lines otherwise, the monitor's
+//! per-node table in both) is the launcher's alone: see [`live`].
 
 mod common;
+mod live;
 
-use std::io::{BufRead, BufReader, Write};
+use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::mpsc;
@@ -142,19 +146,21 @@ struct Proc {
     killed: bool,
 }
 
-/// Relay a child's stderr line by line, prefixed with its name unless it already
-/// prefixes its own lines; report on `done` when the stream closes (the child exited).
-fn relay(name: &'static str, idx: usize, stream: impl std::io::Read, done: mpsc::Sender<usize>) {
-    let own = format!("{name}:");
+/// Relay a child's stderr line by line through the live view (see [`live`]); report
+/// on `done` when the stream closes (the child exited).
+fn relay(
+    name: &'static str,
+    idx: usize,
+    stream: impl std::io::Read,
+    done: mpsc::Sender<usize>,
+    view: live::View,
+) {
+    let mut r = view.relay(name);
     for line in BufReader::new(stream).lines() {
         let Ok(line) = line else { break };
-        let mut err = std::io::stderr().lock();
-        let _ = if line.starts_with(&own) {
-            writeln!(err, "{line}")
-        } else {
-            writeln!(err, "{name}: {line}")
-        };
+        r.line(&line);
     }
+    r.close();
     let _ = done.send(idx);
 }
 
@@ -222,12 +228,14 @@ fn run(
         ("klguard-truth", truth),
     ];
 
+    let view = live::View::detect();
     let (done_tx, done_rx) = mpsc::channel();
     let mut procs: Vec<Proc> = Vec::new();
     for (idx, (name, argv)) in specs.into_iter().enumerate() {
         let path = sibling(name)?;
         let spawned = Command::new(&path)
             .args(&argv)
+            .env(common::PROGRESS_ENV, "1")
             .stdin(Stdio::null())
             .stdout(Stdio::inherit())
             .stderr(Stdio::piped())
@@ -245,7 +253,8 @@ fn run(
         };
         let stderr = child.stderr.take().expect("piped stderr");
         let tx = done_tx.clone();
-        std::thread::spawn(move || relay(name, idx, stderr, tx));
+        let view = view.clone();
+        std::thread::spawn(move || relay(name, idx, stderr, tx, view));
         procs.push(Proc {
             name,
             child,

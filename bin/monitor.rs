@@ -4,6 +4,10 @@
 //! complete, or partial (naming the missing nodes) when the producer died, the stream
 //! ended with gaps, or a wait timed out. Every refused message is counted with the
 //! node and field it concerned.
+//!
+//! As verdicts arrive it prints the per-node table (`klguard::report::table`: header
+//! and legend once, one row per node, the summary at the end) on stderr, each line
+//! marked `klguard-monitor: table ` so that the launcher prints it verbatim.
 
 mod common;
 
@@ -13,6 +17,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Result;
 use clap::Parser;
+use klguard::report::table;
 use klguard::report::{PlanSummary, Rejection, Report, Summary};
 use klguard::scenario::Scenario;
 use klguard::verdict::Verdict;
@@ -239,6 +244,7 @@ fn monitor(
         );
     }
     let report = base.write(&c, complete)?;
+    common::table(&table::summary_lines(&report));
     events.notify(event::RUN_OVER)?;
     log!(
         "report written to {}: {}/{} nodes, {} rejected{}",
@@ -329,6 +335,8 @@ fn collect(
     let mut force_liveness = false;
     let mut grace_for_end: Option<Instant> = None;
     let mut truth_gave_up = false;
+    // The per-node table's header and legend precede its first row.
+    let mut table_started = false;
     loop {
         // Snapshots, statistics, then end markers: a producer sends in that order.
         while let Ok(Some(sample)) = snap_sub.receive() {
@@ -355,6 +363,16 @@ fn collect(
             };
             got = true;
             if let Some(v) = c.on_stats(&m, eval) {
+                if !table_started {
+                    table_started = true;
+                    common::table(&table::table_header());
+                    common::table(&table::table_legend());
+                }
+                common::table(&table::table_row(
+                    &v,
+                    &base.plan.units,
+                    &base.scenario.risk.gammas,
+                ));
                 let vm = convert::verdict_to_message(&ep.run, &v);
                 if let Err(e) = verdict_pub.send_copy(vm) {
                     log!(

@@ -122,10 +122,26 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
     let outcome = std::thread::scope(|s| {
         let (plan, chaser, cfg) = (&plan, &chaser, &cfg);
         let worker = s.spawn(move || {
-            science::simulate(plan, chaser, h.keep_out_lu, cfg, &mut |st, snap| {
-                tx.send((st, snap))
-                    .map_err(|_| anyhow!("the publishing thread has stopped"))
-            })
+            // Progress for the launcher's bar, at most every 100 ms (and the last node).
+            let mut last_progress: Option<Instant> = None;
+            science::simulate(
+                plan,
+                chaser,
+                h.keep_out_lu,
+                cfg,
+                &mut |st, snap| {
+                    tx.send((st, snap))
+                        .map_err(|_| anyhow!("the publishing thread has stopped"))
+                },
+                &mut |done, total| {
+                    if done == total
+                        || last_progress.is_none_or(|t| t.elapsed() >= Duration::from_millis(100))
+                    {
+                        last_progress = Some(Instant::now());
+                        common::progress("montecarlo", format_args!("{done}/{total}"));
+                    }
+                },
+            )
         });
         // Publish from this thread (iceoryx2 ports stay on the thread that made them).
         // The channel closes when the worker returns.

@@ -63,13 +63,15 @@ pub type Positions = Vec<[f64; 3]>;
 
 /// Run the Monte Carlo (SPEC 9) on `threads` threads (the statistics do not depend
 /// on it); `on_node` is called once per node, in node order, as soon as every
-/// particle has reached it. The first error of `on_node` is returned after the run.
+/// particle has reached it, then `on_progress(done, total)`. The first error of
+/// `on_node` is returned after the run.
 pub fn simulate(
     plan: &Plan,
     chaser: &[[f64; 6]],
     r_min: f64,
     cfg: &TruthSettings,
     on_node: &mut (dyn FnMut(NodeStats, Option<Positions>) -> Result<()> + Send),
+    on_progress: &mut (dyn FnMut(usize, usize) + Send),
 ) -> Result<McSummary> {
     let pos: Vec<Vec3> = chaser.iter().map(|c| Vec3::new(c[0], c[1], c[2])).collect();
     let mut mc = McConfig::new(cfg.particles, cfg.seed);
@@ -96,7 +98,7 @@ pub fn simulate(
                     }
                 }
             },
-            |_, _| {},
+            on_progress,
         )
     })?;
     match failed {
