@@ -5,8 +5,9 @@
 //! sets `KLGUARD_PROGRESS=1` on them and they emit plain lines:
 //!
 //! - `klguard-guidance: progress solve start` / `... end` around the SDP solve;
-//! - `klguard-truth: progress montecarlo <done>/<total>` (at most every 100 ms, and
-//!   always the last node), from the engine's progress callback;
+//! - `klguard-truth: progress montecarlo <done>/<total>` at every 5 % of the nodes
+//!   (or after 250 ms without one, and always the last node), from the engine's
+//!   progress callback;
 //! - `klguard-monitor: table <line>`: the per-node table (header and legend once,
 //!   one row per node, the summary at the end), 80 columns.
 //!
@@ -18,7 +19,7 @@
 //!   line (logs, table rows) is printed above the bars, which are cleared when done;
 //! - not a terminal: plain lines only, no escape codes, no carriage returns; the
 //!   solve draws nothing (guidance logs its start and its status line) and the Monte
-//!   Carlo prints one line at each quarter (25 %, 50 %, 75 %, 100 %).
+//!   Carlo prints one line as it passes each quarter (25 %, 50 %, 75 %, 100 %).
 //!
 //! In both modes table lines are printed without the process prefix (so they keep
 //! their 80 columns); any other line keeps its prefix, as before. A child started on

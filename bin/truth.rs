@@ -122,8 +122,9 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
     let outcome = std::thread::scope(|s| {
         let (plan, chaser, cfg) = (&plan, &chaser, &cfg);
         let worker = s.spawn(move || {
-            // Progress for the launcher's bar, at most every 100 ms (and the last node).
-            let mut last_progress: Option<Instant> = None;
+            // Progress for the launcher's bar: at every 5 % of the nodes, or after
+            // 250 ms without a line, and always the last node (a few dozen lines).
+            let mut last_progress = (Instant::now(), 0usize);
             science::simulate(
                 plan,
                 chaser,
@@ -134,10 +135,12 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
                         .map_err(|_| anyhow!("the publishing thread has stopped"))
                 },
                 &mut |done, total| {
+                    let step = done * 20 / total.max(1);
                     if done == total
-                        || last_progress.is_none_or(|t| t.elapsed() >= Duration::from_millis(100))
+                        || step > last_progress.1
+                        || last_progress.0.elapsed() >= Duration::from_millis(250)
                     {
-                        last_progress = Some(Instant::now());
+                        last_progress = (Instant::now(), step);
                         common::progress("montecarlo", format_args!("{done}/{total}"));
                     }
                 },
