@@ -36,6 +36,9 @@ use crate::common::TABLE_MARK;
 #[derive(Clone)]
 pub struct View {
     multi: Option<MultiProgress>,
+    /// Tests: collect the plain lines instead of printing them.
+    #[cfg(test)]
+    captured: Option<std::sync::Arc<std::sync::Mutex<Vec<String>>>>,
 }
 
 impl View {
@@ -45,11 +48,18 @@ impl View {
             std::io::stderr().is_terminal() && std::env::var_os("TERM").is_none_or(|t| t != "dumb");
         View {
             multi: live.then(|| MultiProgress::with_draw_target(ProgressDrawTarget::stderr())),
+            #[cfg(test)]
+            captured: None,
         }
     }
 
     /// Print one line (above the bars when live).
     pub fn line(&self, s: &str) {
+        #[cfg(test)]
+        if let Some(c) = &self.captured {
+            c.lock().unwrap().push(s.to_string());
+            return;
+        }
         match &self.multi {
             Some(m) => m.suspend(|| eprintln!("{s}")),
             None => eprintln!("{s}"),
@@ -181,5 +191,53 @@ fn label(task: &str) -> String {
         "solve" => "solving the covariance-steering SDP".into(),
         "montecarlo" => "Monte Carlo".into(),
         other => other.into(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::{Arc, Mutex};
+
+    fn plain() -> (View, Arc<Mutex<Vec<String>>>) {
+        let c = Arc::new(Mutex::new(Vec::new()));
+        let v = View {
+            multi: None,
+            captured: Some(c.clone()),
+        };
+        (v, c)
+    }
+
+    #[test]
+    fn plain_view_prints_quarters_table_verbatim_and_prefixes_the_rest() {
+        let (v, c) = plain();
+        let mut truth = v.relay("klguard-truth");
+        let mut mon = v.relay("klguard-monitor");
+        let mut guid = v.relay("klguard-guidance");
+        guid.line("klguard-guidance: progress solve start");
+        guid.line("klguard-guidance: progress solve end");
+        for d in 1..=150 {
+            truth.line(&format!("klguard-truth: progress montecarlo {d}/150"));
+        }
+        mon.line("klguard-monitor: table    0   0.00       0 5.5e-03");
+        mon.line("klguard-monitor: report written");
+        mon.line("an unprefixed line");
+        truth.line("klguard-truth: progress montecarlo 7/0");
+        truth.close();
+        let got = c.lock().unwrap().clone();
+        // Quarters of 150 nodes are first reached at ceil(150 q / 4).
+        let quarters: Vec<&String> = got.iter().filter(|l| l.contains("Monte Carlo")).collect();
+        let want: Vec<String> = [(38, 25), (75, 50), (113, 75), (150, 100)]
+            .iter()
+            .map(|(d, p)| format!("klguard-truth: Monte Carlo {d}/150 nodes ({p} %)"))
+            .collect();
+        assert_eq!(quarters, want.iter().collect::<Vec<_>>());
+        assert!(got.contains(&"   0   0.00       0 5.5e-03".to_string()));
+        assert!(got.contains(&"klguard-monitor: report written".to_string()));
+        assert!(got.contains(&"klguard-monitor: an unprefixed line".to_string()));
+        // A malformed progress line is shown, not swallowed.
+        assert!(got.contains(&"klguard-truth: progress montecarlo 7/0".to_string()));
+        assert_eq!(got.len(), 8, "{got:#?}");
+        assert!(got.iter().all(|l| !l.contains('\r') && !l.contains('\x1b')));
     }
 }
