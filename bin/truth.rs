@@ -122,10 +122,29 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
     let outcome = std::thread::scope(|s| {
         let (plan, chaser, cfg) = (&plan, &chaser, &cfg);
         let worker = s.spawn(move || {
-            science::simulate(plan, chaser, h.keep_out_lu, cfg, &mut |st, snap| {
-                tx.send((st, snap))
-                    .map_err(|_| anyhow!("the publishing thread has stopped"))
-            })
+            // Progress for the launcher's bar: at every 5 % of the nodes, or after
+            // 250 ms without a line, and always the last node (a few dozen lines).
+            let mut last_progress = (Instant::now(), 0usize);
+            science::simulate(
+                plan,
+                chaser,
+                h.keep_out_lu,
+                cfg,
+                &mut |st, snap| {
+                    tx.send((st, snap))
+                        .map_err(|_| anyhow!("the publishing thread has stopped"))
+                },
+                &mut |done, total| {
+                    let step = done * 20 / total.max(1);
+                    if done == total
+                        || step > last_progress.1
+                        || last_progress.0.elapsed() >= Duration::from_millis(250)
+                    {
+                        last_progress = (Instant::now(), step);
+                        common::progress("montecarlo", format_args!("{done}/{total}"));
+                    }
+                },
+            )
         });
         // Publish from this thread (iceoryx2 ports stay on the thread that made them).
         // The channel closes when the worker returns.
