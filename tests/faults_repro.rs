@@ -114,6 +114,7 @@ fn same_seed_same_bytes_across_start_orders_and_thread_counts() {
         }
     }
     // A different seed does change the bytes (the comparison can fail).
+    drop(g); // its children are done; release the test lock before the next guard
     let out = dir.path().join("seed8");
     let mut g = Guard::new(Duration::from_secs(30));
     let l = g.spawn(

@@ -27,6 +27,15 @@ fn unique_run(tag: &str) -> String {
     format!("t-{tag}-{}-{nanos}", std::process::id())
 }
 
+/// The tests of this file run one at a time: several assert wall-clock bounds (a
+/// killed peer noticed within 2 s) that must not compete with a sibling test's runs
+/// for the 2 cores.
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    // A failed sibling poisons the lock; its state is () so go on.
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 /// A child under the watchdog: its stderr is drained on a thread from the start.
 struct Kid {
     name: String,
@@ -283,6 +292,7 @@ fn check_paper_science(report: &Value) {
 
 #[test]
 fn paper_scenario_end_to_end_through_the_launcher() {
+    let _serial = serial();
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("out");
     let run_id = unique_run("e2e");
@@ -381,6 +391,7 @@ fn start_in_order(
 
 #[test]
 fn every_start_order_completes_with_the_same_result() {
+    let _serial = serial();
     const ORDERS: [[usize; 3]; 6] = [
         [0, 1, 2],
         [0, 2, 1],
@@ -434,6 +445,7 @@ fn every_start_order_completes_with_the_same_result() {
 
 #[test]
 fn two_concurrent_runs_do_not_see_each_other() {
+    let _serial = serial();
     let dir = tempfile::tempdir().unwrap();
     let s = scenario();
     let s = s.to_str().unwrap();
@@ -488,6 +500,7 @@ fn two_concurrent_runs_do_not_see_each_other() {
 
 #[test]
 fn a_lonely_truth_simulator_times_out_naming_the_plan_it_awaited() {
+    let _serial = serial();
     let run_id = unique_run("lonely");
     let t0 = Instant::now();
     let o = run_one(
@@ -503,6 +516,7 @@ fn a_lonely_truth_simulator_times_out_naming_the_plan_it_awaited() {
 
 #[test]
 fn a_lonely_monitor_times_out_and_writes_no_report() {
+    let _serial = serial();
     let dir = tempfile::tempdir().unwrap();
     let run_id = unique_run("lonelymon");
     let o = run_one(
@@ -527,6 +541,7 @@ fn a_lonely_monitor_times_out_and_writes_no_report() {
 
 #[test]
 fn the_launcher_names_a_bad_scenario_field_and_starts_nothing() {
+    let _serial = serial();
     let dir = tempfile::tempdir().unwrap();
     let bad = dir.path().join("bad.toml");
     let text = std::fs::read_to_string(scenario())
@@ -563,6 +578,7 @@ fn the_launcher_names_a_bad_scenario_field_and_starts_nothing() {
 /// lost to an out-of-order send.
 #[test]
 fn a_misbehaving_producer_is_rejected_field_by_field() {
+    let _serial = serial();
     use klguard_ipc::services::event;
     use klguard_ipc::{Endpoint, NodeStats, Role, RunId};
 
@@ -762,6 +778,7 @@ fn start_and_wait_for_first_verdict(
 
 #[test]
 fn a_killed_truth_simulator_is_noticed_and_the_partial_report_names_the_missing_nodes() {
+    let _serial = serial();
     let dir = tempfile::tempdir().unwrap();
     let run_id = unique_run("kill");
     // 100000 particles: the Monte Carlo lasts seconds, so the kill lands mid-run.
@@ -799,6 +816,7 @@ fn a_killed_truth_simulator_is_noticed_and_the_partial_report_names_the_missing_
 
 #[test]
 fn a_restarted_truth_simulator_completes_the_run_without_duplicates() {
+    let _serial = serial();
     let dir = tempfile::tempdir().unwrap();
     let run_id = unique_run("restart");
     let mut w =
@@ -839,6 +857,7 @@ fn a_restarted_truth_simulator_completes_the_run_without_duplicates() {
 
 #[test]
 fn a_guidance_that_gives_up_stops_its_peers_at_once_and_is_named_first() {
+    let _serial = serial();
     let dir = tempfile::tempdir().unwrap();
     // A valid scenario whose orbit correction diverges (vy0 far off the DRO).
     let text = std::fs::read_to_string(scenario()).unwrap().replace(
@@ -883,6 +902,7 @@ fn a_guidance_that_gives_up_stops_its_peers_at_once_and_is_named_first() {
 
 #[test]
 fn a_run_after_a_killed_run_of_the_same_id_starts_clean() {
+    let _serial = serial();
     let dir = tempfile::tempdir().unwrap();
     let run_id = unique_run("stale");
     let mut w = start_and_wait_for_first_verdict(dir.path(), &run_id, "100000", &[]);
@@ -914,6 +934,7 @@ fn a_run_after_a_killed_run_of_the_same_id_starts_clean() {
 
 #[test]
 fn a_runs_shared_memory_is_private_to_its_user() {
+    let _serial = serial();
     use std::os::unix::fs::PermissionsExt;
     let dir = tempfile::tempdir().unwrap();
     let run_id = unique_run("perm");
@@ -945,6 +966,7 @@ fn a_runs_shared_memory_is_private_to_its_user() {
 
 #[test]
 fn a_killed_monitor_leaves_nobody_hanging() {
+    let _serial = serial();
     let dir = tempfile::tempdir().unwrap();
     let run_id = unique_run("killmon");
     let mut w = start_and_wait_for_first_verdict(dir.path(), &run_id, "20000", &[]);

@@ -9,7 +9,7 @@ use std::io::Read;
 use std::os::unix::process::ExitStatusExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use klguard_ipc::messages::{NodeStats, PlanHeader, PlanNode};
@@ -89,14 +89,23 @@ impl Proc {
 pub struct Guard {
     pub procs: Vec<Proc>,
     deadline: Instant,
+    // Held for the test's life: the tests of one binary run one at a time, so the
+    // timing assertions (e.g. "noticed within 2 s") never compete with a sibling test's
+    // 100k-particle runs for the 2 cores.
+    _serial: MutexGuard<'static, ()>,
 }
+
+static SERIAL: Mutex<()> = Mutex::new(());
 
 impl Guard {
     /// `limit`: the whole test's budget; a wait past it kills everything and fails.
     pub fn new(limit: Duration) -> Self {
+        // A failed sibling test poisons the lock; its state is () so go on.
+        let serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
         Guard {
             procs: Vec::new(),
             deadline: Instant::now() + limit,
+            _serial: serial,
         }
     }
 
