@@ -37,7 +37,7 @@ use crate::error::{Error, Result};
 use crate::linalg::{Vec3, Vec6};
 use crate::montecarlo::rng::{normal, particle_stream};
 use crate::montecarlo::sde::{interval_stages, substep, Dynamics, Soa, Stage, LANES};
-use crate::montecarlo::sums::{quantize, NodeSums, MAX_PARTICLES};
+use crate::montecarlo::sums::{fixed, NodeSums, MAX_PARTICLES, Z_LIMIT};
 use crate::montecarlo::NodeStats;
 use crate::risk::keepout::{HalfSpace, KeepOut};
 use crate::steering::Plan;
@@ -243,22 +243,49 @@ impl Block {
     }
 
     /// Add the block's particles to the node's sums; retire the out-of-range ones.
+    /// With AVX2 when the CPU has it (integer sums: the same bits either way).
     #[inline]
-    fn tally(&mut self, f: &NodeFrame, acc: &mut NodeSums) {
-        for l in 0..self.real {
-            if !self.live[l] {
-                acc.diverged += 1;
-                continue;
+    fn tally(&mut self, f: &NodeFrame, acc: &mut NodeSums, avx2: bool) {
+        #[cfg(target_arch = "x86_64")]
+        if avx2 {
+            // SAFETY: `avx2` is set only when the running CPU reports AVX2 and FMA.
+            unsafe { self.tally_avx2(f, acc) };
+            return;
+        }
+        let _ = avx2;
+        self.tally_body(f, acc);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn tally_avx2(&mut self, f: &NodeFrame, acc: &mut NodeSums) {
+        self.tally_body(f, acc);
+    }
+
+    /// The tally by component over the block's lanes: deviations and their fixed
+    /// point for all lanes at once (vectorizes), lanes not counted zeroed, then each
+    /// of the 6 + 21 sums over the lanes in one register-held i128 before a single
+    /// add to the accumulator (instead of 27 memory-held i128 adds per particle).
+    /// Integer sums, so the result is exactly that of adding particle by particle.
+    #[inline(always)]
+    #[allow(clippy::needless_range_loop)] // lane index into several arrays
+    fn tally_body(&mut self, f: &NodeFrame, acc: &mut NodeSums) {
+        let mut q = [[0i64; LANES]; 6];
+        let mut in_range = [true; LANES];
+        for i in 0..6 {
+            for l in 0..LANES {
+                let z = (self.x[i][l] - f.center[i]) * f.inv_scale[i];
+                // False for NaN too: a non-finite deviation is out of range.
+                in_range[l] &= z.abs() < Z_LIMIT;
+                q[i][l] = fixed(z);
             }
-            let x: [f64; 6] = std::array::from_fn(|i| self.x[i][l]);
-            match quantize(&x, &f.center, &f.inv_scale) {
-                Some(q) => {
-                    let r = Vec3::new(x[0], x[1], x[2]);
-                    let ball = f.keepout.violates_ball(&r);
-                    let half = f.half.is_some_and(|h| h.violates(&r));
-                    acc.add(&q, ball, half);
-                }
-                None => {
+        }
+        for l in 0..LANES {
+            let counted = l < self.real && self.live[l] && in_range[l];
+            if l < self.real {
+                if !self.live[l] {
+                    acc.diverged += 1;
+                } else if !in_range[l] {
                     self.live[l] = false;
                     self.died[l] = f.k as u32;
                     acc.diverged += 1;
@@ -267,6 +294,29 @@ impl Block {
                         self.x[i][l] = f.center[i];
                     }
                 }
+            }
+            if counted {
+                let r = Vec3::new(self.x[0][l], self.x[1][l], self.x[2][l]);
+                acc.count += 1;
+                acc.violations_ball += u64::from(f.keepout.violates_ball(&r));
+                acc.violations_halfspace += u64::from(f.half.is_some_and(|h| h.violates(&r)));
+            } else {
+                for qi in q.iter_mut() {
+                    qi[l] = 0;
+                }
+            }
+        }
+        // |q| < 2^48: eight of them sum below 2^51 in i64; products below 2^96.
+        let mut p = 0;
+        for i in 0..6 {
+            acc.sum[i] += i128::from(q[i].iter().sum::<i64>());
+            for j in i..6 {
+                let mut s = 0i128;
+                for l in 0..LANES {
+                    s += i128::from(q[i][l]) * i128::from(q[j][l]);
+                }
+                acc.sum_outer[p] += s;
+                p += 1;
             }
         }
     }
@@ -452,13 +502,14 @@ pub fn run(
         Ok(())
     };
 
+    let avx2 = cfg.simd && avx2_available();
     let (f0, empty0) = frame(plan, 0, chaser, r_min);
     let sums0 = blocks
         .par_chunks_mut(CHUNK_BLOCKS)
         .map(|chunk| {
             let mut acc = empty0;
             for b in chunk.iter_mut() {
-                b.tally(&f0, &mut acc);
+                b.tally(&f0, &mut acc, avx2);
             }
             acc
         })
@@ -491,7 +542,7 @@ pub fn run(
             refine: cfg.brownian_refine,
             dynamics: cfg.dynamics,
             mu: plan.mu,
-            avx2: cfg.simd && avx2_available(),
+            avx2,
         };
         let (f, empty) = frame(plan, k + 1, chaser, r_min);
         let sums = blocks
@@ -500,7 +551,7 @@ pub fn run(
                 let mut acc = empty;
                 for blk in chunk.iter_mut() {
                     blk.advance(&iv);
-                    blk.tally(&f, &mut acc);
+                    blk.tally(&f, &mut acc, avx2);
                 }
                 acc
             })
@@ -559,4 +610,85 @@ pub fn merge_shards(shards: &[Vec<NodeSums>]) -> Result<Vec<NodeSums>> {
         }
     }
     Ok(total)
+}
+
+#[cfg(test)]
+mod tally_tests {
+    use super::*;
+    use crate::montecarlo::sums::quantize;
+
+    /// The block tally (both builds) against the particle-by-particle reference:
+    /// `quantize` and `NodeSums::add` on each lane, with a partial block, a dead
+    /// lane, NaN and out-of-range lanes, at several centres and scales.
+    #[test]
+    #[allow(clippy::needless_range_loop)] // lane index into several arrays
+    fn block_tally_equals_particle_by_particle_sums() {
+        let mut rng = particle_stream(5, 0);
+        let center = [1.0, -0.5, 0.25, 0.01, -0.02, 0.03];
+        let scale = [1e-5, 2e-5, 3e-6, 1e-4, 5e-5, 7e-5];
+        let keepout = KeepOut {
+            center: Vec3::new(1.0 + 2e-5, -0.5, 0.25),
+            radius: 2.5e-5,
+        };
+        let f = NodeFrame {
+            k: 3,
+            center,
+            inv_scale: std::array::from_fn(|i| 1.0 / scale[i]),
+            keepout,
+            half: keepout.tangent_halfspace(&Vec3::new(center[0], center[1], center[2])),
+        };
+        let empty = NodeSums::empty(3, Vec6::from_column_slice(&center), scale);
+        let mut seen = [0u64; 4];
+        for trial in 0..200 {
+            let real = if trial % 5 == 0 { 3 + trial % 5 } else { LANES };
+            let mut b = Block::new(0, real, 1, &Vec6::zeros(), &crate::linalg::Mat6::zeros());
+            // Wide deviations (up to ~1e5 sigma) so the products use the high bits.
+            let wide = if trial % 3 == 0 { 1e5 } else { 3.0 };
+            for i in 0..6 {
+                for l in 0..LANES {
+                    b.x[i][l] = center[i] + scale[i] * wide * normal(&mut rng);
+                }
+            }
+            if trial % 7 == 1 {
+                b.x[2][1] = f64::NAN;
+                b.x[4][real - 1] = center[4] + scale[4] * 2.0 * Z_LIMIT;
+                b.live[0] = false;
+            }
+            let mut want = empty;
+            let mut want_live = b.live;
+            for l in 0..real {
+                if !b.live[l] {
+                    want.diverged += 1;
+                    continue;
+                }
+                let x: [f64; 6] = std::array::from_fn(|i| b.x[i][l]);
+                match quantize(&x, &f.center, &f.inv_scale) {
+                    Some(q) => {
+                        let r = Vec3::new(x[0], x[1], x[2]);
+                        let half = f.half.is_some_and(|h| h.violates(&r));
+                        want.add(&q, keepout.violates_ball(&r), half);
+                    }
+                    None => {
+                        want.diverged += 1;
+                        want_live[l] = false;
+                    }
+                }
+            }
+            for avx2 in [false, avx2_available()] {
+                let mut c = Block::new(0, real, 1, &Vec6::zeros(), &crate::linalg::Mat6::zeros());
+                c.x = b.x;
+                c.live = b.live;
+                let mut got = empty;
+                c.tally(&f, &mut got, avx2);
+                assert_eq!(got, want, "trial {trial}, avx2 {avx2}");
+                assert_eq!(c.live, want_live, "trial {trial}");
+            }
+            seen[0] += want.count;
+            seen[1] += want.diverged;
+            seen[2] += want.violations_ball;
+            seen[3] += want.violations_halfspace;
+        }
+        // The cases exercised: counted, diverged and both kinds of violation.
+        assert!(seen.iter().all(|&n| n > 0), "{seen:?}");
+    }
 }

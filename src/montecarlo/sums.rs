@@ -51,11 +51,18 @@ pub fn quantize(x: &[f64; 6], center: &[f64; 6], inv_scale: &[f64; 6]) -> Option
         if z.is_nan() || z.abs() >= Z_LIMIT {
             return None;
         }
-        // Round to nearest (ties to even) by the 1.5 * 2^52 shift: exact for
-        // |z 2^28| < 2^48, and plain adds instead of a libm call.
-        q[i] = ((z * ONE + ROUND_SHIFT) - ROUND_SHIFT) as i64;
+        q[i] = fixed(z);
     }
     Some(q)
+}
+
+/// round(z 2^28) to nearest, ties to even, for |z| < 2^22 (garbage beyond: check
+/// the range separately). Adding 1.5 * 2^52 leaves the rounded integer in the low
+/// mantissa bits, read off the bit pattern: plain adds and integer subtracts, no
+/// libm call and no float-to-int conversion (which AVX2 cannot vectorize).
+#[inline(always)]
+pub fn fixed(z: f64) -> i64 {
+    ((z * ONE + ROUND_SHIFT).to_bits() as i64) - (ROUND_SHIFT.to_bits() as i64)
 }
 
 /// Exact sums of the particles at node `k` (one shard's, or merged).
@@ -272,6 +279,23 @@ mod tests {
             x[0] = z;
             assert_eq!(quantize(&x, &c, &inv).unwrap()[0], q, "{z}");
         }
+    }
+
+    #[test]
+    fn fixed_point_rounding_matches_round_ties_even() {
+        // Independent check: libm's round-ties-even of z 2^28, over magnitudes from
+        // the resolution up to the range limit, both signs, and exact ties.
+        let mut z = 1.0 / ONE;
+        while z < Z_LIMIT {
+            for v in [z, -z, z * 1.37, -z * 2.91, z + 0.5 / ONE, -(z + 0.5 / ONE)] {
+                if v.abs() < Z_LIMIT {
+                    assert_eq!(fixed(v), (v * ONE).round_ties_even() as i64, "{v}");
+                }
+            }
+            z *= 1.618;
+        }
+        assert_eq!(fixed(0.0), 0);
+        assert_eq!(fixed(-0.0), 0);
     }
 
     #[test]
