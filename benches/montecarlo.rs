@@ -19,7 +19,9 @@
 //! - at the scenarios' 4 substeps (one thread, `KLGUARD_MC_SUBSTEPS`, CPU time):
 //!   1, 2, 4, 8 substeps cost 0.07, 0.10, 0.16, 0.28 s, i.e. 0.03 s per substep
 //!   plus 0.04 s of particle setup and node tallies (about 65 ns per particle and
-//!   node, a quarter of the 4-substep run); on two free cores the converged paper
+//!   node, a quarter of the 4-substep run; since the block-wise tally about 35 ns,
+//!   an eighth: `perf stat`, one thread, 4 substeps, 205 -> 192 ms CPU, mean of 3
+//!   at load average 4); on two free cores the converged paper
 //!   run thus takes about 0.08 s, within the 0.1 s target (criterion wall times at
 //!   load average 8.7: 193 ms at 4 substeps, 329 ms at 8);
 //! - a million particles x 149 x 8: 73.6 s CPU (111 s wall under load), peak RSS
