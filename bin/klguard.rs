@@ -270,6 +270,8 @@ fn run(
     let deadline = started + timeout;
     let mut kill_at = deadline;
     let mut timed_out = false;
+    // Whose stderr has been relayed to the end.
+    let mut relayed = vec![false; procs.len()];
     while procs.iter().any(|p| p.status.is_none()) {
         let now = Instant::now();
         if now >= kill_at {
@@ -283,6 +285,7 @@ fn run(
         }
         match done_rx.recv_timeout(kill_at - now) {
             Ok(idx) => {
+                relayed[idx] = true;
                 let p = &mut procs[idx];
                 let st = p
                     .child
@@ -313,6 +316,21 @@ fn run(
                     p.status = p.child.wait().ok();
                 }
             }
+        }
+    }
+
+    // Let the relays of children stopped above reach the end of their streams (a
+    // killed child's stderr closes with it), so that their last lines come before the
+    // launcher's verdict; bounded, in case a grandchild holds a stream open.
+    let drain_until = Instant::now() + Duration::from_secs(2);
+    while relayed.iter().any(|r| !r) {
+        let now = Instant::now();
+        if now >= drain_until {
+            break;
+        }
+        match done_rx.recv_timeout(drain_until - now) {
+            Ok(idx) => relayed[idx] = true,
+            Err(_) => break,
         }
     }
 
