@@ -58,7 +58,7 @@ enum Cmd {
         #[arg(long, default_value = "300", value_parser = common::seconds)]
         timeout: Duration,
     },
-    /// Only plan: write DIR/plan.json (no processes, no IPC).
+    /// Only plan: write DIR/plan.json and DIR/plan.bin (no processes, no IPC).
     Plan {
         #[arg(long)]
         scenario: PathBuf,
@@ -80,8 +80,9 @@ fn main() {
             let s = common::read_scenario(&scenario)?;
             let planned = science::plan(&s)?;
             science::write_plan_json(&out, &planned.plan)?;
+            common::write_atomic(&out.join("plan.bin"), &planned.plan.to_bincode())?;
             log!(
-                "plan written to {} (SDP status {})",
+                "plan written to {} and plan.bin (SDP status {})",
                 out.join("plan.json").display(),
                 planned.plan.sdp.status
             );
