@@ -391,22 +391,29 @@ mod tests {
         assert!(((law.variance() - want) / want).abs() < 2e-3);
     }
 
-    #[test]
-    fn floor_and_spread_match_sampling() {
-        // 400 replicas of 4000 exact draws: the mean of R_MC matches the exact floor
-        // within 4 standard errors; the sample variance matches the exact one within
-        // 25% (its own relative standard error is ~ sqrt(2/400) ≈ 7%).
+    /// R_MC of `reps` independent replicas of `n` exact draws from the reference, with
+    /// the exact null law for `n`.
+    fn replicas(seed: u64, reps: usize, n: usize) -> (NullLaw, Vec<f64>) {
         let (mu, p) = reference();
         let l = p.cholesky().unwrap().l();
-        let mut rng = Xoshiro256PlusPlus::seed_from_u64(2026);
-        let (reps, n) = (400, 4000);
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
         let law = NullLaw::new(6, n as u64).unwrap();
-        let rs: Vec<f64> = (0..reps)
+        let rs = (0..reps)
             .map(|_| {
                 let (m, c) = moments(&mut rng, &mu, &l, n);
                 gaussian_kld(&m, &c, &mu, &p).unwrap()
             })
             .collect();
+        (law, rs)
+    }
+
+    #[test]
+    fn floor_and_spread_match_sampling() {
+        // 400 replicas of 4000 exact draws: the mean of R_MC matches the exact floor
+        // within 4 standard errors; the sample variance matches the exact one within
+        // 25% (its own relative standard error is ~ sqrt(2/400) ≈ 7%).
+        let (reps, n) = (400, 4000);
+        let (law, rs) = replicas(2026, reps, n);
         let mean = rs.iter().sum::<f64>() / reps as f64;
         let var = rs.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / (reps - 1) as f64;
         let se = (var / reps as f64).sqrt();
@@ -427,17 +434,8 @@ mod tests {
         // 20000 replicas of N = 100 draws (small N: the law is skewed, where the
         // chi^2 asymptotics would be off). Flags against bound 0 at alpha = 0.05 and
         // 0.01 must number alpha * reps within 4 binomial standard deviations.
-        let (mu, p) = reference();
-        let l = p.cholesky().unwrap().l();
-        let mut rng = Xoshiro256PlusPlus::seed_from_u64(99);
         let (reps, n) = (20_000, 100);
-        let law = NullLaw::new(6, n as u64).unwrap();
-        let rs: Vec<f64> = (0..reps)
-            .map(|_| {
-                let (m, c) = moments(&mut rng, &mu, &l, n);
-                gaussian_kld(&m, &c, &mu, &p).unwrap()
-            })
-            .collect();
+        let (law, rs) = replicas(99, reps, n);
         for alpha in [0.05, 0.01] {
             let q = law.upper_quantile(alpha).unwrap();
             let flags = rs
