@@ -165,6 +165,20 @@ impl Drop for Watchdog {
 }
 
 /// Run one command under the watchdog.
+/// `klguard run` on a scenario `text` written to `dir/name`, output into `out`.
+fn launch_on(dir: &Path, name: &str, text: &str, out: &Path, limit: Duration) -> Output {
+    let file = dir.join(name);
+    std::fs::write(&file, text).unwrap();
+    let args = [
+        "run",
+        "--scenario",
+        file.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    run_one(LAUNCHER, &args, limit)
+}
+
 fn run_one(exe: &str, args: &[&str], limit: Duration) -> Output {
     let mut w = Watchdog::new(limit);
     w.spawn("cmd", exe, args);
@@ -543,23 +557,11 @@ fn a_lonely_monitor_times_out_and_writes_no_report() {
 fn the_launcher_names_a_bad_scenario_field_and_starts_nothing() {
     let _serial = serial();
     let dir = tempfile::tempdir().unwrap();
-    let bad = dir.path().join("bad.toml");
     let text = std::fs::read_to_string(scenario())
         .unwrap()
         .replace("keep_out_km = 100.0", "keep_out_km = -5.0");
-    std::fs::write(&bad, text).unwrap();
     let out = dir.path().join("out");
-    let o = run_one(
-        LAUNCHER,
-        &[
-            "run",
-            "--scenario",
-            bad.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ],
-        Duration::from_secs(10),
-    );
+    let o = launch_on(dir.path(), "bad.toml", &text, &out, Duration::from_secs(10));
     let log = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(1), "{log}");
     assert!(
@@ -864,19 +866,13 @@ fn a_guidance_that_gives_up_stops_its_peers_at_once_and_is_named_first() {
         "initial_state = [0.77819, 0.0, 0.0, 0.0, 0.55593, 0.0]",
         "initial_state = [0.77819, 0.0, 0.0, 0.0, 3.0, 0.0]",
     );
-    let bad = dir.path().join("diverges.toml");
-    std::fs::write(&bad, text).unwrap();
     let out = dir.path().join("out");
     let t0 = Instant::now();
-    let o = run_one(
-        LAUNCHER,
-        &[
-            "run",
-            "--scenario",
-            bad.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ],
+    let o = launch_on(
+        dir.path(),
+        "diverges.toml",
+        &text,
+        &out,
         Duration::from_secs(20),
     );
     let log = String::from_utf8_lossy(&o.stderr);
