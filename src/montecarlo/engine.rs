@@ -29,21 +29,22 @@
 
 use std::ops::Range;
 
-use rand_xoshiro::Xoshiro256PlusPlus;
 use rayon::prelude::*;
 
 use crate::dynamics::Cr3bp;
 use crate::error::{Error, Result};
 use crate::linalg::{Vec3, Vec6};
-use crate::montecarlo::rng::{normal, particle_stream};
+use crate::montecarlo::normal::Normals;
 use crate::montecarlo::sde::{interval_stages, substep, Dynamics, Soa, Stage, LANES};
-use crate::montecarlo::sums::{fixed, NodeSums, MAX_PARTICLES, Z_LIMIT};
+use crate::montecarlo::sums::{
+    add_split, split, NodeSums, SplitBlocks, LANE_BLOCKS, MAX_PARTICLES, Z_LIMIT,
+};
 use crate::montecarlo::NodeStats;
 use crate::risk::keepout::{HalfSpace, KeepOut};
 use crate::steering::Plan;
 
-/// Blocks of particles per parallel task.
-const CHUNK_BLOCKS: usize = 16;
+/// Blocks of particles per parallel task (one batch of the exact tally).
+const CHUNK_BLOCKS: usize = LANE_BLOCKS;
 /// Diverged particles listed individually in the summary.
 const MAX_LISTED: usize = 1000;
 
@@ -125,9 +126,10 @@ pub struct McSummary {
 }
 
 /// A block of particles with their random streams.
+#[derive(Clone)]
 struct Block {
     x: Soa,
-    rng: [Xoshiro256PlusPlus; LANES],
+    normals: Normals,
     live: [bool; LANES],
     died: [u32; LANES],
     /// Run index of lane 0.
@@ -170,23 +172,27 @@ pub(crate) fn avx2_available() -> bool {
 }
 
 impl Block {
-    fn new(first: usize, real: usize, seed: u64, mean0: &Vec6, chol: &crate::linalg::Mat6) -> Self {
+    /// Lanes `0..real` start at mean0 + chol xi, xi the particle's first six
+    /// deviates; the others (past the shard's end) sit at mean0 and are never counted.
+    fn new(
+        first: usize,
+        real: usize,
+        seed: u64,
+        mean0: &Vec6,
+        chol: &crate::linalg::Mat6,
+        avx2: bool,
+    ) -> Self {
+        let mut normals = Normals::new(seed, first as u64);
+        let mut xi = [[0.0; LANES]; 6];
+        if avx2 {
+            normals.fill(&mut xi);
+        } else {
+            normals.fill_portable(&mut xi);
+        }
         let mut x = [[0.0; LANES]; 6];
-        let mut live = [false; LANES];
-        let rng = std::array::from_fn(|l| particle_stream(seed, (first + l) as u64));
-        let mut b = Block {
-            x,
-            rng,
-            live,
-            died: [u32::MAX; LANES],
-            first,
-            real,
-        };
         for l in 0..LANES {
             let dx = if l < real {
-                live[l] = true;
-                let xi = Vec6::from_fn(|_, _| normal(&mut b.rng[l]));
-                chol * xi
+                chol * Vec6::from_fn(|i, _| xi[i][l])
             } else {
                 Vec6::zeros()
             };
@@ -194,90 +200,74 @@ impl Block {
                 x[i][l] = mean0[i] + dx[i];
             }
         }
-        b.x = x;
-        b.live = live;
-        b
-    }
-
-    /// Integrate the block over one interval, with AVX2 when the CPU has it.
-    #[inline]
-    fn advance(&mut self, iv: &Interval) {
-        #[cfg(target_arch = "x86_64")]
-        if iv.avx2 {
-            // SAFETY: `iv.avx2` is set only when the running CPU reports AVX2 and FMA.
-            unsafe { self.advance_avx2(iv) };
-            return;
+        Block {
+            x,
+            normals,
+            live: std::array::from_fn(|l| l < real),
+            died: [u32::MAX; LANES],
+            first,
+            real,
         }
-        self.advance_body(iv);
     }
 
-    /// The same code compiled for AVX2 and FMA (4 lanes per instruction instead of
-    /// 2, hardware fma). The step uses only correctly rounded operations (fma
-    /// included), so every result is the same as on the portable path.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    fn advance_avx2(&mut self, iv: &Interval) {
-        self.advance_body(iv);
-    }
-
+    /// One substep of the block: its next Brownian increments, then the step.
+    /// Every lane draws its deviates, counted or not, so a particle's k-th deviate
+    /// does not depend on its neighbours (or on the dynamics).
     #[inline(always)]
     #[allow(clippy::needless_range_loop)] // lane index into several arrays
-    fn advance_body(&mut self, iv: &Interval) {
-        for st in iv.stages {
-            let mut kick = [[0.0; LANES]; 3];
-            for l in 0..self.real {
-                if self.live[l] {
-                    let mut s = [0.0; 3];
-                    for _ in 0..iv.refine {
-                        for sa in s.iter_mut() {
-                            *sa += normal(&mut self.rng[l]);
-                        }
-                    }
-                    for a in 0..3 {
-                        kick[a][l] = iv.kick * s[a];
-                    }
+    fn substep<const AVX2: bool>(&mut self, st: &[Stage; 4], iv: &Interval) {
+        let mut z = [[0.0; LANES]; 3];
+        self.draw::<AVX2>(&mut z);
+        for _ in 1..iv.refine {
+            let mut more = [[0.0; LANES]; 3];
+            self.draw::<AVX2>(&mut more);
+            for a in 0..3 {
+                for l in 0..LANES {
+                    z[a][l] += more[a][l];
                 }
             }
-            substep(iv.dynamics, iv.mu, st, iv.h, &kick, &mut self.x);
         }
+        let mut kick = [[0.0; LANES]; 3];
+        for a in 0..3 {
+            for l in 0..LANES {
+                kick[a][l] = iv.kick * z[a][l];
+            }
+        }
+        substep(iv.dynamics, iv.mu, st, iv.h, &kick, &mut self.x);
     }
 
-    /// Add the block's particles to the node's sums; retire the out-of-range ones.
-    /// With AVX2 when the CPU has it (integer sums: the same bits either way).
-    #[inline]
-    fn tally(&mut self, f: &NodeFrame, acc: &mut NodeSums, avx2: bool) {
+    #[inline(always)]
+    fn draw<const AVX2: bool>(&mut self, z: &mut [[f64; LANES]]) {
         #[cfg(target_arch = "x86_64")]
-        if avx2 {
-            // SAFETY: `avx2` is set only when the running CPU reports AVX2 and FMA.
-            unsafe { self.tally_avx2(f, acc) };
+        if AVX2 {
+            // SAFETY: AVX2 = true is instantiated only by `advance_avx2`, which runs
+            // with AVX2 and FMA enabled.
+            unsafe { self.normals.fill_avx2(z) };
             return;
         }
-        let _ = avx2;
-        self.tally_body(f, acc);
+        self.normals.fill(z);
     }
 
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    fn tally_avx2(&mut self, f: &NodeFrame, acc: &mut NodeSums) {
-        self.tally_body(f, acc);
-    }
-
-    /// The tally by component over the block's lanes: deviations and their fixed
-    /// point for all lanes at once (vectorizes), lanes not counted zeroed, then each
-    /// of the 6 + 21 sums over the lanes in one register-held i128 before a single
-    /// add to the accumulator (instead of 27 memory-held i128 adds per particle).
-    /// Integer sums, so the result is exactly that of adding particle by particle.
+    /// The block's part of a node's tally: counts and violations into `acc`,
+    /// out-of-range particles retired, and the split fixed-point deviations of the
+    /// counted lanes into `h`, `lo` (zero for the others) for [`add_split`]. By
+    /// component over the lanes, so the arithmetic vectorizes.
     #[inline(always)]
     #[allow(clippy::needless_range_loop)] // lane index into several arrays
-    fn tally_body(&mut self, f: &NodeFrame, acc: &mut NodeSums) {
-        let mut q = [[0i64; LANES]; 6];
+    fn deviations(
+        &mut self,
+        f: &NodeFrame,
+        acc: &mut NodeSums,
+        h: &mut [[f64; LANES]; 6],
+        lo: &mut [[f64; LANES]; 6],
+    ) {
         let mut in_range = [true; LANES];
         for i in 0..6 {
             for l in 0..LANES {
                 let z = (self.x[i][l] - f.center[i]) * f.inv_scale[i];
                 // False for NaN too: a non-finite deviation is out of range.
                 in_range[l] &= z.abs() < Z_LIMIT;
-                q[i][l] = fixed(z);
+                (h[i][l], lo[i][l]) = split(z);
             }
         }
         for l in 0..LANES {
@@ -301,23 +291,82 @@ impl Block {
                 acc.violations_ball += u64::from(f.keepout.violates_ball(&r));
                 acc.violations_halfspace += u64::from(f.half.is_some_and(|h| h.violates(&r)));
             } else {
-                for qi in q.iter_mut() {
-                    qi[l] = 0;
+                for i in 0..6 {
+                    h[i][l] = 0.0;
+                    lo[i][l] = 0.0;
                 }
             }
         }
-        // |q| < 2^48: eight of them sum below 2^51 in i64; products below 2^96.
-        let mut p = 0;
-        for i in 0..6 {
-            acc.sum[i] += i128::from(q[i].iter().sum::<i64>());
-            for j in i..6 {
-                let mut s = 0i128;
-                for l in 0..LANES {
-                    s += i128::from(q[i][l]) * i128::from(q[j][l]);
-                }
-                acc.sum_outer[p] += s;
-                p += 1;
-            }
+    }
+}
+
+/// The sums of a chunk of blocks at a node (and the retirement of its
+/// out-of-range particles), with AVX2 when the CPU has it (exact integer sums:
+/// the same either way).
+#[inline]
+fn tally(chunk: &mut [Block], f: &NodeFrame, empty: NodeSums, avx2: bool) -> NodeSums {
+    #[cfg(target_arch = "x86_64")]
+    if avx2 {
+        // SAFETY: `avx2` is set only when the running CPU reports AVX2 and FMA.
+        return unsafe { tally_avx2(chunk, f, empty) };
+    }
+    let _ = avx2;
+    tally_body::<false>(chunk, f, empty)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn tally_avx2(chunk: &mut [Block], f: &NodeFrame, empty: NodeSums) -> NodeSums {
+    tally_body::<true>(chunk, f, empty)
+}
+
+#[inline(always)]
+fn tally_body<const AVX2: bool>(chunk: &mut [Block], f: &NodeFrame, empty: NodeSums) -> NodeSums {
+    let mut acc = empty;
+    let mut split = SplitBlocks::default();
+    for part in chunk.chunks_mut(LANE_BLOCKS) {
+        for (b, blk) in part.iter_mut().enumerate() {
+            blk.deviations(f, &mut acc, &mut split.h[b], &mut split.l[b]);
+        }
+        // A short last batch: the blocks it lacks count nothing.
+        for b in part.len()..LANE_BLOCKS {
+            split.h[b] = [[0.0; LANES]; 6];
+            split.l[b] = [[0.0; LANES]; 6];
+        }
+        add_split(&mut acc, &split, AVX2);
+    }
+    acc
+}
+
+/// Integrate a chunk of blocks over one interval, with AVX2 when the CPU has it.
+/// Substep-major: consecutive substeps are of different blocks, independent of
+/// each other, so the CPU overlaps one block's long dependency chain (square roots
+/// and divisions of the gravity) with the next block's work.
+#[inline]
+fn advance(chunk: &mut [Block], iv: &Interval) {
+    #[cfg(target_arch = "x86_64")]
+    if iv.avx2 {
+        // SAFETY: `iv.avx2` is set only when the running CPU reports AVX2 and FMA.
+        unsafe { advance_avx2(chunk, iv) };
+        return;
+    }
+    advance_body::<false>(chunk, iv);
+}
+
+/// The same code compiled for AVX2 and FMA (4 lanes per instruction instead of 2,
+/// hardware fma). The step uses only correctly rounded operations (fma included)
+/// and integer operations, so every result is the same as on the portable path.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn advance_avx2(chunk: &mut [Block], iv: &Interval) {
+    advance_body::<true>(chunk, iv);
+}
+
+#[inline(always)]
+fn advance_body<const AVX2: bool>(chunk: &mut [Block], iv: &Interval) {
+    for st in iv.stages {
+        for b in chunk.iter_mut() {
+            b.substep::<AVX2>(st, iv);
         }
     }
 }
@@ -465,6 +514,7 @@ pub fn run(
     let shard = cfg.shard.clone();
     let n_part = shard.len();
     let mean0 = plan.nodes[0].mean;
+    let avx2 = cfg.simd && avx2_available();
     let mut blocks: Vec<Block> = (0..n_part.div_ceil(LANES))
         .into_par_iter()
         .map(|b| {
@@ -475,6 +525,7 @@ pub fn run(
                 cfg.seed,
                 &mean0,
                 &chol,
+                avx2,
             )
         })
         .collect();
@@ -502,17 +553,10 @@ pub fn run(
         Ok(())
     };
 
-    let avx2 = cfg.simd && avx2_available();
     let (f0, empty0) = frame(plan, 0, chaser, r_min);
     let sums0 = blocks
         .par_chunks_mut(CHUNK_BLOCKS)
-        .map(|chunk| {
-            let mut acc = empty0;
-            for b in chunk.iter_mut() {
-                b.tally(&f0, &mut acc, avx2);
-            }
-            acc
-        })
+        .map(|chunk| tally(chunk, &f0, empty0, avx2))
         .reduce(
             || empty0,
             |mut a, b| {
@@ -548,12 +592,8 @@ pub fn run(
         let sums = blocks
             .par_chunks_mut(CHUNK_BLOCKS)
             .map(|chunk| {
-                let mut acc = empty;
-                for blk in chunk.iter_mut() {
-                    blk.advance(&iv);
-                    blk.tally(&f, &mut acc, avx2);
-                }
-                acc
+                advance(chunk, &iv);
+                tally(chunk, &f, empty, avx2)
             })
             .reduce(
                 || empty,
@@ -619,11 +659,14 @@ mod tally_tests {
 
     /// The block tally (both builds) against the particle-by-particle reference:
     /// `quantize` and `NodeSums::add` on each lane, with a partial block, a dead
-    /// lane, NaN and out-of-range lanes, at several centres and scales.
+    /// lane, NaN and out-of-range lanes, at several centres and scales; block by
+    /// block and accumulated over all the blocks (the lanes flushing every
+    /// `LANE_BLOCKS`), including runs of blocks at the edge of the range, where the
+    /// lane sums reach their largest.
     #[test]
     #[allow(clippy::needless_range_loop)] // lane index into several arrays
     fn block_tally_equals_particle_by_particle_sums() {
-        let mut rng = particle_stream(5, 0);
+        let mut draws = Normals::new(5, 0);
         let center = [1.0, -0.5, 0.25, 0.01, -0.02, 0.03];
         let scale = [1e-5, 2e-5, 3e-6, 1e-4, 5e-5, 7e-5];
         let keepout = KeepOut {
@@ -639,20 +682,40 @@ mod tally_tests {
         };
         let empty = NodeSums::empty(3, Vec6::from_column_slice(&center), scale);
         let mut seen = [0u64; 4];
+        let mut running_want = empty;
+        let mut all = Vec::new();
         for trial in 0..200 {
             let real = if trial % 5 == 0 { 3 + trial % 5 } else { LANES };
-            let mut b = Block::new(0, real, 1, &Vec6::zeros(), &crate::linalg::Mat6::zeros());
+            let mut b = Block::new(
+                0,
+                real,
+                1,
+                &Vec6::zeros(),
+                &crate::linalg::Mat6::zeros(),
+                false,
+            );
             // Wide deviations (up to ~1e5 sigma) so the products use the high bits.
             let wide = if trial % 3 == 0 { 1e5 } else { 3.0 };
+            let mut z = [[0.0; LANES]; 6];
+            draws.fill(&mut z);
             for i in 0..6 {
                 for l in 0..LANES {
-                    b.x[i][l] = center[i] + scale[i] * wide * normal(&mut rng);
+                    b.x[i][l] = center[i] + scale[i] * wide * z[i][l];
                 }
             }
             if trial % 7 == 1 {
                 b.x[2][1] = f64::NAN;
                 b.x[4][real - 1] = center[4] + scale[4] * 2.0 * Z_LIMIT;
                 b.live[0] = false;
+            }
+            if (100..140).contains(&trial) {
+                // Just inside the range, same sign in every lane and component.
+                let sign = if trial % 2 == 0 { 1.0 } else { -1.0 };
+                for i in 0..6 {
+                    for l in 0..LANES {
+                        b.x[i][l] = center[i] + sign * scale[i] * (Z_LIMIT - 1.0);
+                    }
+                }
             }
             let mut want = empty;
             let mut want_live = b.live;
@@ -674,19 +737,22 @@ mod tally_tests {
                     }
                 }
             }
+            running_want.absorb(&want);
+            all.push(b.clone());
             for avx2 in [false, avx2_available()] {
-                let mut c = Block::new(0, real, 1, &Vec6::zeros(), &crate::linalg::Mat6::zeros());
-                c.x = b.x;
-                c.live = b.live;
-                let mut got = empty;
-                c.tally(&f, &mut got, avx2);
+                let mut c = [b.clone()];
+                let got = tally(&mut c, &f, empty, avx2);
                 assert_eq!(got, want, "trial {trial}, avx2 {avx2}");
-                assert_eq!(c.live, want_live, "trial {trial}");
+                assert_eq!(c[0].live, want_live, "trial {trial}");
             }
             seen[0] += want.count;
             seen[1] += want.diverged;
             seen[2] += want.violations_ball;
             seen[3] += want.violations_halfspace;
+        }
+        for avx2 in [false, avx2_available()] {
+            let got = tally(&mut all.clone(), &f, empty, avx2);
+            assert_eq!(got, running_want, "all blocks in one chunk, avx2 {avx2}");
         }
         // The cases exercised: counted, diverged and both kinds of violation.
         assert!(seen.iter().all(|&n| n > 0), "{seen:?}");

@@ -1,7 +1,10 @@
 //! Monte Carlo truth (SPEC 9): particles from N(mu0, P0) through the nonlinear SDE
 //! under the plan's feedback, with merge-able per-node statistics.
 //!
-//! - [`rng`]: per-particle random streams, a function of (seed, index) only;
+//! - [`rng`]: per-particle random streams, a function of (seed, index) only,
+//!   stepped a block of particles at a time;
+//! - [`normal`]: standard normal deviates from those streams (vectorized
+//!   Box–Muller);
 //! - [`sde`]: the stochastic step (half kick, RK4 drift, half kick) on blocks of
 //!   particles laid out to vectorize;
 //! - [`sums`]: exact fixed-point moment sums that shards merge bit-identically;
@@ -17,6 +20,7 @@
 //! [`merge_shards`] or [`NodeSums::merge`]; `NodeSums::stats` gives the merged moments.
 
 pub mod engine;
+pub mod normal;
 pub mod openloop;
 pub mod rng;
 pub mod sde;
@@ -28,5 +32,7 @@ pub use sde::Dynamics;
 pub use stats::NodeStats;
 pub use sums::NodeSums;
 
+#[cfg(test)]
+mod deviate_tests;
 #[cfg(test)]
 mod tests;

@@ -12,6 +12,13 @@
 //! |q_i| < 2^48 each product is below 2^96, so up to 2^31 particles cannot overflow.
 //! The rounding (uniform, variance 2^-56/12 in z units) is far below sampling error.
 //!
+//! The engine adds particles blocks of lanes at a time with [`add_split`]: each q
+//! is split as q = h 2^24 + l (|h| <= 2^24, |l| <= 2^23), so every partial product
+//! h h, h l + l h, l l is an integer of at most 2^48 held exactly in an f64, and
+//! sums of 16 of them per lane stay below 2^53, still exact: fused multiply-adds
+//! over all lanes at once, the integer sums assembled once per 16 blocks (the same
+//! integers as adding particle by particle, tested).
+//!
 //! Covariance from the sums: cov_z = (S2/n - m m^T) n/(n-1). The subtraction loses
 //! about |m|^2 / var relative digits; with the mean within a few planned sigmas of
 //! the plan that costs at most two or three of sixteen digits.
@@ -20,6 +27,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::linalg::{flatvec, Mat6, Vec6};
+use crate::montecarlo::sde::LANES;
 use crate::montecarlo::NodeStats;
 
 /// Fractional bits of the fixed-point deviations.
@@ -63,6 +71,172 @@ pub fn quantize(x: &[f64; 6], center: &[f64; 6], inv_scale: &[f64; 6]) -> Option
 #[inline(always)]
 pub fn fixed(z: f64) -> i64 {
     ((z * ONE + ROUND_SHIFT).to_bits() as i64) - (ROUND_SHIFT.to_bits() as i64)
+}
+
+/// round(z 2^28) split as h 2^24 + l, both as exactly representable f64: h =
+/// round(q 2^-24), |l| <= 2^23. Valid for |z| < 2^20 (check the range separately);
+/// q is the integer of [`fixed`].
+#[inline(always)]
+pub fn split(z: f64) -> (f64, f64) {
+    // Adding 1.5 * 2^52 rounds to an integer (ties to even), as in `fixed`.
+    let q = (z * ONE + ROUND_SHIFT) - ROUND_SHIFT;
+    let h = (q * (1.0 / HALF) + ROUND_SHIFT) - ROUND_SHIFT;
+    (h, (-h).mul_add(HALF, q))
+}
+
+/// 2^24, the weight of the high half of a split deviation.
+const HALF: f64 = (1u64 << 24) as f64;
+
+/// Blocks whose products one lane accumulates exactly: per block and lane |h h|
+/// and |h l + l h| are at most 2^48 (|h l| and |l h| 2^47), so 16 blocks keep
+/// every partial sum within 2^52 (integers up to 2^53 are exact in f64).
+pub const LANE_BLOCKS: usize = 16;
+
+/// Split deviations ([`split`]) of [`LANE_BLOCKS`] blocks, `[block][component][lane]`:
+/// deviation = h 2^24 + l. Lanes and blocks not to count hold h = l = 0. Aligned so
+/// that four-lane loads never straddle a cache line.
+#[derive(Debug, Clone, PartialEq)]
+#[repr(C, align(64))]
+pub struct SplitBlocks {
+    pub h: [[[f64; LANES]; 6]; LANE_BLOCKS],
+    pub l: [[[f64; LANES]; 6]; LANE_BLOCKS],
+}
+
+impl Default for SplitBlocks {
+    fn default() -> Self {
+        SplitBlocks {
+            h: [[[0.0; LANES]; 6]; LANE_BLOCKS],
+            l: [[[0.0; LANES]; 6]; LANE_BLOCKS],
+        }
+    }
+}
+
+/// Sum of integer-valued lanes (each of magnitude below 2^53) as an integer.
+#[inline(always)]
+fn lanes_int(v: &[f64; LANES]) -> i128 {
+    // Eight lanes below 2^53 sum below 2^56: i64 holds the sum.
+    i128::from(
+        v.iter()
+            // SAFETY: every lane holds an integer of magnitude below 2^53 (finite,
+            // within i64), so the conversion is exact.
+            .map(|&x| unsafe { x.to_int_unchecked::<i64>() })
+            .sum::<i64>(),
+    )
+}
+
+/// Add to `sums` the particles of the blocks in `s` (counts and violations are
+/// the caller's). The moments accumulate per lane in f64 with fused multiply-adds,
+/// exactly (every operand and partial result is an integer below 2^53), one
+/// entry of the packed triangle at a time over all the blocks, then become the
+/// integer sums; with AVX2 and FMA when `avx2` (the same integers either way).
+#[inline]
+pub fn add_split(sums: &mut NodeSums, s: &SplitBlocks, avx2: bool) {
+    #[cfg(target_arch = "x86_64")]
+    if avx2 {
+        // SAFETY: `avx2` is set only when the running CPU reports AVX2 and FMA.
+        unsafe { add_split_avx2(sums, s) };
+        return;
+    }
+    let _ = avx2;
+    add_split_portable(sums, s);
+}
+
+/// The exact products lane by lane, a short dependency chain per block.
+#[inline(always)]
+#[allow(clippy::needless_range_loop)] // lane index into several arrays
+fn add_split_portable(sums: &mut NodeSums, s: &SplitBlocks) {
+    for i in 0..6 {
+        let (mut sh, mut sl) = ([0.0; LANES], [0.0; LANES]);
+        for b in 0..LANE_BLOCKS {
+            for k in 0..LANES {
+                sh[k] += s.h[b][i][k];
+                sl[k] += s.l[b][i][k];
+            }
+        }
+        sums.sum[i] += (lanes_int(&sh) << 24) + lanes_int(&sl);
+    }
+    let mut p = 0;
+    for i in 0..6 {
+        for j in i..6 {
+            let mut acc = [[0.0; LANES]; 3];
+            for b in 0..LANE_BLOCKS {
+                let (h, l) = (&s.h[b], &s.l[b]);
+                for k in 0..LANES {
+                    acc[0][k] = h[i][k].mul_add(h[j][k], acc[0][k]);
+                    acc[1][k] = h[i][k].mul_add(l[j][k], acc[1][k]);
+                    acc[1][k] = l[i][k].mul_add(h[j][k], acc[1][k]);
+                    acc[2][k] = l[i][k].mul_add(l[j][k], acc[2][k]);
+                }
+            }
+            sums.sum_outer[p] +=
+                (lanes_int(&acc[0]) << 48) + (lanes_int(&acc[1]) << 24) + lanes_int(&acc[2]);
+            p += 1;
+        }
+    }
+}
+
+/// [`add_split_portable`] in AVX2 instructions: the compiler, left to itself, keeps
+/// the lane accumulators of the block loop in scalar registers.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn add_split_avx2(sums: &mut NodeSums, s: &SplitBlocks) {
+    use std::arch::x86_64::*;
+    const _: () = assert!(LANES % 4 == 0);
+    // Four lanes of row `r` (a [f64; LANES]) starting at lane `q`.
+    #[inline(always)]
+    fn load(r: &[f64; LANES], q: usize) -> __m256d {
+        debug_assert!(q + 4 <= LANES);
+        // SAFETY: four f64 at q..q + 4 of an array of LANES (q + 4 <= LANES).
+        unsafe { _mm256_loadu_pd(r.as_ptr().add(q)) }
+    }
+    #[inline(always)]
+    fn store(v: __m256d, r: &mut [f64; LANES], q: usize) {
+        // SAFETY: as in `load`.
+        unsafe { _mm256_storeu_pd(r.as_mut_ptr().add(q), v) }
+    }
+    for i in 0..6 {
+        let mut out = [[0.0; LANES]; 2];
+        for q in (0..LANES).step_by(4) {
+            let (mut sh, mut sl) = (_mm256_setzero_pd(), _mm256_setzero_pd());
+            for b in 0..LANE_BLOCKS {
+                sh = _mm256_add_pd(sh, load(&s.h[b][i], q));
+                sl = _mm256_add_pd(sl, load(&s.l[b][i], q));
+            }
+            store(sh, &mut out[0], q);
+            store(sl, &mut out[1], q);
+        }
+        sums.sum[i] += (lanes_int(&out[0]) << 24) + lanes_int(&out[1]);
+    }
+    let mut p = 0;
+    for i in 0..6 {
+        for j in i..6 {
+            let mut out = [[0.0; LANES]; 3];
+            for q in (0..LANES).step_by(4) {
+                // h h, h l, l h, l l in four chains (one fma per block each).
+                let mut acc = [_mm256_setzero_pd(); 4];
+                for b in 0..LANE_BLOCKS {
+                    let (h, l) = (&s.h[b], &s.l[b]);
+                    let (hi, hj, li, lj) = (
+                        load(&h[i], q),
+                        load(&h[j], q),
+                        load(&l[i], q),
+                        load(&l[j], q),
+                    );
+                    acc[0] = _mm256_fmadd_pd(hi, hj, acc[0]);
+                    acc[1] = _mm256_fmadd_pd(hi, lj, acc[1]);
+                    acc[2] = _mm256_fmadd_pd(li, hj, acc[2]);
+                    acc[3] = _mm256_fmadd_pd(li, lj, acc[3]);
+                }
+                // h l + l h: two integers of at most 2^51 each, exact.
+                store(acc[0], &mut out[0], q);
+                store(_mm256_add_pd(acc[1], acc[2]), &mut out[1], q);
+                store(acc[3], &mut out[2], q);
+            }
+            sums.sum_outer[p] +=
+                (lanes_int(&out[0]) << 48) + (lanes_int(&out[1]) << 24) + lanes_int(&out[2]);
+            p += 1;
+        }
+    }
 }
 
 /// Exact sums of the particles at node `k` (one shard's, or merged).
