@@ -236,16 +236,10 @@ impl Block {
         substep(iv.dynamics, iv.mu, st, iv.h, &kick, &mut self.x);
     }
 
+    /// The next deviates; AVX2 = true only inside `advance_avx2` (inlined there).
     #[inline(always)]
     fn draw<const AVX2: bool>(&mut self, z: &mut [[f64; LANES]]) {
-        #[cfg(target_arch = "x86_64")]
-        if AVX2 {
-            // SAFETY: AVX2 = true is instantiated only by `advance_avx2`, which runs
-            // with AVX2 and FMA enabled.
-            unsafe { self.normals.fill_avx2(z) };
-            return;
-        }
-        self.normals.fill(z);
+        self.normals.fill_with::<AVX2>(z);
     }
 
     /// The block's part of a node's tally: counts and violations into `acc`,

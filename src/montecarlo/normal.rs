@@ -83,10 +83,34 @@ const COS: [f64; 9] = [
     6.565_963_114_979_473e-11,
 ];
 
-/// Horner evaluation of sum_k c[k] x^k, with fma (one rounding per step).
+/// sum_k c[k] x^k for 7 or 8 terms (c[7] = 0 for 7) by Estrin's scheme: the
+/// pairs c[2i] + c[2i+1] x, then those pairwise with x^2, then with x^4: Horner's
+/// terms in a dependency chain of depth 3 instead of 8 (the polynomials' latency,
+/// not their arithmetic, bounded the deviates' cost). Written out, so that it is
+/// straight-line code wherever it is inlined.
 #[inline(always)]
-fn horner(c: &[f64], x: f64) -> f64 {
-    c.iter().rev().fold(0.0, |acc, &ck| acc.mul_add(x, ck))
+fn estrin8(c: &[f64], x: f64) -> f64 {
+    let at = |k: usize| c.get(k).copied().unwrap_or(0.0);
+    let x2 = x * x;
+    let p0 = at(1).mul_add(x, at(0));
+    let p1 = at(3).mul_add(x, at(2));
+    let p2 = at(5).mul_add(x, at(4));
+    let p3 = if c.len() > 7 {
+        at(7).mul_add(x, at(6))
+    } else {
+        at(6)
+    };
+    let q0 = p1.mul_add(x2, p0);
+    let q1 = p3.mul_add(x2, p2);
+    q1.mul_add(x2 * x2, q0)
+}
+
+/// sum_k c[k] x^k for 9 or 10 terms: the two leading terms by Horner's rule (their
+/// roundings are the ones that reach the result) and the rest by [`estrin8`].
+#[inline(always)]
+fn poly(c: &[f64], x: f64) -> f64 {
+    debug_assert!((9..=10).contains(&c.len()));
+    x.mul_add(x.mul_add(estrin8(&c[2..], x), c[1]), c[0])
 }
 
 /// ln u for u in (0, 1] (normal numbers; garbage for other inputs).
@@ -110,7 +134,7 @@ pub fn ln_unit(u: f64) -> f64 {
     let z = s * s;
     // ln(1 + f) = 2s + s R = f - s (f - R), since 2s = f - s f: f is exact and the
     // rounded correction is at most a fifth of the result.
-    let r = z * horner(&ATANH, z);
+    let r = z * poly(&ATANH, z);
     let ln_m = (-s).mul_add(f - r, f);
     e.mul_add(LN2_HI, e.mul_add(LN2_LO, ln_m))
 }
@@ -119,7 +143,7 @@ pub fn ln_unit(u: f64) -> f64 {
 #[inline(always)]
 pub fn sin_cos_quarter(g: f64) -> (f64, f64) {
     let g2 = g * g;
-    (g * horner(&SIN, g2), horner(&COS, g2))
+    (g * poly(&SIN, g2), poly(&COS, g2))
 }
 
 /// Two independent standard normal deviates from two uniform 64-bit words.
@@ -211,15 +235,18 @@ impl Normals {
     fn words<const AVX2: bool>(&mut self) -> [u64; LANES] {
         #[cfg(target_arch = "x86_64")]
         if AVX2 {
-            // SAFETY: AVX2 = true is instantiated only by `fill_avx2`, which runs
-            // with the AVX2 feature enabled.
+            // SAFETY: AVX2 = true is instantiated only in code compiled for and
+            // running with AVX2 (`fill_avx2` and the engine's AVX2 build of the
+            // step, both reached only after checking the CPU).
             return unsafe { self.streams.next_avx2() };
         }
         self.streams.next()
     }
 
+    /// [`Normals::fill`] in one build, for callers that are themselves compiled
+    /// for AVX2 (`AVX2 = true` only there: it uses AVX2 instructions unchecked).
     #[inline(always)]
-    fn fill_with<const AVX2: bool>(&mut self, rows: &mut [[f64; LANES]]) {
+    pub(crate) fn fill_with<const AVX2: bool>(&mut self, rows: &mut [[f64; LANES]]) {
         let rest = match rows.split_first_mut() {
             Some((first, tail)) if self.has_spare => {
                 *first = self.spare;
@@ -332,6 +359,22 @@ mod tests {
         assert!((z1.hypot(z2) - (104.0 * std::f64::consts::LN_2).sqrt()).abs() < 1e-14);
         let (z1, z2) = box_muller(0, 1 << 62);
         assert_eq!(z1.hypot(z2), 0.0);
+    }
+
+    #[test]
+    fn estrin_sums_the_same_polynomial_as_horner() {
+        // Integer coefficients and argument: every operation is exact, so the
+        // schemes must agree to the bit, for each length used.
+        let c: [f64; 10] = std::array::from_fn(|k| (k as f64 - 4.0) * 3.0 + 1.0);
+        let horner = |c: &[f64], x: f64| c.iter().rev().fold(0.0, |a, &ck| a * x + ck);
+        for x in [-3.0, -1.0, 0.0, 2.0] {
+            for n in [7, 8] {
+                assert_eq!(estrin8(&c[..n], x), horner(&c[..n], x), "{n} terms at {x}");
+            }
+            for n in [9, 10] {
+                assert_eq!(poly(&c[..n], x), horner(&c[..n], x), "{n} terms at {x}");
+            }
+        }
     }
 
     #[test]

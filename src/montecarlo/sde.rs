@@ -72,12 +72,40 @@ pub struct Stage {
     pub m: [f64; 6],
     /// Gain at the stage time.
     pub k: [[f64; 6]; 3],
+    /// The gain plus the rotating frame's linear terms of the acceleration
+    /// (centrifugal x, y; Coriolis 2 v_y, -2 v_x): the linear part of the
+    /// nonlinear drift's velocity rows is `kc x - km`, one fma per entry.
+    pub kc: [[f64; 6]; 3],
     /// Gain times reference mean, K m.
     pub km: [f64; 3],
     /// Acceleration of the reference (linearized dynamics only).
     pub am: [f64; 3],
     /// Gravity gradient at the reference, incl. centrifugal (linearized only).
     pub gg: [[f64; 3]; 3],
+}
+
+impl Stage {
+    /// The stage at reference state `x` with gain `gain`.
+    pub fn new(model: &Cr3bp, x: &Vec6, gain: &Mat36) -> Self {
+        let r = Vec3::new(x[0], x[1], x[2]);
+        let v = Vec3::new(x[3], x[4], x[5]);
+        let a = model.accel(&r, &v);
+        let g = model.gravity_gradient(&r);
+        let k: [[f64; 6]; 3] = std::array::from_fn(|i| std::array::from_fn(|j| gain[(i, j)]));
+        let mut kc = k;
+        kc[0][0] += 1.0;
+        kc[0][4] += 2.0;
+        kc[1][1] += 1.0;
+        kc[1][3] -= 2.0;
+        Stage {
+            m: std::array::from_fn(|i| x[i]),
+            k,
+            kc,
+            km: std::array::from_fn(|i| (gain * x)[i]),
+            am: std::array::from_fn(|i| a[i]),
+            gg: std::array::from_fn(|i| std::array::from_fn(|j| g[(i, j)])),
+        }
+    }
 }
 
 /// Fill `out` with the stages of one interval [t0, t1] split into `substeps` RK4
@@ -94,20 +122,7 @@ pub fn interval_stages(
     out.clear();
     let mut m = *mean0;
     let n = substeps as f64;
-    let stage = |x: &Vec6, theta: f64| -> Stage {
-        let gain = gain0 + (gain1 - gain0) * theta;
-        let r = Vec3::new(x[0], x[1], x[2]);
-        let v = Vec3::new(x[3], x[4], x[5]);
-        let a = model.accel(&r, &v);
-        let g = model.gravity_gradient(&r);
-        Stage {
-            m: std::array::from_fn(|i| x[i]),
-            k: std::array::from_fn(|i| std::array::from_fn(|j| gain[(i, j)])),
-            km: std::array::from_fn(|i| (gain * x)[i]),
-            am: std::array::from_fn(|i| a[i]),
-            gg: std::array::from_fn(|i| std::array::from_fn(|j| g[(i, j)])),
-        }
-    };
+    let stage = |x: &Vec6, theta: f64| Stage::new(model, x, &(gain0 + (gain1 - gain0) * theta));
     for j in 0..substeps {
         let jf = j as f64;
         let k1 = model.drift(&m);
@@ -134,18 +149,13 @@ fn drift<const LIN: bool>(mu: f64, s: &Stage, x: &Soa, out: &mut Soa) {
     let m1 = 1.0 - mu;
     for l in 0..LANES {
         let p = [x[0][l], x[1][l], x[2][l], x[3][l], x[4][l], x[5][l]];
-        let d = [
-            p[0] - s.m[0],
-            p[1] - s.m[1],
-            p[2] - s.m[2],
-            p[3] - s.m[3],
-            p[4] - s.m[4],
-            p[5] - s.m[5],
-        ];
-        // u = K (x - m) as K x - (K m): one fma per gain entry and no subtraction;
-        // the cancellation costs eps |K| |x|, 1e-13 of u for |x - m| ~ 1e-3.
+        // The linear part L x - K m with L = K (linearized: its own terms below)
+        // or K plus the rotating-frame terms (nonlinear): one fma per gain entry
+        // and no subtraction x - m; the cancellation costs eps |K| |x|, 1e-13 of
+        // the feedback for |x - m| ~ 1e-3.
+        let lin = if LIN { &s.k } else { &s.kc };
         let mut u = [0.0; 3];
-        for ((ui, ki), kmi) in u.iter_mut().zip(&s.k).zip(&s.km) {
+        for ((ui, ki), kmi) in u.iter_mut().zip(lin).zip(&s.km) {
             let mut acc = -kmi;
             for j in 0..6 {
                 acc = ki[j].mul_add(p[j], acc);
@@ -153,11 +163,12 @@ fn drift<const LIN: bool>(mu: f64, s: &Stage, x: &Soa, out: &mut Soa) {
             *ui = acc;
         }
         let a = if LIN {
+            let d: [f64; 6] = std::array::from_fn(|i| p[i] - s.m[i]);
             let g = &s.gg;
             [
-                s.am[0] + g[0][0] * d[0] + g[0][1] * d[1] + g[0][2] * d[2] + 2.0 * d[4],
-                s.am[1] + g[1][0] * d[0] + g[1][1] * d[1] + g[1][2] * d[2] - 2.0 * d[3],
-                s.am[2] + g[2][0] * d[0] + g[2][1] * d[1] + g[2][2] * d[2],
+                s.am[0] + g[0][0] * d[0] + g[0][1] * d[1] + g[0][2] * d[2] + 2.0 * d[4] + u[0],
+                s.am[1] + g[1][0] * d[0] + g[1][1] * d[1] + g[1][2] * d[2] - 2.0 * d[3] + u[1],
+                s.am[2] + g[2][0] * d[0] + g[2][1] * d[1] + g[2][2] * d[2] + u[2],
             ]
         } else {
             let dx1 = p[0] + mu;
@@ -169,17 +180,17 @@ fn drift<const LIN: bool>(mu: f64, s: &Stage, x: &Soa, out: &mut Soa) {
             let c2 = mu / (r2s * r2s.sqrt());
             let cs = c1 + c2;
             [
-                (-c2).mul_add(dx2, (-c1).mul_add(dx1, 2.0f64.mul_add(p[4], p[0]))),
-                (-cs).mul_add(p[1], (-2.0f64).mul_add(p[3], p[1])),
-                -cs * p[2],
+                (-c2).mul_add(dx2, (-c1).mul_add(dx1, u[0])),
+                (-cs).mul_add(p[1], u[1]),
+                (-cs).mul_add(p[2], u[2]),
             ]
         };
         out[0][l] = p[3];
         out[1][l] = p[4];
         out[2][l] = p[5];
-        out[3][l] = a[0] + u[0];
-        out[4][l] = a[1] + u[1];
-        out[5][l] = a[2] + u[2];
+        out[3][l] = a[0];
+        out[4][l] = a[1];
+        out[5][l] = a[2];
     }
 }
 
@@ -294,9 +305,7 @@ mod tests {
         let mut with = [[0.0; LANES]; 6];
         let mut without = [[0.0; LANES]; 6];
         drift::<false>(model.mu, &st[0][0], &block_of(&(m + dx)), &mut with);
-        let mut s0 = st[0][0];
-        s0.k = [[0.0; 6]; 3];
-        s0.km = [0.0; 3];
+        let s0 = Stage::new(&model, &m, &Mat36::zeros());
         drift::<false>(model.mu, &s0, &block_of(&(m + dx)), &mut without);
         let u = g * dx;
         for i in 0..3 {
