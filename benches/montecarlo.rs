@@ -108,6 +108,18 @@ fn bench(c: &mut Criterion) {
         b.iter(|| once(&short, &chaser[..10], r_min, &cfg))
     });
     g.finish();
+
+    // The whole revolution at a million particles and the scenarios' step: ten
+    // runs of several seconds each (`--bench montecarlo million_149` alone).
+    let mut g = c.benchmark_group("million_149_intervals");
+    g.sample_size(10);
+    let mut cfg = McConfig::new(1_000_000, 20261213);
+    cfg.substeps = scenario_substeps;
+    g.throughput(Throughput::Elements((1_000_000 * 149 * scenario_substeps) as u64));
+    g.bench_function(format!("substeps_{scenario_substeps}"), |b| {
+        b.iter(|| once(&plan, &chaser, r_min, &cfg))
+    });
+    g.finish();
 }
 
 fn main() {

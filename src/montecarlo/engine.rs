@@ -20,6 +20,16 @@
 //!   ([`super::rng`]); the sums are exact integers; so any thread count and any split
 //!   into shards (`shard` ranges whose sums are merged with [`NodeSums::merge`])
 //!   give bit-identical statistics.
+//! - Deviates ([`super::normal`]): particle i's k-th standard normal deviate is a
+//!   function of (seed, i, k) only, and every particle draws the same sequence
+//!   whatever the dynamics: its first six place it in N(mu0, P0) (through the
+//!   Cholesky factor of P0), then three per substep (`brownian_refine` times
+//!   three), for the velocity axes in order. So a run with
+//!   [`Dynamics::Linearized`] and the same seed is the nonlinear run's twin cloud
+//!   (common random numbers: the same initial draws and Brownian increments,
+//!   particle by particle; its snapshots pair up with the nonlinear run's by
+//!   position in the list while no particle diverged), and
+//!   `normal::Normals::new(seed, i)` regenerates particle i's deviates in its lane 0.
 //! - Snapshots: positions of the in-range particles among the shard's first
 //!   `snapshot_cap` particles, at the nodes listed in `snapshot_nodes`.
 //! - `brownian_refine` = r draws each substep's increment as the sum of r

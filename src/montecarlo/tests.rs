@@ -486,3 +486,43 @@ fn bad_input_is_refused_with_its_name() {
     p.nodes[7].t = p.nodes[6].t;
     assert!(err(&p, &c, r, &cfg).contains("plan.nodes[7].t"));
 }
+
+#[test]
+fn a_linearized_run_with_the_same_seed_is_the_twin_cloud() {
+    // Common random numbers: a particle's k-th deviate depends on (seed, particle,
+    // k) only, not on the dynamics, so a run with `Dynamics::Linearized` and the
+    // same seed propagates the same initial draws and Brownian increments.
+    // Particle by particle the two clouds then differ by the nonlinearity alone,
+    // a small fraction of their spread; clouds of different seeds differ by the
+    // spread itself (sqrt(2) of it in rms).
+    let (plan, c, r_min, substeps) = real_plan();
+    let n = 2000;
+    let nodes = [0, 20, 74, 149];
+    let snapshots = |seed: u64, dynamics: Dynamics| {
+        let mut cfg = McConfig::new(n, seed);
+        cfg.substeps = *substeps;
+        cfg.dynamics = dynamics;
+        cfg.snapshot_nodes = nodes.to_vec();
+        cfg.snapshot_cap = n;
+        let (out, s) = collect_with(plan, c, *r_min, &cfg);
+        assert_eq!(s.diverged, 0);
+        nodes.map(|k| out[k].snapshot.clone().unwrap())
+    };
+    let nonlinear = snapshots(3, Dynamics::Nonlinear);
+    let twin = snapshots(3, Dynamics::Linearized);
+    let other = snapshots(4, Dynamics::Linearized);
+    // rms over particles of |a - b|, over the rms distance from the cloud's mean.
+    let rms_gap = |a: &[Vec3], b: &[Vec3]| {
+        let mean = a.iter().sum::<Vec3>() / a.len() as f64;
+        let spread = a.iter().map(|x| (x - mean).norm_squared()).sum::<f64>();
+        let gap = a.iter().zip(b).map(|(x, y)| (x - y).norm_squared()).sum::<f64>();
+        (gap / spread).sqrt()
+    };
+    assert_eq!(nonlinear[0], twin[0], "the same initial draws");
+    for (i, k) in nodes.iter().enumerate().skip(1) {
+        let (t, o) = (rms_gap(&nonlinear[i], &twin[i]), rms_gap(&nonlinear[i], &other[i]));
+        eprintln!("node {k}: twin gap {t:.4}, other seed {o:.3} of the spread");
+        assert!(t < 0.1, "node {k}: the twin differs by {t} of the spread");
+        assert!((o - std::f64::consts::SQRT_2).abs() < 0.2, "node {k}: other seed {o}");
+    }
+}
