@@ -25,156 +25,21 @@
 //! simulator whose noise is 30% too strong gives an average of 0.28 and fails (allowed
 //! 0.17 there); one that ignores the gains gives thousands.
 
-mod python_support;
-
-use std::fs::File;
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitStatus, Stdio};
-use std::time::{Duration, Instant};
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
 
 use serde_json::Value;
 
-const SCENARIO: &str = "scenarios/paper-sigma5e-6.toml";
+use crate::harness::Harness;
+use crate::python;
+use crate::support::{guidance, monitor, truth, unique_run};
+
 const PARTICLES: u64 = 1000;
 /// Longest a whole pipeline may take before the watchdog kills it.
 const WATCHDOG: Duration = Duration::from_secs(90);
 /// Timeouts handed to the processes themselves (all shorter than the watchdog).
 const PROCESS_TIMEOUT_S: &str = "40";
-
-struct Proc {
-    name: &'static str,
-    child: Child,
-    log: PathBuf,
-    status: Option<ExitStatus>,
-}
-
-fn spawn(name: &'static str, mut cmd: Command, dir: &Path) -> Proc {
-    let log = dir.join(format!("{name}.log"));
-    let f = File::create(&log).expect("create log file");
-    cmd.stdout(Stdio::from(f.try_clone().unwrap()))
-        .stderr(Stdio::from(f))
-        .stdin(Stdio::null());
-    let child = cmd
-        .spawn()
-        .unwrap_or_else(|e| panic!("cannot start {name}: {e}"));
-    Proc {
-        name,
-        child,
-        log,
-        status: None,
-    }
-}
-
-fn logs(procs: &[Proc]) -> String {
-    procs
-        .iter()
-        .map(|p| {
-            format!(
-                "--- {} ({:?}):\n{}",
-                p.name,
-                p.status,
-                std::fs::read_to_string(&p.log).unwrap_or_default()
-            )
-        })
-        .collect::<Vec<_>>()
-        .join("\n")
-}
-
-/// The processes of one run, killed when this drops (a failed assertion included), so
-/// no test leaves a process behind.
-struct Procs(Vec<Proc>);
-
-impl Drop for Procs {
-    fn drop(&mut self) {
-        kill_all(&mut self.0);
-    }
-}
-
-fn kill_all(procs: &mut [Proc]) {
-    for p in procs.iter_mut().filter(|p| p.status.is_none()) {
-        let _ = p.child.kill();
-        p.status = p.child.wait().ok();
-    }
-}
-
-/// Wait until every process has exited; past `deadline` kill them all and fail.
-fn wait_all(procs: &mut [Proc], deadline: Instant) {
-    loop {
-        for p in procs.iter_mut().filter(|p| p.status.is_none()) {
-            p.status = p.child.try_wait().expect("wait for a child");
-        }
-        if procs.iter().all(|p| p.status.is_some()) {
-            return;
-        }
-        if Instant::now() >= deadline {
-            kill_all(procs);
-            panic!(
-                "watchdog: the run did not finish in {WATCHDOG:?}\n{}",
-                logs(procs)
-            );
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
-
-/// Block until `line` appears in a process's log (or it exits, or the deadline).
-fn wait_for_log(procs: &mut [Proc], i: usize, line: &str, deadline: Instant) {
-    loop {
-        if std::fs::read_to_string(&procs[i].log).is_ok_and(|s| s.contains(line)) {
-            return;
-        }
-        if let Some(st) = procs[i].child.try_wait().expect("wait for a child") {
-            procs[i].status = Some(st);
-            kill_all(procs);
-            panic!(
-                "{} exited before logging `{line}`\n{}",
-                procs[i].name,
-                logs(procs)
-            );
-        }
-        if Instant::now() >= deadline {
-            kill_all(procs);
-            panic!(
-                "watchdog: {} never logged `{line}`\n{}",
-                procs[i].name,
-                logs(procs)
-            );
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
-
-fn unique_run(tag: &str) -> String {
-    let nanos = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .unwrap()
-        .subsec_nanos();
-    format!("{tag}-{}-{nanos}", std::process::id())
-}
-
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn guidance(run: &str, out: &Path) -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_klguard-guidance"));
-    c.arg("--scenario")
-        .arg(root().join(SCENARIO))
-        .args(["--run-id", run, "--linger", PROCESS_TIMEOUT_S])
-        .arg("--out")
-        .arg(out);
-    c
-}
-
-fn monitor(run: &str, out: &Path) -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_klguard-monitor"));
-    c.arg("--scenario")
-        .arg(root().join(SCENARIO))
-        .args(["--run-id", run, "--timeout", PROCESS_TIMEOUT_S])
-        .arg("--out")
-        .arg(out);
-    c
-}
 
 enum Truth {
     /// The Python simulator first, then the monitor, then guidance.
@@ -188,52 +53,57 @@ enum Truth {
 
 fn python_truth(py: &str, run: &str) -> Command {
     let mut c = Command::new(py);
-    c.arg(python_support::example_dir().join("truth_sim.py"))
+    c.arg(python::example_dir().join("truth_sim.py"))
         .args(["--run-id", run, "--timeout", PROCESS_TIMEOUT_S])
         .args(["--particles", &PARTICLES.to_string()]);
     c
 }
 
 /// One run of the three processes; the monitor's report.
-fn run_pipeline(truth: Truth, tag: &str, dir: &Path) -> Value {
+fn run_pipeline(sim: Truth, tag: &str, dir: &Path) -> Value {
     let run = unique_run(tag);
-    let deadline = Instant::now() + WATCHDOG;
-    let mut guard = Procs(Vec::new());
-    let procs = &mut guard.0;
-    match truth {
+    let mut h = Harness::new(WATCHDOG);
+    let limit = WATCHDOG - Duration::from_secs(5);
+    let (linger, timeout) = (
+        ["--linger", PROCESS_TIMEOUT_S],
+        ["--timeout", PROCESS_TIMEOUT_S],
+    );
+    match sim {
         Truth::Python(py) => {
-            procs.push(spawn("python-truth", python_truth(&py, &run), dir));
+            let t = h.spawn_cmd("python-truth", python_truth(&py, &run));
             // Its services exist once it says it waits for the plan.
-            wait_for_log(procs, 0, "waiting for the plan", deadline);
-            procs.push(spawn("monitor", monitor(&run, dir), dir));
-            procs.push(spawn("guidance", guidance(&run, dir), dir));
+            h.wait_line(t, "`waiting for the plan`", limit, |l| {
+                l.contains("waiting for the plan")
+            });
+            monitor(&mut h, &run, dir, &timeout);
+            guidance(&mut h, &run, dir, &linger);
         }
         Truth::PythonLateMonitor(py) => {
-            procs.push(spawn("guidance", guidance(&run, dir), dir));
-            procs.push(spawn("python-truth", python_truth(&py, &run), dir));
-            wait_for_log(procs, 1, "nodes published", deadline);
-            procs.push(spawn("monitor", monitor(&run, dir), dir));
+            guidance(&mut h, &run, dir, &linger);
+            let t = h.spawn_cmd("python-truth", python_truth(&py, &run));
+            h.wait_line(t, "`nodes published`", limit, |l| {
+                l.contains("nodes published")
+            });
+            monitor(&mut h, &run, dir, &timeout);
         }
         Truth::Rust => {
-            procs.push(spawn("guidance", guidance(&run, dir), dir));
-            procs.push(spawn("monitor", monitor(&run, dir), dir));
-            let mut c = Command::new(env!("CARGO_BIN_EXE_klguard-truth"));
-            c.args(["--run-id", &run, "--timeout", PROCESS_TIMEOUT_S])
-                .args(["--particles", &PARTICLES.to_string()]);
-            procs.push(spawn("rust-truth", c, dir));
+            guidance(&mut h, &run, dir, &linger);
+            monitor(&mut h, &run, dir, &timeout);
+            let n = PARTICLES.to_string();
+            truth(&mut h, &run, &[&timeout[..], &["--particles", &n]].concat());
         }
     }
-    wait_all(procs, deadline);
-    for p in procs.iter() {
+    h.wait_all(limit);
+    for p in h.children() {
         assert!(
-            p.status.is_some_and(|s| s.success()),
+            h.status(p).is_some_and(|s| s.success()),
             "{} failed\n{}",
-            p.name,
-            logs(procs)
+            h.name(p),
+            h.logs()
         );
     }
     let text = std::fs::read_to_string(dir.join("report.json"))
-        .unwrap_or_else(|e| panic!("no report.json ({e})\n{}", logs(procs)));
+        .unwrap_or_else(|e| panic!("no report.json ({e})\n{}", h.logs()));
     serde_json::from_str(&text).expect("report.json is JSON")
 }
 
@@ -344,7 +214,7 @@ fn mean(v: &[f64]) -> f64 {
 
 #[test]
 fn python_truth_replaces_klguard_truth_on_the_paper_scenario() {
-    let py = python_support::require();
+    let py = python::require();
     let dir_py = tempfile::tempdir().unwrap();
     let dir_rs = tempfile::tempdir().unwrap();
     let report_py = run_pipeline(Truth::Python(py), "pytruth", dir_py.path());
@@ -389,7 +259,7 @@ fn python_truth_replaces_klguard_truth_on_the_paper_scenario() {
 /// announces itself (STATS_SUBSCRIBED), as the contract requires of a producer.
 #[test]
 fn a_late_monitor_gets_the_python_stream_from_history() {
-    let py = python_support::require();
+    let py = python::require();
     let dir = tempfile::tempdir().unwrap();
     let report = run_pipeline(Truth::PythonLateMonitor(py), "pylate", dir.path());
     let (kld, floor) = check_report(&report, "late monitor");

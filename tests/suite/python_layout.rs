@@ -7,7 +7,7 @@
 //! The Python side is run as a subprocess (`KLGUARD_PYTHON`, default `python3`, with
 //! iceoryx2 0.10 and numpy) that prints its view as JSON.
 
-mod python_support;
+use crate::python as python_support;
 
 use std::mem::{align_of, offset_of, size_of, size_of_val};
 use std::process::Command;

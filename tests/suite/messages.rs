@@ -6,18 +6,18 @@
 //! every other node's result unchanged (compared with a clean run fed the same good
 //! messages) and not stop the monitor.
 
-#[path = "common/faults.rs"]
-mod faults;
-
 use std::time::Duration;
 
-use faults::*;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use klguard_ipc::messages::NodeStats;
 use klguard_ipc::services::{event, qos, Svc};
 use klguard_ipc::{Endpoint, Role, RunId};
 use serde_json::Value;
+
+use crate::harness::{serial, Harness, Serial};
+use crate::peer::{receive_plan, stats_like_plan};
+use crate::support::*;
 
 const PARTICLES: u64 = 1000;
 const P1: u64 = 0x1111;
@@ -138,12 +138,12 @@ struct Outcome {
 
 /// Start guidance and monitor of `run`, be its truth simulator, send the stream
 /// (broken messages interleaved when `dirty`), wait for both to exit.
-fn drive(run: &str, other_run: &RunId, dirty: bool) -> Outcome {
+fn drive(serial: &Serial, run: &str, other_run: &RunId, dirty: bool) -> Outcome {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().to_str().unwrap();
     let s = scenario();
     let s = s.to_str().unwrap();
-    let mut g = Guard::new(Duration::from_secs(30));
+    let mut g = Harness::under(serial, Duration::from_secs(30));
     let m = g.spawn(
         "monitor",
         MONITOR,
@@ -218,9 +218,9 @@ fn drive(run: &str, other_run: &RunId, dirty: bool) -> Outcome {
     let report = read_json(&dir.path().join("report.json"));
     Outcome {
         report,
-        monitor_log: g.p(m).log(),
-        monitor_code: g.p(m).code(),
-        guidance_code: g.p(gd).code(),
+        monitor_log: g.log(m),
+        monitor_code: g.code(m),
+        guidance_code: g.code(gd),
     }
 }
 
@@ -234,9 +234,10 @@ fn broken_stats_are_rejected_named_counted_and_harmless() {
     );
     // Both runs at once: the dirty run's wrong-run-id message carries the clean run's
     // id, and the clean run must not see anything of it either.
+    let serial = serial();
     let (clean, dirty) = std::thread::scope(|s| {
-        let c = s.spawn(|| drive(&clean_run, &dirty_id, false));
-        let d = s.spawn(|| drive(&dirty_run, &clean_id, true));
+        let c = s.spawn(|| drive(&serial, &clean_run, &dirty_id, false));
+        let d = s.spawn(|| drive(&serial, &dirty_run, &clean_id, true));
         (c.join().unwrap(), d.join().unwrap())
     });
     for o in [&clean, &dirty] {

@@ -1,0 +1,19 @@
+//! The integration suite of klguard, one test binary (built and linked once): the real
+//! binaries started as processes and joined over iceoryx2, and the Python peer of the
+//! IPC contract. A module per domain; every test that starts processes does so through
+//! [`harness`], one test at a time.
+//!
+//! `cargo test --release --test suite -- peers::` runs one domain.
+
+mod harness;
+mod peer;
+mod python;
+mod support;
+
+mod isolation;
+mod messages;
+mod peers;
+mod pipeline;
+mod python_layout;
+mod python_truth;
+mod scenarios;
