@@ -20,9 +20,9 @@ use crate::harness;
 /// What the suite's venv holds.
 pub const PACKAGES: [&str; 2] = ["iceoryx2==0.10.0", "numpy"];
 
-/// `examples/python_truth/` of this crate.
+/// `examples/python_truth/` of the repository.
 pub fn example_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("examples/python_truth")
+    crate::support::repo().join("examples/python_truth")
 }
 
 /// The interpreter the tests use; panics saying why there is none.

@@ -18,9 +18,14 @@ pub const EXIT_FAILURE: i32 = 1;
 pub const EXIT_PEER_DIED: i32 = 3;
 pub const EXIT_TIMEOUT: i32 = 4;
 
+/// The repository's root (scenarios/, examples/).
+pub fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
 /// The paper scenario (sigma = 5e-6), the one every multi-process test runs.
 pub fn scenario() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/paper-sigma5e-6.toml")
+    repo().join("scenarios/paper-sigma5e-6.toml")
 }
 
 pub fn scenario_text() -> String {
