@@ -14,7 +14,7 @@
 //! and root directory, through the configuration file iceoryx2 reads from its working
 //! directory), as on a machine where iceoryx2 never ran.
 
-use std::cell::Cell;
+use std::cell::{Cell, RefCell};
 use std::io::{BufRead, BufReader, Read};
 use std::os::unix::process::{CommandExt, ExitStatusExt};
 use std::path::{Path, PathBuf};
@@ -34,29 +34,42 @@ static SERIAL: Mutex<()> = Mutex::new(());
 
 thread_local! {
     static HOLDS_SERIAL: Cell<bool> = const { Cell::new(false) };
+    static KEPT: RefCell<Option<Serial>> = const { RefCell::new(None) };
 }
 
-/// The suite's one-at-a-time lock, held for a test's life.
+/// The suite's one-at-a-time lock. A thread that holds it already gets an empty
+/// guard (the lock is not reentrant, this is).
 pub struct Serial {
-    _guard: MutexGuard<'static, ()>,
+    guard: Option<MutexGuard<'static, ()>>,
 }
 
 /// Take the one-at-a-time lock (a failed sibling test poisons it; its state is (), so
 /// go on).
 pub fn serial() -> Serial {
+    if HOLDS_SERIAL.with(|h| h.get()) {
+        return Serial { guard: None };
+    }
     let guard = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     HOLDS_SERIAL.with(|h| h.set(true));
-    Serial { _guard: guard }
+    Serial { guard: Some(guard) }
 }
 
-/// Whether this thread holds the lock already (taking it again would deadlock).
-pub fn holds_serial() -> bool {
-    HOLDS_SERIAL.with(|h| h.get())
+/// Take the lock until this test ends (its thread's end): for a test that starts
+/// processes other than through a harness.
+pub fn serial_for_this_test() {
+    let s = serial();
+    if s.guard.is_some() {
+        KEPT.with(|k| *k.borrow_mut() = Some(s));
+    }
 }
 
 impl Drop for Serial {
     fn drop(&mut self) {
-        HOLDS_SERIAL.with(|h| h.set(false));
+        if self.guard.is_some() {
+            // A flag without a destructor: still there while the thread's other
+            // thread-locals (KEPT) are dropped.
+            HOLDS_SERIAL.with(|h| h.set(false));
+        }
     }
 }
 

@@ -25,8 +25,11 @@ pub fn example_dir() -> PathBuf {
     crate::support::repo().join("examples/python_truth")
 }
 
-/// The interpreter the tests use; panics saying why there is none.
+/// The interpreter the tests use; panics saying why there is none. The calling test
+/// then holds the suite's one-at-a-time lock to its end: its Python processes (and
+/// the making of the venv) do not compete with a timed test for the cores.
 pub fn require() -> String {
+    harness::serial_for_this_test();
     static FOUND: OnceLock<Result<String, String>> = OnceLock::new();
     FOUND
         .get_or_init(find)
@@ -43,8 +46,6 @@ fn find() -> Result<String, String> {
     if probe("python3").is_ok() {
         return Ok("python3".into());
     }
-    // The venv is made while no timed test runs (unless this thread runs one).
-    let _serial = (!harness::holds_serial()).then(harness::serial);
     venv(&Path::new(env!("CARGO_TARGET_TMPDIR")).join("klguard-py"))
 }
 
