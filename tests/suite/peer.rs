@@ -6,8 +6,7 @@
 use std::time::{Duration, Instant};
 
 use klguard_ipc::messages::{NodeStats, PlanHeader, PlanNode};
-use klguard_ipc::services::event;
-use klguard_ipc::{Endpoint, Events, Role, RunId};
+use klguard_ipc::{Endpoint, Event, Events, Role, RunId};
 
 /// The plan as an in-test peer receives it over iceoryx2.
 pub struct ReceivedPlan {
@@ -29,7 +28,7 @@ pub fn receive_plan(ep: &Endpoint, events: &Events, limit: Duration) -> Received
             };
         }
         if last.is_none_or(|t| t.elapsed() >= Duration::from_millis(300)) {
-            events.notify(event::PLAN_REQUEST).unwrap();
+            events.notify(Event::PlanRequest).unwrap();
             last = Some(Instant::now());
         }
         assert!(
@@ -46,6 +45,8 @@ pub fn receive_plan(ep: &Endpoint, events: &Events, limit: Duration) -> Received
 pub fn stats_like_plan(run: &RunId, producer: u64, particles: u64, n: &PlanNode) -> NodeStats {
     let mut s = NodeStats::zeroed();
     s.run_id = run.to_bytes();
+    s.run_token = n.run_token;
+    s.plan_version = n.plan_version;
     s.producer_id = producer;
     s.k = n.k;
     s.particles = particles;

@@ -18,9 +18,10 @@ pub const EXIT_FAILURE: i32 = 1;
 pub const EXIT_PEER_DIED: i32 = 3;
 pub const EXIT_TIMEOUT: i32 = 4;
 
-/// The repository's root (scenarios/, examples/).
+/// The repository's root (scenarios/, examples/): the suite belongs to the binaries'
+/// package, bin/.
 pub fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
 /// The paper scenario (sigma = 5e-6), the one every multi-process test runs.
