@@ -116,7 +116,9 @@ fn a_runs_shared_memory_is_private_to_its_user() {
     let uid = unsafe { libc::getuid() };
     let mut h = Harness::new(Duration::from_secs(60));
     h.in_domain(&domain);
-    let extra = ["--particles", "100000", "--threads", "1"];
+    // 20000 particles on one thread: a run of about a second, still live when its
+    // first row is out.
+    let extra = ["--particles", "20000", "--threads", "1"];
     let l = launch(&mut h, None, &run, &out, &extra);
     // While the run is live (every service made: plan, stats, end, snapshot,
     // verdict, events), every file of this world is the run's.
