@@ -44,6 +44,9 @@ pub enum EndOffer {
         arrived: u64,
         gave_up: bool,
     },
+    /// Valid, from a producer not heard yet: held until the next statistics have been
+    /// read (see [`Assembler::retry_deferred_ends`]).
+    Deferred,
     /// Refused (and counted).
     Rejected(ContractError),
 }
@@ -58,6 +61,7 @@ pub struct Assembler<V> {
     last_k: HashMap<u64, u64>,
     received_from: HashMap<u64, u64>,
     ended: HashMap<u64, EndOfStream>,
+    deferred_ends: Vec<EndOfStream>,
     first_end: Option<EndOfStream>,
     superseded: u64,
     rejected: Vec<ContractError>,
@@ -75,6 +79,7 @@ impl<V> Assembler<V> {
             last_k: HashMap::new(),
             received_from: HashMap::new(),
             ended: HashMap::new(),
+            deferred_ends: Vec::new(),
             first_end: None,
             superseded: 0,
             rejected: Vec::new(),
@@ -128,22 +133,50 @@ impl<V> Assembler<V> {
         }
     }
 
-    /// One end marker.
+    /// One end marker. Only a producer that sent this run valid statistics may end
+    /// its stream; a marker from a producer not heard yet is held
+    /// ([`EndOffer::Deferred`]) rather than refused, because a consumer reading the
+    /// statistics and the end services one after the other may see a producer's end
+    /// marker before the statistics that preceded it (both histories delivered between
+    /// its two reads).
     pub fn offer_end(&mut self, e: &EndOfStream) -> EndOffer {
         if let Err(err) = validate::check_end(e, &self.run) {
             return EndOffer::Rejected(self.reject(err));
         }
-        let Some(&arrived) = self.received_from.get(&e.producer_id) else {
-            let err = ContractError::new(
-                None,
-                "producer_id",
-                format!(
-                    "producer {} sent no statistics to this run: it cannot end a stream",
-                    e.producer_id
-                ),
-            );
-            return EndOffer::Rejected(self.reject(err));
-        };
+        if !self.received_from.contains_key(&e.producer_id) {
+            self.deferred_ends.push(*e);
+            return EndOffer::Deferred;
+        }
+        self.end_stream(e)
+    }
+
+    /// Decide the held end markers, once the statistics available since they arrived
+    /// have been read: a producer sends its statistics before its end marker, and each
+    /// service delivers in order, so a marker whose producer is still unheard now never
+    /// sent this run any (a stray or forged marker) and is refused.
+    pub fn retry_deferred_ends(&mut self) -> Vec<EndOffer> {
+        std::mem::take(&mut self.deferred_ends)
+            .into_iter()
+            .map(|e| {
+                if self.received_from.contains_key(&e.producer_id) {
+                    self.end_stream(&e)
+                } else {
+                    let err = ContractError::new(
+                        None,
+                        "producer_id",
+                        format!(
+                            "producer {} sent no statistics to this run: it cannot end a stream",
+                            e.producer_id
+                        ),
+                    );
+                    EndOffer::Rejected(self.reject(err))
+                }
+            })
+            .collect()
+    }
+
+    fn end_stream(&mut self, e: &EndOfStream) -> EndOffer {
+        let arrived = self.received_from.get(&e.producer_id).copied().unwrap_or(0);
         self.first_end.get_or_insert(*e);
         self.ended.insert(e.producer_id, *e);
         EndOffer::Ended {
@@ -403,10 +436,14 @@ mod tests {
     #[test]
     fn only_a_producer_that_sent_data_may_end_its_stream() {
         let mut a = asm();
-        let EndOffer::Rejected(e) = a.offer_end(&end(7, 0)) else {
-            panic!("a stray end marker ended the stream")
+        assert_eq!(a.offer_end(&end(7, 0)), EndOffer::Deferred);
+        assert!(!a.any_ended());
+        let held = a.retry_deferred_ends();
+        let [EndOffer::Rejected(e)] = held.as_slice() else {
+            panic!("a stray end marker was not refused once the statistics were read")
         };
         assert_eq!(e.field, "producer_id");
+        assert!(a.retry_deferred_ends().is_empty());
         let mut forged = end(1, 3);
         forged.run_token = 0xdead;
         assert!(matches!(a.offer_end(&forged), EndOffer::Rejected(_)));
@@ -429,6 +466,29 @@ mod tests {
         assert_eq!(a.missing(), [3, 4, 5]);
         assert_eq!(a.first_end().unwrap().producer_id, 1);
         assert_eq!(a.rejected().len(), 2);
+    }
+
+    #[test]
+    fn an_end_marker_read_before_its_statistics_ends_the_stream_after_them() {
+        let mut a = asm();
+        assert_eq!(a.offer_end(&end(1, 6)), EndOffer::Deferred);
+        for k in 0..6 {
+            assert_eq!(
+                a.offer_stats(&stats(1, k), eval),
+                Offer::Accepted(k as usize)
+            );
+        }
+        assert_eq!(
+            a.retry_deferred_ends(),
+            [EndOffer::Ended {
+                producer: 1,
+                nodes_sent: 6,
+                arrived: 6,
+                gave_up: false
+            }]
+        );
+        assert!(a.complete() && a.any_ended() && !a.ended_with_gaps());
+        assert!(a.rejected().is_empty());
     }
 
     #[test]

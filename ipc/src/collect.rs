@@ -73,8 +73,26 @@ pub trait Sink<V> {
 /// Wait before `Complete` for the end marker that follows the last node.
 const END_MARKER_WAIT: Duration = Duration::from_millis(200);
 
-/// Run the loop until the stream ends (see the module docs).
+/// Run the loop until the stream ends (see the module docs). End markers still held
+/// when it ends are decided last (a stray one is refused and counted).
 pub fn collect<V>(
+    ep: &Endpoint,
+    events: &Events,
+    ports: &Ports,
+    asm: &mut Assembler<V>,
+    limits: Limits,
+    sink: &mut impl Sink<V>,
+) -> Result<(), Failure> {
+    let ending = collect_until_the_end(ep, events, ports, asm, limits, sink);
+    for offer in asm.retry_deferred_ends() {
+        if let EndOffer::Rejected(err) = offer {
+            sink.refused(&err);
+        }
+    }
+    ending
+}
+
+fn collect_until_the_end<V>(
     ep: &Endpoint,
     events: &Events,
     ports: &Ports,
@@ -134,13 +152,18 @@ pub fn collect<V>(
             let _ = events.notify(Event::StatsSubscribed);
             last_announce = Instant::now();
         }
+        // End markers held until these statistics were read, then the new ones.
+        let mut ends = asm.retry_deferred_ends();
         while let Some(s) = ports.end.receive().map_err(|cause| IpcError::Receive {
             service: ep.service(leaf::END),
             cause,
         })? {
             let e = *s.payload();
             drop(s);
-            match asm.offer_end(&e) {
+            ends.push(asm.offer_end(&e));
+        }
+        for offer in ends {
+            match offer {
                 EndOffer::Ended {
                     producer,
                     nodes_sent,
@@ -156,6 +179,7 @@ pub fn collect<V>(
                         sink.note(&format!("producer {producer} gave up"));
                     }
                 }
+                EndOffer::Deferred => {}
                 EndOffer::Rejected(err) => sink.refused(&err),
             }
         }
