@@ -1,4 +1,4 @@
-//! Planner speed (issue 2): orbit correction + FOH discretization + covariance-steering
+//! Planner speed: orbit correction + FOH discretization + covariance-steering
 //! SDP of the paper scenario, each phase alone, and the SDP with the two choices that
 //! matter for speed undone (full 9x9 cones; no iterative refinement).
 //!
@@ -7,9 +7,9 @@
 use std::hint::black_box;
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use klguard::dynamics::reference;
 use klguard::scenario::Scenario;
 use klguard::steering::planner::plan;
+use klguard::steering::reference;
 use klguard::steering::sdp::{self, SdpOptions};
 
 const PAPER: &str = include_str!("../scenarios/paper-sigma5e-6.toml");

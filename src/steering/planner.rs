@@ -1,12 +1,12 @@
 //! The planner: scenario -> [`Plan`] (SPEC 3 to 5). It glues the reference (corrected
-//! orbit, node times, means and FOH matrices, [`crate::dynamics::reference()`]) to the
+//! orbit, node times, means and FOH matrices, [`crate::steering::reference()`]) to the
 //! covariance-steering SDP ([`crate::steering::sdp`]) with the scenario's boundary
 //! covariances P0* and PN*.
 
-use crate::dynamics::{reference, Reference};
 use crate::error::Result;
 use crate::scenario::Scenario;
 use crate::steering::sdp::{self, SdpOptions, SdpSolution};
+use crate::steering::{reference, Reference};
 use crate::steering::{Plan, PlanNode};
 
 /// Plan a scenario with the default SDP options.
@@ -64,7 +64,7 @@ mod tests {
         let (plan, r, sol) = plan_with(&s, &SdpOptions::default()).unwrap();
         let sd = &plan.sdp;
         eprintln!("{}: {sd:?} timing {:?}", s.name, sol.timing);
-        assert_eq!(sd.status, "Solved");
+        assert_eq!(sd.status, crate::steering::PlanStatus::Solved);
         assert!(sd.objective > 0.0 && sd.objective.is_finite());
         assert!(
             sd.relaxation_gap < 1e-3,
@@ -106,7 +106,7 @@ mod tests {
         check_paper_plan(PAPER_1E6);
         let plan = check_paper_plan(PAPER_5E6);
 
-        // The plan.json schema of issue 2 item 7, row-major matrices.
+        // The plan.json schema, row-major matrices.
         let v = serde_json::to_value(&plan).unwrap();
         for key in ["lu_km", "tu_s", "vu_km_s"] {
             assert!(v["units"][key].is_f64(), "units.{key}");
