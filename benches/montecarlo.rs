@@ -115,7 +115,9 @@ fn bench(c: &mut Criterion) {
     g.sample_size(10);
     let mut cfg = McConfig::new(1_000_000, 20261213);
     cfg.substeps = scenario_substeps;
-    g.throughput(Throughput::Elements((1_000_000 * 149 * scenario_substeps) as u64));
+    g.throughput(Throughput::Elements(
+        (1_000_000 * 149 * scenario_substeps) as u64,
+    ));
     g.bench_function(format!("substeps_{scenario_substeps}"), |b| {
         b.iter(|| once(&plan, &chaser, r_min, &cfg))
     });

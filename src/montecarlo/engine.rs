@@ -24,19 +24,16 @@
 //!   function of (seed, i, k) only, and every particle draws the same sequence
 //!   whatever the dynamics: its first six place it in N(mu0, P0) (through the
 //!   Cholesky factor of P0), then three per substep (`brownian_refine` times
-//!   three), for the velocity axes in order. So a run with
-//!   [`Dynamics::Linearized`] and the same seed is the nonlinear run's twin cloud
-//!   (common random numbers: the same initial draws and Brownian increments,
-//!   particle by particle; its snapshots pair up with the nonlinear run's by
-//!   position in the list while no particle diverged), and
-//!   `normal::Normals::new(seed, i)` regenerates particle i's deviates in its lane 0.
+//!   three), for the velocity axes in order; `normal::Normals::new(seed, i)`
+//!   regenerates particle i's deviates in its lane 0.
 //! - Snapshots: positions of the in-range particles among the shard's first
 //!   `snapshot_cap` particles, at the nodes listed in `snapshot_nodes`.
 //! - Clouds: the 6-D states of the in-range particles among the shard's first
 //!   `cloud_cap` particles, with their run indices, at every node (the input of the
 //!   k-NN estimate of the non-Gaussian part, `entropy::knn`). The same indices of a
-//!   run with the same seed and `Dynamics::Linearized` are the same random draws
-//!   through the linearized dynamics: an exactly Gaussian twin cloud.
+//!   run with the same seed and `Dynamics::Linearized` (the shard
+//!   0..cloud_cap alone suffices) are the same random draws through the linearized dynamics: an exactly
+//!   Gaussian twin cloud (common random numbers, particle by particle).
 //! - `brownian_refine` = r draws each substep's increment as the sum of r
 //!   independent N(0, h/r) increments: a run with s substeps and r = 2 follows
 //!   exactly the Brownian paths of a run with 2s substeps and r = 1 (convergence

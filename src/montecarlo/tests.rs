@@ -487,42 +487,102 @@ fn bad_input_is_refused_with_its_name() {
     assert!(err(&p, &c, r, &cfg).contains("plan.nodes[7].t"));
 }
 
+/// The plan with its initial covariance (and every node's) scaled by s^2 and its
+/// noise by s: the cloud shrinks by s about the same reference and feedback.
+fn shrunk(plan: &Plan, s: f64) -> Plan {
+    let mut p = plan.clone();
+    for n in &mut p.nodes {
+        n.cov *= s * s;
+    }
+    p.sigma_n *= s;
+    p
+}
+
 #[test]
 fn a_linearized_run_with_the_same_seed_is_the_twin_cloud() {
     // Common random numbers: a particle's k-th deviate depends on (seed, particle,
     // k) only, not on the dynamics, so a run with `Dynamics::Linearized` and the
-    // same seed propagates the same initial draws and Brownian increments.
-    // Particle by particle the two clouds then differ by the nonlinearity alone,
-    // a small fraction of their spread; clouds of different seeds differ by the
-    // spread itself (sqrt(2) of it in rms).
+    // same seed, on the shard of the cloud's particles alone, propagates the same
+    // initial draws and Brownian increments. Particle by particle the two clouds
+    // then differ by the nonlinearity alone, whose leading term is quadratic in the
+    // deviation from the reference: relative to the cloud's spread the gap is
+    // proportional to the cloud's size, so shrinking the initial covariance and the
+    // noise tenfold shrinks it tenfold. Clouds of different draws differ by the
+    // spread itself at any size (sqrt(2) of it in rms; with 2000 particles the
+    // sampling error of that ratio is about 2 %).
     let (plan, c, r_min, substeps) = real_plan();
-    let n = 2000;
-    let nodes = [0, 20, 74, 149];
-    let snapshots = |seed: u64, dynamics: Dynamics| {
+    let (n, cap) = (4000, 2000);
+    let clouds = |plan: &Plan, seed: u64, dynamics: Dynamics, shard: std::ops::Range<usize>| {
         let mut cfg = McConfig::new(n, seed);
         cfg.substeps = *substeps;
         cfg.dynamics = dynamics;
-        cfg.snapshot_nodes = nodes.to_vec();
-        cfg.snapshot_cap = n;
+        cfg.cloud_cap = cap;
+        cfg.shard = shard;
         let (out, s) = collect_with(plan, c, *r_min, &cfg);
         assert_eq!(s.diverged, 0);
-        nodes.map(|k| out[k].snapshot.clone().unwrap())
+        out.into_iter()
+            .map(|r| r.cloud.unwrap())
+            .collect::<Vec<_>>()
     };
-    let nonlinear = snapshots(3, Dynamics::Nonlinear);
-    let twin = snapshots(3, Dynamics::Linearized);
-    let other = snapshots(4, Dynamics::Linearized);
-    // rms over particles of |a - b|, over the rms distance from the cloud's mean.
-    let rms_gap = |a: &[Vec3], b: &[Vec3]| {
+    // rms over particles of |a - b| (positions), over the rms distance from a's mean.
+    let rms_gap = |a: &super::Cloud, b: &super::Cloud| {
+        let pos = |c: &super::Cloud| -> Vec<Vec3> {
+            c.states
+                .iter()
+                .map(|x| x.fixed_rows::<3>(0).into_owned())
+                .collect()
+        };
+        let (a, b) = (pos(a), pos(b));
         let mean = a.iter().sum::<Vec3>() / a.len() as f64;
         let spread = a.iter().map(|x| (x - mean).norm_squared()).sum::<f64>();
-        let gap = a.iter().zip(b).map(|(x, y)| (x - y).norm_squared()).sum::<f64>();
+        let gap = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).norm_squared())
+            .sum::<f64>();
         (gap / spread).sqrt()
     };
-    assert_eq!(nonlinear[0], twin[0], "the same initial draws");
-    for (i, k) in nodes.iter().enumerate().skip(1) {
-        let (t, o) = (rms_gap(&nonlinear[i], &twin[i]), rms_gap(&nonlinear[i], &other[i]));
-        eprintln!("node {k}: twin gap {t:.4}, other seed {o:.3} of the spread");
-        assert!(t < 0.1, "node {k}: the twin differs by {t} of the spread");
-        assert!((o - std::f64::consts::SQRT_2).abs() < 0.2, "node {k}: other seed {o}");
+    let gaps = |plan: &Plan| {
+        let nonlinear = clouds(plan, 3, Dynamics::Nonlinear, 0..n);
+        let twin = clouds(plan, 3, Dynamics::Linearized, 0..cap);
+        let other = clouds(plan, 4, Dynamics::Linearized, 0..cap);
+        assert_eq!(nonlinear[0], twin[0], "the same initial draws");
+        (1..nonlinear.len())
+            .map(|k| {
+                assert_eq!(nonlinear[k].index, twin[k].index, "node {k}");
+                assert_eq!(twin[k].index.len(), cap, "node {k}");
+                let o = rms_gap(&nonlinear[k], &other[k]);
+                assert!(
+                    (o - std::f64::consts::SQRT_2).abs() < 0.2,
+                    "node {k}: other seed {o}"
+                );
+                rms_gap(&nonlinear[k], &twin[k])
+            })
+            .collect::<Vec<_>>()
+    };
+    let full = gaps(plan);
+    let small = gaps(&shrunk(plan, 0.1));
+    let worst = full.iter().cloned().fold(0.0, f64::max);
+    eprintln!("largest twin gap: {worst:.4} of the spread at full size");
+    assert!(worst < 0.5, "the twin differs by {worst} of the spread");
+    // Where the gap is not tiny, its ratio is the size ratio up to the cubic
+    // terms (of the order of the gap itself relative to the quadratic ones).
+    let ratios: Vec<(usize, f64)> = (full.iter().zip(&small).enumerate())
+        .filter(|(_, (f, _))| **f > 1e-3)
+        .map(|(k, (f, s))| (k + 1, f / s))
+        .collect();
+    let (lo, hi) = ratios
+        .iter()
+        .fold((f64::MAX, 0.0f64), |(l, h), r| (l.min(r.1), h.max(r.1)));
+    eprintln!(
+        "gap ratio, size 1 over size 0.1: {lo:.2} to {hi:.2} over {} nodes",
+        ratios.len()
+    );
+    assert!(
+        ratios.len() > 100,
+        "the gap is too small to measure at most nodes"
+    );
+    for (k, ratio) in ratios {
+        assert!((8.0..12.5).contains(&ratio), "node {k}: gap ratio {ratio}");
     }
 }
