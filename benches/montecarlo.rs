@@ -6,33 +6,28 @@
 //!   error at N = 4000 on the real plan, `examples/mc_step_check.rs`) and at 8.
 //! - `million_9_intervals`: a million particles over the first 9 intervals, the
 //!   per-particle-substep cost at scale (a full run is 149/9 times this).
+//! - `million_149_intervals`: the whole revolution at a million particles and the
+//!   scenarios' 4 substeps (ten runs of about 8 s each on two free cores).
 //!
 //! The plan is the open-loop plan of the paper scenario (zero gains): the engine
 //! never skips the feedback, so the cost per particle-substep is that of any plan.
 //!
-//! Measured on this 2-core AMD EPYC (Zen 1, 2.0 GHz), shared with other jobs
-//! (load average 5 to 8 during the runs, so wall times are inflated; CPU times
-//! from `perf stat` / `time -v` are the better guide):
-//! - one thread, 4000 particles x 149 x 8: 0.29 s CPU, 60 ns per particle-substep
-//!   (of which about 17 ns draw the three normal deviates); on two free cores the
-//!   paper run would take about 0.15 s at 8 substeps, 0.04 s at 2;
-//! - at the scenarios' 4 substeps (one thread, `KLGUARD_MC_SUBSTEPS`, CPU time):
-//!   1, 2, 4, 8 substeps cost 0.07, 0.10, 0.16, 0.28 s, i.e. 0.03 s per substep
-//!   plus 0.04 s of particle setup and node tallies (about 65 ns per particle and
-//!   node, a quarter of the 4-substep run; since the block-wise tally about 35 ns,
-//!   an eighth: `perf stat`, one thread, 4 substeps, 205 -> 192 ms CPU, mean of 3
-//!   at load average 4); on two free cores the converged paper
-//!   run thus takes about 0.08 s, within the 0.1 s target (criterion wall times at
-//!   load average 8.7: 193 ms at 4 substeps, 329 ms at 8);
-//! - a million particles x 149 x 8: 73.6 s CPU (111 s wall under load), peak RSS
-//!   88.5 MB (about 87 bytes per particle: state, stream, flags).
+//! Measured on this 2-core AMD EPYC (2.0 GHz), shared with other jobs (load average
+//! 13 to 17 during the runs, so wall times are inflated several times; CPU times
+//! from `time -v` are the better guide):
+//! - a million particles x 149 x 4: 15.6 s CPU, 26 ns per particle-substep (64.6 s
+//!   wall at load 15, the run getting a quarter of the machine; criterion median
+//!   63.0 s at load 16 to 17); on two free cores about 8 s; peak RSS 97 MB (about
+//!   97 bytes per particle: state, eight-lane streams, flags);
+//! - the paper run, 4000 particles x 149 x 4: criterion median 113 ms at load 14
+//!   (its 2.4e6 particle-substeps are about 62 ms of CPU at 26 ns each).
 //!
 //! Arithmetic floor: a particle-substep costs 4 drift evaluations (8 sqrt, 8 div,
 //! about 120 fma/mul, 30 adds) and the RK4 combinations (about 40 fma, 20 adds).
 //! Measured here, `sqrtpd` and `divpd` take about 2 ns per 2-lane instruction, so
 //! the 16 of them alone cost about 16 ns per particle-substep per core; with the
-//! fma work overlapping, the floor is about 20 to 25 ns, against 43 ns for our
-//! step without the random draws.
+//! fma work overlapping, the floor is about 20 to 25 ns, against 26 ns for our step
+//! with its three deviates and the node tally.
 //!
 //! One-shot mode for wall time and peak memory of a full run:
 //! `KLGUARD_MC_ONESHOT=1000000 /usr/bin/time -v target/release/deps/montecarlo-*`
