@@ -235,10 +235,6 @@ impl Sink<Verdict> for Evaluator<'_> {
         let _ = self.events.notify(Event::Verdict);
     }
 
-    fn refused(&mut self, e: &ContractError) {
-        log!("rejected: {e}");
-    }
-
     fn note(&mut self, what: &str) {
         log!("{what}");
     }

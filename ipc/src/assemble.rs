@@ -11,6 +11,9 @@
 //!   superseded: counted, not used;
 //! - only a producer that sent this run valid statistics may end its stream; an end
 //!   marker from anyone else is refused (field `producer_id`);
+//! - every refusal is kept with the kind of message it concerned ([`Rejection`]), and
+//!   per producer id the statistics that arrived and those refused are counted apart,
+//!   so an end marker's `nodes_sent` is compared with both;
 //! - the stream is complete when every node is accepted, and ended with gaps when a
 //!   producer that sent data ended it before that.
 
@@ -37,15 +40,91 @@ pub enum Offer {
 #[derive(Debug, Clone, PartialEq)]
 pub enum EndOffer {
     /// A producer's stream ended.
-    Ended {
-        producer: u64,
-        /// What the producer says it sent, and what arrived (valid or not).
-        nodes_sent: u64,
-        arrived: u64,
-        gave_up: bool,
-    },
+    Ended(StreamEnd),
     /// Refused (and counted).
     Rejected(ContractError),
+}
+
+/// A producer's accepted end marker, with what arrived of its stream.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StreamEnd {
+    pub producer: u64,
+    /// What the producer says it sent.
+    pub nodes_sent: u64,
+    /// Statistics messages with its producer id that arrived, valid or not.
+    pub arrived: u64,
+    /// Of those, the ones refused (invalid, duplicate, out of order, not evaluable).
+    pub rejected: u64,
+    /// Its end marker says it gave up (status 1).
+    pub gave_up: bool,
+}
+
+impl StreamEnd {
+    /// A log line when the end marker's account differs from what arrived, or when
+    /// some of the stream was refused; None when every message arrived and was taken.
+    pub fn note(&self) -> Option<String> {
+        let lost = self.nodes_sent.saturating_sub(self.arrived);
+        if self.nodes_sent == self.arrived && self.rejected == 0 {
+            return None;
+        }
+        let mut s = format!(
+            "producer {} says it sent {} statistics messages: {} arrived",
+            self.producer, self.nodes_sent, self.arrived
+        );
+        if self.rejected > 0 {
+            s += &format!(", {} of them rejected (see above)", self.rejected);
+        }
+        if lost > 0 {
+            s += &format!("; {lost} never arrived (a send that failed, e.g. a full queue)");
+        } else if self.arrived > self.nodes_sent {
+            s += &format!(
+                "; {} more than it counted (its `nodes_sent` is wrong)",
+                self.arrived - self.nodes_sent
+            );
+        }
+        Some(s)
+    }
+}
+
+/// The kind of message a rejection concerns.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Message {
+    Stats,
+    Snapshot,
+    End,
+}
+
+impl Message {
+    /// As the logs and report.json name it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Message::Stats => "statistics message",
+            Message::Snapshot => "snapshot",
+            Message::End => "end marker",
+        }
+    }
+
+    /// The plural of [`Message::name`].
+    pub fn plural(self) -> &'static str {
+        match self {
+            Message::Stats => "statistics messages",
+            Message::Snapshot => "snapshots",
+            Message::End => "end markers",
+        }
+    }
+}
+
+/// A refused message: its kind and what was wrong with it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Rejection {
+    pub message: Message,
+    pub error: ContractError,
+}
+
+impl core::fmt::Display for Rejection {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(f, "{}: {}", self.message.name(), self.error)
+    }
 }
 
 /// The consumer's state of one run's stream; `V` is what an accepted node evaluates
@@ -56,11 +135,14 @@ pub struct Assembler<V> {
     header: PlanHeader,
     results: Vec<Option<V>>,
     last_k: HashMap<u64, u64>,
-    received_from: HashMap<u64, u64>,
+    /// Per producer id: valid statistics, all statistics, refused statistics.
+    valid_from: HashMap<u64, u64>,
+    arrived_from: HashMap<u64, u64>,
+    rejected_from: HashMap<u64, u64>,
     ended: HashMap<u64, EndOfStream>,
     first_end: Option<EndOfStream>,
     superseded: u64,
-    rejected: Vec<ContractError>,
+    rejected: Vec<Rejection>,
     snapshots: BTreeMap<u64, Vec<[f64; 3]>>,
 }
 
@@ -73,7 +155,9 @@ impl<V> Assembler<V> {
             header,
             results: (0..n).map(|_| None).collect(),
             last_k: HashMap::new(),
-            received_from: HashMap::new(),
+            valid_from: HashMap::new(),
+            arrived_from: HashMap::new(),
+            rejected_from: HashMap::new(),
             ended: HashMap::new(),
             first_end: None,
             superseded: 0,
@@ -82,9 +166,17 @@ impl<V> Assembler<V> {
         }
     }
 
-    fn reject(&mut self, e: ContractError) -> ContractError {
-        self.rejected.push(e.clone());
-        e
+    fn reject(&mut self, message: Message, error: ContractError) -> ContractError {
+        self.rejected.push(Rejection {
+            message,
+            error: error.clone(),
+        });
+        error
+    }
+
+    fn reject_stats(&mut self, producer: u64, e: ContractError) -> Offer {
+        *self.rejected_from.entry(producer).or_default() += 1;
+        Offer::Rejected(self.reject(Message::Stats, e))
     }
 
     /// One NodeStats: validate, order, evaluate (with `evaluate`) if new.
@@ -93,10 +185,11 @@ impl<V> Assembler<V> {
         m: &NodeStats,
         evaluate: impl FnOnce(&NodeStats) -> Result<V, ContractError>,
     ) -> Offer {
+        *self.arrived_from.entry(m.producer_id).or_default() += 1;
         if let Err(e) = validate::check_stats(m, &self.run, self.results.len() as u64) {
-            return Offer::Rejected(self.reject(e));
+            return self.reject_stats(m.producer_id, e);
         }
-        *self.received_from.entry(m.producer_id).or_default() += 1;
+        *self.valid_from.entry(m.producer_id).or_default() += 1;
         let k = m.k as usize;
         if let Some(&last) = self.last_k.get(&m.producer_id) {
             if m.k <= last {
@@ -111,7 +204,8 @@ impl<V> Assembler<V> {
                         m.producer_id
                     )
                 };
-                return Offer::Rejected(self.reject(ContractError::new(Some(m.k), "k", reason)));
+                return self
+                    .reject_stats(m.producer_id, ContractError::new(Some(m.k), "k", reason));
             }
         }
         self.last_k.insert(m.producer_id, m.k);
@@ -124,16 +218,16 @@ impl<V> Assembler<V> {
                 self.results[k] = Some(v);
                 Offer::Accepted(k)
             }
-            Err(e) => Offer::Rejected(self.reject(e)),
+            Err(e) => self.reject_stats(m.producer_id, e),
         }
     }
 
     /// One end marker.
     pub fn offer_end(&mut self, e: &EndOfStream) -> EndOffer {
         if let Err(err) = validate::check_end(e, &self.run) {
-            return EndOffer::Rejected(self.reject(err));
+            return EndOffer::Rejected(self.reject(Message::End, err));
         }
-        let Some(&arrived) = self.received_from.get(&e.producer_id) else {
+        if !self.valid_from.contains_key(&e.producer_id) {
             let err = ContractError::new(
                 None,
                 "producer_id",
@@ -142,16 +236,18 @@ impl<V> Assembler<V> {
                     e.producer_id
                 ),
             );
-            return EndOffer::Rejected(self.reject(err));
-        };
+            return EndOffer::Rejected(self.reject(Message::End, err));
+        }
         self.first_end.get_or_insert(*e);
         self.ended.insert(e.producer_id, *e);
-        EndOffer::Ended {
+        let count = |m: &HashMap<u64, u64>| m.get(&e.producer_id).copied().unwrap_or(0);
+        EndOffer::Ended(StreamEnd {
             producer: e.producer_id,
             nodes_sent: e.nodes_sent,
-            arrived,
+            arrived: count(&self.arrived_from),
+            rejected: count(&self.rejected_from),
             gave_up: e.status == EOS_ABORTED,
-        }
+        })
     }
 
     /// One snapshot; the first valid one per node is kept.
@@ -161,7 +257,7 @@ impl<V> Assembler<V> {
         points: &[SnapshotPoint],
     ) -> Result<(), ContractError> {
         if let Err(e) = validate::check_snapshot(h, points, &self.run, &self.header) {
-            return Err(self.reject(e));
+            return Err(self.reject(Message::Snapshot, e));
         }
         self.snapshots
             .entry(h.k)
@@ -204,7 +300,7 @@ impl<V> Assembler<V> {
 
     /// Whether valid statistics arrived from anyone.
     pub fn heard_from_a_producer(&self) -> bool {
-        !self.received_from.is_empty()
+        !self.valid_from.is_empty()
     }
 
     /// The first accepted end marker (its producer's timing).
@@ -218,7 +314,7 @@ impl<V> Assembler<V> {
     }
 
     /// Every refused message, in arrival order.
-    pub fn rejected(&self) -> &[ContractError] {
+    pub fn rejected(&self) -> &[Rejection] {
         &self.rejected
     }
 
@@ -304,10 +400,11 @@ mod tests {
         assert_eq!(a.results().count(), N as usize);
         assert_eq!(a.result(3), Some(&(3, 1)));
         assert!(!a.ended_with_gaps());
-        assert!(matches!(
-            a.offer_end(&end(1, N)),
-            EndOffer::Ended { arrived: 6, .. }
-        ));
+        let EndOffer::Ended(e) = a.offer_end(&end(1, N)) else {
+            panic!("the end marker was refused")
+        };
+        assert_eq!((e.arrived, e.rejected), (6, 0));
+        assert_eq!(e.note(), None, "nothing to say about a clean stream");
         assert!(a.rejected().is_empty());
     }
 
@@ -418,12 +515,13 @@ mod tests {
         e.status = EOS_ABORTED;
         assert_eq!(
             a.offer_end(&e),
-            EndOffer::Ended {
+            EndOffer::Ended(StreamEnd {
                 producer: 1,
                 nodes_sent: 4,
                 arrived: 3,
+                rejected: 0,
                 gave_up: true
-            }
+            })
         );
         assert!(a.ended_with_gaps());
         assert_eq!(a.missing(), [3, 4, 5]);
@@ -453,5 +551,68 @@ mod tests {
         h.k = 2;
         h.run_token = 1;
         assert_eq!(a.offer_snapshot(&h, &p).unwrap_err().field, "run_token");
+    }
+
+    /// A stream of 6 of which one message is refused: the end marker's count agrees
+    /// with what arrived, and the note says one was refused, not that one was lost.
+    #[test]
+    fn arrivals_and_refusals_are_counted_apart_per_producer() {
+        let mut a = asm();
+        for k in 0..N {
+            let mut m = stats(1, k);
+            if k == 2 {
+                m.mean[0] = f64::NAN;
+            }
+            a.offer_stats(&m, eval);
+        }
+        let EndOffer::Ended(e) = a.offer_end(&end(1, N)) else {
+            panic!("the end marker was refused")
+        };
+        assert_eq!((e.nodes_sent, e.arrived, e.rejected), (6, 6, 1));
+        let note = e.note().unwrap();
+        assert!(note.contains("6 arrived, 1 of them rejected"), "{note}");
+        assert!(!note.contains("never arrived"), "{note}");
+        // One lost on the way and none refused.
+        let lost = StreamEnd {
+            producer: 1,
+            nodes_sent: 6,
+            arrived: 5,
+            rejected: 0,
+            gave_up: false,
+        };
+        let note = lost.note().unwrap();
+        assert!(note.contains("5 arrived; 1 never arrived"), "{note}");
+        assert!(!note.contains("rejected"), "{note}");
+    }
+
+    /// Each refusal is kept with the kind of message it concerned.
+    #[test]
+    fn rejections_name_the_message_they_concern() {
+        let mut a = asm();
+        a.offer_stats(&stats(1, 0), eval);
+        let mut h = SnapshotHeader::zeroed();
+        h.run_id = run().id.to_bytes();
+        h.run_token = run().token.get();
+        h.k = 3;
+        a.offer_snapshot(&h, &[]).unwrap_err();
+        a.offer_end(&end(9, 1));
+        let mut far = stats(1, 0);
+        far.k = N;
+        a.offer_stats(&far, eval);
+        let kinds: Vec<Message> = a.rejected().iter().map(|r| r.message).collect();
+        assert_eq!(kinds, [Message::Snapshot, Message::End, Message::Stats]);
+        let shown: Vec<String> = a.rejected().iter().map(|r| r.to_string()).collect();
+        assert!(
+            shown[0].starts_with("snapshot: node 3: field `k`"),
+            "{shown:?}"
+        );
+        assert!(
+            shown[1].starts_with("end marker: field `producer_id`"),
+            "{shown:?}"
+        );
+        assert!(
+            shown[2].starts_with("statistics message: node 6: field `k`"),
+            "{shown:?}"
+        );
     }
 }

@@ -13,17 +13,27 @@
 //! - a timeout ([`ExitStatus::Timeout`]): the overall limit, or no data for `stall`.
 //!
 //! A TRUTH_FAILED or PEER_DIED event only makes the loop look at the producer now.
+//!
+//! What it says is written for the author of a simulator ([`Refusals`],
+//! [`Silence`]): every refused message with its kind, node and field, those refused
+//! for their identity (another run, launch or plan) once and then counted; a timeout
+//! says whether data arrived and was refused, whether a truth node of the run ever
+//! appeared, and whether the simulator is still alive.
 
 use core::time::Duration;
 use std::time::Instant;
 
-use crate::assemble::{Assembler, EndOffer, Offer};
+use std::collections::BTreeMap;
+
+use crate::assemble::{Assembler, EndOffer, Message, Offer, Rejection};
 use crate::error::{ContractError, IpcError};
 use crate::exit::{ExitStatus, Failure};
 use crate::messages::NodeStats;
 use crate::peer::{Liveness, PeerWatch};
+use crate::runid::RunId;
 use crate::services::{
-    leaf, qos, EndSubscriber, Endpoint, Event, Events, Role, SnapshotSubscriber, StatsSubscriber,
+    leaf, node_name, qos, EndSubscriber, Endpoint, Event, Events, Role, SnapshotSubscriber,
+    StatsSubscriber,
 };
 
 /// The subscribers of a consumer (create them before waiting for the plan, so that
@@ -62,9 +72,7 @@ pub trait Sink<V> {
     fn evaluate(&mut self, m: &NodeStats) -> Result<V, ContractError>;
     /// A node was accepted (its result is `v`).
     fn accepted(&mut self, v: &V);
-    /// A message was refused.
-    fn refused(&mut self, e: &ContractError);
-    /// Something worth a log line.
+    /// Something worth a log line (refusals among them, worded by [`Refusals`]).
     fn note(&mut self, what: &str);
     /// A producer was lost and a restart is awaited: keep the partial result now.
     fn partial(&mut self, asm: &Assembler<V>);
@@ -82,10 +90,29 @@ pub fn collect<V>(
     limits: Limits,
     sink: &mut impl Sink<V>,
 ) -> Result<(), Failure> {
+    let mut refusals = Refusals::default();
+    let ending = collect_until_end(ep, events, ports, asm, limits, sink, &mut refusals);
+    for line in refusals.summary() {
+        sink.note(&line);
+    }
+    ending
+}
+
+fn collect_until_end<V>(
+    ep: &Endpoint,
+    events: &Events,
+    ports: &Ports,
+    asm: &mut Assembler<V>,
+    limits: Limits,
+    sink: &mut impl Sink<V>,
+    refusals: &mut Refusals,
+) -> Result<(), Failure> {
     let start = Instant::now();
     let mut last_data = Instant::now();
     let mut last_announce = Instant::now();
     let mut truth = PeerWatch::new(Role::Truth);
+    // Unlike the watch's own memory, not reset by a restart: for the timeout's message.
+    let (mut truth_ever_seen, mut truth_alive) = (false, false);
     let mut restart: Option<(Instant, String)> = None;
     let mut complete_since: Option<Instant> = None;
     let missing = |asm: &Assembler<V>| ranges(&asm.missing());
@@ -98,9 +125,7 @@ pub fn collect<V>(
                 cause,
             })?
         {
-            if let Err(e) = asm.offer_snapshot(s.user_header(), s.payload()) {
-                sink.refused(&e);
-            }
+            let _ = asm.offer_snapshot(s.user_header(), s.payload());
         }
         let mut got = false;
         while let Some(s) = ports.stats.receive().map_err(|cause| IpcError::Receive {
@@ -117,7 +142,7 @@ pub fn collect<V>(
                     }
                 }
                 Offer::Superseded(_) => got = true,
-                Offer::Rejected(e) => sink.refused(&e),
+                Offer::Rejected(_) => {}
             }
         }
         if got {
@@ -125,6 +150,7 @@ pub fn collect<V>(
             // Valid statistics prove a producer lived, even if its node was cleaned
             // up before a look saw it.
             truth.saw();
+            truth_ever_seen = true;
             if restart.take().is_some() {
                 sink.note("a truth simulator is back; continuing the run");
             }
@@ -134,30 +160,28 @@ pub fn collect<V>(
             let _ = events.notify(Event::StatsSubscribed);
             last_announce = Instant::now();
         }
+        let mut gave_up = None;
         while let Some(s) = ports.end.receive().map_err(|cause| IpcError::Receive {
             service: ep.service(leaf::END),
             cause,
         })? {
             let e = *s.payload();
             drop(s);
-            match asm.offer_end(&e) {
-                EndOffer::Ended {
-                    producer,
-                    nodes_sent,
-                    arrived,
-                    gave_up,
-                } => {
-                    if nodes_sent != arrived {
-                        sink.note(&format!(
-                            "producer {producer} sent {nodes_sent} statistics messages, {arrived} arrived"
-                        ));
-                    }
-                    if gave_up {
-                        sink.note(&format!("producer {producer} gave up"));
-                    }
+            if let EndOffer::Ended(end) = asm.offer_end(&e) {
+                if let Some(note) = end.note() {
+                    sink.note(&note);
                 }
-                EndOffer::Rejected(err) => sink.refused(&err),
+                if end.gave_up {
+                    sink.note(&format!(
+                        "producer {} gave up (its end marker has status 1)",
+                        end.producer
+                    ));
+                    gave_up = Some(end.producer);
+                }
             }
+        }
+        for line in refusals.offer_new(asm.rejected()) {
+            sink.note(&line);
         }
         if asm.complete() {
             let since = *complete_since.get_or_insert_with(Instant::now);
@@ -168,19 +192,25 @@ pub fn collect<V>(
             continue;
         }
         if asm.ended_with_gaps() && restart.is_none() {
+            let why = match gave_up {
+                Some(p) => format!("producer {p} gave up"),
+                None => "the statistics stream ended".to_string(),
+            };
             return Err(Failure::new(
                 ExitStatus::Incomplete,
-                format!(
-                    "the statistics stream ended with nodes missing: {}",
-                    missing(asm)
-                ),
+                format!("{why} with nodes missing: {}", missing(asm)),
             ));
         }
-        match truth.poll(ep)? {
+        let look = truth.poll(ep)?;
+        if let Some(l) = look {
+            truth_alive = l == Liveness::Alive;
+            truth_ever_seen |= truth_alive;
+        }
+        match look {
             Some(l @ (Liveness::Died | Liveness::Exited)) if restart.is_none() => {
                 let why = format!(
                     "the truth simulator {} without ending its stream; missing nodes: {}",
-                    l.verb(),
+                    truth.gone(l),
                     missing(asm)
                 );
                 if limits.restart_grace.is_zero() {
@@ -208,28 +238,198 @@ pub fn collect<V>(
         }
         let (total, stalled) = (start.elapsed(), last_data.elapsed());
         if total >= limits.timeout || stalled >= limits.stall {
-            return Err(Failure::new(
-                ExitStatus::Timeout,
-                format!(
-                    "timed out after {:.1} s ({:.1} s without data) waiting for statistics on {}; \
-                     missing nodes: {}",
-                    total.as_secs_f64(),
-                    stalled.as_secs_f64(),
-                    ep.service(leaf::STATS),
-                    missing(asm)
-                ),
-            ));
+            let truth = if truth_alive {
+                TruthSeen::Alive(ep.peer_names(Role::Truth).unwrap_or_default())
+            } else if truth_ever_seen {
+                TruthSeen::Gone
+            } else {
+                TruthSeen::Never
+            };
+            let silence = Silence {
+                run: &ep.run,
+                total,
+                stalled,
+                valid_data: asm.heard_from_a_producer(),
+                refused: refusals.arrived_but_rejected(),
+                truth,
+                missing: missing(asm),
+            };
+            return Err(Failure::new(ExitStatus::Timeout, silence.message()));
         }
         let wait = (limits.timeout - total)
             .min(limits.stall - stalled)
             .min(qos::LIVENESS_PERIOD);
-        let woke = events.wait(wait)?;
-        if woke
-            .iter()
-            .any(|e| matches!(e, Event::TruthFailed | Event::PeerDied))
-        {
-            truth.look_now();
+        truth.woke(&events.wait(wait)?);
+    }
+}
+
+/// Fields that tie a message to a run, a launch and a plan: a message refused for one
+/// of them belongs to something else, and usually all of its stream does.
+pub const IDENTITY_FIELDS: [&str; 3] = ["run_id", "run_token", "plan_version"];
+
+/// How refused messages are reported (see the module docs), and their tally.
+#[derive(Debug, Default)]
+pub struct Refusals {
+    /// Rejections already seen (an index into the assembler's list).
+    seen: usize,
+    by_kind: BTreeMap<Message, u64>,
+    /// Per kind and field: how many, and the first.
+    by_field: BTreeMap<(Message, String), (u64, Rejection)>,
+}
+
+fn count_of(n: u64, m: Message) -> String {
+    if n == 1 {
+        format!("1 {}", m.name())
+    } else {
+        format!("{n} {}", m.plural())
+    }
+}
+
+impl Refusals {
+    /// One refusal: the line to log now, if any (an identity refusal after the first
+    /// of its kind and field is only counted).
+    pub fn offer(&mut self, r: &Rejection) -> Option<String> {
+        *self.by_kind.entry(r.message).or_default() += 1;
+        let entry = self
+            .by_field
+            .entry((r.message, r.error.field.clone()))
+            .or_insert_with(|| (0, r.clone()));
+        entry.0 += 1;
+        let field = r.error.field.as_str();
+        match (IDENTITY_FIELDS.contains(&field), entry.0) {
+            (false, _) => Some(format!("rejected {r}")),
+            (true, 1) => Some(format!(
+                "rejected {r} (further {} refused for their `{field}` are counted, not logged)",
+                r.message.plural()
+            )),
+            (true, _) => None,
         }
+    }
+
+    /// The refusals of `all` not offered yet (an assembler's list, in arrival order).
+    pub fn offer_new(&mut self, all: &[Rejection]) -> Vec<String> {
+        let new = &all[self.seen.min(all.len())..];
+        self.seen = all.len();
+        new.iter().filter_map(|r| self.offer(r)).collect()
+    }
+
+    /// Refused messages in all.
+    pub fn total(&self) -> u64 {
+        self.by_kind.values().sum()
+    }
+
+    /// One line per identity problem that repeated (the counts behind the lines not
+    /// logged).
+    pub fn summary(&self) -> Vec<String> {
+        self.by_field
+            .iter()
+            .filter(|((_, f), (n, _))| *n > 1 && IDENTITY_FIELDS.contains(&f.as_str()))
+            .map(|((m, f), (n, first))| {
+                format!(
+                    "{} rejected for their `{f}` in all (the first: {})",
+                    count_of(*n, *m),
+                    first.error
+                )
+            })
+            .collect()
+    }
+
+    /// "150 statistics messages arrived and were rejected (150 for `run_token`; the
+    /// first: ...)", or None when nothing was refused.
+    pub fn arrived_but_rejected(&self) -> Option<String> {
+        if self.total() == 0 {
+            return None;
+        }
+        let kinds: Vec<String> = self.by_kind.iter().map(|(m, n)| count_of(*n, *m)).collect();
+        let mut fields: Vec<(&(Message, String), &(u64, Rejection))> =
+            self.by_field.iter().collect();
+        fields.sort_by(|a, b| b.1 .0.cmp(&a.1 .0));
+        let shown: Vec<String> = fields
+            .iter()
+            .take(3)
+            .map(|((_, f), (n, _))| format!("{n} for `{f}`"))
+            .collect();
+        let more = if fields.len() > 3 { ", ..." } else { "" };
+        Some(format!(
+            "{} arrived and {} rejected ({}{more}; the first: {})",
+            kinds.join(" and "),
+            if self.total() == 1 { "was" } else { "were" },
+            shown.join(", "),
+            fields[0].1 .1
+        ))
+    }
+}
+
+/// What was known of the truth simulator when a wait for statistics timed out.
+#[derive(Debug, Clone, PartialEq)]
+pub enum TruthSeen {
+    /// No node of the truth role of this run was ever listed, and nothing valid came.
+    Never,
+    /// It was there and has gone (without the loop concluding it was lost).
+    Gone,
+    /// Alive at the last look: these nodes (`name (pid N)`).
+    Alive(Vec<String>),
+}
+
+/// A wait for statistics that timed out, and what to say about it.
+#[derive(Debug, Clone)]
+pub struct Silence<'a> {
+    pub run: &'a RunId,
+    pub total: Duration,
+    /// Since the last valid statistics (or the start).
+    pub stalled: Duration,
+    /// Whether any valid statistics arrived.
+    pub valid_data: bool,
+    /// [`Refusals::arrived_but_rejected`].
+    pub refused: Option<String>,
+    pub truth: TruthSeen,
+    pub missing: String,
+}
+
+impl Silence<'_> {
+    pub fn message(&self) -> String {
+        let run = self.run;
+        let mut why = Vec::new();
+        if let Some(r) = &self.refused {
+            why.push(r.clone());
+        }
+        let valid = if self.valid_data {
+            "no valid statistics"
+        } else {
+            "nothing valid"
+        };
+        match &self.truth {
+            TruthSeen::Never if self.refused.is_none() => why.push(format!(
+                "no truth node of run {run} ever appeared (looked for {} and {}/<name>): is \
+                 the truth simulator running, and with --run-id {run}?",
+                node_name(run, Role::Truth),
+                node_name(run, Role::Truth)
+            )),
+            TruthSeen::Never => why.push(format!(
+                "no truth node of run {run} ever appeared ({}...): the messages came from a \
+                 process that is not this run's truth simulator",
+                node_name(run, Role::Truth)
+            )),
+            TruthSeen::Alive(nodes) => why.push(format!(
+                "the truth simulator is still alive ({}) but sent {valid} for {:.1} s",
+                if nodes.is_empty() {
+                    node_name(run, Role::Truth)
+                } else {
+                    nodes.join(", ")
+                },
+                self.stalled.as_secs_f64()
+            )),
+            TruthSeen::Gone => why.push("the truth simulator is gone".to_string()),
+        }
+        format!(
+            "timed out after {:.1} s ({:.1} s without data) waiting for statistics on {}: {}; \
+             missing nodes: {}",
+            self.total.as_secs_f64(),
+            self.stalled.as_secs_f64(),
+            crate::services::service_name(run, leaf::STATS),
+            why.join("; "),
+            self.missing
+        )
     }
 }
 
@@ -258,10 +458,112 @@ pub fn ranges(ks: &[usize]) -> String {
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+
     #[test]
     fn ranges_are_compact() {
         assert_eq!(super::ranges(&[0, 1, 2, 5, 7, 8]), "0-2, 5, 7-8");
         assert_eq!(super::ranges(&[3]), "3");
         assert_eq!(super::ranges(&[]), "none");
+    }
+
+    fn rejection(message: Message, k: Option<u64>, field: &str) -> Rejection {
+        Rejection {
+            message,
+            error: ContractError::new(k, field, "is wrong"),
+        }
+    }
+
+    /// 150 messages of another launch give one line at once and one in the summary;
+    /// each message with a problem of its own gets its line, named by its kind.
+    #[test]
+    fn identity_refusals_are_logged_once_and_counted() {
+        let mut r = Refusals::default();
+        let mut all = Vec::new();
+        for k in 0..150 {
+            all.push(rejection(Message::Stats, Some(k), "run_token"));
+        }
+        all.push(rejection(Message::Snapshot, Some(74), "count"));
+        all.push(rejection(Message::End, None, "run_token"));
+        let lines = r.offer_new(&all[..10]);
+        assert_eq!(lines.len(), 1, "{lines:?}");
+        assert!(
+            lines[0].starts_with("rejected statistics message: node 0: field `run_token`"),
+            "{lines:?}"
+        );
+        assert!(lines[0].contains("counted, not logged"), "{lines:?}");
+        let lines = r.offer_new(&all);
+        assert_eq!(
+            lines,
+            [
+                "rejected snapshot: node 74: field `count`: is wrong",
+                "rejected end marker: field `run_token`: is wrong (further end markers \
+                 refused for their `run_token` are counted, not logged)"
+            ]
+        );
+        assert_eq!(r.offer_new(&all), Vec::<String>::new(), "offered twice");
+        assert_eq!(r.total(), 152);
+        assert_eq!(
+            r.summary(),
+            [
+                "150 statistics messages rejected for their `run_token` in all (the first: \
+              node 0: field `run_token`: is wrong)"
+            ]
+        );
+        let why = r.arrived_but_rejected().unwrap();
+        assert!(
+            why.starts_with(
+                "150 statistics messages and 1 snapshot and 1 end marker arrived and were \
+                 rejected (150 for `run_token`, 1 for `count`, 1 for `run_token`; the first: \
+                 statistics message: node 0"
+            ),
+            "{why}"
+        );
+        assert_eq!(Refusals::default().arrived_but_rejected(), None);
+    }
+
+    fn silence(truth: TruthSeen, refused: Option<&str>) -> String {
+        let run = RunId::new("R").unwrap();
+        Silence {
+            run: &run,
+            total: Duration::from_secs(30),
+            stalled: Duration::from_secs(30),
+            valid_data: false,
+            refused: refused.map(str::to_string),
+            truth,
+            missing: "0-149".into(),
+        }
+        .message()
+    }
+
+    /// The timeout says what is known: nothing came from anyone, data came and was
+    /// refused, or the simulator is alive and silent.
+    #[test]
+    fn a_timeout_says_what_was_seen_of_the_truth_simulator() {
+        let never = silence(TruthSeen::Never, None);
+        assert!(
+            never.contains("no truth node of run R ever appeared (looked for klguard/R/truth"),
+            "{never}"
+        );
+        assert!(never.contains("with --run-id R?"), "{never}");
+        assert!(never.ends_with("missing nodes: 0-149"), "{never}");
+        let refused = silence(
+            TruthSeen::Alive(vec!["klguard/R/truth/python (pid 42)".into()]),
+            Some("150 statistics messages arrived and were rejected (...)"),
+        );
+        assert!(
+            refused.contains("statistics on klguard/R/stats: 150 statistics messages arrived"),
+            "{refused}"
+        );
+        assert!(
+            refused.contains(
+                "the truth simulator is still alive (klguard/R/truth/python (pid 42)) but sent \
+                 nothing valid for 30.0 s"
+            ),
+            "{refused}"
+        );
+        let silent = silence(TruthSeen::Alive(vec![]), None);
+        assert!(silent.contains("still alive (klguard/R/truth)"), "{silent}");
+        assert!(!silent.contains("rejected"), "{silent}");
     }
 }

@@ -278,11 +278,12 @@ pub fn verdict_to_message(run: &RunIdentity, v: &Verdict) -> msg::Verdict {
 }
 
 /// A refused message as the report lists it.
-pub fn rejection(e: &ContractError) -> klguard::report::Rejection {
+pub fn rejection(r: &crate::assemble::Rejection) -> klguard::report::Rejection {
     klguard::report::Rejection {
-        k: e.k,
-        field: e.field.clone(),
-        reason: e.reason.clone(),
+        message: r.message.name().to_string(),
+        k: r.error.k,
+        field: r.error.field.clone(),
+        reason: r.error.reason.clone(),
     }
 }
 

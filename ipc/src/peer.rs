@@ -14,7 +14,7 @@
 use std::time::Instant;
 
 use crate::error::IpcError;
-use crate::services::{qos, Endpoint, PeerState, Role};
+use crate::services::{qos, Endpoint, Event, PeerState, Role};
 
 /// What one look concluded about a peer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -70,6 +70,8 @@ pub struct PeerWatch {
     seen: bool,
     finished: bool,
     next_look: Option<Instant>,
+    /// The role's FAILED event arrived (for messages only: events carry no sender).
+    failed_event: bool,
 }
 
 impl PeerWatch {
@@ -79,6 +81,7 @@ impl PeerWatch {
             seen: false,
             finished: false,
             next_look: None,
+            failed_event: false,
         }
     }
 
@@ -105,6 +108,29 @@ impl PeerWatch {
     /// Look at the next [`PeerWatch::poll`] whatever the period.
     pub fn look_now(&mut self) {
         self.next_look = None;
+    }
+
+    /// The events of a wake-up: the role's FAILED event or PEER_DIED makes the next
+    /// poll look at once (the FAILED event is remembered for [`PeerWatch::gone`]).
+    pub fn woke(&mut self, events: &[Event]) {
+        let failed = self.role.failed_event();
+        if events.iter().any(|e| Some(*e) == failed) {
+            self.failed_event = true;
+            self.look_now();
+        }
+        if events.contains(&Event::PeerDied) {
+            self.look_now();
+        }
+    }
+
+    /// How a lost peer went, for a message: "died", "exited", and whether its
+    /// FAILED event came first (it gave up and said so; an event carries no sender, so
+    /// this is only a hint).
+    pub fn gone(&self, l: Liveness) -> String {
+        match self.role.failed_event().filter(|_| self.failed_event) {
+            Some(e) => format!("{} after a {} event (it gave up)", l.verb(), e.name()),
+            None => l.verb().to_string(),
+        }
     }
 
     /// Look now.
@@ -183,5 +209,24 @@ mod tests {
         assert_eq!(t.look(&me).unwrap(), Liveness::Exited);
         t.reset();
         assert_eq!(t.look(&me).unwrap(), Liveness::NotYet);
+    }
+
+    /// A FAILED event of the watched role is named when the peer is found gone;
+    /// another role's is not.
+    #[test]
+    fn a_failed_event_before_the_exit_is_named() {
+        let mut w = PeerWatch::new(Role::Truth);
+        assert_eq!(w.gone(Liveness::Exited), "exited");
+        w.woke(&[Event::GuidanceFailed, Event::Stats]);
+        assert_eq!(w.gone(Liveness::Exited), "exited");
+        w.woke(&[Event::TruthFailed]);
+        assert_eq!(
+            w.gone(Liveness::Exited),
+            "exited after a TRUTH_FAILED event (it gave up)"
+        );
+        assert_eq!(
+            w.gone(Liveness::Died),
+            "died after a TRUTH_FAILED event (it gave up)"
+        );
     }
 }

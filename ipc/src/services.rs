@@ -565,6 +565,29 @@ impl Endpoint {
     }
 }
 
+impl Endpoint {
+    /// The live nodes of `role` in this run, each as `name (pid N)` (for messages).
+    pub fn peer_names(&self, role: Role) -> Result<Vec<String>, IpcError> {
+        let name = node_name(&self.run, role);
+        let prefix = format!("{name}/");
+        let mut out = Vec::new();
+        Node::<Svc>::list(Config::global_config(), |s| {
+            if let NodeState::Alive(v) = s {
+                if let Some(d) = v.details().as_ref() {
+                    let n = d.name().as_str();
+                    if n == name || n.starts_with(&prefix) {
+                        out.push(format!("{n} (pid {})", d.process_id()));
+                    }
+                }
+            }
+            CallbackProgression::Continue
+        })
+        .map_err(|cause| IpcError::NodeList { cause })?;
+        out.sort();
+        Ok(out)
+    }
+}
+
 /// The run's wake-up channel for one process.
 pub struct Events {
     notifier: Notifier<Svc>,

@@ -75,7 +75,7 @@ pub fn wait_for_plan(
                 format!(
                     "klguard-guidance of run {} {} before publishing the plan",
                     ep.run,
-                    l.verb()
+                    guidance.gone(l)
                 ),
             ));
         }
@@ -93,12 +93,7 @@ pub fn wait_for_plan(
             ));
         }
         let woke = events.wait((timeout - elapsed).min(qos::LIVENESS_PERIOD))?;
-        if woke
-            .iter()
-            .any(|e| matches!(e, Event::GuidanceFailed | Event::PeerDied))
-        {
-            guidance.look_now();
-        }
+        guidance.woke(&woke);
     }
 }
 
@@ -171,8 +166,8 @@ pub fn wait_for_run_over(
                 return Ok(RunEnd::Over);
             }
             let what = match l {
-                Liveness::Died => "died",
-                _ => "is gone (killed or exited)",
+                Liveness::Died => monitor.gone(l),
+                _ => format!("is gone (killed or {})", monitor.gone(l)),
             };
             return Err(Failure::new(
                 ExitStatus::PeerDied,
@@ -184,12 +179,7 @@ pub fn wait_for_run_over(
             return Ok(RunEnd::TimedOut);
         }
         let woke = events.wait((timeout - elapsed).min(qos::LIVENESS_PERIOD))?;
-        if woke
-            .iter()
-            .any(|e| matches!(e, Event::MonitorFailed | Event::PeerDied))
-        {
-            monitor.look_now();
-        }
+        monitor.woke(&woke);
         on_wake(&woke)?;
     }
 }

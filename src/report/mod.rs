@@ -39,6 +39,10 @@ pub struct PlanSummary {
 /// A message the monitor refused, counted in the report.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Rejection {
+    /// The kind of message: "statistics message", "snapshot" or "end marker" (empty
+    /// in reports written before the kind was recorded).
+    #[serde(default)]
+    pub message: String,
     /// Node index the message claimed (None when unreadable).
     pub k: Option<u64>,
     /// The field that was wrong.
