@@ -79,6 +79,21 @@ pub enum IpcError {
         service: String,
         cause: EventOpenOrCreateError,
     },
+    /// The service exists with settings other than the contract's (created by a
+    /// program that does not follow it): which, with the values found.
+    #[error("open service {service}: {found} ({cause:?})")]
+    IncompatiblePublishSubscribe {
+        service: String,
+        found: crate::settings::Found,
+        cause: PublishSubscribeOpenOrCreateError,
+    },
+    /// The event service exists with settings other than the contract's.
+    #[error("open service {service}: {found} ({cause:?})")]
+    IncompatibleEvent {
+        service: String,
+        found: crate::settings::Found,
+        cause: EventOpenOrCreateError,
+    },
     #[error("create service {service}: {cause:?}")]
     EventCreate {
         service: String,

@@ -8,6 +8,8 @@
 //! - [`validate`]: the checks a consumer runs before believing a message;
 //! - [`services`]: service and node names, the typed [`Event`]s, QoS, and
 //!   [`Endpoint`], through which every klguard process opens its ports;
+//! - [`settings`]: what the contract fixes about each service, and how an existing
+//!   service differs from it (named when an open fails);
 //! - [`claim`]: one live process per role and run id;
 //! - [`peer`]: is a named peer there, finished, gone early or dead;
 //! - [`assemble`]: the stream assembler (ordering, duplicates, restarts, who may end
@@ -35,6 +37,7 @@ pub mod produce;
 pub mod runid;
 pub mod services;
 pub mod session;
+pub mod settings;
 pub mod validate;
 
 pub use error::{ContractError, IpcError};

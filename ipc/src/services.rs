@@ -29,6 +29,8 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::{BackpressureAction, BackpressureInfo};
 use iceoryx2::prelude::*;
+use iceoryx2::service::builder::event::EventOpenOrCreateError;
+use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError;
 use iceoryx2::service::port_factory::{event as ev_factory, publish_subscribe as ps_factory};
 
 use crate::error::IpcError;
@@ -37,6 +39,7 @@ use crate::messages::{
     SnapshotPoint, Verdict, MAX_SNAPSHOTS,
 };
 use crate::runid::RunId;
+use crate::settings::{self, EventSpec, PubSubSpec, TypeSpec};
 
 /// The iceoryx2 service variant every klguard process uses (inter-process, shared
 /// memory, ports confined to the thread that made them).
@@ -234,6 +237,92 @@ pub mod qos {
     pub const REANNOUNCE: Duration = Duration::from_millis(500);
 }
 
+/// The contract's settings of every service, from which each is opened (and against
+/// which an existing one is compared when an open fails).
+pub mod spec {
+    use super::*;
+
+    fn pubsub(
+        payload: TypeSpec,
+        user_header: TypeSpec,
+        depth: usize,
+        safe_overflow: bool,
+    ) -> PubSubSpec {
+        PubSubSpec {
+            payload,
+            user_header,
+            history: depth,
+            buffer: depth,
+            safe_overflow,
+            max_publishers: qos::MAX_PUBLISHERS,
+            max_subscribers: qos::MAX_SUBSCRIBERS,
+            max_nodes: qos::MAX_NODES,
+        }
+    }
+
+    /// `plan`: one sample, the latest replaces the one before.
+    pub fn plan() -> PubSubSpec {
+        PubSubSpec {
+            buffer: qos::PLAN_BUFFER,
+            ..pubsub(
+                TypeSpec::slice_of::<PlanNode>(),
+                TypeSpec::of::<PlanHeader>(),
+                qos::PLAN_HISTORY,
+                true,
+            )
+        }
+    }
+
+    /// A stream of `T` without a user header, `depth` deep.
+    pub fn stream<T: ZeroCopySend>(depth: usize, safe_overflow: bool) -> PubSubSpec {
+        pubsub(
+            TypeSpec::of::<T>(),
+            TypeSpec::of::<()>(),
+            depth,
+            safe_overflow,
+        )
+    }
+
+    pub fn stats() -> PubSubSpec {
+        stream::<NodeStats>(qos::STREAM_DEPTH, false)
+    }
+    pub fn end() -> PubSubSpec {
+        stream::<EndOfStream>(qos::END_DEPTH, false)
+    }
+    pub fn verdict() -> PubSubSpec {
+        stream::<Verdict>(qos::STREAM_DEPTH, false)
+    }
+    /// `control`: the oldest is replaced when full.
+    pub fn control() -> PubSubSpec {
+        stream::<Control>(qos::CONTROL_DEPTH, true)
+    }
+
+    /// `snapshot`: a slice of positions per sample.
+    pub fn snapshot() -> PubSubSpec {
+        pubsub(
+            TypeSpec::slice_of::<SnapshotPoint>(),
+            TypeSpec::of::<SnapshotHeader>(),
+            qos::SNAPSHOT_DEPTH,
+            false,
+        )
+    }
+
+    /// `events`: no notifier created or dropped events, no deadline; PEER_DIED when
+    /// a dead notifier is cleaned up.
+    pub fn events() -> EventSpec {
+        EventSpec {
+            event_id_max: Event::MAX,
+            max_notifiers: qos::MAX_NOTIFIERS,
+            max_listeners: qos::MAX_LISTENERS,
+            max_nodes: qos::MAX_NODES,
+            notifier_created: None,
+            notifier_dropped: None,
+            notifier_dead: Some(Event::PeerDied as usize),
+            deadline: None,
+        }
+    }
+}
+
 /// What `Node::list` says about the nodes of one role in this run.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct PeerState {
@@ -306,85 +395,96 @@ impl Endpoint {
         ServiceName::new(&s).map_err(|cause| IpcError::ServiceName { name: s, cause })
     }
 
+    /// An open failure of the publish-subscribe service `leaf`: with the settings
+    /// in which it differs from `spec` when it exists.
+    fn pubsub_error(
+        &self,
+        leaf: &str,
+        spec: &PubSubSpec,
+        cause: PublishSubscribeOpenOrCreateError,
+    ) -> IpcError {
+        let service = self.service(leaf);
+        match settings::inspect_pubsub(&service, spec).filter(|f| !f.differences.is_empty()) {
+            Some(found) => IpcError::IncompatiblePublishSubscribe {
+                service,
+                found,
+                cause,
+            },
+            None => IpcError::PublishSubscribe { service, cause },
+        }
+    }
+
     /// `plan`: one sample = the whole plan (header + node slice), history 1.
     pub fn plan_service(
         &self,
     ) -> Result<ps_factory::PortFactory<Svc, [PlanNode], PlanHeader>, IpcError> {
+        let spec = spec::plan();
         self.node
             .service_builder(&self.iox_name(leaf::PLAN)?)
             .publish_subscribe::<[PlanNode]>()
             .user_header::<PlanHeader>()
-            .history_size(qos::PLAN_HISTORY)
-            .subscriber_max_buffer_size(qos::PLAN_BUFFER)
-            .enable_safe_overflow(true)
-            .max_publishers(qos::MAX_PUBLISHERS)
-            .max_subscribers(qos::MAX_SUBSCRIBERS)
-            .max_nodes(qos::MAX_NODES)
+            .history_size(spec.history)
+            .subscriber_max_buffer_size(spec.buffer)
+            .enable_safe_overflow(spec.safe_overflow)
+            .max_publishers(spec.max_publishers)
+            .max_subscribers(spec.max_subscribers)
+            .max_nodes(spec.max_nodes)
             .open_or_create()
-            .map_err(|cause| IpcError::PublishSubscribe {
-                service: self.service(leaf::PLAN),
-                cause,
-            })
+            .map_err(|cause| self.pubsub_error(leaf::PLAN, &spec, cause))
     }
 
     fn stream_service<T: core::fmt::Debug + ZeroCopySend>(
         &self,
         leaf: &str,
-        depth: usize,
-        safe_overflow: bool,
+        spec: PubSubSpec,
     ) -> Result<ps_factory::PortFactory<Svc, T, ()>, IpcError> {
         self.node
             .service_builder(&self.iox_name(leaf)?)
             .publish_subscribe::<T>()
-            .history_size(depth)
-            .subscriber_max_buffer_size(depth)
-            .enable_safe_overflow(safe_overflow)
-            .max_publishers(qos::MAX_PUBLISHERS)
-            .max_subscribers(qos::MAX_SUBSCRIBERS)
-            .max_nodes(qos::MAX_NODES)
+            .history_size(spec.history)
+            .subscriber_max_buffer_size(spec.buffer)
+            .enable_safe_overflow(spec.safe_overflow)
+            .max_publishers(spec.max_publishers)
+            .max_subscribers(spec.max_subscribers)
+            .max_nodes(spec.max_nodes)
             .open_or_create()
-            .map_err(|cause| IpcError::PublishSubscribe {
-                service: self.service(leaf),
-                cause,
-            })
+            .map_err(|cause| self.pubsub_error(leaf, &spec, cause))
     }
 
     pub fn stats_service(&self) -> Result<ps_factory::PortFactory<Svc, NodeStats, ()>, IpcError> {
-        self.stream_service(leaf::STATS, qos::STREAM_DEPTH, false)
+        self.stream_service(leaf::STATS, spec::stats())
     }
 
     pub fn end_service(&self) -> Result<ps_factory::PortFactory<Svc, EndOfStream, ()>, IpcError> {
-        self.stream_service(leaf::END, qos::END_DEPTH, false)
+        self.stream_service(leaf::END, spec::end())
     }
 
     pub fn verdict_service(&self) -> Result<ps_factory::PortFactory<Svc, Verdict, ()>, IpcError> {
-        self.stream_service(leaf::VERDICT, qos::STREAM_DEPTH, false)
+        self.stream_service(leaf::VERDICT, spec::verdict())
     }
 
     /// `control`: decisions others act on (RUN_OVER), history kept for late joiners.
     pub fn control_service(&self) -> Result<ps_factory::PortFactory<Svc, Control, ()>, IpcError> {
-        self.stream_service(leaf::CONTROL, qos::CONTROL_DEPTH, true)
+        self.stream_service(leaf::CONTROL, spec::control())
     }
 
     /// `snapshot`: particle positions at a few nodes, one sample per node.
     pub fn snapshot_service(
         &self,
     ) -> Result<ps_factory::PortFactory<Svc, [SnapshotPoint], SnapshotHeader>, IpcError> {
+        let spec = spec::snapshot();
         self.node
             .service_builder(&self.iox_name(leaf::SNAPSHOT)?)
             .publish_subscribe::<[SnapshotPoint]>()
             .user_header::<SnapshotHeader>()
-            .history_size(qos::SNAPSHOT_DEPTH)
-            .subscriber_max_buffer_size(qos::SNAPSHOT_DEPTH)
-            .enable_safe_overflow(false)
-            .max_publishers(qos::MAX_PUBLISHERS)
-            .max_subscribers(qos::MAX_SUBSCRIBERS)
-            .max_nodes(qos::MAX_NODES)
+            .history_size(spec.history)
+            .subscriber_max_buffer_size(spec.buffer)
+            .enable_safe_overflow(spec.safe_overflow)
+            .max_publishers(spec.max_publishers)
+            .max_subscribers(spec.max_subscribers)
+            .max_nodes(spec.max_nodes)
             .open_or_create()
-            .map_err(|cause| IpcError::PublishSubscribe {
-                service: self.service(leaf::SNAPSHOT),
-                cause,
-            })
+            .map_err(|cause| self.pubsub_error(leaf::SNAPSHOT, &spec, cause))
     }
 
     /// The snapshot publisher, sized for `cap` points per snapshot.
@@ -416,6 +516,8 @@ impl Endpoint {
 
     /// `events`: the wake-up channel. A dead notifier's cleanup emits PEER_DIED.
     pub fn events_service(&self) -> Result<ev_factory::PortFactory<Svc>, IpcError> {
+        // The builder below sets what spec::events() says (no created or dropped
+        // events, no deadline, PEER_DIED for a dead notifier).
         self.node
             .service_builder(&self.iox_name(leaf::EVENTS)?)
             .event()
@@ -426,10 +528,19 @@ impl Endpoint {
             .notifier_dead_event(Event::PeerDied.into())
             .disable_notifier_created_event()
             .disable_notifier_dropped_event()
+            .disable_deadline()
             .open_or_create()
-            .map_err(|cause| IpcError::Event {
-                service: self.service(leaf::EVENTS),
-                cause,
+            .map_err(|cause: EventOpenOrCreateError| {
+                let service = self.service(leaf::EVENTS);
+                let found = settings::inspect_event(&service, &spec::events());
+                match found.filter(|f| !f.differences.is_empty()) {
+                    Some(found) => IpcError::IncompatibleEvent {
+                        service,
+                        found,
+                        cause,
+                    },
+                    None => IpcError::Event { service, cause },
+                }
             })
     }
 
@@ -742,6 +853,116 @@ mod tests {
         assert_eq!(ks, (0..200).collect::<Vec<_>>());
     }
 
+    /// Every service as the endpoint creates it has exactly the settings of its spec
+    /// (the spec is what an open failure is compared with).
+    #[test]
+    fn services_are_created_with_their_specs() {
+        let run = unique_run("spec");
+        let ep = Endpoint::new(&run, Role::Monitor).unwrap();
+        let _f = (
+            ep.plan_service().unwrap(),
+            ep.stats_service().unwrap(),
+            ep.end_service().unwrap(),
+            ep.verdict_service().unwrap(),
+            ep.control_service().unwrap(),
+            ep.snapshot_service().unwrap(),
+            ep.events_service().unwrap(),
+        );
+        for (l, s) in [
+            (leaf::PLAN, spec::plan()),
+            (leaf::STATS, spec::stats()),
+            (leaf::END, spec::end()),
+            (leaf::VERDICT, spec::verdict()),
+            (leaf::CONTROL, spec::control()),
+            (leaf::SNAPSHOT, spec::snapshot()),
+        ] {
+            let found = settings::inspect_pubsub(&ep.service(l), &s).expect(l);
+            assert_eq!(found.differences, Vec::<String>::new(), "{l}");
+            assert_eq!(found.users.len(), 1, "{l}: {:?}", found.users);
+            assert!(found.users[0].starts_with(&format!("klguard/{run}/monitor (pid ")));
+        }
+        let found = settings::inspect_event(&ep.service(leaf::EVENTS), &spec::events()).unwrap();
+        assert_eq!(found.differences, Vec::<String>::new());
+    }
+
+    /// A stats service created by another program with a history of 16: the contract's
+    /// open fails naming the settings, the values found and the contract's, and who has
+    /// the service open.
+    #[test]
+    fn a_service_created_with_other_settings_is_named_setting_by_setting() {
+        let run = unique_run("qos");
+        let foreign = Endpoint::new(&run, Role::Truth).unwrap();
+        let name = ServiceName::new(&service_name(&run, leaf::STATS)).unwrap();
+        let _theirs = foreign
+            .node()
+            .service_builder(&name)
+            .publish_subscribe::<NodeStats>()
+            .history_size(16)
+            .subscriber_max_buffer_size(16)
+            .enable_safe_overflow(false)
+            .max_publishers(qos::MAX_PUBLISHERS)
+            .max_subscribers(qos::MAX_SUBSCRIBERS)
+            .max_nodes(qos::MAX_NODES)
+            .create()
+            .unwrap();
+        let ours = Endpoint::new(&run, Role::Monitor).unwrap();
+        let e = ours.stats_subscriber().map(|_| ()).unwrap_err();
+        let IpcError::IncompatiblePublishSubscribe { found, cause, .. } = &e else {
+            panic!("not named as incompatible: {e}")
+        };
+        assert_eq!(
+            found.differences,
+            [
+                "history size 16 (the contract's: 1024)",
+                "subscriber max buffer size 16 (the contract's: 1024)"
+            ]
+        );
+        assert!(
+            matches!(
+                cause,
+                PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(_)
+            ),
+            "{cause:?}"
+        );
+        let text = e.to_string();
+        assert!(
+            text.contains(&format!("open in klguard/{run}/truth (pid ")),
+            "{text}"
+        );
+        assert!(
+            text.contains("DoesNotSupportRequestedMinBufferSize"),
+            "{text}"
+        );
+
+        // An event service with a notifier created event and a deadline.
+        let ev = ServiceName::new(&service_name(&run, leaf::EVENTS)).unwrap();
+        let _theirs = foreign
+            .node()
+            .service_builder(&ev)
+            .event()
+            .event_id_max_value(Event::MAX)
+            .max_notifiers(qos::MAX_NOTIFIERS)
+            .max_listeners(qos::MAX_LISTENERS)
+            .max_nodes(qos::MAX_NODES)
+            .notifier_dead_event(Event::PeerDied.into())
+            .notifier_created_event(EventId::new(12))
+            .disable_notifier_dropped_event()
+            .deadline(Duration::from_secs(1))
+            .create()
+            .unwrap();
+        let e = ours.events().map(|_| ()).unwrap_err();
+        let IpcError::IncompatibleEvent { found, .. } = &e else {
+            panic!("not named as incompatible: {e}")
+        };
+        assert_eq!(
+            found.differences,
+            [
+                "notifier created event 12 (the contract's: unset)",
+                "deadline 1s (the contract's: unset)"
+            ]
+        );
+    }
+
     /// A peer built against another layout version cannot even open the service:
     /// iceoryx2 compares the type name (same size and alignment here).
     #[test]
@@ -771,9 +992,7 @@ mod tests {
             .max_subscribers(qos::MAX_SUBSCRIBERS)
             .max_nodes(qos::MAX_NODES)
             .open_or_create();
-        use iceoryx2::service::builder::publish_subscribe::{
-            PublishSubscribeOpenError, PublishSubscribeOpenOrCreateError,
-        };
+        use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError;
         assert!(
             matches!(
                 theirs,
@@ -785,6 +1004,16 @@ mod tests {
             ),
             "a peer of another layout version connected: {:?}",
             theirs.map(|_| ())
+        );
+        // Seen from the other side: the contract's opener names both type names.
+        let mut spec = spec::stats();
+        spec.payload.name = "klguard::NodeStats::v3";
+        let found = settings::inspect_pubsub(&service_name(&run, leaf::STATS), &spec).unwrap();
+        assert_eq!(
+            found.differences,
+            [
+                r#"payload type name "klguard::NodeStats::v2" (the contract's: "klguard::NodeStats::v3")"#
+            ]
         );
     }
 }
