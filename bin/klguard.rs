@@ -1,7 +1,8 @@
 //! klguard: the launcher. `klguard run` claims the run id, starts klguard-guidance,
-//! klguard-truth and klguard-monitor as separate processes on it with a fresh run
-//! token, relays their logs, and exits non-zero naming the process that failed (the
-//! rule is `klguard_ipc::exit`); `klguard plan` only plans (no IPC); `klguard report
+//! klguard-truth (or the user's simulator, `--truth-cmd`: `klguard_cli::truth_cmd`)
+//! and klguard-monitor as separate processes on it with a fresh run token, relays
+//! their logs, and exits non-zero naming the process that failed (the rule is
+//! `klguard_ipc::exit`); `klguard plan` only plans (no IPC); `klguard report
 //! DIR` redraws a finished run's figures.
 //!
 //! The live view (progress bars on a terminal, plain lines otherwise, the monitor's
@@ -13,7 +14,8 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
-use clap::{Parser, Subcommand};
+use clap::{Args, Parser, Subcommand};
+use klguard_cli::truth_cmd::{self, TruthCommand};
 use klguard_cli::{live, log};
 use klguard_ipc::launch::{self, ChildSpec};
 use klguard_ipc::{exit, Endpoint, ExitStatus, Failure, Role, RunId, RunToken};
@@ -31,29 +33,7 @@ struct Cli {
 #[derive(Subcommand, Debug)]
 enum Cmd {
     /// Plan, simulate and monitor a scenario: three processes over iceoryx2.
-    Run {
-        /// Scenario file (TOML).
-        #[arg(long)]
-        scenario: PathBuf,
-        /// Output directory (plan.json, plan.bin, report.json).
-        #[arg(long)]
-        out: PathBuf,
-        /// Monte Carlo particles (default: the scenario's).
-        #[arg(long)]
-        particles: Option<u64>,
-        /// Monte Carlo seed (default: the scenario's).
-        #[arg(long)]
-        seed: Option<u64>,
-        /// Truth simulator threads (default: all cores).
-        #[arg(long)]
-        threads: Option<usize>,
-        /// Run id (default: generated from the scenario name, pid and time).
-        #[arg(long, value_parser = klguard_cli::run_id)]
-        run_id: Option<RunId>,
-        /// Kill everything and fail after this long, seconds.
-        #[arg(long, default_value = "300", value_parser = klguard_cli::seconds)]
-        timeout: Duration,
-    },
+    Run(RunArgs),
     /// Only plan: write DIR/plan.json and DIR/plan.bin (no processes, no IPC).
     Plan {
         #[arg(long)]
@@ -88,16 +68,39 @@ fn main() {
             log!("figures redrawn in {}", dir.join("figures").display());
             Ok(())
         }
-        Cmd::Run {
-            scenario,
-            out,
-            particles,
-            seed,
-            threads,
-            run_id,
-            timeout,
-        } => run(&scenario, &out, particles, seed, threads, run_id, timeout),
+        Cmd::Run(args) => run(&args),
     })
+}
+
+#[derive(Args, Debug)]
+struct RunArgs {
+    /// Scenario file (TOML).
+    #[arg(long)]
+    scenario: PathBuf,
+    /// Output directory (plan.json, plan.bin, report.json).
+    #[arg(long)]
+    out: PathBuf,
+    /// Monte Carlo particles (default: the scenario's).
+    #[arg(long)]
+    particles: Option<u64>,
+    /// Monte Carlo seed (default: the scenario's).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Truth simulator threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Run id (default: generated from the scenario name, pid and time).
+    #[arg(long, value_parser = klguard_cli::run_id)]
+    run_id: Option<RunId>,
+    /// Kill everything and fail after this long, seconds.
+    #[arg(long, default_value = "300", value_parser = klguard_cli::seconds)]
+    timeout: Duration,
+    /// Start this truth simulator instead of klguard-truth: a command line, split as a
+    /// shell would but run without one; $KLGUARD_RUN_ID, $KLGUARD_RUN_TOKEN,
+    /// $KLGUARD_SCENARIO and $KLGUARD_OUT in it are replaced by the run's values (they
+    /// are in its environment too).
+    #[arg(long, value_name = "COMMAND", value_parser = TruthCommand::parse, conflicts_with = "threads")]
+    truth_cmd: Option<TruthCommand>,
 }
 
 /// A sibling executable of this one (the binaries are installed side by side).
@@ -117,21 +120,48 @@ fn sibling(name: &str) -> Result<PathBuf> {
     Ok(p)
 }
 
-fn run(
-    scenario_path: &Path,
+/// The truth simulator of `--truth-cmd`, ready to start (its program found).
+fn foreign_truth(
+    cmd: &TruthCommand,
+    run: &RunId,
+    token: &str,
+    scenario: &Path,
     out: &Path,
-    particles: Option<u64>,
-    seed: Option<u64>,
-    threads: Option<usize>,
-    run_id: Option<RunId>,
-    timeout: Duration,
-) -> Result<()> {
+) -> Result<ChildSpec> {
+    let values = truth_cmd::Values {
+        run_id: run.to_string(),
+        run_token: token.to_string(),
+        scenario: std::path::absolute(scenario)?,
+        out: std::path::absolute(out)?,
+    };
+    let spec = cmd
+        .child(&values)
+        .map_err(|e| Failure::new(ExitStatus::Usage, format!("--truth-cmd: {e}")))?;
+    log!(
+        "truth simulator: `{}` (as {}, program {}), in place of klguard-truth",
+        cmd.text(),
+        truth_cmd::NAME,
+        spec.program.display()
+    );
+    Ok(spec)
+}
+
+fn run(args: &RunArgs) -> Result<()> {
+    let (scenario_path, out, timeout) = (&args.scenario, &args.out, args.timeout);
     let scenario = klguard_cli::read_scenario(scenario_path)?;
-    let run = run_id.unwrap_or_else(|| RunId::generate(&scenario.name));
+    let run = args
+        .run_id
+        .clone()
+        .unwrap_or_else(|| RunId::generate(&scenario.name));
+    let token = RunToken::generate().to_string();
+    // A simulator of the user's is found before anything is claimed or started.
+    let foreign_truth = match &args.truth_cmd {
+        Some(cmd) => Some(foreign_truth(cmd, &run, &token, scenario_path, out)?),
+        None => None,
+    };
     // The run id is ours for the run's life, or the run does not start.
     let ep = Endpoint::new(&run, Role::Launcher)?;
     let _claim = ep.claim().map_err(Failure::from)?;
-    let token = RunToken::generate().to_string();
     std::fs::create_dir_all(out).with_context(|| format!("create {}", out.display()))?;
     let started = Instant::now();
     log!(
@@ -156,14 +186,14 @@ fn run(
         "--out".into(),
         out_arg.clone(),
     ]);
-    if let Some(p) = particles {
+    if let Some(p) = args.particles {
         guidance.extend(["--particles".into(), p.to_string()]);
     }
-    if let Some(s) = seed {
+    if let Some(s) = args.seed {
         guidance.extend(["--seed".into(), s.to_string()]);
     }
     let mut truth: Vec<String> = ident.to_vec();
-    if let Some(t) = threads {
+    if let Some(t) = args.threads {
         truth.extend(["--threads".into(), t.to_string()]);
     }
     let mut monitor: Vec<String> = ident.to_vec();
@@ -174,6 +204,9 @@ fn run(
         ("klguard-guidance", Role::Guidance, guidance),
         ("klguard-truth", Role::Truth, truth),
     ] {
+        if role == Role::Truth && foreign_truth.is_some() {
+            continue;
+        }
         let env = vec![(klguard_cli::PROGRESS_ENV.to_string(), "1".to_string())];
         let program = sibling(name)?;
         specs.push(ChildSpec {
@@ -184,6 +217,7 @@ fn run(
             env,
         });
     }
+    specs.extend(foreign_truth);
 
     let view = live::View::detect();
     let done = launch::supervise(specs, timeout, |spec| Box::new(view.relay(spec.name)))?;

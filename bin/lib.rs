@@ -1,6 +1,7 @@
 //! What the four klguard binaries share, compiled once: the log prefix, the lines a
 //! child writes for the launcher's live view, the way a main body ends (its exit
-//! status), atomic file output, command-line value parsers, and the planning call.
+//! status), atomic file output, command-line value parsers, the planning call, and
+//! the launcher's `--truth-cmd` ([`truth_cmd`]).
 //! The rules of the contract live in `klguard_ipc`, the mathematics in `klguard`.
 
 use std::io::Write;
@@ -12,6 +13,7 @@ use anyhow::Context as _;
 use klguard_ipc::{ExitStatus, Failure};
 
 pub mod live;
+pub mod truth_cmd;
 
 static PROCESS: OnceLock<&'static str> = OnceLock::new();
 

@@ -615,12 +615,24 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
         prog=PROG, description="Python Monte Carlo truth simulator for a klguard run"
     )
-    ap.add_argument("--run-id", required=True, type=_run_id, help="run id shared by the processes of this run")
+    # Started by `klguard run --truth-cmd`, the run id and token are in the environment.
+    env_run_id = os.environ.get("KLGUARD_RUN_ID")
+    env_token = os.environ.get("KLGUARD_RUN_TOKEN")
+    ap.add_argument(
+        "--run-id",
+        required=env_run_id is None,
+        default=_run_id(env_run_id) if env_run_id else None,
+        type=_run_id,
+        help="run id shared by the processes of this run (default: $KLGUARD_RUN_ID)",
+    )
     ap.add_argument(
         "--particles", type=_positive_int(kc.MIN_COUNT), help="particles (default: the plan's suggestion)"
     )
     ap.add_argument(
-        "--run-token", type=_run_token, help="this launch's run token, hex (default: the plan's)"
+        "--run-token",
+        type=_run_token,
+        default=_run_token(env_token) if env_token else None,
+        help="this launch's run token, hex (default: $KLGUARD_RUN_TOKEN, else the plan's)",
     )
     ap.add_argument("--seed", type=_positive_int(0), help="seed (default: the plan's suggestion)")
     ap.add_argument("--substeps", type=_positive_int(1), help="RK4 steps per interval (default: the plan's)")
