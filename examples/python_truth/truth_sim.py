@@ -451,10 +451,12 @@ def linger(ep: kc.Endpoint, events: kc.Events, control, token: int, publishers, 
         alive, dead = ep.peer_state(kc.ROLE_MONITOR)
         if alive > 0:
             monitor_seen = True
-        elif dead > 0:
-            raise Failure(EXIT_PEER_DIED, "klguard-monitor died before announcing the end of the run")
-        elif monitor_seen:
-            return
+        elif dead > 0 or monitor_seen:
+            # The announcement precedes the monitor's exit: look once more.
+            if run_over(control, ep.run_bytes, token):
+                return
+            what = "died" if dead > 0 else "is gone (killed or exited)"
+            raise Failure(EXIT_PEER_DIED, f"klguard-monitor {what} before announcing the end of the run")
         elapsed = time.monotonic() - start
         if elapsed >= timeout_s:
             log(
