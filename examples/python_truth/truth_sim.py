@@ -214,7 +214,11 @@ def wait_for_plan(ep: kc.Endpoint, events: kc.Events, sub, timeout_s: float, tok
             finally:
                 sample.delete()
             if plan is not None:
-                log(f"plan received after {time.monotonic() - start:.3f} s: {plan.n} nodes")
+                given = " (the one given)" if token is not None else ""
+                log(
+                    f"plan received after {time.monotonic() - start:.3f} s: {plan.n} nodes, "
+                    f"run token {plan.header.run_token:016x}{given}"
+                )
                 return plan
         now = time.monotonic()
         if now - last_announce >= kc.Qos.REANNOUNCE_S:

@@ -6,10 +6,13 @@
 //! `cargo test --release --test suite -- peers::` runs one domain.
 
 mod harness;
+mod layouts;
 mod peer;
 mod python;
 mod support;
 
+mod c_header;
+mod external;
 mod identity;
 mod isolation;
 mod messages;
