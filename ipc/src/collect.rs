@@ -341,13 +341,18 @@ impl Refusals {
             return None;
         }
         let kinds: Vec<String> = self.by_kind.iter().map(|(m, n)| count_of(*n, *m)).collect();
-        let mut fields: Vec<(&(Message, String), &(u64, Rejection))> =
-            self.by_field.iter().collect();
-        fields.sort_by(|a, b| b.1 .0.cmp(&a.1 .0));
+        // (count, field, first refusal), the most frequent first (stable: a tie keeps
+        // the order by kind and field).
+        let mut fields: Vec<(u64, &str, &Rejection)> = self
+            .by_field
+            .iter()
+            .map(|((_, f), (n, first))| (*n, f.as_str(), first))
+            .collect();
+        fields.sort_by_key(|f| std::cmp::Reverse(f.0));
         let shown: Vec<String> = fields
             .iter()
             .take(3)
-            .map(|((_, f), (n, _))| format!("{n} for `{f}`"))
+            .map(|(n, f, _)| format!("{n} for `{f}`"))
             .collect();
         let more = if fields.len() > 3 { ", ..." } else { "" };
         Some(format!(
@@ -355,7 +360,7 @@ impl Refusals {
             kinds.join(" and "),
             if self.total() == 1 { "was" } else { "were" },
             shown.join(", "),
-            fields[0].1 .1
+            fields[0].2
         ))
     }
 }
