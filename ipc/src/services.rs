@@ -323,6 +323,22 @@ pub mod spec {
     }
 }
 
+/// A publish-subscribe builder with the QoS of `spec` (its types are the builder's).
+fn with_spec<P, H>(b: PubSubBuilder<P, H>, spec: &PubSubSpec) -> PubSubBuilder<P, H>
+where
+    P: core::fmt::Debug + IceoryxSend + ?Sized,
+    H: core::fmt::Debug + ZeroCopySend,
+{
+    b.history_size(spec.history)
+        .subscriber_max_buffer_size(spec.buffer)
+        .enable_safe_overflow(spec.safe_overflow)
+        .max_publishers(spec.max_publishers)
+        .max_subscribers(spec.max_subscribers)
+        .max_nodes(spec.max_nodes)
+}
+
+type PubSubBuilder<P, H> = iceoryx2::service::builder::publish_subscribe::Builder<P, H, Svc>;
+
 /// What `Node::list` says about the nodes of one role in this run.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct PeerState {
@@ -419,16 +435,12 @@ impl Endpoint {
         &self,
     ) -> Result<ps_factory::PortFactory<Svc, [PlanNode], PlanHeader>, IpcError> {
         let spec = spec::plan();
-        self.node
+        let b = self
+            .node
             .service_builder(&self.iox_name(leaf::PLAN)?)
             .publish_subscribe::<[PlanNode]>()
-            .user_header::<PlanHeader>()
-            .history_size(spec.history)
-            .subscriber_max_buffer_size(spec.buffer)
-            .enable_safe_overflow(spec.safe_overflow)
-            .max_publishers(spec.max_publishers)
-            .max_subscribers(spec.max_subscribers)
-            .max_nodes(spec.max_nodes)
+            .user_header::<PlanHeader>();
+        with_spec(b, &spec)
             .open_or_create()
             .map_err(|cause| self.pubsub_error(leaf::PLAN, &spec, cause))
     }
@@ -438,15 +450,11 @@ impl Endpoint {
         leaf: &str,
         spec: PubSubSpec,
     ) -> Result<ps_factory::PortFactory<Svc, T, ()>, IpcError> {
-        self.node
+        let b = self
+            .node
             .service_builder(&self.iox_name(leaf)?)
-            .publish_subscribe::<T>()
-            .history_size(spec.history)
-            .subscriber_max_buffer_size(spec.buffer)
-            .enable_safe_overflow(spec.safe_overflow)
-            .max_publishers(spec.max_publishers)
-            .max_subscribers(spec.max_subscribers)
-            .max_nodes(spec.max_nodes)
+            .publish_subscribe::<T>();
+        with_spec(b, &spec)
             .open_or_create()
             .map_err(|cause| self.pubsub_error(leaf, &spec, cause))
     }
@@ -473,16 +481,12 @@ impl Endpoint {
         &self,
     ) -> Result<ps_factory::PortFactory<Svc, [SnapshotPoint], SnapshotHeader>, IpcError> {
         let spec = spec::snapshot();
-        self.node
+        let b = self
+            .node
             .service_builder(&self.iox_name(leaf::SNAPSHOT)?)
             .publish_subscribe::<[SnapshotPoint]>()
-            .user_header::<SnapshotHeader>()
-            .history_size(spec.history)
-            .subscriber_max_buffer_size(spec.buffer)
-            .enable_safe_overflow(spec.safe_overflow)
-            .max_publishers(spec.max_publishers)
-            .max_subscribers(spec.max_subscribers)
-            .max_nodes(spec.max_nodes)
+            .user_header::<SnapshotHeader>();
+        with_spec(b, &spec)
             .open_or_create()
             .map_err(|cause| self.pubsub_error(leaf::SNAPSHOT, &spec, cause))
     }

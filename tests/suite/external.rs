@@ -229,6 +229,16 @@ fn play_truth(tag: &str, stall: &str) -> Played {
     }
 }
 
+/// What the monitor's timeout says of the test playing a live truth simulator.
+fn still_alive(p: &Played) -> String {
+    format!(
+        "the truth simulator is still alive (klguard/{}/truth (pid {})) but sent nothing \
+         valid for",
+        p.rid,
+        std::process::id()
+    )
+}
+
 /// Wait until the monitor's stats subscriber exists (so that what is sent reaches it).
 fn wait_for_subscriber(p: &mut Played) {
     let service = p.ep.stats_service().unwrap();
@@ -281,15 +291,7 @@ fn statistics_of_another_launch_are_refused_in_one_line_and_the_timeout_says_so(
         ),
         "{e}"
     );
-    assert!(
-        e.contains(&format!(
-            "the truth simulator is still alive (klguard/{}/truth (pid {})) but sent nothing \
-             valid for",
-            p.rid,
-            std::process::id()
-        )),
-        "{e}"
-    );
+    assert!(e.contains(&still_alive(&p)), "{e}");
     let report = read_json(&p.dir.path().join("report.json"));
     let rejected = report["summary"]["rejected"].as_array().unwrap();
     assert_eq!(rejected.len(), 150);
@@ -305,15 +307,7 @@ fn a_silent_live_simulator_is_named_alive_at_the_timeout() {
     let st = p.h.wait_exit(p.m, Duration::from_secs(40));
     assert_eq!(st.code(), Some(EXIT_TIMEOUT), "{}", p.h.logs());
     let e = monitor_error(&p.h, p.m);
-    assert!(
-        e.contains(&format!(
-            "the truth simulator is still alive (klguard/{}/truth (pid {})) but sent nothing \
-             valid for",
-            p.rid,
-            std::process::id()
-        )),
-        "{e}"
-    );
+    assert!(e.contains(&still_alive(&p)), "{e}");
     assert!(!e.contains("rejected"), "{e}");
     assert!(!e.contains("ever appeared"), "{e}");
 }
