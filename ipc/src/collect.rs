@@ -81,7 +81,8 @@ pub trait Sink<V> {
 /// Wait before `Complete` for the end marker that follows the last node.
 const END_MARKER_WAIT: Duration = Duration::from_millis(200);
 
-/// Run the loop until the stream ends (see the module docs).
+/// Run the loop until the stream ends (see the module docs). End markers still held
+/// when it ends are decided last (a stray one is refused and counted).
 pub fn collect<V>(
     ep: &Endpoint,
     events: &Events,
@@ -92,6 +93,10 @@ pub fn collect<V>(
 ) -> Result<(), Failure> {
     let mut refusals = Refusals::default();
     let ending = collect_until_end(ep, events, ports, asm, limits, sink, &mut refusals);
+    asm.retry_deferred_ends();
+    for line in refusals.offer_new(asm.rejected()) {
+        sink.note(&line);
+    }
     for line in refusals.summary() {
         sink.note(&line);
     }
@@ -161,13 +166,18 @@ fn collect_until_end<V>(
             last_announce = Instant::now();
         }
         let mut gave_up = None;
+        // End markers held until these statistics were read, then the new ones.
+        let mut ends = asm.retry_deferred_ends();
         while let Some(s) = ports.end.receive().map_err(|cause| IpcError::Receive {
             service: ep.service(leaf::END),
             cause,
         })? {
             let e = *s.payload();
             drop(s);
-            if let EndOffer::Ended(end) = asm.offer_end(&e) {
+            ends.push(asm.offer_end(&e));
+        }
+        for offer in ends {
+            if let EndOffer::Ended(end) = offer {
                 if let Some(note) = end.note() {
                     sink.note(&note);
                 }

@@ -11,7 +11,7 @@ use klguard::units::Units;
 use klguard::verdict::{Flag, Verdict};
 
 use crate::error::ContractError;
-use crate::messages::{self as msg, fixed_text, flag_bits, text_of, MAX_GAMMAS};
+use crate::messages::{self as msg, fixed_text, text_of, MAX_GAMMAS};
 use crate::runid::RunIdentity;
 
 fn refuse(field: &str, reason: String) -> ContractError {
@@ -215,20 +215,6 @@ pub fn stats_from_message(m: &msg::NodeStats) -> NodeStats {
     }
 }
 
-/// The library's name of a flag (its report.json name).
-fn flag_name(f: Flag) -> String {
-    serde_json::to_value(f)
-        .ok()
-        .and_then(|v| v.as_str().map(str::to_string))
-        .unwrap_or_else(|| format!("{f:?}"))
-}
-
-/// The contract's bit of a library flag, found by name (the contract owns the bits;
-/// a flag the contract does not name has none).
-pub fn flag_bit(f: Flag) -> Option<u64> {
-    flag_bits::bit(&flag_name(f))
-}
-
 fn per_gamma(v: &[f64]) -> [f64; MAX_GAMMAS] {
     let mut a = [0.0; MAX_GAMMAS];
     for (o, x) in a.iter_mut().zip(v) {
@@ -247,33 +233,30 @@ pub fn verdict_to_message(run: &RunIdentity, v: &Verdict) -> msg::Verdict {
     m.k = v.k as u64;
     m.t = v.t_tu;
     m.gamma_count = v.kld_bound.len().min(MAX_GAMMAS) as u64;
-    m.flags = v
-        .flags
-        .iter()
-        .fold(0, |acc, f| acc | flag_bit(*f).unwrap_or(0));
+    m.flags = Flag::bits(&v.flags);
     m.kld_bound = per_gamma(&v.kld_bound);
     m.kld_bound_fine = per_gamma(&v.kld_bound_fine);
     m.kld_surrogate = v.kld_surrogate;
     m.kld_floor = v.kld_floor;
     m.kld_threshold = v.kld_threshold;
-    m.kld_nongaussian = f64::NAN;
-    m.kld_nongaussian_se = f64::NAN;
-    m.kld_truth_estimate = f64::NAN;
-    m.kld_truth_estimate_se = f64::NAN;
+    // Unavailable (no cloud, or a refused one) travels as NaN.
+    let or_nan = |x: Option<f64>| x.unwrap_or(f64::NAN);
+    m.kld_nongaussian = or_nan(v.kld_nongaussian);
+    m.kld_nongaussian_se = or_nan(v.kld_nongaussian_se);
+    m.kld_truth_estimate = or_nan(v.kld_truth_estimate);
+    m.kld_truth_estimate_se = or_nan(v.kld_truth_estimate_se);
     m.risk_nominal_halfspace = v.risk_nominal_halfspace;
     m.risk_nominal_ball = v.risk_nominal_ball;
     m.risk_surrogate_ball = v.risk_surrogate_ball;
     m.risk_empirical = v.risk_empirical;
     m.risk_empirical_ci = v.risk_empirical_ci;
     m.risk_bound_ball = per_gamma(&v.risk_bound_ball);
-    let lam: Vec<f64> = v
-        .lambda_star_ball
-        .iter()
-        .map(|l| l.unwrap_or(f64::INFINITY))
-        .collect();
-    m.lambda_star_ball = per_gamma(&lam);
+    // No finite minimizer (lambda* infinite) travels as +inf.
+    let lam =
+        |l: &[Option<f64>]| -> Vec<f64> { l.iter().map(|l| l.unwrap_or(f64::INFINITY)).collect() };
+    m.lambda_star_ball = per_gamma(&lam(&v.lambda_star_ball));
     m.risk_bound_halfspace = per_gamma(&v.risk_bound_halfspace);
-    m.lambda_star_halfspace = [f64::NAN; MAX_GAMMAS];
+    m.lambda_star_halfspace = per_gamma(&lam(&v.lambda_star_halfspace));
     m
 }
 
@@ -299,6 +282,7 @@ pub fn evaluation_refused(k: u64, e: &klguard::error::Error) -> ContractError {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::messages::flag_bits;
     use klguard::linalg::Mat36;
 
     use crate::runid::{RunId, RunToken};
@@ -392,46 +376,15 @@ mod tests {
         assert_eq!(stats_from_message(&m), st);
     }
 
-    /// Every flag of the library has the contract's bit of the same name.
+    /// The contract names every library flag with the library's bit, and nothing else.
     #[test]
     fn every_library_flag_has_its_contract_bit() {
-        let flags = [
-            (
-                Flag::SurrogateExceedsBound,
-                flag_bits::SURROGATE_EXCEEDS_BOUND,
-            ),
-            (
-                Flag::RobustBoundExceedsTolerance,
-                flag_bits::ROBUST_BOUND_EXCEEDS_TOLERANCE,
-            ),
-            (
-                Flag::NominalExceedsTolerance,
-                flag_bits::NOMINAL_EXCEEDS_TOLERANCE,
-            ),
-            (
-                Flag::SurrogateRiskExceedsNominal,
-                flag_bits::SURROGATE_RISK_EXCEEDS_NOMINAL,
-            ),
-            (
-                Flag::EmpiricalRiskExceedsNominal,
-                flag_bits::EMPIRICAL_RISK_EXCEEDS_NOMINAL,
-            ),
-            (
-                Flag::EmpiricalExceedsTolerance,
-                flag_bits::EMPIRICAL_EXCEEDS_TOLERANCE,
-            ),
-        ];
-        for (f, bit) in flags {
-            // An exhaustive match: a new library flag must be given its bit here.
-            match f {
-                Flag::SurrogateExceedsBound
-                | Flag::RobustBoundExceedsTolerance
-                | Flag::NominalExceedsTolerance
-                | Flag::SurrogateRiskExceedsNominal
-                | Flag::EmpiricalRiskExceedsNominal
-                | Flag::EmpiricalExceedsTolerance => {}
-            }
-            assert_eq!(flag_bit(f), Some(bit), "{f:?}");
+        for f in Flag::ALL {
+            assert_eq!(flag_bits::bit(f.name()), Some(f.bit()), "{f:?}");
+        }
+        assert_eq!(flag_bits::ALL.len(), Flag::ALL.len());
+        for (bit, name) in flag_bits::ALL {
+            assert_eq!(Flag::from_name(name).map(Flag::bit), Some(bit), "{name}");
         }
     }
 }

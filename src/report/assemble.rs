@@ -7,38 +7,7 @@ use std::collections::BTreeMap;
 use crate::report::{FigureData, PlanSummary, Rejection, Report, Snapshot, Summary};
 use crate::scenario::Scenario;
 use crate::steering::Plan;
-use crate::verdict::{Flag, Verdict};
-
-/// Every flag, in report order (report.json counts each, zeros included).
-pub const FLAGS: [Flag; 6] = [
-    Flag::SurrogateExceedsBound,
-    Flag::RobustBoundExceedsTolerance,
-    Flag::NominalExceedsTolerance,
-    Flag::SurrogateRiskExceedsNominal,
-    Flag::EmpiricalRiskExceedsNominal,
-    Flag::EmpiricalExceedsTolerance,
-];
-
-/// The flag's name as it appears in report.json.
-pub fn flag_name(f: Flag) -> String {
-    serde_json::to_value(f)
-        .ok()
-        .and_then(|v| v.as_str().map(str::to_string))
-        .unwrap_or_else(|| format!("{f:?}"))
-}
-
-/// Count of every flag over the nodes (zeros included, for a stable schema).
-pub fn flag_counts(nodes: &[Verdict]) -> BTreeMap<String, usize> {
-    FLAGS
-        .iter()
-        .map(|&f| {
-            (
-                flag_name(f),
-                nodes.iter().filter(|v| v.flags.contains(&f)).count(),
-            )
-        })
-        .collect()
-}
+use crate::verdict::Verdict;
 
 /// What the monitor collected of one run.
 #[derive(Debug, Clone)]
@@ -69,7 +38,7 @@ pub fn assemble(scenario: &Scenario, plan: &Plan, c: Collected) -> Report {
             nodes_expected: c.nodes_expected,
             nodes_received: c.verdicts.len(),
             missing_nodes: c.missing_nodes,
-            flag_counts: flag_counts(&c.verdicts),
+            flag_counts: Summary::flag_counts(&c.verdicts),
             rejected: c.rejected,
             stage_seconds: c.stage_seconds,
             complete: c.complete,
