@@ -134,7 +134,7 @@ impl Marginal {
 fn failures(scores: &[(String, f64)]) -> Vec<String> {
     scores
         .iter()
-        .filter(|(_, z)| !(z.abs() < 5.0))
+        .filter(|(_, z)| z.is_nan() || z.abs() >= 5.0)
         .map(|(w, z)| format!("{w} ({z:.1} SE)"))
         .collect()
 }

@@ -42,8 +42,8 @@ const SQRT2_BITS: u64 = 0x3ff6_a09e_667f_3bcc;
 const TWO52_BITS: u64 = 0x4330_0000_0000_0000;
 const TWO52: f64 = 4_503_599_627_370_496.0;
 /// ln 2 = LN2_HI + LN2_LO, LN2_HI with 32 trailing zero bits (e LN2_HI is exact).
-const LN2_HI: f64 = 6.931_471_803_691_238_164_9e-1;
-const LN2_LO: f64 = 1.908_214_929_270_587_700_02e-10;
+const LN2_HI: f64 = 6.931_471_803_691_238e-1;
+const LN2_LO: f64 = 1.908_214_929_270_587_7e-10;
 
 /// 2 / (2k + 1), k = 1..10: 2 atanh(s) = 2 s + s R(s^2), R(z) = sum_k 2 z^k / (2k + 1).
 const ATANH: [f64; 10] = [
@@ -60,7 +60,7 @@ const ATANH: [f64; 10] = [
 ];
 /// (-1)^k (pi/2)^(2k+1) / (2k+1)!, k = 0..8: sin(pi g / 2) = g S(g^2).
 const SIN: [f64; 9] = [
-    1.570_796_326_794_896_6,
+    std::f64::consts::FRAC_PI_2,
     -0.645_964_097_506_246_3,
     0.079_692_626_246_167_05,
     -0.004_681_754_135_318_688,
@@ -212,6 +212,10 @@ impl Normals {
     }
 
     /// [`Normals::fill`] with AVX2 and FMA instructions.
+    ///
+    /// # Safety
+    ///
+    /// The CPU must have AVX2 and FMA (`is_x86_feature_detected!`).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     #[inline]
@@ -240,7 +244,7 @@ impl Normals {
             // step, both reached only after checking the CPU).
             return unsafe { self.streams.next_avx2() };
         }
-        self.streams.next()
+        self.streams.next_lanes()
     }
 
     /// [`Normals::fill`] in one build, for callers that are themselves compiled

@@ -65,7 +65,7 @@ impl Streams {
     /// The next output of every lane (the reference `next()`, lane by lane).
     #[inline(always)]
     #[allow(clippy::needless_range_loop)] // one line per lane vectorizes
-    pub fn next(&mut self) -> [u64; LANES] {
+    pub fn next_lanes(&mut self) -> [u64; LANES] {
         let [s0, s1, s2, s3] = &mut self.s;
         let mut out = [0u64; LANES];
         for l in 0..LANES {
@@ -84,8 +84,12 @@ impl Streams {
         out
     }
 
-    /// [`Streams::next`] in AVX2 instructions, four lanes per instruction (the
-    /// compiler keeps the 64-bit rotations of `next` scalar, AVX2 having no rotate).
+    /// [`Streams::next_lanes`] in AVX2 instructions, four lanes per instruction (the
+    /// compiler keeps the 64-bit rotations of `next_lanes` scalar, AVX2 having no rotate).
+    ///
+    /// # Safety
+    ///
+    /// The CPU must have AVX2 (`is_x86_feature_detected!("avx2")`).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     #[inline]
@@ -131,7 +135,7 @@ mod tests {
     /// The next words of both builds of the step (the AVX2 one when the CPU has it),
     /// which must agree.
     fn next_both(portable: &mut Streams, vector: &mut Streams) -> [u64; LANES] {
-        let got = portable.next();
+        let got = portable.next_lanes();
         #[cfg(target_arch = "x86_64")]
         if crate::montecarlo::engine::avx2_available() {
             // SAFETY: the CPU has AVX2.
@@ -198,11 +202,11 @@ mod tests {
         let mut a = Streams::new(7, 12);
         let mut b = Streams::new(7, 9);
         for _ in 0..50 {
-            assert_eq!(a.next()[0], b.next()[3]);
+            assert_eq!(a.next_lanes()[0], b.next_lanes()[3]);
         }
         // And other seeds or indices start elsewhere.
-        let x = Streams::new(7, 12).next()[0];
-        assert_ne!(x, Streams::new(8, 12).next()[0]);
-        assert_ne!(x, Streams::new(7, 13).next()[0]);
+        let x = Streams::new(7, 12).next_lanes()[0];
+        assert_ne!(x, Streams::new(8, 12).next_lanes()[0]);
+        assert_ne!(x, Streams::new(7, 13).next_lanes()[0]);
     }
 }

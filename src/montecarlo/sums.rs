@@ -181,7 +181,7 @@ fn add_split_portable(sums: &mut NodeSums, s: &SplitBlocks) {
 #[target_feature(enable = "avx2,fma")]
 fn add_split_avx2(sums: &mut NodeSums, s: &SplitBlocks) {
     use std::arch::x86_64::*;
-    const _: () = assert!(LANES % 4 == 0);
+    const _: () = assert!(LANES.is_multiple_of(4));
     // Four lanes of row `r` (a [f64; LANES]) starting at lane `q`.
     #[inline(always)]
     fn load(r: &[f64; LANES], q: usize) -> __m256d {
