@@ -23,14 +23,14 @@ pub struct Scenario {
     #[serde(default)]
     pub description: String,
     pub system: System,
-    pub reference: Reference,
+    pub reference: OrbitGuess,
     pub steering: Steering,
     pub noise: Noise,
     pub chaser: Chaser,
-    pub risk: Risk,
+    pub risk: RiskSettings,
     pub montecarlo: MonteCarlo,
     #[serde(default)]
-    pub monitor: Monitor,
+    pub monitor: MonitorSettings,
 }
 
 /// The three-body system and its units.
@@ -48,7 +48,7 @@ pub struct System {
 /// The reference orbit guess (normalized units), corrected before use (SPEC 3).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct Reference {
+pub struct OrbitGuess {
     /// Initial state [x, y, z, vx, vy, vz], normalized; for the symmetric correction
     /// it must cross the x axis perpendicularly (y = z = vx = vz = 0).
     pub initial_state: [f64; 6],
@@ -103,7 +103,7 @@ pub struct Chaser {
 /// Risk settings (SPEC 6, 7).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct Risk {
+pub struct RiskSettings {
     /// Chance-constraint tolerance eps: P[violation] <= eps.
     pub tolerance: f64,
     /// Heuristic factors gamma (each > 0) of the relative-entropy bound.
@@ -131,7 +131,7 @@ pub struct MonteCarlo {
 /// Monitor settings (SPEC 8, 13).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct Monitor {
+pub struct MonitorSettings {
     /// Per-node false-alarm probability of the monitor's noise-aware tests.
     #[serde(default = "default_false_alarm")]
     pub false_alarm: f64,
@@ -148,9 +148,9 @@ pub struct Monitor {
     pub tight_fraction: f64,
 }
 
-impl Default for Monitor {
+impl Default for MonitorSettings {
     fn default() -> Self {
-        Monitor {
+        MonitorSettings {
             false_alarm: default_false_alarm(),
             knn_points: default_knn_points(),
             knn_k: default_knn_k(),
@@ -159,7 +159,7 @@ impl Default for Monitor {
     }
 }
 
-impl Monitor {
+impl MonitorSettings {
     /// Particles of the k-NN estimate for a run of `particles` particles.
     pub fn knn_cloud(&self, particles: usize) -> usize {
         self.knn_points.min(particles)
