@@ -61,6 +61,7 @@ fn plan(sc: &Scenario) -> Plan {
             solve_seconds: 0.0,
         },
         nodes,
+        chaser: Vec::new(),
     }
 }
 

@@ -12,7 +12,6 @@ use klguard::report::{
 };
 use klguard::scenario::Scenario;
 use klguard::steering::planner::plan;
-use klguard::steering::reference;
 use klguard::verdict::Monitor;
 
 const PAPER: &str = include_str!("../scenarios/paper-sigma5e-6.toml");
@@ -20,16 +19,9 @@ const PAPER: &str = include_str!("../scenarios/paper-sigma5e-6.toml");
 fn paper_run() -> (Report, FigureData) {
     let s = Scenario::from_toml(PAPER, "paper").expect("paper scenario");
     let plan = plan(&s).expect("plan");
-    let chaser: Vec<Vec3> = reference(&s)
-        .expect("reference")
-        .chaser
-        .iter()
-        .map(|x| Vec3::new(x[0], x[1], x[2]))
-        .collect();
+    let chaser: Vec<Vec3> = plan.chaser_positions();
     let monitor = Monitor::new(&plan, &s, &chaser).expect("monitor");
-    let mut cfg = McConfig::new(s.montecarlo.particles, s.montecarlo.seed);
-    cfg.substeps = s.montecarlo.substeps;
-    cfg.snapshot_nodes = s.montecarlo.snapshot_nodes.clone();
+    let cfg = McConfig::from_scenario(&s);
     let (mut nodes, mut snapshots) = (Vec::new(), Vec::new());
     run(
         &plan,
@@ -47,6 +39,7 @@ fn paper_run() -> (Report, FigureData) {
     .expect("monte carlo");
     let report = Report {
         run_id: "bench".into(),
+        klguard: klguard::BuildInfo::current(),
         gammas: s.risk.gammas.clone(),
         plan: PlanSummary {
             units: plan.units,

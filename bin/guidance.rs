@@ -1,4 +1,4 @@
-//! klguard-guidance: plans the run (SPEC 3 to 5) through the library, writes
+//! klguard-guidance: plans the run through the library, writes
 //! DIR/plan.json and DIR/plan.bin, publishes the plan on `klguard/<run-id>/plan` and
 //! keeps it available to late joiners until the monitor announces the end of the run,
 //! the monitor is gone, or `--linger` passes.
@@ -17,6 +17,7 @@ use klguard_ipc::{Failure, RunToken};
 #[derive(Parser, Debug)]
 #[command(
     name = "klguard-guidance",
+    version = klguard::VERSION_TEXT,
     about = "Plan a run and publish the plan over iceoryx2"
 )]
 struct Args {
@@ -96,12 +97,13 @@ fn publish_and_serve(
     );
     klguard_cli::write_plan(&args.out, &planned.plan)?;
 
+    // The truth's run as the library configures it from the scenario, with the
+    // command line's particles and seed.
+    let mc = klguard::montecarlo::McConfig::from_scenario(scenario);
     let sugg = convert::Suggestions {
-        particles: args
-            .particles
-            .unwrap_or(scenario.montecarlo.particles as u64),
-        seed: args.seed.unwrap_or(scenario.montecarlo.seed),
-        substeps: scenario.montecarlo.substeps as u64,
+        particles: args.particles.unwrap_or(mc.particles as u64),
+        seed: args.seed.unwrap_or(mc.seed),
+        substeps: mc.substeps as u64,
     };
     let (header, nodes) = convert::plan_to_messages(
         &run,

@@ -21,6 +21,7 @@ use klguard_ipc::{exit, Endpoint, ExitStatus, Failure, Role, RunId, RunToken};
 #[derive(Parser, Debug)]
 #[command(
     name = "klguard",
+    version = klguard::VERSION_TEXT,
     about = "Relative-entropy monitor for covariance-steering plans"
 )]
 struct Cli {

@@ -134,31 +134,27 @@ pub fn read_scenario(path: &Path) -> anyhow::Result<klguard::scenario::Scenario>
     Ok(klguard::scenario::Scenario::from_file(path)?)
 }
 
-/// A plan with the chaser's state at every node.
+/// A plan with the chaser's state at every node (as the contract's arrays).
 pub struct Planned {
     pub plan: klguard::steering::Plan,
     pub chaser: Vec<[f64; 6]>,
 }
 
-/// Plan the run (SPEC 3 to 5): corrected orbit, FOH, covariance-steering SDP, and
+/// Plan the run: corrected orbit, FOH, covariance-steering SDP, and
 /// the chaser's state at each node.
 pub fn plan(s: &klguard::scenario::Scenario) -> anyhow::Result<Planned> {
-    use klguard::steering::sdp::SdpOptions;
-    let (plan, reference, _) = klguard::steering::planner::plan_with(s, &SdpOptions::default())
-        .map_err(|e| match e {
-            // The solver cannot say which input made the problem unsolvable; the
-            // targets are what a user sets and can relax, so name them.
-            klguard::error::Error::Solver { .. } => anyhow::Error::new(e).context(format!(
-                "the steering targets (steering.target_sigma_pos_km = {}, \
+    let plan = klguard::steering::planner::plan(s).map_err(|e| match e {
+        // The solver cannot say which input made the problem unsolvable; the
+        // targets are what a user sets and can relax, so name them.
+        klguard::error::Error::Solver { .. } => anyhow::Error::new(e).context(format!(
+            "the steering targets (steering.target_sigma_pos_km = {}, \
                  steering.target_sigma_vel_km_s = {}, with noise.sigma_km_s32 = {}) \
                  could not be met",
-                s.steering.target_sigma_pos_km,
-                s.steering.target_sigma_vel_km_s,
-                s.noise.sigma_km_s32
-            )),
-            other => other.into(),
-        })?;
-    let chaser = reference
+            s.steering.target_sigma_pos_km, s.steering.target_sigma_vel_km_s, s.noise.sigma_km_s32
+        )),
+        other => other.into(),
+    })?;
+    let chaser = plan
         .chaser
         .iter()
         .map(|c| std::array::from_fn(|i| c[i]))
@@ -166,9 +162,10 @@ pub fn plan(s: &klguard::scenario::Scenario) -> anyhow::Result<Planned> {
     Ok(Planned { plan, chaser })
 }
 
-/// DIR/plan.json and DIR/plan.bin.
+/// DIR/plan.json (the plan, with the klguard that made it under the key `klguard`)
+/// and DIR/plan.bin (the plan alone).
 pub fn write_plan(dir: &Path, plan: &klguard::steering::Plan) -> anyhow::Result<()> {
-    write_atomic(&dir.join("plan.json"), &serde_json::to_vec_pretty(plan)?)?;
+    write_atomic(&dir.join("plan.json"), &plan.to_json()?)?;
     write_atomic(&dir.join("plan.bin"), &plan.to_bincode())
 }
 

@@ -1,5 +1,5 @@
 //! klguard-monitor: receives the plan and the per-node statistics of a run, evaluates
-//! each node's verdict (SPEC 6 to 8) through the library as the statistics arrive,
+//! each node's verdict through the library as the statistics arrive,
 //! publishes it on `klguard/<run-id>/verdict`, and at the end writes DIR/report.json:
 //! complete, or partial (naming the missing nodes) when the producer died, the stream
 //! ended with gaps, or a wait timed out. Every refused message is counted with the
@@ -30,6 +30,7 @@ use klguard_ipc::{Failure, NodeStats, Role, RunId, RunIdentity, RunToken};
 #[derive(Parser, Debug)]
 #[command(
     name = "klguard-monitor",
+    version = klguard::VERSION_TEXT,
     about = "Evaluate a klguard run's verdicts as statistics arrive"
 )]
 struct Args {

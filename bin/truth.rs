@@ -1,5 +1,5 @@
 //! klguard-truth: waits for the plan on `klguard/<run-id>/plan`, runs the Monte Carlo
-//! of the nonlinear SDE (SPEC 9) through the library, publishes each node's
+//! of the nonlinear SDE through the library, publishes each node's
 //! statistics on `klguard/<run-id>/stats` as soon as the particles reach it, then an
 //! EndOfStream on `klguard/<run-id>/end`, and stays until the monitor announces the
 //! end of the run (so a late subscriber still gets the history).
@@ -19,6 +19,7 @@ use klguard_ipc::{convert, Endpoint, Events, ExitStatus, Failure, Role, RunId, R
 #[derive(Parser, Debug)]
 #[command(
     name = "klguard-truth",
+    version = klguard::VERSION_TEXT,
     about = "Monte Carlo truth simulator for a klguard run"
 )]
 struct Args {

@@ -30,7 +30,6 @@ use klguard::montecarlo::{Cloud, Dynamics};
 use klguard::report::{self, FigureData, PlanSummary, Report, Snapshot, Summary};
 use klguard::scenario::Scenario;
 use klguard::steering::planner::plan;
-use klguard::steering::reference;
 use klguard::verdict::{Monitor, NodeCloud, Verdict};
 
 /// The twin's states of the cloud's particles, by run index (None if one is missing).
@@ -78,16 +77,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let t = Instant::now();
     let plan = plan(&s)?;
     stages.insert("plan".to_string(), t.elapsed().as_secs_f64());
-    let chaser: Vec<Vec3> = reference(&s)?
-        .chaser
-        .iter()
-        .map(|x| Vec3::new(x[0], x[1], x[2]))
-        .collect();
+    let chaser: Vec<Vec3> = plan.chaser_positions();
 
     let monitor = Arc::new(Monitor::new(&plan, &s, &chaser)?);
-    let mut cfg = McConfig::new(s.montecarlo.particles, s.montecarlo.seed);
-    cfg.substeps = s.montecarlo.substeps;
-    cfg.snapshot_nodes = s.montecarlo.snapshot_nodes.clone();
+    let mut cfg = McConfig::from_scenario(&s);
     cfg.cloud_cap = s.monitor.knn_cloud(s.montecarlo.particles);
 
     // The twin clouds: the first M particles through the linearized dynamics.
@@ -159,6 +152,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let n = plan.nodes.len();
     let report = Report {
         run_id: format!("inprocess-{}", s.name),
+        klguard: klguard::BuildInfo::current(),
         gammas: s.risk.gammas.clone(),
         plan: PlanSummary {
             units: plan.units,

@@ -1,4 +1,5 @@
-//! The scenario file (TOML) and its validation (SPEC 10, 11).
+//! The scenario file (TOML) and its validation; the paper's case in code
+//! ([`Scenario::paper`], its Table I).
 //!
 //! A scenario carries every number of a run: the system, the reference orbit, the
 //! steering boundary conditions, the noise, the chaser's conjunction, the risk
@@ -45,7 +46,8 @@ pub struct System {
     pub gm_km3_s2: f64,
 }
 
-/// The reference orbit guess (normalized units), corrected before use (SPEC 3).
+/// The reference orbit guess (normalized units), corrected before use
+/// ([`crate::dynamics::orbit`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct OrbitGuess {
@@ -59,11 +61,13 @@ pub struct OrbitGuess {
     pub correct: bool,
 }
 
-/// Covariance-steering boundary conditions and grid (SPEC 4, 5).
+/// Covariance-steering boundary conditions and grid.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Steering {
     /// Number of nodes N (N - 1 intervals), uniform over one period.
+    /// `montecarlo.snapshot_nodes` counts in these nodes: change N with
+    /// [`Scenario::set_nodes`], which keeps them valid.
     pub nodes: usize,
     /// Initial 1-sigma position per axis, km.
     pub initial_sigma_pos_km: f64,
@@ -75,7 +79,7 @@ pub struct Steering {
     pub target_sigma_vel_km_s: f64,
 }
 
-/// Process noise (SPEC 1, 2).
+/// Process noise: a velocity random walk G dW, G = [0; sigma I3].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Noise {
@@ -83,7 +87,8 @@ pub struct Noise {
     pub sigma_km_s32: f64,
 }
 
-/// The chaser, defined by its conjunction with the reference (SPEC 10).
+/// The chaser, defined by its conjunction with the reference
+/// ([`crate::dynamics::chaser`]).
 ///
 /// Offsets are given in the local frame of the reference at t_c:
 /// t = v/|v| (along track), n = z × v / |z × v| (in-plane normal), z.
@@ -100,7 +105,7 @@ pub struct Chaser {
     pub keep_out_km: f64,
 }
 
-/// Risk settings (SPEC 6, 7).
+/// Risk settings: the chance constraint and the relative-entropy bound's inputs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RiskSettings {
@@ -113,7 +118,7 @@ pub struct RiskSettings {
     pub r0: f64,
 }
 
-/// Monte Carlo truth settings (SPEC 9).
+/// Monte Carlo truth settings ([`crate::montecarlo::McConfig::from_scenario`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MonteCarlo {
@@ -123,12 +128,14 @@ pub struct MonteCarlo {
     pub seed: u64,
     /// Fixed integration steps per interval.
     pub substeps: usize,
-    /// Nodes at which particle positions are kept for the figures.
+    /// Nodes at which particle positions are kept for the figures: indices below
+    /// `steering.nodes` (validation says so; [`Scenario::set_nodes`] moves them with
+    /// the node count).
     #[serde(default)]
     pub snapshot_nodes: Vec<usize>,
 }
 
-/// Monitor settings (SPEC 8, 13).
+/// Monitor settings: the noise-aware tests of [`crate::verdict`] and the k-NN estimate.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MonitorSettings {
@@ -422,9 +429,99 @@ impl Scenario {
     }
 }
 
+/// The paper's two cases (its Table I), which differ only in the diffusion sigma.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PaperCase {
+    /// sigma = 5e-6 km/s^(3/2): `scenarios/paper-sigma5e-6.toml`.
+    Sigma5e6,
+    /// sigma = 1e-6 km/s^(3/2): `scenarios/paper-sigma1e-6.toml`.
+    Sigma1e6,
+}
+
+impl Scenario {
+    /// The paper's scenario, the same numbers as the repository's scenario file of
+    /// that case (the file is compiled in): a planar DRO about the Moon, 150 nodes over
+    /// one revolution, 600 km and 6 m/s boundary sigmas, a 100 km keep-out sphere
+    /// about a chaser met at 0.85 T, 4000 particles with 4 substeps per interval.
+    /// Edit its fields in code, then [`Scenario::validate`]; change the node count
+    /// with [`Scenario::set_nodes`].
+    ///
+    /// ```
+    /// use klguard::scenario::{PaperCase, Scenario};
+    /// let mut s = Scenario::paper(PaperCase::Sigma1e6);
+    /// assert_eq!(s.noise.sigma_km_s32, 1e-6);
+    /// s.montecarlo.particles = 500;
+    /// s.set_nodes(40);
+    /// assert_eq!(s.montecarlo.snapshot_nodes, [0, 19, 33]);
+    /// s.validate()?;
+    /// # Ok::<(), klguard::Error>(())
+    /// ```
+    pub fn paper(case: PaperCase) -> Scenario {
+        let (text, origin) = match case {
+            PaperCase::Sigma5e6 => (
+                include_str!("../scenarios/paper-sigma5e-6.toml"),
+                "scenarios/paper-sigma5e-6.toml",
+            ),
+            PaperCase::Sigma1e6 => (
+                include_str!("../scenarios/paper-sigma1e-6.toml"),
+                "scenarios/paper-sigma1e-6.toml",
+            ),
+        };
+        // Tested below: the repository's paper files are valid.
+        Scenario::from_toml(text, origin).expect("the paper scenario files are valid")
+    }
+
+    /// Change the node count N (`steering.nodes`) and keep the fields that count in
+    /// nodes valid: each of `montecarlo.snapshot_nodes` moves to the node at the same
+    /// fraction k / (N - 1) of the node range (rounded, sorted, repeats removed). Nothing
+    /// else in a scenario depends on N.
+    pub fn set_nodes(&mut self, nodes: usize) {
+        let old = self.steering.nodes.max(2) - 1;
+        let new = nodes.max(2) - 1;
+        let mut snaps: Vec<usize> = self
+            .montecarlo
+            .snapshot_nodes
+            .iter()
+            .map(|&k| ((k.min(old) * new) as f64 / old as f64).round() as usize)
+            .collect();
+        snaps.sort_unstable();
+        snaps.dedup();
+        self.montecarlo.snapshot_nodes = snaps;
+        self.steering.nodes = nodes;
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_paper_constructor_is_the_scenario_files() {
+        for (case, file) in [
+            (PaperCase::Sigma5e6, "paper-sigma5e-6.toml"),
+            (PaperCase::Sigma1e6, "paper-sigma1e-6.toml"),
+        ] {
+            let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("scenarios")
+                .join(file);
+            assert_eq!(Scenario::paper(case), Scenario::from_file(&path).unwrap());
+        }
+    }
+
+    #[test]
+    fn changing_the_node_count_keeps_the_snapshot_times() {
+        let mut s = Scenario::paper(PaperCase::Sigma5e6);
+        assert_eq!(s.montecarlo.snapshot_nodes, [0, 74, 127]);
+        s.set_nodes(299);
+        // 74/149 and 127/149 of the range on a grid twice as fine.
+        assert_eq!(s.montecarlo.snapshot_nodes, [0, 148, 254]);
+        s.validate().unwrap();
+        s.set_nodes(2);
+        assert_eq!(s.montecarlo.snapshot_nodes, [0, 1]);
+        s.validate().unwrap();
+        s.set_nodes(150);
+        assert_eq!(s.montecarlo.snapshot_nodes, [0, 149]);
+    }
 
     pub(crate) const PAPER: &str = include_str!("../scenarios/paper-sigma5e-6.toml");
 

@@ -176,6 +176,7 @@ pub fn plan_from_messages(h: &msg::PlanHeader, nodes: &[msg::PlanNode]) -> (Plan
                 gain: rowmajor::from_slice::<3, 6>(&m.gain).expect("18 numbers"),
             })
             .collect(),
+        chaser: nodes.iter().map(|m| Vec6::from(m.chaser)).collect(),
     };
     let chaser = nodes.iter().map(|m| m.chaser).collect();
     (plan, chaser)
@@ -330,6 +331,7 @@ mod tests {
                     gain: Mat36::from_fn(|i, j| (10 * i + j) as f64 + k as f64 / 100.0),
                 })
                 .collect(),
+            chaser: (0..n).map(|k| Vec6::repeat(k as f64)).collect(),
         }
     }
 

@@ -1,27 +1,33 @@
-//! The relative-entropy growth bound of the Gaussian reference (SPEC 6,
-//! [eqn:rate_final_form_discrete]).
+//! The relative-entropy growth bound of the Gaussian reference (the paper's (34)-(35),
+//! discretized as (50)-(51)).
 //!
-//! With spherical velocity diffusion D_v = sigma_n^2 I3 and Hessians at the reference
-//! mean, the Gaussian expectation of g = ||D^-1/2 (f - f_hat)||^2 (quadratic Taylor
-//! remainder, velocity rows only) is, by the Gaussian fourth-moment identity,
+//! With spherical velocity diffusion D_v = sigma_n^2 I3 (sigma_n in LU/TU^(3/2)) and
+//! Hessians at the reference mean, the Gaussian expectation of
+//! g = ||D^-1/2 (f - f_hat)||^2 (quadratic Taylor remainder (30), velocity rows only:
+//! the position rows of f - f_hat vanish, which makes the singular D harmless) is, by
+//! the Gaussian fourth-moment identity (the paper's (33)), its (34) with n = 3
+//! velocity rows:
 //!
 //! ```text
 //! E[g] = 1/(4 sigma_n^2) sum_{i=4..6} [ tr(H^i P)^2 + 2 tr((H^i P)^2) ],
 //! ```
 //!
-//! and the bound's rate is rate = E[g]/2. Only the position block P_rr enters (H^i is
-//! nonzero only there). The bound Rbar obeys
+//! and the bound's rate is rate = E[g]/2, in nats per TU. Only the position block P_rr
+//! enters (H^i is nonzero only there). With the paper's heuristic upper bound of g,
+//! gbar = (1 + gamma) E[g] (gamma > 0, several at once), the bound Rbar (nats)
+//! obeys (35)
 //!
 //! ```text
 //! dRbar/dt = rate(t) (1 + c sqrt(Rbar)),   c = (1 + gamma)/sqrt 2,   Rbar(0) = R0.
 //! ```
 //!
 //! Two integrations are offered, both per gamma:
-//! - the paper's explicit Euler at the nodes with the node rates;
+//! - the paper's explicit Euler at the nodes with the node rates, (50)-(51):
+//!   Rbar_{k+1} = Rbar_k + dt_k rate_k (1 + c sqrt(Rbar_k));
 //! - a finer one: on each interval, from the node's mean and covariance, the mean
 //!   follows the CR3BP drift and the covariance the closed-loop Lyapunov equation
 //!   dP/dt = (A + B K(t)) P + P (A + B K(t))^T + G G^T with K(t) interpolated linearly
-//!   between the node gains (the truth model's realization of the plan, SPEC 9); the
+//!   between the node gains (the Monte Carlo's realization of the plan); the
 //!   rate is evaluated along (mu(t), P(t)) and the Rbar ODE integrated with the same
 //!   RK4 steps (classical RK4 on the coupled system, `substeps` per interval; the
 //!   step is [`crate::steering::closed_loop::rk4_step`], shared with the causal
@@ -202,7 +208,34 @@ fn check_inputs(plan: &Plan, gammas: &[f64], r0: f64, substeps: usize) -> Result
     Ok(())
 }
 
-/// Both integrations of the bound along a plan, for every gamma.
+/// Both integrations of the bound along a plan, for every gamma (each > 0), from
+/// Rbar(0) = `r0` (nats; 0 when the initial law is exactly Gaussian, the scenario's
+/// `risk.r0`). `substeps` is the number of classical RK4 steps per interval of the
+/// fine integration (>= 1); the monitor uses [`crate::verdict::FINE_SUBSTEPS`] = 8,
+/// which the tests show converged to about 1e-6 relative on the paper's grid. The
+/// Euler bound does not depend on it.
+///
+/// ```
+/// use klguard::entropy::bound::{bound_table, euler_step, gamma_factor};
+/// use klguard::scenario::{PaperCase, Scenario};
+/// let mut s = Scenario::paper(PaperCase::Sigma5e6);
+/// s.set_nodes(16);
+/// let plan = klguard::steering::planner::plan(&s)?;
+/// let gammas = [2.0, 10.0];
+/// let table = bound_table(&plan, &gammas, 0.0, klguard::verdict::FINE_SUBSTEPS)?;
+/// // The Euler bound is (50)-(51) at the nodes' rates, per gamma.
+/// for (g, gamma) in gammas.iter().enumerate() {
+///     for k in 0..15 {
+///         let dt = table.t[k + 1] - table.t[k];
+///         let next = euler_step(table.euler[g][k], dt, table.rate[k], gamma_factor(*gamma));
+///         assert_eq!(table.euler[g][k + 1], next);
+///     }
+/// }
+/// // A larger gamma bounds more; both integrations grow from R0.
+/// assert!(table.euler[1][15] > table.euler[0][15]);
+/// assert!(table.fine[0][15] > 0.0 && table.fine[0][0] == 0.0);
+/// # Ok::<(), klguard::Error>(())
+/// ```
 pub fn bound_table(plan: &Plan, gammas: &[f64], r0: f64, substeps: usize) -> Result<BoundTable> {
     check_inputs(plan, gammas, r0, substeps)?;
     let model = Cr3bp::new(plan.mu);
@@ -312,6 +345,7 @@ pub(crate) mod tests {
                 solve_seconds: 0.0,
             },
             nodes: out,
+            chaser: Vec::new(),
         }
     }
 

@@ -1,9 +1,10 @@
-//! The Monte Carlo run (SPEC 9): particles from N(mu0, P0) through the SDE of
+//! The Monte Carlo run: particles from N(mu0, P0) through the SDE of
 //! [`super::sde`] under the plan's feedback, node by node, with exact merge-able
 //! statistics ([`super::sums`]) streamed out as soon as the particles reach a node.
 //!
-//! Choices where SPEC is silent:
-//! - Gains: K(t) linear in time between the node gains K_k and K_{k+1} (SPEC 9).
+//! Choices the paper leaves open:
+//! - Gains: K(t) linear in time between the node gains K_k and K_{k+1} (a causal
+//!   realization of the first-order-hold policy).
 //! - Reference: within interval k, mu(t) is integrated by the same RK4 (augmented
 //!   with the particles) from the plan's mean at node k, so each interval restarts
 //!   on the plan and the feedback sees the reference the plan assumed.
@@ -81,7 +82,10 @@ pub struct McConfig {
 }
 
 impl McConfig {
-    /// A whole run: 8 substeps, nonlinear dynamics, no snapshots, cap 2000.
+    /// A whole run of `particles` particles: 8 RK4 substeps per interval (not the
+    /// scenario's: use [`McConfig::from_scenario`] for a run as `klguard run` makes
+    /// it), nonlinear dynamics, no snapshots, snapshots of at most 2000 particles, no
+    /// clouds, every particle in one shard.
     pub fn new(particles: usize, seed: u64) -> Self {
         McConfig {
             particles,
@@ -94,6 +98,30 @@ impl McConfig {
             cloud_cap: 0,
             shard: 0..particles,
             simd: true,
+        }
+    }
+
+    /// The run of a scenario with the settings `klguard run` uses: the scenario's
+    /// `[montecarlo]` particles, seed, substeps and snapshot nodes (sorted, without
+    /// repeats), the nonlinear dynamics, snapshots of at most 2000 particles, no
+    /// clouds (set `cloud_cap` to [`crate::scenario::MonitorSettings::knn_cloud`] for
+    /// the monitor's k-NN estimate), one shard.
+    ///
+    /// ```
+    /// let s = klguard::Scenario::paper(klguard::scenario::PaperCase::Sigma5e6);
+    /// let cfg = klguard::montecarlo::McConfig::from_scenario(&s);
+    /// assert_eq!((cfg.particles, cfg.substeps), (4000, 4));
+    /// assert_eq!(cfg.snapshot_nodes, [0, 74, 127]);
+    /// ```
+    pub fn from_scenario(scenario: &crate::scenario::Scenario) -> Self {
+        let mc = &scenario.montecarlo;
+        let mut snapshot_nodes = mc.snapshot_nodes.clone();
+        snapshot_nodes.sort_unstable();
+        snapshot_nodes.dedup();
+        McConfig {
+            substeps: mc.substeps,
+            snapshot_nodes,
+            ..McConfig::new(mc.particles, mc.seed)
         }
     }
 }
@@ -466,7 +494,9 @@ fn frame(plan: &Plan, k: usize, chaser: &[Vec3], r_min: f64) -> (NodeFrame, Node
 }
 
 /// Run the Monte Carlo of `plan` (or the shard `cfg.shard` of it) against the chaser
-/// positions `chaser` (one per node, LU) and keep-out radius `r_min` (LU).
+/// positions `chaser` (one per node, LU: [`Plan::chaser_positions`]) and keep-out
+/// radius `r_min` (LU: [`crate::scenario::Scenario::keep_out_lu`]). See
+/// [`crate::montecarlo`] for an example.
 ///
 /// `on_node` receives node k's report as soon as all particles reached it, in
 /// order k = 0..N-1; `on_progress(done, total)` follows each node. Runs on the

@@ -1,8 +1,9 @@
 //! The open-loop (zero-gain) plan: the reference mean and the covariance of the
-//! linearized dynamics, dP/dt = A(mu) P + P A(mu)^T + G G^T (SPEC 2, 9), integrated
+//! linearized dynamics, dP/dt = A(mu) P + P A(mu)^T + G G^T (the paper's (37) with
+//! K = 0), integrated
 //! together with the reference by classical RK4.
 //!
-//! This is not the steering plan (SPEC 5 belongs to guidance): it is a plan every
+//! This is not the steering plan (that is [`crate::steering::planner`]): it is a plan every
 //! field of which is known independently, used to check the Monte Carlo (under the
 //! linearized dynamics it must reproduce these P_k) and to benchmark it (the cost
 //! per particle-substep does not depend on the gains' values). The reference starts
@@ -118,6 +119,7 @@ impl OpenLoop {
                 solve_seconds: 0.0,
             },
             nodes,
+            chaser: Vec::new(),
         })
     }
 }

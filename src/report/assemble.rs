@@ -1,5 +1,5 @@
 //! A run's report from what the monitor collected: the verdicts it accepted, the
-//! messages it refused, the nodes it lacks and the stage times (SPEC 11); and the
+//! messages it refused, the nodes it lacks and the stage times; and the
 //! figure data of the run (the plan, the chaser track, the particle snapshots).
 
 use std::collections::BTreeMap;
@@ -27,6 +27,7 @@ pub struct Collected {
 pub fn assemble(scenario: &Scenario, plan: &Plan, c: Collected) -> Report {
     Report {
         run_id: c.run_id,
+        klguard: crate::version::BuildInfo::current(),
         scenario: scenario.clone(),
         gammas: scenario.risk.gammas.clone(),
         plan: PlanSummary {

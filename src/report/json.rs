@@ -1,4 +1,4 @@
-//! DIR/report.json and DIR/figdata.json: writing and reading (SPEC 6 to 8 results).
+//! DIR/report.json and DIR/figdata.json: writing and reading.
 //!
 //! The files are pretty-printed JSON. They are deterministic: the same report gives
 //! the same bytes (struct fields in declaration order, maps are `BTreeMap`s, floats in
@@ -120,8 +120,8 @@ pub fn write_figdata(dir: &Path, data: &FigureData) -> Result<PathBuf> {
 }
 
 /// Read DIR/figdata.json; without it, fall back to DIR/plan.json (the plan guidance
-/// writes: the orbit figure then lacks the chaser and the particles); `Ok(None)` when
-/// neither exists.
+/// writes, with its chaser: the orbit figure then lacks only the particles);
+/// `Ok(None)` when neither exists.
 pub fn read_figdata(dir: &Path) -> Result<Option<FigureData>> {
     let path = dir.join(FIGDATA_JSON);
     if !path.exists() {
@@ -131,8 +131,8 @@ pub fn read_figdata(dir: &Path) -> Result<Option<FigureData>> {
         }
         let plan: Plan = read_json(&plan_path)?;
         let d = FigureData {
+            chaser: super::figdata::chaser_positions(&plan.chaser),
             plan,
-            chaser: Vec::new(),
             snapshots: Vec::new(),
         };
         d.validate()

@@ -1,4 +1,4 @@
-//! Reports of a run (SPEC 6 to 11): DIR/report.json ([`json`]), DIR/nodes.csv
+//! Reports of a run: DIR/report.json ([`json`]), DIR/nodes.csv
 //! ([`csv`]), DIR/figdata.json ([`figdata`]), the figures in DIR/figures/
 //! ([`figures`]) and the live per-node table for terminals ([`table`]).
 //!
@@ -87,6 +87,10 @@ impl Summary {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Report {
     pub run_id: String,
+    /// The klguard that made the report: version and, when the build knew it, git
+    /// commit ([`crate::version`]); empty in reports of builds that did not record it.
+    #[serde(default)]
+    pub klguard: crate::version::BuildInfo,
     /// The scenario as read.
     pub scenario: Scenario,
     pub gammas: Vec<f64>,

@@ -1,8 +1,8 @@
 //! A synthetic but well-formed run of the paper scenario, for the report's tests:
 //! the reference (corrected orbit, node means, chaser) is the real one of
-//! `steering::reference` (SPEC 3, 4, 10), the KLD bound
-//! is SPEC 6's recursion with the real Hessians, and the robust bounds are SPEC 7's
-//! B(λ) minimized numerically. What is invented: the planned covariance (a smooth
+//! `steering::reference`, the KLD bound is the Euler recursion of `entropy::bound`
+//! with the real Hessians, and the robust bounds are `risk::robust`'s B(λ) minimized
+//! numerically. What is invented: the planned covariance (a smooth
 //! breathing ellipse along the velocity instead of an SDP solution), the surrogate
 //! KLD (sampling noise plus a fraction of the bound), the ball risk (small-ball
 //! approximation: density at the chaser times the ball's volume) and the particles.
@@ -33,7 +33,7 @@ fn upper_tail(x: f64) -> f64 {
     0.5 * libm::erfc(x / std::f64::consts::SQRT_2)
 }
 
-/// SPEC 7's robust bound and lambda* (the monitor's own function).
+/// The robust bound and lambda* (the monitor's own function).
 fn min_bound(eps: f64, r: f64) -> (f64, Option<f64>) {
     let rb = robust_bound(eps, r).expect("valid eps and R");
     (rb.bound, rb.lambda_star)
@@ -72,7 +72,7 @@ pub(crate) fn paper_run() -> (Report, FigureData) {
     };
     let covs: Vec<Mat6> = (0..n).map(cov).collect();
 
-    // SPEC 6 recursion with the real Hessians.
+    // The Euler recursion of the bound with the real Hessians.
     let gammas = scenario.risk.gammas.clone();
     let rate = |k: usize| -> f64 {
         let h = sys.hessians(&means[k]);
@@ -224,6 +224,7 @@ pub(crate) fn paper_run() -> (Report, FigureData) {
                 gain: Mat36::zeros(),
             })
             .collect(),
+        chaser: refr.chaser.clone(),
     };
 
     // Particles at the snapshot nodes, with a curvature along track that grows in
@@ -257,6 +258,7 @@ pub(crate) fn paper_run() -> (Report, FigureData) {
     let flag_counts = Summary::flag_counts(&nodes);
     let report = Report {
         run_id: "synthetic-paper-sigma5e-6".into(),
+        klguard: crate::version::BuildInfo::current(),
         gammas,
         plan: PlanSummary { units, orbit, sdp },
         nodes,

@@ -59,16 +59,21 @@ fn report_json_round_trips_exactly_and_deterministically() {
         .sum();
     assert!(n_inf > 0, "the fixture should exercise infinite lambda*");
     assert!(text.contains("null"));
+    // The klguard that wrote it.
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    assert_eq!(v["klguard"]["version"], crate::version::VERSION);
+    assert_eq!(v["klguard"]["commit"].as_str(), crate::version::GIT_COMMIT);
 
     write_figdata(dir.path(), &data).unwrap();
     assert_eq!(read_figdata(dir.path()).unwrap().as_ref(), Some(&data));
     let empty = tempfile::tempdir().unwrap();
     assert_eq!(read_figdata(empty.path()).unwrap(), None);
-    // Fallback: the plan alone, as guidance writes it.
-    json::write_pretty(&empty.path().join(PLAN_JSON), &data.plan).unwrap();
+    // Fallback: the plan alone, as guidance writes it, with its chaser.
+    std::fs::write(empty.path().join(PLAN_JSON), data.plan.to_json().unwrap()).unwrap();
     let d = read_figdata(empty.path()).unwrap().unwrap();
     assert_eq!(d.plan, data.plan);
-    assert!(d.chaser.is_empty() && d.snapshots.is_empty());
+    assert_eq!(d.chaser, data.chaser);
+    assert!(!d.chaser.is_empty() && d.snapshots.is_empty());
 }
 
 #[test]

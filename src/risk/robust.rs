@@ -1,11 +1,16 @@
-//! The distributionally robust risk bound (SPEC 7, [eqn:chance_upper_bound]):
-//! for any law within relative entropy R of the reference, whose violation
-//! probability is eps_hat,
+//! The distributionally robust risk bound (the paper's (11) and, for a half-space
+//! under a Gaussian reference, (14); by the Donsker–Varadhan formula (10)): for any
+//! law within relative entropy R (nats) of the reference, whose violation probability
+//! is eps_hat,
 //!
 //! ```text
 //! P[violation] <= inf_{lambda > 0} B(lambda),
 //! B(lambda) = ( log1p(eps_hat * expm1(lambda)) + R ) / lambda.
 //! ```
+//!
+//! This is the paper's 1 + (ln(1 - (1 - e^-lambda)(1 - eps_hat)) + R)/lambda rewritten
+//! so that nothing cancels. The minimum over lambda is also the exact worst case over
+//! the KL ball, max { q : kl(q || eps_hat) <= R }.
 //!
 //! Everything is computed from l = ln eps_hat, so eps_hat far below the smallest f64
 //! (a keep-out ball thousands of sigmas away) still gives a meaningful bound:
@@ -18,8 +23,9 @@
 //! the root of psi(lambda) = R in ln(lambda) and bisect to full precision (no
 //! derivative is needed and bisection cannot diverge).
 //!
-//! Edge cases: R = 0 gives eps_hat, approached as lambda -> 0 (lambda* reported as
-//! 0); R >= ln(1/eps) gives no finite minimizer: bound 1, lambda* `None`;
+//! Edge cases (where the paper's "unique minimizer" does not exist): R = 0 gives
+//! eps_hat, approached as lambda -> 0 (the limit (15); lambda* reported as 0);
+//! R >= ln(1/eps) gives no finite minimizer: bound 1, lambda* `None`;
 //! eps_hat = 0 exactly (l = -inf) gives bound 0 approached as lambda -> inf
 //! (lambda* `None`): a law absolutely continuous w.r.t. the reference cannot put
 //! mass where the reference has none.
@@ -165,7 +171,26 @@ pub fn robust_bound_ln(ln_eps: f64, r: f64) -> Result<RobustBound> {
     })
 }
 
-/// inf over lambda > 0 of B(lambda), clamped to 1, from eps_hat in [0, 1].
+/// inf over lambda > 0 of B(lambda), clamped to 1, from eps_hat in [0, 1] and the
+/// relative-entropy radius `r` >= 0 (nats; the monitor passes the KLD bound of
+/// [`crate::entropy::bound`] at the node). For eps_hat below ~1e-300 use
+/// [`robust_bound_ln`] with ln eps_hat.
+///
+/// ```
+/// use klguard::risk::robust::robust_bound;
+/// let (eps, r) = (1e-3, 0.5);
+/// let b = robust_bound(eps, r)?;
+/// // The minimum is the worst case over the KL ball: kl(bound || eps) = R.
+/// let q = b.bound;
+/// let kl = q * (q / eps).ln() + (1.0 - q) * ((1.0 - q) / (1.0 - eps)).ln();
+/// assert!((kl - r).abs() < 1e-9, "kl = {kl}");
+/// assert!(b.lambda_star.unwrap() > 0.0);
+/// // No ambiguity: the nominal risk itself; too much: no finite lambda*, bound 1.
+/// assert_eq!(robust_bound(eps, 0.0)?.bound, eps);
+/// let wide = robust_bound(eps, 10.0)?;
+/// assert_eq!((wide.bound, wide.lambda_star), (1.0, None));
+/// # Ok::<(), klguard::Error>(())
+/// ```
 pub fn robust_bound(eps_hat: f64, r: f64) -> Result<RobustBound> {
     if !(0.0..=1.0).contains(&eps_hat) {
         return Err(Error::input(

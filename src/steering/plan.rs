@@ -1,11 +1,12 @@
-//! The plan: what guidance publishes (SPEC 3 to 5) — per node the time, reference
-//! mean, planned covariance and feedback gain — with the summaries of the orbit
-//! correction and of the SDP solve. All in normalized units.
+//! The plan: what guidance publishes — per node the time, reference mean, planned
+//! covariance P_k and feedback gain K_k = U_k P_k^-1 (the paper's (36), (45)), and the
+//! chaser's state — with the summaries of the orbit correction and of the SDP solve.
+//! All in normalized units (LU, TU, VU; [`Plan::units`] converts).
 
 use serde::{Deserialize, Serialize};
 
 use crate::dynamics::orbit::OrbitSummary;
-use crate::linalg::{flatvec, rowmajor, Mat36, Mat6, Vec6};
+use crate::linalg::{flatvec, rowmajor, Mat36, Mat6, Vec3, Vec6};
 use crate::units::Units;
 
 /// One reference node.
@@ -69,7 +70,7 @@ impl std::fmt::Display for PlanStatus {
     }
 }
 
-/// The SDP solve (SPEC 5).
+/// The SDP solve ([`crate::steering::sdp`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SdpSummary {
     /// How the plan was made (`Solved` for every plan guidance publishes).
@@ -95,9 +96,43 @@ pub struct Plan {
     pub orbit: OrbitSummary,
     pub sdp: SdpSummary,
     pub nodes: Vec<PlanNode>,
+    /// The chaser's state at each node time, rotating frame, position in LU and
+    /// velocity in VU (multiply by `units.lu_km` / `units.vu_km_s` for km, km/s): one
+    /// per node for a plan of a scenario, empty for a plan made without a chaser.
+    /// The keep-out sphere of radius `Scenario::keep_out_lu` is centred on its
+    /// position; [`Plan::chaser_positions`] gives those positions.
+    #[serde(default)]
+    pub chaser: Vec<Vec6>,
 }
 
 impl Plan {
+    /// The chaser's position at each node, LU (rotating frame): what
+    /// [`crate::verdict::Monitor::new`] and [`crate::montecarlo::run`] take.
+    pub fn chaser_positions(&self) -> Vec<Vec3> {
+        self.chaser
+            .iter()
+            .map(|c| c.fixed_rows::<3>(0).into_owned())
+            .collect()
+    }
+
+    /// plan.json: the plan as pretty-printed JSON (matrices row-major), with the
+    /// klguard that wrote it first under the key `klguard`
+    /// ([`crate::version::BuildInfo`]); reading it back as a [`Plan`] ignores that key.
+    pub fn to_json(&self) -> crate::error::Result<Vec<u8>> {
+        #[derive(Serialize)]
+        struct PlanFile<'a> {
+            klguard: crate::version::BuildInfo,
+            #[serde(flatten)]
+            plan: &'a Plan,
+        }
+        let file = PlanFile {
+            klguard: crate::version::BuildInfo::current(),
+            plan: self,
+        };
+        serde_json::to_vec_pretty(&file)
+            .map_err(|e| crate::error::Error::input("plan (JSON)", e.to_string()))
+    }
+
     /// Compact binary form (bincode, standard configuration) for the other processes.
     pub fn to_bincode(&self) -> Vec<u8> {
         bincode::serde::encode_to_vec(self, bincode::config::standard())

@@ -1,4 +1,4 @@
-//! The planner: scenario -> [`Plan`] (SPEC 3 to 5). It glues the reference (corrected
+//! The planner: scenario -> [`Plan`]. It glues the reference (corrected
 //! orbit, node times, means and FOH matrices, [`crate::steering::reference()`]) to the
 //! covariance-steering SDP ([`crate::steering::sdp`]) with the scenario's boundary
 //! covariances P0* and PN*.
@@ -9,7 +9,10 @@ use crate::steering::sdp::{self, SdpOptions, SdpSolution};
 use crate::steering::{reference, Reference};
 use crate::steering::{Plan, PlanNode};
 
-/// Plan a scenario with the default SDP options.
+/// Plan a scenario with the default SDP options: the corrected orbit, the FOH
+/// discretization on the scenario's nodes, the SDP from P0* to PN*, the gains, and the
+/// chaser at the nodes. An SDP that clarabel does not solve is
+/// [`crate::Error::Solver`], never a plan. See [`crate::steering`] for an example.
 pub fn plan(scenario: &Scenario) -> Result<Plan> {
     plan_with(scenario, &SdpOptions::default()).map(|(plan, _, _)| plan)
 }
@@ -49,6 +52,7 @@ pub fn assemble_plan(r: &Reference, sol: &SdpSolution) -> Plan {
         orbit: r.orbit_summary(),
         sdp: sol.summary.clone(),
         nodes,
+        chaser: r.chaser.clone(),
     }
 }
 
@@ -98,6 +102,11 @@ mod tests {
             let ev = p.symmetric_eigen().eigenvalues;
             assert!(ev.min() > 0.0, "P_{k} eigenvalues {ev:?}");
         }
+        // The chaser at every node; its positions are the states' first three rows.
+        assert_eq!(plan.chaser, r.chaser);
+        let pos = plan.chaser_positions();
+        assert_eq!(pos.len(), n);
+        assert_eq!(pos[127], r.chaser[127].fixed_rows::<3>(0).into_owned());
         plan
     }
 
@@ -157,5 +166,16 @@ mod tests {
         let back: Plan = serde_json::from_value(v).unwrap();
         assert_eq!(back, plan);
         assert_eq!(Plan::from_bincode(&plan.to_bincode()).unwrap(), plan);
+        // plan.json: the build first, then the plan, which reads back exactly.
+        let bytes = plan.to_json().unwrap();
+        let file: serde_json::Value = serde_json::from_slice(&bytes).unwrap();
+        assert_eq!(file["klguard"]["version"], crate::version::VERSION);
+        assert_eq!(
+            file["klguard"]["commit"].as_str(),
+            crate::version::GIT_COMMIT
+        );
+        let text = String::from_utf8(bytes.clone()).unwrap();
+        assert!(text.find("\"klguard\"") < text.find("\"units\""));
+        assert_eq!(serde_json::from_slice::<Plan>(&bytes).unwrap(), plan);
     }
 }

@@ -1,6 +1,8 @@
-//! The monitor's verdict for one node (SPEC 6 to 8): relative-entropy bounds per
+//! The monitor's verdict for one node: relative-entropy bounds per
 //! gamma, the surrogate truth and its sampling floor, nominal / surrogate / empirical
-//! risks, the distributionally robust risk bounds with their optimal lambda, and flags.
+//! risks, the distributionally robust risk bounds with their optimal lambda, and flags
+//! (the comparisons of the paper's Sec. VI-B and its Figs. 3-5, made per node and
+//! aware of sampling noise).
 //!
 //! [`Monitor`] is built once per plan: it integrates the bounds (both schemes, every
 //! gamma), fixes the keep-out geometry per node (the chaser's ball and its tangent
@@ -26,7 +28,7 @@
 //!   1 - alpha, two-sided) of the empirical ball fraction exceeds the nominal risk.
 //! - `EmpiricalExceedsTolerance`: the same lower end exceeds the tolerance.
 //!
-//! With a particle cloud, the truth estimate T = R_MC + J_hat (SPEC 13; J_hat the
+//! With a particle cloud, the truth estimate T = R_MC + J_hat (J_hat the
 //! k-NN estimate of `entropy::knn`, standard error s with nu degrees of freedom, and
 //! t its Student-t upper alpha/2 quantile) gives two more, each splitting alpha
 //! between its two noise sources (a union bound):
@@ -145,7 +147,35 @@ fn prr(p: &crate::linalg::Mat6) -> Mat3 {
 
 impl Monitor {
     /// Precompute everything that depends on the plan alone. `chaser` holds the
-    /// chaser's position (LU) at each node time.
+    /// chaser's position (LU) at each node time: [`Plan::chaser_positions`]. The
+    /// gammas, R0, tolerance, keep-out radius and the `[monitor]` settings come from
+    /// the scenario; the fine bound uses [`FINE_SUBSTEPS`].
+    ///
+    /// ```
+    /// use klguard::montecarlo::NodeStats;
+    /// use klguard::scenario::{PaperCase, Scenario};
+    /// use klguard::verdict::{Flag, Monitor};
+    /// let mut s = Scenario::paper(PaperCase::Sigma5e6);
+    /// s.set_nodes(12);
+    /// let plan = klguard::steering::planner::plan(&s)?;
+    /// let monitor = Monitor::new(&plan, &s, &plan.chaser_positions())?;
+    ///
+    /// // 4000 particles whose moments are the plan's, but for a mean one sigma off
+    /// // in x at node 0 (where P = P0* is diagonal): R_MC = 1/2 exactly, far above
+    /// // the bound R0 = 0 plus the sampling threshold.
+    /// let node = &plan.nodes[0];
+    /// let mut mean = node.mean;
+    /// mean[0] += node.cov[(0, 0)].sqrt();
+    /// let stats = NodeStats {
+    ///     k: 0, count: 4000, mean, cov: node.cov,
+    ///     violations_ball: 0, violations_halfspace: 0,
+    /// };
+    /// let v = monitor.evaluate(&stats, None)?;
+    /// assert!((v.kld_surrogate - 0.5).abs() < 1e-12);
+    /// assert!(v.kld_threshold > v.kld_floor && v.kld_threshold < 0.01);
+    /// assert!(v.flags.contains(&Flag::SurrogateExceedsBound));
+    /// # Ok::<(), klguard::Error>(())
+    /// ```
     pub fn new(plan: &Plan, scenario: &Scenario, chaser: &[Vec3]) -> Result<Self> {
         let n = plan.nodes.len();
         if chaser.len() != n {
