@@ -1,4 +1,4 @@
-//! Speed of the Monte Carlo truth engine (SPEC 9).
+//! Speed of the Monte Carlo truth engine.
 //!
 //! - `paper_4000`: the paper's run, 4000 particles over the 149 intervals of the
 //!   150-node plan, nonlinear dynamics, at the scenario's step (4 RK4 substeps per

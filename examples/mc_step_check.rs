@@ -1,5 +1,5 @@
 //! The measurements behind the Monte Carlo step size and its consistency with the
-//! plan (SPEC 9), on the real plans of both paper scenarios:
+//! plan, on the real plans of both paper scenarios:
 //!
 //! 1. the discretization mismatch between the SDP's P_k (first-order-hold control)
 //!    and the covariance the causal policy u = K(t)(x - mu(t)) produces under the

@@ -1,6 +1,7 @@
 //! Fixed-size matrix aliases used everywhere (nalgebra static matrices, f64).
 //!
-//! The state is x = [x, y, z, vx, vy, vz] in CR3BP normalized units (SPEC 1, 2).
+//! The state is x = [x, y, z, vx, vy, vz] in CR3BP normalized units (LU, VU; see
+//! [`crate::units`]), rotating frame.
 
 use nalgebra::{SMatrix, SVector};
 

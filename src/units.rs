@@ -1,7 +1,17 @@
-//! CR3BP normalized units for the Earth–Moon system (SPEC 1).
+//! CR3BP normalized units for the Earth–Moon system (the paper's Table I gives
+//! mu = 0.012151).
 //!
 //! Everything inside the numerics is normalized; only scenario inputs and reports
-//! use km, km/s and s. TU and VU are computed from LU and GM, never typed in.
+//! use km, km/s and s. TU and VU are computed from LU and GM, never typed in:
+//!
+//! ```text
+//! LU = 384400 km,  GM = G (m1 + m2) = 403503.236 km^3/s^2,
+//! TU = sqrt(LU^3 / GM) ≈ 375190 s ≈ 4.34 days,  VU = LU / TU ≈ 1.0245 km/s.
+//! ```
+//!
+//! The diffusion sigma is a velocity random walk, km/s^(3/2): over dt the velocity
+//! gains N(0, sigma^2 dt I3). In normalized units sigma_n = sigma sqrt(TU) / VU
+//! (VU/sqrt(TU) = LU/TU^(3/2)).
 
 use serde::{Deserialize, Serialize};
 
@@ -35,18 +45,19 @@ impl Units {
         }
     }
 
-    /// The Earth–Moon units of SPEC 1.
+    /// The Earth–Moon units: LU = 384400 km, GM = 403503.236 km^3/s^2.
     pub fn earth_moon() -> Self {
         Self::from_lu_gm(LU_KM, GM_KM3_S2)
     }
 
     /// Diffusion intensity from km/s^(3/2) to normalized units:
-    /// sigma_n = sigma * sqrt(TU) / VU (velocity random walk, SPEC 1).
+    /// sigma_n = sigma * sqrt(TU) / VU (velocity random walk).
     pub fn sigma_to_normalized(&self, sigma_km_s32: f64) -> f64 {
         sigma_km_s32 * self.tu_s.sqrt() / self.vu_km_s
     }
 
-    /// Time unit per day.
+    /// The length of one time unit in days (TU / 86400 s, about 4.34): multiply a
+    /// time in TU by it for days.
     pub fn tu_days(&self) -> f64 {
         self.tu_s / 86_400.0
     }
@@ -59,7 +70,7 @@ mod tests {
     #[test]
     fn earth_moon_units_match_spec_magnitudes() {
         let u = Units::earth_moon();
-        // SPEC 1 quotes TU ≈ 375 190 s and VU ≈ 1.0245 km/s.
+        // The magnitudes quoted for the Earth–Moon system: TU ≈ 375 190 s, VU ≈ 1.0245 km/s.
         assert!((u.tu_s - 375_190.0).abs() < 50.0, "TU = {}", u.tu_s);
         assert!((u.vu_km_s - 1.0245).abs() < 2e-4, "VU = {}", u.vu_km_s);
         // Consistency: VU * TU = LU exactly (to rounding).

@@ -3,7 +3,7 @@
 in a run through the IPC contract (``ipc/README.md``) alone.
 
 It waits for the plan of a run on ``klguard/<run-id>/plan``, propagates particles
-through the nonlinear CR3BP SDE of SPEC 9 under the plan's feedback,
+through the nonlinear CR3BP SDE under the plan's feedback (as `klguard::montecarlo`),
 
     dx = [ f(x) + B K(t) (x - mu(t)) ] dt + G dW,   B = [0; I3],  G = [0; sigma_n I3],
 

@@ -1,6 +1,6 @@
 //! klguard-ipc: the message contract between guidance, truth and monitor, and its
-//! rules, each written once (`ipc/README.md` is the contract in prose; SPEC 5 to 9
-//! say what flows).
+//! rules, each written once (`ipc/README.md` is the contract in prose; the library
+//! `klguard`'s docs state the mathematics of what flows).
 //!
 //! - [`messages`]: the `#[repr(C)]` zero-copy payloads, their versioned type names,
 //!   the flag bits;

@@ -1,13 +1,15 @@
 //! The uncontrolled chaser spacecraft, defined by its conjunction with the reference
-//! (SPEC 10): at t_c its state is the reference state plus a miss vector and a relative
-//! velocity given in the local frame of the reference, then it follows the CR3BP
-//! backward to t_0 and forward to T.
+//! (the paper does not say where its chaser is; this is our definition): at t_c its
+//! state is the reference state plus a miss vector (km in the scenario) and a relative
+//! velocity (km/s) given in the local frame of the reference, then it follows the
+//! CR3BP, uncontrolled and without noise, backward to t_0 and forward to T. The paper
+//! scenario meets it at t_c = 0.85 T, 1500 km along n, +10 m/s along z.
 //!
 //! Local frame at t_c, columns [t, n, z]: n = ẑ × v / |ẑ × v| (in-plane normal) and
-//! z = ẑ, as SPEC 10 states; for the along-track axis we take t = n × ẑ, the unit
-//! in-plane projection of v. For a planar reference (ours) this is exactly v/|v|; for
-//! a velocity with a z component it keeps the frame orthonormal (a choice SPEC leaves
-//! open), so |miss| is the distance whatever the direction.
+//! z = ẑ; for the along-track axis we take t = n × ẑ, the unit in-plane projection of
+//! v. For a planar reference (ours) this is exactly v/|v|; for a velocity with a z
+//! component it keeps the frame orthonormal, so |miss| is the distance whatever the
+//! direction.
 
 use crate::dynamics::cr3bp::Cr3bp;
 use crate::dynamics::orbit::{propagate_state, states_at};

@@ -1,10 +1,22 @@
-//! The circular restricted three-body problem in the rotating frame (SPEC 2):
-//! drift f(x), its Jacobian A(x) = df/dx and Hessians H^i = d²f_i/dx², in closed form,
-//! and the Jacobi constant.
+//! The circular restricted three-body problem in the rotating frame (the paper's
+//! (52)-(53)): drift f(x), its Jacobian A(x) = df/dx (the linearization of (5)-(6))
+//! and Hessians H^i = d²f_i/dx² (the quadratic remainder of (30)), in closed form, and
+//! the Jacobi constant.
+//!
+//! With x = [r; v] (r in LU, v in LU/TU = VU, time in TU) and mu = m2 / (m1 + m2),
+//! f(x) = [v; a(r, v)] + B u, B = [0; I3], u in LU/TU², where
+//!
+//! ```text
+//! ax =  2 vy + x - (1 - mu)(x + mu)/r1^3 - mu (x + mu - 1)/r2^3
+//! ay = -2 vx + y - (1 - mu) y/r1^3       - mu y/r2^3
+//! az =           - (1 - mu) z/r1^3       - mu z/r2^3
+//! r1^2 = (x + mu)^2 + y^2 + z^2,   r2^2 = (x + mu - 1)^2 + y^2 + z^2
+//! ```
 //!
 //! Primaries: m1 (Earth) at (-mu, 0, 0), m2 (Moon) at (1 - mu, 0, 0). Only the
 //! gravitational terms are nonlinear, so the Hessians of the position rows vanish and
-//! those of the velocity rows live in their position-position 3x3 block.
+//! those of the velocity rows live in their position-position 3x3 block. The tests
+//! check A and H against finite differences.
 
 use crate::linalg::{Mat3, Mat6, Vec3, Vec6};
 
@@ -69,7 +81,8 @@ impl Cr3bp {
         (d1, d2)
     }
 
-    /// Acceleration a(r, v) of SPEC 2 (gravity, centrifugal and Coriolis terms).
+    /// Acceleration a(r, v) of the paper's (52) (gravity, centrifugal and Coriolis
+    /// terms), LU/TU².
     #[inline(always)]
     pub fn accel(&self, r: &Vec3, v: &Vec3) -> Vec3 {
         let (d1, d2) = self.offsets(r);

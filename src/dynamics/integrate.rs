@@ -1,5 +1,5 @@
 //! Adaptive Dormand–Prince 8(5,3) integration (DOP853) of fixed-size ODEs
-//! y' = f(t, y), y in R^D (SPEC 3, 4: the reference, its STM and the FOH integrals).
+//! y' = f(t, y), y in R^D (the reference orbit, its STM and the FOH integrals).
 //!
 //! The tableau is the published one of Hairer, Nørsett & Wanner, *Solving ODEs I*
 //! (2nd ed., 1993), 12 stages of order 8. The error estimate is theirs: the 5th- and
@@ -7,7 +7,7 @@
 //! RMS norm with weights atol + rtol max(|y_n|, |y_{n+1}|). The step controller is the
 //! plain one (safety 0.9, exponent 1/8, growth factor in [1/3, 6]).
 //!
-//! Choices (SPEC is silent): no dense output — callers that need states at given times
+//! Choices: no dense output — callers that need states at given times
 //! advance an [`Integrator`] to each time in turn and the last step is clamped to land
 //! on it exactly (the proposed step size is kept across stops, so a dense list of
 //! output times costs little). Failures (step-size underflow, too many steps, a

@@ -1,5 +1,7 @@
-//! Dynamics: the CR3BP model (SPEC 2), integrators, the corrected reference orbit
-//! (SPEC 3), state transition matrices and the chaser (SPEC 10).
+//! Dynamics: the CR3BP model ([`cr3bp`], the paper's (52)-(53)), the integrator
+//! ([`integrate`]), the corrected periodic reference orbit and its state transition
+//! matrix ([`orbit`]) and the uncontrolled chaser ([`chaser`]). Normalized units
+//! throughout (LU, TU, VU, see [`crate::units`]).
 
 pub mod chaser;
 pub mod cr3bp;

@@ -1,5 +1,6 @@
 //! Reference-orbit propagation, the state transition matrix, and the symmetric
-//! half-period differential correction of the DRO (SPEC 3).
+//! half-period differential correction of the DRO (the paper's Sec. VI-B gives
+//! mu_0 = [0.77819, 0, 0, 0, 0.55593, 0] and T = 3.7247 TU, both rounded).
 //!
 //! The published initial state and period are rounded. A planar orbit symmetric about
 //! the x axis that crosses it perpendicularly at t = 0 is periodic when it crosses it
@@ -113,7 +114,7 @@ pub fn states_at(model: &Cr3bp, x0: &Vec6, t0: f64, times: &[f64]) -> Result<Vec
     Ok(out)
 }
 
-/// The corrected reference orbit (SPEC 3).
+/// The corrected reference orbit.
 #[derive(Debug, Clone, PartialEq)]
 pub struct CorrectedOrbit {
     /// Corrected initial state (x0 held, vy0 adjusted).
@@ -238,7 +239,7 @@ pub fn correct_symmetric(model: &Cr3bp, guess: &Vec6, period_guess: f64) -> Resu
     })
 }
 
-/// The reference orbit's correction (SPEC 3).
+/// The reference orbit's correction (what plan.json and the report publish).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct OrbitSummary {
     /// Corrected initial state.

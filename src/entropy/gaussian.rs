@@ -1,11 +1,13 @@
-//! The surrogate truth (SPEC 8): the Gaussian relative entropy of the Monte Carlo
-//! moments from the reference,
+//! The surrogate truth (the paper's (54)-(55)): the Gaussian relative entropy (nats)
+//! of the Monte Carlo moments from the reference, with mu_MC the sample mean and P_MC
+//! the unbiased sample covariance of N particles at a node and (mu, P) the plan's,
 //!
 //! ```text
 //! R_MC = 1/2 ( ln det P - ln det P_MC + tr(P^-1 P_MC) + (mu - mu_MC)^T P^-1 (mu - mu_MC) - n ),
 //! ```
 //!
-//! (with the "- n" the paper drops), computed from Cholesky factors (log-dets from
+//! (with the "- n" the paper drops: without it a law's divergence from itself would
+//! be n/2; n = 6), computed from Cholesky factors (log-dets from
 //! their diagonals, the trace and the quadratic form by triangular solves, no explicit
 //! inverse), and the exact law of R_MC when the N particles are exact draws of the
 //! reference (the null hypothesis of the monitor).
@@ -27,7 +29,7 @@
 //! E[R_MC] = 1/2 ( n ln(m/2) - sum_i psi((m-i+1)/2) + n/N ),
 //! ```
 //!
-//! which expands to (n + n(n+1)/2)/(2N) + O(N^-2), SPEC 8's approximation (3.37e-3
+//! which expands to (n + n(n+1)/2)/(2N) + O(N^-2), the usual approximation (3.37e-3
 //! for n = 6, N = 4000; the exact value differs by under 1%). Its cumulant generating
 //! function is also closed form (each X-term: E[X^a e^{bX}] is a Gamma integral), so
 //! the tail P[R_MC > x] is computed by the Lugannani–Rice saddlepoint approximation,
@@ -124,7 +126,7 @@ pub fn gaussian_kld<const D: usize>(
     Ok(gaussian_kld_chol(mean_q, &cq, mean_p, &cp))
 }
 
-/// SPEC 8's approximate floor (n + n(n+1)/2) / (2N).
+/// The approximate floor (n + n(n+1)/2) / (2N).
 pub fn floor_approx(dim: usize, count: u64) -> f64 {
     let n = dim as f64;
     (n + n * (n + 1.0) / 2.0) / (2.0 * count as f64)

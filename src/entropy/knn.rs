@@ -1,4 +1,5 @@
-//! The non-Gaussian part of the truth from particles (SPEC 8, 13): for a cloud of M
+//! The non-Gaussian part of the truth from particles (beyond the paper, whose
+//! surrogate (54)-(55) is Gaussian; see [`crate::entropy`]): for a cloud of M
 //! particles with empirical law pi and N_pi the Gaussian of pi's moments,
 //!
 //! ```text

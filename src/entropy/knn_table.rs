@@ -1,4 +1,4 @@
-//! The Gaussian bias b(n, k) of the k-NN estimate J_raw (SPEC 13): its mean over
+//! The Gaussian bias b(n, k) of the k-NN estimate J_raw ([`super::knn`]): its mean over
 //! exactly Gaussian clouds of n points in 6 dimensions, whitened by their own moments
 //! (it depends on n and k only, see [`super::knn`]).
 //!

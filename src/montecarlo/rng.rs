@@ -1,5 +1,5 @@
-//! Per-particle random streams (SPEC 9: bit-reproducible whatever the thread count
-//! or shard split).
+//! Per-particle random streams (bit-reproducible whatever the thread count or shard
+//! split).
 //!
 //! Particle `i` of a run with seed `s` owns a Xoshiro256++ generator whose 256-bit
 //! state is four successive SplitMix64 outputs started from a hash of `(s, i)`. The

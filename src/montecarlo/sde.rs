@@ -1,4 +1,5 @@
-//! The stochastic step of SPEC 9 for a block of particles:
+//! The stochastic step of the Monte Carlo ([`crate::montecarlo`]) for a block of
+//! particles:
 //! dx = [f(x) + B K(t) (x - mu(t))] dt + G dW, B = [0; I3], G = [0; sigma_n I3].
 //!
 //! Scheme (per substep of length h, increment dW ~ N(0, h I3)):
@@ -40,8 +41,8 @@
 //! the AVX2+FMA build of the engine turns them into `vfmadd`, the portable build
 //! into the exact software fma, so both give the same bits for a seed (a test checks).
 //!
-//! [`Dynamics::Linearized`] replaces f by f(mu) + A(mu)(x - mu) (SPEC 9's
-//! consistency check); the rotating-frame terms are linear already, so only the
+//! [`Dynamics::Linearized`] replaces f by f(mu) + A(mu)(x - mu) (the paper's (5)-(7):
+//! the consistency check against the planned covariances); the rotating-frame terms are linear already, so only the
 //! gravity is linearized.
 
 use serde::{Deserialize, Serialize};

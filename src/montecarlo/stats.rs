@@ -1,4 +1,5 @@
-//! Per-node empirical statistics of the particles (SPEC 8, 9): what the truth side
+//! Per-node empirical statistics of the particles (the sample mean and unbiased
+//! covariance of the paper's Sec. VI-B, and violation counts): what the truth side
 //! reports for each node, whoever computed it (our Monte Carlo or an external
 //! simulator).
 

@@ -1,4 +1,4 @@
-//! Exact, merge-able moment sums of the particles at one node (SPEC 8, 9).
+//! Exact, merge-able moment sums of the particles at one node.
 //!
 //! Each particle contributes z = (x - c) / s, with c the plan's mean at the node and
 //! s_i = sqrt(P_k,ii) the planned standard deviations, rounded to fixed point with

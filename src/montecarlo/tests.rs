@@ -1,5 +1,5 @@
 //! Tests of the whole Monte Carlo run: reproducibility across threads and shards,
-//! convergence in the step, consistency with the linearized covariance (SPEC 9),
+//! convergence in the step, consistency with the linearized covariance,
 //! violation counts and divergence handling.
 
 use super::engine::{merge_shards, run, McConfig, NodeReport};
@@ -326,7 +326,7 @@ fn max_cov_se(plan: &Plan, a: &[Mat6], b: &[Mat6], n: f64) -> f64 {
 
 #[test]
 fn linearized_monte_carlo_on_the_real_plan_reproduces_the_causal_covariance() {
-    // SPEC 9's consistency check on the guidance plan. Three covariances:
+    // The consistency check on the guidance plan. Three covariances:
     // - P_k(SDP), the plan's, which assumes the first-order-hold control between
     //   u_k = K_k (x_k - mu_k) and u_{k+1};
     // - P_k(causal), what the realizable u = K(t)(x - mu(t)) gives under the

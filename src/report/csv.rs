@@ -1,4 +1,4 @@
-//! DIR/nodes.csv: one row per node with every field of the verdict (SPEC 6 to 8, 13).
+//! DIR/nodes.csv: one row per node with every field of the verdict.
 //!
 //! The columns are those of [`Verdict::columns`] (the verdict's fields in report
 //! order, per-gamma fields one column per gamma, `NAME_g<γ>`), with `t_days` (the

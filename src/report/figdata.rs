@@ -1,6 +1,6 @@
 //! DIR/figdata.json: what the figures need beyond report.json — the plan (reference
-//! means and planned covariances, SPEC 3 to 5), the chaser's track (SPEC 10) and
-//! particle positions at a few nodes (SPEC 9). All in normalized units, rotating frame.
+//! means and planned covariances), the chaser's track and particle positions at a few
+//! nodes. All in normalized units (LU), rotating frame.
 //!
 //! The monitor writes it next to report.json so that `klguard report DIR` can redraw
 //! every figure from files alone.
@@ -20,7 +20,7 @@ pub struct Snapshot {
     pub positions: Vec<[f64; 3]>,
 }
 
-/// Input of the orbit figure (paper Fig. 1).
+/// Input of the orbit figure (`fig1_orbit`, the paper's Fig. 2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FigureData {
     /// The plan: per node time, reference mean and planned covariance.

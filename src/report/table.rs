@@ -1,4 +1,4 @@
-//! The monitor's live per-node table for terminals (SPEC 6 to 8), 80 columns wide.
+//! The monitor's live per-node table for terminals, 80 columns wide.
 //!
 //! One line per node: node, time in days, the smallest relative-entropy bound over
 //! the gammas (the one the alarms compare with), the surrogate KLD, the truth

@@ -1,5 +1,7 @@
 //! The exact Gaussian keep-out probability P[||r - r_c|| <= r_min] for
-//! r ~ N(mu_r, P_rr) (SPEC 7 (ii)), by deterministic quadrature, in log form.
+//! r ~ N(mu_r, P_rr) (positions in LU, P_rr in LU²), by deterministic quadrature, in
+//! log form. This is the keep-out risk the paper writes P[||r - r_c|| <= r_min] (with
+//! the mean mu_r where the random r is meant) and then linearizes ([`super::keepout`]).
 //!
 //! With m = mu_r - r_c, g = P^-1 m and x = r - r_c,
 //!

@@ -1,4 +1,5 @@
-//! The empirical violation fraction and its binomial confidence interval (SPEC 8).
+//! The empirical violation fraction of the particles and its binomial confidence
+//! interval.
 //!
 //! Wilson score interval: the set of p for which |k/n - p| <= z sqrt(p(1-p)/n), with
 //! z the two-sided normal quantile at the stated confidence. Chosen over the Wald

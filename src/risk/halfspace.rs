@@ -1,6 +1,8 @@
 //! Nominal risk of a half-space constraint a^T r <= b under a Gaussian position
-//! N(mu_r, P_rr) (SPEC 7): eps_hat = Q((b - a^T mu) / sqrt(a^T P a)), with the tail
-//! from `erfc` and its logarithm kept for the robust bound.
+//! N(mu_r, P_rr) (the paper's (13)-(14)): eps_hat = Q((b - a^T mu) / sqrt(a^T P a)),
+//! Q(z) = Phi(-z) the standard normal upper tail, with the tail from `erfc` (never
+//! 1 - Phi) and its logarithm kept for the robust bound. a is a unit vector, b and the
+//! positions in LU, P_rr in LU².
 
 use super::keepout::HalfSpace;
 use super::normal;

@@ -1,7 +1,9 @@
-//! The keep-out constraint against the chaser (SPEC 7, 10): the ball
+//! The keep-out constraint against the chaser ([`crate::dynamics::chaser`]): the ball
 //! ||r - r_c|| <= r_min is the violation set; its linearization is the tangent
 //! half-space facing the reference mean, {r : n^T (r - r_c) <= r_min} with
-//! n = (mu_r - r_c)/||mu_r - r_c|| (conservative: the ball lies inside it).
+//! n = (mu_r - r_c)/||mu_r - r_c|| (conservative: the ball lies inside it), the
+//! half-space S of the paper's (13) with a = -n, b = -(n^T r_c + r_min). Positions and
+//! r_min in LU.
 //!
 //! Both the truth side (counting violating particles) and the monitor (nominal risks)
 //! use these definitions, so they can never disagree about what a violation is.

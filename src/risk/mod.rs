@@ -1,5 +1,9 @@
-//! Risk (SPEC 7): nominal chance-constraint risks (half-space, keep-out ball) and the
-//! distributionally robust bound B(lambda) with its minimizer.
+//! Risk: nominal chance-constraint risks under the Gaussian plan (half-space
+//! [`halfspace`], the paper's (13)-(14); keep-out ball [`ball`]; their geometry
+//! [`keepout`]), the distributionally robust bound B(lambda) with its minimizer
+//! ([`robust`], (11), (14)), the standard normal ([`normal`]) and the empirical
+//! fraction's confidence interval ([`binomial`]). Probabilities in [0, 1], kept
+//! with their logarithms where they underflow.
 pub mod ball;
 pub mod binomial;
 pub mod halfspace;

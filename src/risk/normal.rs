@@ -1,4 +1,4 @@
-//! The standard normal distribution (SPEC 7): density, upper tail Q(z) = Phi(-z)
+//! The standard normal distribution (the cdf of the paper's (14)): density, upper tail Q(z) = Phi(-z)
 //! through `erfc` (never 1 - Phi, which loses every digit past z ≈ 8), its logarithm
 //! valid far beyond the underflow of Q (z > 37.5), and the quantile function.
 //!

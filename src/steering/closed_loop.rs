@@ -1,4 +1,5 @@
-//! The covariance that the causal realization of a plan produces (SPEC 9): under the
+//! The covariance that the causal realization of a plan produces (the Monte Carlo's
+//! feedback, [`crate::montecarlo`]): under the
 //! dynamics linearized about the reference, with the control u(t) = K(t) (x(t) - mu(t))
 //! and K(t) linear in time between the node gains, the covariance obeys the
 //! closed-loop Lyapunov equation
@@ -7,7 +8,8 @@
 //! dP/dt = (A(mu(t)) + B K(t)) P + P (A(mu(t)) + B K(t))^T + G G^T,
 //! ```
 //!
-//! with mu(t) the uncontrolled CR3BP flow. The SDP's P_k (SPEC 5) assume instead the
+//! with mu(t) the uncontrolled CR3BP flow (the paper's (37)-(38) with K(t)). The SDP's
+//! P_k (the paper's (47)) assume instead the
 //! first-order-hold control, interpolated between the node values u_k = K_k (x_k - mu_k),
 //! which uses x at the interval's end and so cannot be realized causally; the two
 //! covariances differ by a discretization mismatch that [`relative_mismatch`] measures
@@ -24,9 +26,10 @@
 //! ```
 //!
 //! So a 4000-particle run cannot see the mismatch, but a million-particle one can
-//! (about 3 and 6 SE; the KL exceeds the sampling floor 27/(2N) = 1.4e-5 of SPEC 8).
+//! (about 3 and 6 SE; the KL exceeds the surrogate's sampling floor 27/(2N) = 1.4e-5,
+//! [`crate::entropy::gaussian`]).
 //!
-//! Choices where SPEC is silent (the same as the Monte Carlo engine's, so the two
+//! Choices the paper leaves open (the same as the Monte Carlo engine's, so the two
 //! compare like with like):
 //! - the mean restarts from the plan's mean at every node and follows the CR3BP drift
 //!   across the interval; P does not restart: it is propagated from P_0 through all
@@ -180,7 +183,7 @@ pub fn covariances(plan: &Plan, substeps: usize) -> Result<Vec<Mat6>> {
 }
 
 /// max_k ||P_k(other) - P_k(plan)||_F / ||P_k(plan)||_F and the node where it is
-/// reached (the norm SPEC 5 uses for the SDP's recursion consistency).
+/// reached (the norm of the SDP's recursion consistency, [`crate::steering::sdp`]).
 pub fn relative_mismatch(plan: &Plan, other: &[Mat6]) -> Result<(f64, usize)> {
     if other.len() != plan.nodes.len() {
         return Err(Error::input(

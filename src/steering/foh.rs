@@ -1,8 +1,20 @@
 //! First-order-hold discretization of the linearized dynamics along the reference
-//! (SPEC 4, [eqn:covariance_evolution]).
+//! (the paper's (39)-(44)).
 //!
 //! Per interval k: x_{k+1} = A_k x_k + B_k^- u_k + B_k^+ u_{k+1} + w_k, w_k ~ N(0, Q_k),
-//! with the control interpolated linearly between the node values u_k and u_{k+1}.
+//! with the control interpolated linearly between the node values u_k and u_{k+1}:
+//!
+//! ```text
+//! A_k   = Phi(t_{k+1}, t_k)
+//! B_k^- = ∫ (t_{k+1} - τ)/dt  Phi(t_{k+1}, τ) B dτ      over [t_k, t_{k+1}], dt = t_{k+1} - t_k
+//! B_k^+ = ∫ (τ - t_k)/dt      Phi(t_{k+1}, τ) B dτ
+//! Q_k   = ∫ Phi(t_{k+1}, τ) G G^T Phi(t_{k+1}, τ)^T dτ,   G = [0; sigma_n I3]
+//! ```
+//!
+//! (the paper's (42)-(43) write A_k Phi^-1(τ, t_k), which is Phi(t_{k+1}, τ)). Phi is
+//! the state transition matrix of A(t) = df/dx along the reference; times in TU, the
+//! state in LU and VU, the control in LU/TU², so B_k^± map LU/TU² to the state's units
+//! and Q_k is a covariance in the state's units.
 //!
 //! How: per interval one DOP853 integration (rtol = atol = 1e-12) of the reference
 //! state, Psi(τ) = Phi(t_k, τ) (Psi' = -Psi A, so no inversion inside the loop) and the
@@ -166,7 +178,7 @@ fn check_sigma(sigma_n: f64) -> Result<()> {
     }
 }
 
-/// FOH discretization along the CR3BP reference from x(times[0]) = x0 (SPEC 4):
+/// FOH discretization along the CR3BP reference from x(times[0]) = x0:
 /// the reference means at every node and the N - 1 intervals' matrices, with
 /// B = [0; I3] and G = [0; sigma_n I3]. `times` must be finite and strictly increasing.
 pub fn discretize(

@@ -1,9 +1,11 @@
 //! Everything guidance needs before the SDP, from a scenario: the corrected orbit
-//! (SPEC 3), the node times, the reference means and the FOH matrices (SPEC 4), and
-//! the chaser at the nodes (SPEC 10).
+//! ([`crate::dynamics::orbit`]), the node times, the reference means and the FOH
+//! matrices ([`crate::steering::foh`]), and the chaser at the nodes
+//! ([`crate::dynamics::chaser`]).
 //!
-//! Nodes are uniform over one corrected period (SPEC 4); the conjunction time is
-//! `chaser.conjunction_fraction` of the corrected period.
+//! Nodes are uniform over one corrected period, t_k = k T / (N - 1), k = 0..N-1
+//! (N - 1 intervals; the paper's P_N and its cost sum from k = 1 are off by one);
+//! the conjunction time is `chaser.conjunction_fraction` of the corrected period.
 
 use crate::dynamics::chaser::{chaser_states, Conjunction};
 use crate::dynamics::cr3bp::Cr3bp;
@@ -32,7 +34,7 @@ pub struct Reference {
     pub intervals: Vec<FohInterval>,
     /// The chaser's conjunction (normalized, local frame).
     pub conjunction: Conjunction,
-    /// Chaser states at the nodes.
+    /// Chaser states at the nodes (LU, VU; also in [`crate::steering::Plan::chaser`]).
     pub chaser: Vec<Vec6>,
 }
 

@@ -1,4 +1,4 @@
-//! What a verdict holds (SPEC 6 to 8, 13), written once: the [`Verdict`] struct
+//! What a verdict holds, written once: the [`Verdict`] struct
 //! and its fields come from one list (the `verdict_fields!` invocation below), from
 //! which report.json (serde, in declaration order), nodes.csv (the columns of
 //! [`Verdict::columns`], the cells of [`Verdict::cells`], parsed back by
@@ -416,8 +416,10 @@ verdict_fields! {
         pub kld_surrogate: f64,
         /// Expected value of the surrogate under exact sampling (its bias floor).
         pub kld_floor: f64,
-        /// The surrogate's (1 - false_alarm) quantile under exact sampling: the
-        /// margin above the smallest bound at which `surrogate_exceeds_bound` fires.
+        /// The surrogate's (1 - false_alarm) quantile under exact sampling (the
+        /// quantile itself, which contains the floor: not floor + quantile): the
+        /// margin above the smallest bound beyond which `surrogate_exceeds_bound`
+        /// fires.
         pub kld_threshold: f64,
         /// The k-NN estimate of the non-Gaussian part KL(pi || N_pi) of the particles
         /// (nats); None without a particle cloud.

@@ -13,7 +13,7 @@ use crate::harness::{Harness, P};
 use crate::peer::Probe;
 use crate::support::*;
 
-/// The science in a complete report of the paper scenario (SPEC 6 to 8, 11).
+/// The science in a complete report of the paper scenario.
 fn check_paper_science(report: &serde_json::Value) {
     assert_eq!(report["plan"]["sdp"]["status"], "Solved");
     let gammas = report["gammas"].as_array().unwrap().len();
@@ -22,7 +22,7 @@ fn check_paper_science(report: &serde_json::Value) {
         .as_u64()
         .unwrap() as f64;
     for n in nodes {
-        // SPEC 8: the surrogate's sampling floor is about (n + n(n+1)/2)/(2 N_MC).
+        // The surrogate's sampling floor is about (n + n(n+1)/2)/(2 N_MC).
         let floor = (6.0 + 21.0) / (2.0 * particles);
         assert!(
             (f(&n["kld_floor"]) / floor - 1.0).abs() < 0.02,

@@ -222,7 +222,7 @@ fn python_truth_replaces_klguard_truth_on_the_paper_scenario() {
     let report_rs = run_pipeline(Truth::Rust, "rstruth", dir_rs.path());
     let (kld_rs, _) = check_report(&report_rs, "rust truth");
 
-    // Sampling floor of the estimator for 1000 particles, SPEC 8's approximation
+    // Sampling floor of the estimator for 1000 particles, the approximation
     // (the monitor's exact value differs by O(1/N^2): under 2% at N = 1000).
     let floor = (6.0 + 21.0) / (2.0 * PARTICLES as f64);
     let (m_py, m_rs) = (mean(&kld_py), mean(&kld_rs));

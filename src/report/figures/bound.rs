@@ -1,6 +1,6 @@
-//! The robust bound as a function of lambda (the paper's Fig. 5, SPEC 7):
-//! B(λ) = (ln(1 + p (e^λ − 1)) + R)/λ for several relative-entropy radii R at one
-//! nominal risk p (SPEC 7's eps_hat), with each curve's minimum marked.
+//! The robust bound as a function of lambda (`fig5_bound_vs_lambda`, the paper's
+//! Fig. 1): B(λ) = (ln(1 + p (e^λ − 1)) + R)/λ ([`crate::risk::robust`]) for several
+//! relative-entropy radii R at one nominal risk p, with each curve's minimum marked.
 //!
 //! p is taken from the run: the largest nominal keep-out ball risk over the nodes (the
 //! conjunction), so the figure explains the bounds of Fig. 3. If the run never has a

@@ -1,6 +1,6 @@
-//! The figures of a run, as PNG and SVG in DIR/figures/ (the paper's Fig. 1 to 5;
-//! SPEC 6 to 10): `fig1_orbit`, `fig2_kld`, `fig3_risk`, `fig4_lambda`,
-//! `fig5_bound_vs_lambda`. Each is drawn once per backend from the same code, at
+//! The figures of a run, as PNG and SVG in DIR/figures/ (the paper's five figures, in
+//! our order): `fig1_orbit` (the paper's Fig. 2), `fig2_kld` (Fig. 3), `fig3_risk`
+//! (Fig. 4), `fig4_lambda` (Fig. 5), `fig5_bound_vs_lambda` (Fig. 1). Each is drawn once per backend from the same code, at
 //! 800 px wide (the width the README shows), text 13 to 20 px.
 //!
 //! Font: plotters is built with its ab_glyph text backend (no system font lookup), so

@@ -1,4 +1,4 @@
-//! The scenario at a glance (the paper's Fig. 1; SPEC 3, 5, 9, 10): the reference
+//! The scenario at a glance (`fig1_orbit`, the paper's Fig. 2): the reference
 //! orbit, the chaser's track and planned 3-sigma position ellipses in the x-y plane of
 //! the rotating frame, and below, at three snapshot nodes, the Monte Carlo particles
 //! around the reference mean with the planned and the sample 3-sigma ellipses.

@@ -1,7 +1,7 @@
-//! Time histories of the monitor's verdicts (the paper's Fig. 2, 3 and 4):
-//! relative-entropy bounds against the surrogate truth and the truth estimate with
-//! its band (SPEC 6, 8, 13), risks with the robust bounds on the exact ball and on the
-//! paper's tangent half-space (SPEC 7, 8) and their optimal lambda* (SPEC 7). Time in
+//! Time histories of the monitor's verdicts (`fig2_kld`, `fig3_risk`, `fig4_lambda`:
+//! the paper's Figs. 3, 4 and 5): relative-entropy bounds against the surrogate truth
+//! and the truth estimate with its band, risks with the robust bounds on the exact
+//! ball and on the paper's tangent half-space, and their optimal lambda*. Time in
 //! days.
 //!
 //! Log axes cannot show zero: values below the axis floor (the bound's R0 = 0 at

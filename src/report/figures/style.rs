@@ -1,4 +1,4 @@
-//! Shared look of the figures (presentation only, no SPEC section): the font, colours, the log-scale axis (drawn as a
+//! Shared look of the figures (presentation only): the font, colours, the log-scale axis (drawn as a
 //! linear axis of log10 values with 10ⁿ tick labels, so every tick is a decade and
 //! non-positive values can be clamped explicitly), and a legend drawn in its own strip
 //! below the chart so that it never hides data.

@@ -1,7 +1,7 @@
 //! How good a solved SDP is: the relaxation gap of Y_k >= U_k P_k^-1 U_k^T and the
 //! consistency of the recovered gains with the exact (non-convex) FOH covariance
-//! recursion (the paper's Eq. for the discrete covariance evolution, with its A_k^T
-//! typo fixed):
+//! recursion (the paper's (40), whose B_k^- K_k P_k A_k should read
+//! B_k^- K_k P_k A_k^T):
 //!
 //!   (I - B+ K_{k+1}) P_{k+1} (I - B+ K_{k+1})^T = (A + B- K_k) P_k (A + B- K_k)^T + Q.
 //!

@@ -1,12 +1,22 @@
-//! The covariance-steering SDP (SPEC 5, \[eqn:convex_covariance_evolution\],
-//! \[eqn:psd_constraint\]) assembled directly as a clarabel conic program, and the
-//! recovery of the feedback gains K_k = U_k P_k^-1.
+//! The covariance-steering SDP (the paper's (45)-(49)) assembled directly as a
+//! clarabel conic program, and the recovery of the feedback gains K_k = U_k P_k^-1.
 //!
 //! Decision variables per node k = 0..N-1: P_k (6x6 symmetric), U_k = E[u x^T] (3x6),
 //! Y_k (3x3 symmetric, the relaxation of U_k P_k^-1 U_k^T). Constraints: the convex
 //! FOH covariance recursion for every interval, the 9x9 PSD cone
 //! [[P_k, U_k^T], [U_k, Y_k]] for every node, and P_0 = P0*, P_{N-1} = PN*. Objective:
-//! sum_k dt_k/2 (tr Y_k + tr Y_{k+1}), the trapezoidal expected control energy.
+//! sum_k dt_k/2 (tr Y_k + tr Y_{k+1}), the trapezoidal expected control energy
+//! (LU²/TU³, the paper's (49) over the N - 1 intervals k = 0..N-2). The recursion is
+//! the paper's (47):
+//!
+//! ```text
+//! P_{k+1} = A_k P_k A_k^T + A_k U_k^T B_k^-T + B_k^- U_k A_k^T + B_k^- Y_k B_k^-T
+//!           + B_k^+ U_{k+1} + U_{k+1}^T B_k^+T - B_k^+ Y_{k+1} B_k^+T + Q_k
+//! ```
+//!
+//! with U_k = K_k P_k and Y_k >= U_k P_k^-1 U_k^T (the PSD cone (48); (46) writes an
+//! equality, but the cone makes it a relaxation, whose tightness [`diagnostics`]
+//! measures).
 //!
 //! The pieces, in the order of a solve ([`solve`]):
 //! - [`inputs`]: finite FOH matrices, positive steps, SPD boundary covariances;
@@ -26,7 +36,7 @@
 //!   is [`Error::Solver`] with the typed [`SolveFailure`];
 //! - [`recovery`]: gains and the unscaled solution;
 //! - [`diagnostics`]: the relaxation gap and the consistency of the gains with the
-//!   exact FOH recursion \[eqn:covariance_evolution\].
+//!   exact FOH recursion (the paper's (40)).
 //!
 //! `solve_seconds` is the wall time of the whole [`solve`] (checks, assembly,
 //! clarabel, recovery); [`SdpTiming`] splits it.
