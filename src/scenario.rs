@@ -109,7 +109,7 @@ pub struct Chaser {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RiskSettings {
-    /// Chance-constraint tolerance eps: P[violation] <= eps.
+    /// Chance-constraint tolerance eps: P\[violation\] <= eps.
     pub tolerance: f64,
     /// Heuristic factors gamma (each > 0) of the relative-entropy bound.
     pub gammas: Vec<f64>,

@@ -127,7 +127,7 @@ impl Cr3bp {
     }
 
     /// Position-position blocks of the Hessians of the velocity rows:
-    /// out[i] = d² a_i / dr² for i = x, y, z (the nonzero 3x3 block of H^{4+i}).
+    /// out\[i\] = d² a_i / dr² for i = x, y, z (the nonzero 3x3 block of H^{4+i}).
     #[inline(always)]
     pub fn accel_hessians(&self, r: &Vec3) -> [Mat3; 3] {
         let (d1, d2) = self.offsets(r);

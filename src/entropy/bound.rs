@@ -12,9 +12,9 @@
 //! E[g] = 1/(4 sigma_n^2) sum_{i=4..6} [ tr(H^i P)^2 + 2 tr((H^i P)^2) ],
 //! ```
 //!
-//! and the bound's rate is rate = E[g]/2, in nats per TU. Only the position block P_rr
+//! and the bound's rate is rate = E\[g\]/2, in nats per TU. Only the position block P_rr
 //! enters (H^i is nonzero only there). With the paper's heuristic upper bound of g,
-//! gbar = (1 + gamma) E[g] (gamma > 0, several at once), the bound Rbar (nats)
+//! gbar = (1 + gamma) E\[g\] (gamma > 0, several at once), the bound Rbar (nats)
 //! obeys (35)
 //!
 //! ```text
@@ -58,12 +58,12 @@ pub fn trace_sum(model: &Cr3bp, mean: &Vec6, cov: &Mat6) -> f64 {
         .sum()
 }
 
-/// E[g] under the reference: trace_sum / (4 sigma_n^2).
+/// E\[g\] under the reference: trace_sum / (4 sigma_n^2).
 pub fn expected_g(model: &Cr3bp, mean: &Vec6, cov: &Mat6, sigma_n: f64) -> f64 {
     trace_sum(model, mean, cov) / (4.0 * sigma_n * sigma_n)
 }
 
-/// The rate E[g]/2 = trace_sum / (8 sigma_n^2).
+/// The rate E\[g\]/2 = trace_sum / (8 sigma_n^2).
 pub fn rate(model: &Cr3bp, mean: &Vec6, cov: &Mat6, sigma_n: f64) -> f64 {
     trace_sum(model, mean, cov) / (8.0 * sigma_n * sigma_n)
 }
@@ -122,9 +122,9 @@ pub struct BoundTable {
     pub t: Vec<f64>,
     /// The rate at each node (gamma-independent part).
     pub rate: Vec<f64>,
-    /// Euler-at-nodes bound, [gamma][node].
+    /// Euler-at-nodes bound, `[gamma][node]`.
     pub euler: Vec<Vec<f64>>,
-    /// Fine bound along P(t), [gamma][node].
+    /// Fine bound along P(t), `[gamma][node]`.
     pub fine: Vec<Vec<f64>>,
 }
 

@@ -32,7 +32,7 @@
 //! which expands to (n + n(n+1)/2)/(2N) + O(N^-2), the usual approximation (3.37e-3
 //! for n = 6, N = 4000; the exact value differs by under 1%). Its cumulant generating
 //! function is also closed form (each X-term: E[X^a e^{bX}] is a Gamma integral), so
-//! the tail P[R_MC > x] is computed by the Lugannani–Rice saddlepoint approximation,
+//! the tail P\[R_MC > x\] is computed by the Lugannani–Rice saddlepoint approximation,
 //! which is far more accurate in the tail than the asymptotic 2N R_MC ~ chi^2 with
 //! n + n(n+1)/2 degrees of freedom (that one ignores the skew of the ln det term at
 //! finite N).
@@ -155,12 +155,12 @@ impl NullLaw {
         (self.count - 1) as f64
     }
 
-    /// Exact E[R_MC] (the floor).
+    /// Exact E\[R_MC\] (the floor).
     pub fn mean(&self) -> f64 {
         self.cgf_d1(0.0)
     }
 
-    /// Exact Var[R_MC].
+    /// Exact Var\[R_MC\].
     pub fn variance(&self) -> f64 {
         self.cgf_d2(0.0)
     }
@@ -228,7 +228,7 @@ impl NullLaw {
         (x, p.clamp(0.0, 1.0))
     }
 
-    /// P[R_MC > x] (saddlepoint).
+    /// P\[R_MC > x\] (saddlepoint).
     pub fn tail(&self, x: f64) -> f64 {
         if x <= 0.0 {
             return 1.0;
@@ -255,7 +255,7 @@ impl NullLaw {
         self.tail_at(0.5 * (lo + hi)).1
     }
 
-    /// The x with P[R_MC > x] = alpha, alpha in (0, 1/2].
+    /// The x with P\[R_MC > x\] = alpha, alpha in (0, 1/2].
     pub fn upper_quantile(&self, alpha: f64) -> Result<f64> {
         if !(alpha > 0.0 && alpha <= 0.5) {
             return Err(Error::input(

@@ -41,7 +41,7 @@ pub fn trigamma(mut x: f64) -> f64 {
                     - r * (1.0 / 42.0 - r * (1.0 / 30.0 - r * (5.0 / 66.0 - r * 691.0 / 2730.0)))))
 }
 
-/// P[T > t] for Student's t with `nu` >= 1 degrees of freedom.
+/// P\[T > t\] for Student's t with `nu` >= 1 degrees of freedom.
 ///
 /// With theta = atan(t / sqrt nu), A = P[|T| < |t|] is, for odd nu,
 /// 2/pi (theta + sin theta (cos theta + 2/3 cos^3 theta + ... + (2 4 ... (nu-3)) /
@@ -81,7 +81,7 @@ pub fn student_t_upper_tail(t: f64, nu: u32) -> f64 {
     }
 }
 
-/// The t with P[T > t] = p for Student's t with `nu` degrees of freedom,
+/// The t with P\[T > t\] = p for Student's t with `nu` degrees of freedom,
 /// p in (0, 1/2]; bisection on the closed-form tail to 1e-12 relative.
 pub fn student_t_upper_quantile(p: f64, nu: u32) -> crate::error::Result<f64> {
     if !(p > 0.0 && p <= 0.5) || nu == 0 {

@@ -18,7 +18,7 @@ pub fn pdf(z: f64) -> f64 {
     (-0.5 * z * z).exp() / (2.0 * PI).sqrt()
 }
 
-/// Upper tail Q(z) = P[Z > z] = Phi(-z) = erfc(z / sqrt 2) / 2.
+/// Upper tail Q(z) = P\[Z > z\] = Phi(-z) = erfc(z / sqrt 2) / 2.
 #[inline]
 pub fn upper_tail(z: f64) -> f64 {
     0.5 * libm::erfc(z * FRAC_1_SQRT_2)

@@ -178,7 +178,7 @@ fn check_sigma(sigma_n: f64) -> Result<()> {
     }
 }
 
-/// FOH discretization along the CR3BP reference from x(times[0]) = x0:
+/// FOH discretization along the CR3BP reference from x(times\[0\]) = x0:
 /// the reference means at every node and the N - 1 intervals' matrices, with
 /// B = [0; I3] and G = [0; sigma_n I3]. `times` must be finite and strictly increasing.
 pub fn discretize(

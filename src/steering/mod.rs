@@ -1,6 +1,6 @@
 //! Steering: first-order-hold discretization ([`foh`], the paper's (39)-(44)) and the
 //! covariance-steering SDP ([`sdp`], (45)-(49)), producing a [`plan::Plan`];
-//! [`reference`] gathers what the SDP needs from a scenario (orbit, node times, FOH
+//! [`mod@reference`] gathers what the SDP needs from a scenario (orbit, node times, FOH
 //! matrices, chaser) and [`planner`] runs the whole chain.
 //!
 //! ```

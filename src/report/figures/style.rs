@@ -42,7 +42,7 @@ static FONTS: Mutex<Option<HashMap<PathBuf, &'static [u8]>>> = Mutex::new(None);
 /// layout was computed with) and its own sans-serif otherwise.
 pub(crate) const FAMILY: &str = "DejaVu Sans, sans-serif";
 
-/// Read the TrueType font at `path` and register it as [`FAMILY`].
+/// Read the TrueType font at `path` and register it as `FAMILY`.
 /// A missing or unreadable file is an error naming the path and the package.
 pub fn load_font(path: &Path) -> Result<()> {
     let mut guard = FONTS.lock().unwrap_or_else(|p| p.into_inner());

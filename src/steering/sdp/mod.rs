@@ -15,27 +15,27 @@
 //! ```
 //!
 //! with U_k = K_k P_k and Y_k >= U_k P_k^-1 U_k^T (the PSD cone (48); (46) writes an
-//! equality, but the cone makes it a relaxation, whose tightness [`diagnostics`]
+//! equality, but the cone makes it a relaxation, whose tightness `diagnostics`
 //! measures).
 //!
 //! The pieces, in the order of a solve ([`solve`]):
-//! - [`inputs`]: finite FOH matrices, positive steps, SPD boundary covariances;
-//! - [`scaling`]: the problem is solved for x~ = S^-1 x, u~ = u / s_u with
+//! - `inputs`: finite FOH matrices, positive steps, SPD boundary covariances;
+//! - `scaling`: the problem is solved for x~ = S^-1 x, u~ = u / s_u with
 //!   S = diag(s_r I3, s_v I3). By default s_r^2, s_v^2 are the mean position and
 //!   velocity variances of P0* and s_u = s_v / horizon (the acceleration that removes
 //!   one velocity sigma over the horizon), so every block of the scaled problem is of
 //!   order one;
-//! - [`groups`]: when the data never couple some state/control components to the
+//! - `groups`: when the data never couple some state/control components to the
 //!   others (the planar DRO: z, vz, uz), each block gets its own, smaller cones; by the
 //!   sign-flip symmetry this is exact, and on the paper problem it is 4-5x faster than
 //!   the full 9x9 cones;
-//! - [`layout`] and [`assembly`]: where the variables sit, and the sparse conic program
+//! - `layout` and `assembly`: where the variables sit, and the sparse conic program
 //!   (P_0 and P_{N-1} are constants: they move to the right-hand side of the recursion
 //!   and of their PSD cones);
 //! - clarabel; only `Solved` is accepted, everything else (including `AlmostSolved`)
 //!   is [`Error::Solver`] with the typed [`SolveFailure`];
-//! - [`recovery`]: gains and the unscaled solution;
-//! - [`diagnostics`]: the relaxation gap and the consistency of the gains with the
+//! - `recovery`: gains and the unscaled solution;
+//! - `diagnostics`: the relaxation gap and the consistency of the gains with the
 //!   exact FOH recursion (the paper's (40)).
 //!
 //! `solve_seconds` is the wall time of the whole [`solve`] (checks, assembly,
