@@ -1,5 +1,5 @@
-//! Per-particle random streams, stepped [`LANES`] particles at a time (SPEC 9:
-//! bit-reproducible whatever the thread count or shard split).
+//! Per-particle random streams, stepped [`LANES`] particles at a time (bit-reproducible
+//! whatever the thread count or shard split).
 //!
 //! Particle `i` of a run with seed `s` owns a xoshiro256++ generator (Blackman and
 //! Vigna, "Scrambled linear pseudorandom number generators", ACM TOMS 47, 2021)
