@@ -2,6 +2,7 @@
 //! (SPEC 3), state transition matrices and the chaser (SPEC 10).
 
 pub mod chaser;
+pub mod correction;
 pub mod cr3bp;
 pub mod integrate;
 pub mod orbit;

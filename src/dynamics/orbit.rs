@@ -1,17 +1,20 @@
-//! Reference-orbit propagation, the state transition matrix, and the symmetric
-//! half-period differential correction of the DRO (SPEC 3).
+//! Reference-orbit propagation, the state transition matrix, and the corrected orbit
+//! (SPEC 3); the differential corrections themselves are in
+//! [`crate::dynamics::correction`].
 //!
 //! The published initial state and period are rounded. A planar orbit symmetric about
 //! the x axis that crosses it perpendicularly at t = 0 is periodic when it crosses it
 //! perpendicularly again at T/2: y(T/2) = vx(T/2) = 0. Holding x0 we solve these two
 //! equations for (vy0, T/2) by Newton's method with the STM (the z, vz components are
-//! zero and stay zero). Closure is measured as |x(T) - x(0)| (Euclidean over the six
+//! zero and stay zero): [`correct_symmetric`], the planar case of the xz-symmetric
+//! correction. Closure is measured as |x(T) - x(0)| (Euclidean over the six
 //! normalized components) by a full-period integration.
 //!
 //! Integration uses DOP853 at rtol = atol = 1e-13 (see `integrate`). Paper scenario:
 //! the published digits close to 2.5e-5; after 2 Newton iterations vy0 =
 //! 0.555928321619083, T = 3.724593305321273 TU and the closure is 1.3e-14.
 
+use crate::dynamics::correction::{correct, Correction, FreeVariable, Method};
 use crate::dynamics::cr3bp::Cr3bp;
 use crate::dynamics::integrate::{Integrator, Tolerances};
 use crate::error::{Error, Result};
@@ -50,7 +53,7 @@ pub fn stm_rhs(model: &Cr3bp, y: &StateStm) -> StateStm {
     pack_stm(&model.drift(&x), &(a * phi))
 }
 
-fn check_state(what: &str, x: &Vec6) -> Result<()> {
+pub(crate) fn check_state(what: &str, x: &Vec6) -> Result<()> {
     if x.iter().all(|v| v.is_finite()) {
         Ok(())
     } else {
@@ -73,8 +76,19 @@ pub fn propagate_state(model: &Cr3bp, x0: &Vec6, t0: f64, t1: f64) -> Result<Vec
 
 /// Propagate a state and its STM Phi(t1, t0) from t0 to t1.
 pub fn propagate_stm(model: &Cr3bp, x0: &Vec6, t0: f64, t1: f64) -> Result<(Vec6, Mat6)> {
+    propagate_stm_with(model, x0, t0, t1, orbit_tolerances())
+}
+
+/// [`propagate_stm`] with explicit tolerances (e.g. a smaller step budget).
+pub fn propagate_stm_with(
+    model: &Cr3bp,
+    x0: &Vec6,
+    t0: f64,
+    t1: f64,
+    tol: Tolerances,
+) -> Result<(Vec6, Mat6)> {
     check_state("initial state", x0)?;
-    let mut integ = Integrator::new(orbit_tolerances())?;
+    let mut integ = Integrator::new(tol)?;
     let mut f = |_: f64, y: &StateStm| stm_rhs(model, y);
     let (mut t, mut y) = (t0, pack_stm(x0, &Mat6::identity()));
     integ.advance(&mut f, &mut t, &mut y, t1)?;
@@ -116,7 +130,7 @@ pub fn states_at(model: &Cr3bp, x0: &Vec6, t0: f64, times: &[f64]) -> Result<Vec
 /// The corrected reference orbit (SPEC 3).
 #[derive(Debug, Clone, PartialEq)]
 pub struct CorrectedOrbit {
-    /// Corrected initial state (x0 held, vy0 adjusted).
+    /// Corrected initial state.
     pub x0: Vec6,
     /// Corrected period, TU.
     pub period: f64,
@@ -133,17 +147,15 @@ pub struct CorrectedOrbit {
     pub jacobi: f64,
     /// Monodromy matrix Phi(T, 0) of the corrected orbit.
     pub monodromy: Mat6,
+    /// The correction applied (`None` when the orbit is taken as given).
+    pub correction: Option<Correction>,
 }
 
 /// |x(T) - x(0)| and the monodromy matrix over [0, period].
-fn closure(model: &Cr3bp, x0: &Vec6, period: f64) -> Result<(f64, Mat6)> {
+pub(crate) fn closure(model: &Cr3bp, x0: &Vec6, period: f64) -> Result<(f64, Mat6)> {
     let (xt, phi) = propagate_stm(model, x0, 0.0, period)?;
     Ok(((xt - x0).norm(), phi))
 }
-
-const NEWTON_MAX_ITER: usize = 25;
-/// Stop when both residuals y(T/2), vx(T/2) are below this (LU, VU).
-const NEWTON_TOL: f64 = 1e-13;
 
 /// Take the given orbit as it is (no correction) and report its closure.
 pub fn uncorrected(model: &Cr3bp, x0: &Vec6, period: f64) -> Result<CorrectedOrbit> {
@@ -165,77 +177,28 @@ pub fn uncorrected(model: &Cr3bp, x0: &Vec6, period: f64) -> Result<CorrectedOrb
         iterations: 0,
         jacobi: model.jacobi(x0),
         monodromy: mono,
+        correction: None,
     })
 }
 
-/// Symmetric half-period differential correction: hold x0, adjust vy0 and T/2 so that
-/// y = vx = 0 at T/2. The guess must lie on the x axis with a perpendicular velocity
-/// (y = z = vx = vz = 0).
+/// Symmetric half-period differential correction of a planar orbit: hold x0, adjust
+/// vy0 and T/2 so that y = vx = 0 at T/2. The guess must lie on the x axis with a
+/// perpendicular velocity (y = z = vx = vz = 0).
 pub fn correct_symmetric(model: &Cr3bp, guess: &Vec6, period_guess: f64) -> Result<CorrectedOrbit> {
-    let base = uncorrected(model, guess, period_guess)?;
-    for (i, name) in [(1, "y"), (2, "z"), (3, "vx"), (5, "vz")] {
-        if guess[i] != 0.0 {
-            return Err(Error::input(
-                "reference.initial_state",
-                format!(
-                    "{name} = {} must be 0 for the symmetric correction (x-axis crossing)",
-                    guess[i]
-                ),
-            ));
-        }
+    if guess[2] != 0.0 {
+        return Err(Error::input(
+            "reference.initial_state",
+            format!(
+                "z = {} must be 0 for the planar symmetric correction (x-axis crossing)",
+                guess[2]
+            ),
+        ));
     }
-    let mut x0 = *guess;
-    let mut th = 0.5 * period_guess;
-    let mut last_res = f64::INFINITY;
-    let mut stalled = false;
-    for it in 1..=NEWTON_MAX_ITER {
-        let (xh, phi) = propagate_stm(model, &x0, 0.0, th)?;
-        let fx = model.drift(&xh);
-        let (ry, rvx) = (xh[1], xh[3]);
-        let res = ry.abs().max(rvx.abs());
-        last_res = res;
-        // Converged, or the last Newton step was at the rounding level of the unknowns
-        // (the residual is then as small as the integration can make it).
-        if res < NEWTON_TOL || stalled {
-            let (c, mono) = closure(model, &x0, 2.0 * th)?;
-            return Ok(CorrectedOrbit {
-                x0,
-                period: 2.0 * th,
-                closure: c,
-                iterations: it - 1,
-                jacobi: model.jacobi(&x0),
-                monodromy: mono,
-                ..base
-            });
-        }
-        // d[y, vx] = [[Phi_y,vy0, f_y], [Phi_vx,vy0, f_vx]] [d vy0, d th]
-        let (j11, j12, j21, j22) = (phi[(1, 4)], fx[1], phi[(3, 4)], fx[3]);
-        let det = j11 * j22 - j12 * j21;
-        if !(det.is_finite() && det.abs() > 1e-300) {
-            return Err(Error::Convergence {
-                what: "DRO differential correction".into(),
-                reason: format!("singular Newton matrix at iteration {it} (det = {det:e})"),
-            });
-        }
-        let dvy = (j22 * ry - j12 * rvx) / det;
-        let dth = (-j21 * ry + j11 * rvx) / det;
-        x0[4] -= dvy;
-        th -= dth;
-        stalled =
-            dvy.abs() <= 4.0 * f64::EPSILON * x0[4].abs() && dth.abs() <= 4.0 * f64::EPSILON * th;
-        if !(th > 0.0 && th.is_finite() && x0[4].is_finite()) {
-            return Err(Error::Convergence {
-                what: "DRO differential correction".into(),
-                reason: format!("diverged at iteration {it} (T/2 = {th}, vy0 = {})", x0[4]),
-            });
-        }
-    }
-    Err(Error::Convergence {
-        what: "DRO differential correction".into(),
-        reason: format!(
-            "residual {last_res:e} after {NEWTON_MAX_ITER} iterations (tolerance {NEWTON_TOL:e})"
-        ),
-    })
+    let c = Correction {
+        method: Method::XzSymmetric,
+        free: vec![FreeVariable::Vy0, FreeVariable::Period],
+    };
+    correct(model, guess, period_guess, &c)
 }
 
 impl From<&CorrectedOrbit> for OrbitSummary {
@@ -271,7 +234,7 @@ mod tests {
         let (m, x0, t) = paper();
         let o = correct_symmetric(&m, &x0, t).unwrap();
         println!(
-            "vy0 = {:.15}, T = {:.15}, closure {:e} (uncorrected {:e}), {} iterations, C = {:.15}",
+            "vy0 = {:?}, T = {:?}, closure {:e} (uncorrected {:e}), {} iterations, C = {:.15}",
             o.x0[4], o.period, o.closure, o.closure_uncorrected, o.iterations, o.jacobi
         );
         assert!(o.closure < 1e-10, "closure {:e}", o.closure);
