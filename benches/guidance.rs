@@ -9,7 +9,8 @@ use klguard::dynamics::orbit::correct_symmetric;
 use klguard::dynamics::Cr3bp;
 use klguard::linalg::Vec6;
 use klguard::scenario::Scenario;
-use klguard::steering::foh::{discretize, uniform_times};
+use klguard::steering::foh::discretize;
+use klguard::steering::nodes::uniform_times;
 use klguard::steering::reference;
 
 const PAPER: &str = include_str!("../scenarios/paper-sigma5e-6.toml");

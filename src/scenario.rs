@@ -9,8 +9,10 @@
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
+use crate::dynamics::correction::{Correction, FreeVariable, Method};
 use crate::error::{Error, Result};
 use crate::linalg::{Mat6, Vec6};
+use crate::steering::nodes::NodeSpacing;
 use crate::units::Units;
 
 /// A whole scenario, as read from TOML.
@@ -46,25 +48,65 @@ pub struct System {
 }
 
 /// The reference orbit guess (normalized units), corrected before use (SPEC 3).
+///
+/// The optional fields keep the paper's meaning when absent (and are left out of the
+/// digest then): the xz-symmetric correction, its default free variables, one
+/// revolution.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Reference {
-    /// Initial state [x, y, z, vx, vy, vz], normalized; for the symmetric correction
-    /// it must cross the x axis perpendicularly (y = z = vx = vz = 0).
+    /// Initial state [x, y, z, vx, vy, vz], normalized; for the xz-symmetric
+    /// correction it must cross the xz plane perpendicularly (y = vx = vz = 0).
     pub initial_state: [f64; 6],
-    /// Period guess, TU.
+    /// Period guess, TU (held when `period` is not among the free variables).
     pub period_tu: f64,
-    /// Correct the orbit (symmetric half-period differential correction).
+    /// Correct the orbit (differential correction, `method`).
     #[serde(default = "default_true")]
     pub correct: bool,
+    /// "xz_symmetric" (half-period, the default) or "single_shooting" (full period).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub method: Option<Method>,
+    /// The unknowns of the correction among "x0", "y0", "z0", "vx0", "vy0", "vz0" and
+    /// "period"; the others are held. Default: vy0 and period (plus z0 when z0 != 0)
+    /// for the symmetric method, everything for single shooting.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub free: Option<Vec<FreeVariable>>,
+    /// Number of periods in the planning horizon (default 1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub revolutions: Option<u32>,
+}
+
+impl Reference {
+    /// The correction this section asks for.
+    pub fn correction(&self) -> Correction {
+        let method = self.method.unwrap_or_default();
+        let guess = Vec6::from_column_slice(&self.initial_state);
+        match &self.free {
+            Some(free) => Correction {
+                method,
+                free: free.clone(),
+            },
+            None => Correction::default_for(method, &guess),
+        }
+    }
+
+    /// Periods in the horizon.
+    pub fn revolutions(&self) -> u32 {
+        self.revolutions.unwrap_or(1)
+    }
 }
 
 /// Covariance-steering boundary conditions and grid (SPEC 4, 5).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Steering {
-    /// Number of nodes N (N - 1 intervals), uniform over one period.
+    /// Number of nodes N (N - 1 intervals) over the horizon.
     pub nodes: usize,
+    /// How the nodes are spread: `{ kind = "uniform" }` (the default) or
+    /// `{ kind = "sundman", exponent = a }` (dt ∝ distance-to-Moon^a, denser near
+    /// perilune; see `steering::nodes`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub spacing: Option<NodeSpacing>,
     /// Initial 1-sigma position per axis, km.
     pub initial_sigma_pos_km: f64,
     /// Initial 1-sigma velocity per axis, km/s.
@@ -87,10 +129,12 @@ pub struct Noise {
 ///
 /// Offsets are given in the local frame of the reference at t_c:
 /// t = v/|v| (along track), n = z × v / |z × v| (in-plane normal), z.
+/// (For a velocity with a z component the frame is the 3-D one of
+/// `dynamics::chaser::local_frame`.)
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Chaser {
-    /// Conjunction time as a fraction of the period, in [0, 1].
+    /// Conjunction time as a fraction of the horizon (`revolutions` periods), in [0, 1].
     pub conjunction_fraction: f64,
     /// Miss vector [t, n, z], km.
     pub miss_km: [f64; 3],
@@ -230,6 +274,20 @@ impl Scenario {
             finite(&format!("reference.initial_state[{i}]"), *v)?;
         }
         positive("reference.period_tu", r.period_tu)?;
+        if let Some(n) = r.revolutions {
+            if !(1..=100).contains(&n) {
+                return Err(bad("reference.revolutions", n, "must be in 1..=100"));
+            }
+        }
+        if let Some(free) = &r.free {
+            if free.is_empty() {
+                return Err(bad(
+                    "reference.free",
+                    "[]",
+                    "must name at least one variable",
+                ));
+            }
+        }
 
         let st = &self.steering;
         if st.nodes < 2 {
@@ -237,6 +295,10 @@ impl Scenario {
         }
         if st.nodes > 100_000 {
             return Err(bad("steering.nodes", st.nodes, "must be at most 100000"));
+        }
+        if let Some(sp) = &st.spacing {
+            sp.validate()
+                .map_err(|reason| bad("steering.spacing", format!("{sp:?}"), &reason))?;
         }
         positive("steering.initial_sigma_pos_km", st.initial_sigma_pos_km)?;
         positive("steering.initial_sigma_vel_km_s", st.initial_sigma_vel_km_s)?;

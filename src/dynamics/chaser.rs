@@ -3,11 +3,14 @@
 //! velocity given in the local frame of the reference, then it follows the CR3BP
 //! backward to t_0 and forward to T.
 //!
-//! Local frame at t_c, columns [t, n, z]: n = ẑ × v / |ẑ × v| (in-plane normal) and
-//! z = ẑ, as SPEC 10 states; for the along-track axis we take t = n × ẑ, the unit
-//! in-plane projection of v. For a planar reference (ours) this is exactly v/|v|; for
-//! a velocity with a z component it keeps the frame orthonormal (a choice SPEC leaves
-//! open), so |miss| is the distance whatever the direction.
+//! Local frame at t_c, columns [t, n, w]: the along-track axis t = v/|v|, the
+//! horizontal normal n = ẑ × t / |ẑ × t| and w = t × n. For a planar reference
+//! velocity (the DRO) this is SPEC 10's frame [v/|v|, ẑ × v / |ẑ × v|, ẑ] exactly;
+//! for a velocity with a z component (halo orbits, NRHOs) it is the 3-D conjunction
+//! frame that keeps t along the velocity, n horizontal and w the cross-track axis
+//! closest to ẑ (a choice SPEC leaves open). It is orthonormal, so |miss| is the
+//! distance whatever the direction, and a miss in the (n, w) plane is perpendicular
+//! to the velocity. When v is (within 1e-6 rad) along ẑ, x̂ takes ẑ's place.
 
 use crate::dynamics::cr3bp::Cr3bp;
 use crate::dynamics::orbit::{propagate_state, states_at};
@@ -19,29 +22,39 @@ use crate::linalg::{Mat3, Vec3, Vec6};
 pub struct Conjunction {
     /// Conjunction time, TU.
     pub t_c: f64,
-    /// Miss vector [t, n, z], LU.
+    /// Miss vector [t, n, w], LU.
     pub miss: Vec3,
-    /// Relative velocity [t, n, z], VU.
+    /// Relative velocity [t, n, w], VU.
     pub rel_velocity: Vec3,
 }
 
-/// The local frame [t, n, z] (columns) of a reference velocity.
+/// The local frame [t, n, w] (columns) of a reference velocity.
 pub fn local_frame(v: &Vec3) -> Result<Mat3> {
-    let z = Vec3::z();
-    let zxv = z.cross(v);
-    let s = zxv.norm();
-    if !(s.is_finite() && s > 1e-12 * v.norm().max(1e-300)) {
+    let speed = v.norm();
+    if !(speed.is_finite() && speed > 0.0) {
         return Err(Error::input(
             "reference velocity at the conjunction",
             format!(
-                "{:?} has no in-plane component: the local frame n = z x v / |z x v| is undefined",
+                "{:?}: the along-track axis v/|v| is undefined",
                 v.as_slice()
             ),
         ));
     }
-    let n = zxv / s;
-    let t = n.cross(&z);
-    Ok(Mat3::from_columns(&[t, n, z]))
+    let z = Vec3::z();
+    if v[2] == 0.0 {
+        // SPEC 10's planar frame, computed as SPEC states it (t = n x z is v/|v|).
+        let n = z.cross(v).normalize();
+        return Ok(Mat3::from_columns(&[n.cross(&z), n, z]));
+    }
+    let t = v / speed;
+    let up = if z.cross(&t).norm() < 1e-6 {
+        Vec3::x()
+    } else {
+        z
+    };
+    let n = up.cross(&t).normalize();
+    let w = t.cross(&n);
+    Ok(Mat3::from_columns(&[t, n, w]))
 }
 
 /// The chaser state at t_c from the reference state there.
@@ -96,21 +109,36 @@ pub fn chaser_states(
 mod tests {
     use super::*;
     use crate::dynamics::orbit::correct_symmetric;
-    use crate::steering::foh::uniform_times;
+    use crate::steering::nodes::uniform_times;
     use crate::units::{Units, MU_EARTH_MOON};
 
     #[test]
     fn frame_is_orthonormal_and_right_handed() {
-        for v in [Vec3::new(0.3, -0.5, 0.0), Vec3::new(-1.0, 0.2, 0.4)] {
+        let vs = [
+            Vec3::new(0.3, -0.5, 0.0),
+            Vec3::new(-1.0, 0.2, 0.4),
+            Vec3::new(0.0, 0.0, -2.0),
+        ];
+        for v in vs {
             let r = local_frame(&v).unwrap();
             assert!((r.transpose() * r - Mat3::identity()).norm() < 1e-15);
             assert!((r.determinant() - 1.0).abs() < 1e-15);
-            // n ⟂ v, t has the in-plane direction of v.
-            assert!(r.column(1).dot(&v).abs() < 1e-15);
-            let vp = Vec3::new(v[0], v[1], 0.0).normalize();
-            assert!((r.column(0) - vp).norm() < 1e-15);
+            // t along v, n and w perpendicular to it; n horizontal unless v is vertical.
+            assert!((r.column(0) - v.normalize()).norm() < 1e-15);
+            assert!(r.column(1).dot(&v).abs() < 1e-15 && r.column(2).dot(&v).abs() < 1e-15);
+            if v[0] != 0.0 || v[1] != 0.0 {
+                assert!(r[(2, 1)].abs() < 1e-15);
+                // w is the cross-track axis closest to z: its z component is positive.
+                assert!(r[(2, 2)] > 0.0);
+            }
         }
-        assert!(local_frame(&Vec3::new(0.0, 0.0, 1.0)).is_err());
+        // The 3-D frame tends to SPEC 10's planar one [v/|v|, z x v/|z x v|, z] as v_z
+        // tends to 0 (no jump between planar and spatial references).
+        let planar = local_frame(&Vec3::new(0.3, -0.5, 0.0)).unwrap();
+        let near = local_frame(&Vec3::new(0.3, -0.5, 1e-9)).unwrap();
+        assert!((planar - near).norm() < 1e-8, "{planar} vs {near}");
+        assert_eq!(Vec3::from(planar.column(2)), Vec3::z());
+        assert!(local_frame(&Vec3::zeros()).is_err());
     }
 
     #[test]

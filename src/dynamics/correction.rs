@@ -155,7 +155,10 @@ impl Correction {
         let field = "reference.free";
         let bad = |reason: String| Error::Scenario {
             field: field.into(),
-            value: format!("{:?}", self.free.iter().map(|v| v.name()).collect::<Vec<_>>()),
+            value: format!(
+                "{:?}",
+                self.free.iter().map(|v| v.name()).collect::<Vec<_>>()
+            ),
             reason,
         };
         for (i, v) in self.free.iter().enumerate() {
@@ -163,40 +166,39 @@ impl Correction {
                 return Err(bad(format!("{} is listed twice", v.name())));
             }
         }
-        let rows = match self.method {
-            Method::XzSymmetric => {
-                for (i, name) in [(1, "y0"), (3, "vx0"), (5, "vz0")] {
-                    if guess[i] != 0.0 {
-                        return Err(Error::input(
-                            "reference.initial_state",
-                            format!(
-                                "{name} = {} must be 0 for the xz-symmetric correction \
+        let rows =
+            match self.method {
+                Method::XzSymmetric => {
+                    for (i, name) in [(1, "y0"), (3, "vx0"), (5, "vz0")] {
+                        if guess[i] != 0.0 {
+                            return Err(Error::input(
+                                "reference.initial_state",
+                                format!(
+                                    "{name} = {} must be 0 for the xz-symmetric correction \
                                  (a perpendicular crossing of the xz plane: y = vx = vz = 0); \
                                  use method = \"single_shooting\" for other orbits",
-                                guess[i]
-                            ),
-                        ));
+                                    guess[i]
+                                ),
+                            ));
+                        }
+                    }
+                    if let Some(v) = self.free.iter().find(|v| {
+                        matches!(v, FreeVariable::Y0 | FreeVariable::Vx0 | FreeVariable::Vz0)
+                    }) {
+                        return Err(bad(format!(
+                            "{} cannot be free in the xz-symmetric correction (it must stay 0); \
+                         the choices are x0, z0, vy0 and period",
+                            v.name()
+                        )));
+                    }
+                    if symmetric_rows(guess, &self.free) == 3 {
+                        3
+                    } else {
+                        2
                     }
                 }
-                if let Some(v) = self
-                    .free
-                    .iter()
-                    .find(|v| matches!(v, FreeVariable::Y0 | FreeVariable::Vx0 | FreeVariable::Vz0))
-                {
-                    return Err(bad(format!(
-                        "{} cannot be free in the xz-symmetric correction (it must stay 0); \
-                         the choices are x0, z0, vy0 and period",
-                        v.name()
-                    )));
-                }
-                if symmetric_rows(guess, &self.free) == 3 {
-                    3
-                } else {
-                    2
-                }
-            }
-            Method::SingleShooting => 6,
-        };
+                Method::SingleShooting => 6,
+            };
         // Single shooting loses one equation to the Jacobi integral.
         let needed = if self.method == Method::SingleShooting {
             rows - 1
@@ -261,13 +263,7 @@ impl Eval {
 /// Rows of the symmetric residual in the state.
 const SYM_ROWS: [usize; 3] = [1, 3, 5];
 
-fn evaluate(
-    model: &Cr3bp,
-    c: &Correction,
-    rows: usize,
-    x0: &Vec6,
-    period: f64,
-) -> Result<Eval> {
+fn evaluate(model: &Cr3bp, c: &Correction, rows: usize, x0: &Vec6, period: f64) -> Result<Eval> {
     let (arc, sym) = match c.method {
         Method::XzSymmetric => (0.5 * period, true),
         Method::SingleShooting => (period, false),
@@ -368,8 +364,8 @@ pub fn correct(
         if res < TOL {
             return finish(model, c, base, x0, period, it - 1);
         }
-        let step = newton_step(&e)
-            .ok_or_else(|| fail(it, res, &x0, period, "singular Newton matrix"))?;
+        let step =
+            newton_step(&e).ok_or_else(|| fail(it, res, &x0, period, "singular Newton matrix"))?;
         let mut alpha = 1.0;
         let mut accepted = None;
         for _ in 0..=MAX_HALVINGS {
@@ -433,4 +429,260 @@ fn finish(
         correction: Some(c.clone()),
         ..base
     })
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::dynamics::orbit::{propagate_state, states_at};
+    use crate::units::{Units, MU_EARTH_MOON};
+
+    /// A 9:2 L2 southern NRHO at its apolune (rounded digits, as published guesses
+    /// are): x0 held, z0, vy0 and the period corrected.
+    pub(crate) fn nrho_guess() -> (Vec6, f64) {
+        (Vec6::new(1.0221, 0.0, -0.1821, 0.0, -0.1033, 0.0), 1.5111)
+    }
+
+    fn model() -> Cr3bp {
+        Cr3bp::new(MU_EARTH_MOON)
+    }
+
+    pub(crate) fn nrho() -> CorrectedOrbit {
+        let (g, t) = nrho_guess();
+        correct(
+            &model(),
+            &g,
+            t,
+            &Correction::default_for(Method::XzSymmetric, &g),
+        )
+        .unwrap()
+    }
+
+    /// Distances from the Moon along the orbit at `n` uniform times, km.
+    fn moon_distances(o: &CorrectedOrbit, n: usize) -> Vec<(f64, f64)> {
+        let m = model();
+        let u = Units::earth_moon();
+        let ts: Vec<f64> = (0..=n).map(|k| o.period * k as f64 / n as f64).collect();
+        let xs = states_at(&m, &o.x0, 0.0, &ts[1..]).unwrap();
+        std::iter::once(&o.x0)
+            .chain(&xs)
+            .zip(&ts)
+            .map(|(x, &t)| (t, (x.fixed_rows::<3>(0) - m.moon()).norm() * u.lu_km))
+            .collect()
+    }
+
+    #[test]
+    fn nrho_matches_the_published_9_2_resonance() {
+        // Published: the 9:2 synodic-resonant L2 southern NRHO (the Gateway's) has a
+        // period of 2/9 of a synodic month, 6.562 days (29.5306 d x 2/9), a perilune
+        // radius of about 3,200 to 3,300 km over the north pole and an apolune of
+        // about 70,000 km over the south.
+        let o = nrho();
+        let u = Units::earth_moon();
+        let days = o.period * u.tu_s / 86400.0;
+        let d = moon_distances(&o, 4000);
+        let (tp, rp) = d
+            .iter()
+            .copied()
+            .fold((0.0, f64::INFINITY), |a, b| if b.1 < a.1 { b } else { a });
+        let ra = d.iter().map(|p| p.1).fold(0.0, f64::max);
+        eprintln!(
+            "NRHO: x0 {:?}, T = {:.12} TU = {days:.4} d, {} iterations, closure {:e} \
+             (guess {:e}), C = {:.12}, perilune {rp:.1} km at t = {tp:.4}, apolune {ra:.1} km",
+            o.x0.as_slice(),
+            o.period,
+            o.iterations,
+            o.closure,
+            o.closure_uncorrected,
+            o.jacobi
+        );
+        assert!((days - 6.562).abs() < 0.02, "period {days} d");
+        assert!(rp > 3000.0 && rp < 3500.0, "perilune {rp} km");
+        assert!(ra > 65_000.0 && ra < 75_000.0, "apolune {ra} km");
+        // Perilune half a period after apolune, over the north pole (z > 0).
+        assert!((tp - 0.5 * o.period).abs() < 2.0 * o.period / 4000.0);
+        let xp = propagate_state(&model(), &o.x0, 0.0, 0.5 * o.period).unwrap();
+        assert!(xp[2] > 0.0 && o.x0[2] < 0.0);
+        // x0 held, the others moved by the correction of rounded digits only.
+        assert_eq!(o.x0[0], 1.0221);
+        assert!((o.x0[2] + 0.1821).abs() < 1e-3 && (o.x0[4] + 0.1033).abs() < 1e-3);
+        assert!(o.closure < 1e-10, "closure {:e}", o.closure);
+        assert!(o.closure_uncorrected > 1e3 * o.closure);
+        // The symmetric conditions at T/2, re-checked by an independent propagation.
+        assert!(xp[1].abs() < 1e-11 && xp[3].abs() < 1e-11 && xp[5].abs() < 1e-11);
+    }
+
+    #[test]
+    fn nrho_conserves_the_jacobi_constant() {
+        let o = nrho();
+        let m = model();
+        let ts: Vec<f64> = (1..=2000).map(|k| o.period * k as f64 / 2000.0).collect();
+        let xs = states_at(&m, &o.x0, 0.0, &ts).unwrap();
+        let worst = xs
+            .iter()
+            .map(|x| (m.jacobi(x) - o.jacobi).abs())
+            .fold(0.0, f64::max);
+        // Measured 8e-15 (DOP853 at 1e-13 through a perilune at 3,250 km).
+        assert!(worst < 1e-12, "Jacobi drift {worst:e}");
+        assert!((o.jacobi - 3.0464).abs() < 1e-3, "C = {}", o.jacobi);
+    }
+
+    #[test]
+    fn stm_matches_finite_differences_through_perilune() {
+        // Phi(t_p + h, t_p - h) across the perilune, where the gravity gradient is
+        // largest, against central differences of the flow. Step delta = 1e-6 (LU,
+        // VU): truncation (delta / r_p)^2 ~ 1.4e-8 relative, integration noise
+        // 1e-13 / delta = 1e-7 absolute against entries up to ~1e2. Measured: max |Phi|
+        // = 51, mismatch 1.9e-9 of it.
+        let o = nrho();
+        let m = model();
+        let (tp, h) = (0.5 * o.period, 0.05);
+        let x_start = propagate_state(&m, &o.x0, 0.0, tp - h).unwrap();
+        let (_, phi) = crate::dynamics::orbit::propagate_stm(&m, &x_start, 0.0, 2.0 * h).unwrap();
+        let delta = 1e-6;
+        let scale = phi.abs().max();
+        let mut worst: f64 = 0.0;
+        for j in 0..6 {
+            let (mut xp, mut xm) = (x_start, x_start);
+            xp[j] += delta;
+            xm[j] -= delta;
+            let col = (propagate_state(&m, &xp, 0.0, 2.0 * h).unwrap()
+                - propagate_state(&m, &xm, 0.0, 2.0 * h).unwrap())
+                / (2.0 * delta);
+            for i in 0..6 {
+                worst = worst.max((phi[(i, j)] - col[i]).abs() / scale);
+            }
+        }
+        eprintln!(
+            "STM through perilune: max |Phi| = {scale:.1}, worst FD mismatch {worst:e} of it"
+        );
+        assert!(scale > 10.0, "the arc is not stiff: max |Phi| = {scale}");
+        assert!(worst < 1e-6, "STM vs FD: {worst:e}");
+        assert!((phi.determinant() - 1.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn fixed_period_nrho_is_the_9_2_resonance_exactly() {
+        // Hold the period at 2/9 of the synodic month and free x0 instead.
+        let u = Units::earth_moon();
+        let t92 = 2.0 * 29.530589 / 9.0 * 86400.0 / u.tu_s;
+        let (g, _) = nrho_guess();
+        let c = Correction {
+            method: Method::XzSymmetric,
+            free: vec![FreeVariable::X0, FreeVariable::Z0, FreeVariable::Vy0],
+        };
+        let o = correct(&model(), &g, t92, &c).unwrap();
+        assert_eq!(o.period, t92);
+        assert!(o.closure < 1e-10, "closure {:e}", o.closure);
+        let free_period = nrho();
+        // The resonant orbit is the x0 = 1.0221 one moved a little along the family.
+        assert!((o.x0[0] - free_period.x0[0]).abs() < 1e-3);
+        assert!((o.jacobi - free_period.jacobi).abs() < 1e-3);
+        assert_eq!(o.correction.as_ref(), Some(&c));
+    }
+
+    #[test]
+    fn l2_halo_with_z0_held() {
+        let g = Vec6::new(1.1734, 0.0, -0.08, 0.0, -0.1845, 0.0);
+        let c = Correction {
+            method: Method::XzSymmetric,
+            free: vec![FreeVariable::X0, FreeVariable::Vy0, FreeVariable::Period],
+        };
+        let o = correct(&model(), &g, 3.3611, &c).unwrap();
+        assert_eq!(o.x0[2], -0.08);
+        assert!(o.closure < 1e-10, "closure {:e}", o.closure);
+        let days = o.period * Units::earth_moon().tu_s / 86400.0;
+        // An L2 halo: a period of about two weeks, beyond L2 (x = 1.1557) at x0.
+        assert!(days > 13.0 && days < 16.0, "{days} d");
+        assert!(o.x0[0] > 1.1557);
+        // Unstable: the monodromy has a real eigenvalue far above 1.
+        let lmax = o
+            .monodromy
+            .complex_eigenvalues()
+            .iter()
+            .map(|e| e.norm())
+            .fold(0.0, f64::max);
+        assert!(lmax > 100.0, "largest |eigenvalue| {lmax}");
+    }
+
+    #[test]
+    fn single_shooting_closes_an_orbit_started_off_the_symmetry_plane() {
+        // Start the NRHO a third of a period in (no symmetry there), perturb the state
+        // and the period, and let full-period single shooting find a periodic orbit.
+        let o = nrho();
+        let m = model();
+        let mut x = propagate_state(&m, &o.x0, 0.0, o.period / 3.0).unwrap();
+        x[0] += 2e-5;
+        x[4] -= 3e-5;
+        let period = o.period * (1.0 + 1e-4);
+        let c = Correction::default_for(Method::SingleShooting, &x);
+        assert_eq!(c.free.len(), 7);
+        let s = correct(&m, &x, period, &c).unwrap();
+        eprintln!(
+            "single shooting: {} iterations, closure {:e} (guess {:e}), T {} vs {}",
+            s.iterations, s.closure, s.closure_uncorrected, s.period, o.period
+        );
+        assert!(s.closure < 1e-10, "closure {:e}", s.closure);
+        assert!(s.closure_uncorrected > 1e-5);
+        // A neighbour on the NRHO family: nearly the same period and energy.
+        assert!((s.period - o.period).abs() < 1e-3 * o.period);
+        assert!((s.jacobi - o.jacobi).abs() < 1e-3);
+        // And really periodic: the monodromy maps the flow direction to itself.
+        let f0 = m.drift(&s.x0);
+        assert!((s.monodromy * f0 - f0).norm() < 1e-7 * f0.norm());
+    }
+
+    #[test]
+    fn divergence_names_the_free_variables_and_the_last_residual() {
+        // A guess far from any symmetric periodic orbit with x0 held.
+        let g = Vec6::new(1.16, 0.0, -0.08, 0.0, -0.18, 0.0);
+        let c = Correction::default_for(Method::XzSymmetric, &g);
+        let err = correct(&model(), &g, 3.3, &c).unwrap_err().to_string();
+        for want in [
+            "free: z0, vy0, period",
+            "last residual |y, vx, vz| at T/2 =",
+            "iteration",
+        ] {
+            assert!(err.contains(want), "`{err}` lacks `{want}`");
+        }
+    }
+
+    #[test]
+    fn bad_free_variables_are_named() {
+        let (g, t) = nrho_guess();
+        let m = model();
+        let cases: [(&[FreeVariable], &str); 3] = [
+            (
+                &[FreeVariable::Z0, FreeVariable::Z0, FreeVariable::Period],
+                "listed twice",
+            ),
+            (
+                &[FreeVariable::Y0, FreeVariable::Vy0, FreeVariable::Period],
+                "y0 cannot be free",
+            ),
+            (
+                &[FreeVariable::Vy0, FreeVariable::Period],
+                "2 free variable(s) for 3",
+            ),
+        ];
+        for (free, want) in cases {
+            let c = Correction {
+                method: Method::XzSymmetric,
+                free: free.to_vec(),
+            };
+            let err = correct(&m, &g, t, &c).unwrap_err().to_string();
+            assert!(
+                err.contains(want) && err.contains("reference.free"),
+                "{err}"
+            );
+        }
+        let mut off = g;
+        off[3] = 0.01;
+        let c = Correction::default_for(Method::XzSymmetric, &off);
+        let err = correct(&m, &off, t, &c).unwrap_err().to_string();
+        assert!(
+            err.contains("vx0") && err.contains("single_shooting"),
+            "{err}"
+        );
+    }
 }

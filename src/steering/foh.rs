@@ -15,7 +15,9 @@
 //! Accuracy reached (tests): against Van Loan's block exponentials for a frozen CR3BP
 //! Jacobian, 1e-16 to 7e-13 relative on every matrix; along the paper orbit (150 nodes)
 //! the product A_148 ... A_0 matches a single-integration monodromy matrix to 1.5e-13
-//! relative; one interval over [t_0, t_2] matches the two composed to 1e-11.
+//! relative; one interval over [t_0, t_2] matches the two composed to 1e-11. On
+//! non-uniform grids (steps jumping by 150x) every interval matches Van Loan to 3e-12;
+//! along the 9:2 NRHO on 150 Sundman nodes the product matches the monodromy to 5e-11.
 
 use crate::linalg::{Mat6, Mat63};
 
@@ -54,24 +56,6 @@ const S: usize = 78;
 /// Tolerances of the FOH integrations (rtol = atol = 1e-12; see `integrate`).
 pub fn foh_tolerances() -> Tolerances {
     Tolerances::uniform(1e-12)
-}
-
-/// n nodes uniform over [0, period], the last exactly `period` (n - 1 intervals).
-/// Fewer than two nodes give fewer than two times (and `discretize` rejects them).
-pub fn uniform_times(period: f64, n: usize) -> Vec<f64> {
-    match n {
-        0 => Vec::new(),
-        1 => vec![0.0],
-        _ => (0..n)
-            .map(|k| {
-                if k == n - 1 {
-                    period
-                } else {
-                    period * k as f64 / (n - 1) as f64
-                }
-            })
-            .collect(),
-    }
 }
 
 /// Right-hand side of the augmented interval equations, given the drift and the
@@ -168,13 +152,39 @@ fn check_sigma(sigma_n: f64) -> Result<()> {
 
 /// FOH discretization along the CR3BP reference from x(times[0]) = x0 (SPEC 4):
 /// the reference means at every node and the N - 1 intervals' matrices, with
-/// B = [0; I3] and G = [0; sigma_n I3]. `times` must be finite and strictly increasing.
+/// B = [0; I3] and G = [0; sigma_n I3]. `times` must be finite and strictly
+/// increasing; the spacing may be anything (each interval has its own dt, and the
+/// integrator lands on every node exactly).
 pub fn discretize(
     model: &Cr3bp,
     x0: &Vec6,
     times: &[f64],
     sigma_n: f64,
 ) -> Result<(Vec<Vec6>, Vec<FohInterval>)> {
+    let f = |x: &Vec6| (model.drift(x), model.jacobian(x));
+    discretize_model(&f, x0, times, sigma_n)
+}
+
+/// FOH matrices of the time-invariant system x' = a x + B u + G w on the grid
+/// `times` (the same integration, for checks against closed forms).
+pub fn discretize_linear(a: &Mat6, times: &[f64], sigma_n: f64) -> Result<Vec<FohInterval>> {
+    if a.iter().any(|v| !v.is_finite()) {
+        return Err(Error::input("system matrix", "non-finite entry"));
+    }
+    let f = |_: &Vec6| (Vec6::zeros(), *a);
+    discretize_model(&f, &Vec6::zeros(), times, sigma_n).map(|(_, ivs)| ivs)
+}
+
+/// The discretization for `model(x) = (f(x), A(x))`.
+fn discretize_model<M>(
+    model: &M,
+    x0: &Vec6,
+    times: &[f64],
+    sigma_n: f64,
+) -> Result<(Vec<Vec6>, Vec<FohInterval>)>
+where
+    M: Fn(&Vec6) -> (Vec6, Mat6),
+{
     check_sigma(sigma_n)?;
     if times.len() < 2 {
         return Err(Error::input(
@@ -197,13 +207,12 @@ pub fn discretize(
         ));
     }
     let mut integ = Integrator::new(foh_tolerances())?;
-    let f = |x: &Vec6| (model.drift(x), model.jacobian(x));
     let mut means = Vec::with_capacity(times.len());
     let mut intervals = Vec::with_capacity(times.len() - 1);
     let mut x = *x0;
     means.push(x);
     for w in times.windows(2) {
-        let (x1, iv) = interval(&mut integ, &f, &x, w[0], w[1], sigma_n)?;
+        let (x1, iv) = interval(&mut integ, model, &x, w[0], w[1], sigma_n)?;
         x = x1;
         means.push(x);
         intervals.push(iv);
@@ -211,25 +220,11 @@ pub fn discretize(
     Ok((means, intervals))
 }
 
-/// FOH matrices of the time-invariant system x' = a x + B u + G w over one interval
-/// of length dt (the same integration, for checks against closed forms).
-pub fn discretize_linear(a: &Mat6, dt: f64, sigma_n: f64) -> Result<FohInterval> {
-    check_sigma(sigma_n)?;
-    if !(dt.is_finite() && dt > 0.0) {
-        return Err(Error::input("dt", format!("{dt} must be finite and > 0")));
-    }
-    if a.iter().any(|v| !v.is_finite()) {
-        return Err(Error::input("system matrix", "non-finite entry"));
-    }
-    let mut integ = Integrator::new(foh_tolerances())?;
-    let f = |_: &Vec6| (Vec6::zeros(), *a);
-    interval(&mut integ, &f, &Vec6::zeros(), 0.0, dt, sigma_n).map(|(_, iv)| iv)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::dynamics::orbit::{correct_symmetric, propagate_stm, states_at};
+    use crate::steering::nodes::uniform_times;
     use crate::units::MU_EARTH_MOON;
     use nalgebra::SMatrix;
 
@@ -313,7 +308,7 @@ mod tests {
             let a = m.jacobian(x);
             for dt in [0.025, 0.3] {
                 let sigma_n = 3e-3;
-                let got = discretize_linear(&a, dt, sigma_n).unwrap();
+                let got = discretize_linear(&a, &[0.0, dt], sigma_n).unwrap()[0];
                 let want = van_loan(&a, dt, sigma_n);
                 let e = [
                     rel(&got.a, &want.a),
@@ -326,6 +321,83 @@ mod tests {
                 assert!(e.iter().all(|v| *v < 1e-10), "dt {dt}: rel errors {e:?}");
             }
         }
+    }
+
+    #[test]
+    fn non_uniform_grid_matches_van_loan_interval_by_interval() {
+        // One integration across a grid whose steps jump by up to 150x in both
+        // directions (the integrator carries its step proposal from node to node):
+        // every interval must still match Van Loan's formulas for its own dt. The
+        // Jacobian is frozen at a point 0.01 LU from the Moon (the stiffness of an
+        // NRHO perilune, eigenvalues of A about ±156 per TU: the steps there are ten
+        // times shorter, so that e^{A dt} stays below ~1e2) and on the DRO.
+        let m = Cr3bp::new(MU_EARTH_MOON);
+        let near_moon = Vec6::new(1.0 - MU_EARTH_MOON, 0.0, 0.01, 0.0, 1.2, 0.0);
+        let base = [0.3, 0.002, 0.05, 0.3, 0.004, 0.004, 0.1, 0.0025, 0.2];
+        let dro = Vec6::new(0.77819, 0.0, 0.0, 0.0, 0.55593, 0.0);
+        for (x, scale) in [(near_moon, 0.1), (dro, 1.0)] {
+            let steps = base.map(|dt| dt * scale);
+            let mut times = vec![0.0];
+            for dt in steps {
+                times.push(times.last().unwrap() + dt);
+            }
+            let a = m.jacobian(&x);
+            let sigma_n = 3e-3;
+            let got = discretize_linear(&a, &times, sigma_n).unwrap();
+            assert_eq!(got.len(), steps.len());
+            for (k, (iv, dt)) in got.iter().zip(&steps).enumerate() {
+                let want = van_loan(&a, iv.dt, sigma_n);
+                assert!((iv.dt - dt).abs() < 1e-15);
+                let e = [
+                    rel(&iv.a, &want.a),
+                    rel(&iv.bm, &want.bm),
+                    rel(&iv.bp, &want.bp),
+                    rel(&iv.q, &want.q),
+                ];
+                // Measured 1e-14 to 3e-12 relative.
+                assert!(
+                    e.iter().all(|v| *v < 1e-10),
+                    "interval {k} (dt {dt}): {e:?}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn sundman_nodes_along_the_nrho_compose_to_the_monodromy() {
+        // The NRHO on 150 nodes dense at perilune (dt ∝ r_2^1.5: steps from 2.4 min to
+        // 4.1 h; uniform would be 64 min): the A_k compose to the monodromy matrix, the means are the orbit,
+        // and two uneven neighbouring intervals compose as one.
+        use crate::dynamics::correction::tests::nrho;
+        use crate::steering::nodes::{node_times, NodeSpacing};
+        let m = Cr3bp::new(MU_EARTH_MOON);
+        let o = nrho();
+        let sp = NodeSpacing::Sundman { exponent: 1.5 };
+        let times = node_times(&m, &o.x0, o.period, 150, &sp).unwrap();
+        let sigma_n = 3e-3;
+        let (means, ivs) = discretize(&m, &o.x0, &times, sigma_n).unwrap();
+        let prod = ivs.iter().fold(Mat6::identity(), |p, iv| iv.a * p);
+        let e = rel(&prod, &o.monodromy);
+        // Measured 4.6e-11 (the monodromy itself is integrated at 1e-13).
+        assert!(e < 2e-10, "product vs monodromy: {e:e}");
+        let xs = states_at(&m, &o.x0, 0.0, &times[1..]).unwrap();
+        for (a, b) in means[1..].iter().zip(&xs) {
+            assert!((a - b).norm() < 1e-10);
+        }
+        // The pair of intervals with the most uneven steps around perilune.
+        let k = (0..ivs.len() - 1)
+            .max_by(|&i, &j| {
+                let r = |k: usize| (ivs[k].dt / ivs[k + 1].dt).ln().abs();
+                r(i).total_cmp(&r(j))
+            })
+            .unwrap();
+        let (_, one) = discretize(&m, &means[k], &[times[k], times[k + 2]], sigma_n).unwrap();
+        let (a0, a1) = (&ivs[k], &ivs[k + 1]);
+        assert!(rel(&(a1.a * a0.a), &one[0].a) < 1e-11);
+        let q2 = a1.a * a0.q * a1.a.transpose() + a1.q;
+        assert!(rel(&q2, &one[0].q) < 1e-10, "{:e}", rel(&q2, &one[0].q));
+        let g2 = a1.a * (a0.bm + a0.bp) + a1.bm + a1.bp;
+        assert!(rel(&g2, &(one[0].bm + one[0].bp)) < 1e-10);
     }
 
     #[test]
@@ -391,7 +463,6 @@ mod tests {
             .to_string();
         assert!(err.contains("times[2]"), "{err}");
         assert!(discretize(&m, &x0, &[0.0, 1.0], f64::NAN).is_err());
-        assert!(discretize_linear(&Mat6::identity(), 0.0, 1.0).is_err());
-        assert_eq!(uniform_times(2.0, 3), vec![0.0, 1.0, 2.0]);
+        assert!(discretize_linear(&Mat6::identity(), &[0.0, 0.0], 1.0).is_err());
     }
 }

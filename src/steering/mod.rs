@@ -4,6 +4,7 @@
 
 pub mod closed_loop;
 pub mod foh;
+pub mod nodes;
 pub mod plan;
 pub mod planner;
 pub mod reference;

@@ -2,17 +2,21 @@
 //! (SPEC 3), the node times, the reference means and the FOH matrices (SPEC 4), and
 //! the chaser at the nodes (SPEC 10).
 //!
-//! Nodes are uniform over one corrected period (SPEC 4); the conjunction time is
-//! `chaser.conjunction_fraction` of the corrected period.
+//! The horizon is `reference.revolutions` corrected periods (one by default); the
+//! nodes are spread over it as `steering.spacing` says (uniform by default, SPEC 4;
+//! see [`crate::steering::nodes`]); the conjunction time is
+//! `chaser.conjunction_fraction` of the horizon.
 
 use crate::dynamics::chaser::{chaser_states, Conjunction};
+use crate::dynamics::correction::correct;
 use crate::dynamics::cr3bp::Cr3bp;
 use crate::dynamics::orbit::OrbitSummary;
-use crate::dynamics::orbit::{correct_symmetric, uncorrected, CorrectedOrbit};
+use crate::dynamics::orbit::{uncorrected, CorrectedOrbit};
 use crate::error::Result;
 use crate::linalg::{Vec3, Vec6};
 use crate::scenario::Scenario;
-use crate::steering::foh::{discretize, uniform_times, FohInterval};
+use crate::steering::foh::{discretize, FohInterval};
+use crate::steering::nodes::node_times;
 use crate::units::Units;
 
 /// The reference of a scenario, in normalized units.
@@ -24,7 +28,9 @@ pub struct Reference {
     pub sigma_n: f64,
     /// The corrected (or, if the scenario says so, uncorrected) orbit.
     pub orbit: CorrectedOrbit,
-    /// Node times t_0 = 0 .. t_{N-1} = T, TU.
+    /// Planning horizon: revolutions x period, TU.
+    pub horizon: f64,
+    /// Node times t_0 = 0 .. t_{N-1} = horizon, TU.
     pub times: Vec<f64>,
     /// Reference means at the nodes.
     pub means: Vec<Vec6>,
@@ -52,15 +58,28 @@ pub fn reference(scenario: &Scenario) -> Result<Reference> {
     let guess = Vec6::from_column_slice(&scenario.reference.initial_state);
     let period_guess = scenario.reference.period_tu;
     let orbit = if scenario.reference.correct {
-        correct_symmetric(&model, &guess, period_guess)?
+        correct(
+            &model,
+            &guess,
+            period_guess,
+            &scenario.reference.correction(),
+        )?
     } else {
         uncorrected(&model, &guess, period_guess)?
     };
-    let times = uniform_times(orbit.period, scenario.steering.nodes);
+    let horizon = orbit.period * f64::from(scenario.reference.revolutions());
+    let spacing = scenario.steering.spacing.unwrap_or_default();
+    let times = node_times(
+        &model,
+        &orbit.x0,
+        horizon,
+        scenario.steering.nodes,
+        &spacing,
+    )?;
     let (means, intervals) = discretize(&model, &orbit.x0, &times, sigma_n)?;
     let ch = &scenario.chaser;
     let conjunction = Conjunction {
-        t_c: ch.conjunction_fraction * orbit.period,
+        t_c: ch.conjunction_fraction * horizon,
         miss: Vec3::from_column_slice(&ch.miss_km) / units.lu_km,
         rel_velocity: Vec3::from_column_slice(&ch.rel_velocity_km_s) / units.vu_km_s,
     };
@@ -70,6 +89,7 @@ pub fn reference(scenario: &Scenario) -> Result<Reference> {
         units,
         sigma_n,
         orbit,
+        horizon,
         times,
         means,
         intervals,
