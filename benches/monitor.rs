@@ -54,6 +54,7 @@ fn plan(sc: &Scenario) -> Plan {
             relaxation_gap: 0.0,
             recursion_consistency: 0.0,
             solve_seconds: 0.0,
+            p_sensitivity: None,
         },
         nodes,
     }

@@ -146,6 +146,7 @@ pub fn plan_from_messages(h: &msg::PlanHeader, nodes: &[msg::PlanNode]) -> (Plan
             relaxation_gap: h.sdp_relaxation_gap,
             recursion_consistency: h.sdp_recursion_consistency,
             solve_seconds: h.sdp_solve_seconds,
+            p_sensitivity: None,
         },
         nodes: nodes
             .iter()
@@ -317,6 +318,7 @@ mod tests {
                 relaxation_gap: 1e-9,
                 recursion_consistency: 6e-10,
                 solve_seconds: 0.4,
+                p_sensitivity: None,
             },
             nodes: (0..n)
                 .map(|k| PlanNode {

@@ -310,6 +310,7 @@ pub(crate) mod tests {
                 relaxation_gap: 0.0,
                 recursion_consistency: 0.0,
                 solve_seconds: 0.0,
+                p_sensitivity: None,
             },
             nodes: out,
         }

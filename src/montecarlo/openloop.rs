@@ -116,6 +116,7 @@ impl OpenLoop {
                 relaxation_gap: 0.0,
                 recursion_consistency: 0.0,
                 solve_seconds: 0.0,
+                p_sensitivity: None,
             },
             nodes,
         })

@@ -191,6 +191,7 @@ pub(crate) fn paper_run() -> (Report, FigureData) {
         relaxation_gap: 2e-7,
         recursion_consistency: 3e-6,
         solve_seconds: 1.5,
+        p_sensitivity: None,
     };
     let plan = Plan {
         units,

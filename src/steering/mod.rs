@@ -12,5 +12,5 @@ pub mod sdp;
 
 pub use crate::dynamics::orbit::OrbitSummary;
 pub use foh::FohInterval;
-pub use plan::{Plan, PlanNode, PlanStatus, SdpSummary};
+pub use plan::{PSensitivity, Plan, PlanNode, PlanStatus, SdpSummary};
 pub use reference::{reference, Reference};

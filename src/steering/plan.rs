@@ -82,6 +82,34 @@ pub struct SdpSummary {
     /// max_k ||P_k(recursion) - P_k(SDP)|| / ||P_k(SDP)||.
     pub recursion_consistency: f64,
     pub solve_seconds: f64,
+    /// How far the planned covariances are from a solve at a tighter tolerance
+    /// (absent when not measured: not written, so plans and reports without it keep
+    /// their bytes).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub p_sensitivity: Option<PSensitivity>,
+}
+
+/// The determinacy of the planned covariances: the optimum is flat in P_k (many
+/// covariance sequences cost nearly the same energy), so P_k is known only to the
+/// accuracy the interior-point solve reaches. Measured by a second solve of the same
+/// problem at a tighter tolerance.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PSensitivity {
+    /// Gap and feasibility tolerance of the plan's solve.
+    pub tolerance: f64,
+    /// The tolerance of the comparison solve (tighter).
+    pub compared_tolerance: f64,
+    /// max_k ||P_k(compared) - P_k||_F / ||P_k||_F, position and velocity in units of
+    /// P0*'s sigmas.
+    pub max_rel_change: f64,
+    /// The node where `max_rel_change` is reached.
+    pub node: usize,
+    /// max_k of the largest |eigenvalue| of P_k^-1/2 (P_k(compared) - P_k) P_k^-1/2:
+    /// the change in units of the plan's own spread in every direction (KL between the
+    /// two planned Gaussians is about n/4 times its square at most).
+    pub max_whitened_change: f64,
+    /// |J(compared) - J| / J for the control energy J.
+    pub objective_rel_change: f64,
 }
 
 /// A complete plan.

@@ -58,6 +58,8 @@ mod tests {
 
     const PAPER_5E6: &str = include_str!("../../scenarios/paper-sigma5e-6.toml");
     const PAPER_1E6: &str = include_str!("../../scenarios/paper-sigma1e-6.toml");
+    const NRHO: &str = include_str!("../../scenarios/nrho-9-2-south.toml");
+    const HALO: &str = include_str!("../../scenarios/halo-l2-south.toml");
 
     fn check_paper_plan(text: &str) -> Plan {
         let s = Scenario::from_toml(text, "paper").unwrap();
@@ -122,6 +124,12 @@ mod tests {
         assert!(v["orbit"]["closure_error"].as_f64().unwrap() < 1e-10);
         assert_eq!(v["sdp"]["status"], "Solved");
         assert!(v["sdp"]["iterations"].is_u64());
+        let ps = &v["sdp"]["p_sensitivity"];
+        assert_eq!(ps["tolerance"].as_f64(), Some(1e-8));
+        assert_eq!(ps["compared_tolerance"].as_f64(), Some(1e-10));
+        // Measured 5.8e-5 on the paper scenarios (P_k of the 1e-8 solve against the
+        // 1e-10 one); the bound moves by about twice that.
+        assert!(ps["max_rel_change"].as_f64().unwrap() < 1e-3, "{ps}");
         for key in [
             "objective",
             "relaxation_gap",
@@ -157,5 +165,42 @@ mod tests {
         let back: Plan = serde_json::from_value(v).unwrap();
         assert_eq!(back, plan);
         assert_eq!(Plan::from_bincode(&plan.to_bincode()).unwrap(), plan);
+    }
+
+    #[test]
+    fn nrho_and_halo_plans_solve_the_coupled_problem() {
+        // Spatial orbits couple all nine components: one group, 9x9 cones. The NRHO's
+        // perilune stretches the covariance by orders of magnitude (the diagonal
+        // scaling stalls at AlmostSolved there); the bridge scaling must solve it with
+        // a tight relaxation and gains consistent with the exact recursion.
+        for (text, name) in [(NRHO, "nrho"), (HALO, "halo")] {
+            let s = Scenario::from_toml(text, name).unwrap();
+            let (plan, r, sol) = plan_with(&s, &SdpOptions::default()).unwrap();
+            let sd = &plan.sdp;
+            eprintln!("{name}: {sd:?} timing {:?}", sol.timing);
+            assert_eq!(sd.status, crate::steering::PlanStatus::Solved);
+            let groups = sdp::coupling_groups(&r.intervals, &s.p0(), &s.pn());
+            assert_eq!(groups.len(), 1, "{name}: {groups:?}");
+            assert_eq!((groups[0].state.len(), groups[0].control.len()), (6, 3));
+            // Measured: NRHO gap 2.8e-8, consistency 6e-13; halo 1.7e-10, 9e-14.
+            assert!(
+                sd.relaxation_gap < 1e-6,
+                "{name}: gap {:e}",
+                sd.relaxation_gap
+            );
+            assert!(
+                sd.recursion_consistency < 1e-9,
+                "{name}: {:e}",
+                sd.recursion_consistency
+            );
+            assert!(sd.iterations < 30, "{name}: {} iterations", sd.iterations);
+            let ps = sd.p_sensitivity.as_ref().expect("measured");
+            assert!(ps.max_rel_change < 1e-3, "{name}: {ps:?}");
+            for (k, node) in plan.nodes.iter().enumerate() {
+                assert!(node.cov.cholesky().is_some(), "{name}: P_{k} not PD");
+            }
+            assert_eq!(plan.nodes[0].cov, s.p0());
+            assert_eq!(*plan.nodes.last().map(|n| &n.cov).unwrap(), s.pn());
+        }
     }
 }

@@ -10,11 +10,13 @@
 //!
 //! The pieces, in the order of a solve ([`solve`]):
 //! - [`inputs`]: finite FOH matrices, positive steps, SPD boundary covariances;
-//! - [`scaling`]: the problem is solved for x~ = S^-1 x, u~ = u / s_u with
-//!   S = diag(s_r I3, s_v I3). By default s_r^2, s_v^2 are the mean position and
-//!   velocity variances of P0* and s_u = s_v / horizon (the acceleration that removes
-//!   one velocity sigma over the horizon), so every block of the scaled problem is of
-//!   order one;
+//! - [`scaling`]: the problem is solved for x~_k = L_k^-1 x_k, u~ = u / s_u, with
+//!   L_k = S L~_k: S = diag(s_r I3, s_v I3) from the mean position and velocity
+//!   variances of P0*, s_u = s_v / horizon, and, where the data couple all nine
+//!   components (spatial orbits), L~_k the Cholesky factor of the "bridge" covariance
+//!   (the free covariance pinned at P0* and PN*), so that every block of the scaled
+//!   problem is of order one at every node, also where the covariance stretches by
+//!   orders of magnitude (the perilune of an NRHO);
 //! - [`groups`]: when the data never couple some state/control components to the
 //!   others (the planar DRO: z, vz, uz), each block gets its own, smaller cones; by the
 //!   sign-flip symmetry this is exact, and on the paper problem it is 4-5x faster than
@@ -34,6 +36,18 @@
 //! Solver settings: clarabel's defaults (tolerances 1e-8, equilibration) except:
 //! chordal decomposition off (the cones are small and dense), one iterative
 //! refinement step instead of up to ten. OpenBLAS runs single-threaded.
+//!
+//! The optimum is flat in P_k, so P_k is determined only to the accuracy the solve
+//! reaches; every plan carries that accuracy, measured
+//! ([`PSensitivity`](crate::steering::PSensitivity): a second solve at 1e-10 on
+//! another thread). Why 1e-8 stays the default (`cargo run --release --example
+//! sdp_tolerance -- scenarios/*.toml`, against the tightest `Solved` solve): on the
+//! paper's DRO (diagonal scaling) 1e-8 moves P_k by 6e-5 and the final bound by
+//! 1.4e-4 relative, 1e-10 by 1.6e-6 and 4e-6; on the 9:2 NRHO (bridge scaling) 1e-8
+//! moves P_k by 4e-6 and the bound by 3e-7; on the L2 halo by 4e-5 and 6e-5. These
+//! are far below the Monte Carlo's own error on the surrogate (a few percent at 4000
+//! particles), and 1e-12 comes back `AlmostSolved` everywhere: a tighter default
+//! would buy no accuracy the verdict can use.
 
 mod assembly;
 mod diagnostics;
@@ -42,6 +56,7 @@ mod inputs;
 mod layout;
 mod recovery;
 mod scaling;
+mod sensitivity;
 #[cfg(test)]
 mod tests;
 
@@ -55,7 +70,7 @@ use crate::linalg::{Mat3, Mat36, Mat6};
 use crate::steering::{FohInterval, PlanStatus, SdpSummary};
 
 pub use groups::{coupling_groups, Group};
-pub use scaling::Scaling;
+pub use scaling::{NodeScaling, Scaling, ScalingMode};
 
 // The distribution's OpenBLAS (linked by build.rs for clarabel's `sdp` cones).
 extern "C" {
@@ -74,14 +89,19 @@ fn single_threaded_blas() {
 /// Solver options. The defaults are those used for the paper scenario.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SdpOptions {
-    /// Scaling; `None` derives it from P0* and the horizon.
-    pub scaling: Option<Scaling>,
+    /// Scaling (see [`scaling`]): per-node bridge factors for coupled data, the
+    /// diagonal boundary scaling otherwise, by default.
+    pub scaling: ScalingMode,
     /// Interior-point iteration limit.
     pub max_iter: u32,
     /// Absolute and relative duality-gap tolerance.
     pub tol_gap: f64,
     /// Primal and dual feasibility tolerance.
     pub tol_feas: f64,
+    /// Measure the determinacy of P_k with a second solve at this (tighter) gap and
+    /// feasibility tolerance, run in parallel
+    /// ([`PSensitivity`](crate::steering::PSensitivity)); `None` skips it.
+    pub sensitivity_tolerance: Option<f64>,
     /// Let clarabel print its iteration log.
     pub verbose: bool,
     /// Solve independent blocks of the data as separate cones ([`coupling_groups`]);
@@ -97,10 +117,11 @@ pub struct SdpOptions {
 impl Default for SdpOptions {
     fn default() -> Self {
         SdpOptions {
-            scaling: None,
+            scaling: ScalingMode::Auto,
             max_iter: 200,
             tol_gap: 1e-8,
             tol_feas: 1e-8,
+            sensitivity_tolerance: Some(1e-10),
             verbose: false,
             decouple: true,
             iterative_refinement: true,
@@ -166,7 +187,8 @@ pub enum SolveFailure {
     /// clarabel stopped with a status other than `Solved`.
     #[error(
         "solver status {status:?} after {iterations} iterations \
-         (primal residual {primal_residual:e}, dual residual {dual_residual:e})"
+         (primal residual {primal_residual:e}, dual residual {dual_residual:e}){}",
+        status_hint(*status)
     )]
     Status {
         status: SolverStatus,
@@ -177,6 +199,33 @@ pub enum SolveFailure {
     /// clarabel said `Solved`, but the solution cannot be used.
     #[error("solver status Solved after {iterations} iterations, but {reason}")]
     Unusable { iterations: u32, reason: Unusable },
+}
+
+/// What a user can do about a status other than `Solved`.
+fn status_hint(status: SolverStatus) -> &'static str {
+    match status {
+        SolverStatus::AlmostSolved
+        | SolverStatus::InsufficientProgress
+        | SolverStatus::NumericalError => {
+            "; hint: the interior point stalled short of the tolerances, which points to a \
+             badly conditioned problem: boundary covariances far from what the dynamics and \
+             the noise produce, or nodes too sparse where the orbit is fast (try \
+             steering.spacing = { kind = \"sundman\", exponent = 1.5 } near a close \
+             perilune)"
+        }
+        SolverStatus::MaxIterations | SolverStatus::MaxTime => {
+            "; hint: raise the iteration limit, or condition the problem better (see \
+             AlmostSolved)"
+        }
+        SolverStatus::PrimalInfeasible
+        | SolverStatus::AlmostPrimalInfeasible
+        | SolverStatus::DualInfeasible
+        | SolverStatus::AlmostDualInfeasible => {
+            "; hint: no control meets the boundary covariances: relax the targets or \
+             lengthen the horizon"
+        }
+        _ => "",
+    }
 }
 
 impl SolveFailure {
@@ -202,14 +251,51 @@ pub enum Unusable {
 }
 
 /// Solve the covariance-steering SDP for the FOH `intervals` (N-1 of them) between
-/// the boundary covariances `p0` (node 0) and `pn` (node N-1).
+/// the boundary covariances `p0` (node 0) and `pn` (node N-1). With
+/// `options.sensitivity_tolerance`, a second solve at that tolerance runs on another
+/// thread and the summary carries the measured
+/// [`PSensitivity`](crate::steering::PSensitivity) (`None` if that solve fails: it
+/// never fails the plan).
 pub fn solve(
     intervals: &[FohInterval],
     p0: &Mat6,
     pn: &Mat6,
     options: &SdpOptions,
 ) -> Result<SdpSolution> {
-    solve_with_settings(intervals, p0, pn, options, options.settings())
+    let Some(other) = options.sensitivity_tolerance else {
+        return solve_with_settings(intervals, p0, pn, options, options.settings());
+    };
+    let compared_options = SdpOptions {
+        tol_gap: other,
+        tol_feas: other,
+        sensitivity_tolerance: None,
+        ..options.clone()
+    };
+    let (main, compared) = rayon::join(
+        || solve_with_settings(intervals, p0, pn, options, options.settings()),
+        || {
+            solve_with_settings(
+                intervals,
+                p0,
+                pn,
+                &compared_options,
+                compared_options.settings(),
+            )
+        },
+    );
+    let mut main = main?;
+    if let Ok(c) = compared {
+        let horizon: f64 = intervals.iter().map(|iv| iv.dt).sum();
+        let diag = Scaling::from_boundary(p0, horizon);
+        main.summary.p_sensitivity = Some(sensitivity::measure(
+            &main,
+            options.tol_gap.max(options.tol_feas),
+            &c,
+            other,
+            &diag,
+        ));
+    }
+    Ok(main)
 }
 
 /// [`solve`] with explicit clarabel settings (start from [`SdpOptions::settings`]);
@@ -223,17 +309,14 @@ pub fn solve_with_settings(
 ) -> Result<SdpSolution> {
     let t_start = Instant::now();
     inputs::check_inputs(intervals, p0, pn)?;
-    let horizon: f64 = intervals.iter().map(|iv| iv.dt).sum();
-    let scaling = options
-        .scaling
-        .unwrap_or_else(|| Scaling::from_boundary(p0, horizon));
-    scaling.check()?;
+    let scaling = NodeScaling::new(options.scaling, intervals, p0, pn)?;
     let scaled: Vec<scaling::Scaled> = intervals
         .iter()
-        .map(|iv| scaling.interval_to_scaled(iv))
+        .enumerate()
+        .map(|(k, iv)| scaling.interval_to_scaled(k, iv))
         .collect();
-    let p0s = scaling.cov_to_scaled(p0);
-    let pns = scaling.cov_to_scaled(pn);
+    let p0s = scaling.cov_to_scaled(0, p0);
+    let pns = scaling.cov_to_scaled(intervals.len(), pn);
     let groups = if options.decouple {
         coupling_groups(intervals, p0, pn)
     } else {
@@ -295,6 +378,7 @@ pub fn solve_with_settings(
             relaxation_gap: gap,
             recursion_consistency: consistency,
             solve_seconds: (t_end - t_start).as_secs_f64(),
+            p_sensitivity: None,
         },
         timing: SdpTiming {
             assemble: (t_assembled - t_start).as_secs_f64(),

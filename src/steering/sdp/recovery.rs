@@ -4,7 +4,7 @@
 use crate::error::{Error, Result};
 use crate::linalg::{Mat3, Mat36, Mat6};
 use crate::steering::sdp::layout::Layout;
-use crate::steering::sdp::scaling::Scaling;
+use crate::steering::sdp::scaling::NodeScaling;
 use crate::steering::sdp::{SolveFailure, Unusable};
 
 /// The solution per node, k = 0..N-1, in the scaled coordinates.
@@ -54,23 +54,26 @@ pub(super) fn read_solution(
     Ok(out)
 }
 
-/// The solution in normalized units: P = S P~ S, U = s_u U~ S, Y = s_u^2 Y~,
-/// K = s_u K~ S^-1; the boundary nodes are the inputs themselves, bit for bit.
+/// The solution in normalized units: P = L P~ L^T, U = s_u U~ L^T, Y = s_u^2 Y~,
+/// K = s_u K~ L^-1 (node by node); the boundary nodes are the inputs themselves, bit
+/// for bit.
 pub(super) fn unscale(
     scaled: &ScaledSolution,
-    scaling: &Scaling,
+    scaling: &NodeScaling,
     p0: &Mat6,
     pn: &Mat6,
 ) -> (Vec<Mat6>, Vec<Mat36>, Vec<Mat3>, Vec<Mat36>) {
     let mut p: Vec<Mat6> = scaled
         .p
         .iter()
-        .map(|pk| scaling.cov_from_scaled(pk))
+        .enumerate()
+        .map(|(k, pk)| scaling.cov_from_scaled(k, pk))
         .collect();
     let u = scaled
         .u
         .iter()
-        .map(|uk| scaling.u_from_scaled(uk))
+        .enumerate()
+        .map(|(k, uk)| scaling.u_from_scaled(k, uk))
         .collect();
     let y = scaled
         .y
@@ -80,7 +83,8 @@ pub(super) fn unscale(
     let gains = scaled
         .gains
         .iter()
-        .map(|kk| scaling.gain_from_scaled(kk))
+        .enumerate()
+        .map(|(k, kk)| scaling.gain_from_scaled(k, kk))
         .collect();
     let last = p.len() - 1;
     p[0] = *p0;

@@ -442,7 +442,130 @@ fn iteration_limit_is_an_error_not_a_plan() {
         ..SdpOptions::default()
     };
     let err = solve(&ivs, &p0, &pn, &options).unwrap_err();
-    assert!(err.to_string().contains("MaxIterations"), "{err}");
+    let text = err.to_string();
+    assert!(
+        text.contains("MaxIterations") && text.contains("hint: raise the iteration limit"),
+        "{err}"
+    );
+}
+
+/// Hill's equations on 40 uneven steps (dt from 0.2 to 1.8 times the mean).
+fn uneven_hill() -> (Vec<FohInterval>, Mat6, Mat6) {
+    let mean = 2.0 * std::f64::consts::PI / 40.0;
+    let ivs = (0..40)
+        .map(|k| {
+            constant_foh(
+                &hill(1.0),
+                mean * (1.0 + 0.8 * (0.7 * k as f64).sin()),
+                0.05,
+            )
+        })
+        .collect();
+    let p0 = diag([1.0, 1.0, 1.0], [0.1, 0.1, 0.1]);
+    let pn = diag([0.25, 0.5, 0.25], [0.02, 0.05, 0.02]);
+    (ivs, p0, pn)
+}
+
+#[test]
+fn bridge_scaling_is_a_change_of_variables() {
+    // The per-node scaling moves the conditioning, not the problem: both scalings
+    // reach the same optimum (at 1e-10, so that both are close to it), and the bridge
+    // factors really differ from node to node.
+    let (ivs, p0, pn) = uneven_hill();
+    let with = |scaling| SdpOptions {
+        scaling,
+        tol_gap: 1e-10,
+        tol_feas: 1e-10,
+        sensitivity_tolerance: None,
+        ..SdpOptions::default()
+    };
+    let diag_sol = solve(&ivs, &p0, &pn, &with(ScalingMode::Boundary)).unwrap();
+    let bridge = solve(&ivs, &p0, &pn, &with(ScalingMode::Bridge)).unwrap();
+    let (jd, jb) = (diag_sol.summary.objective, bridge.summary.objective);
+    // Measured 1.8e-8 relative (the diagonal scaling stops further from the optimum).
+    assert!((jd - jb).abs() < 1e-7 * jb, "objectives {jd} vs {jb}");
+    for k in 0..ivs.len() + 1 {
+        let e = (diag_sol.p[k] - bridge.p[k]).norm() / bridge.p[k].norm();
+        assert!(e < 1e-5, "P_{k}: {e:e}");
+    }
+    assert!(
+        bridge.summary.relaxation_gap < 1e-6,
+        "{:e}",
+        bridge.summary.relaxation_gap
+    );
+    let sc = NodeScaling::new(ScalingMode::Bridge, &ivs, &p0, &pn).unwrap();
+    let (a, b) = (sc.cov_to_scaled(0, &p0), sc.cov_to_scaled(20, &p0));
+    assert!((a - b).norm() > 1e-2 * a.norm(), "the factors do not vary");
+}
+
+#[test]
+fn scaled_functionals_reproduce_linear_functions_of_p() {
+    // The seam for linear constraints on P_k: tr(M P) = tr(M~ P~) at every node, for
+    // a symmetric M that is not diagonal, with both scalings.
+    let (ivs, p0, pn) = uneven_hill();
+    let p = Mat6::from_fn(|i, j| {
+        if i == j {
+            2.0
+        } else {
+            0.3 / (1.0 + (i + 2 * j) as f64)
+        }
+    });
+    let p = 0.5 * (p + p.transpose());
+    let m = Mat6::from_fn(|i, j| ((i * 7 + j * 3) % 5) as f64 - 2.0);
+    let m = m + m.transpose();
+    for mode in [ScalingMode::Boundary, ScalingMode::Bridge] {
+        let sc = NodeScaling::new(mode, &ivs, &p0, &pn).unwrap();
+        for k in [0, 7, 40] {
+            let want = (m * p).trace();
+            let got = (sc.cov_functional_to_scaled(k, &m) * sc.cov_to_scaled(k, &p)).trace();
+            assert!(
+                (got - want).abs() < 1e-12 * want.abs(),
+                "{mode:?} node {k}: {got} vs {want}"
+            );
+            let back = sc.cov_from_scaled(k, &sc.cov_to_scaled(k, &p));
+            assert!((back - p).norm() < 1e-13 * p.norm());
+        }
+    }
+}
+
+#[test]
+fn plan_carries_its_measured_p_sensitivity() {
+    // The summary's sensitivity is the change to the second solve at the tighter
+    // tolerance: re-measured here from an independent solve at that tolerance.
+    let (ivs, p0, pn) = uneven_hill();
+    let sol = solve(&ivs, &p0, &pn, &SdpOptions::default()).unwrap();
+    let ps = sol.summary.p_sensitivity.clone().expect("measured");
+    assert_eq!((ps.tolerance, ps.compared_tolerance), (1e-8, 1e-10));
+    let tight = SdpOptions {
+        tol_gap: 1e-10,
+        tol_feas: 1e-10,
+        sensitivity_tolerance: None,
+        ..SdpOptions::default()
+    };
+    let other = solve(&ivs, &p0, &pn, &tight).unwrap();
+    let s = Scaling::from_boundary(&p0, ivs.iter().map(|iv| iv.dt).sum()).state();
+    let sc = |p: &Mat6| Mat6::from_fn(|i, j| p[(i, j)] / (s[i] * s[j]));
+    let (mut worst, mut at) = (0.0f64, 0);
+    for (k, (a, b)) in sol.p.iter().zip(&other.p).enumerate() {
+        let e = sc(&(b - a)).norm() / sc(a).norm();
+        if e > worst {
+            (worst, at) = (e, k);
+        }
+    }
+    assert_eq!((ps.max_rel_change, ps.node), (worst, at));
+    assert!(worst > 0.0 && worst < 1e-3, "{worst:e}");
+    assert!(ps.max_whitened_change >= worst * 1e-3 && ps.max_whitened_change < 1e-2);
+    let dj = (other.summary.objective - sol.summary.objective).abs() / sol.summary.objective;
+    assert_eq!(ps.objective_rel_change, dj);
+    let none = SdpOptions {
+        sensitivity_tolerance: None,
+        ..SdpOptions::default()
+    };
+    assert!(solve(&ivs, &p0, &pn, &none)
+        .unwrap()
+        .summary
+        .p_sensitivity
+        .is_none());
 }
 
 #[test]
@@ -459,4 +582,21 @@ fn bad_inputs_are_named() {
     assert!(err.to_string().contains("interval 1 Q"), "{err}");
     let err = solve(&[], &good, &good, &SdpOptions::default()).unwrap_err();
     assert!(err.to_string().contains("interval"), "{err}");
+}
+
+#[test]
+fn auto_scaling_keeps_the_diagonal_one_for_decoupled_data() {
+    // Hill's equations never couple z with the plane: `Auto` must be the diagonal
+    // scaling there, bit for bit (the paper scenarios' plans rest on it).
+    let (ivs, p0, pn) = uneven_hill();
+    assert!(coupling_groups(&ivs, &p0, &pn).len() > 1);
+    let with = |scaling| SdpOptions {
+        scaling,
+        sensitivity_tolerance: None,
+        ..SdpOptions::default()
+    };
+    let auto = solve(&ivs, &p0, &pn, &with(ScalingMode::Auto)).unwrap();
+    let diag = solve(&ivs, &p0, &pn, &with(ScalingMode::Boundary)).unwrap();
+    assert_eq!(auto.p, diag.p);
+    assert_eq!(auto.gains, diag.gains);
 }
