@@ -23,9 +23,21 @@
 //!   dP/dt = (A + B K(t)) P + P (A + B K(t))^T + G G^T with K(t) interpolated linearly
 //!   between the node gains (the truth model's realization of the plan, SPEC 9); the
 //!   rate is evaluated along (mu(t), P(t)) and the Rbar ODE integrated with the same
-//!   RK4 steps (classical RK4 on the coupled system, `substeps` per interval; the
-//!   step is [`crate::steering::closed_loop::rk4_step`], shared with the causal
-//!   closed-loop covariance).
+//!   RK4 steps (classical RK4 on the coupled system; the step is
+//!   [`crate::steering::closed_loop::rk4_step`], shared with the causal closed-loop
+//!   covariance). Each interval starts with `substeps` equal steps and doubles them
+//!   until two successive integrals of the rate over the interval agree to
+//!   [`FINE_RTOL`] (the coarser of the two is kept, so a grid that is already fine
+//!   enough is integrated exactly as with a fixed count).
+//!
+//! Measured on the 9:2 NRHO scenario (perilune 3,250 km; gamma = 1.5; `cargo run
+//! --release --example bound_spacing`): on 150 uniform nodes the fine integration refines 11
+//! perilune intervals (up to 32 substeps) and the paper's Euler scheme ends at 0.7 %
+//! of the fine bound (4.2e5 vs 5.8e7: the rate grows by orders of magnitude within
+//! one interval, and Euler takes it at the interval's start); on Sundman nodes
+//! (dt ∝ r_moon^a) no interval needs refining and Euler ends 30 % (a = 1), 13 %
+//! (a = 1.5) and 8 % (a = 2) below the fine bound, which itself moves by 1 %
+//! between these grids. The paper's DRO needs no refinement at 8 substeps.
 //!
 //! For a constant rate a the ODE has a closed form in s = sqrt(Rbar): 2 s ds/dt =
 //! a (1 + c s) integrates to a t / 2 = (s - s0)/c - ln((1 + c s)/(1 + c s0))/c^2,
@@ -110,7 +122,7 @@ pub fn rk4_drift(model: &Cr3bp, x: &Vec6, h: f64) -> Vec6 {
 pub struct BoundTable {
     pub gammas: Vec<f64>,
     pub r0: f64,
-    /// RK4 substeps per interval of the fine integration.
+    /// Fewest RK4 substeps per interval of the fine integration.
     pub substeps: usize,
     /// Node times, TU.
     pub t: Vec<f64>,
@@ -120,6 +132,9 @@ pub struct BoundTable {
     pub euler: Vec<Vec<f64>>,
     /// Fine bound along P(t), [gamma][node].
     pub fine: Vec<Vec<f64>>,
+    /// RK4 substeps used on each interval by the fine integration (at least
+    /// `substeps`; more where the rate changes fast, see [`FINE_RTOL`]).
+    pub fine_substeps: Vec<usize>,
 }
 
 impl BoundTable {
@@ -207,7 +222,6 @@ pub fn bound_table(plan: &Plan, gammas: &[f64], r0: f64, substeps: usize) -> Res
     check_inputs(plan, gammas, r0, substeps)?;
     let model = Cr3bp::new(plan.mu);
     let s = plan.sigma_n;
-    let q_v = s * s;
     let nodes = &plan.nodes;
     let n = nodes.len();
     let rates: Vec<f64> = nodes
@@ -228,24 +242,29 @@ pub fn bound_table(plan: &Plan, gammas: &[f64], r0: f64, substeps: usize) -> Res
     }
 
     let mut rbar: Vec<f64> = vec![r0; gammas.len()];
+    let mut fine_substeps = Vec::with_capacity(n - 1);
     for k in 0..n - 1 {
-        let (a, b) = (&nodes[k], &nodes[k + 1]);
-        let dt = b.t - a.t;
-        let h = dt / substeps as f64;
-        let mut mean = a.mean;
-        let mut p = a.cov;
-        for j in 0..substeps {
-            let st = rk4_step(&model, q_v, &a.gain, &b.gain, j, substeps, &mean, &p, h);
-            let r = st.stages.map(|(m, c)| rate(&model, &m, &c, s));
-            for (g, rb) in rbar.iter_mut().enumerate() {
-                *rb = rbar_rk4_step(*rb, h, r, cs[g]);
+        let mut m = substeps;
+        let mut cur = fine_interval(&model, plan, k, m, &rbar, &cs);
+        while m < FINE_MAX_SUBSTEPS {
+            let next = fine_interval(&model, plan, k, 2 * m, &rbar, &cs);
+            if let (Some(a), Some(b)) = (&cur, &next) {
+                if (a.rate_integral - b.rate_integral).abs() <= FINE_RTOL * b.rate_integral.abs() {
+                    break;
+                }
             }
-            mean = st.mean;
-            p = st.cov;
+            cur = next;
+            m *= 2;
         }
+        let done = cur.ok_or_else(|| Error::Convergence {
+            what: "fine relative-entropy bound".into(),
+            reason: format!("the rate is not finite on interval {k} even with {m} RK4 substeps"),
+        })?;
+        rbar = done.rbar;
         for g in 0..gammas.len() {
             fine[g][k + 1] = rbar[g];
         }
+        fine_substeps.push(m);
     }
     Ok(BoundTable {
         gammas: gammas.to_vec(),
@@ -255,6 +274,53 @@ pub fn bound_table(plan: &Plan, gammas: &[f64], r0: f64, substeps: usize) -> Res
         rate: rates,
         euler,
         fine,
+        fine_substeps,
+    })
+}
+
+/// Relative tolerance on an interval's integral of the rate: the fine integration
+/// doubles the substeps until two successive results agree to this.
+pub const FINE_RTOL: f64 = 1e-6;
+/// Most RK4 substeps of one interval of the fine integration.
+pub const FINE_MAX_SUBSTEPS: usize = 1 << 14;
+
+/// One interval of the fine integration with `m` RK4 substeps.
+struct FineInterval {
+    /// Integral of the rate over the interval (gamma-independent).
+    rate_integral: f64,
+    /// Rbar at the interval's end, per gamma.
+    rbar: Vec<f64>,
+}
+
+fn fine_interval(
+    model: &Cr3bp,
+    plan: &Plan,
+    k: usize,
+    m: usize,
+    rbar0: &[f64],
+    cs: &[f64],
+) -> Option<FineInterval> {
+    let (a, b) = (&plan.nodes[k], &plan.nodes[k + 1]);
+    let s = plan.sigma_n;
+    let h = (b.t - a.t) / m as f64;
+    let mut mean = a.mean;
+    let mut p = a.cov;
+    let mut rbar = rbar0.to_vec();
+    let mut integral = 0.0;
+    for j in 0..m {
+        let st = rk4_step(model, s * s, &a.gain, &b.gain, j, m, &mean, &p, h);
+        let r = st.stages.map(|(mu, c)| rate(model, &mu, &c, s));
+        integral += h / 6.0 * (r[0] + 2.0 * r[1] + 2.0 * r[2] + r[3]);
+        for (rb, c) in rbar.iter_mut().zip(cs) {
+            *rb = rbar_rk4_step(*rb, h, r, *c);
+        }
+        mean = st.mean;
+        p = st.cov;
+    }
+    let finite = integral.is_finite() && rbar.iter().all(|v| v.is_finite());
+    finite.then_some(FineInterval {
+        rate_integral: integral,
+        rbar,
     })
 }
 
@@ -486,5 +552,55 @@ pub(crate) mod tests {
         let d = t8.max_relative_difference();
         assert!(d < 0.9, "Euler and fine differ by {d}");
         assert!(bound_table(&plan, &[-1.0], 0.0, 4).is_err());
+    }
+
+    #[test]
+    fn fine_integration_refines_where_the_rate_changes_fast() {
+        // The 9:2 NRHO on 60 uniform nodes (2.7 h apart; the perilune pass at 3,260 km
+        // takes a few of them) with a 1 km spread and zero gains: the rate changes by
+        // orders of magnitude within the perilune intervals, which need the most
+        // substeps.
+        use crate::dynamics::correction::tests::nrho;
+        let sc = Scenario::from_toml(PAPER, "paper").unwrap();
+        let o = nrho();
+        let mut plan = synthetic_plan(&sc, 60);
+        let model = Cr3bp::new(plan.mu);
+        let dt = o.period / 59.0;
+        let mut x = o.x0;
+        let s1km = 1.0 / sc.units().lu_km;
+        for (k, n) in plan.nodes.iter_mut().enumerate() {
+            n.t = k as f64 * dt;
+            n.mean = x;
+            n.cov = Mat6::identity() * (s1km * s1km);
+            for _ in 0..200 {
+                x = rk4_drift(&model, &x, dt / 200.0);
+            }
+        }
+        let g = [1.5];
+        let t8 = bound_table(&plan, &g, 0.0, 8).unwrap();
+        let t512 = bound_table(&plan, &g, 0.0, 512).unwrap();
+        let kp = 29; // the interval holding perilune (t = T/2)
+                     // Measured: 32 substeps at apolune, 128 on the two perilune intervals.
+        let most = *t8.fine_substeps.iter().max().unwrap();
+        assert_eq!(t8.fine_substeps[kp], most, "{:?}", t8.fine_substeps);
+        assert!(most >= 4 * t8.fine_substeps[0], "{:?}", t8.fine_substeps);
+        let (a, b) = (*t8.fine[0].last().unwrap(), *t512.fine[0].last().unwrap());
+        assert!(
+            (a - b).abs() < 1e-5 * b,
+            "adaptive from 8: {a}, from 512: {b}"
+        );
+        // A fixed 8 substeps on the perilune interval misses the rate's integral.
+        let c = [gamma_factor(1.5)];
+        let fixed = fine_interval(&model, &plan, kp, 8, &[0.0], &c).unwrap();
+        let fine = fine_interval(&model, &plan, kp, 4096, &[0.0], &c).unwrap();
+        let e = (fixed.rate_integral - fine.rate_integral).abs() / fine.rate_integral;
+        assert!(
+            e > 1e-4,
+            "8 substeps already converged ({e:e}): the test is too weak"
+        );
+        // The paper's DRO needs no refinement at the monitor's 8 substeps.
+        let paper = synthetic_plan(&sc, 150);
+        let tp = bound_table(&paper, &g, 0.0, 8).unwrap();
+        assert!(tp.fine_substeps.iter().all(|&m| m == 8));
     }
 }
