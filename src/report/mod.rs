@@ -2,9 +2,11 @@
 //! ([`csv`]), DIR/figdata.json ([`figdata`]), the figures in DIR/figures/
 //! ([`figures`]) and the live per-node table for terminals ([`table`]).
 //!
-//! [`write_all`] writes everything of a finished run; [`redraw`] redraws the figures
+//! [`assemble`] makes a run's report from what the monitor collected; [`write_all`]
+//! writes everything of a finished run; [`redraw`] redraws the figures
 //! from the files alone (what `klguard report DIR` does).
 
+pub mod assemble;
 pub mod csv;
 pub mod figdata;
 pub mod figures;
@@ -63,6 +65,22 @@ pub struct Summary {
     /// Whether the run completed (false: a peer died or timed out; see `missing_nodes`).
     #[serde(default)]
     pub complete: bool,
+}
+
+impl Summary {
+    /// Count of every flag over the nodes, by name (zeros included, for a stable
+    /// schema).
+    pub fn flag_counts(nodes: &[Verdict]) -> BTreeMap<String, usize> {
+        crate::verdict::Flag::ALL
+            .iter()
+            .map(|f| {
+                (
+                    f.name().to_string(),
+                    nodes.iter().filter(|v| v.flags.contains(f)).count(),
+                )
+            })
+            .collect()
+    }
 }
 
 /// DIR/report.json.
