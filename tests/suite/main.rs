@@ -13,6 +13,7 @@ mod support;
 mod identity;
 mod isolation;
 mod messages;
+mod orbits;
 mod peers;
 mod pipeline;
 mod python_layout;

@@ -202,7 +202,13 @@ pub fn check_complete_report(dir: &Path, run_id: &str) -> Value {
     {
         assert_eq!(f(&n["t_tu"]), f(&p["t_tu"]), "node {i}");
     }
-    assert_eq!(report["plan"]["sdp"], plan["sdp"]);
+    // The solver's determinacy record stays in plan.json (the contract's plan header
+    // does not carry it); everything else crossed unchanged.
+    let mut sdp = plan["sdp"].clone();
+    if let Some(o) = sdp.as_object_mut() {
+        o.remove("p_sensitivity");
+    }
+    assert_eq!(report["plan"]["sdp"], sdp);
     assert_eq!(report["plan"]["orbit"], plan["orbit"]);
     report
 }
