@@ -137,6 +137,25 @@ pub(crate) struct OrbitFigure<'a> {
     pub data: &'a FigureData,
 }
 
+/// The two coordinates (increasing) along which the reference mean extends most; x, y
+/// when the orbit is planar (ties keep the lower index).
+fn view_axes(plan: &crate::steering::Plan) -> (usize, usize) {
+    let extent = |i: usize| {
+        let v = plan.nodes.iter().map(|n| n.mean[i]);
+        v.clone().fold(f64::NEG_INFINITY, f64::max) - v.fold(f64::INFINITY, f64::min)
+    };
+    let e = [extent(0), extent(1), extent(2)];
+    let least = (0..3)
+        .rev()
+        .min_by(|&a, &b| e[a].total_cmp(&e[b]))
+        .unwrap_or(2);
+    match least {
+        0 => (1, 2),
+        1 => (0, 2),
+        _ => (0, 1),
+    }
+}
+
 /// Most particles drawn per panel (a deterministic stride through the list): enough
 /// to show the shape, few enough to keep the SVG small.
 const MAX_DRAWN: usize = 2000;
@@ -156,25 +175,25 @@ impl super::Figure for OrbitFigure<'_> {
         let plan = &self.data.plan;
         let lu = plan.units.lu_km;
         let days = plan.units.tu_days();
-        let moon_x = 1.0 - plan.mu;
-        // Moon-centred position in km of a barycentric LU position.
-        let km = |x: f64, y: f64| ((x - moon_x) * lu, y * lu);
+        let moon = [1.0 - plan.mu, 0.0, 0.0];
+        // The view: the plane of the two coordinates along which the reference extends
+        // most (x, y for a planar orbit; y, z for a near-rectilinear halo), in order.
+        let (ia, ib) = view_axes(plan);
+        let names = ["x", "y", "z"];
+        // Moon-centred position in km, in the view's axes, of a barycentric LU position.
+        let km = |p: &[f64]| ((p[ia] - moon[ia]) * lu, (p[ib] - moon[ib]) * lu);
         let cov_km = |k: usize| {
             let p = &plan.nodes[k].cov;
             (
-                p[(0, 0)] * lu * lu,
-                p[(0, 1)] * lu * lu,
-                p[(1, 1)] * lu * lu,
+                p[(ia, ia)] * lu * lu,
+                p[(ia, ib)] * lu * lu,
+                p[(ib, ib)] * lu * lu,
             )
         };
         let keep_out_km = self.report.scenario.chaser.keep_out_km;
 
-        let orbit: Vec<(f64, f64)> = plan
-            .nodes
-            .iter()
-            .map(|n| km(n.mean[0], n.mean[1]))
-            .collect();
-        let chaser: Vec<(f64, f64)> = self.data.chaser.iter().map(|p| km(p[0], p[1])).collect();
+        let orbit: Vec<(f64, f64)> = plan.nodes.iter().map(|n| km(n.mean.as_slice())).collect();
+        let chaser: Vec<(f64, f64)> = self.data.chaser.iter().map(|p| km(p)).collect();
 
         // Ellipse magnification for the top panel.
         let (mut x0, mut x1, mut y0, mut y1) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
@@ -239,9 +258,13 @@ impl super::Figure for OrbitFigure<'_> {
         } else {
             "counter-clockwise"
         };
+        let earth = if ia == 0 {
+            format!("the Earth is at x = −{lu:.0} km")
+        } else {
+            "the Earth is behind the view, along −x".to_string()
+        };
         let mut notes = vec![format!(
-            "Rotating frame, Moon-centred; the Earth is at x = −{:.0} km. Motion {sense} (arrows). Moon marker not to scale.",
-            lu
+            "Rotating frame, Moon-centred; {earth}. Motion {sense} (arrows). Moon marker not to scale."
         )];
         if !snaps.is_empty() {
             notes.push(format!(
@@ -287,7 +310,10 @@ impl super::Figure for OrbitFigure<'_> {
             xr.clone(),
             yr,
             (la_x, la_y),
-            ("x from the Moon [10³ km]", "y [10³ km]"),
+            (
+                &format!("{} from the Moon [10³ km]", names[ia]),
+                &format!("{} [10³ km]", names[ib]),
+            ),
             (7, 10),
         )?;
         let k1 = |p: &(f64, f64)| (p.0 / 1e3, p.1 / 1e3);
@@ -375,12 +401,12 @@ impl super::Figure for OrbitFigure<'_> {
             let panels = bottom.split_evenly((1, 3));
             for (i, (s, area)) in snaps.iter().zip(panels.iter()).enumerate() {
                 let node = &plan.nodes[s.k];
-                let c0 = km(node.mean[0], node.mean[1]);
+                let c0 = km(node.mean.as_slice());
                 let rel: Vec<(f64, f64)> = s
                     .positions
                     .iter()
                     .map(|p| {
-                        let q = km(p[0], p[1]);
+                        let q = km(p);
                         (q.0 - c0.0, q.1 - c0.1)
                     })
                     .collect();
@@ -420,8 +446,8 @@ impl super::Figure for OrbitFigure<'_> {
                 let (xr, yr) = equal_aspect((-ext, ext), (-ext, ext), px, 0.08);
                 let cap = format!("{}: t = {:.1} d (node {})", i + 1, node.t * days, s.k);
                 let xd = match chaser_off {
-                    Some(d) => format!("Δx [km]  (chaser {:.0} km away)", d),
-                    None => "Δx [km]".to_string(),
+                    Some(d) => format!("Δ{} [km]  (chaser {:.0} km away)", names[ia], d),
+                    None => format!("Δ{} [km]", names[ia]),
                 };
                 let mut ch = chart_on(
                     area,
@@ -429,7 +455,7 @@ impl super::Figure for OrbitFigure<'_> {
                     xr.clone(),
                     yr.clone(),
                     (la_x, la_y),
-                    (&xd, "Δy [km]"),
+                    (&xd, &format!("Δ{} [km]", names[ib])),
                     (4, 7),
                 )?;
                 let stride = rel.len().div_ceil(MAX_DRAWN).max(1);
