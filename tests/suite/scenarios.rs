@@ -166,7 +166,10 @@ fn cases() -> Vec<(&'static str, Edit, Vec<&'static str>, Caught)> {
                 "initial_state = [0.77819, 0.0, 0.0, 0.0, 0.55593, 0.0]",
                 "initial_state = [0.77819, 0.0, 0.0, 0.0, 3.0, 0.0]",
             ),
-            vec!["DRO differential correction did not converge"],
+            vec![
+                "orbit correction xz_symmetric (free: vy0, period) did not converge",
+                "last residual",
+            ],
             Guidance,
         ),
     ]
