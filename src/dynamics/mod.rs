@@ -4,6 +4,7 @@
 //! throughout (LU, TU, VU, see [`crate::units`]).
 
 pub mod chaser;
+pub mod correction;
 pub mod cr3bp;
 pub mod integrate;
 pub mod orbit;

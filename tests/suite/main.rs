@@ -16,6 +16,7 @@ mod external;
 mod identity;
 mod isolation;
 mod messages;
+mod orbits;
 mod peers;
 mod pipeline;
 mod python_layout;
