@@ -1,5 +1,6 @@
 //! The exact Gaussian keep-out probability P[||r - r_c|| <= r_min] for
-//! r ~ N(mu_r, P_rr) (SPEC 7 (ii)), by deterministic quadrature, in log form.
+//! r ~ N(mu_r, P_rr) (SPEC 7 (ii)), by deterministic quadrature, in log form, for any
+//! radius: two rules, each where it is accurate and cheap.
 //!
 //! With m = mu_r - r_c, g = P^-1 m and x = r - r_c,
 //!
@@ -7,7 +8,8 @@
 //! P = (2 pi)^{-3/2} det(P)^{-1/2} e^{-m^T P^-1 m / 2} ∫_{|x|<=rho} e^{g·x - x^T P^-1 x / 2} dx.
 //! ```
 //!
-//! The integral is taken in spherical coordinates about the chaser with the pole along
+//! **The spherical rule** (a ball small against the distribution, rho^2 / lambda_min(P)
+//! <= 25): the integral in spherical coordinates about the chaser with the pole along
 //! g, so the dominant factor e^{kappa s cos(theta)} (kappa = |g|) does not depend on
 //! the azimuth: Gauss–Legendre in the radius s and in u = cos(theta), the periodic
 //! trapezoid rule in the azimuth (exponentially convergent for this smooth periodic
@@ -16,16 +18,32 @@
 //! curves across it). Where the integrand is below e^-60 of its maximum the domain is
 //! truncated (in u and s, with a bound that is rigorous: the exponent never exceeds
 //! kappa s u), so a ball thousands of sigmas away costs no more than a near one and its
-//! log-probability stays accurate although the probability underflows.
+//! log-probability stays accurate although the probability underflows. At the
+//! largest rho / sigma_min it is used for it takes 48 x 62 x 48 exponentials.
 //!
-//! Stated accuracy (checked in the tests against the isotropic closed form, a
-//! doubled-resolution rule and a seeded Monte Carlo): relative error below 1e-9 while
-//! rho / sqrt(lambda_min) <= 10. Beyond that (a ball much larger than the
-//! distribution's smallest sigma) the node counts reach their cap (160) and the
-//! accuracy degrades; the keep-out problems here have rho / sigma ≈ 0.2.
+//! **The ray rule** (any larger ball, [`rays`]): along each ray from the chaser the
+//! Gaussian is one-dimensional and its integral over the segment [0, rho] is closed
+//! form (erfc, in logs); the directions are integrated by adaptive Gauss–Kronrod
+//! around the integrand's peak, to a relative tolerance, within a bounded number of
+//! evaluations. Its cost does not grow with the radius (a keep-out radius of one
+//! Earth–Moon distance takes a few thousand evaluations).
+//!
+//! Stated accuracy: relative error below 1e-9 in P (in ln P where P underflows) for
+//! radii and distances up to 1e4 sigmas, checked in the tests against the isotropic
+//! closed form from 1e-3 to 1e4 sigmas of radius, each rule against the other where
+//! both apply, a doubled-resolution rule and seeded Monte Carlo. Beyond that the
+//! geometry itself is known only to about 1e-15 (rho + |m|) / sigma in double
+//! precision, and so is P. A case the ray rule cannot bring to its tolerance within
+//! its budget is an error naming it, never a silent approximation: in the tests every
+//! ball within 1e3 of the smallest sigma (radius and distance, condition numbers up
+//! to 1e6) is evaluated; beyond, a needle-thin distribution far from the chaser may be
+//! refused (`klguard plan` then refuses `chaser.keep_out_km` by name).
 
 use std::f64::consts::PI;
 use std::sync::OnceLock;
+
+mod kronrod;
+mod rays;
 
 use super::halfspace::Risk;
 use crate::error::{Error, Result};
@@ -35,7 +53,7 @@ use crate::linalg::{Mat3, Vec3};
 const LADDER: [usize; 12] = [8, 12, 16, 20, 24, 32, 40, 48, 64, 96, 128, 160];
 
 /// Gauss–Legendre nodes and weights on [-1, 1], computed once per order.
-fn gauss_legendre(n: usize) -> &'static (Vec<f64>, Vec<f64>) {
+pub(crate) fn gauss_legendre(n: usize) -> &'static (Vec<f64>, Vec<f64>) {
     static TABLES: [OnceLock<(Vec<f64>, Vec<f64>)>; 12] = [const { OnceLock::new() }; 12];
     let idx = LADDER
         .iter()
@@ -85,8 +103,9 @@ pub fn ball_probability(mean: &Vec3, cov: &Mat3, center: &Vec3, radius: f64) -> 
     ball_probability_with(mean, cov, center, radius, 1.0)
 }
 
-/// The same with node counts scaled by `resolution` (>= 1; tests use 2 to check
-/// convergence).
+/// The same with the resolution scaled by `resolution` (>= 1; tests use 2 to check
+/// convergence): node counts of the spherical rule, a tighter tolerance of the ray
+/// rule.
 pub fn ball_probability_with(
     mean: &Vec3,
     cov: &Mat3,
@@ -94,31 +113,88 @@ pub fn ball_probability_with(
     radius: f64,
     resolution: f64,
 ) -> Result<Risk> {
-    if !(radius.is_finite() && radius > 0.0) {
-        return Err(Error::input(
-            "keep-out ball",
-            format!("radius {radius} must be finite and > 0"),
-        ));
+    let g = Geometry::new(mean, cov, center, radius)?;
+    if g.spherical_fits() {
+        spherical(&g, resolution)
+    } else {
+        rays::probability(&g, (RAYS_TOL / resolution).max(1e-13))
     }
-    if !(mean.iter().all(|v| v.is_finite()) && center.iter().all(|v| v.is_finite())) {
-        return Err(Error::input(
-            "keep-out ball",
-            "mean or center is not finite",
-        ));
+}
+
+/// Largest rho^2 lambda_max(P^-1) / 2 the spherical rule is used for (rho /
+/// sigma_min <= 5: well inside its stated accuracy, at a few thousand exponentials).
+const QV_SPHERICAL: f64 = 12.5;
+
+/// Relative tolerance of the ray rule's adaptive quadrature.
+const RAYS_TOL: f64 = 1e-11;
+
+/// What both rules need: the ball in the frame of the chaser, m = mu_r - r_c,
+/// g = P^-1 m.
+pub(crate) struct Geometry {
+    chol: nalgebra::Cholesky<f64, nalgebra::U3>,
+    pinv: Mat3,
+    ln_det_half: f64,
+    m: Vec3,
+    g: Vec3,
+    e: f64,
+    rho: f64,
+    /// rho^2 lambda_max(P^-1) / 2: how much the density curves across the ball.
+    qv: f64,
+}
+
+impl Geometry {
+    fn new(mean: &Vec3, cov: &Mat3, center: &Vec3, radius: f64) -> Result<Self> {
+        if !(radius.is_finite() && radius > 0.0) {
+            return Err(Error::input(
+                "keep-out ball",
+                format!("radius {radius} must be finite and > 0"),
+            ));
+        }
+        if !(mean.iter().all(|v| v.is_finite()) && center.iter().all(|v| v.is_finite())) {
+            return Err(Error::input(
+                "keep-out ball",
+                "mean or center is not finite",
+            ));
+        }
+        let chol = nalgebra::Cholesky::new(*cov).ok_or_else(|| {
+            Error::input(
+                "keep-out ball",
+                "position covariance is not positive definite",
+            )
+        })?;
+        let pinv = chol.inverse();
+        let ln_det_half: f64 = (0..3).map(|i| chol.l_dirty()[(i, i)].ln()).sum();
+        let m = mean - center;
+        let g = pinv * m;
+        let e = m.dot(&g);
+        let qv = 0.5 * radius * radius * pinv.symmetric_eigenvalues().max();
+        if ![ln_det_half, e, qv].iter().all(|v| v.is_finite()) || !g.iter().all(|v| v.is_finite()) {
+            return Err(Error::input(
+                "keep-out ball",
+                "the covariance is too ill-conditioned (its inverse overflows)",
+            ));
+        }
+        Ok(Geometry {
+            chol,
+            pinv,
+            ln_det_half,
+            m,
+            g,
+            e,
+            rho: radius,
+            qv,
+        })
     }
-    let chol = nalgebra::Cholesky::new(*cov).ok_or_else(|| {
-        Error::input(
-            "keep-out ball",
-            "position covariance is not positive definite",
-        )
-    })?;
-    let pinv = chol.inverse();
-    let ln_det_half: f64 = (0..3).map(|i| chol.l_dirty()[(i, i)].ln()).sum();
-    let m = mean - center;
-    let g = pinv * m;
-    let e = m.dot(&g);
+
+    fn spherical_fits(&self) -> bool {
+        self.qv <= QV_SPHERICAL
+    }
+}
+
+/// The spherical rule about the chaser (module docs).
+fn spherical(geo: &Geometry, resolution: f64) -> Result<Risk> {
+    let (pinv, ln_det_half, g, e, rho) = (&geo.pinv, geo.ln_det_half, geo.g, geo.e, geo.rho);
     let kappa = g.norm();
-    let rho = radius;
 
     // Orthonormal frame (e1, e2, pole) with the pole along g.
     let pole = if kappa > 0.0 { g / kappa } else { Vec3::z() };
@@ -132,8 +208,7 @@ pub fn ball_probability_with(
     let rot = Mat3::from_columns(&[e1, e2, pole]);
     let mq = rot.transpose() * pinv * rot;
 
-    let lmax_inv = pinv.symmetric_eigenvalues().max();
-    let qv = 0.5 * rho * rho * lmax_inv;
+    let qv = geo.qv;
     // Truncation: where kappa s u < max - 60 the integrand is negligible. The maximum
     // is at least kappa rho - rho^2 q(pole)/2 >= kappa rho - qv.
     let t = 60.0 + qv;
@@ -348,6 +423,201 @@ mod tests {
         assert!(
             (f - p).abs() < 4.0 * se,
             "MC {f} vs quadrature {p} (se {se:e})"
+        );
+    }
+
+    fn geo(mean: &Vec3, cov: &Mat3, c: &Vec3, rho: f64) -> Geometry {
+        Geometry::new(mean, cov, c, rho).unwrap()
+    }
+
+    /// ln H(c, b) of the ray rule against brute force: composite Gauss–Legendre over
+    /// the window where the integrand is within e^-80 of its maximum (the log-integrand
+    /// is concave), in logs. Covers tails, bulks, short segments, far centres.
+    #[test]
+    fn ray_segment_integral_matches_brute_force() {
+        let reference = |c: f64, b: f64| -> f64 {
+            let l = |x: f64| 2.0 * x.ln() - 0.5 * (x - c) * (x - c);
+            let xp = (0.5 * (c + (c * c + 8.0).sqrt())).clamp(0.0, b);
+            let top = l(xp.max(1e-300));
+            let edge = |mut inside: f64, mut outside: f64| {
+                for _ in 0..200 {
+                    let mid = 0.5 * (inside + outside);
+                    if l(mid) > top - 80.0 {
+                        inside = mid
+                    } else {
+                        outside = mid
+                    }
+                }
+                inside
+            };
+            let lo = if l(0.0) > top - 80.0 {
+                0.0
+            } else {
+                edge(xp, 0.0)
+            };
+            let hi = if l(b) > top - 80.0 { b } else { edge(xp, b) };
+            let (x, w) = gauss_legendre(20);
+            let panels = 400;
+            let hw = (hi - lo) / panels as f64;
+            let mut sum = 0.0;
+            for p in 0..panels {
+                let a = lo + p as f64 * hw;
+                for (xi, wi) in x.iter().zip(w) {
+                    let s = a + 0.5 * hw * (1.0 + xi);
+                    sum += wi * 0.5 * hw * (l(s) - top).exp();
+                }
+            }
+            top + sum.ln()
+        };
+        for c in [-1e3, -30.0, -3.0, -0.1, 0.0, 0.5, 3.0, 30.0, 1e3] {
+            for b in [1e-6, 1e-2, 0.5, 3.0, 30.0, 1e3, 1e5] {
+                let (got, want) = (rays::ln_h(c, b), reference(c, b));
+                assert!(
+                    (got - want).abs() < 1e-11 * want.abs().max(1.0),
+                    "c={c} b={b}: {got} vs {want}"
+                );
+            }
+        }
+    }
+
+    /// The isotropic closed form across the ray rule's whole range: radius from 6 to
+    /// 1e4 sigmas, the mean at the chaser, inside, on the surface, outside, far away.
+    #[test]
+    fn large_balls_match_the_isotropic_closed_form() {
+        let sigma = 0.02;
+        let cov = Mat3::identity() * sigma * sigma;
+        let c = Vec3::new(0.3, -0.1, 0.2);
+        let dir = Vec3::new(-0.3, 1.0, 0.4).normalize();
+        for x in [6.0, 20.0, 100.0, 1e3, 1e4] {
+            for a in [
+                0.0,
+                0.5 * x,
+                x - 3.0,
+                x,
+                x + 3.0,
+                x + 20.0,
+                2.0 * x,
+                10.0 * x,
+            ] {
+                let g = geo(&(c + dir * a * sigma), &cov, &c, x * sigma);
+                assert!(!g.spherical_fits(), "x={x}");
+                let got = rays::probability(&g, RAYS_TOL).unwrap();
+                if a - x > 12.0 {
+                    let want = iso_ln_cdf_far(a, x);
+                    assert!(
+                        (got.ln_p - want).abs() < 1e-9 * want.abs(),
+                        "x={x} a={a}: ln {} vs {want}",
+                        got.ln_p
+                    );
+                } else {
+                    let want = iso_cdf(a, x);
+                    assert!(
+                        ((got.p - want) / want).abs() < 1e-9,
+                        "x={x} a={a}: {:e} vs {want:e}",
+                        got.p
+                    );
+                }
+            }
+        }
+    }
+
+    /// Where both rules apply (rho / sigma_min up to 10, the spherical rule's stated
+    /// domain) they agree, on anisotropic covariances near and far.
+    #[test]
+    fn the_two_rules_agree_where_both_apply() {
+        let cov = aniso_cov();
+        let c = Vec3::zeros();
+        for (mean, rho) in [
+            (Vec3::new(0.3, 0.2, 0.1), 1.0),
+            (Vec3::new(2.0, 0.0, 0.0), 1.0),
+            (Vec3::new(0.0, 0.0, 0.0), 0.6),
+            (Vec3::new(-1.0, 1.5, 0.5), 0.8),
+            (Vec3::new(6.0, -3.0, 1.0), 0.9),
+        ] {
+            let g = geo(&mean, &cov, &c, rho);
+            let a = spherical(&g, 2.0).unwrap();
+            let b = rays::probability(&g, RAYS_TOL).unwrap();
+            assert!(
+                (a.ln_p - b.ln_p).abs() < 1e-9 * a.ln_p.abs().max(1.0),
+                "mean={mean:?} rho={rho}: spherical {} vs rays {}",
+                a.ln_p,
+                b.ln_p
+            );
+        }
+    }
+
+    /// A large ball over a thin, tilted distribution that straddles its surface,
+    /// against 2e6 seeded samples; the ray rule's answer converges under a tighter
+    /// tolerance.
+    #[test]
+    fn a_large_ball_matches_seeded_monte_carlo() {
+        let r = nalgebra::Rotation3::from_euler_angles(0.9, 0.3, -0.6).into_inner();
+        let cov = r * Mat3::from_diagonal(&Vec3::new(4e-2, 1e-2, 1e-6)) * r.transpose();
+        let l = cov.cholesky().unwrap().l();
+        let c = Vec3::new(0.1, 0.0, 0.0);
+        let rho = 1.0;
+        let mean = c + Vec3::new(0.6, 0.8, 0.0) * (rho + 0.05);
+        let p = ball_probability(&mean, &cov, &c, rho).unwrap().p;
+        let tight = ball_probability_with(&mean, &cov, &c, rho, 4.0).unwrap().p;
+        assert!(((p - tight) / tight).abs() < 1e-9, "{p} vs {tight}");
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(12);
+        let n = 2_000_000u64;
+        let mut hits = 0u64;
+        for _ in 0..n {
+            let z = Vec3::from_fn(|_, _| StandardNormal.sample(&mut rng));
+            if (mean + l * z - c).norm_squared() <= rho * rho {
+                hits += 1;
+            }
+        }
+        let f = hits as f64 / n as f64;
+        let se = (p * (1.0 - p) / n as f64).sqrt();
+        assert!(p > 0.05 && p < 0.95, "a non-trivial probability: {p}");
+        assert!((f - p).abs() < 4.0 * se, "MC {f} vs rays {p} (se {se:e})");
+    }
+
+    /// The cost stays within the budget for any radius: from 1e-3 to 1e6 of the
+    /// largest sigma, covariances with condition number up to 1e6, the mean anywhere
+    /// from the chaser to far outside. Within 1e3 of the smallest sigma every case is
+    /// evaluated; beyond, a case is evaluated or refused by name, never approximated.
+    /// (The keep-out radius of one Earth–Moon distance once took 160 x 512 x 160
+    /// exponentials per call.)
+    #[test]
+    fn every_radius_is_evaluated_within_the_budget() {
+        let r = nalgebra::Rotation3::from_euler_angles(0.2, -1.1, 0.7).into_inner();
+        let mut worst = 0;
+        for cond in [1.0f64, 1e2, 1e6] {
+            let cov = r
+                * Mat3::from_diagonal(&Vec3::new(1.0, 1.0 / cond.sqrt(), 1.0 / cond))
+                * r.transpose();
+            for rho in [1e-3, 0.1, 1.0, 3.0, 30.0, 1e3, 1e6] {
+                for off in [0.0, 0.5, 1.0, 1.5, 5.0] {
+                    let mean = Vec3::new(0.48, 0.6, 0.64) * (off * rho + 0.3);
+                    let g = geo(&mean, &cov, &Vec3::zeros(), rho);
+                    let got = if g.spherical_fits() {
+                        spherical(&g, 1.0)
+                    } else {
+                        let (got, n) = rays::counted(&g, RAYS_TOL);
+                        worst = worst.max(n);
+                        got
+                    };
+                    // sigma_min = 1e-3 at cond = 1e6.
+                    let reach = rho.max(mean.norm()) * cond.sqrt();
+                    match got {
+                        Ok(got) => assert!(got.ln_p <= 0.0 && got.ln_p.is_finite(), "{got:?}"),
+                        // Refused by name, only outside the stated domain.
+                        Err(e) => {
+                            let e = e.to_string();
+                            assert!(reach > 1e3, "cond={cond} rho={rho} off={off}: {e}");
+                            assert!(e.contains("did not reach its accuracy"), "{e}");
+                        }
+                    }
+                }
+            }
+        }
+        // The budget is checked between rules: a call stops a few thousand past it.
+        assert!(
+            worst <= rays::MAX_EVALS + 10_000,
+            "worst case took {worst} evaluations"
         );
     }
 

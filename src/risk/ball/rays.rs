@@ -1,0 +1,344 @@
+//! The ray rule for the ball probability: exact along each ray from the chaser,
+//! adaptive over the directions. Used where the ball is large against the
+//! distribution's smallest sigma (the spherical rule would need ever more nodes).
+//!
+//! With x = r - r_c = s w (|w| = 1, 0 <= s <= rho) the Gaussian exponent along a ray is
+//! a quadratic in s: with q = w^T P^-1 w, a = g . w, tau = q^-1/2, c = a tau,
+//!
+//! ```text
+//! (x - m)^T P^-1 (x - m) = (s/tau - c)^2 + E(w),   E(w) = min_s (s w - m)^T P^-1 (s w - m),
+//! P = (2 pi)^-3/2 det(P)^-1/2 ∫_{S^2} e^{-E(w)/2} tau^3 H(c, rho/tau) dw,
+//! H(c, b) = ∫_0^b x^2 e^{-(x - c)^2 / 2} dx,
+//! ```
+//!
+//! and H is closed form (`ln_h`): a difference of two one-sided Gaussian moments, each
+//! e^{-d^2/2} times the moments K_0..K_2 of e^{-d w - w^2/2} on w >= 0 (Mills' ratio
+//! through erfc, or their asymptotic series for d >= 9), taken in logs so that a ball
+//! thousands of sigmas away keeps its log-probability. Where both moments nearly
+//! cancel (a ray segment short against the Gaussian's scale) H is taken by
+//! Gauss–Legendre instead, which is exact there to rounding.
+//!
+//! The directions: spherical coordinates (theta, phi) with the pole at the peak of
+//! the integrand (the direction of the mean, or for a ball away from the mean its
+//! point of least Mahalanobis distance, whichever is larger there), the integrand
+//! scaled by its value at the pole, and nested adaptive Gauss–Kronrod rules in theta
+//! and phi to a relative tolerance. The integrand is smooth (every ray meets the ball
+//! from its centre, so there are no edges); its peak, however narrow, sits at
+//! theta = 0, and each theta integral starts from intervals growing geometrically
+//! from the peak's width along that azimuth, so no rule can miss it. A budget of
+//! evaluations bounds the cost; a case that would exceed it is an error, not a
+//! silent approximation.
+
+use std::f64::consts::PI;
+
+use super::{gauss_legendre, kronrod, Geometry};
+use crate::error::{Error, Result};
+use crate::linalg::{Mat3, Vec3};
+use crate::risk::halfspace::Risk;
+use crate::risk::normal::{self, LN_SQRT_2PI};
+
+/// Most integrand evaluations of one probability (about 20 ms).
+pub(crate) const MAX_EVALS: usize = 400_000;
+/// Most 15-point rules per one-dimensional integral.
+const MAX_RULES: usize = 400;
+
+/// The moments K_n(d) = ∫_0^∞ w^n e^{-d w - w^2/2} dw, n = 0, 1, 2, for d >= 0.
+fn moments(d: f64) -> [f64; 3] {
+    debug_assert!(d >= 0.0);
+    if d < 9.0 {
+        // K_0 is Mills' ratio; K_1 = 1 - d K_0 and K_2 = K_0 - d K_1 by parts (they
+        // lose at most two digits to cancellation below d = 9).
+        let k0 = normal::upper_tail(d) / normal::pdf(d);
+        let k1 = 1.0 - d * k0;
+        [k0, k1, k0 - d * k1]
+    } else {
+        // K_n = sum_j (-1/2)^j (n + 2j)! / (j! d^(n+2j+1)), asymptotic: summed to its
+        // smallest term, below e^{-d^2/2} < 3e-18 relative at d >= 9.
+        std::array::from_fn(|n| {
+            let mut term = [1.0, 1.0, 2.0][n] / d.powi(n as i32 + 1);
+            let mut sum = term;
+            for j in 1..200 {
+                let r = (n + 2 * j) as f64 * (n + 2 * j - 1) as f64;
+                let next = -0.5 * term * r / (j as f64 * d * d);
+                if next.abs() >= term.abs() || next.abs() < 1e-18 * sum.abs() {
+                    break;
+                }
+                term = next;
+                sum += term;
+            }
+            sum
+        })
+    }
+}
+
+/// ln ∫_t^∞ x^2 e^{-(x-c)^2/2} dx for t >= 0 and t >= c (every term positive).
+fn ln_upper(t: f64, c: f64) -> f64 {
+    let d = t - c;
+    let [k0, k1, k2] = moments(d);
+    -0.5 * d * d + (t * t * k0 + 2.0 * t * k1 + k2).ln()
+}
+
+/// ln ∫_{-∞}^t x^2 e^{-(x-c)^2/2} dx for t >= 0 and t <= c.
+fn ln_lower(t: f64, c: f64) -> f64 {
+    let d = c - t;
+    let [k0, k1, k2] = moments(d);
+    // = ∫_0^∞ (t - w)^2 e^{-d w - w^2/2} dw >= 0: at most a mild cancellation.
+    -0.5 * d * d + (t * t * k0 - 2.0 * t * k1 + k2).max(0.0).ln()
+}
+
+/// ln(e^a + e^b).
+fn ln_add(a: f64, b: f64) -> f64 {
+    let (hi, lo) = if a >= b { (a, b) } else { (b, a) };
+    if hi == f64::NEG_INFINITY {
+        hi
+    } else {
+        hi + (lo - hi).exp().ln_1p()
+    }
+}
+
+/// ln H(c, b), H(c, b) = ∫_0^b x^2 e^{-(x - c)^2 / 2} dx, b > 0 (module docs).
+pub(super) fn ln_h(c: f64, b: f64) -> f64 {
+    // minuend - subtrahend, both as logs.
+    let (minuend, sub) = if c <= 0.0 {
+        (ln_upper(0.0, c), ln_upper(b, c))
+    } else if c >= b {
+        (ln_lower(b, c), ln_lower(0.0, c))
+    } else {
+        let total = ((2.0 * PI).sqrt() * (c * c + 1.0)).ln();
+        (total, ln_add(ln_lower(0.0, c), ln_upper(b, c)))
+    };
+    let gap = sub - minuend;
+    if gap.is_finite() && gap < (1.0f64 - 1e-3).ln() {
+        return minuend + (-gap.exp_m1()).ln();
+    }
+    if minuend.is_finite() && sub == f64::NEG_INFINITY {
+        return minuend;
+    }
+    // A segment short against the Gaussian's scale: Gauss–Legendre, in logs.
+    let (x, w) = gauss_legendre(24);
+    let h = 0.5 * b;
+    let terms: Vec<(f64, f64)> = x
+        .iter()
+        .zip(w)
+        .map(|(xi, wi)| {
+            let s = h * (1.0 + xi);
+            (wi * h, 2.0 * s.ln() - 0.5 * (s - c) * (s - c))
+        })
+        .collect();
+    let top = terms.iter().map(|t| t.1).fold(f64::NEG_INFINITY, f64::max);
+    top + terms
+        .iter()
+        .map(|(w, l)| w * (l - top).exp())
+        .sum::<f64>()
+        .ln()
+}
+
+/// The log-integrand over directions, without the constant factor.
+struct Rays<'a> {
+    geo: &'a Geometry,
+}
+
+impl Rays<'_> {
+    /// The size of the terms of `ln_f` at `w` and of what they are computed from
+    /// (in sigmas: the distance of the mean, the radius): the scale of its rounding
+    /// error.
+    fn magnitude(&self, w: &Vec3) -> f64 {
+        let g = self.geo;
+        let q = w.dot(&(g.pinv * w));
+        let tau = 1.0 / q.sqrt();
+        let (c, b) = (g.g.dot(w) * tau, g.rho / tau);
+        let r = g.m - w * (g.g.dot(w) / q);
+        let e = r.dot(&(g.pinv * r));
+        0.5 * e + (3.0 * tau.ln()).abs() + ln_h(c, b).abs() + g.e.sqrt() + b + c.abs()
+    }
+
+    fn ln_f(&self, w: &Vec3) -> f64 {
+        let g = self.geo;
+        let pw = g.pinv * w;
+        let q = w.dot(&pw);
+        if !(q > 0.0 && q.is_finite()) {
+            return f64::NEG_INFINITY;
+        }
+        let a = g.g.dot(w);
+        let tau = 1.0 / q.sqrt();
+        let s_star = a / q;
+        let r = g.m - w * s_star;
+        let e = r.dot(&(g.pinv * r)).max(0.0);
+        -0.5 * e + 3.0 * tau.ln() + ln_h(a * tau, g.rho / tau)
+    }
+}
+
+/// The point of the sphere |x| = rho of least Mahalanobis distance from m, as a
+/// direction (for m outside the ball): x_i = b_i / (1 + nu lambda_i) in the
+/// eigenbasis of P with nu >= 0 such that |x| = rho.
+fn design_direction(cov: &Mat3, m: &Vec3, rho: f64) -> Option<Vec3> {
+    let eig = cov.symmetric_eigen();
+    let b = eig.eigenvectors.transpose() * m;
+    let lam = eig.eigenvalues;
+    let norm2 = |nu: f64| -> f64 { (0..3).map(|i| (b[i] / (1.0 + nu * lam[i])).powi(2)).sum() };
+    let (mut lo, mut hi) = (0.0, b.norm() / rho / lam.min());
+    if !(hi.is_finite() && hi > 0.0 && norm2(0.0) > rho * rho) {
+        return None;
+    }
+    for _ in 0..200 {
+        let mid = 0.5 * (lo + hi);
+        if norm2(mid) > rho * rho {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    let nu = 0.5 * (lo + hi);
+    let x = eig.eigenvectors * Vec3::from_fn(|i, _| b[i] / (1.0 + nu * lam[i]));
+    let n = x.norm();
+    (n > 0.0).then(|| x / n)
+}
+
+/// The ball probability by the ray rule, to relative tolerance `tol`.
+pub(super) fn probability(geo: &Geometry, tol: f64) -> Result<Risk> {
+    counted(geo, tol).0
+}
+
+/// The same, with the integrand evaluations it took.
+pub(super) fn counted(geo: &Geometry, tol: f64) -> (Result<Risk>, usize) {
+    let evals = std::cell::Cell::new(0usize);
+    (integrate(geo, tol, &evals), evals.get())
+}
+
+fn integrate(geo: &Geometry, tol: f64, evals: &std::cell::Cell<usize>) -> Result<Risk> {
+    let rays = Rays { geo };
+    let cov = geo.chol.l() * geo.chol.l().transpose();
+    let mut poles: Vec<Vec3> = [geo.m, geo.g]
+        .iter()
+        .filter(|v| v.norm() > 0.0)
+        .map(|v| v.normalize())
+        .collect();
+    if geo.m.norm() > geo.rho {
+        poles.extend(design_direction(&cov, &geo.m, geo.rho));
+    }
+    if poles.is_empty() {
+        poles.push(Vec3::z());
+    }
+    let (pole, l0) = poles
+        .iter()
+        .map(|p| (*p, rays.ln_f(p)))
+        .max_by(|a, b| a.1.total_cmp(&b.1))
+        .expect("a pole");
+    if !l0.is_finite() {
+        return Err(Error::input(
+            "keep-out ball",
+            "the ray rule's integrand is not finite at its peak",
+        ));
+    }
+    // The log-integrand carries a rounding error of a few ulp of its terms (the
+    // exponent E is up to (distance / sigma)^2): no quadrature resolves the integrand
+    // finer than that, which bounds the error of ln P by it, not of P.
+    let tol = tol.max(8.0 * f64::EPSILON * rays.magnitude(&pole));
+    let trial = if pole[0].abs() < 0.9 {
+        Vec3::x()
+    } else {
+        Vec3::y()
+    };
+    let t1 = (trial - pole * pole.dot(&trial)).normalize();
+    let t2 = pole.cross(&t1);
+    // The peak's shape in the tangent plane: the Hessian of ln f at the pole, by
+    // central differences at a step below its narrowest width. Its eigenvectors give
+    // the azimuth phi = 0 (the direction of slowest decay: a ridge, when the peak is
+    // elongated) and its aspect, the scale of the azimuthal peaks of the inner
+    // integrals.
+    let along = |x: f64, y: f64| {
+        let v = pole + t1 * x + t2 * y;
+        rays.ln_f(&v.normalize()) - l0
+    };
+    let mut h = 1e-12;
+    while h < 0.5
+        && [(1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0)]
+            .iter()
+            .all(|d| along(h * d.0, h * d.1) > -0.5)
+    {
+        h *= 2.0;
+    }
+    let h = 0.25 * h;
+    let (fxx, fyy) = (
+        (along(h, 0.0) + along(-h, 0.0)) / (h * h),
+        (along(0.0, h) + along(0.0, -h)) / (h * h),
+    );
+    let fxy = (along(h, h) - along(h, -h) - along(-h, h) + along(-h, -h)) / (4.0 * h * h);
+    let hess = nalgebra::Matrix2::new(-fxx, -fxy, -fxy, -fyy);
+    let (axis, aspect) = match hess.symmetric_eigen() {
+        e if e.eigenvalues.iter().all(|l| l.is_finite() && *l > 0.0) => {
+            let (slow, fast) = if e.eigenvalues[0] <= e.eigenvalues[1] {
+                (0, 1)
+            } else {
+                (1, 0)
+            };
+            let v = e.eigenvectors.column(slow);
+            (
+                v[1].atan2(v[0]),
+                (e.eigenvalues[slow] / e.eigenvalues[fast]).sqrt(),
+            )
+        }
+        _ => (0.0, 1.0),
+    };
+    let e1 = t1 * axis.cos() + t2 * axis.sin();
+    let e2 = pole.cross(&e1);
+    // Azimuthal breaks: geometric from the aspect about phi = 0 and phi = pi (the
+    // ridge), both sides.
+    let mut phi_breaks = vec![0.0, 0.5 * PI, PI, 1.5 * PI, 2.0 * PI];
+    let mut b = 0.25 * aspect.clamp(1e-12, 1.0);
+    while b < 0.5 * PI {
+        phi_breaks.extend([b, PI - b, PI + b, 2.0 * PI - b]);
+        b *= 4.0;
+    }
+    phi_breaks.sort_by(f64::total_cmp);
+
+    // Polar angle theta from the pole (smooth through the pole, unlike cos theta) and
+    // azimuth phi. For each phi the scale of the peak is found first (where ln f has
+    // dropped by 2 from the pole, doubling from 1e-12 rad), and the theta integral
+    // starts from intervals that grow geometrically from that scale.
+    let inner = |phi: f64| -> f64 {
+        if evals.get() > MAX_EVALS {
+            return f64::NAN;
+        }
+        let (sp, cp) = phi.sin_cos();
+        let dir = e1 * cp + e2 * sp;
+        let at = |theta: f64| {
+            evals.set(evals.get() + 1);
+            let (st, ct) = theta.sin_cos();
+            rays.ln_f(&(pole * ct + dir * st)) - l0
+        };
+        let mut w = 1e-12;
+        while w < PI && at(w) > -2.0 {
+            w *= 2.0;
+        }
+        let mut breaks = vec![0.0];
+        let mut b = 0.25 * w;
+        while b < PI {
+            breaks.push(b);
+            b *= 4.0;
+        }
+        breaks.push(PI);
+        let f = |theta: f64| at(theta).exp() * theta.sin();
+        kronrod::integrate(f, &breaks, tol, MAX_RULES).unwrap_or(f64::NAN)
+    };
+    let total = kronrod::integrate(inner, &phi_breaks, tol, MAX_RULES);
+    let total = match total {
+        Some(t) if t.is_finite() && t > 0.0 && evals.get() <= MAX_EVALS => t,
+        _ => {
+            return Err(Error::input(
+                "keep-out ball",
+                format!(
+                    "the ray rule did not reach its accuracy within {MAX_EVALS} evaluations \
+                     (rho^2 / lambda_min = {:.3e}, mean {:.3e} from the chaser)",
+                    2.0 * geo.qv,
+                    geo.m.norm()
+                ),
+            ))
+        }
+    };
+    let ln_p = (-3.0 * LN_SQRT_2PI - geo.ln_det_half + l0 + total.ln()).min(0.0);
+    Ok(Risk {
+        p: ln_p.exp(),
+        ln_p,
+    })
+}
