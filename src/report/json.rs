@@ -29,29 +29,43 @@ pub(crate) fn write_pretty<T: Serialize>(path: &Path, value: &T) -> Result<()> {
     write_atomic(path, text.as_bytes())
 }
 
-/// Write bytes to `path` through a temporary sibling and a rename.
-pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    if let Some(parent) = path.parent() {
-        if !parent.as_os_str().is_empty() {
-            fs::create_dir_all(parent).map_err(|e| {
-                Error::input(
-                    parent.display().to_string(),
-                    format!("cannot create directory: {e}"),
-                )
-            })?;
-        }
-    }
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
-    fs::write(&tmp, bytes)
-        .map_err(|e| Error::input(tmp.display().to_string(), format!("cannot write: {e}")))?;
-    fs::rename(&tmp, path).map_err(|e| {
+/// Write bytes to `path` atomically: a fresh temporary sibling, synced, renamed over
+/// `path`; a failure (or a crash) never leaves a half-written file, and a failed write
+/// removes its temporary file.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    use std::io::Write;
+    let parent = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    fs::create_dir_all(parent).map_err(|e| {
+        Error::input(
+            parent.display().to_string(),
+            format!("cannot create directory: {e}"),
+        )
+    })?;
+    let name = path
+        .file_name()
+        .map_or_else(String::new, |n| n.to_string_lossy().into_owned());
+    let mut tmp = tempfile::Builder::new()
+        .prefix(&format!(".{name}-"))
+        .tempfile_in(parent)
+        .map_err(|e| {
+            Error::input(
+                parent.display().to_string(),
+                format!("cannot create a temporary file: {e}"),
+            )
+        })?;
+    tmp.write_all(bytes)
+        .and_then(|()| tmp.as_file().sync_all())
+        .map_err(|e| Error::input(path.display().to_string(), format!("cannot write: {e}")))?;
+    tmp.persist(path).map_err(|e| {
         Error::input(
             path.display().to_string(),
-            format!("cannot move {} into place: {e}", tmp.display()),
+            format!("cannot move the written file into place: {e}"),
         )
-    })
+    })?;
+    Ok(())
 }
 
 /// Read and decode a JSON file, naming the file (and line) on failure.

@@ -58,19 +58,31 @@ fn fig_err(path: &Path, e: impl std::fmt::Display) -> Error {
     )
 }
 
-/// Draw `fig` as DIR/<stem>.png and DIR/<stem>.svg.
+/// Draw `fig` as DIR/<stem>.png and DIR/<stem>.svg. Each is drawn into a hidden
+/// temporary file beside its place and renamed into it when complete, so a failed
+/// drawing leaves neither a truncated figure nor a temporary file.
 fn write_both<F: Figure>(fig: &F, dir: &Path) -> Result<Vec<PathBuf>> {
     let png = dir.join(format!("{}.png", fig.stem()));
-    {
-        let root = BitMapBackend::new(&png, fig.size()).into_drawing_area();
-        fig.draw(&root).map_err(|e| fig_err(&png, e))?;
-        root.present().map_err(|e| fig_err(&png, e))?;
-    }
     let svg = dir.join(format!("{}.svg", fig.stem()));
-    {
-        let root = SVGBackend::new(&svg, fig.size()).into_drawing_area();
-        fig.draw(&root).map_err(|e| fig_err(&svg, e))?;
-        root.present().map_err(|e| fig_err(&svg, e))?;
+    for path in [&png, &svg] {
+        let tmp = tempfile::Builder::new()
+            .prefix(&format!(".{}-", fig.stem()))
+            .suffix(&format!(
+                ".{}",
+                path.extension().and_then(|e| e.to_str()).unwrap_or("")
+            ))
+            .tempfile_in(dir)
+            .map_err(|e| fig_err(path, e))?;
+        if path == &png {
+            let root = BitMapBackend::new(tmp.path(), fig.size()).into_drawing_area();
+            fig.draw(&root).map_err(|e| fig_err(path, e))?;
+            root.present().map_err(|e| fig_err(path, e))?;
+        } else {
+            let root = SVGBackend::new(tmp.path(), fig.size()).into_drawing_area();
+            fig.draw(&root).map_err(|e| fig_err(path, e))?;
+            root.present().map_err(|e| fig_err(path, e))?;
+        }
+        tmp.persist(path).map_err(|e| fig_err(path, e))?;
     }
     Ok(vec![png, svg])
 }
