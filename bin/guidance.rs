@@ -33,7 +33,7 @@ struct Args {
     #[arg(long)]
     out: PathBuf,
     /// Particles to suggest to the truth side (default: the scenario's).
-    #[arg(long)]
+    #[arg(long, value_parser = klguard_cli::particles)]
     particles: Option<u64>,
     /// Seed to suggest to the truth side (default: the scenario's).
     #[arg(long)]
@@ -50,7 +50,7 @@ fn main() {
 }
 
 fn run(args: Args) -> Result<()> {
-    let scenario = klguard_cli::read_scenario(&args.scenario)?;
+    let scenario = klguard_cli::read_scenario_for_run(&args.scenario, args.particles, None)?;
     let ep = Endpoint::new(&args.run_id, Role::Guidance)?;
     let _claim = ep.claim().map_err(Failure::from)?;
     let events = ep.events()?;

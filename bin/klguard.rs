@@ -39,13 +39,13 @@ enum Cmd {
         #[arg(long)]
         out: PathBuf,
         /// Monte Carlo particles (default: the scenario's).
-        #[arg(long)]
+        #[arg(long, value_parser = klguard_cli::particles)]
         particles: Option<u64>,
         /// Monte Carlo seed (default: the scenario's).
         #[arg(long)]
         seed: Option<u64>,
         /// Truth simulator threads (default: all cores).
-        #[arg(long)]
+        #[arg(long, value_parser = klguard_cli::threads)]
         threads: Option<usize>,
         /// Run id (default: generated from the scenario name, pid and time).
         #[arg(long, value_parser = klguard_cli::run_id)]
@@ -73,7 +73,7 @@ fn main() {
     let cli = Cli::parse();
     klguard_cli::main_with(|| match cli.cmd {
         Cmd::Plan { scenario, out } => {
-            let s = klguard_cli::read_scenario(&scenario)?;
+            let s = klguard_cli::read_scenario_for_run(&scenario, None, None)?;
             let planned = klguard_cli::plan(&s)?;
             klguard_cli::write_plan(&out, &planned.plan)?;
             log!(
@@ -126,7 +126,7 @@ fn run(
     run_id: Option<RunId>,
     timeout: Duration,
 ) -> Result<()> {
-    let scenario = klguard_cli::read_scenario(scenario_path)?;
+    let scenario = klguard_cli::read_scenario_for_run(scenario_path, particles, None)?;
     let run = run_id.unwrap_or_else(|| RunId::generate(&scenario.name));
     // The run id is ours for the run's life, or the run does not start.
     let ep = Endpoint::new(&run, Role::Launcher)?;

@@ -8,7 +8,6 @@ use std::path::Path;
 use std::sync::OnceLock;
 use std::time::Duration;
 
-use anyhow::Context as _;
 use klguard_ipc::{ExitStatus, Failure};
 
 pub mod live;
@@ -78,19 +77,9 @@ pub fn main_with(body: impl FnOnce() -> anyhow::Result<()>) -> ! {
     }
 }
 
-/// Write a file atomically: a fresh temporary file in the same directory, synced,
-/// then renamed over `path`; a crash never leaves a half-written output.
+/// Write a file atomically (the library's rule: a temporary sibling, synced, renamed).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
-    let dir = path.parent().unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).with_context(|| format!("create directory {}", dir.display()))?;
-    let mut f = tempfile::NamedTempFile::new_in(dir)
-        .with_context(|| format!("create a temporary file in {}", dir.display()))?;
-    f.write_all(bytes)
-        .and_then(|()| f.as_file().sync_all())
-        .with_context(|| format!("write {}", f.path().display()))?;
-    f.persist(path)
-        .with_context(|| format!("rename into {}", path.display()))?;
-    Ok(())
+    Ok(klguard::report::json::write_atomic(path, bytes)?)
 }
 
 /// Longest duration a command-line option takes: a year.
@@ -129,9 +118,55 @@ pub fn run_token(s: &str) -> Result<klguard_ipc::RunToken, String> {
         .map_err(|e: klguard_ipc::ContractError| e.to_string())
 }
 
+/// Parse a particle count on the command line (the scenario's limits).
+pub fn particles(s: &str) -> Result<u64, String> {
+    let n: u64 = s.parse().map_err(|e| format!("`{s}`: {e}"))?;
+    klguard::scenario::check_particles("--particles", n).map_err(|e| e.to_string())?;
+    Ok(n)
+}
+
+/// Parse a substep count on the command line.
+pub fn substeps(s: &str) -> Result<u64, String> {
+    let n: u64 = s.parse().map_err(|e| format!("`{s}`: {e}"))?;
+    klguard::scenario::check_substeps("--substeps", n).map_err(|e| e.to_string())?;
+    Ok(n)
+}
+
+/// Parse a worker thread count on the command line.
+pub fn threads(s: &str) -> Result<usize, String> {
+    let n: u64 = s.parse().map_err(|e| format!("`{s}`: {e}"))?;
+    klguard::scenario::check_threads("--threads", n).map_err(|e| e.to_string())?;
+    Ok(n as usize)
+}
+
 /// Read and validate a scenario, as an error naming the field.
 pub fn read_scenario(path: &Path) -> anyhow::Result<klguard::scenario::Scenario> {
     Ok(klguard::scenario::Scenario::from_file(path)?)
+}
+
+/// Read and validate a scenario for a run with these particles and substeps (the
+/// scenario's when not given), and refuse it when its estimated memory exceeds what
+/// the machine has available.
+pub fn read_scenario_for_run(
+    path: &Path,
+    particles: Option<u64>,
+    substeps: Option<u64>,
+) -> anyhow::Result<klguard::scenario::Scenario> {
+    let s = read_scenario(path)?;
+    let p = particles.unwrap_or(s.montecarlo.particles as u64);
+    let st = substeps.unwrap_or(s.montecarlo.substeps as u64);
+    if let Some(avail) = available_memory() {
+        s.check_memory(p, st, avail)?;
+    }
+    Ok(s)
+}
+
+/// The memory the machine has available (Linux `MemAvailable`), bytes.
+pub fn available_memory() -> Option<f64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024.0)
 }
 
 /// A plan with the chaser's state at every node.
@@ -141,7 +176,8 @@ pub struct Planned {
 }
 
 /// Plan the run (SPEC 3 to 5): corrected orbit, FOH, covariance-steering SDP, and
-/// the chaser's state at each node.
+/// the chaser's state at each node; then the checks that need the plan (a finite
+/// bound, an evaluable keep-out ball: `klguard::preflight`).
 pub fn plan(s: &klguard::scenario::Scenario) -> anyhow::Result<Planned> {
     use klguard::steering::sdp::SdpOptions;
     let (plan, reference, _) = klguard::steering::planner::plan_with(s, &SdpOptions::default())
@@ -152,17 +188,30 @@ pub fn plan(s: &klguard::scenario::Scenario) -> anyhow::Result<Planned> {
                 "the steering targets (steering.target_sigma_pos_km = {}, \
                  steering.target_sigma_vel_km_s = {}, with noise.sigma_km_s32 = {}) \
                  could not be met",
-                s.steering.target_sigma_pos_km,
-                s.steering.target_sigma_vel_km_s,
-                s.noise.sigma_km_s32
+                klguard::scenario::num(s.steering.target_sigma_pos_km),
+                klguard::scenario::num(s.steering.target_sigma_vel_km_s),
+                klguard::scenario::num(s.noise.sigma_km_s32)
             )),
-            other => other.into(),
+            klguard::error::Error::Scenario { .. } => e.into(),
+            // The orbit correction and the integrations start from these inputs.
+            other => anyhow::Error::new(other).context(format!(
+                "planning from reference.initial_state = {:?}, reference.period_tu = {} \
+                 (steering.nodes = {}) failed",
+                s.reference.initial_state,
+                klguard::scenario::num(s.reference.period_tu),
+                s.steering.nodes
+            )),
         })?;
-    let chaser = reference
+    let chaser: Vec<[f64; 6]> = reference
         .chaser
         .iter()
         .map(|c| std::array::from_fn(|i| c[i]))
         .collect();
+    let positions: Vec<klguard::linalg::Vec3> = chaser
+        .iter()
+        .map(|c| klguard::linalg::Vec3::new(c[0], c[1], c[2]))
+        .collect();
+    klguard::preflight::check_plan(&plan, s, &positions)?;
     Ok(Planned { plan, chaser })
 }
 

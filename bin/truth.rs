@@ -29,17 +29,17 @@ struct Args {
     #[arg(long, value_parser = klguard_cli::run_token)]
     run_token: Option<RunToken>,
     /// Particles (default: the plan's suggestion).
-    #[arg(long)]
+    #[arg(long, value_parser = klguard_cli::particles)]
     particles: Option<u64>,
     /// Seed (default: the plan's suggestion).
     #[arg(long)]
     seed: Option<u64>,
     /// Integration steps per interval (default: the plan's suggestion).
-    #[arg(long)]
+    #[arg(long, value_parser = klguard_cli::substeps)]
     substeps: Option<u64>,
-    /// Worker threads (results do not depend on it).
-    #[arg(long, default_value_t = std::thread::available_parallelism().map_or(1, |n| n.get()))]
-    threads: usize,
+    /// Worker threads (results do not depend on it; default: all cores).
+    #[arg(long, value_parser = klguard_cli::threads)]
+    threads: Option<usize>,
     /// Give up waiting for the plan (and for the monitor) after this long, seconds.
     #[arg(long, default_value = "60", value_parser = klguard_cli::seconds)]
     timeout: Duration,
@@ -79,7 +79,10 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
         .map(|&k| k as usize)
         .collect();
     mc.snapshot_cap = h.snapshot_cap as usize;
-    let threads = args.threads.max(1);
+    let threads = args
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+        .min(klguard::scenario::MAX_THREADS);
     let mut producer = Producer::new(ep, events, received.identity.clone(), mc.snapshot_cap)?;
     log!(
         "Monte Carlo: {} particles, seed {}, {} substeps, {threads} threads, {} nodes",

@@ -5,13 +5,15 @@
 //! to iceoryx2 (through the contract crate `klguard-ipc`).
 //!
 //! Data flows one way: [`scenario`] → plan ([`dynamics`], [`steering`]) → particles
-//! ([`montecarlo`]) → verdict ([`entropy`], [`risk`], [`verdict`]) → [`report`].
+//! ([`montecarlo`]) → verdict ([`entropy`], [`risk`], [`verdict`]) → [`report`];
+//! [`preflight`] checks a plan against what the monitor will compute from it.
 
 pub mod dynamics;
 pub mod entropy;
 pub mod error;
 pub mod linalg;
 pub mod montecarlo;
+pub mod preflight;
 pub mod report;
 pub mod risk;
 pub mod scenario;

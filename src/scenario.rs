@@ -4,7 +4,20 @@
 //! steering boundary conditions, the noise, the chaser's conjunction, the risk
 //! tolerance and gammas, and the Monte Carlo settings. Inputs are in km, km/s and s
 //! (the reference state is already normalized, as the paper gives it); the helpers
-//! here convert to CR3BP normalized units. Validation names the bad field and value.
+//! here convert to CR3BP normalized units. Validation names the bad field and value,
+//! never a derived quantity: what the conversions make of the inputs (normalized
+//! sigmas, the diffusion in normalized units, the keep-out radius in LU) is checked
+//! here too, and a failure names the inputs it came from.
+//!
+//! # Limits
+//!
+//! The documented limits of a run, checked once, before anything is planned or
+//! started (the IPC contract repeats the ones that travel): [`MIN_PARTICLES`] to
+//! [`MAX_PARTICLES`] particles, at most [`MAX_NODES`] nodes, [`MAX_SUBSTEPS`]
+//! substeps, [`MAX_THREADS`] threads, [`MAX_GAMMAS`] gammas, [`MAX_SNAPSHOT_NODES`] snapshot nodes, a period of
+//! at most [`MAX_PERIOD_TU`], a scenario file of at most [`MAX_SCENARIO_BYTES`]; and the
+//! memory a run would take ([`Scenario::memory_estimate`]) within what the machine has
+//! ([`Scenario::check_memory`]).
 
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
@@ -12,6 +25,74 @@ use sha2::{Digest, Sha256};
 use crate::error::{Error, Result};
 use crate::linalg::{Mat6, Vec6};
 use crate::units::Units;
+
+/// Fewest particles: a nonsingular 6x6 sample covariance needs 7.
+pub const MIN_PARTICLES: usize = 7;
+/// Most particles of a run (the statistics and the surrogate's null law are tested up
+/// to it).
+pub const MAX_PARTICLES: usize = 1_000_000_000;
+/// Most nodes of a plan.
+pub const MAX_NODES: usize = 100_000;
+/// Most integration steps per interval (four are converged for the paper's runs).
+pub const MAX_SUBSTEPS: usize = 10_000;
+/// Most gammas (the contract carries 16).
+pub const MAX_GAMMAS: usize = 16;
+/// Most snapshot nodes (the contract carries 8).
+pub const MAX_SNAPSHOT_NODES: usize = 8;
+/// Longest reference period, TU (about 12 years in Earth–Moon units): the orbit
+/// correction integrates it, and beyond this it would run for minutes.
+pub const MAX_PERIOD_TU: f64 = 1000.0;
+/// Largest scenario file, bytes.
+pub const MAX_SCENARIO_BYTES: u64 = 1 << 20;
+/// Most worker threads of the Monte Carlo (results do not depend on the count).
+pub const MAX_THREADS: usize = 256;
+/// Longest scenario name, characters (it names runs and files).
+pub const MAX_NAME_CHARS: usize = 128;
+
+/// Memory estimates of [`Scenario::memory_estimate`] (measured peaks, rounded up:
+/// `klguard plan` grew by 97 KB per node from 1500 to 6000 nodes (155 to 592 MB); the
+/// Monte Carlo took 88.6 MB at 1e6 particles; one substep's RK4 stages are 4 x 312
+/// bytes).
+pub const PLAN_BYTES_PER_NODE: f64 = 100_000.0;
+pub const MC_BYTES_PER_PARTICLE: f64 = 100.0;
+pub const MC_BYTES_PER_SUBSTEP: f64 = 1_250.0;
+
+/// Check a particle count (from a scenario or a command line): `field` names it.
+pub fn check_particles(field: &str, n: u64) -> Result<()> {
+    if (MIN_PARTICLES as u64..=MAX_PARTICLES as u64).contains(&n) {
+        Ok(())
+    } else {
+        Err(bad(
+            field,
+            n,
+            &format!(
+                "must be from {MIN_PARTICLES} (a nonsingular 6x6 sample covariance) to {MAX_PARTICLES}"
+            ),
+        ))
+    }
+}
+
+/// Check a substep count (from a scenario or a command line).
+pub fn check_substeps(field: &str, n: u64) -> Result<()> {
+    if (1..=MAX_SUBSTEPS as u64).contains(&n) {
+        Ok(())
+    } else {
+        Err(bad(
+            field,
+            n,
+            &format!("must be from 1 to {MAX_SUBSTEPS} (4 are converged for the paper's runs)"),
+        ))
+    }
+}
+
+/// Check a worker thread count (command line).
+pub fn check_threads(field: &str, n: u64) -> Result<()> {
+    if (1..=MAX_THREADS as u64).contains(&n) {
+        Ok(())
+    } else {
+        Err(bad(field, n, &format!("must be from 1 to {MAX_THREADS}")))
+    }
+}
 
 /// A whole scenario, as read from TOML.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -51,6 +132,7 @@ pub struct System {
 pub struct Reference {
     /// Initial state [x, y, z, vx, vy, vz], normalized; for the symmetric correction
     /// it must cross the x axis perpendicularly (y = z = vx = vz = 0).
+    #[serde(deserialize_with = "exact_array")]
     pub initial_state: [f64; 6],
     /// Period guess, TU.
     pub period_tu: f64,
@@ -93,8 +175,10 @@ pub struct Chaser {
     /// Conjunction time as a fraction of the period, in [0, 1].
     pub conjunction_fraction: f64,
     /// Miss vector [t, n, z], km.
+    #[serde(deserialize_with = "exact_array")]
     pub miss_km: [f64; 3],
     /// Relative velocity [t, n, z], km/s.
+    #[serde(deserialize_with = "exact_array")]
     pub rel_velocity_km_s: [f64; 3],
     /// Keep-out radius r_min, km.
     pub keep_out_km: f64,
@@ -145,12 +229,45 @@ impl Default for Monitor {
     }
 }
 
+/// A fixed-length array that refuses extra (or missing) elements: serde's own array
+/// impl stops reading after N elements, and TOML then ignores the rest.
+fn exact_array<'de, D, const N: usize>(d: D) -> std::result::Result<[f64; N], D::Error>
+where
+    D: serde::Deserializer<'de>,
+{
+    let v = Vec::<f64>::deserialize(d)?;
+    let n = v.len();
+    v.try_into().map_err(|_| {
+        serde::de::Error::invalid_length(n, &format!("an array of exactly {N} numbers").as_str())
+    })
+}
+
 fn default_true() -> bool {
     true
 }
 
 fn default_false_alarm() -> f64 {
     1e-3
+}
+
+/// A number as a message shows it: shortest round-trip digits, in scientific form
+/// when very large or small (so 1e100 is not printed with a hundred digits).
+pub fn num(v: f64) -> String {
+    let a = v.abs();
+    if v != 0.0 && a.is_finite() && !(1e-5..1e16).contains(&a) {
+        format!("{v:e}")
+    } else {
+        format!("{v}")
+    }
+}
+
+/// At most `max` characters of `text`, marked when cut (messages never echo a huge
+/// line).
+pub fn clip(text: &str, max: usize) -> String {
+    match text.char_indices().nth(max) {
+        None => text.to_string(),
+        Some((i, _)) => format!("{}… ({} more bytes)", &text[..i], text.len() - i),
+    }
 }
 
 fn bad(field: &str, value: impl std::fmt::Display, reason: &str) -> Error {
@@ -165,7 +282,7 @@ fn finite(field: &str, v: f64) -> Result<()> {
     if v.is_finite() {
         Ok(())
     } else {
-        Err(bad(field, v, "must be a finite number"))
+        Err(bad(field, num(v), "must be a finite number"))
     }
 }
 
@@ -174,7 +291,56 @@ fn positive(field: &str, v: f64) -> Result<()> {
     if v > 0.0 {
         Ok(())
     } else {
-        Err(bad(field, v, "must be > 0"))
+        Err(bad(field, num(v), "must be > 0"))
+    }
+}
+
+/// A count in `lo..=hi`.
+fn count_in(field: &str, v: usize, lo: usize, hi: usize, why: &str) -> Result<()> {
+    if (lo..=hi).contains(&v) {
+        Ok(())
+    } else {
+        Err(bad(field, v, &format!("must be from {lo} to {hi} ({why})")))
+    }
+}
+
+/// A quantity derived from input fields must be a normal positive number (neither
+/// zero by underflow nor infinite by overflow); the error names the inputs.
+fn derived(fields: &str, value: f64, what: &str) -> Result<()> {
+    if value.is_normal() && value > 0.0 {
+        Ok(())
+    } else {
+        Err(Error::Scenario {
+            field: fields.to_string(),
+            value: String::from("(as given)"),
+            reason: format!(
+                "{what} comes out as {} in normalized units: the values are too large or \
+                 too small for double precision",
+                num(value)
+            ),
+        })
+    }
+}
+
+/// Bytes, for messages: "1.25e15 bytes (1.1 PiB)".
+pub fn bytes_text(b: f64) -> String {
+    const UNITS: [&str; 6] = ["KiB", "MiB", "GiB", "TiB", "PiB", "EiB"];
+    let mut v = b;
+    let mut unit = "bytes";
+    for u in UNITS {
+        if v < 1024.0 {
+            break;
+        }
+        v /= 1024.0;
+        unit = u;
+    }
+    if unit == "bytes" {
+        format!("{b:.0} bytes")
+    } else {
+        // Three significant digits: 1.25e15.
+        let e = b.log10().floor();
+        let m = (b / 10f64.powf(e) * 100.0).round() / 100.0;
+        format!("{m}e{e} bytes ({v:.1} {unit})")
     }
 }
 
@@ -187,7 +353,7 @@ impl Scenario {
             let (line, snippet) = match e.span() {
                 Some(sp) => {
                     let line = text[..sp.start.min(text.len())].matches('\n').count() + 1;
-                    let snippet = text.lines().nth(line - 1).unwrap_or("").trim().to_string();
+                    let snippet = clip(text.lines().nth(line - 1).unwrap_or("").trim(), 120);
                     (line, snippet)
                 }
                 None => (0, String::new()),
@@ -195,62 +361,129 @@ impl Scenario {
             Error::Scenario {
                 field: format!("{origin}:{line}"),
                 value: format!("`{snippet}`"),
-                reason: e.message().to_string(),
+                reason: clip(e.message(), 300),
             }
         })?;
         s.validate()?;
         Ok(s)
     }
 
-    /// Read, parse and validate a scenario file.
+    /// Read, parse and validate a scenario file: a regular file (never a device or a
+    /// FIFO, which could block or never end) of at most [`MAX_SCENARIO_BYTES`].
     pub fn from_file(path: &std::path::Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::Scenario {
+        use std::io::Read;
+        let refuse = |reason: String| Error::Scenario {
             field: path.display().to_string(),
             value: String::from("(file)"),
-            reason: format!("cannot read: {e}"),
+            reason,
+        };
+        // stat, not open: opening a FIFO blocks until a writer comes.
+        let meta = std::fs::metadata(path).map_err(|e| refuse(format!("cannot read: {e}")))?;
+        if !meta.is_file() {
+            return Err(refuse(
+                "is not a regular file (a scenario is a TOML file)".to_string(),
+            ));
+        }
+        let mut bytes = Vec::new();
+        std::fs::File::open(path)
+            .and_then(|f| f.take(MAX_SCENARIO_BYTES + 1).read_to_end(&mut bytes))
+            .map_err(|e| refuse(format!("cannot read: {e}")))?;
+        if bytes.len() as u64 > MAX_SCENARIO_BYTES {
+            return Err(refuse(format!(
+                "is larger than {} (a scenario is a short TOML file)",
+                bytes_text(MAX_SCENARIO_BYTES as f64)
+            )));
+        }
+        let text = String::from_utf8(bytes).map_err(|e| {
+            refuse(format!(
+                "is not UTF-8 text (byte {})",
+                e.utf8_error().valid_up_to()
+            ))
         })?;
         Self::from_toml(&text, &path.display().to_string())
     }
 
-    /// Check every value's range. The first bad field is reported.
+    /// Check every value's range, and what the conversions make of them. The first bad
+    /// field is reported.
     pub fn validate(&self) -> Result<()> {
         if self.name.trim().is_empty() {
             return Err(bad("name", "\"\"", "must not be empty"));
         }
+        if self.name.chars().count() > MAX_NAME_CHARS {
+            return Err(bad(
+                "name",
+                format!("\"{}\"", clip(&self.name, 40)),
+                &format!("must be at most {MAX_NAME_CHARS} characters"),
+            ));
+        }
         let sy = &self.system;
         finite("system.mu", sy.mu)?;
         if !(sy.mu > 0.0 && sy.mu < 0.5) {
-            return Err(bad("system.mu", sy.mu, "must be in (0, 0.5)"));
+            return Err(bad("system.mu", num(sy.mu), "must be in (0, 0.5)"));
         }
         positive("system.lu_km", sy.lu_km)?;
         positive("system.gm_km3_s2", sy.gm_km3_s2)?;
+        let u = self.units();
+        derived("system.lu_km, system.gm_km3_s2", u.tu_s, "the time unit")?;
+        derived(
+            "system.lu_km, system.gm_km3_s2",
+            u.vu_km_s,
+            "the velocity unit",
+        )?;
 
         let r = &self.reference;
         for (i, v) in r.initial_state.iter().enumerate() {
             finite(&format!("reference.initial_state[{i}]"), *v)?;
         }
         positive("reference.period_tu", r.period_tu)?;
+        if r.period_tu > MAX_PERIOD_TU {
+            return Err(bad(
+                "reference.period_tu",
+                num(r.period_tu),
+                &format!("must be at most {MAX_PERIOD_TU} TU"),
+            ));
+        }
 
         let st = &self.steering;
-        if st.nodes < 2 {
-            return Err(bad("steering.nodes", st.nodes, "must be at least 2"));
-        }
-        if st.nodes > 100_000 {
-            return Err(bad("steering.nodes", st.nodes, "must be at most 100000"));
-        }
+        count_in(
+            "steering.nodes",
+            st.nodes,
+            2,
+            MAX_NODES,
+            "N - 1 intervals over the period",
+        )?;
         positive("steering.initial_sigma_pos_km", st.initial_sigma_pos_km)?;
         positive("steering.initial_sigma_vel_km_s", st.initial_sigma_vel_km_s)?;
         positive("steering.target_sigma_pos_km", st.target_sigma_pos_km)?;
         positive("steering.target_sigma_vel_km_s", st.target_sigma_vel_km_s)?;
+        for (field, p) in [
+            ("steering.initial_sigma_pos_km", self.p0()[(0, 0)]),
+            ("steering.initial_sigma_vel_km_s", self.p0()[(3, 3)]),
+            ("steering.target_sigma_pos_km", self.pn()[(0, 0)]),
+            ("steering.target_sigma_vel_km_s", self.pn()[(3, 3)]),
+        ] {
+            derived(field, p, "its variance")?;
+        }
 
         positive("noise.sigma_km_s32", self.noise.sigma_km_s32)?;
+        derived(
+            "noise.sigma_km_s32",
+            self.sigma_n(),
+            "the diffusion intensity",
+        )?;
+        // The bound's rate divides by sigma_n^2.
+        derived(
+            "noise.sigma_km_s32",
+            self.sigma_n() * self.sigma_n(),
+            "the diffusion intensity squared",
+        )?;
 
         let c = &self.chaser;
         finite("chaser.conjunction_fraction", c.conjunction_fraction)?;
         if !(0.0..=1.0).contains(&c.conjunction_fraction) {
             return Err(bad(
                 "chaser.conjunction_fraction",
-                c.conjunction_fraction,
+                num(c.conjunction_fraction),
                 "must be in [0, 1]",
             ));
         }
@@ -261,36 +494,48 @@ impl Scenario {
             finite(&format!("chaser.rel_velocity_km_s[{i}]"), *v)?;
         }
         positive("chaser.keep_out_km", c.keep_out_km)?;
+        derived(
+            "chaser.keep_out_km",
+            self.keep_out_lu(),
+            "the keep-out radius",
+        )?;
 
         let rk = &self.risk;
         finite("risk.tolerance", rk.tolerance)?;
         if !(rk.tolerance > 0.0 && rk.tolerance < 1.0) {
-            return Err(bad("risk.tolerance", rk.tolerance, "must be in (0, 1)"));
+            return Err(bad(
+                "risk.tolerance",
+                num(rk.tolerance),
+                "must be in (0, 1)",
+            ));
         }
         if rk.gammas.is_empty() {
             return Err(bad("risk.gammas", "[]", "must list at least one gamma"));
         }
-        if rk.gammas.len() > 16 {
-            return Err(bad("risk.gammas", rk.gammas.len(), "at most 16 gammas"));
+        if rk.gammas.len() > MAX_GAMMAS {
+            return Err(bad(
+                "risk.gammas",
+                format!("{} values", rk.gammas.len()),
+                &format!("at most {MAX_GAMMAS} gammas"),
+            ));
         }
         for (i, g) in rk.gammas.iter().enumerate() {
             positive(&format!("risk.gammas[{i}]"), *g)?;
         }
         finite("risk.r0", rk.r0)?;
         if rk.r0 < 0.0 {
-            return Err(bad("risk.r0", rk.r0, "must be >= 0"));
+            return Err(bad("risk.r0", num(rk.r0), "must be >= 0"));
         }
 
         let mc = &self.montecarlo;
-        if mc.particles < 2 {
+        check_particles("montecarlo.particles", mc.particles as u64)?;
+        check_substeps("montecarlo.substeps", mc.substeps as u64)?;
+        if mc.snapshot_nodes.len() > MAX_SNAPSHOT_NODES {
             return Err(bad(
-                "montecarlo.particles",
-                mc.particles,
-                "must be at least 2",
+                "montecarlo.snapshot_nodes",
+                format!("{} nodes", mc.snapshot_nodes.len()),
+                &format!("at most {MAX_SNAPSHOT_NODES} snapshot nodes"),
             ));
-        }
-        if mc.substeps == 0 {
-            return Err(bad("montecarlo.substeps", 0, "must be at least 1"));
         }
         for (i, k) in mc.snapshot_nodes.iter().enumerate() {
             if *k >= st.nodes {
@@ -305,9 +550,59 @@ impl Scenario {
         let fa = self.monitor.false_alarm;
         finite("monitor.false_alarm", fa)?;
         if !(fa > 0.0 && fa < 0.5) {
-            return Err(bad("monitor.false_alarm", fa, "must be in (0, 0.5)"));
+            return Err(bad("monitor.false_alarm", num(fa), "must be in (0, 0.5)"));
         }
         Ok(())
+    }
+
+    /// The memory a run of this scenario would take, by the setting that drives it,
+    /// in bytes: `(field, bytes)`, the largest first. `particles` and `substeps`
+    /// override the scenario's (as `klguard run --particles` does). The figures are
+    /// the main allocations of each process (measured peaks in the README): the plan
+    /// (the SDP, per node), the Monte Carlo (per particle; the RK4 stages, per
+    /// substep) and the monitor (per node).
+    pub fn memory_estimate(&self, particles: u64, substeps: u64) -> Vec<(&'static str, f64)> {
+        let nodes = self.steering.nodes as f64;
+        let mut v = vec![
+            ("steering.nodes", nodes * PLAN_BYTES_PER_NODE),
+            (
+                "montecarlo.particles",
+                particles as f64 * MC_BYTES_PER_PARTICLE,
+            ),
+            (
+                "montecarlo.substeps",
+                substeps as f64 * MC_BYTES_PER_SUBSTEP,
+            ),
+        ];
+        v.sort_by(|a, b| b.1.total_cmp(&a.1));
+        v
+    }
+
+    /// Refuse a run whose estimated memory exceeds `available` bytes, naming the
+    /// setting that drives it and the estimate.
+    pub fn check_memory(&self, particles: u64, substeps: u64, available: f64) -> Result<()> {
+        let est = self.memory_estimate(particles, substeps);
+        let total: f64 = est.iter().map(|e| e.1).sum();
+        if total <= available {
+            return Ok(());
+        }
+        let (field, bytes) = est[0];
+        let value = match field {
+            "steering.nodes" => self.steering.nodes.to_string(),
+            "montecarlo.particles" => particles.to_string(),
+            _ => substeps.to_string(),
+        };
+        Err(bad(
+            field,
+            value,
+            &format!(
+                "the run would need about {} of memory ({} for this setting); the machine \
+                 has {} available",
+                bytes_text(total),
+                bytes_text(bytes),
+                bytes_text(available)
+            ),
+        ))
     }
 
     /// The normalized units of this system.
@@ -417,6 +712,183 @@ mod tests {
         let text = PAPER.replace("nodes = 150", "nodes = \"many\"");
         let err = Scenario::from_toml(&text, "t").unwrap_err().to_string();
         assert!(err.contains("nodes"), "{err}");
+    }
+
+    /// The limits, each named by field: particles 2 to 6 and beyond the maximum,
+    /// substeps, more snapshot nodes than the contract carries, extra array elements,
+    /// a period the correction would integrate for minutes, a too long name.
+    #[test]
+    fn out_of_range_counts_and_extra_elements_are_named() {
+        let cases = [
+            ("particles = 4000", "particles = 6", "montecarlo.particles"),
+            ("particles = 4000", "particles = 2", "montecarlo.particles"),
+            (
+                "particles = 4000",
+                "particles = 10000000000000000",
+                "montecarlo.particles",
+            ),
+            (
+                "substeps = 4",
+                "substeps = 1000000000000",
+                "montecarlo.substeps",
+            ),
+            (
+                "snapshot_nodes = [0, 74, 127]",
+                "snapshot_nodes = [0, 1, 2, 3, 4, 5, 6, 7, 8]",
+                "montecarlo.snapshot_nodes",
+            ),
+            (
+                "initial_state = [0.77819, 0.0, 0.0, 0.0, 0.55593, 0.0]",
+                "initial_state = [0.77819, 0.0, 0.0, 0.0, 0.55593, 0.0, 1.0, 2.0]",
+                "initial_state",
+            ),
+            (
+                "initial_state = [0.77819, 0.0, 0.0, 0.0, 0.55593, 0.0]",
+                "initial_state = [0.77819, 0.0]",
+                "initial_state",
+            ),
+            (
+                "miss_km = [0.0, 1500.0, 0.0]",
+                "miss_km = [0.0, 1500.0, 0.0, 4.0]",
+                "miss_km",
+            ),
+            (
+                "period_tu = 3.7247",
+                "period_tu = 1e9",
+                "reference.period_tu",
+            ),
+            (
+                "name = \"paper-sigma5e-6\"",
+                &format!("name = \"{}\"", "x".repeat(200)),
+                "name",
+            ),
+        ];
+        for (from, to, field) in cases {
+            assert!(PAPER.contains(from), "fixture lacks {from}");
+            let text = PAPER.replace(from, to);
+            let err = Scenario::from_toml(&text, "t").unwrap_err().to_string();
+            assert!(err.contains(field), "{to}: `{err}` does not name {field}");
+            assert!(err.len() < 600, "{to}: a long message: {err}");
+        }
+        let s = Scenario::from_toml(PAPER, "t").unwrap();
+        assert_eq!(s.reference.initial_state[4], 0.55593);
+        check_particles("--particles", MIN_PARTICLES as u64).unwrap();
+        check_particles("--particles", MAX_PARTICLES as u64).unwrap();
+        assert!(check_threads("--threads", 1_000_000)
+            .unwrap_err()
+            .to_string()
+            .contains("--threads"));
+    }
+
+    /// Values whose conversion to normalized units overflows or underflows are named
+    /// by the input field, not by what they become (sigma_n, P0*).
+    #[test]
+    fn derived_quantities_are_named_by_their_inputs() {
+        let cases = [
+            (
+                "sigma_km_s32 = 5e-6",
+                "sigma_km_s32 = 1e-300",
+                "noise.sigma_km_s32",
+            ),
+            (
+                "sigma_km_s32 = 5e-6",
+                "sigma_km_s32 = 1e300",
+                "noise.sigma_km_s32",
+            ),
+            (
+                "initial_sigma_pos_km = 600.0",
+                "initial_sigma_pos_km = 1e-200",
+                "steering.initial_sigma_pos_km",
+            ),
+            (
+                "target_sigma_vel_km_s = 6e-3",
+                "target_sigma_vel_km_s = 1e200",
+                "steering.target_sigma_vel_km_s",
+            ),
+            (
+                "keep_out_km = 100.0",
+                "keep_out_km = 1e-320",
+                "chaser.keep_out_km",
+            ),
+            ("lu_km = 384400.0", "lu_km = 1e300", "system.lu_km"),
+        ];
+        for (from, to, field) in cases {
+            assert!(PAPER.contains(from), "fixture lacks {from}");
+            let err = Scenario::from_toml(&PAPER.replace(from, to), "t")
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains(field), "{to}: `{err}` does not name {field}");
+            assert!(!err.contains("sigma_n") && !err.contains("P0"), "{err}");
+        }
+    }
+
+    /// The memory estimate grows with the setting that drives it; a run beyond the
+    /// machine's memory is refused naming that setting and the estimate.
+    #[test]
+    fn a_run_beyond_the_machines_memory_is_refused_with_the_estimate() {
+        let s = Scenario::from_toml(PAPER, "t").unwrap();
+        let gib = 1024.0 * 1024.0 * 1024.0;
+        s.check_memory(4000, 4, 8.0 * gib).unwrap();
+        let e = s
+            .check_memory(4000, 1_000_000_000_000, 8.0 * gib)
+            .unwrap_err();
+        let e = e.to_string();
+        assert!(
+            e.contains("montecarlo.substeps") && e.contains("1.25e15"),
+            "{e}"
+        );
+        let e = s
+            .check_memory(500_000_000, 4, 8.0 * gib)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("montecarlo.particles") && e.contains("5e10"),
+            "{e}"
+        );
+        let mut big = s.clone();
+        big.steering.nodes = 100_000;
+        let e = big
+            .check_memory(4000, 4, 8.0 * gib)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("steering.nodes") && e.contains("1e10"), "{e}");
+        assert!(e.contains("8.59e9 bytes (8.0 GiB) available"), "{e}");
+    }
+
+    /// Only a regular file of bounded size is read: a device that never ends, a FIFO
+    /// that would block, a file past the limit are refused by name; a huge line is
+    /// never echoed whole.
+    #[test]
+    fn only_a_bounded_regular_file_is_read() {
+        for dev in ["/dev/zero", "/dev/null"] {
+            let e = Scenario::from_file(std::path::Path::new(dev))
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(dev) && e.contains("not a regular file"), "{e}");
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let fifo = dir.path().join("fifo");
+        let made = std::process::Command::new("mkfifo")
+            .arg(&fifo)
+            .status()
+            .unwrap();
+        assert!(made.success());
+        let e = Scenario::from_file(&fifo).unwrap_err().to_string();
+        assert!(e.contains("not a regular file"), "{e}");
+        let big = dir.path().join("big.toml");
+        std::fs::write(&big, vec![b'#'; MAX_SCENARIO_BYTES as usize + 1]).unwrap();
+        let e = Scenario::from_file(&big).unwrap_err().to_string();
+        assert!(e.contains("larger than"), "{e}");
+        // A 200 KB value on one line: the error names the place, cut short.
+        let long = PAPER.replace(
+            "nodes = 150",
+            &format!("nodes = \"{}\"", "9".repeat(200_000)),
+        );
+        let e = Scenario::from_toml(&long, "t").unwrap_err().to_string();
+        assert!(e.contains("t:") && e.len() < 1000, "{} bytes", e.len());
+        assert_eq!(num(1e100), "1e100");
+        assert_eq!(num(600.0), "600");
+        assert_eq!(num(5e-6), "5e-6");
     }
 
     #[test]

@@ -312,6 +312,24 @@ mod tests {
         }
     }
 
+    /// The contract's limits are the library's (each side states them for itself:
+    /// the contract has no library without this feature).
+    #[test]
+    fn the_limits_of_both_sides_agree() {
+        use crate::validate;
+        use klguard::scenario as sc;
+        assert_eq!(validate::MAX_NODES, sc::MAX_NODES as u64);
+        assert_eq!(validate::MAX_PARTICLES, sc::MAX_PARTICLES as u64);
+        assert_eq!(validate::MIN_COUNT, sc::MIN_PARTICLES as u64);
+        assert_eq!(validate::MAX_SUBSTEPS, sc::MAX_SUBSTEPS as u64);
+        assert_eq!(msg::MAX_GAMMAS, sc::MAX_GAMMAS);
+        assert_eq!(msg::MAX_SNAPSHOTS, sc::MAX_SNAPSHOT_NODES);
+        assert_eq!(
+            validate::MAX_POSITION_LU,
+            klguard::report::figdata::MAX_POSITION_LU
+        );
+    }
+
     fn plan(n: usize) -> Plan {
         let s = Scenario::from_toml(PAPER, "paper").unwrap();
         Plan {

@@ -20,6 +20,17 @@ pub const MIN_COUNT: u64 = 7;
 /// Most nodes a plan may have (the scenario's own limit).
 pub const MAX_NODES: u64 = 100_000;
 
+/// Most particles of a producer's stream, and the most a plan may suggest (the
+/// scenario's own limit).
+pub const MAX_PARTICLES: u64 = 1_000_000_000;
+
+/// Most integration steps per interval a plan may suggest (the scenario's limit).
+pub const MAX_SUBSTEPS: u64 = 10_000;
+
+/// Largest |coordinate| of a snapshot point, LU (a thousand Earth–Moon distances:
+/// nothing of a cislunar run is there, and the figures' arithmetic stays finite).
+pub const MAX_POSITION_LU: f64 = 1e3;
+
 fn err(k: Option<u64>, field: impl Into<String>, reason: impl Into<String>) -> ContractError {
     ContractError::new(k, field, reason)
 }
@@ -191,15 +202,19 @@ pub fn check_header(
     if !(h.r0.is_finite() && h.r0 >= 0.0) {
         return Err(err(None, "r0", format!("{} must be finite and >= 0", h.r0)));
     }
-    if h.particles < 2 {
+    if !(MIN_COUNT..=MAX_PARTICLES).contains(&h.particles) {
         return Err(err(
             None,
             "particles",
-            format!("{} must be >= 2", h.particles),
+            format!("{} must be in {MIN_COUNT}..={MAX_PARTICLES}", h.particles),
         ));
     }
-    if h.substeps < 1 {
-        return Err(err(None, "substeps", "0 must be >= 1"));
+    if !(1..=MAX_SUBSTEPS).contains(&h.substeps) {
+        return Err(err(
+            None,
+            "substeps",
+            format!("{} must be in 1..={MAX_SUBSTEPS}", h.substeps),
+        ));
     }
     finite(None, "orbit_x0", &h.orbit_x0)?;
     let sc = h.snapshot_count as usize;
@@ -260,7 +275,18 @@ pub fn check_snapshot(
         ));
     }
     for (i, p) in points.iter().enumerate() {
-        finite(k, &format!("points[{i}].r"), &p.r)?;
+        let field = format!("points[{i}].r");
+        finite(k, &field, &p.r)?;
+        if let Some(j) = p.r.iter().position(|v| v.abs() > MAX_POSITION_LU) {
+            return Err(err(
+                k,
+                format!("{field}[{j}]"),
+                format!(
+                    "{:e} LU is beyond {MAX_POSITION_LU:e} LU (not a position of this run)",
+                    p.r[j]
+                ),
+            ));
+        }
     }
     Ok(())
 }
@@ -353,11 +379,11 @@ pub fn check_stats(s: &NodeStats, run: &RunIdentity, node_count: u64) -> Result<
             ),
         ));
     }
-    if s.particles < MIN_COUNT {
+    if !(MIN_COUNT..=MAX_PARTICLES).contains(&s.particles) {
         return Err(err(
             k,
             "particles",
-            format!("{} must be >= {MIN_COUNT}", s.particles),
+            format!("{} must be in {MIN_COUNT}..={MAX_PARTICLES}", s.particles),
         ));
     }
     if s.count < MIN_COUNT || s.count > s.particles {
@@ -476,6 +502,15 @@ mod tests {
             (Box::new(|s| s.run_token = 0xbeef), "run_token"),
             (Box::new(|s| s.run_token = 0), "run_token"),
             (Box::new(|s| s.plan_version = 1), "plan_version"),
+            // Counts beyond the documented maximum (a count of 1e16 once overflowed
+            // the monitor's stack).
+            (
+                Box::new(|s| {
+                    (s.particles, s.count) = (10_000_000_000_000_000, 10_000_000_000_000_000)
+                }),
+                "particles",
+            ),
+            (Box::new(|s| s.particles = 6), "particles"),
         ];
         for (mutate, field) in cases {
             let mut s = stats();
@@ -483,6 +518,43 @@ mod tests {
             let e = check_stats(&s, &run(), 10).unwrap_err();
             assert_eq!(e.field, field, "{e}");
             assert_eq!(e.k, Some(s.k), "{e}");
+        }
+    }
+
+    /// Header counts within the documented limits; snapshot points finite and within
+    /// [`MAX_POSITION_LU`], named by index and coordinate.
+    #[test]
+    fn counts_and_points_are_bounded() {
+        let (mut h, nodes) = plan(3, 0xfeed);
+        for (particles, substeps, field) in [
+            (6, 4, "particles"),
+            (MAX_PARTICLES + 1, 4, "particles"),
+            (100, 0, "substeps"),
+            (100, MAX_SUBSTEPS + 1, "substeps"),
+        ] {
+            (h.particles, h.substeps) = (particles, substeps);
+            let e = check_plan(&h, &nodes, &run().id, None).unwrap_err();
+            assert_eq!(e.field, field, "{e}");
+        }
+        (h.particles, h.substeps) = (MAX_PARTICLES, MAX_SUBSTEPS);
+        check_plan(&h, &nodes, &run().id, None).unwrap();
+        h.snapshot_count = 1;
+        h.snapshot_nodes[0] = 1;
+        h.snapshot_cap = 4;
+        let mut sh = SnapshotHeader::zeroed();
+        sh.run_id = run().id.to_bytes();
+        sh.run_token = run().token.get();
+        (sh.k, sh.count) = (1, 2);
+        let ok = [SnapshotPoint { r: [0.9, 0.1, 0.0] }; 2];
+        check_snapshot(&sh, &ok, &run(), &h).unwrap();
+        for (r, field) in [
+            ([1e308, -1e308, 0.0], "points[1].r[0]"),
+            ([0.0, -2e3, 0.0], "points[1].r[1]"),
+            ([0.0, 0.0, f64::NAN], "points[1].r[2]"),
+        ] {
+            let pts = [ok[0], SnapshotPoint { r }];
+            let e = check_snapshot(&sh, &pts, &run(), &h).unwrap_err();
+            assert_eq!((e.k, e.field.as_str()), (Some(1), field), "{e}");
         }
     }
 

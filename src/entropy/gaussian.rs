@@ -49,6 +49,7 @@ use nalgebra::{Cholesky, Const, SMatrix, SVector};
 use super::special::{digamma, ln_gamma, trigamma};
 use crate::error::{Error, Result};
 use crate::risk::normal;
+use crate::scenario::MAX_PARTICLES;
 
 /// Relative symmetry tolerance for covariance inputs.
 pub const SYMMETRY_TOL: f64 = 1e-9;
@@ -138,12 +139,19 @@ pub struct NullLaw {
 }
 
 impl NullLaw {
-    /// Needs count > dim (so that P_MC is nonsingular) and dim >= 1.
+    /// Needs count > dim (so that P_MC is nonsingular), dim >= 1, and count at most
+    /// [`MAX_PARTICLES`] (the documented maximum, up to which the law is tested).
     pub fn new(dim: usize, count: u64) -> Result<Self> {
         if dim == 0 || count <= dim as u64 {
             return Err(Error::input(
                 "surrogate null law",
                 format!("need count > dim >= 1 for a nonsingular sample covariance, got count = {count}, dim = {dim}"),
+            ));
+        }
+        if count > MAX_PARTICLES as u64 {
+            return Err(Error::input(
+                "surrogate null law",
+                format!("count {count} exceeds the most particles a run may have, {MAX_PARTICLES}"),
             ));
         }
         Ok(NullLaw { dim, count })
@@ -210,20 +218,34 @@ impl NullLaw {
     /// Lugannani–Rice tail at the saddlepoint s: (x, P[R_MC > x]) with x = K'(s).
     fn tail_at(&self, s: f64) -> (f64, f64) {
         let x = self.cgf_d1(s);
-        let w2 = 2.0 * (s * x - self.cgf(s));
         let sd = self.variance().sqrt();
-        if s.abs() * sd < 2e-2 || w2 <= 0.0 {
-            // Near the mean the formula is 0/0 (and w^2 = 2(sx - K) cancels); interpolate
-            // linearly between the saddlepoints at w ≈ ±0.02, where it is well conditioned.
-            let h = 2e-2 / sd;
-            let (_, pa) = self.tail_at(-h);
-            let (_, pb) = self.tail_at(h);
-            return (x, pa + (pb - pa) * (s + h) / (2.0 * h));
+        if let Some(p) = self.lugannani_rice(s, x, sd) {
+            return (x, p);
+        }
+        // Near the mean the formula is 0/0 (and w^2 = 2(sx - K) cancels); interpolate
+        // linearly between the saddlepoints at w ≈ ±0.02, where it is well conditioned.
+        // Where even those cancel (rounding in K at very large counts) the law is
+        // normal to within its skew, and the normal tail is used.
+        let h = 2e-2 / sd;
+        let ends = [-h, h].map(|e| {
+            let xe = self.cgf_d1(e);
+            self.lugannani_rice(e, xe, sd)
+                .unwrap_or_else(|| normal::upper_tail((xe - self.mean()) / sd))
+        });
+        (x, ends[0] + (ends[1] - ends[0]) * (s + h) / (2.0 * h))
+    }
+
+    /// The Lugannani–Rice formula at saddlepoint s (x = K'(s)); None where it is
+    /// ill-conditioned (s within 0.02 standard deviations of 0, or w^2 <= 0).
+    fn lugannani_rice(&self, s: f64, x: f64, sd: f64) -> Option<f64> {
+        let w2 = 2.0 * (s * x - self.cgf(s));
+        if s.abs() * sd < 2e-2 || !(w2 > 0.0) {
+            return None;
         }
         let w = s.signum() * w2.sqrt();
         let u = s * self.cgf_d2(s).sqrt();
         let p = normal::upper_tail(w) + normal::pdf(w) * (1.0 / u - 1.0 / w);
-        (x, p.clamp(0.0, 1.0))
+        p.is_finite().then(|| p.clamp(0.0, 1.0))
     }
 
     /// P[R_MC > x] (saddlepoint).
@@ -389,6 +411,32 @@ mod tests {
         let law = NullLaw::new(6, 100_000).unwrap();
         let want = 54.0 / (2e5f64 * 2e5);
         assert!(((law.variance() - want) / want).abs() < 2e-3);
+    }
+
+    /// Up to the most particles a run may have, the exact law stays a proper law
+    /// (finite, monotone tail, no recursion in its ill-conditioned corners) and meets
+    /// its large-N limit: 2 N R_MC -> chi^2 with n + n(n+1)/2 = 27 degrees of freedom,
+    /// whose 0.999 quantile is 55.4760 (statistical tables). Beyond the maximum the law
+    /// is refused by name.
+    #[test]
+    fn the_law_holds_up_to_the_most_particles_and_refuses_more() {
+        let chi2_27_999 = 55.4760;
+        for (n, tol) in [(1_000_000u64, 2e-2), (MAX_PARTICLES as u64, 2e-3)] {
+            let law = NullLaw::new(6, n).unwrap();
+            let q = law.upper_quantile(1e-3).unwrap();
+            let want = chi2_27_999 / (2.0 * n as f64);
+            assert!(((q - want) / want).abs() < tol, "N={n}: {q:e} vs {want:e}");
+            let (lo, mid, hi) = (law.tail(0.5 * q), law.tail(q), law.tail(2.0 * q));
+            assert!(lo > mid && mid > hi && hi >= 0.0, "N={n}: {lo} {mid} {hi}");
+            assert!((mid - 1e-3).abs() < 1e-5, "N={n}: tail at q = {mid}");
+            // Right at the mean the formula is 0/0: interpolated, still a probability.
+            let at_mean = law.tail(law.mean());
+            assert!(at_mean > 0.3 && at_mean < 0.7, "N={n}: {at_mean}");
+        }
+        for n in [MAX_PARTICLES as u64 + 1, 10_000_000_000_000_000] {
+            let e = NullLaw::new(6, n).unwrap_err().to_string();
+            assert!(e.contains(&MAX_PARTICLES.to_string()), "{e}");
+        }
     }
 
     /// R_MC of `reps` independent replicas of `n` exact draws from the reference, with

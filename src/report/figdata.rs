@@ -48,11 +48,21 @@ pub fn chaser_positions(states: &[Vec6]) -> Vec<[f64; 3]> {
     states.iter().map(|x| [x[0], x[1], x[2]]).collect()
 }
 
+/// Largest |coordinate| of a position the figures accept, LU (a thousand Earth–Moon
+/// distances: nothing of a cislunar run is there, and the figures' arithmetic, in
+/// km and squared, stays finite).
+pub const MAX_POSITION_LU: f64 = 1e3;
+
 fn finite3(what: impl FnOnce() -> String, p: &[f64; 3]) -> Result<()> {
-    if p.iter().all(|v| v.is_finite()) {
-        Ok(())
-    } else {
+    if !p.iter().all(|v| v.is_finite()) {
         Err(Error::input(what(), format!("{p:?} is not finite")))
+    } else if p.iter().any(|v| v.abs() > MAX_POSITION_LU) {
+        Err(Error::input(
+            what(),
+            format!("{p:?} lies beyond {MAX_POSITION_LU:e} LU of the barycentre"),
+        ))
+    } else {
+        Ok(())
     }
 }
 
@@ -73,6 +83,10 @@ impl FigureData {
                     "time, mean or covariance is not finite",
                 ));
             }
+            finite3(
+                || format!("figdata.plan.nodes[{i}].mean"),
+                &[node.mean[0], node.mean[1], node.mean[2]],
+            )?;
         }
         if !self.chaser.is_empty() && self.chaser.len() != n {
             return Err(Error::input(

@@ -105,6 +105,7 @@ fn chart_on<'a, DB: DrawingBackend>(
     if let Some(c) = caption {
         b.caption(c, style::font(style::AXIS_DESC));
     }
+    let (x, y) = (style::axis_range("x", x)?, style::axis_range("y", y)?);
     let mut chart = b.build_cartesian_2d(x, y).ctx()?;
     let fmt = |v: &f64| {
         let s = format!("{v:.0}");

@@ -420,6 +420,21 @@ pub(crate) fn frame<DB: DrawingBackend>(
 /// The chart type of every time series and curve figure.
 pub(crate) type Chart2d<'a, DB> = ChartContext<'a, DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
 
+/// An axis range a chart can be built on: finite ends with a finite, positive width.
+/// plotters asserts on NaN ranges (a panic); data that would make one is an error
+/// naming the axis instead.
+pub(crate) fn axis_range(axis: &str, r: std::ops::Range<f64>) -> DResult<std::ops::Range<f64>> {
+    let w = r.end - r.start;
+    if r.start.is_finite() && r.end.is_finite() && w.is_finite() && w > 0.0 {
+        Ok(r)
+    } else {
+        Err(format!(
+            "the data give the {axis} axis the range {:e} to {:e}, which cannot be drawn",
+            r.start, r.end
+        ))
+    }
+}
+
 /// A chart with a linear x axis and a log10 y axis, labelled, with its mesh drawn.
 pub(crate) fn log_chart<'a, DB: DrawingBackend>(
     area: &'a DrawingArea<DB, Shift>,
@@ -436,7 +451,7 @@ pub(crate) fn log_chart<'a, DB: DrawingBackend>(
         .margin_bottom(4)
         .x_label_area_size(48)
         .y_label_area_size(78)
-        .build_cartesian_2d(x.clone(), y.lo..y.hi)
+        .build_cartesian_2d(axis_range("x", x.clone())?, axis_range("y", y.lo..y.hi)?)
         .ctx()?;
     let xfmt = |v: &f64| {
         if x_log {
