@@ -207,7 +207,8 @@ impl Evaluator<'_> {
 impl Sink<Verdict> for Evaluator<'_> {
     fn evaluate(&mut self, m: &NodeStats) -> Result<Verdict, ContractError> {
         let t = Instant::now();
-        let v = self.eval.evaluate(&convert::stats_from_message(m));
+        // No particle cloud travels yet: the non-Gaussian part is unavailable.
+        let v = self.eval.evaluate(&convert::stats_from_message(m), None);
         self.evaluate_seconds += t.elapsed().as_secs_f64();
         v.map_err(|e| convert::evaluation_refused(m.k, &e))
     }
