@@ -101,8 +101,10 @@ fn nodes_csv_has_the_documented_columns_and_round_trips() {
     let text = to_csv(&report).unwrap();
     let lines: Vec<&str> = text.lines().collect();
     assert_eq!(lines.len(), report.nodes.len() + 1);
-    // k, t_tu, t_days + 2 per-gamma KLD blocks + 9 scalars + 3 per-gamma risk blocks + flags.
-    let ncol = 3 + 2 * ng + 9 + 3 * ng + 1;
+    // k, t_tu, t_days + 2 per-gamma KLD blocks + 3 KLD scalars + 4 non-Gaussian
+    // numbers and its error text + 4 risks + the CI's 2 + 4 per-gamma risk blocks +
+    // flags.
+    let ncol = 3 + 2 * ng + 3 + 5 + 4 + 2 + 4 * ng + 1;
     assert_eq!(columns(&report.gammas).len(), ncol);
     for (i, l) in lines.iter().enumerate() {
         assert_eq!(l.split(',').count(), ncol, "line {}", i + 1);
@@ -116,6 +118,9 @@ fn nodes_csv_has_the_documented_columns_and_round_trips() {
         "risk_bound_ball_g1.5",
         "lambda_star_ball_g10",
         "risk_bound_halfspace_g2",
+        "lambda_star_halfspace_g5",
+        "kld_nongaussian",
+        "kld_truth_estimate_se",
         "risk_empirical_ci_high",
     ] {
         assert!(header.contains(&name), "missing column {name}");
@@ -323,11 +328,17 @@ fn table_fits_80_columns_and_shows_the_flags() {
     }
     // A node with every flag set is the widest possible row.
     let mut v = report.nodes[127].clone();
-    v.flags = super::csv::ALL_FLAGS.to_vec();
+    v.flags = crate::verdict::Flag::ALL.to_vec();
     v.kld_surrogate = -1.234e-300;
     let row = table_row(&v, &u, &report.gammas);
     assert!(row.chars().count() <= TABLE_WIDTH, "{row}");
-    assert!(row.ends_with("SB RB NT SN EN ET"), "{row}");
+    assert!(row.ends_with("SBRBNTSNENETTBNB"), "{row}");
+    // Fewer flags are spaced; an unavailable truth estimate is a dash.
+    v.flags.truncate(3);
+    v.kld_truth_estimate = None;
+    let row = table_row(&v, &u, &report.gammas);
+    assert!(row.ends_with("SB RB NT"), "{row}");
+    assert_eq!(row.split_whitespace().nth(4), Some("-"), "{row}");
     for v in &report.nodes {
         let row = table_row(v, &u, &report.gammas);
         assert!(row.chars().count() <= TABLE_WIDTH, "{row}");
@@ -358,14 +369,14 @@ fn summary_lines_count_the_flags_and_fit() {
     }
     assert!(text.starts_with("nodes 150/150, complete"), "{text}");
     // Flag counts agree with the report's own summary.
-    for f in super::csv::ALL_FLAGS {
+    for f in crate::verdict::Flag::ALL {
         let n = report
             .summary
             .flag_counts
-            .get(super::csv::flag_name(f))
+            .get(f.name())
             .copied()
             .unwrap_or(0);
-        let item = format!("{} {n}", super::table::flag_abbrev(f));
+        let item = format!("{} {n}", f.abbrev());
         assert!(text.contains(&item), "{item} missing in {text}");
     }
     // The peak nominal risk is the conjunction's, late in the period.
@@ -437,4 +448,28 @@ fn log_axis_clamps_and_line_runs_break_at_gaps() {
         runs.iter().map(|r| r.len()).collect::<Vec<_>>(),
         vec![2, 1, 2]
     );
+}
+
+/// A particle at (1e308, -1e308, 0) is refused by name on writing and before drawing
+/// (it once made plotters panic on a NaN axis range); drawing leaves no figure and no
+/// temporary file behind.
+#[test]
+fn a_far_point_is_refused_by_name_and_draws_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let (report, mut data) = paper_run();
+    data.snapshots[0].positions[3] = [1e308, -1e308, 0.0];
+    let err = write_figdata(dir.path(), &data).unwrap_err().to_string();
+    assert!(
+        err.contains("snapshots[0].positions[3]") && err.contains("beyond"),
+        "{err}"
+    );
+    let err = draw_all(&report, Some(&data), dir.path(), &FigureOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("snapshots[0].positions[3]"), "{err}");
+    let figures = dir.path().join(FIGURES_DIR);
+    let left: Vec<_> = std::fs::read_dir(&figures)
+        .map(|d| d.map(|e| e.unwrap().file_name()).collect())
+        .unwrap_or_default();
+    assert!(left.is_empty(), "{left:?}");
 }

@@ -33,7 +33,7 @@ fn cases() -> Vec<(&'static str, Edit, Vec<&'static str>, Caught)> {
         (
             "negative noise sigma",
             rep("sigma_km_s32 = 5e-6", "sigma_km_s32 = -5e-6"),
-            vec!["noise.sigma_km_s32", "-0.000005"],
+            vec!["noise.sigma_km_s32", "-5e-6"],
             Reading,
         ),
         (
@@ -48,7 +48,7 @@ fn cases() -> Vec<(&'static str, Edit, Vec<&'static str>, Caught)> {
         (
             "one node",
             rep("nodes = 150", "nodes = 1"),
-            vec!["steering.nodes", "1", "at least 2"],
+            vec!["steering.nodes", "1", "must be from 2 to 100000"],
             Reading,
         ),
         (
@@ -155,7 +155,7 @@ fn cases() -> Vec<(&'static str, Edit, Vec<&'static str>, Caught)> {
                 "steering.target_sigma_pos_km",
                 "0.001",
                 "steering.target_sigma_vel_km_s",
-                "0.000001",
+                "1e-6",
             ],
             Guidance,
         ),
