@@ -239,7 +239,7 @@ impl NullLaw {
     /// ill-conditioned (s within 0.02 standard deviations of 0, or w^2 <= 0).
     fn lugannani_rice(&self, s: f64, x: f64, sd: f64) -> Option<f64> {
         let w2 = 2.0 * (s * x - self.cgf(s));
-        if s.abs() * sd < 2e-2 || !(w2 > 0.0) {
+        if s.abs() * sd < 2e-2 || w2.is_nan() || w2 <= 0.0 {
             return None;
         }
         let w = s.signum() * w2.sqrt();
