@@ -54,7 +54,7 @@ fn main() {
     let cli = Cli::parse();
     klguard_cli::main_with(|| match cli.cmd {
         Cmd::Plan { scenario, out } => {
-            let s = klguard_cli::read_scenario(&scenario)?;
+            let s = klguard_cli::read_scenario_for_run(&scenario, None, None)?;
             let planned = klguard_cli::plan(&s)?;
             klguard_cli::write_plan(&out, &planned.plan)?;
             log!(
@@ -82,13 +82,13 @@ struct RunArgs {
     #[arg(long)]
     out: PathBuf,
     /// Monte Carlo particles (default: the scenario's).
-    #[arg(long)]
+    #[arg(long, value_parser = klguard_cli::particles)]
     particles: Option<u64>,
     /// Monte Carlo seed (default: the scenario's).
     #[arg(long)]
     seed: Option<u64>,
     /// Truth simulator threads (default: all cores).
-    #[arg(long)]
+    #[arg(long, value_parser = klguard_cli::threads)]
     threads: Option<usize>,
     /// Run id (default: generated from the scenario name, pid and time).
     #[arg(long, value_parser = klguard_cli::run_id)]
@@ -149,7 +149,7 @@ fn foreign_truth(
 
 fn run(args: &RunArgs) -> Result<()> {
     let (scenario_path, out, timeout) = (&args.scenario, &args.out, args.timeout);
-    let scenario = klguard_cli::read_scenario(scenario_path)?;
+    let scenario = klguard_cli::read_scenario_for_run(scenario_path, args.particles, None)?;
     let run = args
         .run_id
         .clone()

@@ -84,12 +84,16 @@
 //! frame, in CR3BP normalized units inside the numerics (length LU, time TU,
 //! velocity VU); km, km/s and s only in scenarios and reports. Relative entropies are
 //! in nats, probabilities in [0, 1].
+//!
+//! [`preflight`] checks a plan against what the monitor will compute from it, before
+//! anything runs.
 
 pub mod dynamics;
 pub mod entropy;
 pub mod error;
 pub mod linalg;
 pub mod montecarlo;
+pub mod preflight;
 pub mod report;
 pub mod risk;
 pub mod scenario;

@@ -350,8 +350,9 @@ fn fine_interval(
         mean = st.mean;
         p = st.cov;
     }
-    let finite = integral.is_finite() && rbar.iter().all(|v| v.is_finite());
-    finite.then_some(FineInterval {
+    // Only the rate must be finite: a bound that overflows for a large gamma is an
+    // infinite bound (named by the preflight), not a failed integration.
+    integral.is_finite().then_some(FineInterval {
         rate_integral: integral,
         rbar,
     })

@@ -454,3 +454,27 @@ fn log_axis_clamps_and_line_runs_break_at_gaps() {
         vec![2, 1, 2]
     );
 }
+
+/// A particle at (1e308, -1e308, 0) is refused by name on writing and before drawing
+/// (it once made plotters panic on a NaN axis range); drawing leaves no figure and no
+/// temporary file behind.
+#[test]
+fn a_far_point_is_refused_by_name_and_draws_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let (report, mut data) = paper_run();
+    data.snapshots[0].positions[3] = [1e308, -1e308, 0.0];
+    let err = write_figdata(dir.path(), &data).unwrap_err().to_string();
+    assert!(
+        err.contains("snapshots[0].positions[3]") && err.contains("beyond"),
+        "{err}"
+    );
+    let err = draw_all(&report, Some(&data), dir.path(), &FigureOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("snapshots[0].positions[3]"), "{err}");
+    let figures = dir.path().join(FIGURES_DIR);
+    let left: Vec<_> = std::fs::read_dir(&figures)
+        .map(|d| d.map(|e| e.unwrap().file_name()).collect())
+        .unwrap_or_default();
+    assert!(left.is_empty(), "{left:?}");
+}
