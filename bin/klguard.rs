@@ -163,6 +163,11 @@ fn run(
         guidance.extend(["--seed".into(), s.to_string()]);
     }
     let mut truth: Vec<String> = ident.to_vec();
+    // The clouds the monitor's k-NN estimate uses (`[monitor] knn_points`).
+    truth.extend([
+        "--cloud-points".into(),
+        scenario.monitor.knn_points.to_string(),
+    ]);
     if let Some(t) = threads {
         truth.extend(["--threads".into(), t.to_string()]);
     }

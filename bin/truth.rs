@@ -3,6 +3,14 @@
 //! statistics on `klguard/<run-id>/stats` as soon as the particles reach it, then an
 //! EndOfStream on `klguard/<run-id>/end`, and stays until the monitor announces the
 //! end of the run (so a late subscriber still gets the history).
+//!
+//! Before each node's statistics it publishes the node's particle cloud on
+//! `klguard/<run-id>/cloud`: the 6-D states of the first `--cloud-points` particles
+//! by index and their Gaussian twin (the same particles' random draws through the
+//! linearized dynamics, a Monte Carlo of those particles run first), the input of the
+//! monitor's estimate of the non-Gaussian part. Clouds are too large to keep a run's
+//! worth in shared memory, so it waits up to `--cloud-wait` for the monitor to
+//! subscribe before it starts.
 
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
@@ -40,6 +48,16 @@ struct Args {
     /// Worker threads (results do not depend on it).
     #[arg(long, default_value_t = std::thread::available_parallelism().map_or(1, |n| n.get()))]
     threads: usize,
+    /// Particles per published cloud (the first ones by index; 0: no clouds).
+    #[arg(long, default_value_t = 16384)]
+    cloud_points: usize,
+    /// Publish the clouds without their Gaussian twin (the monitor then calibrates
+    /// by its table).
+    #[arg(long)]
+    no_twin: bool,
+    /// Wait this long for a cloud subscriber before the Monte Carlo starts, seconds.
+    #[arg(long, default_value = "5", value_parser = klguard_cli::seconds_or_zero)]
+    cloud_wait: Duration,
     /// Give up waiting for the plan (and for the monitor) after this long, seconds.
     #[arg(long, default_value = "60", value_parser = klguard_cli::seconds)]
     timeout: Duration,
@@ -80,7 +98,14 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
         .collect();
     mc.snapshot_cap = h.snapshot_cap as usize;
     let threads = args.threads.max(1);
+    mc.cloud_cap = args
+        .cloud_points
+        .min(mc.particles)
+        .min(klguard_ipc::messages::MAX_CLOUD_POINTS as usize);
     let mut producer = Producer::new(ep, events, received.identity.clone(), mc.snapshot_cap)?;
+    if mc.cloud_cap > 0 {
+        producer.open_clouds(mc.cloud_cap)?;
+    }
     log!(
         "Monte Carlo: {} particles, seed {}, {} substeps, {threads} threads, {} nodes",
         mc.particles,
@@ -92,6 +117,32 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()?;
+    let twins = if mc.cloud_cap > 0 && !args.no_twin {
+        let t = Instant::now();
+        let twins = pool
+            .install(|| klguard::montecarlo::twin_clouds(&plan, &positions, h.keep_out_lu, &mc))?;
+        log!(
+            "Gaussian twin of the first {} particles: {:.3} s",
+            mc.cloud_cap,
+            t.elapsed().as_secs_f64()
+        );
+        twins
+    } else {
+        Vec::new()
+    };
+    if mc.cloud_cap > 0 {
+        let t = Instant::now();
+        while ep.cloud_subscribers()? == 0 && t.elapsed() < args.cloud_wait {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        if ep.cloud_subscribers()? == 0 {
+            log!(
+                "no subscriber to klguard/{}/cloud after {:.1} s: a monitor that joins later gets only the last clouds",
+                args.run_id,
+                args.cloud_wait.as_secs_f64()
+            );
+        }
+    }
     let monitor_seen = ep.peer_state(Role::Monitor)?.alive > 0;
 
     let t0 = Instant::now();
@@ -137,6 +188,17 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
                 let pts: Vec<[f64; 3]> = points.iter().map(|p| [p[0], p[1], p[2]]).collect();
                 if let Err(e) = producer.send_snapshot(k as u64, &pts) {
                     log!("node {k}: snapshot not delivered: {e}");
+                }
+            }
+            if let Some(cloud) = &rep.cloud {
+                let states: Vec<[f64; 6]> = cloud.states.iter().map(|x| (*x).into()).collect();
+                let twin: Option<Vec<[f64; 6]>> = twins
+                    .get(k)
+                    .and_then(|t| t.as_ref())
+                    .and_then(|t| cloud.paired(t))
+                    .map(|t| t.iter().map(|x| (*x).into()).collect());
+                if let Err(e) = producer.send_cloud(k as u64, &states, twin.as_deref()) {
+                    log!("node {k}: particle cloud not delivered: {e}");
                 }
             }
             let id = &received.identity;

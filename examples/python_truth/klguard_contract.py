@@ -177,6 +177,33 @@ class SnapshotPoint(_Payload):
     _fields_ = [("r", _arr(f64, 3))]
 
 
+class CloudHeader(_Payload):
+    """User header of a particle-cloud sample (payload: ``count`` ``CloudPoint`` states,
+    then, when ``twin`` is 1, their Gaussian twins in the same order)."""
+
+    TYPE_NAME = "klguard::CloudHeader::v1"
+    _fields_ = [
+        ("run_id", _arr(u8, RUN_ID_BYTES)),
+        ("run_token", u64),
+        ("plan_version", u64),
+        ("producer_id", u64),
+        ("k", u64),
+        ("count", u64),
+        ("twin", u64),
+    ]
+
+
+class CloudPoint(_Payload):
+    """One particle's 6-D state in a cloud (LU, VU; rotating frame, barycentric)."""
+
+    TYPE_NAME = "klguard::CloudPoint::v1"
+    _fields_ = [("x", _arr(f64, 6))]
+
+
+# Most particles per cloud (the monitor's k-NN calibration's largest cloud).
+MAX_CLOUD_POINTS = 65536
+
+
 class Verdict(_Payload):
     """The monitor's verdict at one node."""
 
@@ -227,7 +254,18 @@ class Control(_Payload):
     ]
 
 
-PAYLOADS = (PlanHeader, PlanNode, NodeStats, EndOfStream, SnapshotHeader, SnapshotPoint, Verdict, Control)
+PAYLOADS = (
+    PlanHeader,
+    PlanNode,
+    NodeStats,
+    EndOfStream,
+    SnapshotHeader,
+    SnapshotPoint,
+    Verdict,
+    Control,
+    CloudHeader,
+    CloudPoint,
+)
 
 # Verdict.flags: bit -> report.json name (ipc/src/messages.rs flag_bits).
 FLAG_BITS = {
@@ -259,6 +297,7 @@ LEAF_STATS = "stats"
 LEAF_END = "end"
 LEAF_VERDICT = "verdict"
 LEAF_SNAPSHOT = "snapshot"
+LEAF_CLOUD = "cloud"
 LEAF_CONTROL = "control"
 LEAF_EVENTS = "events"
 LEAF_CLAIM = "claim"
@@ -296,6 +335,8 @@ class Qos:
     STREAM_DEPTH = 1024
     END_DEPTH = 8
     SNAPSHOT_DEPTH = MAX_SNAPSHOTS
+    CLOUD_DEPTH = 16
+    CLOUD_SUBSCRIBERS = 2
     CONTROL_DEPTH = 8
     MAX_PUBLISHERS = 4
     MAX_SUBSCRIBERS = 4
@@ -467,6 +508,20 @@ class Endpoint:
             .open_or_create()
         )
 
+    def cloud_service(self) -> Any:
+        return (
+            self._builder(LEAF_CLOUD)
+            .publish_subscribe(iox2.Slice[CloudPoint])
+            .user_header(CloudHeader)
+            .history_size(Qos.CLOUD_DEPTH)
+            .subscriber_max_buffer_size(Qos.CLOUD_DEPTH)
+            .enable_safe_overflow(False)
+            .max_publishers(Qos.MAX_PUBLISHERS)
+            .max_subscribers(Qos.CLOUD_SUBSCRIBERS)
+            .max_nodes(Qos.MAX_NODES)
+            .open_or_create()
+        )
+
     def events_service(self) -> Any:
         return (
             self._builder(LEAF_EVENTS)
@@ -511,6 +566,17 @@ class Endpoint:
         """Sized for ``cap`` points per snapshot (grows by powers of two if needed)."""
         return (
             self.snapshot_service()
+            .publisher_builder()
+            .initial_max_slice_len(max(cap, 1))
+            .allocation_strategy(iox2.AllocationStrategy.PowerOfTwo)
+            .backpressure_strategy(iox2.BackpressureStrategy.DiscardData)
+            .create()
+        )
+
+    def cloud_publisher(self, cap: int) -> Any:
+        """Sized for ``cap`` points per cloud (twins included)."""
+        return (
+            self.cloud_service()
             .publisher_builder()
             .initial_max_slice_len(max(cap, 1))
             .allocation_strategy(iox2.AllocationStrategy.PowerOfTwo)
@@ -603,6 +669,7 @@ def layout() -> Dict[str, Any]:
         "run_id_max": RUN_ID_MAX,
         "max_gammas": MAX_GAMMAS,
         "max_snapshots": MAX_SNAPSHOTS,
+        "max_cloud_points": MAX_CLOUD_POINTS,
         "status_bytes": STATUS_BYTES,
         "eos": {"complete": EOS_COMPLETE, "aborted": EOS_ABORTED},
         "flag_bits": FLAG_BITS,
@@ -610,7 +677,16 @@ def layout() -> Dict[str, Any]:
         "min_count": MIN_COUNT,
         "service_names": {
             leaf: service_name("RUN", leaf)
-            for leaf in (LEAF_PLAN, LEAF_STATS, LEAF_END, LEAF_VERDICT, LEAF_SNAPSHOT, LEAF_CONTROL, LEAF_EVENTS)
+            for leaf in (
+                LEAF_PLAN,
+                LEAF_STATS,
+                LEAF_END,
+                LEAF_VERDICT,
+                LEAF_SNAPSHOT,
+                LEAF_CLOUD,
+                LEAF_CONTROL,
+                LEAF_EVENTS,
+            )
         },
         "claim_names": {r: claim_name("RUN", r) for r in (ROLE_GUIDANCE, ROLE_TRUTH, ROLE_MONITOR, ROLE_LAUNCHER)},
         "node_names": {r: node_name("RUN", r) for r in (ROLE_GUIDANCE, ROLE_TRUTH, ROLE_MONITOR, ROLE_LAUNCHER)},

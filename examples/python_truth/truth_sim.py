@@ -31,6 +31,12 @@ Numerics (vectorized across particles with NumPy; state array (6, particles + 1)
 - Snapshots: at the nodes the plan header asks for, the positions of the first
   ``snapshot_cap`` live particles go out on ``klguard/<run-id>/snapshot`` before that
   node's statistics (for the figures).
+- Clouds: at every node, the 6-D states of the first ``--cloud-points`` live
+  particles (default 16384; 0: none) go out on ``klguard/<run-id>/cloud`` before that
+  node's statistics, for the monitor's estimate of the non-Gaussian part. No Gaussian
+  twin (``twin`` = 0): the monitor calibrates by its table. Clouds are too large to
+  keep a run's worth in shared memory, so the simulator waits up to ``--cloud-wait``
+  seconds for the monitor's subscription before it starts.
 - Randomness: one NumPy PCG64 stream from ``--seed`` (default: the plan's suggestion);
   reproducible for a given seed and particle count, not bit-identical to the Rust one.
 
@@ -404,6 +410,24 @@ def send_snapshot(publisher, run_bytes: bytes, h: kc.PlanHeader, producer_id: in
     return sample.assume_init().send()
 
 
+def send_cloud(publisher, run_bytes: bytes, h: kc.PlanHeader, producer_id: int, k: int, x: np.ndarray) -> int:
+    """Publish the states x (n x 6, LU and VU) of node k's first particles, without a
+    twin; the number of subscribers reached."""
+    n = x.shape[0]
+    sample = publisher.loan_slice_uninit(n)
+    hdr = sample.user_header().contents
+    ctypes.memmove(hdr.run_id, run_bytes, kc.RUN_ID_BYTES)
+    hdr.run_token = h.run_token
+    hdr.plan_version = h.plan_version
+    hdr.producer_id = producer_id
+    hdr.k = k
+    hdr.count = n
+    hdr.twin = 0
+    data = np.ascontiguousarray(x, dtype=np.float64)
+    ctypes.memmove(sample.payload().as_ptr(), data.ctypes.data, data.nbytes)
+    return sample.assume_init().send()
+
+
 def wait_for_subscriber(ep: kc.Endpoint, events: kc.Events, service, timeout_s: float) -> None:
     """Until the stats service has a subscriber (only needed beyond the history depth)."""
     start = time.monotonic()
@@ -523,6 +547,18 @@ def produce(ep: kc.Endpoint, events: kc.Events, args: argparse.Namespace, done: 
         wait_for_subscriber(ep, events, stats_service, args.timeout)
     snapshot_nodes = set(h.snapshot_nodes[: min(h.snapshot_count, kc.MAX_SNAPSHOTS)])
     snap_pub = ep.snapshot_publisher(h.snapshot_cap)
+    cloud_points = min(args.cloud_points, particles, kc.MAX_CLOUD_POINTS)
+    cloud_service = ep.cloud_service() if cloud_points > 0 else None
+    cloud_pub = ep.cloud_publisher(cloud_points) if cloud_points > 0 else None
+    if cloud_service is not None:
+        start = time.monotonic()
+        while cloud_service.dynamic_config.number_of_subscribers == 0 and time.monotonic() - start < args.cloud_wait:
+            time.sleep(0.005)
+        if cloud_service.dynamic_config.number_of_subscribers == 0:
+            log(
+                f"no subscriber to {kc.service_name(ep.run_id, kc.LEAF_CLOUD)} after {args.cloud_wait:.1f} s: "
+                "a monitor that joins later gets only the last clouds"
+            )
     log(
         f"Monte Carlo: {particles} particles, seed {seed}, {substeps} substeps, {plan.n} nodes, "
         f"snapshots at {sorted(snapshot_nodes)}"
@@ -540,6 +576,12 @@ def produce(ep: kc.Endpoint, events: kc.Events, args: argparse.Namespace, done: 
             wanted = snapshot_service.dynamic_config.number_of_subscribers
             if reached < wanted:
                 log(f"node {s.k}: snapshot delivered to {reached} of {wanted} subscribers")
+        if cloud_pub is not None:
+            n = min(cloud_points, P.shape[1])
+            reached = send_cloud(cloud_pub, ep.run_bytes, h, producer_id, s.k, P[:, :n].T)
+            wanted = cloud_service.dynamic_config.number_of_subscribers
+            if reached < wanted:
+                log(f"node {s.k}: particle cloud delivered to {reached} of {wanted} subscribers")
         subscribers = stats_service.dynamic_config.number_of_subscribers
         delivered = stats_pub.send_copy(stats_message(ep.run_bytes, h, producer_id, particles, s))
         if delivered < subscribers:
@@ -574,7 +616,7 @@ def produce(ep: kc.Endpoint, events: kc.Events, args: argparse.Namespace, done: 
         f"{sent} nodes published in {elapsed:.3f} s{extra}; reference vs plan means: "
         f"max gap {ref_gap:.2e} over an interval"
     )
-    linger(ep, events, control, h.run_token, (stats_pub, end_pub, snap_pub), args.timeout)
+    linger(ep, events, control, h.run_token, tuple(p for p in (stats_pub, end_pub, snap_pub, cloud_pub) if p is not None), args.timeout)
 
 
 def _positive_seconds(s: str) -> float:
@@ -621,6 +663,18 @@ def main(argv=None) -> int:
     )
     ap.add_argument(
         "--run-token", type=_run_token, help="this launch's run token, hex (default: the plan's)"
+    )
+    ap.add_argument(
+        "--cloud-points",
+        type=_positive_int(0),
+        default=16384,
+        help="particles per published cloud, the first live ones (0: no clouds; default 16384)",
+    )
+    ap.add_argument(
+        "--cloud-wait",
+        type=float,
+        default=5.0,
+        help="seconds to wait for a cloud subscriber before the Monte Carlo starts (default 5)",
     )
     ap.add_argument("--seed", type=_positive_int(0), help="seed (default: the plan's suggestion)")
     ap.add_argument("--substeps", type=_positive_int(1), help="RK4 steps per interval (default: the plan's)")

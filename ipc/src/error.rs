@@ -113,6 +113,8 @@ pub enum IpcError {
     Loan { service: String, cause: LoanError },
     #[error("send on {service}: {cause:?}")]
     Send { service: String, cause: SendError },
+    #[error("no publisher opened on {service}")]
+    NotOpen { service: String },
     #[error("receive on {service}: {cause:?}")]
     Receive {
         service: String,

@@ -30,7 +30,12 @@ pub mod type_names {
     pub const SNAPSHOT_HEADER: &str = "klguard::SnapshotHeader::v2";
     pub const SNAPSHOT_POINT: &str = "klguard::SnapshotPoint::v2";
     pub const CONTROL: &str = "klguard::Control::v2";
+    pub const CLOUD_HEADER: &str = "klguard::CloudHeader::v1";
+    pub const CLOUD_POINT: &str = "klguard::CloudPoint::v1";
 }
+
+/// Most particles per cloud (the k-NN calibration's largest cloud).
+pub const MAX_CLOUD_POINTS: u64 = 65536;
 
 /// The plan's header: everything about the run that is not per node. It travels as
 /// the iceoryx2 user header of the plan sample, whose payload is the `[PlanNode]`
@@ -213,6 +218,38 @@ pub struct SnapshotHeader {
 #[repr(C)]
 pub struct SnapshotPoint {
     pub r: [f64; 3],
+}
+
+/// User header of a particle cloud (payload: `[CloudPoint]`, the `count` particles'
+/// states, then, when `twin` is 1, their exactly Gaussian twins in the same order).
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("klguard::CloudHeader::v1")]
+#[repr(C)]
+pub struct CloudHeader {
+    /// Run id, ASCII, NUL-padded.
+    pub run_id: [u8; RUN_ID_BYTES],
+    /// The run token.
+    pub run_token: u64,
+    /// The plan version.
+    pub plan_version: u64,
+    /// The producer (as in its NodeStats).
+    pub producer_id: u64,
+    /// Node index k.
+    pub k: u64,
+    /// Particles in the cloud: the producer's first ones by particle index that
+    /// reached node k, in index order (1..=[`MAX_CLOUD_POINTS`]).
+    pub count: u64,
+    /// 1 when the payload also holds the twin cloud (the same particles' random draws
+    /// through the linearized dynamics), else 0.
+    pub twin: u64,
+}
+
+/// One particle's state in a cloud (LU, VU; rotating frame, barycentric).
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("klguard::CloudPoint::v1")]
+#[repr(C)]
+pub struct CloudPoint {
+    pub x: [f64; 6],
 }
 
 /// `EndOfStream::status`: the producer finished normally.
@@ -398,7 +435,8 @@ zeroed_default!(
     EndOfStream,
     Verdict,
     SnapshotHeader,
-    Control
+    Control,
+    CloudHeader
 );
 
 #[cfg(test)]
@@ -418,6 +456,8 @@ mod tests {
             assert_eq!(SnapshotHeader::type_name(), type_names::SNAPSHOT_HEADER);
             assert_eq!(SnapshotPoint::type_name(), type_names::SNAPSHOT_POINT);
             assert_eq!(Control::type_name(), type_names::CONTROL);
+            assert_eq!(CloudHeader::type_name(), type_names::CLOUD_HEADER);
+            assert_eq!(CloudPoint::type_name(), type_names::CLOUD_POINT);
         }
     }
 
@@ -458,6 +498,13 @@ mod tests {
         assert_eq!(offset_of!(PlanHeader, snapshot_nodes), 520);
         assert_eq!(size_of::<SnapshotHeader>(), ID + 8 * 3);
         assert_eq!(size_of::<SnapshotPoint>(), 24);
+        assert_eq!(size_of::<CloudHeader>(), ID + 8 * 4);
+        assert_eq!(size_of::<CloudHeader>(), 112);
+        assert_eq!(offset_of!(CloudHeader, producer_id), 80);
+        assert_eq!(offset_of!(CloudHeader, k), 88);
+        assert_eq!(offset_of!(CloudHeader, count), 96);
+        assert_eq!(offset_of!(CloudHeader, twin), 104);
+        assert_eq!(size_of::<CloudPoint>(), 48);
         let verdict_fields = ID + 8 * 4 + 8 * MAX_GAMMAS * 2 + 8 * 11 + 8 * 2 + 8 * MAX_GAMMAS * 4;
         assert_eq!(size_of::<Verdict>(), verdict_fields);
         assert_eq!(size_of::<Verdict>(), 984);
@@ -474,6 +521,8 @@ mod tests {
             align_of::<EndOfStream>(),
             align_of::<Verdict>(),
             align_of::<Control>(),
+            align_of::<CloudHeader>(),
+            align_of::<CloudPoint>(),
         ] {
             assert_eq!(a, 8);
         }

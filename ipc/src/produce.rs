@@ -1,13 +1,16 @@
 //! The producer's side of a stream (any truth simulator): statistics in increasing
-//! node order, each node's snapshot before its statistics, one end marker; every
+//! node order, each node's snapshot and particle cloud before its statistics, one
+//! end marker; every
 //! message with this run's identity and the producer's id; a count of the sends that
 //! did not reach every subscriber (ipc/README.md sections 6 and 9).
 
 use crate::error::IpcError;
+use crate::messages::{CloudHeader, CloudPoint};
 use crate::messages::{
     EndOfStream, NodeStats, SnapshotHeader, SnapshotPoint, EOS_ABORTED, EOS_COMPLETE,
 };
 use crate::runid::{producer_id, RunIdentity};
+use crate::services::CloudPublisher;
 use crate::services::{
     leaf, EndPublisher, Endpoint, Event, Events, SnapshotPublisher, StatsPublisher,
 };
@@ -22,6 +25,7 @@ pub struct Producer<'a> {
     stats: StatsPublisher,
     end: EndPublisher,
     snapshot: SnapshotPublisher,
+    cloud: Option<CloudPublisher>,
     sent: u64,
     undelivered: u64,
     delivered_any: bool,
@@ -44,6 +48,7 @@ impl<'a> Producer<'a> {
             stats: ep.stats_publisher()?,
             end: ep.end_publisher()?,
             snapshot: ep.snapshot_publisher(snapshot_cap)?,
+            cloud: None,
             sent: 0,
             undelivered: 0,
             delivered_any: false,
@@ -88,6 +93,57 @@ impl<'a> Producer<'a> {
             count: points.len() as u64,
         };
         let sample = sample.write_from_fn(|i| SnapshotPoint { r: points[i] });
+        sample.send().map_err(|cause| IpcError::Send {
+            service: service(),
+            cause,
+        })?;
+        Ok(())
+    }
+
+    /// Open the cloud publisher, for clouds of at most `cap` particles (with twins).
+    pub fn open_clouds(&mut self, cap: usize) -> Result<(), IpcError> {
+        self.cloud = Some(self.ep.cloud_publisher(2 * cap.max(1))?);
+        Ok(())
+    }
+
+    /// The 6-D states of node k's first particles and, when there is one, their twin
+    /// cloud (the same length; before node k's statistics). Without
+    /// [`Producer::open_clouds`] this is an error.
+    pub fn send_cloud(
+        &self,
+        k: u64,
+        states: &[[f64; 6]],
+        twin: Option<&[[f64; 6]]>,
+    ) -> Result<(), IpcError> {
+        let service = || self.ep.service(leaf::CLOUD);
+        let publisher = self
+            .cloud
+            .as_ref()
+            .ok_or_else(|| IpcError::NotOpen { service: service() })?;
+        let n = states.len();
+        let twin = twin.filter(|t| t.len() == n);
+        let len = n * if twin.is_some() { 2 } else { 1 };
+        let mut sample = publisher
+            .loan_slice_uninit(len)
+            .map_err(|cause| IpcError::Loan {
+                service: service(),
+                cause,
+            })?;
+        *sample.user_header_mut() = CloudHeader {
+            run_id: self.run.id.to_bytes(),
+            run_token: self.run.token.get(),
+            plan_version: self.run.plan_version,
+            producer_id: self.id,
+            k,
+            count: n as u64,
+            twin: u64::from(twin.is_some()),
+        };
+        let sample = sample.write_from_fn(|i| CloudPoint {
+            x: match twin {
+                Some(t) if i >= n => t[i - n],
+                _ => states[i],
+            },
+        });
         sample.send().map_err(|cause| IpcError::Send {
             service: service(),
             cause,
@@ -143,6 +199,9 @@ impl<'a> Producer<'a> {
         session::update_connections(self.ep, &self.stats, leaf::STATS)?;
         session::update_connections(self.ep, &self.end, leaf::END)?;
         session::update_connections(self.ep, &self.snapshot, leaf::SNAPSHOT)?;
+        if let Some(c) = &self.cloud {
+            session::update_connections(self.ep, c, leaf::CLOUD)?;
+        }
         if woke.contains(&Event::StatsSubscribed) {
             self.events.notify(Event::EndOfStream)?;
         }

@@ -11,6 +11,7 @@
 //! | `end`     | pub/sub | `EndOfStream`                  | truth      |
 //! | `verdict` | pub/sub | `Verdict`                      | monitor    |
 //! | `snapshot`| pub/sub | `[SnapshotPoint]` + `SnapshotHeader` | truth |
+//! | `cloud`   | pub/sub | `[CloudPoint]` + `CloudHeader` | truth (optional) |
 //! | `control` | pub/sub | `Control`                      | monitor    |
 //! | `events`  | event   | [`Event`] ids                  | everybody  |
 //! | `claim/<role>` | event | none: its existence is the claim ([`crate::claim`]) | the role's process |
@@ -36,6 +37,7 @@ use crate::messages::{
     role_code, Control, EndOfStream, NodeStats, PlanHeader, PlanNode, SnapshotHeader,
     SnapshotPoint, Verdict, MAX_SNAPSHOTS,
 };
+use crate::messages::{CloudHeader, CloudPoint};
 use crate::runid::RunId;
 
 /// The iceoryx2 service variant every klguard process uses (inter-process, shared
@@ -49,6 +51,7 @@ pub mod leaf {
     pub const END: &str = "end";
     pub const VERDICT: &str = "verdict";
     pub const SNAPSHOT: &str = "snapshot";
+    pub const CLOUD: &str = "cloud";
     pub const CONTROL: &str = "control";
     pub const EVENTS: &str = "events";
     /// Prefix of the claim services, `claim/<role>`.
@@ -217,6 +220,12 @@ pub mod qos {
     pub const END_DEPTH: usize = 8;
     /// Snapshots kept for late subscribers (all a plan may ask for).
     pub const SNAPSHOT_DEPTH: usize = super::MAX_SNAPSHOTS;
+    /// Clouds kept for late subscribers, and the subscriber's queue: a cloud is up to
+    /// 6 MB, so a run's clouds are not kept in shared memory; the monitor copies
+    /// each one out as it arrives (ipc/README.md section 12).
+    pub const CLOUD_DEPTH: usize = 16;
+    /// Subscribers of the cloud service (the monitor, and one more reader).
+    pub const CLOUD_SUBSCRIBERS: usize = 2;
     /// Control messages kept for late subscribers; overflow replaces the oldest.
     pub const CONTROL_DEPTH: usize = 8;
     pub const MAX_PUBLISHERS: usize = 4;
@@ -259,6 +268,8 @@ pub type VerdictPublisher = Publisher<Svc, Verdict, ()>;
 pub type VerdictSubscriber = Subscriber<Svc, Verdict, ()>;
 pub type SnapshotPublisher = Publisher<Svc, [SnapshotPoint], SnapshotHeader>;
 pub type SnapshotSubscriber = Subscriber<Svc, [SnapshotPoint], SnapshotHeader>;
+pub type CloudPublisher = Publisher<Svc, [CloudPoint], CloudHeader>;
+pub type CloudSubscriber = Subscriber<Svc, [CloudPoint], CloudHeader>;
 pub type ControlPublisher = Publisher<Svc, Control, ()>;
 pub type ControlSubscriber = Subscriber<Svc, Control, ()>;
 
@@ -412,6 +423,63 @@ impl Endpoint {
                 service: self.service(leaf::SNAPSHOT),
                 cause,
             })
+    }
+
+    /// `cloud`: the 6-D states of a node's first particles (and their Gaussian
+    /// twins), one sample per node.
+    pub fn cloud_service(
+        &self,
+    ) -> Result<ps_factory::PortFactory<Svc, [CloudPoint], CloudHeader>, IpcError> {
+        self.node
+            .service_builder(&self.iox_name(leaf::CLOUD)?)
+            .publish_subscribe::<[CloudPoint]>()
+            .user_header::<CloudHeader>()
+            .history_size(qos::CLOUD_DEPTH)
+            .subscriber_max_buffer_size(qos::CLOUD_DEPTH)
+            .enable_safe_overflow(false)
+            .max_publishers(qos::MAX_PUBLISHERS)
+            .max_subscribers(qos::CLOUD_SUBSCRIBERS)
+            .max_nodes(qos::MAX_NODES)
+            .open_or_create()
+            .map_err(|cause| IpcError::PublishSubscribe {
+                service: self.service(leaf::CLOUD),
+                cause,
+            })
+    }
+
+    /// The cloud publisher, sized for `cap` points per cloud (twins included).
+    pub fn cloud_publisher(&self, cap: usize) -> Result<CloudPublisher, IpcError> {
+        self.cloud_service()?
+            .publisher_builder()
+            .initial_max_slice_len(cap.max(1))
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .set_backpressure_handler(backpressure)
+            .create()
+            .map_err(|cause| IpcError::Publisher {
+                service: self.service(leaf::CLOUD),
+                cause,
+            })
+    }
+
+    pub fn cloud_subscriber(&self) -> Result<CloudSubscriber, IpcError> {
+        self.cloud_service()?
+            .subscriber_builder()
+            .buffer_size(qos::CLOUD_DEPTH)
+            .history_request(qos::CLOUD_DEPTH)
+            .create()
+            .map_err(|cause| IpcError::Subscriber {
+                service: self.service(leaf::CLOUD),
+                cause,
+            })
+    }
+
+    /// Subscribers of this run's cloud service now.
+    pub fn cloud_subscribers(&self) -> Result<usize, IpcError> {
+        Ok(self
+            .cloud_service()?
+            .dynamic_config()
+            .number_of_subscribers())
     }
 
     /// `events`: the wake-up channel. A dead notifier's cleanup emits PEER_DIED.

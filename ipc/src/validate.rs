@@ -9,6 +9,7 @@ use crate::messages::{
     control_kind, role_code, Control, EndOfStream, NodeStats, PlanHeader, PlanNode, SnapshotHeader,
     SnapshotPoint, EOS_ABORTED, MAX_GAMMAS, MAX_SNAPSHOTS,
 };
+use crate::messages::{CloudHeader, CloudPoint, MAX_CLOUD_POINTS};
 use crate::runid::{run_id_lossy, RunId, RunIdentity, RunToken};
 
 /// Relative asymmetry tolerated in a covariance: |P_ij - P_ji| <= SYM_TOL sqrt(P_ii P_jj).
@@ -265,6 +266,67 @@ pub fn check_snapshot(
     Ok(())
 }
 
+/// A particle cloud of a plan of `node_count` nodes: this run's identity, k in
+/// range, 1 <= count <= [`MAX_CLOUD_POINTS`], twin 0 or 1, a payload of exactly
+/// count (1 + twin) points, every coordinate finite (field `states[i][j]`, or
+/// `twin[i][j]` for the twin cloud). What the estimator needs beyond this (enough
+/// points, no duplicates, a nonsingular covariance) is its own per-node diagnostic.
+pub fn check_cloud(
+    h: &CloudHeader,
+    points: &[CloudPoint],
+    run: &RunIdentity,
+    node_count: u64,
+) -> Result<(), ContractError> {
+    let k = Some(h.k);
+    check_identity(k, run, &h.run_id, h.run_token, Some(h.plan_version))?;
+    if h.k >= node_count {
+        return Err(err(
+            k,
+            "k",
+            format!("node {} out of range (plan has {node_count} nodes)", h.k),
+        ));
+    }
+    if h.twin > 1 {
+        return Err(err(k, "twin", format!("{} must be 0 or 1", h.twin)));
+    }
+    if !(1..=MAX_CLOUD_POINTS).contains(&h.count) {
+        return Err(err(
+            k,
+            "count",
+            format!("{} must be in 1..={MAX_CLOUD_POINTS}", h.count),
+        ));
+    }
+    let want = h.count * (1 + h.twin);
+    if points.len() as u64 != want {
+        return Err(err(
+            k,
+            "count",
+            format!(
+                "{} particles{} need {want} points; the payload holds {}",
+                h.count,
+                if h.twin == 1 { " and their twins" } else { "" },
+                points.len()
+            ),
+        ));
+    }
+    let n = h.count as usize;
+    for (i, p) in points.iter().enumerate() {
+        if let Some(j) = p.x.iter().position(|v| !v.is_finite()) {
+            let (name, i) = if i < n {
+                ("states", i)
+            } else {
+                ("twin", i - n)
+            };
+            return Err(err(
+                k,
+                format!("{name}[{i}][{j}]"),
+                format!("{} is not finite", p.x[j]),
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// One plan node at slice position `i` of a plan of `node_count` nodes.
 pub fn check_plan_node(
     n: &PlanNode,
@@ -450,6 +512,72 @@ mod tests {
         s.count = 100;
         s.cov = diag([1e-6, 1e-6, 1e-6, 3e-5, 3e-5, 3e-5]);
         s
+    }
+
+    fn cloud(count: u64, twin: u64) -> (CloudHeader, Vec<CloudPoint>) {
+        let mut h = CloudHeader::zeroed();
+        h.run_id = run().id.to_bytes();
+        h.run_token = run().token.get();
+        h.k = 4;
+        h.count = count;
+        h.twin = twin;
+        let pts = (0..count * (1 + twin))
+            .map(|i| CloudPoint {
+                x: [0.8 + i as f64 * 1e-6, 0.0, 0.0, 0.0, 0.5, i as f64],
+            })
+            .collect();
+        (h, pts)
+    }
+
+    #[test]
+    fn clouds_are_checked_field_by_field() {
+        let (h, p) = cloud(50, 1);
+        check_cloud(&h, &p, &run(), 10).unwrap();
+        let (h0, p0) = cloud(50, 0);
+        check_cloud(&h0, &p0, &run(), 10).unwrap();
+        let named = |h: &CloudHeader, p: &[CloudPoint]| {
+            let e = check_cloud(h, p, &run(), 10).unwrap_err();
+            assert_eq!(e.k, Some(h.k), "{e}");
+            (e.field.clone(), e.to_string())
+        };
+        // A NaN in a particle and an infinity in a twin, named by cloud, index and
+        // coordinate.
+        let mut bad = p.clone();
+        bad[17].x[3] = f64::NAN;
+        assert_eq!(named(&h, &bad).0, "states[17][3]");
+        let mut bad = p.clone();
+        bad[50 + 9].x[1] = f64::INFINITY;
+        assert_eq!(named(&h, &bad).0, "twin[9][1]");
+        // Counts: the payload must match count (1 + twin); 0 and too many refused.
+        let (f, e) = named(&h, &p[..99]);
+        assert!(
+            f == "count" && e.contains("need 100") && e.contains("99"),
+            "{e}"
+        );
+        let (f, _) = named(&h0, &p);
+        assert_eq!(f, "count");
+        let mut z = h;
+        z.count = 0;
+        assert_eq!(named(&z, &[]).0, "count");
+        let mut big = h0;
+        big.count = MAX_CLOUD_POINTS + 1;
+        assert_eq!(named(&big, &p0).0, "count");
+        let mut t = h;
+        t.twin = 2;
+        assert_eq!(named(&t, &p).0, "twin");
+        // The node and the identity.
+        let mut far = h;
+        far.k = 10;
+        assert_eq!(named(&far, &p).0, "k");
+        let mut other = h;
+        other.run_token = 0xbeef;
+        assert_eq!(named(&other, &p).0, "run_token");
+        let mut other = h;
+        other.run_id = RunId::new("t2").unwrap().to_bytes();
+        assert_eq!(named(&other, &p).0, "run_id");
+        let mut other = h;
+        other.plan_version = 1;
+        assert_eq!(named(&other, &p).0, "plan_version");
     }
 
     #[test]

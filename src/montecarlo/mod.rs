@@ -22,11 +22,13 @@ pub mod rng;
 pub mod sde;
 pub mod stats;
 pub mod sums;
+pub mod twin;
 
 pub use engine::{merge_shards, run, Cloud, Divergence, McConfig, McSummary, NodeReport};
 pub use sde::Dynamics;
 pub use stats::NodeStats;
 pub use sums::NodeSums;
+pub use twin::twin_clouds;
 
 #[cfg(test)]
 mod tests;

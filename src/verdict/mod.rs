@@ -352,12 +352,56 @@ impl Monitor {
             flags.push(Flag::EmpiricalExceedsTolerance);
         }
 
+        let mut v = Verdict {
+            k,
+            t_tu: nd.t,
+            kld_bound,
+            kld_bound_fine,
+            kld_surrogate,
+            kld_floor: null.floor,
+            kld_threshold: null.quantile,
+            kld_nongaussian: None,
+            kld_nongaussian_se: None,
+            kld_truth_estimate: None,
+            kld_truth_estimate_se: None,
+            kld_nongaussian_error: None,
+            risk_nominal_halfspace: nd.nominal_halfspace.p,
+            risk_nominal_ball: nominal,
+            risk_surrogate_ball: surrogate_ball.p,
+            risk_empirical,
+            risk_empirical_ci: ci,
+            risk_bound_ball: nd.robust_ball.iter().map(|r| r.bound).collect(),
+            lambda_star_ball: nd.robust_ball.iter().map(|r| r.lambda_star).collect(),
+            risk_bound_halfspace: nd.robust_halfspace.iter().map(|r| r.bound).collect(),
+            lambda_star_halfspace: nd.robust_halfspace.iter().map(|r| r.lambda_star).collect(),
+            flags,
+        };
         let ng = cloud.and_then(|c| self.non_gaussian(k, &c));
+        self.attach_non_gaussian(&mut v, stats.count, ng)?;
+        Ok(v)
+    }
+
+    /// Complete a verdict made without a cloud (`evaluate(stats, None)`) with the
+    /// k-NN estimate of its node, computed elsewhere (`non_gaussian`, e.g. on a worker
+    /// thread): the non-Gaussian fields, the truth estimate and its two flags.
+    /// `count` is the node's particle count (its statistics'); `None` leaves the
+    /// estimate unavailable, an error is recorded in `kld_nongaussian_error`.
+    pub fn attach_non_gaussian(
+        &self,
+        v: &mut Verdict,
+        count: u64,
+        ng: Option<Result<NonGaussian>>,
+    ) -> Result<()> {
         let (ng, ng_error) = match ng {
             Some(Ok(j)) => (Some(j), None),
             Some(Err(e)) => (None, Some(e.to_string())),
             None => (None, None),
         };
+        let null = self.null_summary(count)?;
+        let kld_surrogate = v.kld_surrogate;
+        let min_bound = v.kld_bound.iter().copied().fold(f64::INFINITY, f64::min);
+        let flags = &mut v.flags;
+        flags.retain(|f| !matches!(f, Flag::TruthEstimateExceedsBound | Flag::BoundNearlyTight));
         let mut truth = None;
         if let Some(j) = &ng {
             let t = j.t_quantile(0.5 * self.false_alarm)?;
@@ -373,31 +417,12 @@ impl Monitor {
             }
             truth = Some((est, j.se.hypot(null.sd)));
         }
-
-        Ok(Verdict {
-            k,
-            t_tu: nd.t,
-            kld_bound,
-            kld_bound_fine,
-            kld_surrogate,
-            kld_floor: null.floor,
-            kld_threshold: null.quantile,
-            kld_nongaussian: ng.map(|j| j.kld),
-            kld_nongaussian_se: ng.map(|j| j.se),
-            kld_truth_estimate: truth.map(|t| t.0),
-            kld_truth_estimate_se: truth.map(|t| t.1),
-            kld_nongaussian_error: ng_error,
-            risk_nominal_halfspace: nd.nominal_halfspace.p,
-            risk_nominal_ball: nominal,
-            risk_surrogate_ball: surrogate_ball.p,
-            risk_empirical,
-            risk_empirical_ci: ci,
-            risk_bound_ball: nd.robust_ball.iter().map(|r| r.bound).collect(),
-            lambda_star_ball: nd.robust_ball.iter().map(|r| r.lambda_star).collect(),
-            risk_bound_halfspace: nd.robust_halfspace.iter().map(|r| r.bound).collect(),
-            lambda_star_halfspace: nd.robust_halfspace.iter().map(|r| r.lambda_star).collect(),
-            flags,
-        })
+        v.kld_nongaussian = ng.map(|j| j.kld);
+        v.kld_nongaussian_se = ng.map(|j| j.se);
+        v.kld_truth_estimate = truth.map(|t| t.0);
+        v.kld_truth_estimate_se = truth.map(|t| t.1);
+        v.kld_nongaussian_error = ng_error;
+        Ok(())
     }
 
     /// The tangent half-space at node k (None where undefined).

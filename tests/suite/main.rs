@@ -10,6 +10,7 @@ mod peer;
 mod python;
 mod support;
 
+mod clouds;
 mod identity;
 mod isolation;
 mod messages;

@@ -87,9 +87,11 @@ fn paper_scenario_end_to_end_through_the_launcher() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("out");
     let run = unique_run("e2e");
-    let mut h = Harness::new(Duration::from_secs(30));
+    // The k-NN estimates of a whole run take tens of seconds at a load of 15 on two
+    // cores (about a second when idle): a generous limit.
+    let mut h = Harness::new(Duration::from_secs(240));
     let l = launch(&mut h, None, &run, &out, &[]);
-    let st = h.wait_exit(l, Duration::from_secs(25));
+    let st = h.wait_exit(l, Duration::from_secs(230));
     let log = h.log(l);
     assert!(st.success(), "klguard run failed:\n{}", h.logs());
     // Logs of all three are relayed, each with its prefix, and the monitor's table.
@@ -102,6 +104,7 @@ fn paper_scenario_end_to_end_through_the_launcher() {
     assert_eq!(verdict_rows(&log), (0..150).collect::<Vec<u64>>(), "{log}");
     let report = check_complete_report(&out, &run);
     check_paper_science(&report);
+    crate::clouds::check_paper_nongaussian(&report);
     // The report writers' other outputs; the particle snapshots crossed the IPC.
     let csv = std::fs::read_to_string(out.join("nodes.csv")).unwrap();
     assert_eq!(csv.lines().count(), 151, "header + 150 nodes");

@@ -15,8 +15,8 @@ use std::process::Command;
 use iceoryx2::prelude::ZeroCopySend;
 use klguard_ipc::claim::claim_leaf;
 use klguard_ipc::messages::{
-    self, flag_bits, Control, EndOfStream, NodeStats, PlanHeader, PlanNode, SnapshotHeader,
-    SnapshotPoint, Verdict,
+    self, flag_bits, CloudHeader, CloudPoint, Control, EndOfStream, NodeStats, PlanHeader,
+    PlanNode, SnapshotHeader, SnapshotPoint, Verdict,
 };
 use klguard_ipc::runid::{RUN_ID_BYTES, RUN_ID_MAX};
 use klguard_ipc::services::{leaf, node_name, qos, service_name};
@@ -125,6 +125,8 @@ fn rust_layouts() -> Vec<(&'static str, Value, String)> {
             elapsed_seconds),
         layout!(SnapshotHeader; run_id, run_token, plan_version, producer_id, k, count),
         layout!(SnapshotPoint; r),
+        layout!(CloudHeader; run_id, run_token, plan_version, producer_id, k, count, twin),
+        layout!(CloudPoint; x),
         layout!(Verdict; run_id, run_token, plan_version, k, t, gamma_count, flags, kld_bound,
             kld_bound_fine, kld_surrogate, kld_floor, kld_threshold, kld_nongaussian,
             kld_nongaussian_se, kld_truth_estimate, kld_truth_estimate_se,
@@ -240,6 +242,8 @@ fn python_and_rust_qos_names_and_constants_agree() {
         "STREAM_DEPTH": qos::STREAM_DEPTH,
         "END_DEPTH": qos::END_DEPTH,
         "SNAPSHOT_DEPTH": qos::SNAPSHOT_DEPTH,
+        "CLOUD_DEPTH": qos::CLOUD_DEPTH,
+        "CLOUD_SUBSCRIBERS": qos::CLOUD_SUBSCRIBERS,
         "MAX_PUBLISHERS": qos::MAX_PUBLISHERS,
         "MAX_SUBSCRIBERS": qos::MAX_SUBSCRIBERS,
         "MAX_NODES": qos::MAX_NODES,
@@ -265,6 +269,7 @@ fn python_and_rust_qos_names_and_constants_agree() {
     assert_eq!(py["run_id_max"], json!(RUN_ID_MAX));
     assert_eq!(py["max_gammas"], json!(messages::MAX_GAMMAS));
     assert_eq!(py["max_snapshots"], json!(messages::MAX_SNAPSHOTS));
+    assert_eq!(py["max_cloud_points"], json!(messages::MAX_CLOUD_POINTS));
     assert_eq!(py["status_bytes"], json!(messages::STATUS_BYTES));
     assert_eq!(py["min_count"], json!(validate::MIN_COUNT));
     assert_eq!(
@@ -296,6 +301,7 @@ fn python_and_rust_qos_names_and_constants_agree() {
         leaf::END,
         leaf::VERDICT,
         leaf::SNAPSHOT,
+        leaf::CLOUD,
         leaf::CONTROL,
         leaf::EVENTS,
     ] {

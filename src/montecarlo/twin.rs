@@ -1,0 +1,81 @@
+//! The Gaussian twin of a run's particle clouds (SPEC 13; the calibration by common
+//! random numbers of `entropy::knn`): the run's first particles by index, with the
+//! same seed and so the same random draws, through the linearized dynamics. Their
+//! law is exactly Gaussian, and their k-NN estimator noise is nearly that of the
+//! nonlinear cloud, so the difference of the two estimates cancels most of it.
+
+use crate::error::Result;
+use crate::linalg::{Vec3, Vec6};
+use crate::montecarlo::engine::{run, Cloud, McConfig};
+use crate::montecarlo::sde::Dynamics;
+use crate::steering::Plan;
+
+/// The twin clouds of the run `cfg` (its first `cfg.cloud_cap` particles), one per
+/// node (None where the run returned none).
+pub fn twin_clouds(
+    plan: &Plan,
+    chaser: &[Vec3],
+    r_min: f64,
+    cfg: &McConfig,
+) -> Result<Vec<Option<Cloud>>> {
+    let mut lin = cfg.clone();
+    lin.dynamics = Dynamics::Linearized;
+    lin.shard = 0..cfg.cloud_cap.min(cfg.particles);
+    lin.snapshot_nodes.clear();
+    let mut twins = vec![None; plan.nodes.len()];
+    run(
+        plan,
+        chaser,
+        r_min,
+        &lin,
+        |node| {
+            if let Some(t) = twins.get_mut(node.stats.k) {
+                *t = node.cloud;
+            }
+        },
+        |_, _| {},
+    )?;
+    Ok(twins)
+}
+
+impl Cloud {
+    /// The twin's states of this cloud's particles, matched by run index (None when
+    /// the twin lacks one of them).
+    pub fn paired(&self, twin: &Cloud) -> Option<Vec<Vec6>> {
+        let mut j = 0;
+        let mut out = Vec::with_capacity(self.index.len());
+        for &i in &self.index {
+            while twin.index.get(j).is_some_and(|&t| t < i) {
+                j += 1;
+            }
+            if twin.index.get(j) != Some(&i) {
+                return None;
+            }
+            out.push(twin.states[j]);
+        }
+        Some(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cloud(index: &[u32]) -> Cloud {
+        Cloud {
+            index: index.to_vec(),
+            states: index.iter().map(|&i| Vec6::repeat(i as f64)).collect(),
+        }
+    }
+
+    #[test]
+    fn pairing_matches_run_indices_and_fails_on_a_missing_one() {
+        // A particle diverged in the cloud (index 2 absent): the twin's 2 is skipped.
+        let c = cloud(&[0, 1, 3, 4]);
+        let t = cloud(&[0, 1, 2, 3, 4, 5]);
+        let p = c.paired(&t).unwrap();
+        assert_eq!(p, c.states);
+        // The twin lost particle 3: no pairing.
+        assert!(c.paired(&cloud(&[0, 1, 2, 4])).is_none());
+    }
+}
