@@ -15,39 +15,23 @@
 //! estimates run on their own thread pool while the Monte Carlo streams the nodes, so
 //! the stream never waits for them.
 //!
-//! `klguard run` does the same across three processes (there, until the clouds
-//! travel over IPC, without the non-Gaussian part); this is the shortest path from a
-//! scenario to the figures, and a worked example of the library's API.
+//! `klguard run` does the same across three processes (the clouds travel over the
+//! `cloud` service); this is the shortest path from a scenario to the figures, and a
+//! worked example of the library's API.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::{mpsc, Arc};
 use std::time::Instant;
 
-use klguard::linalg::{Vec3, Vec6};
+use klguard::linalg::Vec3;
 use klguard::montecarlo::engine::{run, McConfig};
-use klguard::montecarlo::{Cloud, Dynamics};
+use klguard::montecarlo::{twin_clouds, Cloud};
 use klguard::report::{self, FigureData, PlanSummary, Report, Snapshot, Summary};
 use klguard::scenario::Scenario;
 use klguard::steering::planner::plan;
 use klguard::steering::reference;
 use klguard::verdict::{Monitor, NodeCloud, Verdict};
-
-/// The twin's states of the cloud's particles, by run index (None if one is missing).
-fn pair(cloud: &Cloud, twin: &Cloud) -> Option<Vec<Vec6>> {
-    let mut j = 0;
-    let mut out = Vec::with_capacity(cloud.index.len());
-    for &i in &cloud.index {
-        while twin.index.get(j).is_some_and(|&t| t < i) {
-            j += 1;
-        }
-        if twin.index.get(j) != Some(&i) {
-            return None;
-        }
-        out.push(twin.states[j]);
-    }
-    Some(out)
-}
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -94,20 +78,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let t = Instant::now();
     let mut twins: Vec<Option<Arc<Cloud>>> = vec![None; plan.nodes.len()];
     if twin && cfg.cloud_cap > 1 {
-        let mut lin = cfg.clone();
-        lin.dynamics = Dynamics::Linearized;
-        lin.shard = 0..cfg.cloud_cap;
-        lin.snapshot_nodes.clear();
-        run(
-            &plan,
-            &chaser,
-            s.keep_out_lu(),
-            &lin,
-            |node| {
-                twins[node.stats.k] = node.cloud.map(Arc::new);
-            },
-            |_, _| {},
-        )?;
+        twins = twin_clouds(&plan, &chaser, s.keep_out_lu(), &cfg)?
+            .into_iter()
+            .map(|c| c.map(Arc::new))
+            .collect();
         stages.insert("twin".to_string(), t.elapsed().as_secs_f64());
     }
 
@@ -134,7 +108,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                     .cloud
                     .as_ref()
                     .zip(twin.as_deref())
-                    .and_then(|(c, t)| pair(c, t));
+                    .and_then(|(c, t)| c.paired(t));
                 let nc = node.cloud.as_ref().map(|c| NodeCloud {
                     states: &c.states,
                     twin: paired.as_deref(),

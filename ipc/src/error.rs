@@ -113,6 +113,12 @@ pub enum IpcError {
     Loan { service: String, cause: LoanError },
     #[error("send on {service}: {cause:?}")]
     Send { service: String, cause: SendError },
+    #[error("send on {service}: reached {reached} of {wanted} subscribers")]
+    Undelivered {
+        service: String,
+        reached: usize,
+        wanted: usize,
+    },
     #[error("no publisher opened on {service}")]
     NotOpen { service: String },
     #[error("receive on {service}: {cause:?}")]

@@ -123,32 +123,51 @@ impl<'a> Producer<'a> {
         let n = states.len();
         let twin = twin.filter(|t| t.len() == n);
         let len = n * if twin.is_some() { 2 } else { 1 };
-        let mut sample = publisher
-            .loan_slice_uninit(len)
-            .map_err(|cause| IpcError::Loan {
+        // iceoryx2 skips, without an error, a subscriber whose queue of samples not yet
+        // handed back is full (a burst of large samples): send again until every
+        // subscriber has it, for at most the backpressure timeout. A repeat reaching a
+        // subscriber that already had it is ignored there (the first cloud per node
+        // counts).
+        let started = std::time::Instant::now();
+        loop {
+            let mut sample = publisher
+                .loan_slice_uninit(len)
+                .map_err(|cause| IpcError::Loan {
+                    service: service(),
+                    cause,
+                })?;
+            *sample.user_header_mut() = CloudHeader {
+                run_id: self.run.id.to_bytes(),
+                run_token: self.run.token.get(),
+                plan_version: self.run.plan_version,
+                producer_id: self.id,
+                k,
+                count: n as u64,
+                twin: u64::from(twin.is_some()),
+            };
+            let sample = sample.write_from_fn(|i| CloudPoint {
+                x: match twin {
+                    Some(t) if i >= n => t[i - n],
+                    _ => states[i],
+                },
+            });
+            let reached = sample.send().map_err(|cause| IpcError::Send {
                 service: service(),
                 cause,
             })?;
-        *sample.user_header_mut() = CloudHeader {
-            run_id: self.run.id.to_bytes(),
-            run_token: self.run.token.get(),
-            plan_version: self.run.plan_version,
-            producer_id: self.id,
-            k,
-            count: n as u64,
-            twin: u64::from(twin.is_some()),
-        };
-        let sample = sample.write_from_fn(|i| CloudPoint {
-            x: match twin {
-                Some(t) if i >= n => t[i - n],
-                _ => states[i],
-            },
-        });
-        sample.send().map_err(|cause| IpcError::Send {
-            service: service(),
-            cause,
-        })?;
-        Ok(())
+            let wanted = self.ep.cloud_subscribers()?;
+            if reached >= wanted {
+                return Ok(());
+            }
+            if started.elapsed() >= crate::services::qos::BACKPRESSURE_TIMEOUT {
+                return Err(IpcError::Undelivered {
+                    service: service(),
+                    reached,
+                    wanted,
+                });
+            }
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
     }
 
     /// One node's statistics: the identity fields are filled in here. A send that did

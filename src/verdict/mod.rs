@@ -677,6 +677,18 @@ mod tests {
         assert!(v.kld_nongaussian.unwrap() > 0.3, "{v:?}");
         assert!(v.flags.contains(&Flag::TruthEstimateExceedsBound), "{v:?}");
         assert!(v.flags.contains(&Flag::BoundNearlyTight), "{v:?}");
+        // The same verdict in two steps (the estimate made elsewhere, then attached),
+        // as the monitor process does; attaching nothing takes the estimate away again.
+        let nc = NodeCloud {
+            states: &xs,
+            twin: None,
+        };
+        let mut two = m.evaluate(&st, None).unwrap();
+        m.attach_non_gaussian(&mut two, st.count, m.non_gaussian(st.k, &nc))
+            .unwrap();
+        assert_eq!(two, v);
+        m.attach_non_gaussian(&mut two, st.count, None).unwrap();
+        assert_eq!(two, m.evaluate(&st, None).unwrap());
         // No cloud: unavailable, never zero, no message.
         let v = m.evaluate(&st, None).unwrap();
         assert_eq!(

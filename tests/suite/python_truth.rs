@@ -246,6 +246,35 @@ fn python_truth_replaces_klguard_truth_on_the_paper_scenario() {
         (m_py - m_rs).abs() <= tol_mean,
         "node-averaged surrogate KLD: python {m_py:e} vs rust {m_rs:e} (allowed {tol_mean:e})"
     );
+    // The clouds crossed the contract from both simulators: the Python one publishes
+    // them without a twin (the monitor calibrates by its table), klguard-truth with
+    // one. At the node where J peaks they agree within 4 standard errors of their
+    // difference (the two estimators differ only in their calibration noise).
+    let ng = |r: &serde_json::Value, k: usize| {
+        let n = &r["nodes"][k];
+        (
+            n["kld_nongaussian"].as_f64().unwrap_or(f64::NAN),
+            n["kld_nongaussian_se"].as_f64().unwrap_or(f64::NAN),
+        )
+    };
+    let nodes = report_rs["nodes"].as_array().unwrap().len();
+    for k in 0..nodes {
+        let (j, se) = ng(&report_py, k);
+        assert!(
+            j.is_finite() && se.is_finite(),
+            "python truth: node {k}: no non-Gaussian estimate ({})",
+            report_py["nodes"][k]["kld_nongaussian_error"]
+        );
+    }
+    let k_peak = (0..nodes)
+        .max_by(|&a, &b| ng(&report_rs, a).0.total_cmp(&ng(&report_rs, b).0))
+        .unwrap();
+    let ((jp, sp), (jr, sr)) = (ng(&report_py, k_peak), ng(&report_rs, k_peak));
+    eprintln!("J at node {k_peak}: python {jp:.4} ± {sp:.4}, rust {jr:.4} ± {sr:.4}");
+    assert!(
+        (jp - jr).abs() < 4.0 * sp.hypot(sr) && jr > 4.0 * sr,
+        "J at node {k_peak}: python {jp} ± {sp} vs rust {jr} ± {sr}"
+    );
     let tol_max = tolerance(max_py.max(max_rs));
     assert!(
         (max_py - max_rs).abs() <= tol_max,
@@ -277,4 +306,15 @@ fn a_late_monitor_gets_the_python_stream_from_history() {
         "surrogate KLD up to {:e}",
         kld.iter().cloned().fold(0.0, f64::max)
     );
+    // Clouds are not kept for a whole run: the nodes whose cloud the late monitor
+    // missed say so, and the non-Gaussian part there is null, never zero.
+    for n in report["nodes"].as_array().unwrap() {
+        let why = n["kld_nongaussian_error"].as_str().unwrap_or_default();
+        assert!(
+            n["kld_nongaussian"].as_f64().is_some() || why.contains("no particle cloud"),
+            "node {}: {} ({why})",
+            n["k"],
+            n["kld_nongaussian"]
+        );
+    }
 }
