@@ -225,7 +225,7 @@ struct Knn<'a> {
     running: usize,
     /// Nodes whose cloud was not estimated, and why.
     skipped: HashMap<usize, String>,
-    rejected: Vec<ContractError>,
+    rejected: Vec<klguard_ipc::assemble::Rejection>,
     /// Verdicts waiting for their estimate (with the node's particle count).
     waiting: HashMap<usize, (Verdict, u64, usize)>,
     /// Complete verdicts, by node.
@@ -322,7 +322,10 @@ impl Evaluator<'_> {
             let h = *s.user_header();
             if let Err(e) = validate::check_cloud(&h, s.payload(), run, node_count) {
                 log!("rejected: {e}");
-                self.knn.rejected.push(e);
+                self.knn.rejected.push(klguard_ipc::assemble::Rejection {
+                    message: klguard_ipc::assemble::Message::Cloud,
+                    error: e,
+                });
                 continue;
             }
             let k = h.k as usize;
@@ -470,10 +473,6 @@ impl Sink<Verdict> for Evaluator<'_> {
     fn accepted(&mut self, v: &Verdict) {
         self.knn.order.push_back(v.k);
         self.poll_estimates(false);
-    }
-
-    fn refused(&mut self, e: &ContractError) {
-        log!("rejected: {e}");
     }
 
     fn note(&mut self, what: &str) {
