@@ -67,8 +67,9 @@ fn a_truth_without_clouds_gives_null_never_zero() {
     let out = dir.path().join("out");
     let run = unique_run("noclouds");
     let mut h = Harness::new(Duration::from_secs(60));
-    let m = monitor(&mut h, &run, &out, &[]);
-    guidance(&mut h, &run, &out, &["--particles", "1000"]);
+    let sc = paper_scenario();
+    let m = monitor_on(&mut h, &sc, &run, &out, &[]);
+    guidance_on(&mut h, &sc, &run, &out, &["--particles", "1000"]);
     truth(&mut h, &run, &["--cloud-points", "0"]);
     let st = h.wait_exit(m, Duration::from_secs(50));
     assert!(st.success(), "monitor failed:\n{}", h.logs());

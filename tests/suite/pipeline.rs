@@ -90,7 +90,7 @@ fn paper_scenario_end_to_end_through_the_launcher() {
     // The k-NN estimates of a whole run take tens of seconds at a load of 15 on two
     // cores (about a second when idle): a generous limit.
     let mut h = Harness::new(Duration::from_secs(240));
-    let l = launch(&mut h, None, &run, &out, &[]);
+    let l = launch(&mut h, Some(&paper_scenario()), &run, &out, &[]);
     let st = h.wait_exit(l, Duration::from_secs(230));
     let log = h.log(l);
     assert!(st.success(), "klguard run failed:\n{}", h.logs());

@@ -33,7 +33,7 @@ use serde_json::Value;
 
 use crate::harness::Harness;
 use crate::python;
-use crate::support::{guidance, monitor, truth, unique_run};
+use crate::support::{guidance_on, monitor_on, paper_scenario, truth, unique_run};
 
 const PARTICLES: u64 = 1000;
 /// Longest a whole pipeline may take before the watchdog kills it.
@@ -75,20 +75,20 @@ fn run_pipeline(sim: Truth, tag: &str, dir: &Path) -> Value {
             h.wait_line(t, "`waiting for the plan`", limit, |l| {
                 l.contains("waiting for the plan")
             });
-            monitor(&mut h, &run, dir, &timeout);
-            guidance(&mut h, &run, dir, &linger);
+            monitor_on(&mut h, &paper_scenario(), &run, dir, &timeout);
+            guidance_on(&mut h, &paper_scenario(), &run, dir, &linger);
         }
         Truth::PythonLateMonitor(py) => {
-            guidance(&mut h, &run, dir, &linger);
+            guidance_on(&mut h, &paper_scenario(), &run, dir, &linger);
             let t = h.spawn_cmd("python-truth", python_truth(&py, &run));
             h.wait_line(t, "`nodes published`", limit, |l| {
                 l.contains("nodes published")
             });
-            monitor(&mut h, &run, dir, &timeout);
+            monitor_on(&mut h, &paper_scenario(), &run, dir, &timeout);
         }
         Truth::Rust => {
-            guidance(&mut h, &run, dir, &linger);
-            monitor(&mut h, &run, dir, &timeout);
+            guidance_on(&mut h, &paper_scenario(), &run, dir, &linger);
+            monitor_on(&mut h, &paper_scenario(), &run, dir, &timeout);
             let n = PARTICLES.to_string();
             truth(&mut h, &run, &[&timeout[..], &["--particles", &n]].concat());
         }

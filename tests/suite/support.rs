@@ -24,9 +24,29 @@ pub fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
-/// The paper scenario (sigma = 5e-6), the one every multi-process test runs.
-pub fn scenario() -> PathBuf {
+/// The paper scenario (sigma = 5e-6) as the repository has it, with the k-NN estimate
+/// of the non-Gaussian part at every node (the tests of that estimate run it).
+pub fn paper_scenario() -> PathBuf {
     repo().join("scenarios/paper-sigma5e-6.toml")
+}
+
+/// The paper scenario without the k-NN estimate (`[monitor] knn_points = 0`), the one
+/// the other multi-process tests run: the estimate of 150 clouds of up to 16384
+/// points costs minutes on a loaded two-core machine and is not what they test.
+pub fn scenario() -> PathBuf {
+    static FILE: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    FILE.get_or_init(|| {
+        let text = std::fs::read_to_string(paper_scenario()).unwrap();
+        let text = text.replacen("[monitor]\n", "[monitor]\nknn_points = 0\n", 1);
+        assert!(text.contains("knn_points = 0"), "no [monitor] section");
+        let path = std::env::temp_dir().join(format!(
+            "klguard-suite-{}-paper-no-knn.toml",
+            std::process::id()
+        ));
+        std::fs::write(&path, text).unwrap();
+        path
+    })
+    .clone()
 }
 
 pub fn scenario_text() -> String {
@@ -52,8 +72,12 @@ fn s(p: &Path) -> &str {
 
 /// klguard-guidance of `run` on the paper scenario, writing into `out`.
 pub fn guidance(h: &mut Harness, run: &str, out: &Path, extra: &[&str]) -> P {
-    let sc = scenario();
-    let mut args = vec!["--scenario", s(&sc), "--run-id", run, "--out", s(out)];
+    guidance_on(h, &scenario(), run, out, extra)
+}
+
+/// klguard-guidance of `run` on scenario `sc`.
+pub fn guidance_on(h: &mut Harness, sc: &Path, run: &str, out: &Path, extra: &[&str]) -> P {
+    let mut args = vec!["--scenario", s(sc), "--run-id", run, "--out", s(out)];
     args.extend_from_slice(extra);
     h.spawn("guidance", GUIDANCE, &args)
 }
@@ -67,8 +91,12 @@ pub fn truth(h: &mut Harness, run: &str, extra: &[&str]) -> P {
 
 /// klguard-monitor of `run` on the paper scenario, writing into `out`.
 pub fn monitor(h: &mut Harness, run: &str, out: &Path, extra: &[&str]) -> P {
-    let sc = scenario();
-    let mut args = vec!["--run-id", run, "--scenario", s(&sc), "--out", s(out)];
+    monitor_on(h, &scenario(), run, out, extra)
+}
+
+/// klguard-monitor of `run` on scenario `sc`.
+pub fn monitor_on(h: &mut Harness, sc: &Path, run: &str, out: &Path, extra: &[&str]) -> P {
+    let mut args = vec!["--run-id", run, "--scenario", s(sc), "--out", s(out)];
     args.extend_from_slice(extra);
     h.spawn("monitor", MONITOR, &args)
 }
