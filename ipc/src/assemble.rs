@@ -95,6 +95,7 @@ pub enum Message {
     Stats,
     Snapshot,
     End,
+    Cloud,
 }
 
 impl Message {
@@ -104,6 +105,7 @@ impl Message {
             Message::Stats => "statistics message",
             Message::Snapshot => "snapshot",
             Message::End => "end marker",
+            Message::Cloud => "particle cloud",
         }
     }
 
@@ -113,6 +115,7 @@ impl Message {
             Message::Stats => "statistics messages",
             Message::Snapshot => "snapshots",
             Message::End => "end markers",
+            Message::Cloud => "particle clouds",
         }
     }
 }

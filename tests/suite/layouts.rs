@@ -11,8 +11,8 @@ use std::mem::{align_of, offset_of, size_of, size_of_val};
 use iceoryx2::prelude::ZeroCopySend;
 use klguard_ipc::claim::claim_leaf;
 use klguard_ipc::messages::{
-    self, flag_bits, Control, EndOfStream, NodeStats, PlanHeader, PlanNode, SnapshotHeader,
-    SnapshotPoint, Verdict,
+    self, flag_bits, CloudHeader, CloudPoint, Control, EndOfStream, NodeStats, PlanHeader,
+    PlanNode, SnapshotHeader, SnapshotPoint, Verdict,
 };
 use klguard_ipc::runid::{RUN_ID_BYTES, RUN_ID_MAX};
 use klguard_ipc::services::{leaf, node_name, qos, service_name};
@@ -129,6 +129,14 @@ pub fn rust_layouts() -> Vec<(&'static str, Value, String)> {
             lambda_star_halfspace),
         layout!(Control; run_id, run_token, sender, kind, status, complete, nodes_expected,
             nodes_received),
+    ]
+}
+
+/// The particle-cloud payloads (the `cloud` service, ipc/README.md section 12).
+pub fn rust_cloud_layouts() -> Vec<(&'static str, Value, String)> {
+    vec![
+        layout!(CloudHeader; run_id, run_token, plan_version, producer_id, k, count, twin),
+        layout!(CloudPoint; x),
     ]
 }
 

@@ -12,6 +12,7 @@ mod python;
 mod support;
 
 mod c_header;
+mod clouds;
 mod external;
 mod identity;
 mod isolation;

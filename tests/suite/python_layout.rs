@@ -7,7 +7,7 @@
 //! The Python side is run as a subprocess (`KLGUARD_PYTHON`, default `python3`, with
 //! iceoryx2 0.10 and numpy) that prints its view as JSON.
 
-use crate::layouts::{check_constants, check_layouts};
+use crate::layouts::{check_constants, check_layouts, rust_cloud_layouts};
 use crate::python as python_support;
 
 use std::process::Command;
@@ -67,12 +67,61 @@ fn python_view() -> Value {
     })
 }
 
+/// The Python view without the cloud service's types and constants (checked on their
+/// own by [`python_and_rust_cloud_layouts_agree`]), for the checks shared with the C
+/// header.
+fn without_clouds(mut v: Value) -> Value {
+    for (name, _, _) in rust_cloud_layouts() {
+        v["types"].as_object_mut().unwrap().remove(name);
+        v["images"].as_object_mut().unwrap().remove(name);
+    }
+    for key in ["CLOUD_DEPTH", "CLOUD_SUBSCRIBERS"] {
+        v["qos"].as_object_mut().unwrap().remove(key);
+    }
+    v.as_object_mut().unwrap().remove("max_cloud_points");
+    v["service_names"].as_object_mut().unwrap().remove("cloud");
+    v
+}
+
 #[test]
 fn python_and_rust_payload_layouts_agree() {
-    check_layouts(&python_view(), "klguard_contract.py");
+    check_layouts(&without_clouds(python_view()), "klguard_contract.py");
 }
 
 #[test]
 fn python_and_rust_qos_names_and_constants_agree() {
-    check_constants(&python_view(), "klguard_contract.py");
+    check_constants(&without_clouds(python_view()), "klguard_contract.py");
+}
+
+#[test]
+fn python_and_rust_cloud_layouts_agree() {
+    use klguard_ipc::messages::MAX_CLOUD_POINTS;
+    use klguard_ipc::services::{leaf, qos, service_name};
+    let py = python_view();
+    for (name, rust, image) in rust_cloud_layouts() {
+        let p = &py["types"][name];
+        assert!(p.is_object(), "klguard_contract.py has no mirror of {name}");
+        for key in ["type_name", "size", "align", "fields"] {
+            assert_eq!(p[key], rust[key], "{name}: {key} differs (Python vs Rust)");
+        }
+        assert_eq!(
+            py["images"][name].as_str(),
+            Some(image.as_str()),
+            "{name}: the byte image of a message filled field by field differs"
+        );
+    }
+    assert_eq!(
+        py["qos"]["CLOUD_DEPTH"],
+        serde_json::json!(qos::CLOUD_DEPTH)
+    );
+    assert_eq!(
+        py["qos"]["CLOUD_SUBSCRIBERS"],
+        serde_json::json!(qos::CLOUD_SUBSCRIBERS)
+    );
+    assert_eq!(py["max_cloud_points"], serde_json::json!(MAX_CLOUD_POINTS));
+    let run = klguard_ipc::RunId::new("RUN").unwrap();
+    assert_eq!(
+        py["service_names"][leaf::CLOUD].as_str(),
+        Some(service_name(&run, leaf::CLOUD).as_str())
+    );
 }
