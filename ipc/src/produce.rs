@@ -74,30 +74,47 @@ impl<'a> Producer<'a> {
         self.delivered_any
     }
 
-    /// The particle positions of node k (before its statistics).
+    /// The particle positions of node k (before its statistics), sent again until
+    /// every subscriber has it, for at most the backpressure timeout (iceoryx2 skips a
+    /// subscriber without an error when it cannot take a sample: see
+    /// [`Producer::send_cloud`]; the consumer keeps the first snapshot per node).
     pub fn send_snapshot(&self, k: u64, points: &[[f64; 3]]) -> Result<(), IpcError> {
         let service = || self.ep.service(leaf::SNAPSHOT);
-        let mut sample = self
-            .snapshot
-            .loan_slice_uninit(points.len())
-            .map_err(|cause| IpcError::Loan {
+        let started = std::time::Instant::now();
+        loop {
+            let mut sample = self
+                .snapshot
+                .loan_slice_uninit(points.len())
+                .map_err(|cause| IpcError::Loan {
+                    service: service(),
+                    cause,
+                })?;
+            *sample.user_header_mut() = SnapshotHeader {
+                run_id: self.run.id.to_bytes(),
+                run_token: self.run.token.get(),
+                plan_version: self.run.plan_version,
+                producer_id: self.id,
+                k,
+                count: points.len() as u64,
+            };
+            let sample = sample.write_from_fn(|i| SnapshotPoint { r: points[i] });
+            let reached = sample.send().map_err(|cause| IpcError::Send {
                 service: service(),
                 cause,
             })?;
-        *sample.user_header_mut() = SnapshotHeader {
-            run_id: self.run.id.to_bytes(),
-            run_token: self.run.token.get(),
-            plan_version: self.run.plan_version,
-            producer_id: self.id,
-            k,
-            count: points.len() as u64,
-        };
-        let sample = sample.write_from_fn(|i| SnapshotPoint { r: points[i] });
-        sample.send().map_err(|cause| IpcError::Send {
-            service: service(),
-            cause,
-        })?;
-        Ok(())
+            let wanted = self.ep.snapshot_subscribers()?;
+            if reached >= wanted {
+                return Ok(());
+            }
+            if started.elapsed() >= crate::services::qos::BACKPRESSURE_TIMEOUT {
+                return Err(IpcError::Undelivered {
+                    service: service(),
+                    reached,
+                    wanted,
+                });
+            }
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
     }
 
     /// Open the cloud publisher, for clouds of at most `cap` particles (with twins).

@@ -578,6 +578,14 @@ impl Endpoint {
             })
     }
 
+    /// Subscribers of this run's snapshot service now.
+    pub fn snapshot_subscribers(&self) -> Result<usize, IpcError> {
+        Ok(self
+            .snapshot_service()?
+            .dynamic_config()
+            .number_of_subscribers())
+    }
+
     /// Subscribers of this run's cloud service now.
     pub fn cloud_subscribers(&self) -> Result<usize, IpcError> {
         Ok(self

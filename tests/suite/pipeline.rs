@@ -120,7 +120,12 @@ fn paper_scenario_end_to_end_through_the_launcher() {
             )
         })
         .collect();
-    assert_eq!(snaps, vec![(0, 2000), (74, 2000), (127, 2000)]);
+    assert_eq!(
+        snaps,
+        vec![(0, 2000), (74, 2000), (127, 2000)],
+        "{}",
+        h.logs()
+    );
     assert_eq!(fig["chaser"].as_array().unwrap().len(), 150);
     assert!(out.join("figures").read_dir().unwrap().count() > 0);
     // plan.bin holds the same plan as plan.json.
