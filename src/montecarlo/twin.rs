@@ -1,4 +1,4 @@
-//! The Gaussian twin of a run's particle clouds (SPEC 13; the calibration by common
+//! The Gaussian twin of a run's particle clouds (the calibration by common
 //! random numbers of `entropy::knn`): the run's first particles by index, with the
 //! same seed and so the same random draws, through the linearized dynamics. Their
 //! law is exactly Gaussian, and their k-NN estimator noise is nearly that of the
