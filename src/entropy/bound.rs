@@ -62,6 +62,21 @@ pub fn rate(model: &Cr3bp, mean: &Vec6, cov: &Mat6, sigma_n: f64) -> f64 {
     trace_sum(model, mean, cov) / (8.0 * sigma_n * sigma_n)
 }
 
+/// The gradient of [`rate`] with respect to the position covariance P_rr (the rate
+/// depends on no other block): d rate = tr(G dP_rr) with
+/// G = 1/(8 sigma_n^2) sum_i [ 2 tr(H^i P) H^i + 4 H^i P H^i ], symmetric. Robust
+/// planning linearizes the bound with it.
+pub fn rate_gradient(model: &Cr3bp, mean: &Vec6, cov: &Mat6, sigma_n: f64) -> Mat3 {
+    let r = Vec3::new(mean[0], mean[1], mean[2]);
+    let prr: Mat3 = cov.fixed_view::<3, 3>(0, 0).into_owned();
+    let g: Mat3 = model
+        .accel_hessians(&r)
+        .iter()
+        .map(|h| h * (2.0 * (h * prr).trace()) + h * prr * h * 4.0)
+        .sum();
+    g / (8.0 * sigma_n * sigma_n)
+}
+
 /// c = (1 + gamma)/sqrt(2).
 #[inline]
 pub fn gamma_factor(gamma: f64) -> f64 {
@@ -399,6 +414,37 @@ pub(crate) mod tests {
         assert!(
             (m - want).abs() < 4.0 * se + 0.03 * want,
             "residual {m} vs quadratic {want}"
+        );
+    }
+
+    #[test]
+    fn rate_gradient_matches_finite_differences() {
+        let (model, mean, p) = dro_point();
+        let sigma = 1e-3;
+        let g = rate_gradient(&model, &mean, &p, sigma);
+        assert!((g - g.transpose()).abs().max() <= 1e-12 * g.abs().max());
+        // Central differences along symmetric unit directions (exact up to rounding:
+        // the rate is quadratic in P).
+        for (i, j) in [(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)] {
+            let mut e = Mat6::zeros();
+            e[(i, j)] = 1.0;
+            e[(j, i)] = 1.0;
+            let h = 1e-3 * p[(0, 0)];
+            let fd = (rate(&model, &mean, &(p + e * h), sigma)
+                - rate(&model, &mean, &(p - e * h), sigma))
+                / (2.0 * h);
+            let want = if i == j { g[(i, i)] } else { 2.0 * g[(i, j)] };
+            assert!(
+                (fd - want).abs() <= 1e-7 * g.abs().max(),
+                "({i},{j}): {fd:e} vs {want:e}"
+            );
+        }
+        // The velocity block does not enter the rate.
+        let mut pv = p;
+        pv[(4, 4)] *= 3.0;
+        assert_eq!(
+            rate(&model, &mean, &pv, sigma),
+            rate(&model, &mean, &p, sigma)
         );
     }
 

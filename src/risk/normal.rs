@@ -75,6 +75,29 @@ pub fn upper_quantile(p: f64) -> f64 {
     z
 }
 
+/// The z with ln Q(z) = `ln_p`, for ln p < 0: the quantile of probabilities far below
+/// the smallest f64 (a robust constraint's adjusted level can be e^-1000). Where p is
+/// representable this is [`upper_quantile`]; below, Newton's method on ln Q, whose
+/// slope -phi(z)/Q(z) is computed in logs, from the asymptote z^2 = -2 ln p - ln(-4 pi
+/// ln p); five steps reach full precision.
+pub fn upper_quantile_ln(ln_p: f64) -> f64 {
+    debug_assert!(ln_p < 0.0);
+    if ln_p > -690.0 {
+        return upper_quantile(ln_p.exp());
+    }
+    let mut z = (-2.0 * ln_p - (-4.0 * PI * ln_p).ln()).sqrt();
+    for _ in 0..8 {
+        let lq = ln_upper_tail(z);
+        let slope = -(-0.5 * z * z - LN_SQRT_2PI - lq).exp();
+        let step = (lq - ln_p) / slope;
+        z -= step;
+        if step.abs() <= 1e-16 * z {
+            break;
+        }
+    }
+    z
+}
+
 /// Acklam's approximation of Phi^{-1}(p).
 fn acklam(p: f64) -> f64 {
     const A: [f64; 6] = [
@@ -188,6 +211,26 @@ mod tests {
         }
         // Lower side: ln Q(-10) = ln(1 - Q(10)).
         assert!((ln_upper_tail(-10.0) - (-upper_tail(10.0))).abs() < 1e-30);
+    }
+
+    #[test]
+    fn log_quantile_inverts_the_log_tail_beyond_underflow() {
+        for ln_p in [
+            -1e-3, -0.7, -5.0, -100.0, -689.0, -691.0, -750.0, -1e4, -1e6,
+        ] {
+            let z = upper_quantile_ln(ln_p);
+            let back = ln_upper_tail(z);
+            assert!(
+                ((back - ln_p) / ln_p).abs() < 1e-13,
+                "ln p={ln_p}: z={z} ln Q(z)={back}"
+            );
+        }
+        // Continuous across the switch to Newton's method.
+        let (a, b) = (
+            upper_quantile_ln(-689.999_999),
+            upper_quantile_ln(-690.000_001),
+        );
+        assert!(b > a && b - a < 1e-6, "{a} {b}");
     }
 
     #[test]

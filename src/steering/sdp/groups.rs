@@ -58,6 +58,18 @@ impl Group {
 /// orbit the out-of-plane motion (z, vz, uz) separates exactly, and the in-plane cone
 /// is 6x6 instead of 9x9.
 pub fn coupling_groups(intervals: &[FohInterval], p0: &Mat6, pn: &Mat6) -> Vec<Group> {
+    coupling_groups_with(intervals, p0, pn, &[])
+}
+
+/// [`coupling_groups`] of a problem with more data: `couplings` are symmetric matrices
+/// on the state (the constraint matrices of [`super::CovConstraint`]s) whose nonzero
+/// (i, j) entries couple i and j as well.
+pub fn coupling_groups_with(
+    intervals: &[FohInterval],
+    p0: &Mat6,
+    pn: &Mat6,
+    couplings: &[Mat6],
+) -> Vec<Group> {
     let mut parent: [usize; 9] = std::array::from_fn(|i| i);
     fn root(parent: &mut [usize; 9], mut i: usize) -> usize {
         while parent[i] != i {
@@ -81,6 +93,9 @@ pub fn coupling_groups(intervals: &[FohInterval], p0: &Mat6, pn: &Mat6) -> Vec<G
     };
     couple_sym(p0, &mut join);
     couple_sym(pn, &mut join);
+    for m in couplings {
+        couple_sym(m, &mut join);
+    }
     for iv in intervals {
         couple_sym(&iv.a, &mut join);
         couple_sym(&iv.q, &mut join);

@@ -22,6 +22,9 @@
 //! - [`layout`] and [`assembly`]: where the variables sit, and the sparse conic program
 //!   (P_0 and P_{N-1} are constants: they move to the right-hand side of the recursion
 //!   and of their PSD cones);
+//! - [`constraints`]: optional convex constraints on the P_k (variance caps, linearized
+//!   bounds, log-determinants), appended below and right of the steering problem
+//!   ([`solve_constrained`]);
 //! - clarabel; only `Solved` is accepted, everything else (including `AlmostSolved`)
 //!   is [`Error::Solver`] with the typed [`SolveFailure`];
 //! - [`recovery`]: gains and the unscaled solution;
@@ -36,6 +39,7 @@
 //! refinement step instead of up to ten. OpenBLAS runs single-threaded.
 
 mod assembly;
+mod constraints;
 mod diagnostics;
 mod groups;
 mod inputs;
@@ -54,7 +58,8 @@ use crate::error::{Error, Result};
 use crate::linalg::{Mat3, Mat36, Mat6};
 use crate::steering::{FohInterval, PlanStatus, SdpSummary};
 
-pub use groups::{coupling_groups, Group};
+pub use constraints::CovConstraint;
+pub use groups::{coupling_groups, coupling_groups_with, Group};
 pub use scaling::Scaling;
 
 // The distribution's OpenBLAS (linked by build.rs for clarabel's `sdp` cones).
@@ -221,8 +226,32 @@ pub fn solve_with_settings(
     options: &SdpOptions,
     settings: DefaultSettings<f64>,
 ) -> Result<SdpSolution> {
+    solve_full(intervals, p0, pn, &[], options, settings)
+}
+
+/// [`solve`] with convex constraints on the covariances appended (see
+/// [`constraints`]). The objective is still the control energy alone.
+pub fn solve_constrained(
+    intervals: &[FohInterval],
+    p0: &Mat6,
+    pn: &Mat6,
+    constraints: &[CovConstraint],
+    options: &SdpOptions,
+) -> Result<SdpSolution> {
+    solve_full(intervals, p0, pn, constraints, options, options.settings())
+}
+
+fn solve_full(
+    intervals: &[FohInterval],
+    p0: &Mat6,
+    pn: &Mat6,
+    constraints: &[CovConstraint],
+    options: &SdpOptions,
+    settings: DefaultSettings<f64>,
+) -> Result<SdpSolution> {
     let t_start = Instant::now();
     inputs::check_inputs(intervals, p0, pn)?;
+    constraints::check_all(constraints, intervals.len() + 1)?;
     let horizon: f64 = intervals.iter().map(|iv| iv.dt).sum();
     let scaling = options
         .scaling
@@ -235,15 +264,40 @@ pub fn solve_with_settings(
     let p0s = scaling.cov_to_scaled(p0);
     let pns = scaling.cov_to_scaled(pn);
     let groups = if options.decouple {
-        coupling_groups(intervals, p0, pn)
+        coupling_groups_with(intervals, p0, pn, &constraints::couplings(constraints))
     } else {
         vec![Group::all()]
     };
-    let conic = assembly::assemble(&scaled, &p0s, &pns, &groups);
+    let mut conic = assembly::assemble(&scaled, &p0s, &pns, &groups);
+    let nodes = scaled.len() + 1;
+    let scaled_constraints: Vec<_> = constraints
+        .iter()
+        .map(|c| scaling.constraint_to_scaled(c))
+        .collect();
+    let fixed = |k: usize| {
+        if k == 0 {
+            Some(p0s)
+        } else if k == nodes - 1 {
+            Some(pns)
+        } else {
+            None
+        }
+    };
+    let appended = constraints::build(
+        &scaled_constraints,
+        &conic.layout,
+        &fixed,
+        conic.a.m,
+        conic.a.n,
+    );
+    conic.a = constraints::stack(&conic.a, &appended);
+    conic.b.extend_from_slice(appended.b());
+    conic.cones.extend_from_slice(appended.cones());
+    conic.c.resize(conic.a.n, 0.0);
     let t_assembled = Instant::now();
 
     single_threaded_blas();
-    let zero_p = CscMatrix::zeros((conic.layout.n, conic.layout.n));
+    let zero_p = CscMatrix::zeros((conic.a.n, conic.a.n));
     let mut solver = DefaultSolver::new(
         &zero_p,
         &conic.c,
@@ -271,7 +325,6 @@ pub fn solve_with_settings(
         }));
     }
 
-    let nodes = scaled.len() + 1;
     let sc = recovery::read_solution(&conic.layout, &sol.x, nodes, &p0s, &pns, sol.iterations)?;
     let gap = diagnostics::relaxation_gap(&sc);
     let consistency = diagnostics::recursion_consistency(&scaled, &sc, &p0s, sol.iterations)?;

@@ -12,7 +12,7 @@ use super::*;
 use crate::linalg::{Mat63, Vec6};
 
 /// FOH of the decoupled double integrator r'' = u + noise (three axes), closed form.
-fn double_integrator(dt: f64, sigma: f64) -> FohInterval {
+pub(super) fn double_integrator(dt: f64, sigma: f64) -> FohInterval {
     let i3 = Mat3::identity();
     let mut a = Mat6::identity();
     a.fixed_view_mut::<3, 3>(0, 3).copy_from(&(i3 * dt));
@@ -42,7 +42,7 @@ fn double_integrator(dt: f64, sigma: f64) -> FohInterval {
 /// exp([[A, B, 0], [0, 0, I], [0, 0, 0]] dt) holds Gamma = ∫ e^{A s} B ds and
 /// F = ∫ e^{A(dt - s)} B s ds, so B+ = F / dt and B- = Gamma - F / dt; Van Loan's
 /// exp([[-A, G G^T], [0, A^T]] dt) gives Q = E22^T E12.
-fn constant_foh(ac: &Mat6, dt: f64, sigma: f64) -> FohInterval {
+pub(super) fn constant_foh(ac: &Mat6, dt: f64, sigma: f64) -> FohInterval {
     let mut m = SMatrix::<f64, 12, 12>::zeros();
     m.fixed_view_mut::<6, 6>(0, 0).copy_from(ac);
     m.fixed_view_mut::<3, 3>(3, 6).copy_from(&Mat3::identity());
@@ -72,7 +72,7 @@ fn constant_foh(ac: &Mat6, dt: f64, sigma: f64) -> FohInterval {
 }
 
 /// Clohessy–Wiltshire (Hill) relative motion about a circular orbit of rate n.
-fn hill(n: f64) -> Mat6 {
+pub(super) fn hill(n: f64) -> Mat6 {
     let mut ac = Mat6::zeros();
     ac.fixed_view_mut::<3, 3>(0, 3).copy_from(&Mat3::identity());
     ac[(3, 0)] = 3.0 * n * n;
@@ -82,7 +82,7 @@ fn hill(n: f64) -> Mat6 {
     ac
 }
 
-fn diag(r: [f64; 3], v: [f64; 3]) -> Mat6 {
+pub(super) fn diag(r: [f64; 3], v: [f64; 3]) -> Mat6 {
     Mat6::from_diagonal(&Vec6::new(r[0], r[1], r[2], v[0], v[1], v[2]))
 }
 
@@ -261,7 +261,7 @@ fn free_evolution_target_needs_no_control() {
 /// the optimal transport cost for c(x0, x1) = (x1 - Phi x0)^T G^-1 (x1 - Phi x0),
 /// G the controllability Gramian, i.e. the squared Wasserstein distance between
 /// N(0, G^-1/2 Phi S0 Phi^T G^-1/2) and N(0, G^-1/2 S1 G^-1/2).
-fn double_integrator_energy(s0: &Matrix2<f64>, s1: &Matrix2<f64>, t: f64) -> f64 {
+pub(super) fn double_integrator_energy(s0: &Matrix2<f64>, s1: &Matrix2<f64>, t: f64) -> f64 {
     let phi = Matrix2::new(1.0, t, 0.0, 1.0);
     let g = Matrix2::new(t.powi(3) / 3.0, t * t / 2.0, t * t / 2.0, t);
     let gi = sqrtm2(&g).try_inverse().unwrap();
