@@ -18,6 +18,9 @@ pub enum Error {
     /// The conic solver did not produce a usable solution.
     #[error("covariance-steering SDP failed: {0}")]
     Solver(crate::steering::sdp::SolveFailure),
+    /// Robust planning could not meet its tolerance.
+    #[error("robust planning failed: {0}")]
+    Robust(crate::steering::robust::RobustFailure),
     /// An iterative method (differential correction, integrator) did not converge.
     #[error("{what} did not converge: {reason}")]
     Convergence { what: String, reason: String },

@@ -31,6 +31,10 @@ pub struct Scenario {
     pub montecarlo: MonteCarlo,
     #[serde(default)]
     pub monitor: Monitor,
+    /// KL-robust planning; absent: the Gaussian plan (and the same digest as before
+    /// the section existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub robust: Option<Robust>,
 }
 
 /// The three-body system and its units.
@@ -143,6 +147,111 @@ impl Default for Monitor {
             false_alarm: default_false_alarm(),
         }
     }
+}
+
+/// KL-robust planning (SPEC 14; [`crate::steering::robust`]): the planner keeps the
+/// robust keep-out bound at the design gamma at or below a tolerance at a set of nodes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Robust {
+    /// Plan robustly; `false` keeps the section but plans the Gaussian way.
+    #[serde(default = "default_true")]
+    pub enabled: bool,
+    /// The design gamma of the relative-entropy bound: one of `risk.gammas`, so that
+    /// the monitor reports the bound the plan was designed for.
+    pub gamma: f64,
+    /// Tolerance delta on the robust bound (default: `risk.tolerance`), below 1/2.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tolerance: Option<f64>,
+    /// Which risk the bound is on.
+    #[serde(default)]
+    pub constraint: RobustConstraint,
+    /// The interior nodes the constraint applies to.
+    #[serde(default)]
+    pub nodes: RobustNodes,
+    /// Radius, in standard deviations, of the conjunction window (`nodes = "window"`).
+    #[serde(default = "default_window_sigma")]
+    pub window_sigma: f64,
+    /// Outer iterations (SDP solves after the Gaussian one) at most.
+    #[serde(default = "default_max_iterations")]
+    pub max_iterations: usize,
+    /// Converged when the control energy changes by less than this, relatively,
+    /// between iterations (and every constrained node meets the tolerance).
+    #[serde(default = "default_convergence")]
+    pub convergence: f64,
+    /// Keep the independent blocks of the dynamics (the out-of-plane motion of a planar
+    /// orbit apart from the in-plane one): the constraint directions are projected onto
+    /// them, a conservative restriction that keeps the SDP's small cones (about 3x
+    /// faster; on the paper scenario 2 % more control energy than the coupled plan).
+    #[serde(default = "default_true")]
+    pub keep_blocks: bool,
+}
+
+/// The risk a robust constraint bounds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RobustConstraint {
+    /// The tangent half-space of the keep-out ball (the paper's linearization).
+    #[default]
+    Halfspace,
+    /// The keep-out ball itself, through a Gaussian density bound.
+    Ball,
+}
+
+impl RobustConstraint {
+    /// The name in scenario files and plan.json.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            RobustConstraint::Halfspace => "halfspace",
+            RobustConstraint::Ball => "ball",
+        }
+    }
+}
+
+/// The nodes of a robust constraint, interior ones only (the boundary covariances are
+/// given): `"window"` (the conjunction window), `"all"`, or an inclusive range
+/// `[first, last]` of node indices.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum RobustNodes {
+    Named(NodeSet),
+    Range([usize; 2]),
+}
+
+/// The named node sets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum NodeSet {
+    /// The nodes where the Gaussian plan's position uncertainty reaches the keep-out
+    /// ball: Mahalanobis distance from the mean to the ball at most `window_sigma`.
+    Window,
+    /// Every interior node.
+    All,
+}
+
+impl Default for RobustNodes {
+    fn default() -> Self {
+        RobustNodes::Named(NodeSet::Window)
+    }
+}
+
+impl Robust {
+    /// The tolerance delta (the section's, else the scenario's).
+    pub fn delta(&self, risk: &Risk) -> f64 {
+        self.tolerance.unwrap_or(risk.tolerance)
+    }
+}
+
+fn default_window_sigma() -> f64 {
+    8.0
+}
+
+fn default_max_iterations() -> usize {
+    30
+}
+
+fn default_convergence() -> f64 {
+    1e-4
 }
 
 fn default_true() -> bool {
@@ -307,6 +416,65 @@ impl Scenario {
         if !(fa > 0.0 && fa < 0.5) {
             return Err(bad("monitor.false_alarm", fa, "must be in (0, 0.5)"));
         }
+        if let Some(rb) = &self.robust {
+            self.validate_robust(rb)?;
+        }
+        Ok(())
+    }
+
+    fn validate_robust(&self, rb: &Robust) -> Result<()> {
+        positive("robust.gamma", rb.gamma)?;
+        if !self.risk.gammas.contains(&rb.gamma) {
+            return Err(bad(
+                "robust.gamma",
+                rb.gamma,
+                &format!(
+                    "must be one of risk.gammas = {:?} (the monitor reports the bound at those)",
+                    self.risk.gammas
+                ),
+            ));
+        }
+        if let Some(d) = rb.tolerance {
+            finite("robust.tolerance", d)?;
+            if !(d > 0.0 && d < 0.5) {
+                return Err(bad("robust.tolerance", d, "must be in (0, 0.5)"));
+            }
+        } else if self.risk.tolerance >= 0.5 {
+            return Err(bad(
+                "risk.tolerance",
+                self.risk.tolerance,
+                "must be below 0.5 for robust planning (or set robust.tolerance)",
+            ));
+        }
+        positive("robust.window_sigma", rb.window_sigma)?;
+        if rb.max_iterations == 0 || rb.max_iterations > 1000 {
+            return Err(bad(
+                "robust.max_iterations",
+                rb.max_iterations,
+                "must be in 1..=1000",
+            ));
+        }
+        finite("robust.convergence", rb.convergence)?;
+        if !(rb.convergence > 0.0 && rb.convergence < 1.0) {
+            return Err(bad(
+                "robust.convergence",
+                rb.convergence,
+                "must be in (0, 1)",
+            ));
+        }
+        if let RobustNodes::Range([a, b]) = rb.nodes {
+            if a == 0 || a > b || b + 1 >= self.steering.nodes {
+                return Err(bad(
+                    "robust.nodes",
+                    format!("[{a}, {b}]"),
+                    &format!(
+                        "must be [first, last] with 1 <= first <= last <= {} (interior \
+                         nodes: the boundary covariances are given, not planned)",
+                        self.steering.nodes - 2
+                    ),
+                ));
+            }
+        }
         Ok(())
     }
 
@@ -417,6 +585,50 @@ mod tests {
         let text = PAPER.replace("nodes = 150", "nodes = \"many\"");
         let err = Scenario::from_toml(&text, "t").unwrap_err().to_string();
         assert!(err.contains("nodes"), "{err}");
+    }
+
+    #[test]
+    fn robust_section_is_optional_and_validated() {
+        let plain = Scenario::from_toml(PAPER, "p").unwrap();
+        assert_eq!(plain.robust, None);
+        // Absent, it leaves the canonical form (and so the digest) as it was.
+        assert!(!serde_json::to_string(&plain).unwrap().contains("robust"));
+        let with = |body: &str| format!("{PAPER}\n[robust]\n{body}\n");
+        let s = Scenario::from_toml(&with("gamma = 2.0"), "r").unwrap();
+        let rb = s.robust.clone().unwrap();
+        assert!(rb.enabled);
+        assert_eq!(rb.constraint, RobustConstraint::Halfspace);
+        assert_eq!(rb.nodes, RobustNodes::Named(NodeSet::Window));
+        assert_eq!(rb.delta(&s.risk), 0.01);
+        assert_ne!(s.digest(), plain.digest());
+        let s = Scenario::from_toml(
+            &with("gamma = 10.0\ntolerance = 1e-3\nconstraint = \"ball\"\nnodes = [100, 148]"),
+            "r",
+        )
+        .unwrap();
+        let rb = s.robust.unwrap();
+        assert_eq!(rb.constraint, RobustConstraint::Ball);
+        assert_eq!(rb.nodes, RobustNodes::Range([100, 148]));
+        assert_eq!(rb.delta(&s.risk), 1e-3);
+        let s = Scenario::from_toml(&with("gamma = 2.0\nnodes = \"all\""), "r").unwrap();
+        assert_eq!(s.robust.unwrap().nodes, RobustNodes::Named(NodeSet::All));
+        for (body, field) in [
+            ("gamma = 3.0", "robust.gamma"),
+            ("gamma = 2.0\ntolerance = 0.5", "robust.tolerance"),
+            ("gamma = 2.0\nnodes = [10, 149]", "robust.nodes"),
+            ("gamma = 2.0\nnodes = [0, 10]", "robust.nodes"),
+            ("gamma = 2.0\nnodes = [20, 10]", "robust.nodes"),
+            ("gamma = 2.0\nmax_iterations = 0", "robust.max_iterations"),
+            ("gamma = 2.0\nwindow_sigma = -1.0", "robust.window_sigma"),
+            ("gamma = 2.0\nconstraint = \"sphere\"", "constraint"),
+            ("gamma = 2.0\nnodes = \"some\"", "nodes"),
+            ("gamma = 2.0\ndelta = 0.1", "delta"),
+        ] {
+            let err = Scenario::from_toml(&with(body), "r")
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains(field), "{body}: `{err}` does not name {field}");
+        }
     }
 
     #[test]

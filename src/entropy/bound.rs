@@ -74,7 +74,8 @@ pub fn rate_gradient(model: &Cr3bp, mean: &Vec6, cov: &Mat6, sigma_n: f64) -> Ma
         .iter()
         .map(|h| h * (2.0 * (h * prr).trace()) + h * prr * h * 4.0)
         .sum();
-    g / (8.0 * sigma_n * sigma_n)
+    // Symmetric in exact arithmetic; make it so in floating point.
+    (g + g.transpose()) / (16.0 * sigma_n * sigma_n)
 }
 
 /// c = (1 + gamma)/sqrt(2).

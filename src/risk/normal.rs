@@ -75,6 +75,23 @@ pub fn upper_quantile(p: f64) -> f64 {
     z
 }
 
+/// Mills' ratio Q(z) / phi(z) for z >= 0, without forming either factor where they
+/// underflow (z >= 30: the asymptotic series of [`ln_upper_tail`]).
+pub fn mills_ratio(z: f64) -> f64 {
+    if z < 30.0 {
+        upper_tail(z) / pdf(z)
+    } else {
+        let z2 = z * z;
+        let mut term = 1.0;
+        let mut sum = 1.0;
+        for k in 1..=10 {
+            term *= -((2 * k - 1) as f64) / z2;
+            sum += term;
+        }
+        sum / z
+    }
+}
+
 /// The z with ln Q(z) = `ln_p`, for ln p < 0: the quantile of probabilities far below
 /// the smallest f64 (a robust constraint's adjusted level can be e^-1000). Where p is
 /// representable this is [`upper_quantile`]; below, Newton's method on ln Q, whose
@@ -211,6 +228,16 @@ mod tests {
         }
         // Lower side: ln Q(-10) = ln(1 - Q(10)).
         assert!((ln_upper_tail(-10.0) - (-upper_tail(10.0))).abs() < 1e-30);
+    }
+
+    #[test]
+    fn mills_ratio_is_continuous_and_tends_to_one_over_z() {
+        let (a, b) = (mills_ratio(30.0 - 1e-9), mills_ratio(30.0));
+        assert!(((a - b) / b).abs() < 1e-12, "{a} {b}");
+        for z in [1e3, 1e8, 1e15] {
+            assert!((mills_ratio(z) * z - 1.0).abs() < 2.0 / (z * z));
+        }
+        assert!((mills_ratio(0.0) - 0.5 * (2.0 * PI).sqrt()).abs() < 1e-15);
     }
 
     #[test]

@@ -7,6 +7,7 @@ pub mod foh;
 pub mod plan;
 pub mod planner;
 pub mod reference;
+pub mod robust;
 pub mod sdp;
 
 pub use crate::dynamics::orbit::OrbitSummary;

@@ -1,13 +1,77 @@
 //! The planner: scenario -> [`Plan`] (SPEC 3 to 5). It glues the reference (corrected
 //! orbit, node times, means and FOH matrices, [`crate::steering::reference()`]) to the
 //! covariance-steering SDP ([`crate::steering::sdp`]) with the scenario's boundary
-//! covariances P0* and PN*.
+//! covariances P0* and PN*; with a `[robust]` section, [`plan_scenario`] goes on to the
+//! KL-robust plan ([`crate::steering::robust`], SPEC 14).
+
+use serde::Serialize;
 
 use crate::error::Result;
 use crate::scenario::Scenario;
+use crate::steering::robust::{self, RobustReport, RobustSettings};
 use crate::steering::sdp::{self, SdpOptions, SdpSolution};
 use crate::steering::{reference, Reference};
 use crate::steering::{Plan, PlanNode};
+
+/// A scenario's plan with what made it.
+#[derive(Debug, Clone)]
+pub struct Planned {
+    pub plan: Plan,
+    pub reference: Reference,
+    /// The SDP solution the plan is made of (the last accepted one when robust).
+    pub solution: SdpSolution,
+    /// The robust iterations, when the scenario asks for a robust plan.
+    pub robust: Option<RobustReport>,
+}
+
+impl Planned {
+    /// What plan.json holds: the plan, and the robust report beside it.
+    pub fn file(&self) -> PlanFile<'_> {
+        PlanFile {
+            plan: &self.plan,
+            robust: self.robust.as_ref(),
+        }
+    }
+}
+
+/// plan.json: the plan's fields, then `robust` when there is a report (absent, the
+/// file is the plan alone, byte for byte).
+#[derive(Debug, Serialize)]
+pub struct PlanFile<'a> {
+    #[serde(flatten)]
+    pub plan: &'a Plan,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub robust: Option<&'a RobustReport>,
+}
+
+/// Plan a scenario as it asks: the Gaussian plan, or the robust one when its
+/// `[robust]` section is present and enabled.
+pub fn plan_scenario(scenario: &Scenario, options: &SdpOptions) -> Result<Planned> {
+    let (plan, reference, solution) = plan_with(scenario, options)?;
+    let Some(set) = RobustSettings::from_scenario(scenario) else {
+        return Ok(Planned {
+            plan,
+            reference,
+            solution,
+            robust: None,
+        });
+    };
+    let rs = robust::plan_robust(
+        &reference,
+        &scenario.p0(),
+        &scenario.pn(),
+        scenario.keep_out_lu(),
+        solution,
+        &set,
+        options,
+    )?;
+    Ok(Planned {
+        plan: assemble_plan(&reference, &rs.solution),
+        reference,
+        solution: rs.solution,
+        robust: Some(rs.report),
+    })
+}
 
 /// Plan a scenario with the default SDP options.
 pub fn plan(scenario: &Scenario) -> Result<Plan> {

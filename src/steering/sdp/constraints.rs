@@ -14,7 +14,8 @@
 //!   tr(G P) = tr(G~ P~)) and each row is divided by its largest coefficient;
 //! - one nonnegative-cone row per constraint, after all the steering rows; terms at the
 //!   fixed boundary nodes move to the right-hand side;
-//! - a log-determinant is t_1 + t_2 + t_3 <= ln det X with the standard lifting
+//! - a log-determinant is t_1 + t_2 + t_3 <= ln det X with the standard lifting (one
+//!   per node, shared by the rows that name it)
 //!   (Ben-Tal and Nemirovski): [[X, Z], [Z^T, Diag(Z)]] PSD with Z lower triangular and
 //!   t_i <= ln Z_ii, each an exponential cone (t_i, 1, Z_ii) (clarabel's cone
 //!   s_3 >= s_2 e^(s_1 / s_2)). Z and t are new variables after the steering ones;
@@ -179,13 +180,16 @@ pub(super) struct Appended {
 }
 
 /// Rows and cones of the scaled constraints below `m0` existing rows and right of `n0`
-/// existing variables. `fixed(k)` is the scaled P~_k of a boundary node.
+/// existing variables. `fixed(k)` is the scaled P~_k of a boundary node. With
+/// `epigraph`, the last row gets a free variable tau, the last of all variables:
+/// lhs - tau <= rhs.
 pub(super) fn build(
     constraints: &[ScaledConstraint],
     layout: &Layout,
     fixed: &dyn Fn(usize) -> Option<Mat6>,
     m0: usize,
     n0: usize,
+    epigraph: bool,
 ) -> Appended {
     let sqrt2 = std::f64::consts::SQRT_2;
     let mut out = Appended {
@@ -206,6 +210,8 @@ pub(super) fn build(
     // 3 exponential cones each; variables Z (6, lower triangle by columns) and t (3).
     let mut next_row = m0 + n_rows;
     let mut next_var = n0;
+    // One lifting per node, shared by the rows that hold its log-determinant.
+    let mut lifted: Vec<(usize, usize)> = Vec::new();
     for (r, c) in constraints.iter().enumerate() {
         let row = m0 + r;
         let mut rhs = c.rhs;
@@ -236,6 +242,14 @@ pub(super) fn build(
                     rhs += w * ln_det3(&prr);
                 }
                 None => {
+                    if let Some(&(_, base)) = lifted.iter().find(|(node, _)| *node == k) {
+                        for i in 0..3 {
+                            out.entries.push((base + 6 + i, row, -w));
+                        }
+                        b_rows.push(rhs);
+                        continue;
+                    }
+                    lifted.push((k, next_var));
                     let z = |a: usize, b: usize| next_var + tri_lower(a, b);
                     let t = |i: usize| next_var + 6 + i;
                     for i in 0..3 {
@@ -280,6 +294,10 @@ pub(super) fn build(
     }
     out.b = b_rows;
     out.b.extend(b_lift);
+    if epigraph {
+        out.entries.push((next_var, m0 + n_rows - 1, -1.0));
+        next_var += 1;
+    }
     out.new_vars = next_var - n0;
     out
 }

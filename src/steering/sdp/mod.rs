@@ -58,6 +58,7 @@ use crate::error::{Error, Result};
 use crate::linalg::{Mat3, Mat36, Mat6};
 use crate::steering::{FohInterval, PlanStatus, SdpSummary};
 
+pub(crate) use constraints::ln_det3;
 pub use constraints::CovConstraint;
 pub use groups::{coupling_groups, coupling_groups_with, Group};
 pub use scaling::Scaling;
@@ -241,11 +242,42 @@ pub fn solve_constrained(
     solve_full(intervals, p0, pn, constraints, options, options.settings())
 }
 
+/// The steering problem with `constraints`, minimizing the left-hand side of `target`
+/// (linear part and log-determinant) instead of the control energy: how far a
+/// constraint can be pushed given the others. The summary's objective is still the
+/// plan's control energy.
+pub fn minimize_constrained(
+    intervals: &[FohInterval],
+    p0: &Mat6,
+    pn: &Mat6,
+    constraints: &[CovConstraint],
+    target: &CovConstraint,
+    options: &SdpOptions,
+) -> Result<SdpSolution> {
+    let mut all = constraints.to_vec();
+    all.push(target.clone());
+    solve_general(intervals, p0, pn, &all, true, options, options.settings())
+}
+
 fn solve_full(
     intervals: &[FohInterval],
     p0: &Mat6,
     pn: &Mat6,
     constraints: &[CovConstraint],
+    options: &SdpOptions,
+    settings: DefaultSettings<f64>,
+) -> Result<SdpSolution> {
+    solve_general(intervals, p0, pn, constraints, false, options, settings)
+}
+
+/// The solve; with `epigraph`, the last constraint's row gets a free variable tau
+/// (lhs - tau <= rhs) and the objective is tau alone.
+fn solve_general(
+    intervals: &[FohInterval],
+    p0: &Mat6,
+    pn: &Mat6,
+    constraints: &[CovConstraint],
+    epigraph: bool,
     options: &SdpOptions,
     settings: DefaultSettings<f64>,
 ) -> Result<SdpSolution> {
@@ -289,11 +321,17 @@ fn solve_full(
         &fixed,
         conic.a.m,
         conic.a.n,
+        epigraph,
     );
     conic.a = constraints::stack(&conic.a, &appended);
     conic.b.extend_from_slice(appended.b());
     conic.cones.extend_from_slice(appended.cones());
-    conic.c.resize(conic.a.n, 0.0);
+    if epigraph {
+        conic.c = vec![0.0; conic.a.n];
+        conic.c[conic.a.n - 1] = 1.0;
+    } else {
+        conic.c.resize(conic.a.n, 0.0);
+    }
     let t_assembled = Instant::now();
 
     single_threaded_blas();
