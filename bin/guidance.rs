@@ -86,7 +86,7 @@ fn publish_and_serve(
         planned.plan.sdp.iterations,
         plan_seconds
     );
-    science::write_plan_json(&args.out, &planned.plan)?;
+    science::write_plan_json(&args.out, &planned)?;
     common::write_atomic(&args.out.join("plan.bin"), &planned.plan.to_bincode())?;
 
     let sugg = convert::Suggestions {

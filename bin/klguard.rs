@@ -79,7 +79,7 @@ fn main() {
         Cmd::Plan { scenario, out } => {
             let s = common::read_scenario(&scenario)?;
             let planned = science::plan(&s)?;
-            science::write_plan_json(&out, &planned.plan)?;
+            science::write_plan_json(&out, &planned)?;
             common::write_atomic(&out.join("plan.bin"), &planned.plan.to_bincode())?;
             log!(
                 "plan written to {} and plan.bin (SDP status {})",

@@ -9,23 +9,25 @@ use klguard::linalg::Vec3;
 use klguard::montecarlo::{McConfig, McSummary, NodeStats};
 use klguard::report::{FigureData, Report, Snapshot};
 use klguard::scenario::Scenario;
+use klguard::steering::robust::RobustReport;
 use klguard::steering::sdp::SdpOptions;
 use klguard::steering::Plan;
 use klguard::verdict::Verdict;
 
 use super::write_atomic;
 
-/// A plan with the chaser's state at every node.
+/// A plan with the chaser's state at every node (and the robust iterations, if any).
 pub struct Planned {
     pub plan: Plan,
     pub chaser: Vec<[f64; 6]>,
+    pub robust: Option<RobustReport>,
 }
 
-/// Plan the run (SPEC 3 to 5): corrected orbit, FOH, covariance-steering SDP, and
-/// the chaser's state at each node.
+/// Plan the run (SPEC 3 to 5, and 14 with a `[robust]` section): corrected orbit,
+/// FOH, covariance-steering SDP, and the chaser's state at each node.
 pub fn plan(s: &Scenario) -> Result<Planned> {
-    let (plan, reference, _) = klguard::steering::planner::plan_with(s, &SdpOptions::default())
-        .map_err(|e| match e {
+    let planned = klguard::steering::planner::plan_scenario(s, &SdpOptions::default()).map_err(
+        |e| match e {
             // The solver cannot say which input made the problem unsolvable; the
             // targets are what a user sets and can relax, so name them.
             klguard::error::Error::Solver { .. } => anyhow::Error::new(e).context(format!(
@@ -37,13 +39,31 @@ pub fn plan(s: &Scenario) -> Result<Planned> {
                 s.noise.sigma_km_s32
             )),
             other => other.into(),
-        })?;
-    let chaser = reference
+        },
+    )?;
+    if let Some(r) = &planned.robust {
+        crate::log!(
+            "robust plan: {} iteration(s), {}; control energy {:.3} x the Gaussian plan's; \
+             robust bound at gamma = {} at most {:e} over {} node(s)",
+            r.iterations.len() - 1,
+            r.stop.summary(),
+            r.energy / r.gaussian_energy,
+            r.gamma,
+            r.tolerance,
+            r.nodes.len()
+        );
+    }
+    let chaser = planned
+        .reference
         .chaser
         .iter()
         .map(|c| std::array::from_fn(|i| c[i]))
         .collect();
-    Ok(Planned { plan, chaser })
+    Ok(Planned {
+        plan: planned.plan,
+        chaser,
+        robust: planned.robust,
+    })
 }
 
 /// Monte Carlo settings.
@@ -151,7 +171,11 @@ pub fn redraw(dir: &Path) -> Result<()> {
     Ok(())
 }
 
-/// DIR/plan.json.
-pub fn write_plan_json(dir: &Path, plan: &Plan) -> Result<()> {
-    write_atomic(&dir.join("plan.json"), &serde_json::to_vec_pretty(plan)?)
+/// DIR/plan.json: the plan, and the robust iterations beside it when there are.
+pub fn write_plan_json(dir: &Path, planned: &Planned) -> Result<()> {
+    let file = klguard::steering::planner::PlanFile {
+        plan: &planned.plan,
+        robust: planned.robust.as_ref(),
+    };
+    write_atomic(&dir.join("plan.json"), &serde_json::to_vec_pretty(&file)?)
 }

@@ -24,16 +24,6 @@ pub struct Planned {
     pub robust: Option<RobustReport>,
 }
 
-impl Planned {
-    /// What plan.json holds: the plan, and the robust report beside it.
-    pub fn file(&self) -> PlanFile<'_> {
-        PlanFile {
-            plan: &self.plan,
-            robust: self.robust.as_ref(),
-        }
-    }
-}
-
 /// plan.json: the plan's fields, then `robust` when there is a report (absent, the
 /// file is the plan alone, byte for byte).
 #[derive(Debug, Serialize)]
@@ -217,6 +207,15 @@ mod tests {
         }
         // The gain is not symmetric, so row-major is distinguishable from column-major.
         assert_ne!(node.gain[(0, 1)], node.gain[(1, 0)]);
+        // plan.json without a robust report is the plan alone, byte for byte.
+        let file = PlanFile {
+            plan: &plan,
+            robust: None,
+        };
+        assert_eq!(
+            serde_json::to_vec_pretty(&file).unwrap(),
+            serde_json::to_vec_pretty(&plan).unwrap()
+        );
         // JSON and bincode round trips.
         let back: Plan = serde_json::from_value(v).unwrap();
         assert_eq!(back, plan);

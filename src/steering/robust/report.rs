@@ -50,6 +50,22 @@ pub enum StopReason {
     },
 }
 
+impl StopReason {
+    /// A few words for a log line.
+    pub fn summary(&self) -> String {
+        match self {
+            StopReason::Converged { energy_change, .. } => {
+                format!("converged (energy change {energy_change:.1e})")
+            }
+            StopReason::IterationLimit {
+                iterations,
+                accepted,
+                ..
+            } => format!("iteration limit {iterations} (iteration {accepted} accepted)"),
+        }
+    }
+}
+
 /// The accepted plan at one node.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct NodeBound {
