@@ -145,8 +145,8 @@ pub struct Planned {
 /// FOH, covariance-steering SDP, and the chaser's state at each node.
 pub fn plan(s: &klguard::scenario::Scenario) -> anyhow::Result<Planned> {
     use klguard::steering::sdp::SdpOptions;
-    let planned = klguard::steering::planner::plan_scenario(s, &SdpOptions::default())
-        .map_err(|e| match e {
+    let planned = klguard::steering::planner::plan_scenario(s, &SdpOptions::default()).map_err(
+        |e| match e {
             // The solver cannot say which input made the problem unsolvable; the
             // targets are what a user sets and can relax, so name them.
             klguard::error::Error::Solver { .. } => anyhow::Error::new(e).context(format!(
@@ -158,7 +158,8 @@ pub fn plan(s: &klguard::scenario::Scenario) -> anyhow::Result<Planned> {
                 s.noise.sigma_km_s32
             )),
             other => other.into(),
-        })?;
+        },
+    )?;
     if let Some(r) = &planned.robust {
         log!(
             "robust plan: {} iteration(s), {}; control energy {:.3} x the Gaussian plan's; \

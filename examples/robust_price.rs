@@ -246,7 +246,10 @@ fn figure(rows: &[Row], path: &Path) -> Result<(), Box<dyn std::error::Error>> {
                     chart.draw_series(pts.iter().map(|&p| Circle::new(p, 3, colour.filled())))?;
                 } else {
                     chart.draw_series(DashedLineSeries::new(pts.clone(), 6, 4, style))?;
-                    chart.draw_series(pts.iter().map(|&p| Cross::new(p, 4, colour.stroke_width(2))))?;
+                    chart.draw_series(
+                        pts.iter()
+                            .map(|&p| Cross::new(p, 4, colour.stroke_width(2))),
+                    )?;
                 }
             }
         }

@@ -781,14 +781,17 @@ mod tests {
             .nodes
             .iter()
             .map(|nd| {
-                m.evaluate(&NodeStats {
-                    k: nd.k,
-                    count: 4000,
-                    mean: nd.mean,
-                    cov: nd.cov,
-                    violations_ball: 0,
-                    violations_halfspace: 0,
-                })
+                m.evaluate(
+                    &NodeStats {
+                        k: nd.k,
+                        count: 4000,
+                        mean: nd.mean,
+                        cov: nd.cov,
+                        violations_ball: 0,
+                        violations_halfspace: 0,
+                    },
+                    None,
+                )
                 .unwrap()
             })
             .collect()
@@ -862,6 +865,91 @@ mod tests {
             })
             .unwrap();
         assert!(rep.nodes.contains(&closest));
+    }
+
+    /// The truth side of the robust plan, in process: the nonlinear Monte Carlo under
+    /// the plan's feedback, each constrained node's particle cloud handed to the
+    /// monitor with its linearized twin (the k-NN estimate of the non-Gaussian part).
+    /// The truth estimate of the relative entropy (surrogate + non-Gaussian part) must
+    /// lie inside the ball the plan was designed against (R_k at the design gamma), to
+    /// three of its standard errors, and the particles' keep-out fraction must sit
+    /// below the tolerance (its Wilson interval's lower end at most delta).
+    #[test]
+    fn truth_estimate_and_particles_stay_inside_the_design_ball() {
+        use crate::montecarlo::engine::{run, McConfig};
+        use crate::montecarlo::{Cloud, Dynamics};
+        use crate::verdict::NodeCloud;
+
+        let s = scenario(&[]);
+        let p = plan_scenario(&s, &SdpOptions::default()).unwrap();
+        let rep = p.robust.as_ref().unwrap();
+        let chaser: Vec<Vec3> = p
+            .reference
+            .chaser
+            .iter()
+            .map(|c| Vec3::new(c[0], c[1], c[2]))
+            .collect();
+        let m = Monitor::new(&p.plan, &s, &chaser).unwrap();
+        let mut cfg = McConfig::new(s.montecarlo.particles, s.montecarlo.seed);
+        cfg.substeps = s.montecarlo.substeps;
+        cfg.snapshot_nodes.clear();
+        cfg.cloud_cap = s.monitor.knn_cloud(s.montecarlo.particles);
+        let mut lin = cfg.clone();
+        lin.dynamics = Dynamics::Linearized;
+        let n = p.plan.nodes.len();
+        let mut twins: Vec<Option<Cloud>> = vec![None; n];
+        run(
+            &p.plan,
+            &chaser,
+            s.keep_out_lu(),
+            &lin,
+            |node| twins[node.stats.k] = node.cloud,
+            |_, _| {},
+        )
+        .unwrap();
+        let mut verdicts: Vec<Option<Verdict>> = vec![None; n];
+        run(
+            &p.plan,
+            &chaser,
+            s.keep_out_lu(),
+            &cfg,
+            |node| {
+                let k = node.stats.k;
+                if rep.nodes.binary_search(&k).is_err() {
+                    return;
+                }
+                let (cloud, twin) = (node.cloud.unwrap(), twins[k].as_ref().unwrap());
+                assert_eq!(
+                    cloud.index, twin.index,
+                    "node {k}: the twin pairs particle by particle"
+                );
+                let nc = NodeCloud {
+                    states: &cloud.states,
+                    twin: Some(&twin.states),
+                };
+                verdicts[k] = Some(m.evaluate(&node.stats, Some(nc)).unwrap());
+            },
+            |_, _| {},
+        )
+        .unwrap();
+        let g = gamma_index(&s);
+        for &k in &rep.nodes {
+            let v = verdicts[k].as_ref().unwrap();
+            let r = v.kld_bound[g];
+            assert!((r - rep.final_nodes[k].r).abs() <= 1e-12 * r, "node {k}: R");
+            let truth = v.kld_truth_estimate.unwrap();
+            let se = v.kld_truth_estimate_se.unwrap();
+            assert!(
+                truth <= r + 3.0 * se,
+                "node {k}: truth estimate {truth:e} (se {se:e}) above R = {r:e}"
+            );
+            assert!(v.risk_bound_halfspace[g] <= rep.tolerance);
+            assert!(
+                v.risk_empirical_ci[0] <= rep.tolerance,
+                "node {k}: empirical {:e}",
+                v.risk_empirical
+            );
+        }
     }
 
     #[test]

@@ -1,82 +1,30 @@
 //! KL-robust planning through the three processes: `klguard run` on
 //! `scenarios/paper-robust.toml` (the paper scenario with a `[robust]` section). The
 //! monitor, which knows nothing of robust planning, must find the robust keep-out
-//! bound at the design gamma at or below the tolerance at every constrained node, and
-//! the Monte Carlo's empirical keep-out risk below that bound.
+//! bound at the design gamma at or below the tolerance at every constrained node, the
+//! truth estimate of the relative entropy (surrogate + non-Gaussian part) inside the
+//! ball of radius R the plan was designed for, and the Monte Carlo's empirical
+//! keep-out risk below the bound.
 
-use std::path::Path;
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-use serde_json::Value;
-
-const LAUNCHER: &str = env!("CARGO_BIN_EXE_klguard");
-
-fn read_json(p: &Path) -> Value {
-    let text = std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
-    serde_json::from_str(&text).unwrap()
-}
-
-fn f(v: &Value) -> f64 {
-    v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"))
-}
-
-/// Run the launcher, killing it (and failing) after `limit`; returns its stderr.
-fn launch(args: &[&str], limit: Duration) -> String {
-    let mut child = Command::new(LAUNCHER)
-        .args(args)
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut stderr = child.stderr.take().unwrap();
-    let log = std::thread::spawn(move || {
-        let mut s = String::new();
-        std::io::Read::read_to_string(&mut stderr, &mut s).unwrap();
-        s
-    });
-    let deadline = Instant::now() + limit;
-    let status = loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            break s;
-        }
-        if Instant::now() >= deadline {
-            let _ = child.kill();
-            let _ = child.wait();
-            panic!("klguard {args:?} did not finish within {limit:?}");
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    };
-    let log = log.join().unwrap();
-    assert!(status.success(), "klguard {args:?} failed:\n{log}");
-    log
-}
+use crate::harness::Harness;
+use crate::support::*;
 
 #[test]
 fn robust_plan_meets_its_tolerance_in_the_monitors_report() {
-    let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/paper-robust.toml");
+    let scenario = repo().join("scenarios/paper-robust.toml");
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("out");
-    let nanos = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .unwrap()
-        .subsec_nanos();
-    let run_id = format!("t-robust-{}-{nanos}", std::process::id());
+    let run = unique_run("robust");
     // Generous: the robust plan takes a few seconds on an idle machine, several times
     // that on a loaded one.
-    let log = launch(
-        &[
-            "run",
-            "--scenario",
-            scenario.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--run-id",
-            &run_id,
-        ],
-        Duration::from_secs(300),
-    );
+    let mut h = Harness::new(Duration::from_secs(300));
+    let l = launch(&mut h, Some(&scenario), &run, &out, &[]);
+    let st = h.wait_exit(l, Duration::from_secs(290));
+    let log = h.log(l);
+    assert!(st.success(), "klguard run failed:\n{}", h.logs());
+    assert_no_panic(&log);
     assert!(log.contains("klguard-guidance: robust plan:"), "{log}");
 
     let plan = read_json(&out.join("plan.json"));
@@ -140,6 +88,20 @@ fn robust_plan_meets_its_tolerance_in_the_monitors_report() {
         assert!(
             low <= delta,
             "node {k}: empirical interval starts at {low:e}"
+        );
+        // The truth estimate of the relative entropy lies within the radius the plan
+        // was designed for (the bound at the design gamma), allowing three of its
+        // standard errors (a sampling statistic of 4000 particles).
+        let r = f(&n["kld_bound"][g]);
+        let truth = f(&n["kld_truth_estimate"]);
+        let se = f(&n["kld_truth_estimate_se"]);
+        assert!(
+            truth <= r + 3.0 * se,
+            "node {k}: truth estimate {truth:e} (se {se:e}) above the bound {r:e}"
+        );
+        assert!(
+            (f(&robust["final_nodes"][k]["r"]) - r).abs() <= 1e-9 * r.max(1e-300),
+            "node {k}: the plan's R and the monitor's differ"
         );
         let flags: Vec<&str> = n["flags"]
             .as_array()

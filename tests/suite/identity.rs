@@ -6,14 +6,14 @@
 //! launch's token, a producer that sent nothing, forged FAILED and RUN_OVER events)
 //! neither end nor fail the run; the refused messages are counted in the report.
 
-#[path = "common/faults.rs"]
-mod faults;
-
 use std::time::{Duration, Instant};
 
-use faults::*;
 use klguard_ipc::messages::{control_kind, role_code, Control, EndOfStream};
 use klguard_ipc::{Endpoint, Event, Role, RunId};
+
+use crate::harness::{Harness, P};
+use crate::peer::{receive_plan, stats_like_plan, Probe};
+use crate::support::*;
 
 /// Status of a process refused because the run id is in use (ipc/README.md).
 const EXIT_IN_USE: i32 = 6;
@@ -26,8 +26,8 @@ fn a_second_run_with_an_id_in_use_is_refused_and_the_first_is_unaffected() {
     let dirs = [tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap()];
     let s = scenario();
     let s = s.to_str().unwrap();
-    let mut g = Guard::new(Duration::from_secs(60));
-    let ids: Vec<usize> = dirs
+    let mut g = Harness::new(Duration::from_secs(60));
+    let ids: Vec<P> = dirs
         .iter()
         .enumerate()
         .map(|(i, d)| {
@@ -41,14 +41,14 @@ fn a_second_run_with_an_id_in_use_is_refused_and_the_first_is_unaffected() {
         })
         .collect();
     g.wait_all(Duration::from_secs(50));
-    let codes: Vec<Option<i32>> = ids.iter().map(|&i| g.p(i).code()).collect();
+    let codes: Vec<Option<i32>> = ids.iter().map(|&i| g.code(i)).collect();
     let winner = codes.iter().position(|c| *c == Some(0));
     let Some(w) = winner else {
         panic!("no launcher succeeded: {codes:?}\n{}", g.logs())
     };
     let l = 1 - w;
     assert_eq!(codes[l], Some(EXIT_IN_USE), "{}", g.logs());
-    let loser = g.p(ids[l]).log();
+    let loser = g.log(ids[l]);
     assert!(
         loser.contains(&format!("run id {run} is in use")),
         "the refusal does not say so:\n{loser}"
@@ -76,15 +76,15 @@ fn a_second_process_of_a_role_is_refused() {
     let (d, o) = (dir.path().to_str().unwrap(), other.path().to_str().unwrap());
     let s = scenario();
     let s = s.to_str().unwrap();
-    let mut g = Guard::new(Duration::from_secs(60));
+    let mut g = Harness::new(Duration::from_secs(60));
     let m = g.spawn(
         "monitor",
         MONITOR,
         &["--run-id", &run, "--scenario", s, "--out", d],
     );
-    let probe = Endpoint::new(&RunId::new(&run).unwrap(), Role::Launcher).unwrap();
+    let probe = Probe::new(&run);
     g.wait_until("the first monitor", Duration::from_secs(10), |_| {
-        probe.peer_state(Role::Monitor).unwrap().alive == 1
+        probe.alive(Role::Monitor)
     });
     let m2 = g.spawn(
         "monitor2",
@@ -92,10 +92,10 @@ fn a_second_process_of_a_role_is_refused() {
         &["--run-id", &run, "--scenario", s, "--out", o],
     );
     let t0 = Instant::now();
-    let st = g.wait_for(m2, Duration::from_secs(10)).expect("refused");
+    let st = g.wait_exit(m2, Duration::from_secs(10));
     assert_eq!(st.code(), Some(EXIT_IN_USE), "{}", g.logs());
     assert!(t0.elapsed() < Duration::from_secs(5), "not at once");
-    let log = g.p(m2).log();
+    let log = g.log(m2);
     assert!(
         log.contains("is in use") && log.contains(&format!("klguard/{run}/monitor")),
         "{log}"
@@ -108,7 +108,7 @@ fn a_second_process_of_a_role_is_refused() {
     let t = g.spawn("truth", TRUTH, &["--run-id", &run]);
     g.wait_all(Duration::from_secs(40));
     for i in [m, gd, t] {
-        assert_eq!(g.p(i).code(), Some(0), "{}", g.logs());
+        assert_eq!(g.code(i), Some(0), "{}", g.logs());
     }
     assert_eq!(
         read_json(&dir.path().join("report.json"))["summary"]["complete"],
@@ -129,7 +129,7 @@ fn stray_messages_and_events_neither_end_nor_fail_the_run() {
     let d = dir.path().to_str().unwrap();
     let s = scenario();
     let s = s.to_str().unwrap();
-    let mut g = Guard::new(Duration::from_secs(90));
+    let mut g = Harness::new(Duration::from_secs(90));
     let m = g.spawn(
         "monitor",
         MONITOR,
@@ -181,15 +181,19 @@ fn stray_messages_and_events_neither_end_nor_fail_the_run() {
     eos.run_token = token;
     end.send_copy(eos).unwrap();
     events.notify(Event::EndOfStream).unwrap();
-    // Nothing ended: all three are still at work a liveness period later.
-    std::thread::sleep(Duration::from_millis(600));
+    // Nothing ended: all three are still at work a liveness period later (the wait
+    // reaps whoever exits meanwhile).
+    let later = Instant::now() + Duration::from_millis(600);
+    g.wait_until("a liveness period", Duration::from_secs(1), |_| {
+        Instant::now() >= later
+    });
     for p in [m, gd, t] {
-        assert_eq!(g.p(p).code(), None, "{} ended\n{}", g.p(p).name, g.logs());
+        assert_eq!(g.status(p), None, "{} ended\n{}", g.name(p), g.logs());
     }
     g.wait_all(Duration::from_secs(80));
     for p in [m, gd, t] {
-        assert_eq!(g.p(p).code(), Some(0), "{}", g.logs());
-        assert_no_panic(&g.p(p).log());
+        assert_eq!(g.code(p), Some(0), "{}", g.logs());
+        assert_no_panic(&g.log(p));
     }
     let report = read_json(&dir.path().join("report.json"));
     assert_eq!(report["summary"]["complete"], true);
@@ -210,9 +214,9 @@ fn stray_messages_and_events_neither_end_nor_fail_the_run() {
     want.sort();
     assert_eq!(got, want, "{rejected:?}");
     assert!(
-        g.p(gd).log().contains("control message refused"),
+        g.log(gd).contains("control message refused"),
         "{}",
-        g.p(gd).log()
+        g.log(gd)
     );
 }
 
@@ -227,7 +231,7 @@ fn a_stopped_truth_of_an_earlier_launch_cannot_join_a_new_one() {
     let d = first.path().to_str().unwrap();
     let s = scenario();
     let s = s.to_str().unwrap();
-    let mut g = Guard::new(Duration::from_secs(90));
+    let mut g = Harness::new(Duration::from_secs(90));
     let m = g.spawn(
         "monitor",
         MONITOR,
@@ -248,24 +252,14 @@ fn a_stopped_truth_of_an_earlier_launch_cannot_join_a_new_one() {
         ],
     );
     let t = g.spawn("truth", TRUTH, &["--run-id", &run]);
-    let probe = Endpoint::new(&RunId::new(&run).unwrap(), Role::Launcher).unwrap();
-    let stats = probe.stats_subscriber().unwrap();
-    g.wait_until("the first statistics", Duration::from_secs(30), |_| {
-        stats.receive().unwrap().is_some()
-    });
-    let stop = std::process::Command::new("kill")
-        .args(["-STOP", &g.p(t).pid().to_string()])
-        .status()
-        .unwrap();
-    assert!(stop.success());
+    // The monitor's first verdict: statistics are flowing.
+    wait_rows(&mut g, m, 1, Duration::from_secs(30));
+    g.signal(t, libc::SIGSTOP);
     // The earlier launch's guidance and monitor are gone; only the stopped truth holds
     // the id.
-    g.kill9(gd);
-    g.kill9(m);
-    g.wait_for(gd, Duration::from_secs(5))
-        .expect("guidance killed");
-    g.wait_for(m, Duration::from_secs(5))
-        .expect("monitor killed");
+    g.kill_together(&[gd, m]);
+    g.wait_exit(gd, Duration::from_secs(5));
+    g.wait_exit(m, Duration::from_secs(5));
     let out = second.path().join("out");
     let l = g.spawn(
         "launcher",
@@ -281,14 +275,12 @@ fn a_stopped_truth_of_an_earlier_launch_cannot_join_a_new_one() {
         ],
     );
     let t0 = Instant::now();
-    let st = g
-        .wait_for(l, Duration::from_secs(30))
-        .expect("launcher exit");
+    let st = g.wait_exit(l, Duration::from_secs(30));
     assert_eq!(st.code(), Some(EXIT_IN_USE), "{}", g.logs());
     assert!(t0.elapsed() < Duration::from_secs(15), "{:?}", t0.elapsed());
-    let log = g.p(l).log();
+    let log = g.log(l);
     assert!(
-        log.contains("is in use") && log.contains(&format!("pid {}", g.p(t).pid())),
+        log.contains("is in use") && log.contains(&format!("pid {}", g.pid(t))),
         "the refusal does not name the stopped process:\n{log}"
     );
     assert!(
