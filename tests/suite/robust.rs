@@ -122,3 +122,61 @@ fn robust_plan_meets_its_tolerance_in_the_monitors_report() {
     // The constraint binds: the plan spends its tolerance, not more.
     assert!(largest > 0.99 * delta, "largest bound {largest:e}");
 }
+
+/// A robust tolerance no steering can reach (1e-30 at gamma = 10: eps_max is below
+/// e^-3000 once R reaches 0.1) ends `klguard plan` and `klguard run` with exit 1 and a
+/// message that names the first node that cannot meet it and the smallest robust bound
+/// reachable there, not a solver status alone; nothing is written.
+#[test]
+fn an_unreachable_tolerance_names_the_node_and_the_smallest_bound() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(repo().join("scenarios/paper-robust.toml"))
+        .unwrap()
+        .replace("gamma = 10.0\n", "gamma = 10.0\ntolerance = 1e-30\n");
+    let path = dir.path().join("unreachable.toml");
+    std::fs::write(&path, text).unwrap();
+    let p = path.to_str().unwrap();
+    for cmd in ["plan", "run"] {
+        let out = dir.path().join(format!("out-{cmd}"));
+        let run = unique_run("robust-bad");
+        let mut args = vec![cmd, "--scenario", p, "--out", out.to_str().unwrap()];
+        if cmd == "run" {
+            args.extend(["--run-id", &run, "--particles", "500", "--timeout", "120"]);
+        }
+        // Generous: the diagnosis solves a few SDPs; a loaded machine is slow.
+        let mut h = Harness::new(Duration::from_secs(200));
+        let l = h.run(
+            &format!("klguard {cmd}"),
+            LAUNCHER,
+            &args,
+            Duration::from_secs(180),
+        );
+        let log = h.log(l);
+        assert_eq!(h.code(l), Some(EXIT_FAILURE), "`klguard {cmd}`\n{log}");
+        assert_no_panic(&log);
+        let line = log
+            .lines()
+            .find(|l| l.contains("cannot meet the robust tolerance 1e-30"))
+            .unwrap_or_else(|| panic!("`klguard {cmd}`: no diagnosis\n{log}"));
+        // "node K (t = ... TU) cannot meet ...: the smallest robust bound reachable
+        // there is B (...)", with K an interior node and 1e-30 < B < 1.
+        let k: usize = line
+            .split("node ")
+            .nth(1)
+            .and_then(|s| s.split_whitespace().next())
+            .and_then(|s| s.parse().ok())
+            .unwrap_or_else(|| panic!("no node in `{line}`"));
+        assert!(k > 0 && k < 149, "{line}");
+        let best: f64 = line
+            .split("reachable there is ")
+            .nth(1)
+            .and_then(|s| s.split_whitespace().next())
+            .and_then(|s| s.parse().ok())
+            .unwrap_or_else(|| panic!("no bound in `{line}`"));
+        assert!(best > 1e-30 && best < 1.0, "{line}");
+        assert!(
+            !out.join("plan.json").exists(),
+            "`klguard {cmd}` wrote a plan"
+        );
+    }
+}
