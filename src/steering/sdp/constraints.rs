@@ -442,8 +442,14 @@ mod tests {
         let a = Vec6::new(1.0, 0.0, 0.0, 0.0, 0.0, 0.0);
         let cap = 0.5 * free.p[mid][(0, 0)];
         let con = CovConstraint::variance_cap(mid, &a, cap);
-        let sol =
-            solve_constrained(&ivs, &p0, &pn, &[con.clone()], &SdpOptions::default()).unwrap();
+        let sol = solve_constrained(
+            &ivs,
+            &p0,
+            &pn,
+            std::slice::from_ref(&con),
+            &SdpOptions::default(),
+        )
+        .unwrap();
         let got = sol.p[mid][(0, 0)];
         // Met to the solver's feasibility tolerance (1e-8 on the scaled rows).
         assert!(
@@ -503,8 +509,14 @@ mod tests {
                 log_det: Some((mid, 1.0)),
                 rhs: -l,
             };
-            let sol =
-                solve_constrained(&ivs, &p0, &pn, &[con.clone()], &SdpOptions::default()).unwrap();
+            let sol = solve_constrained(
+                &ivs,
+                &p0,
+                &pn,
+                std::slice::from_ref(&con),
+                &SdpOptions::default(),
+            )
+            .unwrap();
             let got = ln_det3(&prr(&sol.p[mid]));
             assert!((got - l).abs() < 1e-6, "ln det {got} vs floor {l}");
             assert!(ln_det3(&prr(&free.p[mid])) < l - 0.5);
@@ -533,10 +545,16 @@ mod tests {
         let free = solve(&ivs, &p0, &pn, &SdpOptions::default()).unwrap();
         let cap = 0.3 * (a.transpose() * free.p[12] * a)[0];
         let con = CovConstraint::variance_cap(12, &a, cap);
-        let g = coupling_groups_with(&ivs, &p0, &pn, &couplings(&[con.clone()]));
+        let g = coupling_groups_with(&ivs, &p0, &pn, &couplings(std::slice::from_ref(&con)));
         assert_eq!(g, vec![Group::all()]);
-        let split =
-            solve_constrained(&ivs, &p0, &pn, &[con.clone()], &SdpOptions::default()).unwrap();
+        let split = solve_constrained(
+            &ivs,
+            &p0,
+            &pn,
+            std::slice::from_ref(&con),
+            &SdpOptions::default(),
+        )
+        .unwrap();
         let full = solve_constrained(
             &ivs,
             &p0,
