@@ -165,6 +165,7 @@ pub fn plan_from_messages(h: &msg::PlanHeader, nodes: &[msg::PlanNode]) -> (Plan
             relaxation_gap: h.sdp_relaxation_gap,
             recursion_consistency: h.sdp_recursion_consistency,
             solve_seconds: h.sdp_solve_seconds,
+            p_sensitivity: None,
         },
         nodes: nodes
             .iter()
@@ -176,6 +177,7 @@ pub fn plan_from_messages(h: &msg::PlanHeader, nodes: &[msg::PlanNode]) -> (Plan
                 gain: rowmajor::from_slice::<3, 6>(&m.gain).expect("18 numbers"),
             })
             .collect(),
+        chaser: nodes.iter().map(|m| Vec6::from(m.chaser)).collect(),
     };
     let chaser = nodes.iter().map(|m| m.chaser).collect();
     (plan, chaser)
@@ -261,11 +263,12 @@ pub fn verdict_to_message(run: &RunIdentity, v: &Verdict) -> msg::Verdict {
 }
 
 /// A refused message as the report lists it.
-pub fn rejection(e: &ContractError) -> klguard::report::Rejection {
+pub fn rejection(r: &crate::assemble::Rejection) -> klguard::report::Rejection {
     klguard::report::Rejection {
-        k: e.k,
-        field: e.field.clone(),
-        reason: e.reason.clone(),
+        message: r.message.name().to_string(),
+        k: r.error.k,
+        field: r.error.field.clone(),
+        reason: r.error.reason.clone(),
     }
 }
 
@@ -296,6 +299,24 @@ mod tests {
         }
     }
 
+    /// The contract's limits are the library's (each side states them for itself:
+    /// the contract has no library without this feature).
+    #[test]
+    fn the_limits_of_both_sides_agree() {
+        use crate::validate;
+        use klguard::scenario as sc;
+        assert_eq!(validate::MAX_NODES, sc::MAX_NODES as u64);
+        assert_eq!(validate::MAX_PARTICLES, sc::MAX_PARTICLES as u64);
+        assert_eq!(validate::MIN_COUNT, sc::MIN_PARTICLES as u64);
+        assert_eq!(validate::MAX_SUBSTEPS, sc::MAX_SUBSTEPS as u64);
+        assert_eq!(msg::MAX_GAMMAS, sc::MAX_GAMMAS);
+        assert_eq!(msg::MAX_SNAPSHOTS, sc::MAX_SNAPSHOT_NODES);
+        assert_eq!(
+            validate::MAX_POSITION_LU,
+            klguard::report::figdata::MAX_POSITION_LU
+        );
+    }
+
     fn plan(n: usize) -> Plan {
         let s = Scenario::from_toml(PAPER, "paper").unwrap();
         Plan {
@@ -317,6 +338,7 @@ mod tests {
                 relaxation_gap: 1e-9,
                 recursion_consistency: 6e-10,
                 solve_seconds: 0.4,
+                p_sensitivity: None,
             },
             nodes: (0..n)
                 .map(|k| PlanNode {
@@ -330,6 +352,7 @@ mod tests {
                     gain: Mat36::from_fn(|i, j| (10 * i + j) as f64 + k as f64 / 100.0),
                 })
                 .collect(),
+            chaser: (0..n).map(|k| Vec6::repeat(k as f64)).collect(),
         }
     }
 

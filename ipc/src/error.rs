@@ -79,6 +79,21 @@ pub enum IpcError {
         service: String,
         cause: EventOpenOrCreateError,
     },
+    /// The service exists with settings other than the contract's (created by a
+    /// program that does not follow it): which, with the values found.
+    #[error("open service {service}: {found} ({cause:?})")]
+    IncompatiblePublishSubscribe {
+        service: String,
+        found: crate::settings::Found,
+        cause: PublishSubscribeOpenOrCreateError,
+    },
+    /// The event service exists with settings other than the contract's.
+    #[error("open service {service}: {found} ({cause:?})")]
+    IncompatibleEvent {
+        service: String,
+        found: crate::settings::Found,
+        cause: EventOpenOrCreateError,
+    },
     #[error("create service {service}: {cause:?}")]
     EventCreate {
         service: String,
@@ -113,6 +128,14 @@ pub enum IpcError {
     Loan { service: String, cause: LoanError },
     #[error("send on {service}: {cause:?}")]
     Send { service: String, cause: SendError },
+    #[error("send on {service}: reached {reached} of {wanted} subscribers")]
+    Undelivered {
+        service: String,
+        reached: usize,
+        wanted: usize,
+    },
+    #[error("no publisher opened on {service}")]
+    NotOpen { service: String },
     #[error("receive on {service}: {cause:?}")]
     Receive {
         service: String,

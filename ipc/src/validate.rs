@@ -9,6 +9,7 @@ use crate::messages::{
     control_kind, role_code, Control, EndOfStream, NodeStats, PlanHeader, PlanNode, SnapshotHeader,
     SnapshotPoint, EOS_ABORTED, MAX_GAMMAS, MAX_SNAPSHOTS,
 };
+use crate::messages::{CloudHeader, CloudPoint, MAX_CLOUD_POINTS};
 use crate::runid::{run_id_lossy, RunId, RunIdentity, RunToken};
 
 /// Relative asymmetry tolerated in a covariance: |P_ij - P_ji| <= SYM_TOL sqrt(P_ii P_jj).
@@ -19,6 +20,17 @@ pub const MIN_COUNT: u64 = 7;
 
 /// Most nodes a plan may have (the scenario's own limit).
 pub const MAX_NODES: u64 = 100_000;
+
+/// Most particles of a producer's stream, and the most a plan may suggest (the
+/// scenario's own limit).
+pub const MAX_PARTICLES: u64 = 1_000_000_000;
+
+/// Most integration steps per interval a plan may suggest (the scenario's limit).
+pub const MAX_SUBSTEPS: u64 = 10_000;
+
+/// Largest |coordinate| of a snapshot point, LU (a thousand Earth–Moon distances:
+/// nothing of a cislunar run is there, and the figures' arithmetic stays finite).
+pub const MAX_POSITION_LU: f64 = 1e3;
 
 fn err(k: Option<u64>, field: impl Into<String>, reason: impl Into<String>) -> ContractError {
     ContractError::new(k, field, reason)
@@ -191,15 +203,19 @@ pub fn check_header(
     if !(h.r0.is_finite() && h.r0 >= 0.0) {
         return Err(err(None, "r0", format!("{} must be finite and >= 0", h.r0)));
     }
-    if h.particles < 2 {
+    if !(MIN_COUNT..=MAX_PARTICLES).contains(&h.particles) {
         return Err(err(
             None,
             "particles",
-            format!("{} must be >= 2", h.particles),
+            format!("{} must be in {MIN_COUNT}..={MAX_PARTICLES}", h.particles),
         ));
     }
-    if h.substeps < 1 {
-        return Err(err(None, "substeps", "0 must be >= 1"));
+    if !(1..=MAX_SUBSTEPS).contains(&h.substeps) {
+        return Err(err(
+            None,
+            "substeps",
+            format!("{} must be in 1..={MAX_SUBSTEPS}", h.substeps),
+        ));
     }
     finite(None, "orbit_x0", &h.orbit_x0)?;
     let sc = h.snapshot_count as usize;
@@ -260,7 +276,79 @@ pub fn check_snapshot(
         ));
     }
     for (i, p) in points.iter().enumerate() {
-        finite(k, &format!("points[{i}].r"), &p.r)?;
+        let field = format!("points[{i}].r");
+        finite(k, &field, &p.r)?;
+        if let Some(j) = p.r.iter().position(|v| v.abs() > MAX_POSITION_LU) {
+            return Err(err(
+                k,
+                format!("{field}[{j}]"),
+                format!(
+                    "{:e} LU is beyond {MAX_POSITION_LU:e} LU (not a position of this run)",
+                    p.r[j]
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// A particle cloud of a plan of `node_count` nodes: this run's identity, k in
+/// range, 1 <= count <= [`MAX_CLOUD_POINTS`], twin 0 or 1, a payload of exactly
+/// count (1 + twin) points, every coordinate finite (field `states[i][j]`, or
+/// `twin[i][j]` for the twin cloud). What the estimator needs beyond this (enough
+/// points, no duplicates, a nonsingular covariance) is its own per-node diagnostic.
+pub fn check_cloud(
+    h: &CloudHeader,
+    points: &[CloudPoint],
+    run: &RunIdentity,
+    node_count: u64,
+) -> Result<(), ContractError> {
+    let k = Some(h.k);
+    check_identity(k, run, &h.run_id, h.run_token, Some(h.plan_version))?;
+    if h.k >= node_count {
+        return Err(err(
+            k,
+            "k",
+            format!("node {} out of range (plan has {node_count} nodes)", h.k),
+        ));
+    }
+    if h.twin > 1 {
+        return Err(err(k, "twin", format!("{} must be 0 or 1", h.twin)));
+    }
+    if !(1..=MAX_CLOUD_POINTS).contains(&h.count) {
+        return Err(err(
+            k,
+            "count",
+            format!("{} must be in 1..={MAX_CLOUD_POINTS}", h.count),
+        ));
+    }
+    let want = h.count * (1 + h.twin);
+    if points.len() as u64 != want {
+        return Err(err(
+            k,
+            "count",
+            format!(
+                "{} particles{} need {want} points; the payload holds {}",
+                h.count,
+                if h.twin == 1 { " and their twins" } else { "" },
+                points.len()
+            ),
+        ));
+    }
+    let n = h.count as usize;
+    for (i, p) in points.iter().enumerate() {
+        if let Some(j) = p.x.iter().position(|v| !v.is_finite()) {
+            let (name, i) = if i < n {
+                ("states", i)
+            } else {
+                ("twin", i - n)
+            };
+            return Err(err(
+                k,
+                format!("{name}[{i}][{j}]"),
+                format!("{} is not finite", p.x[j]),
+            ));
+        }
     }
     Ok(())
 }
@@ -353,11 +441,11 @@ pub fn check_stats(s: &NodeStats, run: &RunIdentity, node_count: u64) -> Result<
             ),
         ));
     }
-    if s.particles < MIN_COUNT {
+    if !(MIN_COUNT..=MAX_PARTICLES).contains(&s.particles) {
         return Err(err(
             k,
             "particles",
-            format!("{} must be >= {MIN_COUNT}", s.particles),
+            format!("{} must be in {MIN_COUNT}..={MAX_PARTICLES}", s.particles),
         ));
     }
     if s.count < MIN_COUNT || s.count > s.particles {
@@ -452,6 +540,72 @@ mod tests {
         s
     }
 
+    fn cloud(count: u64, twin: u64) -> (CloudHeader, Vec<CloudPoint>) {
+        let mut h = CloudHeader::zeroed();
+        h.run_id = run().id.to_bytes();
+        h.run_token = run().token.get();
+        h.k = 4;
+        h.count = count;
+        h.twin = twin;
+        let pts = (0..count * (1 + twin))
+            .map(|i| CloudPoint {
+                x: [0.8 + i as f64 * 1e-6, 0.0, 0.0, 0.0, 0.5, i as f64],
+            })
+            .collect();
+        (h, pts)
+    }
+
+    #[test]
+    fn clouds_are_checked_field_by_field() {
+        let (h, p) = cloud(50, 1);
+        check_cloud(&h, &p, &run(), 10).unwrap();
+        let (h0, p0) = cloud(50, 0);
+        check_cloud(&h0, &p0, &run(), 10).unwrap();
+        let named = |h: &CloudHeader, p: &[CloudPoint]| {
+            let e = check_cloud(h, p, &run(), 10).unwrap_err();
+            assert_eq!(e.k, Some(h.k), "{e}");
+            (e.field.clone(), e.to_string())
+        };
+        // A NaN in a particle and an infinity in a twin, named by cloud, index and
+        // coordinate.
+        let mut bad = p.clone();
+        bad[17].x[3] = f64::NAN;
+        assert_eq!(named(&h, &bad).0, "states[17][3]");
+        let mut bad = p.clone();
+        bad[50 + 9].x[1] = f64::INFINITY;
+        assert_eq!(named(&h, &bad).0, "twin[9][1]");
+        // Counts: the payload must match count (1 + twin); 0 and too many refused.
+        let (f, e) = named(&h, &p[..99]);
+        assert!(
+            f == "count" && e.contains("need 100") && e.contains("99"),
+            "{e}"
+        );
+        let (f, _) = named(&h0, &p);
+        assert_eq!(f, "count");
+        let mut z = h;
+        z.count = 0;
+        assert_eq!(named(&z, &[]).0, "count");
+        let mut big = h0;
+        big.count = MAX_CLOUD_POINTS + 1;
+        assert_eq!(named(&big, &p0).0, "count");
+        let mut t = h;
+        t.twin = 2;
+        assert_eq!(named(&t, &p).0, "twin");
+        // The node and the identity.
+        let mut far = h;
+        far.k = 10;
+        assert_eq!(named(&far, &p).0, "k");
+        let mut other = h;
+        other.run_token = 0xbeef;
+        assert_eq!(named(&other, &p).0, "run_token");
+        let mut other = h;
+        other.run_id = RunId::new("t2").unwrap().to_bytes();
+        assert_eq!(named(&other, &p).0, "run_id");
+        let mut other = h;
+        other.plan_version = 1;
+        assert_eq!(named(&other, &p).0, "plan_version");
+    }
+
     #[test]
     fn good_stats_pass() {
         check_stats(&stats(), &run(), 10).unwrap();
@@ -476,6 +630,15 @@ mod tests {
             (Box::new(|s| s.run_token = 0xbeef), "run_token"),
             (Box::new(|s| s.run_token = 0), "run_token"),
             (Box::new(|s| s.plan_version = 1), "plan_version"),
+            // Counts beyond the documented maximum (a count of 1e16 once overflowed
+            // the monitor's stack).
+            (
+                Box::new(|s| {
+                    (s.particles, s.count) = (10_000_000_000_000_000, 10_000_000_000_000_000)
+                }),
+                "particles",
+            ),
+            (Box::new(|s| s.particles = 6), "particles"),
         ];
         for (mutate, field) in cases {
             let mut s = stats();
@@ -483,6 +646,43 @@ mod tests {
             let e = check_stats(&s, &run(), 10).unwrap_err();
             assert_eq!(e.field, field, "{e}");
             assert_eq!(e.k, Some(s.k), "{e}");
+        }
+    }
+
+    /// Header counts within the documented limits; snapshot points finite and within
+    /// [`MAX_POSITION_LU`], named by index and coordinate.
+    #[test]
+    fn counts_and_points_are_bounded() {
+        let (mut h, nodes) = plan(3, 0xfeed);
+        for (particles, substeps, field) in [
+            (6, 4, "particles"),
+            (MAX_PARTICLES + 1, 4, "particles"),
+            (100, 0, "substeps"),
+            (100, MAX_SUBSTEPS + 1, "substeps"),
+        ] {
+            (h.particles, h.substeps) = (particles, substeps);
+            let e = check_plan(&h, &nodes, &run().id, None).unwrap_err();
+            assert_eq!(e.field, field, "{e}");
+        }
+        (h.particles, h.substeps) = (MAX_PARTICLES, MAX_SUBSTEPS);
+        check_plan(&h, &nodes, &run().id, None).unwrap();
+        h.snapshot_count = 1;
+        h.snapshot_nodes[0] = 1;
+        h.snapshot_cap = 4;
+        let mut sh = SnapshotHeader::zeroed();
+        sh.run_id = run().id.to_bytes();
+        sh.run_token = run().token.get();
+        (sh.k, sh.count) = (1, 2);
+        let ok = [SnapshotPoint { r: [0.9, 0.1, 0.0] }; 2];
+        check_snapshot(&sh, &ok, &run(), &h).unwrap();
+        for (r, field) in [
+            ([1e308, -1e308, 0.0], "points[1].r[0]"),
+            ([0.0, -2e3, 0.0], "points[1].r[1]"),
+            ([0.0, 0.0, f64::NAN], "points[1].r[2]"),
+        ] {
+            let pts = [ok[0], SnapshotPoint { r }];
+            let e = check_snapshot(&sh, &pts, &run(), &h).unwrap_err();
+            assert_eq!((e.k, e.field.as_str()), (Some(1), field), "{e}");
         }
     }
 

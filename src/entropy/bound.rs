@@ -1,31 +1,49 @@
-//! The relative-entropy growth bound of the Gaussian reference (SPEC 6,
-//! [eqn:rate_final_form_discrete]).
+//! The relative-entropy growth bound of the Gaussian reference (the paper's (34)-(35),
+//! discretized as (50)-(51)).
 //!
-//! With spherical velocity diffusion D_v = sigma_n^2 I3 and Hessians at the reference
-//! mean, the Gaussian expectation of g = ||D^-1/2 (f - f_hat)||^2 (quadratic Taylor
-//! remainder, velocity rows only) is, by the Gaussian fourth-moment identity,
+//! With spherical velocity diffusion D_v = sigma_n^2 I3 (sigma_n in LU/TU^(3/2)) and
+//! Hessians at the reference mean, the Gaussian expectation of
+//! g = ||D^-1/2 (f - f_hat)||^2 (quadratic Taylor remainder (30), velocity rows only:
+//! the position rows of f - f_hat vanish, which makes the singular D harmless) is, by
+//! the Gaussian fourth-moment identity (the paper's (33)), its (34) with n = 3
+//! velocity rows:
 //!
 //! ```text
 //! E[g] = 1/(4 sigma_n^2) sum_{i=4..6} [ tr(H^i P)^2 + 2 tr((H^i P)^2) ],
 //! ```
 //!
-//! and the bound's rate is rate = E[g]/2. Only the position block P_rr enters (H^i is
-//! nonzero only there). The bound Rbar obeys
+//! and the bound's rate is rate = E\[g\]/2, in nats per TU. Only the position block P_rr
+//! enters (H^i is nonzero only there). With the paper's heuristic upper bound of g,
+//! gbar = (1 + gamma) E\[g\] (gamma > 0, several at once), the bound Rbar (nats)
+//! obeys (35)
 //!
 //! ```text
 //! dRbar/dt = rate(t) (1 + c sqrt(Rbar)),   c = (1 + gamma)/sqrt 2,   Rbar(0) = R0.
 //! ```
 //!
 //! Two integrations are offered, both per gamma:
-//! - the paper's explicit Euler at the nodes with the node rates;
+//! - the paper's explicit Euler at the nodes with the node rates, (50)-(51):
+//!   Rbar_{k+1} = Rbar_k + dt_k rate_k (1 + c sqrt(Rbar_k));
 //! - a finer one: on each interval, from the node's mean and covariance, the mean
 //!   follows the CR3BP drift and the covariance the closed-loop Lyapunov equation
 //!   dP/dt = (A + B K(t)) P + P (A + B K(t))^T + G G^T with K(t) interpolated linearly
-//!   between the node gains (the truth model's realization of the plan, SPEC 9); the
+//!   between the node gains (the Monte Carlo's realization of the plan); the
 //!   rate is evaluated along (mu(t), P(t)) and the Rbar ODE integrated with the same
-//!   RK4 steps (classical RK4 on the coupled system, `substeps` per interval; the
-//!   step is [`crate::steering::closed_loop::rk4_step`], shared with the causal
-//!   closed-loop covariance).
+//!   RK4 steps (classical RK4 on the coupled system; the step is
+//!   [`crate::steering::closed_loop::rk4_step`], shared with the causal closed-loop
+//!   covariance). Each interval starts with `substeps` equal steps and doubles them
+//!   until two successive integrals of the rate over the interval agree to
+//!   [`FINE_RTOL`] (the coarser of the two is kept, so a grid that is already fine
+//!   enough is integrated exactly as with a fixed count).
+//!
+//! Measured on the 9:2 NRHO scenario (perilune 3,250 km; gamma = 1.5; `cargo run
+//! --release --example bound_spacing`): on 150 uniform nodes the fine integration refines 11
+//! perilune intervals (up to 32 substeps) and the paper's Euler scheme ends at 0.7 %
+//! of the fine bound (4.2e5 vs 5.8e7: the rate grows by orders of magnitude within
+//! one interval, and Euler takes it at the interval's start); on Sundman nodes
+//! (dt ∝ r_moon^a) no interval needs refining and Euler ends 30 % (a = 1), 13 %
+//! (a = 1.5) and 8 % (a = 2) below the fine bound, which itself moves by 1 %
+//! between these grids. The paper's DRO needs no refinement at 8 substeps.
 //!
 //! For a constant rate a the ODE has a closed form in s = sqrt(Rbar): 2 s ds/dt =
 //! a (1 + c s) integrates to a t / 2 = (s - s0)/c - ln((1 + c s)/(1 + c s0))/c^2,
@@ -52,12 +70,12 @@ pub fn trace_sum(model: &Cr3bp, mean: &Vec6, cov: &Mat6) -> f64 {
         .sum()
 }
 
-/// E[g] under the reference: trace_sum / (4 sigma_n^2).
+/// E\[g\] under the reference: trace_sum / (4 sigma_n^2).
 pub fn expected_g(model: &Cr3bp, mean: &Vec6, cov: &Mat6, sigma_n: f64) -> f64 {
     trace_sum(model, mean, cov) / (4.0 * sigma_n * sigma_n)
 }
 
-/// The rate E[g]/2 = trace_sum / (8 sigma_n^2).
+/// The rate E\[g\]/2 = trace_sum / (8 sigma_n^2).
 pub fn rate(model: &Cr3bp, mean: &Vec6, cov: &Mat6, sigma_n: f64) -> f64 {
     trace_sum(model, mean, cov) / (8.0 * sigma_n * sigma_n)
 }
@@ -126,16 +144,19 @@ pub fn rk4_drift(model: &Cr3bp, x: &Vec6, h: f64) -> Vec6 {
 pub struct BoundTable {
     pub gammas: Vec<f64>,
     pub r0: f64,
-    /// RK4 substeps per interval of the fine integration.
+    /// Fewest RK4 substeps per interval of the fine integration.
     pub substeps: usize,
     /// Node times, TU.
     pub t: Vec<f64>,
     /// The rate at each node (gamma-independent part).
     pub rate: Vec<f64>,
-    /// Euler-at-nodes bound, [gamma][node].
+    /// Euler-at-nodes bound, `[gamma][node]`.
     pub euler: Vec<Vec<f64>>,
-    /// Fine bound along P(t), [gamma][node].
+    /// Fine bound along P(t), `[gamma][node]`.
     pub fine: Vec<Vec<f64>>,
+    /// RK4 substeps used on each interval by the fine integration (at least
+    /// `substeps`; more where the rate changes fast, see [`FINE_RTOL`]).
+    pub fine_substeps: Vec<usize>,
 }
 
 impl BoundTable {
@@ -218,12 +239,38 @@ fn check_inputs(plan: &Plan, gammas: &[f64], r0: f64, substeps: usize) -> Result
     Ok(())
 }
 
-/// Both integrations of the bound along a plan, for every gamma.
+/// Both integrations of the bound along a plan, for every gamma (each > 0), from
+/// Rbar(0) = `r0` (nats; 0 when the initial law is exactly Gaussian, the scenario's
+/// `risk.r0`). `substeps` is the number of classical RK4 steps per interval of the
+/// fine integration (>= 1); the monitor uses [`crate::verdict::FINE_SUBSTEPS`] = 8,
+/// which the tests show converged to about 1e-6 relative on the paper's grid. The
+/// Euler bound does not depend on it.
+///
+/// ```
+/// use klguard::entropy::bound::{bound_table, euler_step, gamma_factor};
+/// use klguard::scenario::{PaperCase, Scenario};
+/// let mut s = Scenario::paper(PaperCase::Sigma5e6);
+/// s.set_nodes(16);
+/// let plan = klguard::steering::planner::plan(&s)?;
+/// let gammas = [2.0, 10.0];
+/// let table = bound_table(&plan, &gammas, 0.0, klguard::verdict::FINE_SUBSTEPS)?;
+/// // The Euler bound is (50)-(51) at the nodes' rates, per gamma.
+/// for (g, gamma) in gammas.iter().enumerate() {
+///     for k in 0..15 {
+///         let dt = table.t[k + 1] - table.t[k];
+///         let next = euler_step(table.euler[g][k], dt, table.rate[k], gamma_factor(*gamma));
+///         assert_eq!(table.euler[g][k + 1], next);
+///     }
+/// }
+/// // A larger gamma bounds more; both integrations grow from R0.
+/// assert!(table.euler[1][15] > table.euler[0][15]);
+/// assert!(table.fine[0][15] > 0.0 && table.fine[0][0] == 0.0);
+/// # Ok::<(), klguard::Error>(())
+/// ```
 pub fn bound_table(plan: &Plan, gammas: &[f64], r0: f64, substeps: usize) -> Result<BoundTable> {
     check_inputs(plan, gammas, r0, substeps)?;
     let model = Cr3bp::new(plan.mu);
     let s = plan.sigma_n;
-    let q_v = s * s;
     let nodes = &plan.nodes;
     let n = nodes.len();
     let rates: Vec<f64> = nodes
@@ -244,24 +291,29 @@ pub fn bound_table(plan: &Plan, gammas: &[f64], r0: f64, substeps: usize) -> Res
     }
 
     let mut rbar: Vec<f64> = vec![r0; gammas.len()];
+    let mut fine_substeps = Vec::with_capacity(n - 1);
     for k in 0..n - 1 {
-        let (a, b) = (&nodes[k], &nodes[k + 1]);
-        let dt = b.t - a.t;
-        let h = dt / substeps as f64;
-        let mut mean = a.mean;
-        let mut p = a.cov;
-        for j in 0..substeps {
-            let st = rk4_step(&model, q_v, &a.gain, &b.gain, j, substeps, &mean, &p, h);
-            let r = st.stages.map(|(m, c)| rate(&model, &m, &c, s));
-            for (g, rb) in rbar.iter_mut().enumerate() {
-                *rb = rbar_rk4_step(*rb, h, r, cs[g]);
+        let mut m = substeps;
+        let mut cur = fine_interval(&model, plan, k, m, &rbar, &cs);
+        while m < FINE_MAX_SUBSTEPS {
+            let next = fine_interval(&model, plan, k, 2 * m, &rbar, &cs);
+            if let (Some(a), Some(b)) = (&cur, &next) {
+                if (a.rate_integral - b.rate_integral).abs() <= FINE_RTOL * b.rate_integral.abs() {
+                    break;
+                }
             }
-            mean = st.mean;
-            p = st.cov;
+            cur = next;
+            m *= 2;
         }
+        let done = cur.ok_or_else(|| Error::Convergence {
+            what: "fine relative-entropy bound".into(),
+            reason: format!("the rate is not finite on interval {k} even with {m} RK4 substeps"),
+        })?;
+        rbar = done.rbar;
         for g in 0..gammas.len() {
             fine[g][k + 1] = rbar[g];
         }
+        fine_substeps.push(m);
     }
     Ok(BoundTable {
         gammas: gammas.to_vec(),
@@ -271,6 +323,54 @@ pub fn bound_table(plan: &Plan, gammas: &[f64], r0: f64, substeps: usize) -> Res
         rate: rates,
         euler,
         fine,
+        fine_substeps,
+    })
+}
+
+/// Relative tolerance on an interval's integral of the rate: the fine integration
+/// doubles the substeps until two successive results agree to this.
+pub const FINE_RTOL: f64 = 1e-6;
+/// Most RK4 substeps of one interval of the fine integration.
+pub const FINE_MAX_SUBSTEPS: usize = 1 << 14;
+
+/// One interval of the fine integration with `m` RK4 substeps.
+struct FineInterval {
+    /// Integral of the rate over the interval (gamma-independent).
+    rate_integral: f64,
+    /// Rbar at the interval's end, per gamma.
+    rbar: Vec<f64>,
+}
+
+fn fine_interval(
+    model: &Cr3bp,
+    plan: &Plan,
+    k: usize,
+    m: usize,
+    rbar0: &[f64],
+    cs: &[f64],
+) -> Option<FineInterval> {
+    let (a, b) = (&plan.nodes[k], &plan.nodes[k + 1]);
+    let s = plan.sigma_n;
+    let h = (b.t - a.t) / m as f64;
+    let mut mean = a.mean;
+    let mut p = a.cov;
+    let mut rbar = rbar0.to_vec();
+    let mut integral = 0.0;
+    for j in 0..m {
+        let st = rk4_step(model, s * s, &a.gain, &b.gain, j, m, &mean, &p, h);
+        let r = st.stages.map(|(mu, c)| rate(model, &mu, &c, s));
+        integral += h / 6.0 * (r[0] + 2.0 * r[1] + 2.0 * r[2] + r[3]);
+        for (rb, c) in rbar.iter_mut().zip(cs) {
+            *rb = rbar_rk4_step(*rb, h, r, *c);
+        }
+        mean = st.mean;
+        p = st.cov;
+    }
+    // Only the rate must be finite: a bound that overflows for a large gamma is an
+    // infinite bound (named by the preflight), not a failed integration.
+    integral.is_finite().then_some(FineInterval {
+        rate_integral: integral,
+        rbar,
     })
 }
 
@@ -326,8 +426,10 @@ pub(crate) mod tests {
                 relaxation_gap: 0.0,
                 recursion_consistency: 0.0,
                 solve_seconds: 0.0,
+                p_sensitivity: None,
             },
             nodes: out,
+            chaser: Vec::new(),
         }
     }
 
@@ -532,5 +634,55 @@ pub(crate) mod tests {
         let d = t8.max_relative_difference();
         assert!(d < 0.9, "Euler and fine differ by {d}");
         assert!(bound_table(&plan, &[-1.0], 0.0, 4).is_err());
+    }
+
+    #[test]
+    fn fine_integration_refines_where_the_rate_changes_fast() {
+        // The 9:2 NRHO on 60 uniform nodes (2.7 h apart; the perilune pass at 3,260 km
+        // takes a few of them) with a 1 km spread and zero gains: the rate changes by
+        // orders of magnitude within the perilune intervals, which need the most
+        // substeps.
+        use crate::dynamics::correction::tests::nrho;
+        let sc = Scenario::from_toml(PAPER, "paper").unwrap();
+        let o = nrho();
+        let mut plan = synthetic_plan(&sc, 60);
+        let model = Cr3bp::new(plan.mu);
+        let dt = o.period / 59.0;
+        let mut x = o.x0;
+        let s1km = 1.0 / sc.units().lu_km;
+        for (k, n) in plan.nodes.iter_mut().enumerate() {
+            n.t = k as f64 * dt;
+            n.mean = x;
+            n.cov = Mat6::identity() * (s1km * s1km);
+            for _ in 0..200 {
+                x = rk4_drift(&model, &x, dt / 200.0);
+            }
+        }
+        let g = [1.5];
+        let t8 = bound_table(&plan, &g, 0.0, 8).unwrap();
+        let t512 = bound_table(&plan, &g, 0.0, 512).unwrap();
+        let kp = 29; // the interval holding perilune (t = T/2)
+                     // Measured: 32 substeps at apolune, 128 on the two perilune intervals.
+        let most = *t8.fine_substeps.iter().max().unwrap();
+        assert_eq!(t8.fine_substeps[kp], most, "{:?}", t8.fine_substeps);
+        assert!(most >= 4 * t8.fine_substeps[0], "{:?}", t8.fine_substeps);
+        let (a, b) = (*t8.fine[0].last().unwrap(), *t512.fine[0].last().unwrap());
+        assert!(
+            (a - b).abs() < 1e-5 * b,
+            "adaptive from 8: {a}, from 512: {b}"
+        );
+        // A fixed 8 substeps on the perilune interval misses the rate's integral.
+        let c = [gamma_factor(1.5)];
+        let fixed = fine_interval(&model, &plan, kp, 8, &[0.0], &c).unwrap();
+        let fine = fine_interval(&model, &plan, kp, 4096, &[0.0], &c).unwrap();
+        let e = (fixed.rate_integral - fine.rate_integral).abs() / fine.rate_integral;
+        assert!(
+            e > 1e-4,
+            "8 substeps already converged ({e:e}): the test is too weak"
+        );
+        // The paper's DRO needs no refinement at the monitor's 8 substeps.
+        let paper = synthetic_plan(&sc, 150);
+        let tp = bound_table(&paper, &g, 0.0, 8).unwrap();
+        assert!(tp.fine_substeps.iter().all(|&m| m == 8));
     }
 }

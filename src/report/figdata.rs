@@ -1,6 +1,6 @@
 //! DIR/figdata.json: what the figures need beyond report.json — the plan (reference
-//! means and planned covariances, SPEC 3 to 5), the chaser's track (SPEC 10) and
-//! particle positions at a few nodes (SPEC 9). All in normalized units, rotating frame.
+//! means and planned covariances), the chaser's track and particle positions at a few
+//! nodes. All in normalized units (LU), rotating frame.
 //!
 //! The monitor writes it next to report.json so that `klguard report DIR` can redraw
 //! every figure from files alone.
@@ -20,7 +20,7 @@ pub struct Snapshot {
     pub positions: Vec<[f64; 3]>,
 }
 
-/// Input of the orbit figure (paper Fig. 1).
+/// Input of the orbit figure (`fig1_orbit`, the paper's Fig. 2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FigureData {
     /// The plan: per node time, reference mean and planned covariance.
@@ -48,11 +48,21 @@ pub fn chaser_positions(states: &[Vec6]) -> Vec<[f64; 3]> {
     states.iter().map(|x| [x[0], x[1], x[2]]).collect()
 }
 
+/// Largest |coordinate| of a position the figures accept, LU (a thousand Earth–Moon
+/// distances: nothing of a cislunar run is there, and the figures' arithmetic, in
+/// km and squared, stays finite).
+pub const MAX_POSITION_LU: f64 = 1e3;
+
 fn finite3(what: impl FnOnce() -> String, p: &[f64; 3]) -> Result<()> {
-    if p.iter().all(|v| v.is_finite()) {
-        Ok(())
-    } else {
+    if !p.iter().all(|v| v.is_finite()) {
         Err(Error::input(what(), format!("{p:?} is not finite")))
+    } else if p.iter().any(|v| v.abs() > MAX_POSITION_LU) {
+        Err(Error::input(
+            what(),
+            format!("{p:?} lies beyond {MAX_POSITION_LU:e} LU of the barycentre"),
+        ))
+    } else {
+        Ok(())
     }
 }
 
@@ -73,6 +83,10 @@ impl FigureData {
                     "time, mean or covariance is not finite",
                 ));
             }
+            finite3(
+                || format!("figdata.plan.nodes[{i}].mean"),
+                &[node.mean[0], node.mean[1], node.mean[2]],
+            )?;
         }
         if !self.chaser.is_empty() && self.chaser.len() != n {
             return Err(Error::input(

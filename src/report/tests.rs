@@ -59,16 +59,21 @@ fn report_json_round_trips_exactly_and_deterministically() {
         .sum();
     assert!(n_inf > 0, "the fixture should exercise infinite lambda*");
     assert!(text.contains("null"));
+    // The klguard that wrote it.
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    assert_eq!(v["klguard"]["version"], crate::version::VERSION);
+    assert_eq!(v["klguard"]["commit"].as_str(), crate::version::GIT_COMMIT);
 
     write_figdata(dir.path(), &data).unwrap();
     assert_eq!(read_figdata(dir.path()).unwrap().as_ref(), Some(&data));
     let empty = tempfile::tempdir().unwrap();
     assert_eq!(read_figdata(empty.path()).unwrap(), None);
-    // Fallback: the plan alone, as guidance writes it.
-    json::write_pretty(&empty.path().join(PLAN_JSON), &data.plan).unwrap();
+    // Fallback: the plan alone, as guidance writes it, with its chaser.
+    std::fs::write(empty.path().join(PLAN_JSON), data.plan.to_json().unwrap()).unwrap();
     let d = read_figdata(empty.path()).unwrap().unwrap();
     assert_eq!(d.plan, data.plan);
-    assert!(d.chaser.is_empty() && d.snapshots.is_empty());
+    assert_eq!(d.chaser, data.chaser);
+    assert!(!d.chaser.is_empty() && d.snapshots.is_empty());
 }
 
 #[test]
@@ -448,4 +453,28 @@ fn log_axis_clamps_and_line_runs_break_at_gaps() {
         runs.iter().map(|r| r.len()).collect::<Vec<_>>(),
         vec![2, 1, 2]
     );
+}
+
+/// A particle at (1e308, -1e308, 0) is refused by name on writing and before drawing
+/// (it once made plotters panic on a NaN axis range); drawing leaves no figure and no
+/// temporary file behind.
+#[test]
+fn a_far_point_is_refused_by_name_and_draws_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let (report, mut data) = paper_run();
+    data.snapshots[0].positions[3] = [1e308, -1e308, 0.0];
+    let err = write_figdata(dir.path(), &data).unwrap_err().to_string();
+    assert!(
+        err.contains("snapshots[0].positions[3]") && err.contains("beyond"),
+        "{err}"
+    );
+    let err = draw_all(&report, Some(&data), dir.path(), &FigureOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("snapshots[0].positions[3]"), "{err}");
+    let figures = dir.path().join(FIGURES_DIR);
+    let left: Vec<_> = std::fs::read_dir(&figures)
+        .map(|d| d.map(|e| e.unwrap().file_name()).collect())
+        .unwrap_or_default();
+    assert!(left.is_empty(), "{left:?}");
 }

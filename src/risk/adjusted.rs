@@ -1,5 +1,5 @@
 //! The adjusted nominal level of a relative-entropy-robust chance constraint (the
-//! project's SPEC 14; the bound itself is the paper's \[eqn:chance_upper_bound\]).
+//! bound itself is the paper's (11)).
 //!
 //! For a law within relative entropy R of the reference, under which the violation
 //! probability is eps, the worst case is
@@ -258,7 +258,7 @@ mod tests {
                 assert!(((b - delta) / delta).abs() < 1e-8, "B {b:e} vs {delta:e}");
             }
         }
-        // SPEC 14's orders of magnitude at delta = 0.01.
+        // The orders of magnitude of robust planning at delta = 0.01.
         for (r, want) in [(1.0, 1.4e-46), (0.1, 1.7e-7), (0.01, 1.6e-3)] {
             let eps = ln_eps_max(r, 0.01).unwrap().exp();
             assert!((eps / want - 1.0).abs() < 0.05, "R {r}: eps_max {eps:e}");

@@ -1,4 +1,4 @@
-//! The standard normal distribution (SPEC 7): density, upper tail Q(z) = Phi(-z)
+//! The standard normal distribution (the cdf of the paper's (14)): density, upper tail Q(z) = Phi(-z)
 //! through `erfc` (never 1 - Phi, which loses every digit past z ≈ 8), its logarithm
 //! valid far beyond the underflow of Q (z > 37.5), and the quantile function.
 //!
@@ -18,7 +18,7 @@ pub fn pdf(z: f64) -> f64 {
     (-0.5 * z * z).exp() / (2.0 * PI).sqrt()
 }
 
-/// Upper tail Q(z) = P[Z > z] = Phi(-z) = erfc(z / sqrt 2) / 2.
+/// Upper tail Q(z) = P\[Z > z\] = Phi(-z) = erfc(z / sqrt 2) / 2.
 #[inline]
 pub fn upper_tail(z: f64) -> f64 {
     0.5 * libm::erfc(z * FRAC_1_SQRT_2)

@@ -1,11 +1,12 @@
-//! The plan: what guidance publishes (SPEC 3 to 5) — per node the time, reference
-//! mean, planned covariance and feedback gain — with the summaries of the orbit
-//! correction and of the SDP solve. All in normalized units.
+//! The plan: what guidance publishes — per node the time, reference mean, planned
+//! covariance P_k and feedback gain K_k = U_k P_k^-1 (the paper's (36), (45)), and the
+//! chaser's state — with the summaries of the orbit correction and of the SDP solve.
+//! All in normalized units (LU, TU, VU; [`Plan::units`] converts).
 
 use serde::{Deserialize, Serialize};
 
 use crate::dynamics::orbit::OrbitSummary;
-use crate::linalg::{flatvec, rowmajor, Mat36, Mat6, Vec6};
+use crate::linalg::{flatvec, rowmajor, Mat36, Mat6, Vec3, Vec6};
 use crate::units::Units;
 
 /// One reference node.
@@ -69,7 +70,7 @@ impl std::fmt::Display for PlanStatus {
     }
 }
 
-/// The SDP solve (SPEC 5).
+/// The SDP solve ([`crate::steering::sdp`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SdpSummary {
     /// How the plan was made (`Solved` for every plan guidance publishes).
@@ -82,6 +83,34 @@ pub struct SdpSummary {
     /// max_k ||P_k(recursion) - P_k(SDP)|| / ||P_k(SDP)||.
     pub recursion_consistency: f64,
     pub solve_seconds: f64,
+    /// How far the planned covariances are from a solve at a tighter tolerance
+    /// (absent when not measured: not written, so plans and reports without it keep
+    /// their bytes).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub p_sensitivity: Option<PSensitivity>,
+}
+
+/// The determinacy of the planned covariances: the optimum is flat in P_k (many
+/// covariance sequences cost nearly the same energy), so P_k is known only to the
+/// accuracy the interior-point solve reaches. Measured by a second solve of the same
+/// problem at a tighter tolerance.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PSensitivity {
+    /// Gap and feasibility tolerance of the plan's solve.
+    pub tolerance: f64,
+    /// The tolerance of the comparison solve (tighter).
+    pub compared_tolerance: f64,
+    /// max_k ||P_k(compared) - P_k||_F / ||P_k||_F, position and velocity in units of
+    /// P0*'s sigmas.
+    pub max_rel_change: f64,
+    /// The node where `max_rel_change` is reached.
+    pub node: usize,
+    /// max_k of the largest |eigenvalue| of P_k^-1/2 (P_k(compared) - P_k) P_k^-1/2:
+    /// the change in units of the plan's own spread in every direction (KL between the
+    /// two planned Gaussians is about n/4 times its square at most).
+    pub max_whitened_change: f64,
+    /// |J(compared) - J| / J for the control energy J.
+    pub objective_rel_change: f64,
 }
 
 /// A complete plan.
@@ -95,9 +124,43 @@ pub struct Plan {
     pub orbit: OrbitSummary,
     pub sdp: SdpSummary,
     pub nodes: Vec<PlanNode>,
+    /// The chaser's state at each node time, rotating frame, position in LU and
+    /// velocity in VU (multiply by `units.lu_km` / `units.vu_km_s` for km, km/s): one
+    /// per node for a plan of a scenario, empty for a plan made without a chaser.
+    /// The keep-out sphere of radius `Scenario::keep_out_lu` is centred on its
+    /// position; [`Plan::chaser_positions`] gives those positions.
+    #[serde(default)]
+    pub chaser: Vec<Vec6>,
 }
 
 impl Plan {
+    /// The chaser's position at each node, LU (rotating frame): what
+    /// [`crate::verdict::Monitor::new`] and [`crate::montecarlo::run`] take.
+    pub fn chaser_positions(&self) -> Vec<Vec3> {
+        self.chaser
+            .iter()
+            .map(|c| c.fixed_rows::<3>(0).into_owned())
+            .collect()
+    }
+
+    /// plan.json: the plan as pretty-printed JSON (matrices row-major), with the
+    /// klguard that wrote it first under the key `klguard`
+    /// ([`crate::version::BuildInfo`]); reading it back as a [`Plan`] ignores that key.
+    pub fn to_json(&self) -> crate::error::Result<Vec<u8>> {
+        #[derive(Serialize)]
+        struct PlanFile<'a> {
+            klguard: crate::version::BuildInfo,
+            #[serde(flatten)]
+            plan: &'a Plan,
+        }
+        let file = PlanFile {
+            klguard: crate::version::BuildInfo::current(),
+            plan: self,
+        };
+        serde_json::to_vec_pretty(&file)
+            .map_err(|e| crate::error::Error::input("plan (JSON)", e.to_string()))
+    }
+
     /// Compact binary form (bincode, standard configuration) for the other processes.
     pub fn to_bincode(&self) -> Vec<u8> {
         bincode::serde::encode_to_vec(self, bincode::config::standard())

@@ -1,8 +1,8 @@
-//! The planner: scenario -> [`Plan`] (SPEC 3 to 5). It glues the reference (corrected
+//! The planner: scenario -> [`Plan`]. It glues the reference (corrected
 //! orbit, node times, means and FOH matrices, [`crate::steering::reference()`]) to the
 //! covariance-steering SDP ([`crate::steering::sdp`]) with the scenario's boundary
 //! covariances P0* and PN*; with a `[robust]` section, [`plan_scenario`] goes on to the
-//! KL-robust plan ([`crate::steering::robust`], SPEC 14).
+//! KL-robust plan ([`crate::steering::robust`]).
 
 use serde::Serialize;
 
@@ -24,14 +24,35 @@ pub struct Planned {
     pub robust: Option<RobustReport>,
 }
 
-/// plan.json: the plan's fields, then `robust` when there is a report (absent, the
-/// file is the plan alone, byte for byte).
+/// The plan's fields, then `robust` when there is a report (absent, it serializes as
+/// the plan alone, byte for byte). plan.json is [`PlanFile::to_json`].
 #[derive(Debug, Serialize)]
 pub struct PlanFile<'a> {
     #[serde(flatten)]
     pub plan: &'a Plan,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub robust: Option<&'a RobustReport>,
+}
+
+impl PlanFile<'_> {
+    /// plan.json: pretty-printed JSON with the klguard that wrote it first under the
+    /// key `klguard` (as [`Plan::to_json`]), then the plan's fields and `robust`;
+    /// without a report it is [`Plan::to_json`] byte for byte, and reading it back as
+    /// a [`Plan`] ignores both keys.
+    pub fn to_json(&self) -> Result<Vec<u8>> {
+        #[derive(Serialize)]
+        struct File<'a, 'b> {
+            klguard: crate::version::BuildInfo,
+            #[serde(flatten)]
+            file: &'b PlanFile<'a>,
+        }
+        let file = File {
+            klguard: crate::version::BuildInfo::current(),
+            file: self,
+        };
+        serde_json::to_vec_pretty(&file)
+            .map_err(|e| crate::error::Error::input("plan (JSON)", e.to_string()))
+    }
 }
 
 /// Plan a scenario as it asks: the Gaussian plan, or the robust one when its
@@ -63,7 +84,10 @@ pub fn plan_scenario(scenario: &Scenario, options: &SdpOptions) -> Result<Planne
     })
 }
 
-/// Plan a scenario with the default SDP options.
+/// Plan a scenario with the default SDP options: the corrected orbit, the FOH
+/// discretization on the scenario's nodes, the SDP from P0* to PN*, the gains, and the
+/// chaser at the nodes. An SDP that clarabel does not solve is
+/// [`crate::Error::Solver`], never a plan. See [`crate::steering`] for an example.
 pub fn plan(scenario: &Scenario) -> Result<Plan> {
     plan_with(scenario, &SdpOptions::default()).map(|(plan, _, _)| plan)
 }
@@ -103,6 +127,7 @@ pub fn assemble_plan(r: &Reference, sol: &SdpSolution) -> Plan {
         orbit: r.orbit_summary(),
         sdp: sol.summary.clone(),
         nodes,
+        chaser: r.chaser.clone(),
     }
 }
 
@@ -112,6 +137,8 @@ mod tests {
 
     const PAPER_5E6: &str = include_str!("../../scenarios/paper-sigma5e-6.toml");
     const PAPER_1E6: &str = include_str!("../../scenarios/paper-sigma1e-6.toml");
+    const NRHO: &str = include_str!("../../scenarios/nrho-9-2-south.toml");
+    const HALO: &str = include_str!("../../scenarios/halo-l2-south.toml");
 
     fn check_paper_plan(text: &str) -> Plan {
         let s = Scenario::from_toml(text, "paper").unwrap();
@@ -152,6 +179,11 @@ mod tests {
             let ev = p.symmetric_eigen().eigenvalues;
             assert!(ev.min() > 0.0, "P_{k} eigenvalues {ev:?}");
         }
+        // The chaser at every node; its positions are the states' first three rows.
+        assert_eq!(plan.chaser, r.chaser);
+        let pos = plan.chaser_positions();
+        assert_eq!(pos.len(), n);
+        assert_eq!(pos[127], r.chaser[127].fixed_rows::<3>(0).into_owned());
         plan
     }
 
@@ -176,6 +208,12 @@ mod tests {
         assert!(v["orbit"]["closure_error"].as_f64().unwrap() < 1e-10);
         assert_eq!(v["sdp"]["status"], "Solved");
         assert!(v["sdp"]["iterations"].is_u64());
+        let ps = &v["sdp"]["p_sensitivity"];
+        assert_eq!(ps["tolerance"].as_f64(), Some(1e-8));
+        assert_eq!(ps["compared_tolerance"].as_f64(), Some(1e-10));
+        // Measured 5.8e-5 on the paper scenarios (P_k of the 1e-8 solve against the
+        // 1e-10 one); the bound moves by about twice that.
+        assert!(ps["max_rel_change"].as_f64().unwrap() < 1e-3, "{ps}");
         for key in [
             "objective",
             "relaxation_gap",
@@ -220,5 +258,58 @@ mod tests {
         let back: Plan = serde_json::from_value(v).unwrap();
         assert_eq!(back, plan);
         assert_eq!(Plan::from_bincode(&plan.to_bincode()).unwrap(), plan);
+        // plan.json: the build first, then the plan, which reads back exactly.
+        let bytes = plan.to_json().unwrap();
+        let file: serde_json::Value = serde_json::from_slice(&bytes).unwrap();
+        assert_eq!(file["klguard"]["version"], crate::version::VERSION);
+        assert_eq!(
+            file["klguard"]["commit"].as_str(),
+            crate::version::GIT_COMMIT
+        );
+        let text = String::from_utf8(bytes.clone()).unwrap();
+        assert!(text.find("\"klguard\"") < text.find("\"units\""));
+        assert_eq!(serde_json::from_slice::<Plan>(&bytes).unwrap(), plan);
+        let file = PlanFile {
+            plan: &plan,
+            robust: None,
+        };
+        assert_eq!(file.to_json().unwrap(), bytes);
+    }
+
+    #[test]
+    fn nrho_and_halo_plans_solve_the_coupled_problem() {
+        // Spatial orbits couple all nine components: one group, 9x9 cones. The NRHO's
+        // perilune stretches the covariance by orders of magnitude (the diagonal
+        // scaling stalls at AlmostSolved there); the bridge scaling must solve it with
+        // a tight relaxation and gains consistent with the exact recursion.
+        for (text, name) in [(NRHO, "nrho"), (HALO, "halo")] {
+            let s = Scenario::from_toml(text, name).unwrap();
+            let (plan, r, sol) = plan_with(&s, &SdpOptions::default()).unwrap();
+            let sd = &plan.sdp;
+            eprintln!("{name}: {sd:?} timing {:?}", sol.timing);
+            assert_eq!(sd.status, crate::steering::PlanStatus::Solved);
+            let groups = sdp::coupling_groups(&r.intervals, &s.p0(), &s.pn());
+            assert_eq!(groups.len(), 1, "{name}: {groups:?}");
+            assert_eq!((groups[0].state.len(), groups[0].control.len()), (6, 3));
+            // Measured: NRHO gap 2.8e-8, consistency 6e-13; halo 1.7e-10, 9e-14.
+            assert!(
+                sd.relaxation_gap < 1e-6,
+                "{name}: gap {:e}",
+                sd.relaxation_gap
+            );
+            assert!(
+                sd.recursion_consistency < 1e-9,
+                "{name}: {:e}",
+                sd.recursion_consistency
+            );
+            assert!(sd.iterations < 30, "{name}: {} iterations", sd.iterations);
+            let ps = sd.p_sensitivity.as_ref().expect("measured");
+            assert!(ps.max_rel_change < 1e-3, "{name}: {ps:?}");
+            for (k, node) in plan.nodes.iter().enumerate() {
+                assert!(node.cov.cholesky().is_some(), "{name}: P_{k} not PD");
+            }
+            assert_eq!(plan.nodes[0].cov, s.p0());
+            assert_eq!(*plan.nodes.last().map(|n| &n.cov).unwrap(), s.pn());
+        }
     }
 }

@@ -1,6 +1,8 @@
-//! The monitor's verdict for one node (SPEC 6 to 8): relative-entropy bounds per
+//! The monitor's verdict for one node: relative-entropy bounds per
 //! gamma, the surrogate truth and its sampling floor, nominal / surrogate / empirical
-//! risks, the distributionally robust risk bounds with their optimal lambda, and flags.
+//! risks, the distributionally robust risk bounds with their optimal lambda, and flags
+//! (the comparisons of the paper's Sec. VI-B and its Figs. 3-5, made per node and
+//! aware of sampling noise).
 //!
 //! [`Monitor`] is built once per plan: it integrates the bounds (both schemes, every
 //! gamma), fixes the keep-out geometry per node (the chaser's ball and its tangent
@@ -26,7 +28,7 @@
 //!   1 - alpha, two-sided) of the empirical ball fraction exceeds the nominal risk.
 //! - `EmpiricalExceedsTolerance`: the same lower end exceeds the tolerance.
 //!
-//! With a particle cloud, the truth estimate T = R_MC + J_hat (SPEC 13; J_hat the
+//! With a particle cloud, the truth estimate T = R_MC + J_hat (J_hat the
 //! k-NN estimate of `entropy::knn`, standard error s with nu degrees of freedom, and
 //! t its Student-t upper alpha/2 quantile) gives two more, each splitting alpha
 //! between its two noise sources (a union bound):
@@ -145,7 +147,35 @@ fn prr(p: &crate::linalg::Mat6) -> Mat3 {
 
 impl Monitor {
     /// Precompute everything that depends on the plan alone. `chaser` holds the
-    /// chaser's position (LU) at each node time.
+    /// chaser's position (LU) at each node time: [`Plan::chaser_positions`]. The
+    /// gammas, R0, tolerance, keep-out radius and the `[monitor]` settings come from
+    /// the scenario; the fine bound uses [`FINE_SUBSTEPS`].
+    ///
+    /// ```
+    /// use klguard::montecarlo::NodeStats;
+    /// use klguard::scenario::{PaperCase, Scenario};
+    /// use klguard::verdict::{Flag, Monitor};
+    /// let mut s = Scenario::paper(PaperCase::Sigma5e6);
+    /// s.set_nodes(12);
+    /// let plan = klguard::steering::planner::plan(&s)?;
+    /// let monitor = Monitor::new(&plan, &s, &plan.chaser_positions())?;
+    ///
+    /// // 4000 particles whose moments are the plan's, but for a mean one sigma off
+    /// // in x at node 0 (where P = P0* is diagonal): R_MC = 1/2 exactly, far above
+    /// // the bound R0 = 0 plus the sampling threshold.
+    /// let node = &plan.nodes[0];
+    /// let mut mean = node.mean;
+    /// mean[0] += node.cov[(0, 0)].sqrt();
+    /// let stats = NodeStats {
+    ///     k: 0, count: 4000, mean, cov: node.cov,
+    ///     violations_ball: 0, violations_halfspace: 0,
+    /// };
+    /// let v = monitor.evaluate(&stats, None)?;
+    /// assert!((v.kld_surrogate - 0.5).abs() < 1e-12);
+    /// assert!(v.kld_threshold > v.kld_floor && v.kld_threshold < 0.01);
+    /// assert!(v.flags.contains(&Flag::SurrogateExceedsBound));
+    /// # Ok::<(), klguard::Error>(())
+    /// ```
     pub fn new(plan: &Plan, scenario: &Scenario, chaser: &[Vec3]) -> Result<Self> {
         let n = plan.nodes.len();
         if chaser.len() != n {
@@ -352,12 +382,56 @@ impl Monitor {
             flags.push(Flag::EmpiricalExceedsTolerance);
         }
 
+        let mut v = Verdict {
+            k,
+            t_tu: nd.t,
+            kld_bound,
+            kld_bound_fine,
+            kld_surrogate,
+            kld_floor: null.floor,
+            kld_threshold: null.quantile,
+            kld_nongaussian: None,
+            kld_nongaussian_se: None,
+            kld_truth_estimate: None,
+            kld_truth_estimate_se: None,
+            kld_nongaussian_error: None,
+            risk_nominal_halfspace: nd.nominal_halfspace.p,
+            risk_nominal_ball: nominal,
+            risk_surrogate_ball: surrogate_ball.p,
+            risk_empirical,
+            risk_empirical_ci: ci,
+            risk_bound_ball: nd.robust_ball.iter().map(|r| r.bound).collect(),
+            lambda_star_ball: nd.robust_ball.iter().map(|r| r.lambda_star).collect(),
+            risk_bound_halfspace: nd.robust_halfspace.iter().map(|r| r.bound).collect(),
+            lambda_star_halfspace: nd.robust_halfspace.iter().map(|r| r.lambda_star).collect(),
+            flags,
+        };
         let ng = cloud.and_then(|c| self.non_gaussian(k, &c));
+        self.attach_non_gaussian(&mut v, stats.count, ng)?;
+        Ok(v)
+    }
+
+    /// Complete a verdict made without a cloud (`evaluate(stats, None)`) with the
+    /// k-NN estimate of its node, computed elsewhere (`non_gaussian`, e.g. on a worker
+    /// thread): the non-Gaussian fields, the truth estimate and its two flags.
+    /// `count` is the node's particle count (its statistics'); `None` leaves the
+    /// estimate unavailable, an error is recorded in `kld_nongaussian_error`.
+    pub fn attach_non_gaussian(
+        &self,
+        v: &mut Verdict,
+        count: u64,
+        ng: Option<Result<NonGaussian>>,
+    ) -> Result<()> {
         let (ng, ng_error) = match ng {
             Some(Ok(j)) => (Some(j), None),
             Some(Err(e)) => (None, Some(e.to_string())),
             None => (None, None),
         };
+        let null = self.null_summary(count)?;
+        let kld_surrogate = v.kld_surrogate;
+        let min_bound = v.kld_bound.iter().copied().fold(f64::INFINITY, f64::min);
+        let flags = &mut v.flags;
+        flags.retain(|f| !matches!(f, Flag::TruthEstimateExceedsBound | Flag::BoundNearlyTight));
         let mut truth = None;
         if let Some(j) = &ng {
             let t = j.t_quantile(0.5 * self.false_alarm)?;
@@ -373,31 +447,12 @@ impl Monitor {
             }
             truth = Some((est, j.se.hypot(null.sd)));
         }
-
-        Ok(Verdict {
-            k,
-            t_tu: nd.t,
-            kld_bound,
-            kld_bound_fine,
-            kld_surrogate,
-            kld_floor: null.floor,
-            kld_threshold: null.quantile,
-            kld_nongaussian: ng.map(|j| j.kld),
-            kld_nongaussian_se: ng.map(|j| j.se),
-            kld_truth_estimate: truth.map(|t| t.0),
-            kld_truth_estimate_se: truth.map(|t| t.1),
-            kld_nongaussian_error: ng_error,
-            risk_nominal_halfspace: nd.nominal_halfspace.p,
-            risk_nominal_ball: nominal,
-            risk_surrogate_ball: surrogate_ball.p,
-            risk_empirical,
-            risk_empirical_ci: ci,
-            risk_bound_ball: nd.robust_ball.iter().map(|r| r.bound).collect(),
-            lambda_star_ball: nd.robust_ball.iter().map(|r| r.lambda_star).collect(),
-            risk_bound_halfspace: nd.robust_halfspace.iter().map(|r| r.bound).collect(),
-            lambda_star_halfspace: nd.robust_halfspace.iter().map(|r| r.lambda_star).collect(),
-            flags,
-        })
+        v.kld_nongaussian = ng.map(|j| j.kld);
+        v.kld_nongaussian_se = ng.map(|j| j.se);
+        v.kld_truth_estimate = truth.map(|t| t.0);
+        v.kld_truth_estimate_se = truth.map(|t| t.1);
+        v.kld_nongaussian_error = ng_error;
+        Ok(())
     }
 
     /// The tangent half-space at node k (None where undefined).
@@ -652,6 +707,18 @@ mod tests {
         assert!(v.kld_nongaussian.unwrap() > 0.3, "{v:?}");
         assert!(v.flags.contains(&Flag::TruthEstimateExceedsBound), "{v:?}");
         assert!(v.flags.contains(&Flag::BoundNearlyTight), "{v:?}");
+        // The same verdict in two steps (the estimate made elsewhere, then attached),
+        // as the monitor process does; attaching nothing takes the estimate away again.
+        let nc = NodeCloud {
+            states: &xs,
+            twin: None,
+        };
+        let mut two = m.evaluate(&st, None).unwrap();
+        m.attach_non_gaussian(&mut two, st.count, m.non_gaussian(st.k, &nc))
+            .unwrap();
+        assert_eq!(two, v);
+        m.attach_non_gaussian(&mut two, st.count, None).unwrap();
+        assert_eq!(two, m.evaluate(&st, None).unwrap());
         // No cloud: unavailable, never zero, no message.
         let v = m.evaluate(&st, None).unwrap();
         assert_eq!(

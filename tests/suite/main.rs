@@ -6,13 +6,18 @@
 //! `cargo test --release --test suite -- peers::` runs one domain.
 
 mod harness;
+mod layouts;
 mod peer;
 mod python;
 mod support;
 
+mod c_header;
+mod clouds;
+mod external;
 mod identity;
 mod isolation;
 mod messages;
+mod orbits;
 mod peers;
 mod pipeline;
 mod python_layout;

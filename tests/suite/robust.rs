@@ -89,16 +89,17 @@ fn robust_plan_meets_its_tolerance_in_the_monitors_report() {
             low <= delta,
             "node {k}: empirical interval starts at {low:e}"
         );
-        // The truth estimate of the relative entropy, where the run has one (it
-        // needs the particle clouds, which `klguard run` does not carry yet; the
-        // library's test steering::robust::tests::truth_estimate_* checks it on the
-        // clouds), lies within the radius the plan was designed for (the bound at the
-        // design gamma), allowing three of its standard errors.
+        // The truth estimate of the relative entropy, where the run has one (from the
+        // particle clouds), lies within the radius the plan was designed for (the
+        // bound at the design gamma), allowing the surrogate's bias floor (kld_floor:
+        // the estimate contains the surrogate, and at 4000 particles its floor,
+        // 3.4e-3 nats, is above R at the first window nodes) and three of its
+        // standard errors.
         let r = f(&n["kld_bound"][g]);
         if let Some(truth) = n["kld_truth_estimate"].as_f64() {
             let se = f(&n["kld_truth_estimate_se"]);
             assert!(
-                truth <= r + 3.0 * se,
+                truth <= r + f(&n["kld_floor"]) + 3.0 * se,
                 "node {k}: truth estimate {truth:e} (se {se:e}) above the bound {r:e}"
             );
         }

@@ -1,6 +1,6 @@
-//! The figures of a run, as PNG and SVG in DIR/figures/ (the paper's Fig. 1 to 5;
-//! SPEC 6 to 10): `fig1_orbit`, `fig2_kld`, `fig3_risk`, `fig4_lambda`,
-//! `fig5_bound_vs_lambda`. Each is drawn once per backend from the same code, at
+//! The figures of a run, as PNG and SVG in DIR/figures/ (the paper's five figures, in
+//! our order): `fig1_orbit` (the paper's Fig. 2), `fig2_kld` (Fig. 3), `fig3_risk`
+//! (Fig. 4), `fig4_lambda` (Fig. 5), `fig5_bound_vs_lambda` (Fig. 1). Each is drawn once per backend from the same code, at
 //! 800 px wide (the width the README shows), text 13 to 20 px.
 //!
 //! Font: plotters is built with its ab_glyph text backend (no system font lookup), so
@@ -58,19 +58,31 @@ fn fig_err(path: &Path, e: impl std::fmt::Display) -> Error {
     )
 }
 
-/// Draw `fig` as DIR/<stem>.png and DIR/<stem>.svg.
+/// Draw `fig` as DIR/<stem>.png and DIR/<stem>.svg. Each is drawn into a hidden
+/// temporary file beside its place and renamed into it when complete, so a failed
+/// drawing leaves neither a truncated figure nor a temporary file.
 fn write_both<F: Figure>(fig: &F, dir: &Path) -> Result<Vec<PathBuf>> {
     let png = dir.join(format!("{}.png", fig.stem()));
-    {
-        let root = BitMapBackend::new(&png, fig.size()).into_drawing_area();
-        fig.draw(&root).map_err(|e| fig_err(&png, e))?;
-        root.present().map_err(|e| fig_err(&png, e))?;
-    }
     let svg = dir.join(format!("{}.svg", fig.stem()));
-    {
-        let root = SVGBackend::new(&svg, fig.size()).into_drawing_area();
-        fig.draw(&root).map_err(|e| fig_err(&svg, e))?;
-        root.present().map_err(|e| fig_err(&svg, e))?;
+    for path in [&png, &svg] {
+        let tmp = tempfile::Builder::new()
+            .prefix(&format!(".{}-", fig.stem()))
+            .suffix(&format!(
+                ".{}",
+                path.extension().and_then(|e| e.to_str()).unwrap_or("")
+            ))
+            .tempfile_in(dir)
+            .map_err(|e| fig_err(path, e))?;
+        if path == &png {
+            let root = BitMapBackend::new(tmp.path(), fig.size()).into_drawing_area();
+            fig.draw(&root).map_err(|e| fig_err(path, e))?;
+            root.present().map_err(|e| fig_err(path, e))?;
+        } else {
+            let root = SVGBackend::new(tmp.path(), fig.size()).into_drawing_area();
+            fig.draw(&root).map_err(|e| fig_err(path, e))?;
+            root.present().map_err(|e| fig_err(path, e))?;
+        }
+        tmp.persist(path).map_err(|e| fig_err(path, e))?;
     }
     Ok(vec![png, svg])
 }

@@ -1,4 +1,4 @@
-//! Shared look of the figures (presentation only, no SPEC section): the font, colours, the log-scale axis (drawn as a
+//! Shared look of the figures (presentation only): the font, colours, the log-scale axis (drawn as a
 //! linear axis of log10 values with 10ⁿ tick labels, so every tick is a decade and
 //! non-positive values can be clamped explicitly), and a legend drawn in its own strip
 //! below the chart so that it never hides data.
@@ -42,7 +42,7 @@ static FONTS: Mutex<Option<HashMap<PathBuf, &'static [u8]>>> = Mutex::new(None);
 /// layout was computed with) and its own sans-serif otherwise.
 pub(crate) const FAMILY: &str = "DejaVu Sans, sans-serif";
 
-/// Read the TrueType font at `path` and register it as [`FAMILY`].
+/// Read the TrueType font at `path` and register it as `FAMILY`.
 /// A missing or unreadable file is an error naming the path and the package.
 pub fn load_font(path: &Path) -> Result<()> {
     let mut guard = FONTS.lock().unwrap_or_else(|p| p.into_inner());
@@ -428,6 +428,21 @@ pub(crate) fn frame<DB: DrawingBackend>(
 /// The chart type of every time series and curve figure.
 pub(crate) type Chart2d<'a, DB> = ChartContext<'a, DB, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
 
+/// An axis range a chart can be built on: finite ends with a finite, positive width.
+/// plotters asserts on NaN ranges (a panic); data that would make one is an error
+/// naming the axis instead.
+pub(crate) fn axis_range(axis: &str, r: std::ops::Range<f64>) -> DResult<std::ops::Range<f64>> {
+    let w = r.end - r.start;
+    if r.start.is_finite() && r.end.is_finite() && w.is_finite() && w > 0.0 {
+        Ok(r)
+    } else {
+        Err(format!(
+            "the data give the {axis} axis the range {:e} to {:e}, which cannot be drawn",
+            r.start, r.end
+        ))
+    }
+}
+
 /// A chart with a linear x axis and a log10 y axis, labelled, with its mesh drawn.
 pub(crate) fn log_chart<'a, DB: DrawingBackend>(
     area: &'a DrawingArea<DB, Shift>,
@@ -444,7 +459,7 @@ pub(crate) fn log_chart<'a, DB: DrawingBackend>(
         .margin_bottom(4)
         .x_label_area_size(48)
         .y_label_area_size(78)
-        .build_cartesian_2d(x.clone(), y.lo..y.hi)
+        .build_cartesian_2d(axis_range("x", x.clone())?, axis_range("y", y.lo..y.hi)?)
         .ctx()?;
     let xfmt = |v: &f64| {
         if x_log {

@@ -1,5 +1,5 @@
-//! The relative-entropy bound R_k along a sequence of planned covariances (SPEC 6, the
-//! paper's Euler integration \[eqn:rate_final_form_discrete\], the one the monitor's
+//! The relative-entropy bound R_k along a sequence of planned covariances (the
+//! paper's (34)-(35) with its Euler integration (50)-(51), the one the monitor's
 //! robust bound uses) at one gamma, and its sensitivity to the covariances:
 //!
 //! ```text

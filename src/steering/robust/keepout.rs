@@ -1,4 +1,5 @@
-//! The keep-out constraint of one node as robust planning sees it (SPEC 7, 10, 14):
+//! The keep-out constraint of one node as robust planning sees it (the paper's
+//! (11), (13)-(14)):
 //! the geometry (reference mean, chaser, radius), the exact risks the monitor
 //! evaluates, and the convex surrogates the SDP can carry.
 //!
@@ -10,7 +11,7 @@
 //! v <= V(R) = (m / z(R))^2,   z(R) = Q^-1(eps_max(R, delta)),
 //! ```
 //!
-//! linear in P for a given R (SPEC 14). V is convex and decreasing in R (checked by the
+//! linear in P for a given R. V is convex and decreasing in R (checked by the
 //! tests), so its tangent at any R lies below it: with R linearized too, the row
 //! v <= V(Rbar) + V'(Rbar) (R_lin - Rbar) is conservative in V.
 //!

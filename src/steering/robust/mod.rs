@@ -1,8 +1,8 @@
-//! KL-robust planning (the project's SPEC 14; the paper's conclusion names it as the
+//! KL-robust planning (the paper's conclusion names it as the
 //! next step): a covariance-steering plan whose distributionally robust keep-out bound
-//! (\[eqn:chance_upper_bound\], minimized over lambda) at the design gamma stays at or
+//! (the paper's (11), minimized over lambda) at the design gamma stays at or
 //! below a tolerance delta at a set of nodes, for every law within the relative-entropy
-//! bound R_k of the plan (\[eqn:rate_final_form_discrete\], Euler at the nodes, as the
+//! bound R_k of the plan ((34)-(35), Euler at the nodes (50)-(51), as the
 //! monitor integrates it).
 //!
 //! The requirement at node k is q*(eps_k, R_k) <= delta, i.e. ln eps_k <=
@@ -10,7 +10,7 @@
 //! eps_k on P_k, R_k on the earlier P_j through the bound's quadratic rate (not convex
 //! in general). Successive convexification:
 //!
-//! 1. iteration 0 is the Gaussian plan (the SDP of SPEC 5); if it already meets the
+//! 1. iteration 0 is the Gaussian plan (the SDP of the paper's (45)-(49)); if it already meets the
 //!    tolerance, it is the answer;
 //! 2. about the current linearization point Pbar, R_k is linearized in the P_j
 //!    ([`ambiguity`]) and the requirement in R_k by its tangent at Rbar_k (V and
@@ -872,7 +872,8 @@ mod tests {
     /// monitor with its linearized twin (the k-NN estimate of the non-Gaussian part).
     /// The truth estimate of the relative entropy (surrogate + non-Gaussian part) must
     /// lie inside the ball the plan was designed against (R_k at the design gamma), to
-    /// three of its standard errors, and the particles' keep-out fraction must sit
+    /// the surrogate's sampling floor plus three of its standard errors, and the particles'
+    /// keep-out fraction must sit
     /// below the tolerance (its Wilson interval's lower end at most delta).
     #[test]
     fn truth_estimate_and_particles_stay_inside_the_design_ball() {
@@ -939,8 +940,10 @@ mod tests {
             assert!((r - rep.final_nodes[k].r).abs() <= 1e-12 * r, "node {k}: R");
             let truth = v.kld_truth_estimate.unwrap();
             let se = v.kld_truth_estimate_se.unwrap();
+            // The estimate contains the surrogate, whose bias floor (kld_floor, 3.4e-3
+            // nats at 4000 particles) is of the order of R here: allow it.
             assert!(
-                truth <= r + 3.0 * se,
+                truth <= r + v.kld_floor + 3.0 * se,
                 "node {k}: truth estimate {truth:e} (se {se:e}) above R = {r:e}"
             );
             assert!(v.risk_bound_halfspace[g] <= rep.tolerance);

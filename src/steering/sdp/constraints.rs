@@ -10,8 +10,10 @@
 //! position block: a Gaussian density bound). Robust planning
 //! ([`crate::steering::robust`]) builds them; the SDP only appends them:
 //!
-//! - the linear parts are pushed through the state scaling (G~ = S G S, so that
-//!   tr(G P) = tr(G~ P~)) and each row is divided by its largest coefficient;
+//! - the linear parts are pushed through the node's state scaling
+//!   (G~ = L_k^T G L_k, so that tr(G P_k) = tr(G~ P~_k): the diagonal S or the bridge
+//!   factor, whichever the SDP chose) and each row is divided by its largest
+//!   coefficient;
 //! - one nonnegative-cone row per constraint, after all the steering rows; terms at the
 //!   fixed boundary nodes move to the right-hand side;
 //! - a log-determinant is t_1 + t_2 + t_3 <= ln det X with the standard lifting (one
@@ -33,7 +35,7 @@ use clarabel::solver::SupportedConeT;
 use crate::error::{Error, Result};
 use crate::linalg::{Mat3, Mat6};
 use crate::steering::sdp::layout::{tri, Layout};
-use crate::steering::sdp::scaling::Scaling;
+use crate::steering::sdp::scaling::NodeScaling;
 
 /// One convex constraint on the covariances (see the module docs), normalized units.
 #[derive(Debug, Clone, PartialEq)]
@@ -122,19 +124,20 @@ pub(super) struct ScaledConstraint {
     rhs: f64,
 }
 
-impl Scaling {
-    /// tr(G P) - w ln det P_rr <= rhs in the scaled coordinates: G~ = S G S and
-    /// ln det P_rr = ln det P~_rr + 6 ln s_r; then the row over its largest coefficient.
+impl NodeScaling {
+    /// tr(G P_k) - w ln det P_k,rr <= rhs in the scaled coordinates: G~ = L_k^T G L_k
+    /// ([`NodeScaling::cov_functional_to_scaled`]) and
+    /// ln det P_k,rr = ln det P~_k,rr + 2 ln det L_k,rr (L_k lower triangular; 6 ln s_r
+    /// for the diagonal scaling); then the row over its largest coefficient.
     pub(super) fn constraint_to_scaled(&self, c: &CovConstraint) -> ScaledConstraint {
-        let s = self.state();
         let terms: Vec<(usize, Mat6)> = c
             .terms
             .iter()
-            .map(|(k, g)| (*k, Mat6::from_fn(|i, j| g[(i, j)] * s[i] * s[j])))
+            .map(|(k, g)| (*k, self.cov_functional_to_scaled(*k, g)))
             .collect();
         let mut rhs = c.rhs;
-        if let Some((_, w)) = c.log_det {
-            rhs += 6.0 * w * self.pos.ln();
+        if let Some((k, w)) = c.log_det {
+            rhs += 2.0 * w * self.ln_det_pos_factor(k);
         }
         let mut norm = c.log_det.map_or(0.0, |(_, w)| w);
         for (_, g) in &terms {
