@@ -23,7 +23,7 @@
 //! log-probability stays accurate although the probability underflows. At the
 //! largest rho / sigma_min it is used for it takes 48 x 62 x 48 exponentials.
 //!
-//! **The ray rule** (any larger ball, [`rays`]): along each ray from the chaser the
+//! **The ray rule** (any larger ball, `rays`): along each ray from the chaser the
 //! Gaussian is one-dimensional and its integral over the segment [0, rho] is closed
 //! form (erfc, in logs); the directions are integrated by adaptive Gauss–Kronrod
 //! around the integrand's peak, to a relative tolerance, within a bounded number of

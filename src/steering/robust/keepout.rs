@@ -131,14 +131,14 @@ impl Encounter {
         (4.0 / 3.0 * std::f64::consts::PI * self.keepout.radius.powi(3)).ln() - 3.0 * LN_SQRT_2PI
     }
 
-    /// The density bound on ln P[ball] (module docs).
+    /// The density bound on ln P\[ball\] (module docs).
     pub fn ln_density_bound(&self, prr: &Mat3) -> f64 {
         let near = self.nearest(prr);
         self.ln_volume_factor() - 0.5 * crate::steering::sdp::ln_det3(prr) - 0.5 * near.d2
     }
 
     /// The convex majorant of the density bound about `pbar`, as
-    /// (u, constant): ln P[ball] <= constant - ln det(P_rr)/2 + u^T P_rr u / 2.
+    /// (u, constant): ln P\[ball\] <= constant - ln det(P_rr)/2 + u^T P_rr u / 2.
     pub fn density_majorant(&self, pbar: &Mat3) -> (Vec3, f64) {
         let near = self.nearest(pbar);
         (near.u, self.ln_volume_factor() - near.d2)

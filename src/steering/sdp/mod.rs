@@ -106,7 +106,7 @@ fn single_threaded_blas() {
 /// Solver options. The defaults are those used for the paper scenario.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SdpOptions {
-    /// Scaling (see [`scaling`]): per-node bridge factors for coupled data, the
+    /// Scaling (see `scaling`): per-node bridge factors for coupled data, the
     /// diagonal boundary scaling otherwise, by default.
     pub scaling: ScalingMode,
     /// Interior-point iteration limit.
