@@ -95,7 +95,7 @@ fn publish_and_serve(
         planned.plan.sdp.status,
         planned.plan.sdp.iterations,
     );
-    klguard_cli::write_plan(&args.out, &planned.plan)?;
+    klguard_cli::write_plan(&args.out, &planned)?;
 
     // The truth's run as the library configures it from the scenario, with the
     // command line's particles and seed.

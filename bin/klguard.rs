@@ -56,7 +56,7 @@ fn main() {
         Cmd::Plan { scenario, out } => {
             let s = klguard_cli::read_scenario_for_run(&scenario, None, None)?;
             let planned = klguard_cli::plan(&s)?;
-            klguard_cli::write_plan(&out, &planned.plan)?;
+            klguard_cli::write_plan(&out, &planned)?;
             log!(
                 "plan written to {} and plan.bin (SDP status {})",
                 out.join("plan.json").display(),

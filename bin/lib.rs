@@ -171,37 +171,57 @@ pub fn available_memory() -> Option<f64> {
     Some(kb * 1024.0)
 }
 
-/// A plan with the chaser's state at every node (as the contract's arrays).
+/// A plan with the chaser's state at every node (as the contract's arrays), and the
+/// robust iterations, if any.
 pub struct Planned {
     pub plan: klguard::steering::Plan,
     pub chaser: Vec<[f64; 6]>,
+    pub robust: Option<klguard::steering::robust::RobustReport>,
 }
 
-/// Plan the run: corrected orbit, FOH, covariance-steering SDP, and the chaser's
-/// state at each node; then the checks that need the plan (a finite bound, an
-/// evaluable keep-out ball: `klguard::preflight`).
+/// Plan the run: corrected orbit, FOH, covariance-steering SDP (the KL-robust plan
+/// when the scenario has an enabled `[robust]` section), and the chaser's state at
+/// each node; then the checks that need the plan (a finite bound, an evaluable
+/// keep-out ball: `klguard::preflight`).
 pub fn plan(s: &klguard::scenario::Scenario) -> anyhow::Result<Planned> {
-    let plan = klguard::steering::planner::plan(s).map_err(|e| match e {
-        // The solver cannot say which input made the problem unsolvable; the
-        // targets are what a user sets and can relax, so name them.
-        klguard::error::Error::Solver { .. } => anyhow::Error::new(e).context(format!(
-            "the steering targets (steering.target_sigma_pos_km = {}, \
-             steering.target_sigma_vel_km_s = {}, with noise.sigma_km_s32 = {}) \
-             could not be met",
-            klguard::scenario::num(s.steering.target_sigma_pos_km),
-            klguard::scenario::num(s.steering.target_sigma_vel_km_s),
-            klguard::scenario::num(s.noise.sigma_km_s32)
-        )),
-        klguard::error::Error::Scenario { .. } => e.into(),
-        // The orbit correction and the integrations start from these inputs.
-        other => anyhow::Error::new(other).context(format!(
-            "planning from reference.initial_state = {:?}, reference.period_tu = {} \
-             (steering.nodes = {}) failed",
-            s.reference.initial_state,
-            klguard::scenario::num(s.reference.period_tu),
-            s.steering.nodes
-        )),
-    })?;
+    use klguard::steering::sdp::SdpOptions;
+    let planned = klguard::steering::planner::plan_scenario(s, &SdpOptions::default()).map_err(
+        |e| match e {
+            // The solver cannot say which input made the problem unsolvable; the
+            // targets are what a user sets and can relax, so name them.
+            klguard::error::Error::Solver { .. } => anyhow::Error::new(e).context(format!(
+                "the steering targets (steering.target_sigma_pos_km = {}, \
+                 steering.target_sigma_vel_km_s = {}, with noise.sigma_km_s32 = {}) \
+                 could not be met",
+                klguard::scenario::num(s.steering.target_sigma_pos_km),
+                klguard::scenario::num(s.steering.target_sigma_vel_km_s),
+                klguard::scenario::num(s.noise.sigma_km_s32)
+            )),
+            // The robust requirement names its node and the smallest reachable bound.
+            klguard::error::Error::Scenario { .. } | klguard::error::Error::Robust(_) => e.into(),
+            // The orbit correction and the integrations start from these inputs.
+            other => anyhow::Error::new(other).context(format!(
+                "planning from reference.initial_state = {:?}, reference.period_tu = {} \
+                 (steering.nodes = {}) failed",
+                s.reference.initial_state,
+                klguard::scenario::num(s.reference.period_tu),
+                s.steering.nodes
+            )),
+        },
+    )?;
+    if let Some(r) = &planned.robust {
+        log!(
+            "robust plan: {} iteration(s), {}; control energy {:.3} x the Gaussian plan's; \
+             robust bound at gamma = {} at most {:e} over {} node(s)",
+            r.iterations.len() - 1,
+            r.stop.summary(),
+            r.energy / r.gaussian_energy,
+            r.gamma,
+            r.tolerance,
+            r.nodes.len()
+        );
+    }
+    let plan = planned.plan;
     let chaser: Vec<[f64; 6]> = plan
         .chaser
         .iter()
@@ -212,14 +232,22 @@ pub fn plan(s: &klguard::scenario::Scenario) -> anyhow::Result<Planned> {
         .map(|c| klguard::linalg::Vec3::new(c[0], c[1], c[2]))
         .collect();
     klguard::preflight::check_plan(&plan, s, &positions)?;
-    Ok(Planned { plan, chaser })
+    Ok(Planned {
+        plan,
+        chaser,
+        robust: planned.robust,
+    })
 }
 
-/// DIR/plan.json (the plan, with the klguard that made it under the key `klguard`)
-/// and DIR/plan.bin (the plan alone).
-pub fn write_plan(dir: &Path, plan: &klguard::steering::Plan) -> anyhow::Result<()> {
-    write_atomic(&dir.join("plan.json"), &plan.to_json()?)?;
-    write_atomic(&dir.join("plan.bin"), &plan.to_bincode())
+/// DIR/plan.json (the klguard that made it under the key `klguard`, the plan, and the
+/// robust iterations beside it when there are) and DIR/plan.bin (the plan alone).
+pub fn write_plan(dir: &Path, planned: &Planned) -> anyhow::Result<()> {
+    let file = klguard::steering::planner::PlanFile {
+        plan: &planned.plan,
+        robust: planned.robust.as_ref(),
+    };
+    write_atomic(&dir.join("plan.json"), &file.to_json()?)?;
+    write_atomic(&dir.join("plan.bin"), &planned.plan.to_bincode())
 }
 
 #[cfg(test)]

@@ -1,6 +1,7 @@
 //! The whole pipeline in one process, with the library only (no IPC): plan the
-//! scenario, run the Monte Carlo, evaluate every node (with the k-NN estimate of the
-//! non-Gaussian part on each node's particle cloud) and write the report directory
+//! scenario (KL-robustly if it has a `[robust]` section), run the Monte Carlo,
+//! evaluate every node (with the k-NN estimate of the non-Gaussian part on each
+//! node's particle cloud) and write the report directory
 //! (report.json, nodes.csv, figdata.json, figures/).
 //!
 //!     cargo run --release --example inprocess_report -- scenarios/paper-sigma5e-6.toml /tmp/r
@@ -29,7 +30,8 @@ use klguard::montecarlo::engine::{run, McConfig};
 use klguard::montecarlo::{twin_clouds, Cloud};
 use klguard::report::{self, FigureData, PlanSummary, Report, Snapshot, Summary};
 use klguard::scenario::Scenario;
-use klguard::steering::planner::plan;
+use klguard::steering::planner::plan_scenario;
+use klguard::steering::sdp::SdpOptions;
 use klguard::verdict::{Monitor, NodeCloud, Verdict};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -59,7 +61,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut stages = BTreeMap::new();
 
     let t = Instant::now();
-    let plan = plan(&s)?;
+    // The Gaussian plan, or the KL-robust one when the scenario has a [robust] section.
+    let plan = plan_scenario(&s, &SdpOptions::default())?.plan;
     stages.insert("plan".to_string(), t.elapsed().as_secs_f64());
     let chaser: Vec<Vec3> = plan.chaser_positions();
 

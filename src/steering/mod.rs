@@ -21,6 +21,7 @@ pub mod nodes;
 pub mod plan;
 pub mod planner;
 pub mod reference;
+pub mod robust;
 pub mod sdp;
 
 pub use crate::dynamics::orbit::OrbitSummary;

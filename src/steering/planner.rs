@@ -1,13 +1,88 @@
 //! The planner: scenario -> [`Plan`]. It glues the reference (corrected
 //! orbit, node times, means and FOH matrices, [`crate::steering::reference()`]) to the
 //! covariance-steering SDP ([`crate::steering::sdp`]) with the scenario's boundary
-//! covariances P0* and PN*.
+//! covariances P0* and PN*; with a `[robust]` section, [`plan_scenario`] goes on to the
+//! KL-robust plan ([`crate::steering::robust`]).
+
+use serde::Serialize;
 
 use crate::error::Result;
 use crate::scenario::Scenario;
+use crate::steering::robust::{self, RobustReport, RobustSettings};
 use crate::steering::sdp::{self, SdpOptions, SdpSolution};
 use crate::steering::{reference, Reference};
 use crate::steering::{Plan, PlanNode};
+
+/// A scenario's plan with what made it.
+#[derive(Debug, Clone)]
+pub struct Planned {
+    pub plan: Plan,
+    pub reference: Reference,
+    /// The SDP solution the plan is made of (the last accepted one when robust).
+    pub solution: SdpSolution,
+    /// The robust iterations, when the scenario asks for a robust plan.
+    pub robust: Option<RobustReport>,
+}
+
+/// The plan's fields, then `robust` when there is a report (absent, it serializes as
+/// the plan alone, byte for byte). plan.json is [`PlanFile::to_json`].
+#[derive(Debug, Serialize)]
+pub struct PlanFile<'a> {
+    #[serde(flatten)]
+    pub plan: &'a Plan,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub robust: Option<&'a RobustReport>,
+}
+
+impl PlanFile<'_> {
+    /// plan.json: pretty-printed JSON with the klguard that wrote it first under the
+    /// key `klguard` (as [`Plan::to_json`]), then the plan's fields and `robust`;
+    /// without a report it is [`Plan::to_json`] byte for byte, and reading it back as
+    /// a [`Plan`] ignores both keys.
+    pub fn to_json(&self) -> Result<Vec<u8>> {
+        #[derive(Serialize)]
+        struct File<'a, 'b> {
+            klguard: crate::version::BuildInfo,
+            #[serde(flatten)]
+            file: &'b PlanFile<'a>,
+        }
+        let file = File {
+            klguard: crate::version::BuildInfo::current(),
+            file: self,
+        };
+        serde_json::to_vec_pretty(&file)
+            .map_err(|e| crate::error::Error::input("plan (JSON)", e.to_string()))
+    }
+}
+
+/// Plan a scenario as it asks: the Gaussian plan, or the robust one when its
+/// `[robust]` section is present and enabled.
+pub fn plan_scenario(scenario: &Scenario, options: &SdpOptions) -> Result<Planned> {
+    let (plan, reference, solution) = plan_with(scenario, options)?;
+    let Some(set) = RobustSettings::from_scenario(scenario) else {
+        return Ok(Planned {
+            plan,
+            reference,
+            solution,
+            robust: None,
+        });
+    };
+    let rs = robust::plan_robust(
+        &reference,
+        &scenario.p0(),
+        &scenario.pn(),
+        scenario.keep_out_lu(),
+        solution,
+        &set,
+        options,
+    )?;
+    Ok(Planned {
+        plan: assemble_plan(&reference, &rs.solution),
+        reference,
+        solution: rs.solution,
+        robust: Some(rs.report),
+    })
+}
 
 /// Plan a scenario with the default SDP options: the corrected orbit, the FOH
 /// discretization on the scenario's nodes, the SDP from P0* to PN*, the gains, and the
@@ -170,6 +245,15 @@ mod tests {
         }
         // The gain is not symmetric, so row-major is distinguishable from column-major.
         assert_ne!(node.gain[(0, 1)], node.gain[(1, 0)]);
+        // plan.json without a robust report is the plan alone, byte for byte.
+        let file = PlanFile {
+            plan: &plan,
+            robust: None,
+        };
+        assert_eq!(
+            serde_json::to_vec_pretty(&file).unwrap(),
+            serde_json::to_vec_pretty(&plan).unwrap()
+        );
         // JSON and bincode round trips.
         let back: Plan = serde_json::from_value(v).unwrap();
         assert_eq!(back, plan);
@@ -185,6 +269,11 @@ mod tests {
         let text = String::from_utf8(bytes.clone()).unwrap();
         assert!(text.find("\"klguard\"") < text.find("\"units\""));
         assert_eq!(serde_json::from_slice::<Plan>(&bytes).unwrap(), plan);
+        let file = PlanFile {
+            plan: &plan,
+            robust: None,
+        };
+        assert_eq!(file.to_json().unwrap(), bytes);
     }
 
     #[test]

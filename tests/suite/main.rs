@@ -22,4 +22,5 @@ mod peers;
 mod pipeline;
 mod python_layout;
 mod python_truth;
+mod robust;
 mod scenarios;

@@ -34,6 +34,10 @@
 //! - `layout` and `assembly`: where the variables sit, and the sparse conic program
 //!   (P_0 and P_{N-1} are constants: they move to the right-hand side of the recursion
 //!   and of their PSD cones);
+//! - `constraints`: optional convex constraints on the P_k (variance caps, linearized
+//!   bounds, log-determinants), pushed through the node scaling
+//!   ([`NodeScaling::cov_functional_to_scaled`]) and appended below and right of the
+//!   steering problem ([`solve_constrained`]);
 //! - clarabel; only `Solved` is accepted, everything else (including `AlmostSolved`)
 //!   is [`Error::Solver`] with the typed [`SolveFailure`];
 //! - `recovery`: gains and the unscaled solution;
@@ -60,6 +64,7 @@
 //! would buy no accuracy the verdict can use.
 
 mod assembly;
+mod constraints;
 mod diagnostics;
 mod groups;
 mod inputs;
@@ -79,7 +84,9 @@ use crate::error::{Error, Result};
 use crate::linalg::{Mat3, Mat36, Mat6};
 use crate::steering::{FohInterval, PlanStatus, SdpSummary};
 
-pub use groups::{coupling_groups, Group};
+pub(crate) use constraints::ln_det3;
+pub use constraints::CovConstraint;
+pub use groups::{coupling_groups, coupling_groups_with, Group};
 pub use scaling::{NodeScaling, Scaling, ScalingMode};
 
 // The distribution's OpenBLAS (linked by build.rs for clarabel's `sdp` cones).
@@ -317,8 +324,63 @@ pub fn solve_with_settings(
     options: &SdpOptions,
     settings: DefaultSettings<f64>,
 ) -> Result<SdpSolution> {
+    solve_full(intervals, p0, pn, &[], options, settings)
+}
+
+/// [`solve`] with convex constraints on the covariances appended (see
+/// [`CovConstraint`]). The objective is still the control energy alone.
+pub fn solve_constrained(
+    intervals: &[FohInterval],
+    p0: &Mat6,
+    pn: &Mat6,
+    constraints: &[CovConstraint],
+    options: &SdpOptions,
+) -> Result<SdpSolution> {
+    solve_full(intervals, p0, pn, constraints, options, options.settings())
+}
+
+/// The steering problem with `constraints`, minimizing the left-hand side of `target`
+/// (linear part and log-determinant) instead of the control energy: how far a
+/// constraint can be pushed given the others. The summary's objective is still the
+/// plan's control energy.
+pub fn minimize_constrained(
+    intervals: &[FohInterval],
+    p0: &Mat6,
+    pn: &Mat6,
+    constraints: &[CovConstraint],
+    target: &CovConstraint,
+    options: &SdpOptions,
+) -> Result<SdpSolution> {
+    let mut all = constraints.to_vec();
+    all.push(target.clone());
+    solve_general(intervals, p0, pn, &all, true, options, options.settings())
+}
+
+fn solve_full(
+    intervals: &[FohInterval],
+    p0: &Mat6,
+    pn: &Mat6,
+    constraints: &[CovConstraint],
+    options: &SdpOptions,
+    settings: DefaultSettings<f64>,
+) -> Result<SdpSolution> {
+    solve_general(intervals, p0, pn, constraints, false, options, settings)
+}
+
+/// The solve; with `epigraph`, the last constraint's row gets a free variable tau
+/// (lhs - tau <= rhs) and the objective is tau alone.
+fn solve_general(
+    intervals: &[FohInterval],
+    p0: &Mat6,
+    pn: &Mat6,
+    constraints: &[CovConstraint],
+    epigraph: bool,
+    options: &SdpOptions,
+    settings: DefaultSettings<f64>,
+) -> Result<SdpSolution> {
     let t_start = Instant::now();
     inputs::check_inputs(intervals, p0, pn)?;
+    constraints::check_all(constraints, intervals.len() + 1)?;
     let scaling = NodeScaling::new(options.scaling, intervals, p0, pn)?;
     let scaled: Vec<scaling::Scaled> = intervals
         .iter()
@@ -328,15 +390,46 @@ pub fn solve_with_settings(
     let p0s = scaling.cov_to_scaled(0, p0);
     let pns = scaling.cov_to_scaled(intervals.len(), pn);
     let groups = if options.decouple {
-        coupling_groups(intervals, p0, pn)
+        coupling_groups_with(intervals, p0, pn, &constraints::couplings(constraints))
     } else {
         vec![Group::all()]
     };
-    let conic = assembly::assemble(&scaled, &p0s, &pns, &groups);
+    let mut conic = assembly::assemble(&scaled, &p0s, &pns, &groups);
+    let nodes = scaled.len() + 1;
+    let scaled_constraints: Vec<_> = constraints
+        .iter()
+        .map(|c| scaling.constraint_to_scaled(c))
+        .collect();
+    let fixed = |k: usize| {
+        if k == 0 {
+            Some(p0s)
+        } else if k == nodes - 1 {
+            Some(pns)
+        } else {
+            None
+        }
+    };
+    let appended = constraints::build(
+        &scaled_constraints,
+        &conic.layout,
+        &fixed,
+        conic.a.m,
+        conic.a.n,
+        epigraph,
+    );
+    conic.a = constraints::stack(&conic.a, &appended);
+    conic.b.extend_from_slice(appended.b());
+    conic.cones.extend_from_slice(appended.cones());
+    if epigraph {
+        conic.c = vec![0.0; conic.a.n];
+        conic.c[conic.a.n - 1] = 1.0;
+    } else {
+        conic.c.resize(conic.a.n, 0.0);
+    }
     let t_assembled = Instant::now();
 
     single_threaded_blas();
-    let zero_p = CscMatrix::zeros((conic.layout.n, conic.layout.n));
+    let zero_p = CscMatrix::zeros((conic.a.n, conic.a.n));
     let mut solver = DefaultSolver::new(
         &zero_p,
         &conic.c,
@@ -364,7 +457,6 @@ pub fn solve_with_settings(
         }));
     }
 
-    let nodes = scaled.len() + 1;
     let sc = recovery::read_solution(&conic.layout, &sol.x, nodes, &p0s, &pns, sol.iterations)?;
     let gap = diagnostics::relaxation_gap(&sc);
     let consistency = diagnostics::recursion_consistency(&scaled, &sc, &p0s, sol.iterations)?;

@@ -186,6 +186,17 @@ impl NodeScaling {
         }
     }
 
+    /// ln det of the position block of L_k. L_k is lower triangular, so the position
+    /// block of P = L_k P~ L_k^T is L_k,rr P~_rr L_k,rr^T and
+    /// ln det P_rr = ln det P~_rr + 2 (this).
+    pub(super) fn ln_det_pos_factor(&self, k: usize) -> f64 {
+        let diag = 3.0 * self.diag.pos.ln();
+        match self.l(k) {
+            Some(l) => diag + (0..3).map(|i| l[(i, i)].ln()).sum::<f64>(),
+            None => diag,
+        }
+    }
+
     /// The FOH matrices of interval k (node k to node k+1) in the scaled coordinates.
     pub(super) fn interval_to_scaled(&self, k: usize, iv: &FohInterval) -> Scaled {
         let (s, su) = (self.diag.state(), self.diag.control);

@@ -12,7 +12,7 @@ use super::*;
 use crate::linalg::{Mat63, Vec6};
 
 /// FOH of the decoupled double integrator r'' = u + noise (three axes), closed form.
-fn double_integrator(dt: f64, sigma: f64) -> FohInterval {
+pub(super) fn double_integrator(dt: f64, sigma: f64) -> FohInterval {
     let i3 = Mat3::identity();
     let mut a = Mat6::identity();
     a.fixed_view_mut::<3, 3>(0, 3).copy_from(&(i3 * dt));
@@ -42,7 +42,7 @@ fn double_integrator(dt: f64, sigma: f64) -> FohInterval {
 /// exp([[A, B, 0], [0, 0, I], [0, 0, 0]] dt) holds Gamma = ∫ e^{A s} B ds and
 /// F = ∫ e^{A(dt - s)} B s ds, so B+ = F / dt and B- = Gamma - F / dt; Van Loan's
 /// exp([[-A, G G^T], [0, A^T]] dt) gives Q = E22^T E12.
-fn constant_foh(ac: &Mat6, dt: f64, sigma: f64) -> FohInterval {
+pub(super) fn constant_foh(ac: &Mat6, dt: f64, sigma: f64) -> FohInterval {
     let mut m = SMatrix::<f64, 12, 12>::zeros();
     m.fixed_view_mut::<6, 6>(0, 0).copy_from(ac);
     m.fixed_view_mut::<3, 3>(3, 6).copy_from(&Mat3::identity());
@@ -72,7 +72,7 @@ fn constant_foh(ac: &Mat6, dt: f64, sigma: f64) -> FohInterval {
 }
 
 /// Clohessy–Wiltshire (Hill) relative motion about a circular orbit of rate n.
-fn hill(n: f64) -> Mat6 {
+pub(super) fn hill(n: f64) -> Mat6 {
     let mut ac = Mat6::zeros();
     ac.fixed_view_mut::<3, 3>(0, 3).copy_from(&Mat3::identity());
     ac[(3, 0)] = 3.0 * n * n;
@@ -82,7 +82,7 @@ fn hill(n: f64) -> Mat6 {
     ac
 }
 
-fn diag(r: [f64; 3], v: [f64; 3]) -> Mat6 {
+pub(super) fn diag(r: [f64; 3], v: [f64; 3]) -> Mat6 {
     Mat6::from_diagonal(&Vec6::new(r[0], r[1], r[2], v[0], v[1], v[2]))
 }
 
@@ -261,7 +261,7 @@ fn free_evolution_target_needs_no_control() {
 /// the optimal transport cost for c(x0, x1) = (x1 - Phi x0)^T G^-1 (x1 - Phi x0),
 /// G the controllability Gramian, i.e. the squared Wasserstein distance between
 /// N(0, G^-1/2 Phi S0 Phi^T G^-1/2) and N(0, G^-1/2 S1 G^-1/2).
-fn double_integrator_energy(s0: &Matrix2<f64>, s1: &Matrix2<f64>, t: f64) -> f64 {
+pub(super) fn double_integrator_energy(s0: &Matrix2<f64>, s1: &Matrix2<f64>, t: f64) -> f64 {
     let phi = Matrix2::new(1.0, t, 0.0, 1.0);
     let g = Matrix2::new(t.powi(3) / 3.0, t * t / 2.0, t * t / 2.0, t);
     let gi = sqrtm2(&g).try_inverse().unwrap();
@@ -599,4 +599,53 @@ fn auto_scaling_keeps_the_diagonal_one_for_decoupled_data() {
     let diag = solve(&ivs, &p0, &pn, &with(ScalingMode::Boundary)).unwrap();
     assert_eq!(auto.p, diag.p);
     assert_eq!(auto.gains, diag.gains);
+}
+
+#[test]
+fn covariance_constraints_hold_under_both_scalings() {
+    // The constraint rows go through the node scaling (G~ = L_k^T G L_k and the
+    // log-determinant's shift by 2 ln det L_k,rr): a binding variance cap and a binding
+    // log-determinant floor give the same plan with the diagonal and the bridge scaling.
+    let (ivs, p0, pn) = uneven_hill();
+    let with = |scaling| SdpOptions {
+        scaling,
+        tol_gap: 1e-10,
+        tol_feas: 1e-10,
+        sensitivity_tolerance: None,
+        ..SdpOptions::default()
+    };
+    let free = solve(&ivs, &p0, &pn, &with(ScalingMode::Boundary)).unwrap();
+    let a = Vec6::new(0.6, 0.8, 0.0, 0.0, 0.0, 0.0);
+    let (kc, kd) = (20, 35);
+    let cap = 0.8 * (a.transpose() * free.p[kc] * a)[(0, 0)];
+    let prr = |p: &Mat6| p.fixed_view::<3, 3>(0, 0).into_owned();
+    let floor = super::ln_det3(&prr(&free.p[kd])) + 0.3;
+    let cons = [
+        CovConstraint::variance_cap(kc, &a, cap),
+        CovConstraint {
+            terms: vec![],
+            log_det: Some((kd, 1.0)),
+            rhs: -floor,
+        },
+    ];
+    let mut objectives = Vec::new();
+    for mode in [ScalingMode::Boundary, ScalingMode::Bridge] {
+        let sol = solve_constrained(&ivs, &p0, &pn, &cons, &with(mode)).unwrap();
+        let v = (a.transpose() * sol.p[kc] * a)[(0, 0)];
+        assert!(v <= cap * (1.0 + 1e-6), "{mode:?}: cap {v} > {cap}");
+        assert!(
+            v >= cap * (1.0 - 1e-4),
+            "{mode:?}: the cap does not bind ({v} < {cap})"
+        );
+        let ld = super::ln_det3(&prr(&sol.p[kd]));
+        assert!(ld >= floor - 1e-6, "{mode:?}: ln det {ld} < {floor}");
+        assert!(
+            ld <= floor + 1e-3,
+            "{mode:?}: the floor does not bind ({ld} > {floor})"
+        );
+        assert!(sol.summary.objective > free.summary.objective);
+        objectives.push(sol.summary.objective);
+    }
+    let (jd, jb) = (objectives[0], objectives[1]);
+    assert!((jd - jb).abs() < 1e-6 * jb, "objectives {jd} vs {jb}");
 }
