@@ -75,13 +75,10 @@ impl<'a> Producer<'a> {
     }
 
     /// The particle positions of node k (before its statistics), sent again until
-    /// every subscriber has it, for at most the backpressure timeout (iceoryx2 skips a
-    /// subscriber without an error when it cannot take a sample: see
-    /// [`Producer::send_cloud`]; the consumer keeps the first snapshot per node).
+    /// every subscriber has it (`send_until_all_have`).
     pub fn send_snapshot(&self, k: u64, points: &[[f64; 3]]) -> Result<(), IpcError> {
         let service = || self.ep.service(leaf::SNAPSHOT);
-        let started = std::time::Instant::now();
-        loop {
+        let send_once = || {
             let mut sample = self
                 .snapshot
                 .loan_slice_uninit(points.len())
@@ -98,23 +95,12 @@ impl<'a> Producer<'a> {
                 count: points.len() as u64,
             };
             let sample = sample.write_from_fn(|i| SnapshotPoint { r: points[i] });
-            let reached = sample.send().map_err(|cause| IpcError::Send {
+            sample.send().map_err(|cause| IpcError::Send {
                 service: service(),
                 cause,
-            })?;
-            let wanted = self.ep.snapshot_subscribers()?;
-            if reached >= wanted {
-                return Ok(());
-            }
-            if started.elapsed() >= crate::services::qos::BACKPRESSURE_TIMEOUT {
-                return Err(IpcError::Undelivered {
-                    service: service(),
-                    reached,
-                    wanted,
-                });
-            }
-            std::thread::sleep(std::time::Duration::from_millis(1));
-        }
+            })
+        };
+        send_until_all_have(service, || self.ep.snapshot_subscribers(), send_once)
     }
 
     /// Open the cloud publisher, for clouds of at most `cap` particles (with twins).
@@ -125,7 +111,8 @@ impl<'a> Producer<'a> {
 
     /// The 6-D states of node k's first particles and, when there is one, their twin
     /// cloud (the same length; before node k's statistics). Without
-    /// [`Producer::open_clouds`] this is an error.
+    /// [`Producer::open_clouds`] this is an error. Sent again until every subscriber
+    /// has it (`send_until_all_have`).
     pub fn send_cloud(
         &self,
         k: u64,
@@ -140,13 +127,7 @@ impl<'a> Producer<'a> {
         let n = states.len();
         let twin = twin.filter(|t| t.len() == n);
         let len = n * if twin.is_some() { 2 } else { 1 };
-        // iceoryx2 skips, without an error, a subscriber whose queue of samples not yet
-        // handed back is full (a burst of large samples): send again until every
-        // subscriber has it, for at most the backpressure timeout. A repeat reaching a
-        // subscriber that already had it is ignored there (the first cloud per node
-        // counts).
-        let started = std::time::Instant::now();
-        loop {
+        let send_once = || {
             let mut sample = publisher
                 .loan_slice_uninit(len)
                 .map_err(|cause| IpcError::Loan {
@@ -168,23 +149,12 @@ impl<'a> Producer<'a> {
                     _ => states[i],
                 },
             });
-            let reached = sample.send().map_err(|cause| IpcError::Send {
+            sample.send().map_err(|cause| IpcError::Send {
                 service: service(),
                 cause,
-            })?;
-            let wanted = self.ep.cloud_subscribers()?;
-            if reached >= wanted {
-                return Ok(());
-            }
-            if started.elapsed() >= crate::services::qos::BACKPRESSURE_TIMEOUT {
-                return Err(IpcError::Undelivered {
-                    service: service(),
-                    reached,
-                    wanted,
-                });
-            }
-            std::thread::sleep(std::time::Duration::from_millis(1));
-        }
+            })
+        };
+        send_until_all_have(service, || self.ep.cloud_subscribers(), send_once)
     }
 
     /// One node's statistics: the identity fields are filled in here. A send that did
@@ -242,5 +212,33 @@ impl<'a> Producer<'a> {
             self.events.notify(Event::EndOfStream)?;
         }
         Ok(())
+    }
+}
+
+/// Send with `send_once` (which returns the subscribers it reached) until it reached
+/// all `subscribers()`, for at most the backpressure timeout. iceoryx2 skips, without
+/// an error, a subscriber whose queue of samples not yet handed back is full (a burst
+/// of large samples); a repeat reaching a subscriber that already had the sample is
+/// ignored there (the consumer keeps the first per node).
+fn send_until_all_have(
+    service: impl Fn() -> String,
+    subscribers: impl Fn() -> Result<usize, IpcError>,
+    send_once: impl Fn() -> Result<usize, IpcError>,
+) -> Result<(), IpcError> {
+    let started = std::time::Instant::now();
+    loop {
+        let reached = send_once()?;
+        let wanted = subscribers()?;
+        if reached >= wanted {
+            return Ok(());
+        }
+        if started.elapsed() >= crate::services::qos::BACKPRESSURE_TIMEOUT {
+            return Err(IpcError::Undelivered {
+                service: service(),
+                reached,
+                wanted,
+            });
+        }
+        std::thread::sleep(std::time::Duration::from_millis(1));
     }
 }
