@@ -25,22 +25,22 @@ struct Args {
     #[arg(long)]
     scenario: PathBuf,
     /// Run id shared by the processes of this run.
-    #[arg(long, value_parser = klguard_cli::run_id)]
+    #[arg(long, value_parser = klguard_ipc::args::run_id)]
     run_id: RunId,
     /// This launch's run token, 16 hex digits (default: a fresh random one).
-    #[arg(long, value_parser = klguard_cli::run_token)]
+    #[arg(long, value_parser = klguard_ipc::args::run_token)]
     run_token: Option<RunToken>,
     /// Output directory (plan.json, plan.bin).
     #[arg(long)]
     out: PathBuf,
     /// Particles to suggest to the truth side (default: the scenario's).
-    #[arg(long, value_parser = klguard_cli::particles)]
+    #[arg(long, value_parser = klguard_ipc::args::particles)]
     particles: Option<u64>,
     /// Seed to suggest to the truth side (default: the scenario's).
     #[arg(long)]
     seed: Option<u64>,
     /// Keep serving the plan at most this long, seconds.
-    #[arg(long, default_value = "120", value_parser = klguard_cli::seconds)]
+    #[arg(long, default_value = "120", value_parser = klguard_ipc::args::seconds)]
     linger: Duration,
 }
 
@@ -51,7 +51,7 @@ fn main() {
 }
 
 fn run(args: Args) -> Result<()> {
-    let scenario = klguard_cli::read_scenario_for_run(&args.scenario, args.particles, None)?;
+    let scenario = klguard::preflight::read_for_run(&args.scenario, args.particles, None)?;
     let ep = Endpoint::new(&args.run_id, Role::Guidance)?;
     let _claim = ep.claim().map_err(Failure::from)?;
     let events = ep.events()?;
@@ -95,7 +95,7 @@ fn publish_and_serve(
         planned.plan.sdp.status,
         planned.plan.sdp.iterations,
     );
-    klguard_cli::write_plan(&args.out, &planned)?;
+    planned.write(&args.out)?;
 
     // The truth's run as the library configures it from the scenario, with the
     // command line's particles and seed.
@@ -105,14 +105,9 @@ fn publish_and_serve(
         seed: args.seed.unwrap_or(mc.seed),
         substeps: mc.substeps as u64,
     };
-    let (header, nodes) = convert::plan_to_messages(
-        &run,
-        scenario,
-        &planned.plan,
-        &planned.chaser,
-        sugg,
-        plan_seconds,
-    )?;
+    let chaser: Vec<[f64; 6]> = planned.plan.chaser.iter().map(|&c| c.into()).collect();
+    let (header, nodes) =
+        convert::plan_to_messages(&run, scenario, &planned.plan, &chaser, sugg, plan_seconds)?;
     // Never publish what a consumer would have to reject.
     validate::check_plan(&header, &nodes, &run.id, Some(run.token))
         .context("the plan breaks the IPC contract")?;

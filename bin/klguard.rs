@@ -1,5 +1,5 @@
 //! klguard: the launcher. `klguard run` claims the run id, starts klguard-guidance,
-//! klguard-truth (or the user's simulator, `--truth-cmd`: `klguard_cli::truth_cmd`)
+//! klguard-truth (or the user's simulator, `--truth-cmd`: `klguard_ipc::launch::truth_cmd`)
 //! and klguard-monitor as separate processes on it with a fresh run token, relays
 //! their logs, and exits non-zero naming the process that failed (the rule is
 //! `klguard_ipc::exit`); `klguard plan` only plans (no IPC); `klguard report
@@ -15,8 +15,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
-use klguard_cli::truth_cmd::{self, TruthCommand};
 use klguard_cli::{live, log};
+use klguard_ipc::launch::truth_cmd::{self, TruthCommand};
 use klguard_ipc::launch::{self, ChildSpec};
 use klguard_ipc::{exit, Endpoint, ExitStatus, Failure, Role, RunId, RunToken};
 
@@ -54,9 +54,9 @@ fn main() {
     let cli = Cli::parse();
     klguard_cli::main_with(|| match cli.cmd {
         Cmd::Plan { scenario, out } => {
-            let s = klguard_cli::read_scenario_for_run(&scenario, None, None)?;
+            let s = klguard::preflight::read_for_run(&scenario, None, None)?;
             let planned = klguard_cli::plan(&s)?;
-            klguard_cli::write_plan(&out, &planned)?;
+            planned.write(&out)?;
             log!(
                 "plan written to {} and plan.bin (SDP status {})",
                 out.join("plan.json").display(),
@@ -82,19 +82,19 @@ struct RunArgs {
     #[arg(long)]
     out: PathBuf,
     /// Monte Carlo particles (default: the scenario's).
-    #[arg(long, value_parser = klguard_cli::particles)]
+    #[arg(long, value_parser = klguard_ipc::args::particles)]
     particles: Option<u64>,
     /// Monte Carlo seed (default: the scenario's).
     #[arg(long)]
     seed: Option<u64>,
     /// Truth simulator threads (default: all cores).
-    #[arg(long, value_parser = klguard_cli::threads)]
+    #[arg(long, value_parser = klguard_ipc::args::threads)]
     threads: Option<usize>,
     /// Run id (default: generated from the scenario name, pid and time).
-    #[arg(long, value_parser = klguard_cli::run_id)]
+    #[arg(long, value_parser = klguard_ipc::args::run_id)]
     run_id: Option<RunId>,
     /// Kill everything and fail after this long, seconds.
-    #[arg(long, default_value = "300", value_parser = klguard_cli::seconds)]
+    #[arg(long, default_value = "300", value_parser = klguard_ipc::args::seconds)]
     timeout: Duration,
     /// Start this truth simulator instead of klguard-truth: a command line, split as a
     /// shell would but run without one; $KLGUARD_RUN_ID, $KLGUARD_RUN_TOKEN,
@@ -149,7 +149,7 @@ fn foreign_truth(
 
 fn run(args: &RunArgs) -> Result<()> {
     let (scenario_path, out, timeout) = (&args.scenario, &args.out, args.timeout);
-    let scenario = klguard_cli::read_scenario_for_run(scenario_path, args.particles, None)?;
+    let scenario = klguard::preflight::read_for_run(scenario_path, args.particles, None)?;
     let run = args
         .run_id
         .clone()

@@ -45,10 +45,10 @@ use klguard_ipc::{Failure, NodeStats, Role, RunId, RunIdentity, RunToken};
 )]
 struct Args {
     /// Run id shared by the processes of this run.
-    #[arg(long, value_parser = klguard_cli::run_id)]
+    #[arg(long, value_parser = klguard_ipc::args::run_id)]
     run_id: RunId,
     /// This launch's run token (default: the token of the plan that arrives).
-    #[arg(long, value_parser = klguard_cli::run_token)]
+    #[arg(long, value_parser = klguard_ipc::args::run_token)]
     run_token: Option<RunToken>,
     /// Scenario file (TOML): must be the one the plan was made from.
     #[arg(long)]
@@ -57,14 +57,14 @@ struct Args {
     #[arg(long)]
     out: PathBuf,
     /// Give up waiting for the plan, or for the whole stream, after this long, seconds.
-    #[arg(long, default_value = "120", value_parser = klguard_cli::seconds)]
+    #[arg(long, default_value = "120", value_parser = klguard_ipc::args::seconds)]
     timeout: Duration,
     /// Give up when no statistics arrive for this long, seconds.
-    #[arg(long, default_value = "30", value_parser = klguard_cli::seconds)]
+    #[arg(long, default_value = "30", value_parser = klguard_ipc::args::seconds)]
     stall: Duration,
     /// When the truth simulator dies, write the partial report and wait this long for
     /// a restarted one to complete the run (0: exit at once), seconds.
-    #[arg(long, default_value = "0", value_parser = klguard_cli::seconds_or_zero)]
+    #[arg(long, default_value = "0", value_parser = klguard_ipc::args::seconds_or_zero)]
     restart_grace: Duration,
     /// Threads of the k-NN estimates (default: all cores).
     #[arg(long)]
@@ -83,7 +83,7 @@ fn main() {
 }
 
 fn run(args: Args) -> Result<()> {
-    let scenario = klguard_cli::read_scenario(&args.scenario)?;
+    let scenario = Scenario::from_file(&args.scenario)?;
     let started = Instant::now();
     let ep = Endpoint::new(&args.run_id, Role::Monitor)?;
     let _claim = ep.claim().map_err(Failure::from)?;

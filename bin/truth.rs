@@ -32,22 +32,22 @@ use klguard_ipc::{convert, Endpoint, Events, ExitStatus, Failure, Role, RunId, R
 )]
 struct Args {
     /// Run id shared by the processes of this run.
-    #[arg(long, value_parser = klguard_cli::run_id)]
+    #[arg(long, value_parser = klguard_ipc::args::run_id)]
     run_id: RunId,
     /// This launch's run token (default: the token of the plan that arrives).
-    #[arg(long, value_parser = klguard_cli::run_token)]
+    #[arg(long, value_parser = klguard_ipc::args::run_token)]
     run_token: Option<RunToken>,
     /// Particles (default: the plan's suggestion).
-    #[arg(long, value_parser = klguard_cli::particles)]
+    #[arg(long, value_parser = klguard_ipc::args::particles)]
     particles: Option<u64>,
     /// Seed (default: the plan's suggestion).
     #[arg(long)]
     seed: Option<u64>,
     /// Integration steps per interval (default: the plan's suggestion).
-    #[arg(long, value_parser = klguard_cli::substeps)]
+    #[arg(long, value_parser = klguard_ipc::args::substeps)]
     substeps: Option<u64>,
     /// Worker threads (results do not depend on it; default: all cores).
-    #[arg(long, value_parser = klguard_cli::threads)]
+    #[arg(long, value_parser = klguard_ipc::args::threads)]
     threads: Option<usize>,
     /// Particles per published cloud (the first ones by index; 0: no clouds).
     #[arg(long, default_value_t = 16384)]
@@ -57,10 +57,10 @@ struct Args {
     #[arg(long)]
     no_twin: bool,
     /// Wait this long for a cloud subscriber before the Monte Carlo starts, seconds.
-    #[arg(long, default_value = "5", value_parser = klguard_cli::seconds_or_zero)]
+    #[arg(long, default_value = "5", value_parser = klguard_ipc::args::seconds_or_zero)]
     cloud_wait: Duration,
     /// Give up waiting for the plan (and for the monitor) after this long, seconds.
-    #[arg(long, default_value = "60", value_parser = klguard_cli::seconds)]
+    #[arg(long, default_value = "60", value_parser = klguard_ipc::args::seconds)]
     timeout: Duration,
 }
 

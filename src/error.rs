@@ -24,6 +24,9 @@ pub enum Error {
     /// An iterative method (differential correction, integrator) did not converge.
     #[error("{what} did not converge: {reason}")]
     Convergence { what: String, reason: String },
+    /// A failure with the inputs it came from named first (`context`), then the cause.
+    #[error("{context}: {cause}")]
+    Context { context: String, cause: Box<Error> },
 }
 
 /// Result with the library's error.
@@ -35,6 +38,14 @@ impl Error {
         Error::Input {
             what: what.into(),
             reason: reason.into(),
+        }
+    }
+
+    /// This error with `context` (the inputs it came from) named before it.
+    pub fn context(self, context: impl Into<String>) -> Self {
+        Error::Context {
+            context: context.into(),
+            cause: Box::new(self),
         }
     }
 }

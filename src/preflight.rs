@@ -1,17 +1,87 @@
-//! The checks of a scenario that need its plan, made once before a plan is published
-//! or written: the relative-entropy bound of every gamma stays finite at
-//! every node (its rate divides by sigma_n^2 and grows with gamma), and the keep-out
-//! ball's nominal probability can be evaluated at every node to its stated accuracy
-//! (`risk::ball`). A failure names the scenario fields that cause it, never the
-//! derived quantity (R, a quadrature).
+//! The checks of a run made before anything is computed for it or published, each
+//! failure naming the scenario fields that cause it, never a derived quantity (R, a
+//! quadrature):
+//!
+//! - [`read_for_run`]: the scenario is valid and its estimated memory
+//!   ([`Scenario::check_memory`]) fits in what the machine has available;
+//! - [`plan_run`]: the plan is made (the Gaussian or the KL-robust one, as the scenario
+//!   asks), a failure named by the inputs a user can change, and [`check_plan`] holds;
+//! - [`check_plan`]: the relative-entropy bound of every gamma stays finite at every
+//!   node (its rate divides by sigma_n^2 and grows with gamma), and the keep-out
+//!   ball's nominal probability can be evaluated at every node to its stated accuracy
+//!   (`risk::ball`).
+
+use std::path::Path;
 
 use crate::entropy::bound::bound_table;
 use crate::error::{Error, Result};
 use crate::linalg::{Mat3, Vec3};
 use crate::risk::ball::ball_probability;
 use crate::scenario::{num, Scenario};
+use crate::steering::planner::{plan_scenario, Planned};
+use crate::steering::sdp::SdpOptions;
 use crate::steering::Plan;
 use crate::verdict::FINE_SUBSTEPS;
+
+/// Read and validate a scenario for a run with these particles and substeps (the
+/// scenario's when not given), and refuse it when its estimated memory exceeds what
+/// the machine has available ([`available_memory`]; not checked where that is
+/// unknown).
+pub fn read_for_run(
+    path: &Path,
+    particles: Option<u64>,
+    substeps: Option<u64>,
+) -> Result<Scenario> {
+    let s = Scenario::from_file(path)?;
+    let p = particles.unwrap_or(s.montecarlo.particles as u64);
+    let st = substeps.unwrap_or(s.montecarlo.substeps as u64);
+    if let Some(avail) = available_memory() {
+        s.check_memory(p, st, avail)?;
+    }
+    Ok(s)
+}
+
+/// The memory the machine has available (Linux `MemAvailable`), bytes.
+pub fn available_memory() -> Option<f64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    meminfo_available(&text)
+}
+
+fn meminfo_available(text: &str) -> Option<f64> {
+    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024.0)
+}
+
+/// Plan a run: the corrected orbit, FOH, covariance-steering SDP (the KL-robust plan
+/// when the scenario has an enabled `[robust]` section), with the chaser's state at
+/// each node; then [`check_plan`]. A failure names what a user sets: the steering
+/// targets when the SDP cannot meet them (the solver cannot say which input made it
+/// unsolvable, and the targets are what can be relaxed), the orbit's inputs when the
+/// correction or an integration fails; a scenario or robust failure names its own
+/// field, node and smallest reachable bound.
+pub fn plan_run(s: &Scenario) -> Result<Planned> {
+    let planned = plan_scenario(s, &SdpOptions::default()).map_err(|e| match e {
+        Error::Solver(_) => e.context(format!(
+            "the steering targets (steering.target_sigma_pos_km = {}, \
+             steering.target_sigma_vel_km_s = {}, with noise.sigma_km_s32 = {}) \
+             could not be met",
+            num(s.steering.target_sigma_pos_km),
+            num(s.steering.target_sigma_vel_km_s),
+            num(s.noise.sigma_km_s32)
+        )),
+        Error::Scenario { .. } | Error::Robust(_) => e,
+        other => other.context(format!(
+            "planning from reference.initial_state = {:?}, reference.period_tu = {} \
+             (steering.nodes = {}) failed",
+            s.reference.initial_state,
+            num(s.reference.period_tu),
+            s.steering.nodes
+        )),
+    })?;
+    check_plan(&planned.plan, s, &planned.plan.chaser_positions())?;
+    Ok(planned)
+}
 
 /// Check `plan` (made from `scenario`) against what the monitor will compute from
 /// it; `chaser` is the chaser's position (LU) at each node.
@@ -88,5 +158,36 @@ mod tests {
         assert!(e.contains("risk.gammas[1]") && e.contains("1e300"), "{e}");
         assert!(e.contains("noise.sigma_km_s32 = 5e-6"), "{e}");
         assert!(e.contains("node 1 "), "{e}");
+    }
+
+    /// A plan that cannot be made is named by the inputs it came from, before the
+    /// cause; one that can is the planner's own plan, checked.
+    #[test]
+    fn a_failed_plan_names_its_inputs_and_a_good_one_is_the_planners() {
+        let s = Scenario::from_toml(PAPER, "t").unwrap();
+        let mut far = s.clone();
+        // Started at rest: no periodic orbit through it near the guessed period.
+        far.reference.initial_state = [0.77819, 0.0, 0.0, 0.0, 0.0, 0.0];
+        let e = plan_run(&far).map(|_| ()).unwrap_err();
+        assert!(matches!(e, Error::Context { .. }), "{e:?}");
+        let text = e.to_string();
+        assert!(
+            text.starts_with(
+                "planning from reference.initial_state = [0.77819, 0.0, 0.0, 0.0, 0.0, 0.0], \
+                 reference.period_tu = 3.7247 (steering.nodes = 150) failed: orbit correction"
+            ),
+            "{text}"
+        );
+        let (_, plan, _) = planned(PAPER);
+        let got = plan_run(&s).unwrap().plan;
+        assert_eq!((got.nodes, got.chaser), (plan.nodes, plan.chaser));
+    }
+
+    #[test]
+    fn the_available_memory_is_read_from_meminfo() {
+        let text = "MemTotal:  16000000 kB\nMemFree: 1 kB\nMemAvailable:    2048 kB\n";
+        assert_eq!(meminfo_available(text), Some(2048.0 * 1024.0));
+        assert_eq!(meminfo_available("MemTotal: 1 kB\n"), None);
+        assert_eq!(meminfo_available("MemAvailable: x kB\n"), None);
     }
 }

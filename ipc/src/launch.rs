@@ -2,7 +2,8 @@
 //! piped (each line handed to a [`LineSink`] as it comes), wait for them, and after
 //! the first failure stop the others after the grace of
 //! [`crate::exit::grace_after_failure`]; at the overall timeout stop everybody.
-//! What the run's outcome is comes from [`crate::exit::root_cause`].
+//! What the run's outcome is comes from [`crate::exit::root_cause`]. A user's own
+//! truth simulator becomes one of these children through [`truth_cmd`].
 
 use core::time::Duration;
 use std::io::{BufRead, BufReader};
@@ -13,6 +14,8 @@ use std::time::Instant;
 
 use crate::exit::{grace_after_failure, ChildEnd, Outcome};
 use crate::services::Role;
+
+pub mod truth_cmd;
 
 /// Where a child's stderr lines go.
 pub trait LineSink: Send + 'static {

@@ -5,6 +5,7 @@
 //! - [`messages`]: the `#[repr(C)]` zero-copy payloads, their versioned type names,
 //!   the flag bits;
 //! - [`runid`]: run ids, run tokens, producer ids;
+//! - [`args`]: the command-line values of a run (durations, ids, bounded counts);
 //! - [`validate`]: the checks a consumer runs before believing a message;
 //! - [`services`]: service and node names, the typed [`Event`]s, QoS, and
 //!   [`Endpoint`], through which every klguard process opens its ports;
@@ -18,11 +19,13 @@
 //! - [`produce`]: the producer's side of a stream (any truth simulator);
 //! - [`session`]: the waits of every process (for the plan, for the end of the run);
 //! - [`exit`]: exit statuses and the launcher's root-cause rule;
-//! - [`launch`]: the launcher's watch over the processes of a run;
+//! - [`launch`]: the launcher's watch over the processes of a run, and a user's
+//!   truth command ([`launch::truth_cmd`]);
 //! - `convert` (feature `convert`): messages to and from the klguard library's types.
 //!
 //! This crate knows no mathematics: it only says how numbers travel.
 
+pub mod args;
 pub mod assemble;
 pub mod claim;
 pub mod collect;

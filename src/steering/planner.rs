@@ -24,6 +24,21 @@ pub struct Planned {
     pub robust: Option<RobustReport>,
 }
 
+impl Planned {
+    /// DIR/plan.json ([`PlanFile::to_json`]: the klguard that made it, the plan, the
+    /// robust iterations when there are) and DIR/plan.bin (the plan alone,
+    /// [`Plan::to_bincode`]), each written atomically.
+    pub fn write(&self, dir: &std::path::Path) -> Result<()> {
+        use crate::report::json::write_atomic;
+        let file = PlanFile {
+            plan: &self.plan,
+            robust: self.robust.as_ref(),
+        };
+        write_atomic(&dir.join("plan.json"), &file.to_json()?)?;
+        write_atomic(&dir.join("plan.bin"), &self.plan.to_bincode())
+    }
+}
+
 /// The plan's fields, then `robust` when there is a report (absent, it serializes as
 /// the plan alone, byte for byte). plan.json is [`PlanFile::to_json`].
 #[derive(Debug, Serialize)]

@@ -14,7 +14,7 @@
 use std::process::Command;
 
 use iceoryx2::prelude::ZeroCopySend;
-use klguard_cli::truth_cmd;
+use klguard_ipc::launch::truth_cmd;
 use klguard_ipc::messages::type_names;
 use klguard_ipc::{validate, ExitStatus};
 use serde_json::{json, Value};

@@ -109,6 +109,21 @@ pub struct RobustReport {
 }
 
 impl RobustReport {
+    /// A log line's account of the robust plan: iterations, why they stopped, the
+    /// price in control energy, the bound met.
+    pub fn summary(&self) -> String {
+        format!(
+            "{} iteration(s), {}; control energy {:.3} x the Gaussian plan's; \
+             robust bound at gamma = {} at most {:e} over {} node(s)",
+            self.iterations.len() - 1,
+            self.stop.summary(),
+            self.energy / self.gaussian_energy,
+            self.gamma,
+            self.tolerance,
+            self.nodes.len()
+        )
+    }
+
     /// Unconstrained nodes whose robust bound exceeds delta.
     pub fn unprotected(&self) -> Vec<usize> {
         self.final_nodes

@@ -1,6 +1,6 @@
-//! `klguard run --truth-cmd 'COMMAND ...'`: a truth simulator of the user's in place
-//! of klguard-truth, started, relayed and judged by the launcher exactly as its own
-//! (role truth: the same liveness watch by the monitor, the same exit-status rules).
+//! A user's truth simulator command (`klguard run --truth-cmd 'COMMAND ...'`): how its
+//! text becomes the child the launcher starts in place of klguard-truth, with role
+//! truth (the same liveness watch by the monitor, the same exit-status rules).
 //!
 //! The command line is split into words as a POSIX shell would split it (quotes and
 //! backslashes, by `shlex`), and the first word is the program (looked up on `PATH`
@@ -17,8 +17,8 @@
 
 use std::path::{Path, PathBuf};
 
-use klguard_ipc::launch::ChildSpec;
-use klguard_ipc::Role;
+use crate::launch::ChildSpec;
+use crate::services::Role;
 
 /// The run id.
 pub const RUN_ID: &str = "KLGUARD_RUN_ID";
