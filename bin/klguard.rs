@@ -213,7 +213,10 @@ fn run(args: &RunArgs) -> Result<()> {
         if role == Role::Truth && foreign_truth.is_some() {
             continue;
         }
-        let env = vec![(klguard_cli::PROGRESS_ENV.to_string(), "1".to_string())];
+        let env = vec![(
+            klguard_ipc::progress::PROGRESS_ENV.to_string(),
+            "1".to_string(),
+        )];
         let program = sibling(name)?;
         specs.push(ChildSpec {
             name,

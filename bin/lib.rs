@@ -7,7 +7,7 @@
 use std::io::Write;
 use std::sync::OnceLock;
 
-use klguard_ipc::{ExitStatus, Failure};
+use klguard_ipc::{progress, ExitStatus, Failure};
 
 pub mod live;
 
@@ -31,32 +31,27 @@ macro_rules! log {
     };
 }
 
-/// Set to `1` by the launcher on its children: emit `progress ...` lines for it.
-pub const PROGRESS_ENV: &str = "KLGUARD_PROGRESS";
-
-/// Whether this process reports progress to a launcher (see [`live`]).
+/// Whether this process reports progress to a launcher
+/// (`klguard_ipc::progress::PROGRESS_ENV`).
 pub fn progress_wanted() -> bool {
     static WANTED: OnceLock<bool> = OnceLock::new();
-    *WANTED.get_or_init(|| std::env::var_os(PROGRESS_ENV).is_some_and(|v| v == "1"))
+    *WANTED.get_or_init(|| std::env::var_os(progress::PROGRESS_ENV).is_some_and(|v| v == "1"))
 }
 
-/// One progress line for the launcher: `<process>: progress <task> <what>`, where
+/// One progress line for the launcher (`klguard_ipc::progress::progress_line`), where
 /// `what` is `start`, `end` or `<done>/<total>`. Nothing unless the launcher asked.
 pub fn progress(task: &str, what: std::fmt::Arguments<'_>) {
     if progress_wanted() {
-        eprintln!("{}: progress {task} {what}", process_name());
+        eprintln!("{}", progress::progress_line(process_name(), task, what));
     }
 }
 
-/// Marker of the monitor's table lines: the launcher prints what follows it verbatim
-/// (without the process prefix), so the table keeps its 80 columns.
-pub const TABLE_MARK: &str = "table ";
-
-/// Lines of the monitor's per-node table (one or several, `\n`-separated).
+/// Lines of the monitor's per-node table (one or several, `\n`-separated), marked for
+/// the launcher to print verbatim.
 pub fn table(text: &str) {
     let mut err = std::io::stderr().lock();
     for line in text.lines() {
-        let _ = writeln!(err, "{}: {TABLE_MARK}{line}", process_name());
+        let _ = writeln!(err, "{}", progress::table_line(process_name(), line));
     }
 }
 

@@ -17,6 +17,7 @@
 //!   a stream), without iceoryx2;
 //! - [`collect`]: the consumer's loop over a stream and how a stream ends;
 //! - [`produce`]: the producer's side of a stream (any truth simulator);
+//! - [`progress`]: the lines of the launcher's live view and what each one shows;
 //! - [`session`]: the waits of every process (for the plan, for the end of the run);
 //! - [`exit`]: exit statuses and the launcher's root-cause rule;
 //! - [`launch`]: the launcher's watch over the processes of a run, and a user's
@@ -37,6 +38,7 @@ pub mod launch;
 pub mod messages;
 pub mod peer;
 pub mod produce;
+pub mod progress;
 pub mod runid;
 pub mod services;
 pub mod session;
