@@ -5,10 +5,8 @@
 //! ended with gaps, or a wait timed out. Every refused message is counted with the
 //! node and field it concerned. Then it announces the end of the run.
 //!
-//! Particle clouds (`klguard/<run-id>/cloud`, sent before their node's statistics)
-//! are validated, copied out of shared memory and handed to a k-NN worker pool
-//! (`entropy::knn`, at most [`MAX_QUEUED_POINTS`] points waiting): the collect loop
-//! never waits for an estimate. A node's verdict is published, and its table row
+//! Particle clouds go to the k-NN estimates off the collect loop
+//! (`klguard_ipc::estimates`): a node's verdict is published, and its table row
 //! printed, once its estimate is attached, in the order the nodes were accepted. A
 //! node whose statistics arrive without its cloud (a simulator that publishes none)
 //! has the non-Gaussian part unavailable (null in report.json, with the reason).
@@ -17,24 +15,24 @@
 //! and legend once, one row per node, the summary at the end) on stderr, each line
 //! marked `klguard-monitor: table ` so that the launcher prints it verbatim.
 
-use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
+use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::sync::{mpsc, Arc};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
 use clap::Parser;
-use klguard::entropy::knn::NonGaussian;
-use klguard::linalg::{Vec3, Vec6};
+use klguard::linalg::Vec3;
 use klguard::report::{assemble, table, Report};
 use klguard::scenario::Scenario;
 use klguard::steering::Plan;
-use klguard::verdict::{Monitor, NodeCloud, Verdict};
+use klguard::verdict::{Monitor, Verdict};
 use klguard_cli::log;
 use klguard_ipc::assemble::Assembler;
 use klguard_ipc::collect::{self, Limits, Ports, Sink};
-use klguard_ipc::services::{leaf, CloudSubscriber, VerdictPublisher};
-use klguard_ipc::{convert, session, validate, ContractError, Endpoint, Event, Events, ExitStatus};
+use klguard_ipc::estimates::Estimates;
+use klguard_ipc::services::{CloudSubscriber, VerdictPublisher};
+use klguard_ipc::{convert, session, ContractError, Endpoint, Event, Events, ExitStatus};
 use klguard_ipc::{Failure, NodeStats, Role, RunId, RunIdentity, RunToken};
 
 #[derive(Parser, Debug)]
@@ -70,11 +68,6 @@ struct Args {
     #[arg(long)]
     knn_threads: Option<usize>,
 }
-
-/// Most cloud points (twins included) waiting for the k-NN workers: 8 Mi points,
-/// 384 MB. A cloud beyond it is not estimated (its node says so): memory stays
-/// bounded and the stream is never held up.
-const MAX_QUEUED_POINTS: usize = 8 << 20;
 
 fn main() {
     klguard_cli::init("klguard-monitor");
@@ -131,30 +124,13 @@ fn monitor(
     }
     let (plan, chaser) = convert::plan_from_messages(&h, &received.nodes);
     let positions: Vec<Vec3> = chaser.iter().map(|c| Vec3::new(c[0], c[1], c[2])).collect();
-    let mut threads = rayon::ThreadPoolBuilder::new().thread_name(|i| format!("knn-{i}"));
-    if let Some(t) = args.knn_threads {
-        threads = threads.num_threads(t.max(1));
-    }
-    let (tx, rx) = mpsc::channel();
+    let eval = Arc::new(Monitor::new(&plan, scenario, &positions)?);
+    let knn_on = scenario.monitor.knn_points > 0;
     let mut sink = Evaluator {
-        eval: Arc::new(Monitor::new(&plan, scenario, &positions)?),
-        knn: Knn {
-            pool: threads.build()?,
-            clouds: &clouds,
-            tx,
-            rx,
-            stored: HashMap::new(),
-            seen: HashSet::new(),
-            queued_points: 0,
-            running: 0,
-            skipped: HashMap::new(),
-            rejected: Vec::new(),
-            waiting: HashMap::new(),
-            finals: BTreeMap::new(),
-            order: VecDeque::new(),
-            seconds: 0.0,
-            wait_seconds: 0.0,
-        },
+        knn: Estimates::new(Arc::clone(&eval), knn_on, args.knn_threads)?,
+        knn_wait_seconds: 0.0,
+        eval,
+        clouds: &clouds,
         args,
         scenario,
         plan: &plan,
@@ -176,9 +152,11 @@ fn monitor(
     let ending = collect::collect(ep, events, &ports, &mut asm, limits, &mut sink);
     // The estimates still running: the report waits for them.
     let t = Instant::now();
-    sink.drain_clouds(&run, asm.node_count() as u64);
-    sink.finish_estimates();
-    sink.knn.wait_seconds = t.elapsed().as_secs_f64();
+    sink.drain_clouds();
+    for v in sink.knn.poll(true) {
+        sink.publish(&v);
+    }
+    sink.knn_wait_seconds = t.elapsed().as_secs_f64();
     if asm.superseded() > 0 {
         log!(
             "{} repeated node(s) from a restarted producer ignored",
@@ -202,48 +180,14 @@ fn monitor(
     Ok(ending?)
 }
 
-/// A cloud copied out of shared memory, waiting for its node's statistics.
-struct StoredCloud {
-    producer: u64,
-    states: Vec<Vec6>,
-    twin: Option<Vec<Vec6>>,
-}
-
-/// A finished estimate: node, result, seconds it took.
-type Estimate = (usize, Option<klguard::error::Result<NonGaussian>>, f64);
-
-/// The k-NN side of the monitor: clouds by node, the worker pool, the verdicts
-/// waiting for their estimate and those ready to publish.
-struct Knn<'a> {
-    pool: rayon::ThreadPool,
-    clouds: &'a CloudSubscriber,
-    tx: mpsc::Sender<Estimate>,
-    rx: mpsc::Receiver<Estimate>,
-    stored: HashMap<usize, StoredCloud>,
-    /// Nodes already evaluated (a later cloud for them is not kept).
-    seen: HashSet<usize>,
-    queued_points: usize,
-    running: usize,
-    /// Nodes whose cloud was not estimated, and why.
-    skipped: HashMap<usize, String>,
-    rejected: Vec<klguard_ipc::assemble::Rejection>,
-    /// Verdicts waiting for their estimate (with the node's particle count).
-    waiting: HashMap<usize, (Verdict, u64, usize)>,
-    /// Complete verdicts, by node.
-    finals: BTreeMap<usize, Verdict>,
-    /// Accepted nodes not yet published, in acceptance order.
-    order: VecDeque<usize>,
-    /// Seconds of k-NN work (summed over the estimates), and of waiting for the last
-    /// ones after the stream ended.
-    seconds: f64,
-    wait_seconds: f64,
-}
-
 /// The monitor's side of the stream: evaluate, print the table, publish verdicts;
 /// and the report of what was assembled so far.
 struct Evaluator<'a> {
     eval: Arc<Monitor>,
-    knn: Knn<'a>,
+    knn: Estimates,
+    /// Seconds spent waiting for the last estimates after the stream ended.
+    knn_wait_seconds: f64,
+    clouds: &'a CloudSubscriber,
     args: &'a Args,
     scenario: &'a Scenario,
     plan: &'a Plan,
@@ -265,7 +209,7 @@ impl Evaluator<'_> {
             ("plan".to_string(), self.plan_seconds),
             ("monitor_evaluate".to_string(), self.evaluate_seconds),
             ("monitor_knn".to_string(), self.knn.seconds),
-            ("monitor_knn_wait".to_string(), self.knn.wait_seconds),
+            ("monitor_knn_wait".to_string(), self.knn_wait_seconds),
             ("monitor_wall".to_string(), wall),
         ]);
         if let Some(e) = asm.first_end() {
@@ -274,23 +218,12 @@ impl Evaluator<'_> {
         let collected = assemble::Collected {
             run_id: self.args.run_id.to_string(),
             nodes_expected: asm.node_count(),
-            verdicts: asm
-                .results()
-                .map(|v| match self.knn.finals.get(&v.k) {
-                    Some(f) => f.clone(),
-                    None => {
-                        let mut v = v.clone();
-                        v.kld_nongaussian_error =
-                            Some(format!("node {}: the k-NN estimate had not finished", v.k));
-                        v
-                    }
-                })
-                .collect(),
+            verdicts: asm.results().map(|v| self.knn.complete(v)).collect(),
             missing_nodes: asm.missing(),
             rejected: asm
                 .rejected()
                 .iter()
-                .chain(&self.knn.rejected)
+                .chain(self.knn.rejected())
                 .map(convert::rejection)
                 .collect(),
             stage_seconds,
@@ -308,95 +241,18 @@ impl Evaluator<'_> {
 }
 
 impl Evaluator<'_> {
-    /// Copy every cloud waiting on the service out of shared memory (validated;
-    /// refusals counted like the other messages').
-    fn drain_clouds(&mut self, run: &klguard_ipc::RunIdentity, node_count: u64) {
-        loop {
-            let s = match self.knn.clouds.receive() {
-                Ok(Some(s)) => s,
-                Ok(None) => return,
-                Err(e) => {
-                    log!("receive on {}: {e:?}", self.events_service(leaf::CLOUD));
-                    return;
-                }
-            };
-            let h = *s.user_header();
-            if let Err(e) = validate::check_cloud(&h, s.payload(), run, node_count) {
-                log!("rejected: {e}");
-                self.knn.rejected.push(klguard_ipc::assemble::Rejection {
-                    message: klguard_ipc::assemble::Message::Cloud,
-                    error: e,
-                });
-                continue;
-            }
-            let k = h.k as usize;
-            if self.knn.seen.contains(&k) || self.knn.stored.contains_key(&k) {
-                continue;
-            }
-            let n = h.count as usize;
-            let points = s.payload();
-            if self.knn.queued_points + points.len() > MAX_QUEUED_POINTS {
-                self.knn.skipped.insert(
-                    k,
-                    format!(
-                        "particle cloud at node {k}: not estimated, {} points already wait for \
-                         the k-NN workers (at most {MAX_QUEUED_POINTS})",
-                        self.knn.queued_points
-                    ),
-                );
-                continue;
-            }
-            let to_vec = |p: &[klguard_ipc::messages::CloudPoint]| {
-                p.iter().map(|q| Vec6::from(q.x)).collect::<Vec<_>>()
-            };
-            self.knn.queued_points += points.len();
-            self.knn.stored.insert(
-                k,
-                StoredCloud {
-                    producer: h.producer_id,
-                    states: to_vec(&points[..n]),
-                    twin: (h.twin == 1).then(|| to_vec(&points[n..])),
-                },
-            );
-        }
+    /// Take every cloud waiting on the service.
+    fn drain_clouds(&mut self) {
+        let n = self.plan.nodes.len() as u64;
+        self.knn
+            .drain(self.clouds, self.run, n, &mut |what| log!("{what}"));
     }
 
-    fn events_service(&self, leaf: &str) -> String {
-        format!("klguard/{}/{leaf}", self.args.run_id)
-    }
-
-    /// Attach the finished estimates; publish the verdicts that are complete, in
-    /// acceptance order. `block`: wait until every estimate has finished.
-    fn poll_estimates(&mut self, block: bool) {
-        loop {
-            let got = if block && self.knn.running > 0 {
-                self.knn.rx.recv().ok()
-            } else {
-                self.knn.rx.try_recv().ok()
-            };
-            let Some((k, ng, secs)) = got else { break };
-            self.knn.running -= 1;
-            self.knn.seconds += secs;
-            if let Some((mut v, count, points)) = self.knn.waiting.remove(&k) {
-                self.knn.queued_points -= points;
-                if let Err(e) = self.eval.attach_non_gaussian(&mut v, count, ng) {
-                    v.kld_nongaussian_error = Some(e.to_string());
-                }
-                self.knn.finals.insert(k, v);
-            }
-        }
-        while let Some(&k) = self.knn.order.front() {
-            let Some(v) = self.knn.finals.get(&k) else {
-                break;
-            };
-            let v = v.clone();
-            self.knn.order.pop_front();
+    /// Publish the verdicts whose estimate has finished, in acceptance order.
+    fn publish_ready(&mut self) {
+        for v in self.knn.poll(false) {
             self.publish(&v);
         }
-    }
-
-    fn finish_estimates(&mut self) {
-        self.poll_estimates(true);
     }
 
     fn publish(&mut self, v: &Verdict) {
@@ -426,54 +282,18 @@ impl Evaluator<'_> {
 impl Sink<Verdict> for Evaluator<'_> {
     fn evaluate(&mut self, m: &NodeStats) -> Result<Verdict, ContractError> {
         let t = Instant::now();
-        let run = self.run.clone();
-        self.drain_clouds(&run, self.plan.nodes.len() as u64);
-        self.poll_estimates(false);
+        self.drain_clouds();
+        self.publish_ready();
         let stats = convert::stats_from_message(m);
         let v = self.eval.evaluate(&stats, None);
         self.evaluate_seconds += t.elapsed().as_secs_f64();
-        let mut v = v.map_err(|e| convert::evaluation_refused(m.k, &e))?;
-        let k = stats.k;
-        self.knn.seen.insert(k);
-        match self.knn.stored.remove(&k) {
-            Some(c) if c.producer == m.producer_id && self.scenario.monitor.knn_points > 0 => {
-                let points = c.states.len() + c.twin.as_ref().map_or(0, Vec::len);
-                self.knn.waiting.insert(k, (v.clone(), stats.count, points));
-                let (monitor, tx) = (Arc::clone(&self.eval), self.knn.tx.clone());
-                self.knn.running += 1;
-                self.knn.pool.spawn(move || {
-                    let t = Instant::now();
-                    let cloud = NodeCloud {
-                        states: &c.states,
-                        twin: c.twin.as_deref(),
-                    };
-                    let ng = monitor.non_gaussian(k, &cloud);
-                    let _ = tx.send((k, ng, t.elapsed().as_secs_f64()));
-                });
-            }
-            other => {
-                if let Some(c) = other {
-                    self.knn.queued_points -= c.states.len() + c.twin.as_ref().map_or(0, Vec::len);
-                }
-                if self.scenario.monitor.knn_points > 0 {
-                    v.kld_nongaussian_error =
-                        Some(self.knn.skipped.remove(&k).unwrap_or_else(|| {
-                            format!(
-                            "no particle cloud of node {k} from producer {} arrived before its \
-                             statistics",
-                            m.producer_id
-                        )
-                        }));
-                }
-                self.knn.finals.insert(k, v.clone());
-            }
-        }
-        Ok(v)
+        let v = v.map_err(|e| convert::evaluation_refused(m.k, &e))?;
+        Ok(self.knn.start(v, m.producer_id, stats.count))
     }
 
     fn accepted(&mut self, v: &Verdict) {
-        self.knn.order.push_back(v.k);
-        self.poll_estimates(false);
+        self.knn.accepted(v.k);
+        self.publish_ready();
     }
 
     fn note(&mut self, what: &str) {

@@ -22,7 +22,9 @@
 //! - [`exit`]: exit statuses and the launcher's root-cause rule;
 //! - [`launch`]: the launcher's watch over the processes of a run, and a user's
 //!   truth command ([`launch::truth_cmd`]);
-//! - `convert` (feature `convert`): messages to and from the klguard library's types.
+//! - `convert` (feature `convert`): messages to and from the klguard library's types;
+//! - `estimates` (feature `convert`): the monitor's k-NN estimates on particle clouds,
+//!   off its collect loop.
 //!
 //! This crate knows no mathematics: it only says how numbers travel.
 
@@ -33,6 +35,8 @@ pub mod collect;
 #[cfg(feature = "convert")]
 pub mod convert;
 pub mod error;
+#[cfg(feature = "convert")]
+pub mod estimates;
 pub mod exit;
 pub mod launch;
 pub mod messages;

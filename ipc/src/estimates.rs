@@ -1,0 +1,264 @@
+//! The monitor's non-Gaussian estimates, off its collect loop: particle clouds
+//! (`klguard/<run-id>/cloud`, sent before their node's statistics) are validated,
+//! copied out of shared memory and held by node; when a node's statistics are
+//! evaluated, its cloud goes to a worker pool that runs the library's k-NN estimate
+//! (`klguard::verdict::Monitor::non_gaussian`), at most [`MAX_QUEUED_POINTS`] points
+//! waiting, so the loop never waits for an estimate. A verdict is complete once its
+//! estimate is attached (or known unavailable, with the reason); complete verdicts
+//! are handed out in the order their nodes were accepted.
+//!
+//! What decides an unavailable estimate: no cloud of that node from the producer of
+//! its statistics arrived first, the queue was full when it arrived, or estimates are
+//! off (`[monitor] knn_points = 0`, no reason given then).
+
+use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
+use std::sync::{mpsc, Arc};
+use std::time::Instant;
+
+use klguard::entropy::knn::NonGaussian;
+use klguard::linalg::Vec6;
+use klguard::verdict::{Monitor, NodeCloud, Verdict};
+
+use crate::assemble::{Message, Rejection};
+use crate::messages::CloudPoint;
+use crate::services::{leaf, CloudSubscriber};
+use crate::{validate, RunIdentity};
+
+/// Most cloud points (twins included) waiting for the k-NN workers: 8 Mi points,
+/// 384 MB. A cloud beyond it is not estimated (its node says so): memory stays
+/// bounded and the stream is never held up.
+pub const MAX_QUEUED_POINTS: usize = 8 << 20;
+
+/// A cloud copied out of shared memory, waiting for its node's statistics.
+struct StoredCloud {
+    producer: u64,
+    states: Vec<Vec6>,
+    twin: Option<Vec<Vec6>>,
+}
+
+impl StoredCloud {
+    fn points(&self) -> usize {
+        self.states.len() + self.twin.as_ref().map_or(0, Vec::len)
+    }
+}
+
+/// A finished estimate: node, result, seconds it took.
+type Estimate = (usize, Option<klguard::error::Result<NonGaussian>>, f64);
+
+/// Clouds by node, the worker pool, the verdicts waiting for their estimate and those
+/// complete.
+pub struct Estimates {
+    eval: Arc<Monitor>,
+    /// Whether estimates are made at all (`[monitor] knn_points > 0`).
+    enabled: bool,
+    pool: rayon::ThreadPool,
+    tx: mpsc::Sender<Estimate>,
+    rx: mpsc::Receiver<Estimate>,
+    stored: HashMap<usize, StoredCloud>,
+    /// Nodes already evaluated (a later cloud for them is not kept).
+    seen: HashSet<usize>,
+    queued_points: usize,
+    running: usize,
+    /// Nodes whose cloud was not estimated, and why.
+    skipped: HashMap<usize, String>,
+    rejected: Vec<Rejection>,
+    /// Verdicts waiting for their estimate (with the node's particle count and the
+    /// points queued for it).
+    waiting: HashMap<usize, (Verdict, u64, usize)>,
+    /// Complete verdicts, by node.
+    finals: BTreeMap<usize, Verdict>,
+    /// Accepted nodes not yet handed out, in acceptance order.
+    order: VecDeque<usize>,
+    /// Seconds of k-NN work, summed over the estimates.
+    pub seconds: f64,
+}
+
+impl Estimates {
+    /// The estimates of `eval` on `threads` workers (all cores when None).
+    pub fn new(
+        eval: Arc<Monitor>,
+        enabled: bool,
+        threads: Option<usize>,
+    ) -> Result<Self, rayon::ThreadPoolBuildError> {
+        let mut pool = rayon::ThreadPoolBuilder::new().thread_name(|i| format!("knn-{i}"));
+        if let Some(t) = threads {
+            pool = pool.num_threads(t.max(1));
+        }
+        let (tx, rx) = mpsc::channel();
+        Ok(Estimates {
+            eval,
+            enabled,
+            pool: pool.build()?,
+            tx,
+            rx,
+            stored: HashMap::new(),
+            seen: HashSet::new(),
+            queued_points: 0,
+            running: 0,
+            skipped: HashMap::new(),
+            rejected: Vec::new(),
+            waiting: HashMap::new(),
+            finals: BTreeMap::new(),
+            order: VecDeque::new(),
+            seconds: 0.0,
+        })
+    }
+
+    /// Copy every cloud waiting on `clouds` out of shared memory (validated against
+    /// the run and its `node_count`; refusals kept like the other messages' and told
+    /// to `note`).
+    pub fn drain(
+        &mut self,
+        clouds: &CloudSubscriber,
+        run: &RunIdentity,
+        node_count: u64,
+        note: &mut dyn FnMut(String),
+    ) {
+        loop {
+            let s = match clouds.receive() {
+                Ok(Some(s)) => s,
+                Ok(None) => return,
+                Err(e) => {
+                    note(format!(
+                        "receive on klguard/{}/{}: {e:?}",
+                        run.id,
+                        leaf::CLOUD
+                    ));
+                    return;
+                }
+            };
+            let h = *s.user_header();
+            if let Err(e) = validate::check_cloud(&h, s.payload(), run, node_count) {
+                note(format!("rejected: {e}"));
+                self.rejected.push(Rejection {
+                    message: Message::Cloud,
+                    error: e,
+                });
+                continue;
+            }
+            self.store(
+                h.k as usize,
+                h.producer_id,
+                h.count as usize,
+                h.twin == 1,
+                s.payload(),
+            );
+        }
+    }
+
+    /// Keep node `k`'s cloud (`n` states, then as many twin states when `twin`), unless
+    /// the node is already evaluated or has one, or the queue is full.
+    fn store(&mut self, k: usize, producer: u64, n: usize, twin: bool, points: &[CloudPoint]) {
+        if self.seen.contains(&k) || self.stored.contains_key(&k) {
+            return;
+        }
+        if self.queued_points + points.len() > MAX_QUEUED_POINTS {
+            self.skipped.insert(
+                k,
+                format!(
+                    "particle cloud at node {k}: not estimated, {} points already wait for \
+                     the k-NN workers (at most {MAX_QUEUED_POINTS})",
+                    self.queued_points
+                ),
+            );
+            return;
+        }
+        let to_vec = |p: &[CloudPoint]| p.iter().map(|q| Vec6::from(q.x)).collect::<Vec<_>>();
+        self.queued_points += points.len();
+        self.stored.insert(
+            k,
+            StoredCloud {
+                producer,
+                states: to_vec(&points[..n]),
+                twin: twin.then(|| to_vec(&points[n..])),
+            },
+        );
+    }
+
+    /// Node `v.k` was evaluated from `count` particles of `producer`: start its
+    /// estimate on its cloud, or make it complete with the reason it has none.
+    /// Returns the verdict as the assembler keeps it.
+    pub fn start(&mut self, mut v: Verdict, producer: u64, count: u64) -> Verdict {
+        let k = v.k;
+        self.seen.insert(k);
+        match self.stored.remove(&k) {
+            Some(c) if c.producer == producer && self.enabled => {
+                self.waiting.insert(k, (v.clone(), count, c.points()));
+                let (monitor, tx) = (Arc::clone(&self.eval), self.tx.clone());
+                self.running += 1;
+                self.pool.spawn(move || {
+                    let t = Instant::now();
+                    let cloud = NodeCloud {
+                        states: &c.states,
+                        twin: c.twin.as_deref(),
+                    };
+                    let ng = monitor.non_gaussian(k, &cloud);
+                    let _ = tx.send((k, ng, t.elapsed().as_secs_f64()));
+                });
+            }
+            other => {
+                if let Some(c) = other {
+                    self.queued_points -= c.points();
+                }
+                if self.enabled {
+                    v.kld_nongaussian_error = Some(self.skipped.remove(&k).unwrap_or_else(|| {
+                        format!(
+                            "no particle cloud of node {k} from producer {producer} arrived \
+                             before its statistics"
+                        )
+                    }));
+                }
+                self.finals.insert(k, v.clone());
+            }
+        }
+        v
+    }
+
+    /// Node `k` was accepted by the assembler: its verdict is handed out in this order.
+    pub fn accepted(&mut self, k: usize) {
+        self.order.push_back(k);
+    }
+
+    /// Attach the finished estimates, and hand out the complete verdicts that are next
+    /// in acceptance order. `block`: first wait until every estimate has finished.
+    pub fn poll(&mut self, block: bool) -> Vec<Verdict> {
+        loop {
+            let got = if block && self.running > 0 {
+                self.rx.recv().ok()
+            } else {
+                self.rx.try_recv().ok()
+            };
+            let Some((k, ng, secs)) = got else { break };
+            self.running -= 1;
+            self.seconds += secs;
+            if let Some((mut v, count, points)) = self.waiting.remove(&k) {
+                self.queued_points -= points;
+                if let Err(e) = self.eval.attach_non_gaussian(&mut v, count, ng) {
+                    v.kld_nongaussian_error = Some(e.to_string());
+                }
+                self.finals.insert(k, v);
+            }
+        }
+        let mut ready = Vec::new();
+        while let Some(v) = self.order.front().and_then(|k| self.finals.get(k)) {
+            ready.push(v.clone());
+            self.order.pop_front();
+        }
+        ready
+    }
+
+    /// `v` as the report gives it: complete, or saying its estimate had not finished.
+    pub fn complete(&self, v: &Verdict) -> Verdict {
+        self.finals.get(&v.k).cloned().unwrap_or_else(|| {
+            let mut v = v.clone();
+            v.kld_nongaussian_error =
+                Some(format!("node {}: the k-NN estimate had not finished", v.k));
+            v
+        })
+    }
+
+    /// The clouds refused.
+    pub fn rejected(&self) -> &[Rejection] {
+        &self.rejected
+    }
+}
