@@ -18,7 +18,7 @@ use clap::{Args, Parser, Subcommand};
 use klguard_cli::{live, log};
 use klguard_ipc::launch::truth_cmd::{self, TruthCommand};
 use klguard_ipc::launch::{self, ChildSpec};
-use klguard_ipc::{exit, Endpoint, ExitStatus, Failure, Role, RunId, RunToken};
+use klguard_ipc::{Endpoint, ExitStatus, Failure, Role, RunId, RunToken};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -231,32 +231,10 @@ fn run(args: &RunArgs) -> Result<()> {
     let view = live::View::detect();
     let done = launch::supervise(specs, timeout, |spec| Box::new(view.relay(spec.name)))?;
     let wall = started.elapsed().as_secs_f64();
-    if done.timed_out {
-        let waiting: Vec<&str> = done
-            .ends
-            .iter()
-            .filter(|c| c.killed_by_launcher)
-            .map(|c| c.name.as_str())
-            .collect();
-        let what = format!(
-            "run {run} timed out after {:.0} s waiting for {}",
-            timeout.as_secs_f64(),
-            waiting.join(", ")
-        );
-        return Err(Failure::new(ExitStatus::Timeout, what).into());
-    }
-    match exit::root_cause(&done.ends) {
-        None => {
-            log!(
-                "run {run} complete in {wall:.2} s: {}",
-                out.join("report.json").display()
-            );
-            Ok(())
-        }
-        Some((code, named)) => {
-            let status = ExitStatus::from_code(code).unwrap_or(ExitStatus::Failure);
-            let message = format!("run {run} failed: {}", named.join("; "));
-            Err(Failure::new(status, message).into())
-        }
-    }
+    done.outcome(run.as_str(), timeout)?;
+    log!(
+        "run {run} complete in {wall:.2} s: {}",
+        out.join("report.json").display()
+    );
+    Ok(())
 }

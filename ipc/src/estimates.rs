@@ -262,3 +262,112 @@ impl Estimates {
         &self.rejected
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use klguard::montecarlo::NodeStats;
+    use klguard::scenario::{PaperCase, Scenario};
+    use klguard::steering::Plan;
+
+    fn setup() -> (Arc<Monitor>, Plan) {
+        let mut s = Scenario::paper(PaperCase::Sigma5e6);
+        s.set_nodes(40);
+        s.monitor.knn_points = 256;
+        let plan = klguard::steering::planner::plan(&s).unwrap();
+        let eval = Monitor::new(&plan, &s, &plan.chaser_positions()).unwrap();
+        (Arc::new(eval), plan)
+    }
+
+    /// Node k's verdict on statistics equal to the plan's, from 1000 particles.
+    fn verdict(eval: &Monitor, plan: &Plan, k: usize) -> Verdict {
+        let n = &plan.nodes[k];
+        let stats = NodeStats {
+            k,
+            count: 1000,
+            mean: n.mean,
+            cov: n.cov,
+            violations_ball: 0,
+            violations_halfspace: 0,
+        };
+        eval.evaluate(&stats, None).unwrap()
+    }
+
+    /// 256 states about node k's mean, spread by its covariance's diagonal (a
+    /// deterministic sequence: the estimate's value is not what is tested here).
+    fn cloud(plan: &Plan, k: usize) -> Vec<CloudPoint> {
+        let n = &plan.nodes[k];
+        (0..256)
+            .map(|i| CloudPoint {
+                x: std::array::from_fn(|j| {
+                    let u = ((i * 7 + j * 13) as f64 * 0.618_033_988_75).fract() - 0.5;
+                    n.mean[j] + 3.0 * u * n.cov[(j, j)].sqrt()
+                }),
+            })
+            .collect()
+    }
+
+    /// Verdicts are handed out in acceptance order once complete; a node without a
+    /// cloud from its own producer, or whose cloud did not fit in the queue, says why;
+    /// queued points are released whatever happens to the cloud.
+    #[test]
+    fn verdicts_complete_in_acceptance_order_and_say_why_an_estimate_is_missing() {
+        let (eval, plan) = setup();
+        let mut e = Estimates::new(Arc::clone(&eval), true, Some(1)).unwrap();
+        let c1 = cloud(&plan, 1);
+        e.store(1, 7, 256, false, &c1);
+        e.store(2, 8, 256, false, &cloud(&plan, 2));
+        assert_eq!(e.queued_points, 512);
+        // A second cloud of a node already holding one is not kept.
+        e.store(1, 7, 256, false, &c1);
+        assert_eq!(e.queued_points, 512);
+
+        let v1 = e.start(verdict(&eval, &plan, 1), 7, 1000);
+        assert_eq!(v1.kld_nongaussian_error, None);
+        e.accepted(1);
+        let v0 = e.start(verdict(&eval, &plan, 0), 7, 1000);
+        let why = v0.kld_nongaussian_error.clone().unwrap();
+        assert_eq!(
+            why,
+            "no particle cloud of node 0 from producer 7 arrived before its statistics"
+        );
+        e.accepted(0);
+        // Not yet attached: the report would say so.
+        let pending = e.complete(&v1).kld_nongaussian_error.unwrap();
+        assert_eq!(pending, "node 1: the k-NN estimate had not finished");
+        assert_eq!(e.complete(&v0), v0);
+
+        // Node 2's cloud came from another producer than its statistics.
+        let v2 = e.start(verdict(&eval, &plan, 2), 7, 1000);
+        assert!(v2
+            .kld_nongaussian_error
+            .unwrap()
+            .contains("from producer 7"));
+        e.accepted(2);
+
+        e.queued_points = MAX_QUEUED_POINTS - 10;
+        e.store(3, 7, 256, false, &cloud(&plan, 3));
+        let v3 = e.start(verdict(&eval, &plan, 3), 7, 1000);
+        let full = v3.kld_nongaussian_error.unwrap();
+        assert!(
+            full.contains("not estimated") && full.contains("at most"),
+            "{full}"
+        );
+        e.queued_points -= MAX_QUEUED_POINTS - 10;
+
+        let out: Vec<usize> = e.poll(true).iter().map(|v| v.k).collect();
+        assert_eq!(out, [1, 0, 2]);
+        assert_eq!(e.queued_points, 0);
+        assert!(e.seconds > 0.0);
+        // Node 1 now carries the estimate's outcome: a value or the reason for none.
+        let done = e.complete(&v1);
+        assert!(
+            done.kld_nongaussian.is_some() != done.kld_nongaussian_error.is_some(),
+            "{done:?}"
+        );
+        // Later clouds of evaluated nodes are not kept.
+        e.store(1, 7, 256, false, &c1);
+        assert_eq!(e.queued_points, 0);
+        assert!(e.poll(true).is_empty());
+    }
+}

@@ -12,7 +12,7 @@ use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
 use std::time::Instant;
 
-use crate::exit::{grace_after_failure, ChildEnd, Outcome};
+use crate::exit::{grace_after_failure, ChildEnd, ExitStatus, Failure, Outcome};
 use crate::services::Role;
 
 pub mod truth_cmd;
@@ -40,6 +40,38 @@ pub struct Supervised {
     pub ends: Vec<ChildEnd>,
     /// The overall timeout stopped them.
     pub timed_out: bool,
+}
+
+impl Supervised {
+    /// The run's outcome as the launcher exits with it: Ok when every child
+    /// succeeded; after the overall `timeout`, [`ExitStatus::Timeout`] naming whom it
+    /// was waiting for; else the root cause's status ([`crate::exit::root_cause`]),
+    /// the failed children named, likely causes first. `run` names the run in the
+    /// message.
+    pub fn outcome(&self, run: &str, timeout: Duration) -> Result<(), Failure> {
+        if self.timed_out {
+            let waiting: Vec<&str> = self
+                .ends
+                .iter()
+                .filter(|c| c.killed_by_launcher)
+                .map(|c| c.name.as_str())
+                .collect();
+            let what = format!(
+                "run {run} timed out after {:.0} s waiting for {}",
+                timeout.as_secs_f64(),
+                waiting.join(", ")
+            );
+            return Err(Failure::new(ExitStatus::Timeout, what));
+        }
+        match crate::exit::root_cause(&self.ends) {
+            None => Ok(()),
+            Some((code, named)) => {
+                let status = ExitStatus::from_code(code).unwrap_or(ExitStatus::Failure);
+                let message = format!("run {run} failed: {}", named.join("; "));
+                Err(Failure::new(status, message))
+            }
+        }
+    }
 }
 
 struct Running {
@@ -220,6 +252,14 @@ mod tests {
             got.contains(&"guidance: bad scenario".to_string()),
             "{got:?}"
         );
+        let f = s.outcome("r1", Duration::from_secs(60)).unwrap_err();
+        assert_eq!(f.status, ExitStatus::Failure);
+        assert!(
+            f.message
+                .starts_with("run r1 failed: guidance (exit status 1); monitor ("),
+            "{}",
+            f.message
+        );
     }
 
     #[test]
@@ -231,6 +271,9 @@ mod tests {
         .unwrap();
         assert!(s.timed_out);
         assert!(s.ends[0].killed_by_launcher);
+        let f = s.outcome("r2", Duration::from_millis(300)).unwrap_err();
+        assert_eq!(f.status, ExitStatus::Timeout);
+        assert_eq!(f.message, "run r2 timed out after 0 s waiting for truth");
         let ok = supervise(
             vec![sh("t", Role::Truth, "true")],
             Duration::from_secs(5),
@@ -238,5 +281,6 @@ mod tests {
         )
         .unwrap();
         assert_eq!(crate::exit::root_cause(&ok.ends), None);
+        assert_eq!(ok.outcome("r3", Duration::from_secs(5)), Ok(()));
     }
 }
