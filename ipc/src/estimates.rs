@@ -345,7 +345,9 @@ mod tests {
             .contains("from producer 7"));
         e.accepted(2);
 
-        e.queued_points = MAX_QUEUED_POINTS - 10;
+        // Points of other nodes fill the queue to 10 short of its most.
+        let filler = MAX_QUEUED_POINTS - 10 - e.queued_points;
+        e.queued_points += filler;
         e.store(3, 7, 256, false, &cloud(&plan, 3));
         let v3 = e.start(verdict(&eval, &plan, 3), 7, 1000);
         let full = v3.kld_nongaussian_error.unwrap();
@@ -353,7 +355,7 @@ mod tests {
             full.contains("not estimated") && full.contains("at most"),
             "{full}"
         );
-        e.queued_points -= MAX_QUEUED_POINTS - 10;
+        e.queued_points -= filler;
 
         let out: Vec<usize> = e.poll(true).iter().map(|v| v.k).collect();
         assert_eq!(out, [1, 0, 2]);
