@@ -50,8 +50,46 @@ enum Cmd {
         /// Run id (default: generated from the scenario name, pid and time).
         #[arg(long, value_parser = klguard_cli::run_id)]
         run_id: Option<RunId>,
+        /// Split the Monte Carlo over this many truth processes, each a share of the
+        /// particles, merged exactly by the monitor (same report as one process).
+        #[arg(long, value_parser = klguard_cli::shard_count)]
+        shards: Option<u64>,
+        /// These shards run on other hosts (`klguard remote`), joined through the
+        /// relay over zenoh; the others run here (comma-separated indices).
+        #[arg(long, value_delimiter = ',', requires = "shards")]
+        remote_shards: Vec<u64>,
+        /// Where this host's relay listens for the remote hosts, e.g.
+        /// tcp/0.0.0.0:7447 (repeatable).
+        #[arg(long, requires = "remote_shards")]
+        listen: Vec<String>,
+        /// Run the remote shards on this machine, in a second iceoryx2 domain joined
+        /// only through zenoh on 127.0.0.1 (the cross-host path, on one host).
+        #[arg(long, requires = "remote_shards", conflicts_with = "listen")]
+        loopback: bool,
         /// Kill everything and fail after this long, seconds.
         #[arg(long, default_value = "300", value_parser = klguard_cli::seconds)]
+        timeout: Duration,
+    },
+    /// Run shards of another host's run here: this host's relay, connected to that
+    /// host's, and the shard processes.
+    Remote {
+        /// The run id of the run (as given to `klguard run --run-id`).
+        #[arg(long, value_parser = klguard_cli::run_id)]
+        run_id: RunId,
+        /// A shard to run here, I/S (repeatable).
+        #[arg(long = "shard", value_name = "I/S", required = true, value_parser = klguard_cli::shard_of)]
+        shards: Vec<klguard_ipc::shard::ShardOf>,
+        /// The zenoh endpoint of the run's host relay, e.g. tcp/10.0.0.1:7447.
+        #[arg(long, required = true)]
+        connect: Vec<String>,
+        /// Give up reaching it after this long, seconds.
+        #[arg(long, default_value = "30", value_parser = klguard_cli::seconds)]
+        connect_timeout: Duration,
+        /// Threads of each shard (default: the cores shared among the shards).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Kill everything and fail after this long, seconds.
+        #[arg(long, default_value = "3600", value_parser = klguard_cli::seconds)]
         timeout: Duration,
     },
     /// Only plan: write DIR/plan.json and DIR/plan.bin (no processes, no IPC).
@@ -95,8 +133,41 @@ fn main() {
             seed,
             threads,
             run_id,
+            shards,
+            remote_shards,
+            listen,
+            loopback,
             timeout,
-        } => run(&scenario, &out, particles, seed, threads, run_id, timeout),
+        } => run(
+            &scenario,
+            &out,
+            particles,
+            seed,
+            Truth {
+                threads,
+                shards,
+                remote: remote_shards,
+                listen,
+                loopback,
+            },
+            run_id,
+            timeout,
+        ),
+        Cmd::Remote {
+            run_id,
+            shards,
+            connect,
+            connect_timeout,
+            threads,
+            timeout,
+        } => remote(
+            &run_id,
+            &shards,
+            &connect,
+            connect_timeout,
+            threads,
+            timeout,
+        ),
     })
 }
 
@@ -117,12 +188,187 @@ fn sibling(name: &str) -> Result<PathBuf> {
     Ok(p)
 }
 
+/// How the truth side of a run is made up.
+struct Truth {
+    threads: Option<usize>,
+    shards: Option<u64>,
+    /// Shards run on other hosts (or, with `loopback`, in a second domain here).
+    remote: Vec<u64>,
+    listen: Vec<String>,
+    loopback: bool,
+}
+
+/// Shard processes `shards` of `count`, with `threads` each.
+fn shard_specs(
+    shards: &[u64],
+    count: u64,
+    ident: &[String],
+    threads: usize,
+    env: &[(String, String)],
+) -> Result<Vec<ChildSpec>> {
+    let program = sibling("klguard-truth")?;
+    Ok(shards
+        .iter()
+        .map(|&i| {
+            let mut args = ident.to_vec();
+            args.extend(["--shard".into(), format!("{i}/{count}")]);
+            args.extend(["--threads".into(), threads.to_string()]);
+            ChildSpec {
+                name: klguard_cli::shard_process_name(i),
+                role: Role::Truth,
+                program: program.clone(),
+                args,
+                env: env.to_vec(),
+            }
+        })
+        .collect())
+}
+
+/// The threads of each of `n` shards sharing this machine, unless given.
+fn threads_each(given: Option<usize>, n: usize) -> usize {
+    let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
+    given.unwrap_or((cores / n.max(1)).max(1))
+}
+
+/// A relay process (`home` or `remote`).
+fn relay_spec(
+    name: &'static str,
+    args: Vec<String>,
+    env: &[(String, String)],
+) -> Result<ChildSpec> {
+    Ok(ChildSpec {
+        name,
+        role: Role::Relay,
+        program: sibling("klguard-relay")?,
+        args,
+        env: env.to_vec(),
+    })
+}
+
+impl Truth {
+    /// The truth processes: one, or one per local shard (each with its share of the
+    /// cores unless the threads are given); with remote shards, the home relay, and
+    /// in the loopback mode the remote side in `domain`.
+    fn specs(
+        &self,
+        ident: &[String],
+        env: &[(String, String)],
+        domain: Option<&klguard_cli::hosts::Domain>,
+    ) -> Result<Vec<ChildSpec>> {
+        let Some(n) = self.shards else {
+            let mut args = ident.to_vec();
+            if let Some(t) = self.threads {
+                args.extend(["--threads".into(), t.to_string()]);
+            }
+            return Ok(vec![ChildSpec {
+                name: "klguard-truth",
+                role: Role::Truth,
+                program: sibling("klguard-truth")?,
+                args,
+                env: env.to_vec(),
+            }]);
+        };
+        if let Some(&bad) = self.remote.iter().find(|&&i| i >= n) {
+            bail!("--remote-shards: shard {bad} is not one of the {n} shards (0..{n})");
+        }
+        let local: Vec<u64> = (0..n).filter(|i| !self.remote.contains(i)).collect();
+        let here = if self.loopback {
+            n as usize
+        } else {
+            local.len()
+        };
+        let threads = threads_each(self.threads, here);
+        let mut specs = shard_specs(&local, n, ident, threads, env)?;
+        if self.remote.is_empty() {
+            return Ok(specs);
+        }
+        let port = match domain {
+            Some(_) => Some(klguard_cli::hosts::free_loopback_port()?),
+            None => None,
+        };
+        let listen: Vec<String> = match port {
+            Some(p) => vec![format!("tcp/127.0.0.1:{p}")],
+            None if self.listen.is_empty() => {
+                bail!("--remote-shards needs --listen tcp/HOST:PORT (or --loopback)")
+            }
+            None => self.listen.clone(),
+        };
+        let mut args: Vec<String> = vec!["home".into()];
+        args.extend(ident.iter().cloned());
+        for l in &listen {
+            args.extend(["--listen".into(), l.clone()]);
+        }
+        specs.push(relay_spec("klguard-relay", args, env)?);
+        if let Some(d) = domain {
+            // The remote host, simulated: its own iceoryx2 world, zenoh only.
+            let mut env = env.to_vec();
+            env.push(d.env());
+            let run_id = ident[..2].to_vec();
+            let mut args: Vec<String> = vec!["remote".into()];
+            args.extend(run_id.iter().cloned());
+            for &i in &self.remote {
+                args.extend(["--shard".into(), format!("{i}/{n}")]);
+            }
+            args.extend(["--connect".into(), listen[0].clone()]);
+            specs.push(relay_spec("klguard-relay[remote]", args, &env)?);
+            specs.extend(shard_specs(&self.remote, n, &run_id, threads, &env)?);
+        }
+        Ok(specs)
+    }
+}
+
+/// `klguard remote`: this host's relay and shard processes of another host's run.
+fn remote(
+    run: &RunId,
+    shards: &[klguard_ipc::shard::ShardOf],
+    connect: &[String],
+    connect_timeout: Duration,
+    threads: Option<usize>,
+    timeout: Duration,
+) -> Result<()> {
+    let count = shards[0].count;
+    if let Some(s) = shards.iter().find(|s| s.count != count) {
+        bail!("--shard {s}: all shards must be of the same count ({count})");
+    }
+    let ident = ["--run-id".to_string(), run.to_string()];
+    let env = vec![(klguard_cli::PROGRESS_ENV.to_string(), "1".to_string())];
+    let mut args: Vec<String> = vec!["remote".into()];
+    args.extend(ident.iter().cloned());
+    for s in shards {
+        args.extend(["--shard".into(), s.to_string()]);
+    }
+    for c in connect {
+        args.extend(["--connect".into(), c.clone()]);
+    }
+    args.extend([
+        "--connect-timeout".into(),
+        connect_timeout.as_secs_f64().to_string(),
+    ]);
+    let mut specs = vec![relay_spec("klguard-relay[remote]", args, &env)?];
+    let indices: Vec<u64> = shards.iter().map(|s| s.index).collect();
+    let threads = threads_each(threads, indices.len());
+    specs.extend(shard_specs(&indices, count, &ident, threads, &env)?);
+    log!("run {run}: shard(s) {indices:?} of {count} here, home relay at {connect:?}");
+    let view = live::View::detect();
+    let done = launch::supervise(specs, timeout, |spec| Box::new(view.relay(spec.name)))?;
+    match exit::root_cause(&done.ends) {
+        None => {
+            log!("run {run}: the shards here are done");
+            Ok(())
+        }
+        Some((code, named)) => {
+            let status = ExitStatus::from_code(code).unwrap_or(ExitStatus::Failure);
+            Err(Failure::new(status, format!("run {run} (remote): {}", named.join("; "))).into())
+        }
+    }
+}
+
 fn run(
     scenario_path: &Path,
     out: &Path,
     particles: Option<u64>,
     seed: Option<u64>,
-    threads: Option<usize>,
+    truth: Truth,
     run_id: Option<RunId>,
     timeout: Duration,
 ) -> Result<()> {
@@ -162,28 +408,31 @@ fn run(
     if let Some(s) = seed {
         guidance.extend(["--seed".into(), s.to_string()]);
     }
-    let mut truth: Vec<String> = ident.to_vec();
-    if let Some(t) = threads {
-        truth.extend(["--threads".into(), t.to_string()]);
-    }
     let mut monitor: Vec<String> = ident.to_vec();
     monitor.extend(["--scenario".into(), scenario_arg, "--out".into(), out_arg]);
+    if let Some(n) = truth.shards {
+        monitor.extend(["--shards".into(), n.to_string()]);
+    }
+    let env = vec![(klguard_cli::PROGRESS_ENV.to_string(), "1".to_string())];
     let mut specs = Vec::new();
     for (name, role, args) in [
         ("klguard-monitor", Role::Monitor, monitor),
         ("klguard-guidance", Role::Guidance, guidance),
-        ("klguard-truth", Role::Truth, truth),
     ] {
-        let env = vec![(klguard_cli::PROGRESS_ENV.to_string(), "1".to_string())];
         let program = sibling(name)?;
         specs.push(ChildSpec {
             name,
             role,
             program,
             args,
-            env,
+            env: env.clone(),
         });
     }
+    let domain = match truth.loopback {
+        true => Some(klguard_cli::hosts::Domain::new()?),
+        false => None,
+    };
+    specs.extend(truth.specs(&ident, &env, domain.as_ref())?);
 
     let view = live::View::detect();
     let done = launch::supervise(specs, timeout, |spec| Box::new(view.relay(spec.name)))?;

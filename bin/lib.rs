@@ -11,6 +11,7 @@ use std::time::Duration;
 use anyhow::Context as _;
 use klguard_ipc::{ExitStatus, Failure};
 
+pub mod hosts;
 pub mod live;
 
 static PROCESS: OnceLock<&'static str> = OnceLock::new();
@@ -19,6 +20,10 @@ static PROCESS: OnceLock<&'static str> = OnceLock::new();
 pub fn init(name: &'static str) {
     let _ = PROCESS.set(name);
     klguard_ipc::init_iceoryx_logging();
+    if let Err(e) = klguard_ipc::use_iceoryx_config_from_env() {
+        log!("error: {e}");
+        std::process::exit(ExitStatus::Failure.code());
+    }
 }
 
 pub fn process_name() -> &'static str {
@@ -127,6 +132,25 @@ pub fn run_id(s: &str) -> Result<klguard_ipc::RunId, String> {
 pub fn run_token(s: &str) -> Result<klguard_ipc::RunToken, String> {
     s.parse()
         .map_err(|e: klguard_ipc::ContractError| e.to_string())
+}
+
+/// The process name of truth shard `i`, `klguard-truth[i]` (its log prefix and the
+/// launcher's name for it). Made once per shard and kept for the process's life.
+pub fn shard_process_name(i: u64) -> &'static str {
+    Box::leak(format!("klguard-truth[{i}]").into_boxed_str())
+}
+
+/// Parse a shard `I/S` on the command line.
+pub fn shard_of(s: &str) -> Result<klguard_ipc::shard::ShardOf, String> {
+    s.parse().map_err(|e: klguard_ipc::ContractError| e.reason)
+}
+
+/// Parse a shard count on the command line (1 to the contract's most).
+pub fn shard_count(s: &str) -> Result<u64, String> {
+    let n: u64 = s.parse().map_err(|e| format!("`{s}`: {e}"))?;
+    klguard_ipc::shard::ShardOf::new(0, n)
+        .map(|_| n)
+        .map_err(|e| e.reason)
 }
 
 /// Read and validate a scenario, as an error naming the field.

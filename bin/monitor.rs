@@ -8,6 +8,11 @@
 //! As verdicts arrive it prints the per-node table (`klguard::report::table`: header
 //! and legend once, one row per node, the summary at the end) on stderr, each line
 //! marked `klguard-monitor: table ` so that the launcher prints it verbatim.
+//!
+//! With `--shards S` the truth side is S shard processes: the monitor takes their
+//! exact partial sums from `klguard/<run-id>/shards/sums`, merges a node once every
+//! shard has delivered it (the statistics of an unsharded run, bit for bit) and names
+//! in the report any shard that is missing or lost, with its nodes.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -25,7 +30,7 @@ use klguard_ipc::assemble::Assembler;
 use klguard_ipc::collect::{self, Limits, Ports, Sink};
 use klguard_ipc::services::VerdictPublisher;
 use klguard_ipc::{convert, session, ContractError, Endpoint, Event, Events, ExitStatus};
-use klguard_ipc::{Failure, NodeStats, Role, RunId, RunIdentity, RunToken};
+use klguard_ipc::{Failure, NodeStats, Role, RunId, RunIdentity, RunToken, ShardSums};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -55,6 +60,10 @@ struct Args {
     /// a restarted one to complete the run (0: exit at once), seconds.
     #[arg(long, default_value = "0", value_parser = klguard_cli::seconds_or_zero)]
     restart_grace: Duration,
+    /// The truth side is this many shard processes (`klguard-truth --shard I/S`)
+    /// sending exact partial sums; without it, one producer sending moments.
+    #[arg(long, value_parser = klguard_cli::shard_count)]
+    shards: Option<u64>,
 }
 
 fn main() {
@@ -83,7 +92,10 @@ fn monitor(
 ) -> Result<()> {
     // Subscribe to everything first, so nothing can be missed while we wait.
     let plan_sub = ep.plan_subscriber()?;
-    let ports = Ports::new(ep)?;
+    let ports = match args.shards {
+        Some(_) => Ports::sharded(ep)?,
+        None => Ports::new(ep)?,
+    };
     let verdicts = ep.verdict_publisher()?;
     let control = ep.control_publisher()?;
     events.notify(Event::StatsSubscribed)?;
@@ -125,7 +137,10 @@ fn monitor(
         table_started: false,
         evaluate_seconds: 0.0,
     };
-    let mut asm = Assembler::new(run.clone(), h);
+    let mut asm = match args.shards {
+        Some(n) => Assembler::sharded(run.clone(), h, n),
+        None => Assembler::new(run.clone(), h),
+    };
     let limits = Limits {
         timeout: args.timeout,
         stall: args.stall,
@@ -190,14 +205,21 @@ impl Evaluator<'_> {
             verdicts: asm.results().cloned().collect(),
             missing_nodes: asm.missing(),
             rejected: asm.rejected().iter().map(convert::rejection).collect(),
+            missing_shards: asm
+                .shard_gaps()
+                .into_iter()
+                .map(|g| klguard::report::MissingShard {
+                    shard: g.shard,
+                    particles: g.particles.map(|(a, b)| [a, b]),
+                    state: g.state.to_string(),
+                    missing_nodes: g.missing,
+                })
+                .collect(),
             stage_seconds,
             complete,
         };
         let report = assemble::assemble(self.scenario, self.plan, collected);
-        let snaps = asm
-            .snapshots()
-            .iter()
-            .map(|(k, p)| (*k as usize, p.clone()));
+        let snaps = asm.snapshots().into_iter().map(|(k, p)| (k as usize, p));
         let data = assemble::figure_data(self.plan, &self.chaser, snaps);
         klguard::report::write_all(&self.args.out, &report, Some(&data))?;
         Ok(report)
@@ -210,6 +232,20 @@ impl Sink<Verdict> for Evaluator<'_> {
         let v = self.eval.evaluate(&convert::stats_from_message(m));
         self.evaluate_seconds += t.elapsed().as_secs_f64();
         v.map_err(|e| convert::evaluation_refused(m.k, &e))
+    }
+
+    fn evaluate_sums(&mut self, parts: &[ShardSums]) -> Result<Verdict, ContractError> {
+        let t = Instant::now();
+        let k = parts.first().map_or(0, |p| p.k);
+        let node = self
+            .plan
+            .nodes
+            .get(k as usize)
+            .ok_or_else(|| ContractError::new(Some(k), "k", "beyond the plan's nodes"))?;
+        let stats = convert::merged_stats(parts, node)?;
+        let v = self.eval.evaluate(&stats);
+        self.evaluate_seconds += t.elapsed().as_secs_f64();
+        v.map_err(|e| convert::evaluation_refused(k, &e))
     }
 
     fn accepted(&mut self, v: &Verdict) {

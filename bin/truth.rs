@@ -3,6 +3,11 @@
 //! statistics on `klguard/<run-id>/stats` as soon as the particles reach it, then an
 //! EndOfStream on `klguard/<run-id>/end`, and stays until the monitor announces the
 //! end of the run (so a late subscriber still gets the history).
+//!
+//! With `--shard I/S` it is shard I of S: it simulates only its range of the run's
+//! particles (`klguard_ipc::shard::range`) and publishes each node's exact partial
+//! sums on `klguard/<run-id>/shards/sums` for the monitor to merge, as the node
+//! `klguard/<run-id>/truth/shard-I` (claim `claim/truth/shard-I`).
 
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
@@ -14,6 +19,7 @@ use klguard::montecarlo::{McConfig, McSummary};
 use klguard_cli::{log, progress};
 use klguard_ipc::produce::Producer;
 use klguard_ipc::session::{self, Linger, RunEnd};
+use klguard_ipc::shard::{self, ShardOf};
 use klguard_ipc::{convert, Endpoint, Events, ExitStatus, Failure, Role, RunId, RunToken};
 
 #[derive(Parser, Debug)]
@@ -37,6 +43,10 @@ struct Args {
     /// Integration steps per interval (default: the plan's suggestion).
     #[arg(long)]
     substeps: Option<u64>,
+    /// Be shard I of S (I from 0): simulate only that share of the particles and
+    /// publish exact partial sums for the monitor to merge.
+    #[arg(long, value_name = "I/S", value_parser = klguard_cli::shard_of)]
+    shard: Option<ShardOf>,
     /// Worker threads (results do not depend on it).
     #[arg(long, default_value_t = std::thread::available_parallelism().map_or(1, |n| n.get()))]
     threads: usize,
@@ -46,13 +56,20 @@ struct Args {
 }
 
 fn main() {
-    klguard_cli::init("klguard-truth");
     let args = Args::parse();
+    // A shard's lines say which shard it is (the launcher relays them by this name).
+    klguard_cli::init(match args.shard {
+        Some(s) => klguard_cli::shard_process_name(s.index),
+        None => "klguard-truth",
+    });
     klguard_cli::main_with(|| run(args))
 }
 
 fn run(args: Args) -> Result<()> {
-    let ep = Endpoint::new(&args.run_id, Role::Truth)?;
+    let ep = match args.shard {
+        Some(s) => Endpoint::new_instance(&args.run_id, Role::Truth, &s.instance())?,
+        None => Endpoint::new(&args.run_id, Role::Truth)?,
+    };
     let _claim = ep.claim().map_err(Failure::from)?;
     let events = ep.events()?;
     session::announce_failure(&events, Role::Truth, || work(&args, &ep, &events))
@@ -80,9 +97,38 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
         .collect();
     mc.snapshot_cap = h.snapshot_cap as usize;
     let threads = args.threads.max(1);
-    let mut producer = Producer::new(ep, events, received.identity.clone(), mc.snapshot_cap)?;
+    let id = received.identity.clone();
+    let mut producer = match args.shard {
+        None => Producer::new(ep, events, id, mc.snapshot_cap)?,
+        Some(s) => {
+            let r = s.range(mc.particles as u64);
+            if r.end - r.start < 2 {
+                let why = format!(
+                    "shard {s} of {} particles holds {} (each shard needs at least 2)",
+                    mc.particles,
+                    r.end - r.start
+                );
+                return Err(Failure::new(ExitStatus::Usage, why).into());
+            }
+            // Its share of the run's first particles, so that the shards' snapshots
+            // put together are the unsharded run's.
+            mc.snapshot_cap = shard::snapshot_share(&r, mc.snapshot_cap as u64) as usize;
+            if mc.snapshot_cap == 0 {
+                mc.snapshot_nodes.clear();
+            }
+            mc.shard = r.start as usize..r.end as usize;
+            Producer::shard(ep, events, id, mc.snapshot_cap)?
+        }
+    };
+    let part = match args.shard {
+        Some(s) => format!(
+            " (shard {s}: particles {}..{})",
+            mc.shard.start, mc.shard.end
+        ),
+        None => String::new(),
+    };
     log!(
-        "Monte Carlo: {} particles, seed {}, {} substeps, {threads} threads, {} nodes",
+        "Monte Carlo: {} particles{part}, seed {}, {} substeps, {threads} threads, {} nodes",
         mc.particles,
         mc.seed,
         mc.substeps,
@@ -140,8 +186,16 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
                 }
             }
             let id = &received.identity;
-            let m = convert::stats_to_message(id, producer.id(), mc.particles as u64, &rep.stats);
-            if let Err(e) = producer.send_stats(m) {
+            let n = mc.particles as u64;
+            let sent = match args.shard {
+                None => {
+                    producer.send_stats(convert::stats_to_message(id, producer.id(), n, &rep.stats))
+                }
+                Some(s) => {
+                    producer.send_sums(convert::sums_to_message(id, producer.id(), s, n, &rep.sums))
+                }
+            };
+            if let Err(e) = sent {
                 log!("node {k}: statistics not delivered to every subscriber: {e}");
             }
         }

@@ -13,12 +13,25 @@
 //!   marker from anyone else is refused (field `producer_id`);
 //! - the stream is complete when every node is accepted, and ended with gaps when a
 //!   producer that sent data ended it before that.
+//!
+//! A sharded stream ([`Assembler::sharded`]) applies the same rules to (shard, node)
+//! slots: each producer belongs to one shard (its first valid message says which)
+//! and sends that shard's nodes in increasing order; the first valid sums of a slot
+//! are kept, a later producer's repeat (a restarted shard) is superseded, so nothing
+//! is counted twice; node k is evaluated once every shard has delivered it, from all
+//! the shards' sums together. A shard whose producer ended with slots missing leaves
+//! the stream ended with gaps; every shard lacking slots is named with its missing
+//! nodes ([`Assembler::shard_gaps`]). Snapshots of a shard are its share of the run's
+//! first particles and are put together in shard order.
 
 use std::collections::{BTreeMap, HashMap};
 
 use crate::error::ContractError;
 use crate::messages::EOS_ABORTED;
-use crate::messages::{EndOfStream, NodeStats, PlanHeader, SnapshotHeader, SnapshotPoint};
+use crate::messages::{
+    EndOfStream, NodeStats, PlanHeader, ShardSums, SnapshotHeader, SnapshotPoint,
+};
+use crate::peer::Liveness;
 use crate::runid::RunIdentity;
 use crate::validate;
 
@@ -27,8 +40,11 @@ use crate::validate;
 pub enum Offer {
     /// New node, evaluated: its result is [`Assembler::result`]`(k)`.
     Accepted(usize),
-    /// A node already accepted, repeated by another producer (kept once).
+    /// A node already accepted, repeated by another producer (kept once); in a
+    /// sharded stream, a slot (shard, node) already delivered.
     Superseded(usize),
+    /// A shard's part of node k, kept until every shard has delivered the node.
+    Part { shard: u64, k: usize },
     /// Refused (and counted).
     Rejected(ContractError),
 }
@@ -62,6 +78,54 @@ pub struct Assembler<V> {
     superseded: u64,
     rejected: Vec<ContractError>,
     snapshots: BTreeMap<u64, Vec<[f64; 3]>>,
+    shards: Option<Shards>,
+}
+
+/// The state of a sharded stream.
+#[derive(Debug)]
+struct Shards {
+    count: u64,
+    /// The run's particles, as the first valid sums said (all must agree).
+    particles: Option<u64>,
+    /// `delivered[shard][k]`: the slot's sums arrived (and were kept).
+    delivered: Vec<Vec<bool>>,
+    /// The parts of the nodes that await shards, by node.
+    parts: HashMap<usize, Vec<Option<ShardSums>>>,
+    /// Each producer's shard.
+    producer_shard: HashMap<u64, u64>,
+    /// Snapshot parts by node and shard.
+    snapshot_parts: BTreeMap<u64, BTreeMap<u64, Vec<[f64; 3]>>>,
+    /// Snapshots of producers whose shard is not known yet (sent before their sums).
+    pending_snapshots: Vec<(u64, u64, Vec<[f64; 3]>)>,
+    /// The last liveness seen of each shard's process.
+    liveness: Vec<Option<Liveness>>,
+}
+
+impl Shards {
+    fn row_full(&self, shard: u64) -> bool {
+        self.delivered[shard as usize].iter().all(|&d| d)
+    }
+
+    fn keep_snapshot(&mut self, shard: u64, k: u64, points: Vec<[f64; 3]>) {
+        self.snapshot_parts
+            .entry(k)
+            .or_default()
+            .entry(shard)
+            .or_insert(points);
+    }
+}
+
+/// A shard that lacks nodes: which one, its particles, what became of it, and the
+/// nodes it has not delivered.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ShardGap {
+    pub shard: u64,
+    /// Its particle range, when the run's particle count is known.
+    pub particles: Option<(u64, u64)>,
+    /// "died", "exited without ending its stream", "ended its stream", "gave up",
+    /// "running", or "never seen".
+    pub state: &'static str,
+    pub missing: Vec<usize>,
 }
 
 impl<V> Assembler<V> {
@@ -79,12 +143,53 @@ impl<V> Assembler<V> {
             superseded: 0,
             rejected: Vec::new(),
             snapshots: BTreeMap::new(),
+            shards: None,
         }
+    }
+
+    /// For a run whose truth is split into `shards` shards, each sending
+    /// [`ShardSums`] (see the module docs).
+    pub fn sharded(run: RunIdentity, header: PlanHeader, shards: u64) -> Self {
+        let n = header.node_count as usize;
+        let mut a = Self::new(run, header);
+        a.shards = Some(Shards {
+            count: shards,
+            particles: None,
+            delivered: vec![vec![false; n]; shards as usize],
+            parts: HashMap::new(),
+            producer_shard: HashMap::new(),
+            snapshot_parts: BTreeMap::new(),
+            pending_snapshots: Vec::new(),
+            liveness: vec![None; shards as usize],
+        });
+        a
+    }
+
+    /// The shard count of a sharded stream (None: a single-producer stream).
+    pub fn shard_count(&self) -> Option<u64> {
+        self.shards.as_ref().map(|s| s.count)
     }
 
     fn reject(&mut self, e: ContractError) -> ContractError {
         self.rejected.push(e.clone());
         e
+    }
+
+    /// The ordering rule: a producer's node indices increase. `held`: the slot this
+    /// message is for is already filled (the refusal then says "duplicate").
+    fn order(&mut self, producer: u64, k: u64, held: bool) -> Result<(), ContractError> {
+        if let Some(&last) = self.last_k.get(&producer) {
+            if k <= last {
+                let reason = if held {
+                    format!("duplicate: node {k} already received from producer {producer}")
+                } else {
+                    format!("out of order: node {k} after node {last} from producer {producer}")
+                };
+                return Err(self.reject(ContractError::new(Some(k), "k", reason)));
+            }
+        }
+        self.last_k.insert(producer, k);
+        Ok(())
     }
 
     /// One NodeStats: validate, order, evaluate (with `evaluate`) if new.
@@ -93,28 +198,22 @@ impl<V> Assembler<V> {
         m: &NodeStats,
         evaluate: impl FnOnce(&NodeStats) -> Result<V, ContractError>,
     ) -> Offer {
+        if self.shards.is_some() {
+            let e = ContractError::new(
+                Some(m.k),
+                "k",
+                "this run is sharded: its truth sends shard sums, not moments",
+            );
+            return Offer::Rejected(self.reject(e));
+        }
         if let Err(e) = validate::check_stats(m, &self.run, self.results.len() as u64) {
             return Offer::Rejected(self.reject(e));
         }
         *self.received_from.entry(m.producer_id).or_default() += 1;
         let k = m.k as usize;
-        if let Some(&last) = self.last_k.get(&m.producer_id) {
-            if m.k <= last {
-                let reason = if self.results[k].is_some() {
-                    format!(
-                        "duplicate: node {k} already received from producer {}",
-                        m.producer_id
-                    )
-                } else {
-                    format!(
-                        "out of order: node {k} after node {last} from producer {}",
-                        m.producer_id
-                    )
-                };
-                return Offer::Rejected(self.reject(ContractError::new(Some(m.k), "k", reason)));
-            }
+        if let Err(e) = self.order(m.producer_id, m.k, self.results[k].is_some()) {
+            return Offer::Rejected(e);
         }
-        self.last_k.insert(m.producer_id, m.k);
         if self.results[k].is_some() {
             self.superseded += 1;
             return Offer::Superseded(k);
@@ -126,6 +225,162 @@ impl<V> Assembler<V> {
             }
             Err(e) => Offer::Rejected(self.reject(e)),
         }
+    }
+
+    /// One shard's sums at one node: validate, check it agrees with the shards heard
+    /// (particle count, the producer's shard), order, keep if the slot is new; once
+    /// every shard has delivered node k, evaluate the node from all the parts (in
+    /// shard order) with `evaluate`. A failed evaluation is final for the node: the
+    /// sums are exact, so a repeat would fail the same way.
+    pub fn offer_sums(
+        &mut self,
+        m: &ShardSums,
+        evaluate: impl FnOnce(&[ShardSums]) -> Result<V, ContractError>,
+    ) -> Offer {
+        let n = self.results.len() as u64;
+        let Some(count) = self.shards.as_ref().map(|s| s.count) else {
+            let e = ContractError::new(
+                Some(m.k),
+                "shard",
+                "this run is not sharded: its truth sends moments",
+            );
+            return Offer::Rejected(self.reject(e));
+        };
+        if let Err(e) = validate::check_sums(m, &self.run, n, count) {
+            return Offer::Rejected(self.reject(e));
+        }
+        let sh = self.shards.as_ref().expect("sharded");
+        if let Some(p) = sh.particles.filter(|&p| p != m.particles) {
+            let e = ContractError::new(
+                Some(m.k),
+                "particles",
+                format!("{} differs from the shards' {p} already heard", m.particles),
+            );
+            return Offer::Rejected(self.reject(e));
+        }
+        if let Some(&s) = sh.producer_shard.get(&m.producer_id) {
+            if s != m.shard {
+                let e = ContractError::new(
+                    Some(m.k),
+                    "shard",
+                    format!(
+                        "{} but producer {} sent shard {s} before",
+                        m.shard, m.producer_id
+                    ),
+                );
+                return Offer::Rejected(self.reject(e));
+            }
+        }
+        let (shard, k) = (m.shard, m.k as usize);
+        let held = sh.delivered[shard as usize][k];
+        *self.received_from.entry(m.producer_id).or_default() += 1;
+        if let Err(e) = self.order(m.producer_id, m.k, held) {
+            return Offer::Rejected(e);
+        }
+        let sh = self.shards.as_mut().expect("sharded");
+        sh.particles = Some(m.particles);
+        if sh.producer_shard.insert(m.producer_id, shard).is_none() {
+            let (mine, rest) = std::mem::take(&mut sh.pending_snapshots)
+                .into_iter()
+                .partition(|(p, _, _)| *p == m.producer_id);
+            sh.pending_snapshots = rest;
+            for (_, k, points) in mine {
+                sh.keep_snapshot(shard, k, points);
+            }
+        }
+        if held {
+            self.superseded += 1;
+            return Offer::Superseded(k);
+        }
+        sh.delivered[shard as usize][k] = true;
+        let parts = sh
+            .parts
+            .entry(k)
+            .or_insert_with(|| vec![None; count as usize]);
+        parts[shard as usize] = Some(*m);
+        if parts.iter().any(Option::is_none) {
+            return Offer::Part { shard, k };
+        }
+        let parts: Vec<ShardSums> = sh
+            .parts
+            .remove(&k)
+            .expect("parts of k")
+            .into_iter()
+            .flatten()
+            .collect();
+        match evaluate(&parts) {
+            Ok(v) => {
+                self.results[k] = Some(v);
+                Offer::Accepted(k)
+            }
+            Err(e) => Offer::Rejected(self.reject(e)),
+        }
+    }
+
+    /// Record what a look at shard `shard`'s process found (for [`Self::shard_gaps`]).
+    pub fn shard_seen(&mut self, shard: u64, l: Liveness) {
+        if let Some(s) = self
+            .shards
+            .as_mut()
+            .and_then(|s| s.liveness.get_mut(shard as usize))
+        {
+            *s = Some(l);
+        }
+    }
+
+    /// Whether shard `shard` delivered every node.
+    pub fn shard_done(&self, shard: u64) -> bool {
+        self.shards.as_ref().is_some_and(|s| s.row_full(shard))
+    }
+
+    /// The particle range of shard `shard`, once the run's particle count is known.
+    pub fn shard_range(&self, shard: u64) -> Option<(u64, u64)> {
+        let s = self.shards.as_ref()?;
+        let r = crate::shard::range(s.particles?, s.count, shard);
+        Some((r.start, r.end))
+    }
+
+    /// The nodes shard `shard` has not delivered.
+    pub fn shard_missing(&self, shard: u64) -> Vec<usize> {
+        self.shards.as_ref().map_or_else(Vec::new, |s| {
+            (0..self.results.len())
+                .filter(|&k| !s.delivered[shard as usize][k])
+                .collect()
+        })
+    }
+
+    /// Every shard that lacks nodes, in shard order, with what became of it.
+    pub fn shard_gaps(&self) -> Vec<ShardGap> {
+        let Some(s) = &self.shards else {
+            return Vec::new();
+        };
+        (0..s.count)
+            .filter(|&i| !s.row_full(i))
+            .map(|i| {
+                let producers: Vec<u64> = s
+                    .producer_shard
+                    .iter()
+                    .filter(|(_, &sh)| sh == i)
+                    .map(|(p, _)| *p)
+                    .collect();
+                let end = producers.iter().filter_map(|p| self.ended.get(p)).last();
+                let state = match (end, s.liveness[i as usize]) {
+                    (Some(e), _) if e.status == EOS_ABORTED => "gave up",
+                    (Some(_), _) => "ended its stream",
+                    (None, Some(Liveness::Died)) => "died",
+                    (None, Some(Liveness::Exited)) => "exited without ending its stream",
+                    (None, Some(Liveness::Alive | Liveness::Finished)) => "running",
+                    (None, _) if producers.is_empty() => "never seen",
+                    (None, _) => "running",
+                };
+                ShardGap {
+                    shard: i,
+                    particles: self.shard_range(i),
+                    state,
+                    missing: self.shard_missing(i),
+                }
+            })
+            .collect()
     }
 
     /// One end marker.
@@ -163,9 +418,16 @@ impl<V> Assembler<V> {
         if let Err(e) = validate::check_snapshot(h, points, &self.run, &self.header) {
             return Err(self.reject(e));
         }
-        self.snapshots
-            .entry(h.k)
-            .or_insert_with(|| points.iter().map(|p| p.r).collect());
+        let pts = || points.iter().map(|p| p.r).collect();
+        match &mut self.shards {
+            None => {
+                self.snapshots.entry(h.k).or_insert_with(pts);
+            }
+            Some(s) => match s.producer_shard.get(&h.producer_id) {
+                Some(&shard) => s.keep_snapshot(shard, h.k, pts()),
+                None => s.pending_snapshots.push((h.producer_id, h.k, pts())),
+            },
+        }
         Ok(())
     }
 
@@ -192,9 +454,22 @@ impl<V> Assembler<V> {
             .collect()
     }
 
-    /// A producer that sent data ended its stream, and nodes are missing.
+    /// A producer that sent data ended its stream, and nodes are missing. Sharded: a
+    /// shard's producer ended with that shard's nodes missing, or every shard ended.
     pub fn ended_with_gaps(&self) -> bool {
-        !self.ended.is_empty() && !self.complete()
+        if self.ended.is_empty() || self.complete() {
+            return false;
+        }
+        let Some(s) = &self.shards else {
+            return true;
+        };
+        let ended_shards: Vec<u64> = self
+            .ended
+            .keys()
+            .filter_map(|p| s.producer_shard.get(p).copied())
+            .collect();
+        ended_shards.iter().any(|&sh| !s.row_full(sh))
+            || (0..s.count).all(|sh| ended_shards.contains(&sh))
     }
 
     /// Whether any producer ended its stream.
@@ -222,8 +497,16 @@ impl<V> Assembler<V> {
         &self.rejected
     }
 
-    pub fn snapshots(&self) -> &BTreeMap<u64, Vec<[f64; 3]>> {
-        &self.snapshots
+    /// The snapshots by node (a sharded stream's parts put together in shard order).
+    pub fn snapshots(&self) -> BTreeMap<u64, Vec<[f64; 3]>> {
+        match &self.shards {
+            None => self.snapshots.clone(),
+            Some(s) => s
+                .snapshot_parts
+                .iter()
+                .map(|(k, parts)| (*k, parts.values().flatten().copied().collect()))
+                .collect(),
+        }
     }
 
     /// The accepted results in node order.
@@ -429,6 +712,230 @@ mod tests {
         assert_eq!(a.missing(), [3, 4, 5]);
         assert_eq!(a.first_end().unwrap().producer_id, 1);
         assert_eq!(a.rejected().len(), 2);
+    }
+
+    /// Sums of shard `shard` of 3 (30 particles: 10 each) from `producer` at node k.
+    fn sums(producer: u64, shard: u64, k: u64) -> ShardSums {
+        let mut m = ShardSums::zeroed();
+        m.run_id = run().id.to_bytes();
+        m.run_token = run().token.get();
+        m.producer_id = producer;
+        m.k = k;
+        m.shard = shard;
+        m.shard_count = 3;
+        m.particles = 30;
+        (m.first, m.end) = (10 * shard, 10 * shard + 10);
+        m.count = 10;
+        m.frac_bits = crate::messages::SUMS_FRAC_BITS;
+        m.scale = [1.0; 6];
+        // A distinct value per shard, to see that all three are merged once.
+        m.sum[0] = 1 << shard;
+        m
+    }
+
+    /// Evaluates to (k, the parts' shards in order, their summed sum[0]).
+    type Merged = (u64, Vec<u64>, u64);
+    fn merge(parts: &[ShardSums]) -> Result<Merged, ContractError> {
+        Ok((
+            parts[0].k,
+            parts.iter().map(|p| p.shard).collect(),
+            parts.iter().map(|p| p.sum[0]).sum(),
+        ))
+    }
+
+    fn sharded() -> Assembler<Merged> {
+        Assembler::sharded(run(), header(), 3)
+    }
+
+    #[test]
+    fn a_node_is_merged_once_when_every_shard_delivered_it() {
+        let mut a = sharded();
+        // Shards arrive in any order; node 0 waits for the third.
+        assert_eq!(
+            a.offer_sums(&sums(12, 2, 0), merge),
+            Offer::Part { shard: 2, k: 0 }
+        );
+        assert_eq!(
+            a.offer_sums(&sums(10, 0, 0), merge),
+            Offer::Part { shard: 0, k: 0 }
+        );
+        assert_eq!(
+            a.offer_sums(&sums(10, 0, 1), merge),
+            Offer::Part { shard: 0, k: 1 }
+        );
+        assert_eq!(a.accepted(), 0);
+        assert_eq!(a.offer_sums(&sums(11, 1, 0), merge), Offer::Accepted(0));
+        assert_eq!(a.result(0), Some(&(0, vec![0, 1, 2], 7)));
+        for k in 1..N {
+            for (p, sh) in [(10, 0), (11, 1), (12, 2)] {
+                if (p, k) != (10, 1) {
+                    a.offer_sums(&sums(p, sh, k), merge);
+                }
+            }
+        }
+        assert!(a.complete(), "missing {:?}", a.missing());
+        assert!(a.results().all(|r| r.1 == [0, 1, 2] && r.2 == 7));
+        assert!(a.shard_gaps().is_empty());
+        assert_eq!(a.shard_range(1), Some((10, 20)));
+        assert!(a.rejected().is_empty());
+    }
+
+    #[test]
+    fn a_restarted_shard_fills_its_gap_without_double_counting() {
+        let mut a = sharded();
+        for k in 0..N {
+            a.offer_sums(&sums(10, 0, k), merge);
+            a.offer_sums(&sums(12, 2, k), merge);
+        }
+        // Shard 1's first producer delivers nodes 0-2, then is lost.
+        for k in 0..3 {
+            a.offer_sums(&sums(11, 1, k), merge);
+        }
+        a.shard_seen(1, Liveness::Died);
+        assert_eq!(a.missing(), [3, 4, 5]);
+        let gaps = a.shard_gaps();
+        assert_eq!(gaps.len(), 1);
+        assert_eq!(
+            gaps[0],
+            ShardGap {
+                shard: 1,
+                particles: Some((10, 20)),
+                state: "died",
+                missing: vec![3, 4, 5]
+            }
+        );
+        // Its restart sends every node again: the first three are superseded.
+        for k in 0..N {
+            let o = a.offer_sums(&sums(21, 1, k), merge);
+            if k < 3 {
+                assert_eq!(o, Offer::Superseded(k as usize));
+            } else {
+                assert_eq!(o, Offer::Accepted(k as usize));
+            }
+        }
+        assert!(a.complete());
+        assert_eq!(a.superseded(), 3);
+        assert!(a.results().all(|r| r.2 == 7), "a part counted twice");
+        assert!(a.rejected().is_empty());
+    }
+
+    #[test]
+    fn shard_sums_that_disagree_with_the_run_are_refused() {
+        let mut a = sharded();
+        a.offer_sums(&sums(10, 0, 0), merge);
+        type Mutation = Box<dyn Fn(&mut ShardSums)>;
+        let cases: Vec<(Mutation, &str)> = vec![
+            (Box::new(|m| m.first = 11), "first"),
+            (Box::new(|m| m.count = 9), "count"),
+            (Box::new(|m| m.shard_count = 2), "shard_count"),
+            (Box::new(|m| m.shard = 3), "shard"),
+            (Box::new(|m| m.frac_bits = 30), "frac_bits"),
+            (Box::new(|m| m.scale[2] = 0.0), "scale[2]"),
+            (Box::new(|m| m.run_token = 1), "run_token"),
+            // Beyond what 10 particles of |q| < 2^48 can sum to.
+            (Box::new(|m| m.sum[1] = 1), "sum[0]"),
+            (
+                Box::new(|m| m.sum_outer[6 * 2 + 1] = u64::MAX),
+                "sum_outer[6]",
+            ),
+            // Another particle count than the shards heard (a consistent range).
+            (
+                Box::new(|m| {
+                    (m.particles, m.first, m.end, m.count) = (33, 0, 11, 11);
+                }),
+                "particles",
+            ),
+            // Producer 10 is shard 0's: it cannot send for shard 2.
+            (
+                Box::new(|m| {
+                    (m.shard, m.first, m.end) = (2, 20, 30);
+                }),
+                "shard",
+            ),
+        ];
+        for (mutate, field) in cases {
+            let mut m = sums(10, 0, 1);
+            mutate(&mut m);
+            let Offer::Rejected(e) = a.offer_sums(&m, merge) else {
+                panic!("{field}: accepted")
+            };
+            assert_eq!((e.k, e.field.as_str()), (Some(1), field), "{e}");
+        }
+        // None of them advanced the producer or filled a slot.
+        assert_eq!(
+            a.offer_sums(&sums(10, 0, 1), merge),
+            Offer::Part { shard: 0, k: 1 }
+        );
+        let Offer::Rejected(d) = a.offer_sums(&sums(10, 0, 1), merge) else {
+            panic!("duplicate accepted")
+        };
+        assert!(d.reason.starts_with("duplicate"), "{d}");
+        // Each kind of stream takes its own messages only.
+        let mut single = asm();
+        let o = single.offer_sums(&sums(10, 0, 0), |_| Ok((0, 0)));
+        assert!(
+            matches!(o, Offer::Rejected(ref e) if e.field == "shard"),
+            "{o:?}"
+        );
+        let o = a.offer_stats(&stats(1, 0), |_| Ok((0, vec![], 0)));
+        assert!(
+            matches!(o, Offer::Rejected(ref e) if e.field == "k"),
+            "{o:?}"
+        );
+    }
+
+    #[test]
+    fn a_shard_that_ended_or_never_came_is_named_with_its_nodes() {
+        let mut a = sharded();
+        for k in 0..N {
+            a.offer_sums(&sums(10, 0, k), merge);
+        }
+        for k in 0..2 {
+            a.offer_sums(&sums(11, 1, k), merge);
+        }
+        // Shard 0 ended complete: no gap yet (the others may still come).
+        a.offer_end(&end(10, N));
+        assert!(!a.ended_with_gaps());
+        let mut e = end(11, 2);
+        e.status = EOS_ABORTED;
+        a.offer_end(&e);
+        assert!(a.ended_with_gaps(), "shard 1 gave up with nodes missing");
+        let gaps = a.shard_gaps();
+        assert_eq!(gaps.len(), 2);
+        assert_eq!((gaps[0].shard, gaps[0].state), (1, "gave up"));
+        assert_eq!(gaps[0].missing, [2, 3, 4, 5]);
+        assert_eq!((gaps[1].shard, gaps[1].state), (2, "never seen"));
+        assert_eq!(gaps[1].missing, (0..N as usize).collect::<Vec<_>>());
+        assert_eq!(gaps[1].particles, Some((20, 30)));
+    }
+
+    /// Each shard's snapshot is its share of the run's first particles: put together
+    /// in shard order, whatever the arrival order, including a snapshot that comes
+    /// before its producer's first sums.
+    #[test]
+    fn shard_snapshots_are_put_together_in_shard_order() {
+        let mut a = sharded();
+        let snap = |producer: u64, pts: &[SnapshotPoint]| {
+            let mut h = SnapshotHeader::zeroed();
+            h.run_id = run().id.to_bytes();
+            h.run_token = run().token.get();
+            h.producer_id = producer;
+            h.k = 2;
+            h.count = pts.len() as u64;
+            h
+        };
+        let p1 = [SnapshotPoint { r: [1.0; 3] }];
+        let p0 = [SnapshotPoint { r: [0.0; 3] }, SnapshotPoint { r: [0.5; 3] }];
+        a.offer_sums(&sums(11, 1, 0), merge);
+        a.offer_snapshot(&snap(11, &p1), &p1).unwrap();
+        a.offer_snapshot(&snap(10, &p0), &p0).unwrap();
+        assert_eq!(
+            a.snapshots()[&2],
+            vec![[1.0; 3]],
+            "shard 0's is not placed yet"
+        );
+        a.offer_sums(&sums(10, 0, 0), merge);
+        assert_eq!(a.snapshots()[&2], vec![[0.0; 3], [0.5; 3], [1.0; 3]]);
     }
 
     #[test]

@@ -53,6 +53,11 @@ pub fn claim_leaf(role: Role) -> String {
     format!("{}/{}", leaf::CLAIM, role.as_str())
 }
 
+/// `claim/<role>/<instance>` for one of several processes of a role (a shard).
+pub fn instance_claim_leaf(role: Role, instance: &str) -> String {
+    format!("{}/{instance}", claim_leaf(role))
+}
+
 /// Who holds an existing claim service.
 enum Holder {
     Alive(String),
@@ -96,7 +101,10 @@ fn holder(ep: &Endpoint, name: &ServiceName) -> Result<Holder, IpcError> {
 impl Endpoint {
     /// Claim this endpoint's role in its run (see the module docs).
     pub fn claim(&self) -> Result<Claim, ClaimError> {
-        let leaf = claim_leaf(self.role);
+        let leaf = match &self.instance {
+            Some(i) => instance_claim_leaf(self.role, i),
+            None => claim_leaf(self.role),
+        };
         let name = self.iox_name(&leaf)?;
         let deadline = Instant::now() + STALE_CLAIM_WAIT;
         loop {
@@ -182,6 +190,18 @@ mod tests {
         }
         let t = Endpoint::new(&run, Role::Truth).unwrap();
         let _truth = t.claim().unwrap();
+        // Each shard of a role has its own claim, held once.
+        let s0 = Endpoint::new_instance(&run, Role::Truth, "shard-0").unwrap();
+        let _s0 = s0.claim().unwrap();
+        let s1 = Endpoint::new_instance(&run, Role::Truth, "shard-1").unwrap();
+        let _s1 = s1.claim().unwrap();
+        let again = Endpoint::new_instance(&run, Role::Truth, "shard-1").unwrap();
+        match again.claim() {
+            Err(ClaimError::InUse { service, .. }) => {
+                assert_eq!(service, format!("klguard/{run}/claim/truth/shard-1"))
+            }
+            other => panic!("second claim of shard 1: {:?}", other.map(|_| ())),
+        }
         let other = Endpoint::new(&unique_run("claim2"), Role::Monitor).unwrap();
         let _other = other.claim().unwrap();
         drop(held);

@@ -4,7 +4,7 @@
 //! row-major.
 
 use klguard::linalg::{rowmajor, Mat6, Vec6};
-use klguard::montecarlo::NodeStats;
+use klguard::montecarlo::{NodeStats, NodeSums};
 use klguard::scenario::Scenario;
 use klguard::steering::{OrbitSummary, Plan, PlanNode, PlanStatus, SdpSummary};
 use klguard::units::Units;
@@ -215,6 +215,106 @@ pub fn stats_from_message(m: &msg::NodeStats) -> NodeStats {
     }
 }
 
+/// One shard's exact sums at a node to the wire (`shard` of a run of `particles`, its
+/// range `range`).
+pub fn sums_to_message(
+    run: &RunIdentity,
+    producer: u64,
+    shard: crate::shard::ShardOf,
+    particles: u64,
+    s: &NodeSums,
+) -> msg::ShardSums {
+    let r = shard.range(particles);
+    let mut m = msg::ShardSums::zeroed();
+    m.run_id = run.id.to_bytes();
+    m.run_token = run.token.get();
+    m.plan_version = run.plan_version;
+    m.producer_id = producer;
+    m.k = s.k as u64;
+    m.shard = shard.index;
+    m.shard_count = shard.count;
+    (m.first, m.end) = (r.start, r.end);
+    m.particles = particles;
+    m.count = s.count;
+    m.diverged = s.diverged;
+    m.violations_ball = s.violations_ball;
+    m.violations_halfspace = s.violations_halfspace;
+    m.frac_bits = msg::SUMS_FRAC_BITS;
+    m.center = arr(s.center.as_slice());
+    m.scale = s.scale;
+    for (i, v) in s.sum.iter().enumerate() {
+        m.sum[2 * i..2 * i + 2].copy_from_slice(&msg::i128_words(*v));
+    }
+    for (p, v) in s.sum_outer.iter().enumerate() {
+        m.sum_outer[2 * p..2 * p + 2].copy_from_slice(&msg::i128_words(*v));
+    }
+    m
+}
+
+/// Wire sums (validated) to the library's type, checked against the plan's node:
+/// the deviations must be centred on its mean and scaled by its standard deviations
+/// (the same bits the library computes), or the shard worked on another plan.
+pub fn sums_from_message(m: &msg::ShardSums, node: &PlanNode) -> Result<NodeSums, ContractError> {
+    let k = Some(m.k);
+    let scale: [f64; 6] = std::array::from_fn(|i| node.cov[(i, i)].sqrt());
+    if let Some(i) = (0..6).find(|&i| m.center[i].to_bits() != node.mean[i].to_bits()) {
+        return Err(ContractError::new(
+            k,
+            format!("center[{i}]"),
+            format!(
+                "{:e} is not the plan's mean {:e}",
+                m.center[i], node.mean[i]
+            ),
+        ));
+    }
+    if let Some(i) = (0..6).find(|&i| m.scale[i].to_bits() != scale[i].to_bits()) {
+        return Err(ContractError::new(
+            k,
+            format!("scale[{i}]"),
+            format!(
+                "{:e} is not the plan's standard deviation {:e}",
+                m.scale[i], scale[i]
+            ),
+        ));
+    }
+    let mut s = NodeSums::empty(m.k as usize, node.mean, scale);
+    s.count = m.count;
+    s.diverged = m.diverged;
+    s.violations_ball = m.violations_ball;
+    s.violations_halfspace = m.violations_halfspace;
+    for (i, v) in s.sum.iter_mut().enumerate() {
+        *v = msg::i128_of_words([m.sum[2 * i], m.sum[2 * i + 1]]);
+    }
+    for (p, v) in s.sum_outer.iter_mut().enumerate() {
+        *v = msg::i128_of_words([m.sum_outer[2 * p], m.sum_outer[2 * p + 1]]);
+    }
+    Ok(s)
+}
+
+/// Every shard's sums of one node merged exactly, then the moments of the merge:
+/// the statistics an unsharded run computes, bit for bit.
+pub fn merged_stats(parts: &[msg::ShardSums], node: &PlanNode) -> Result<NodeStats, ContractError> {
+    let k = parts.first().map(|p| p.k);
+    let mut total: Option<NodeSums> = None;
+    for p in parts {
+        let s = sums_from_message(p, node)?;
+        match &mut total {
+            None => total = Some(s),
+            Some(t) => t
+                .merge(&s)
+                .map_err(|e| ContractError::new(k, "shard", e.to_string()))?,
+        }
+    }
+    let total = total.ok_or_else(|| ContractError::new(k, "shard", "no shard sums"))?;
+    total.stats().map_err(|e| {
+        ContractError::new(
+            k,
+            "count",
+            format!("the merged shards give no moments: {e}"),
+        )
+    })
+}
+
 /// The library's name of a flag (its report.json name).
 fn flag_name(f: Flag) -> String {
     serde_json::to_value(f)
@@ -389,6 +489,60 @@ mod tests {
         let m = stats_to_message(&run, 42, 1000, &st);
         crate::validate::check_stats(&m, &run, 2).unwrap();
         assert_eq!(stats_from_message(&m), st);
+    }
+
+    /// A node's sums split over three shards, sent through the contract and merged,
+    /// give the very moments of the unsplit sums; sums against another plan are
+    /// refused by field.
+    #[test]
+    fn shard_sums_merge_to_the_unsplit_moments() {
+        let run = run();
+        let p = plan(3);
+        let node = &p.nodes[2];
+        let scale: [f64; 6] = std::array::from_fn(|i| node.cov[(i, i)].sqrt());
+        let inv: [f64; 6] = std::array::from_fn(|i| 1.0 / scale[i]);
+        let c: [f64; 6] = std::array::from_fn(|i| node.mean[i]);
+        let n = 300u64;
+        let mut whole = NodeSums::empty(2, node.mean, scale);
+        let mut parts: Vec<NodeSums> = (0..3).map(|_| whole).collect();
+        for i in 0..n {
+            let t = i as f64;
+            let x: [f64; 6] =
+                std::array::from_fn(|d| c[d] + scale[d] * ((t * (0.7 + d as f64)).sin() * 3.0));
+            let q = klguard::montecarlo::sums::quantize(&x, &c, &inv).unwrap();
+            whole.add(&q, i % 11 == 0, i % 5 == 0);
+            let shard = crate::shard::range(n, 3, 0).end <= i;
+            let s = usize::from(shard) + usize::from(crate::shard::range(n, 3, 1).end <= i);
+            parts[s].add(&q, i % 11 == 0, i % 5 == 0);
+        }
+        let msgs: Vec<msg::ShardSums> = parts
+            .iter()
+            .enumerate()
+            .map(|(i, s)| {
+                let m = sums_to_message(
+                    &run,
+                    7 + i as u64,
+                    crate::shard::ShardOf::new(i as u64, 3).unwrap(),
+                    n,
+                    s,
+                );
+                crate::validate::check_sums(&m, &run, 3, 3).unwrap();
+                m
+            })
+            .collect();
+        let merged = merged_stats(&msgs, node).unwrap();
+        let want = whole.stats().unwrap();
+        assert_eq!(merged, want, "not the unsplit moments, bit for bit");
+        let mut other = msgs.clone();
+        other[1].center[3] += 1e-9;
+        assert_eq!(merged_stats(&other, node).unwrap_err().field, "center[3]");
+        let mut other = msgs;
+        other[2].scale[0] *= 2.0;
+        assert_eq!(merged_stats(&other, node).unwrap_err().field, "scale[0]");
+        assert_eq!(
+            msg::SUMS_FRAC_BITS,
+            u64::from(klguard::montecarlo::sums::FRAC_BITS)
+        );
     }
 
     /// Every flag of the library has the contract's bit of the same name.

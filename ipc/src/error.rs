@@ -127,4 +127,6 @@ pub enum IpcError {
     Notify { cause: NotifierNotifyError },
     #[error("wait for the run's events: {cause:?}")]
     Wait { cause: ListenerWaitError },
+    #[error("this producer does not send {what} (it publishes on {service})")]
+    WrongStream { what: &'static str, service: String },
 }

@@ -138,7 +138,9 @@ impl fmt::Display for Outcome {
 pub fn grace_after_failure(role: Role, outcome: Outcome) -> Duration {
     const GRACE: Duration = Duration::from_secs(5);
     let in_use = outcome == Outcome::Code(ExitStatus::InUse.code());
-    if in_use || (role != Role::Truth && outcome.is_cause(false)) {
+    // A lost truth process or relay leaves the monitor a partial report to write.
+    let feeds_the_monitor = matches!(role, Role::Truth | Role::Relay);
+    if in_use || (!feeds_the_monitor && outcome.is_cause(false)) {
         Duration::ZERO
     } else {
         GRACE
@@ -239,6 +241,7 @@ mod tests {
         assert_eq!(grace_after_failure(Role::Truth, Outcome::Code(6)), zero);
         assert!(grace_after_failure(Role::Truth, Outcome::Signal(9)) > zero);
         assert!(grace_after_failure(Role::Truth, Outcome::Code(1)) > zero);
+        assert!(grace_after_failure(Role::Relay, Outcome::Signal(9)) > zero);
         assert!(grace_after_failure(Role::Monitor, Outcome::Code(3)) > zero);
         assert!(grace_after_failure(Role::Guidance, Outcome::Code(4)) > zero);
     }

@@ -15,6 +15,7 @@
 //! - [`collect`]: the consumer's loop over a stream and how a stream ends;
 //! - [`produce`]: the producer's side of a stream (any truth simulator);
 //! - [`session`]: the waits of every process (for the plan, for the end of the run);
+//! - [`shard`]: how a run's particles are split among shard processes;
 //! - [`exit`]: exit statuses and the launcher's root-cause rule;
 //! - [`launch`]: the launcher's watch over the processes of a run;
 //! - `convert` (feature `convert`): messages to and from the klguard library's types.
@@ -35,13 +36,37 @@ pub mod produce;
 pub mod runid;
 pub mod services;
 pub mod session;
+pub mod shard;
 pub mod validate;
 
 pub use error::{ContractError, IpcError};
 pub use exit::{ExitStatus, Failure};
-pub use messages::{Control, EndOfStream, NodeStats, PlanHeader, PlanNode, Verdict};
+pub use messages::{Control, EndOfStream, NodeStats, PlanHeader, PlanNode, ShardSums, Verdict};
 pub use runid::{RunId, RunIdentity, RunToken};
 pub use services::{Endpoint, Event, Events, PeerState, Role};
+
+/// The environment variable that points a klguard process at an iceoryx2 config file
+/// (a TOML file with `[global] prefix = ...` and `root-path = ...`): processes with
+/// another prefix and root path share nothing with the machine's other iceoryx2
+/// processes (another "domain", as on another host). iceoryx2 0.10 itself has no
+/// such variable: it reads `config/iceoryx2.toml` in the working directory, then
+/// `~/.config/iceoryx2/iceoryx2.toml`, then `/etc/iceoryx2/iceoryx2.toml`.
+pub const ICEORYX2_CONFIG_ENV: &str = "KLGUARD_ICEORYX2_CONFIG";
+
+/// Use the iceoryx2 config file named by [`ICEORYX2_CONFIG_ENV`], if set. Call it
+/// before anything else touches iceoryx2 (the config is global to the process).
+pub fn use_iceoryx_config_from_env() -> Result<(), String> {
+    let Some(path) = std::env::var_os(ICEORYX2_CONFIG_ENV) else {
+        return Ok(());
+    };
+    let text = path.to_string_lossy().into_owned();
+    use iceoryx2::prelude::SemanticString;
+    let file = iceoryx2::prelude::FilePath::new(text.as_bytes())
+        .map_err(|e| format!("{ICEORYX2_CONFIG_ENV}={text} is not a usable path: {e:?}"))?;
+    iceoryx2::config::Config::setup_global_config_from_file(&file)
+        .map(|_| ())
+        .map_err(|e| format!("iceoryx2 config {text} ({ICEORYX2_CONFIG_ENV}): {e:?}"))
+}
 
 /// Quiet iceoryx2's own logger (it warns about the absent config file on every
 /// start): errors only, unless `IOX2_LOG_LEVEL` says otherwise.

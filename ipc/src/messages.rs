@@ -30,6 +30,7 @@ pub mod type_names {
     pub const SNAPSHOT_HEADER: &str = "klguard::SnapshotHeader::v2";
     pub const SNAPSHOT_POINT: &str = "klguard::SnapshotPoint::v2";
     pub const CONTROL: &str = "klguard::Control::v2";
+    pub const SHARD_SUMS: &str = "klguard::ShardSums::v1";
 }
 
 /// The plan's header: everything about the run that is not per node. It travels as
@@ -215,6 +216,79 @@ pub struct SnapshotPoint {
     pub r: [f64; 3],
 }
 
+/// Fractional bits of the fixed-point deviations in [`ShardSums`]: a particle's
+/// deviation z (in planned sigmas) travels as q = round(z 2^28).
+pub const SUMS_FRAC_BITS: u64 = 28;
+/// Distinct entries of a symmetric 6x6 matrix (upper triangle, row-major).
+pub const SUMS_OUTER: usize = 21;
+
+/// One shard's exact partial sums at one node: what a shard of a run (a contiguous
+/// range of its particles) publishes instead of moments, so that the consumer merges
+/// the shards exactly (integer additions) and gets the very bits of an unsharded run.
+///
+/// Each in-range particle contributes z_i = (x_i - center_i) / scale_i, rounded to
+/// q_i = round(z_i 2^28) (ties to even). `sum` holds the sums of q (6 numbers),
+/// `sum_outer` the sums of q_i q_j over the upper triangle in row-major order
+/// ((0,0), (0,1), ..., (0,5), (1,1), ..., (5,5); 21 numbers). Each is a signed 128-bit
+/// integer written as two 64-bit words, **low word first**: `sum[2 m]` is the low 64
+/// bits, `sum[2 m + 1]` the high 64 bits (two's complement over the 128 bits), so on
+/// a little-endian machine each pair has exactly the bytes of an i128. Plain u64
+/// pairs because i128 has alignment 16 in Rust and no C or Python equivalent.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("klguard::ShardSums::v1")]
+#[repr(C)]
+pub struct ShardSums {
+    /// Run id, ASCII, NUL-padded.
+    pub run_id: [u8; RUN_ID_BYTES],
+    /// The run token of the plan these sums were computed from.
+    pub run_token: u64,
+    /// The plan version these sums were computed from.
+    pub plan_version: u64,
+    /// Producer id (random, per producer instance; a restarted shard uses a new one).
+    pub producer_id: u64,
+    /// Node index k, 0..N-1.
+    pub k: u64,
+    /// This shard's index, 0..shard_count.
+    pub shard: u64,
+    /// Shards of the run.
+    pub shard_count: u64,
+    /// First particle index of the shard's range (see [`crate::shard::range`]).
+    pub first: u64,
+    /// One past the last particle index of the range.
+    pub end: u64,
+    /// Particles of the whole run (all shards).
+    pub particles: u64,
+    /// Particles of the range in range at node k.
+    pub count: u64,
+    /// Particles of the range that left the statistics at node k or before
+    /// (count + diverged = end - first).
+    pub diverged: u64,
+    /// Counted particles inside the keep-out ball.
+    pub violations_ball: u64,
+    /// Counted particles beyond the tangent half-space.
+    pub violations_halfspace: u64,
+    /// Fractional bits of q ([`SUMS_FRAC_BITS`]).
+    pub frac_bits: u64,
+    /// Centre of the deviations: the plan's mean at node k (LU, VU).
+    pub center: [f64; 6],
+    /// Scales of the deviations: sqrt(P_k,ii) of the plan's covariance.
+    pub scale: [f64; 6],
+    /// Sums of q, as (low, high) word pairs.
+    pub sum: [u64; 12],
+    /// Sums of q_i q_j, packed upper triangle, as (low, high) word pairs.
+    pub sum_outer: [u64; 2 * SUMS_OUTER],
+}
+
+/// An i128 as its (low, high) 64-bit words.
+pub fn i128_words(v: i128) -> [u64; 2] {
+    [v as u64, (v >> 64) as u64]
+}
+
+/// The i128 of (low, high) 64-bit words.
+pub fn i128_of_words(w: [u64; 2]) -> i128 {
+    (i128::from(w[1] as i64) << 64) | i128::from(w[0])
+}
+
 /// `EndOfStream::status`: the producer finished normally.
 pub const EOS_COMPLETE: u64 = 0;
 /// `EndOfStream::status`: the producer gave up.
@@ -357,6 +431,8 @@ pub mod role_code {
     pub const TRUTH: u64 = 2;
     pub const MONITOR: u64 = 3;
     pub const LAUNCHER: u64 = 4;
+    /// The relay between hosts (it sends no control message of its own).
+    pub const RELAY: u64 = 5;
 }
 
 /// Fixed ASCII text, NUL-padded (truncated to leave one NUL).
@@ -398,7 +474,8 @@ zeroed_default!(
     EndOfStream,
     Verdict,
     SnapshotHeader,
-    Control
+    Control,
+    ShardSums
 );
 
 #[cfg(test)]
@@ -418,6 +495,7 @@ mod tests {
             assert_eq!(SnapshotHeader::type_name(), type_names::SNAPSHOT_HEADER);
             assert_eq!(SnapshotPoint::type_name(), type_names::SNAPSHOT_POINT);
             assert_eq!(Control::type_name(), type_names::CONTROL);
+            assert_eq!(ShardSums::type_name(), type_names::SHARD_SUMS);
         }
     }
 
@@ -467,6 +545,23 @@ mod tests {
         assert_eq!(offset_of!(Verdict, risk_bound_halfspace), 728);
         assert_eq!(offset_of!(Verdict, lambda_star_halfspace), 856);
         assert_eq!(size_of::<Control>(), 64 + 8 * 7);
+        // Identity, 12 counters, centre and scale, 6 + 21 words pairs.
+        assert_eq!(
+            size_of::<ShardSums>(),
+            ID + 8 * 12 + 8 * 12 + 8 * 2 * (6 + SUMS_OUTER)
+        );
+        assert_eq!(size_of::<ShardSums>(), 704);
+        assert_eq!(offset_of!(ShardSums, producer_id), 80);
+        assert_eq!(offset_of!(ShardSums, k), 88);
+        assert_eq!(offset_of!(ShardSums, shard), 96);
+        assert_eq!(offset_of!(ShardSums, first), 112);
+        assert_eq!(offset_of!(ShardSums, particles), 128);
+        assert_eq!(offset_of!(ShardSums, count), 136);
+        assert_eq!(offset_of!(ShardSums, frac_bits), 168);
+        assert_eq!(offset_of!(ShardSums, center), 176);
+        assert_eq!(offset_of!(ShardSums, scale), 224);
+        assert_eq!(offset_of!(ShardSums, sum), 272);
+        assert_eq!(offset_of!(ShardSums, sum_outer), 368);
         for a in [
             align_of::<PlanHeader>(),
             align_of::<PlanNode>(),
@@ -474,6 +569,7 @@ mod tests {
             align_of::<EndOfStream>(),
             align_of::<Verdict>(),
             align_of::<Control>(),
+            align_of::<ShardSums>(),
         ] {
             assert_eq!(a, 8);
         }
@@ -489,6 +585,31 @@ mod tests {
         }
         assert_eq!(seen, 0xff);
         assert_eq!(flag_bits::bit("no_such_flag"), None);
+    }
+
+    /// The word pairs are the i128's two's complement halves, low first: checked
+    /// against the i128's own little-endian bytes, at the extremes and around 2^64.
+    #[test]
+    fn i128_words_are_low_then_high() {
+        for v in [
+            0i128,
+            1,
+            -1,
+            i128::MAX,
+            i128::MIN,
+            (1i128 << 64) - 1,
+            1i128 << 64,
+            -(1i128 << 64),
+            -(1i128 << 64) - 1,
+            0x0123_4567_89ab_cdef_fedc_ba98_7654_3210,
+            -0x0123_4567_89ab_cdef_fedc_ba98_7654_3210,
+        ] {
+            let w = i128_words(v);
+            let b = v.to_le_bytes();
+            assert_eq!(w[0].to_le_bytes(), b[..8], "{v}");
+            assert_eq!(w[1].to_le_bytes(), b[8..], "{v}");
+            assert_eq!(i128_of_words(w), v);
+        }
     }
 
     #[test]

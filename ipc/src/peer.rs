@@ -67,6 +67,8 @@ pub fn judge(state: PeerState, seen: bool, finished: bool) -> Liveness {
 #[derive(Debug, Clone)]
 pub struct PeerWatch {
     pub role: Role,
+    /// One process of the role (a shard's `shard-<i>`); None: any process of it.
+    pub instance: Option<String>,
     seen: bool,
     finished: bool,
     next_look: Option<Instant>,
@@ -76,9 +78,19 @@ impl PeerWatch {
     pub fn new(role: Role) -> Self {
         PeerWatch {
             role,
+            instance: None,
             seen: false,
             finished: false,
             next_look: None,
+        }
+    }
+
+    /// The watch over one process of a role: the node
+    /// `klguard/<run-id>/<role>/<instance>` only.
+    pub fn instance(role: Role, instance: &str) -> Self {
+        PeerWatch {
+            instance: Some(instance.to_string()),
+            ..PeerWatch::new(role)
         }
     }
 
@@ -110,7 +122,11 @@ impl PeerWatch {
     /// Look now.
     pub fn look(&mut self, ep: &Endpoint) -> Result<Liveness, IpcError> {
         self.next_look = Some(Instant::now() + qos::LIVENESS_PERIOD);
-        let l = judge(ep.peer_state(self.role)?, self.seen, self.finished);
+        let state = match &self.instance {
+            Some(i) => ep.instance_state(self.role, i)?,
+            None => ep.peer_state(self.role)?,
+        };
+        let l = judge(state, self.seen, self.finished);
         self.seen |= l == Liveness::Alive;
         Ok(l)
     }
@@ -178,6 +194,20 @@ mod tests {
         assert_eq!(w.look(&me).unwrap(), Liveness::Exited);
         w.finished();
         assert_eq!(w.look(&me).unwrap(), Liveness::Finished);
+        // A watch over one shard sees that shard only.
+        let mut s1 = PeerWatch::instance(Role::Truth, "shard-1");
+        {
+            let _s0 = Endpoint::new_instance(&run, Role::Truth, "shard-0").unwrap();
+            assert_eq!(s1.look(&me).unwrap(), Liveness::NotYet);
+            let _s1 = Endpoint::new_instance(&run, Role::Truth, "shard-1").unwrap();
+            assert_eq!(s1.look(&me).unwrap(), Liveness::Alive);
+            // The role's watch sees every shard.
+            assert_eq!(
+                PeerWatch::new(Role::Truth).look(&me).unwrap(),
+                Liveness::Alive
+            );
+        }
+        assert_eq!(s1.look(&me).unwrap(), Liveness::Exited);
         let mut t = PeerWatch::new(Role::Truth);
         t.saw();
         assert_eq!(t.look(&me).unwrap(), Liveness::Exited);

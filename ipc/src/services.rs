@@ -14,6 +14,14 @@
 //! | `control` | pub/sub | `Control`                      | monitor    |
 //! | `events`  | event   | [`Event`] ids                  | everybody  |
 //! | `claim/<role>` | event | none: its existence is the claim ([`crate::claim`]) | the role's process |
+//! | `shards/sums` | pub/sub | `ShardSums` | truth shards |
+//! | `shards/end` | pub/sub | `EndOfStream` | truth shards |
+//! | `shards/snapshot` | pub/sub | `[SnapshotPoint]` + `SnapshotHeader` | truth shards |
+//!
+//! A sharded run's truth processes publish on the `shards/` services, whose publisher
+//! and node limits allow [`crate::shard::MAX_SHARDS`] shards (the single-producer
+//! services keep the limits external simulators open them with). A shard's node is
+//! `klguard/<run-id>/truth/shard-<i>` ([`Endpoint::new_instance`]).
 //!
 //! Liveness: each process names its iceoryx2 node `klguard/<run-id>/<role>`; peers
 //! find it with `Node::list` and see it Alive or Dead (a SIGKILLed process is Dead:
@@ -33,7 +41,7 @@ use iceoryx2::service::port_factory::{event as ev_factory, publish_subscribe as 
 
 use crate::error::IpcError;
 use crate::messages::{
-    role_code, Control, EndOfStream, NodeStats, PlanHeader, PlanNode, SnapshotHeader,
+    role_code, Control, EndOfStream, NodeStats, PlanHeader, PlanNode, ShardSums, SnapshotHeader,
     SnapshotPoint, Verdict, MAX_SNAPSHOTS,
 };
 use crate::runid::RunId;
@@ -53,6 +61,10 @@ pub mod leaf {
     pub const EVENTS: &str = "events";
     /// Prefix of the claim services, `claim/<role>`.
     pub const CLAIM: &str = "claim";
+    /// The shards' partial sums, end markers and snapshots.
+    pub const SHARD_SUMS: &str = "shards/sums";
+    pub const SHARD_END: &str = "shards/end";
+    pub const SHARD_SNAPSHOT: &str = "shards/snapshot";
 }
 
 /// `klguard/<run-id>/<leaf>`.
@@ -67,6 +79,9 @@ pub enum Role {
     Truth,
     Monitor,
     Launcher,
+    /// The relay that joins a run's hosts (klguard-relay): on the main host it stands
+    /// for the remote shards, on a shard host for guidance and the monitor.
+    Relay,
 }
 
 impl Role {
@@ -76,6 +91,7 @@ impl Role {
             Role::Truth => "truth",
             Role::Monitor => "monitor",
             Role::Launcher => "launcher",
+            Role::Relay => "relay",
         }
     }
 
@@ -86,6 +102,7 @@ impl Role {
             Role::Truth => "the truth simulator",
             Role::Monitor => "klguard-monitor",
             Role::Launcher => "klguard run",
+            Role::Relay => "klguard-relay",
         }
     }
 
@@ -96,6 +113,7 @@ impl Role {
             Role::Truth => role_code::TRUTH,
             Role::Monitor => role_code::MONITOR,
             Role::Launcher => role_code::LAUNCHER,
+            Role::Relay => role_code::RELAY,
         }
     }
 
@@ -105,7 +123,7 @@ impl Role {
             Role::Guidance => Some(Event::GuidanceFailed),
             Role::Truth => Some(Event::TruthFailed),
             Role::Monitor => Some(Event::MonitorFailed),
-            Role::Launcher => None,
+            Role::Launcher | Role::Relay => None,
         }
     }
 }
@@ -113,6 +131,11 @@ impl Role {
 /// `klguard/<run-id>/<role>`. External producers may append `/<anything>`.
 pub fn node_name(run: &RunId, role: Role) -> String {
     format!("klguard/{run}/{}", role.as_str())
+}
+
+/// `klguard/<run-id>/<role>/<instance>`: one of several processes of a role (a shard).
+pub fn instance_node_name(run: &RunId, role: Role, instance: &str) -> String {
+    format!("{}/{instance}", node_name(run, role))
 }
 
 /// The event ids on `klguard/<run-id>/events`. An event only says "look": every
@@ -224,6 +247,10 @@ pub mod qos {
     pub const MAX_NODES: usize = 16;
     pub const MAX_NOTIFIERS: usize = 16;
     pub const MAX_LISTENERS: usize = 16;
+    /// Publishers and nodes of the `shards/` services: every shard, with room for
+    /// restarted ones while a dead one's port is being cleaned.
+    pub const SHARD_PUBLISHERS: usize = 2 * crate::shard::MAX_SHARDS as usize;
+    pub const SHARD_NODES: usize = SHARD_PUBLISHERS + 8;
     /// How long a publisher retries into a full subscriber queue before dropping the
     /// sample for that subscriber and reporting the failure.
     pub const BACKPRESSURE_TIMEOUT: Duration = Duration::from_secs(2);
@@ -261,21 +288,54 @@ pub type SnapshotPublisher = Publisher<Svc, [SnapshotPoint], SnapshotHeader>;
 pub type SnapshotSubscriber = Subscriber<Svc, [SnapshotPoint], SnapshotHeader>;
 pub type ControlPublisher = Publisher<Svc, Control, ()>;
 pub type ControlSubscriber = Subscriber<Svc, Control, ()>;
+pub type SumsPublisher = Publisher<Svc, ShardSums, ()>;
+pub type SumsSubscriber = Subscriber<Svc, ShardSums, ()>;
 
 /// One process's presence in a run: its node and the run's services, opened with the
 /// contract's QoS.
 pub struct Endpoint {
     pub run: RunId,
     pub role: Role,
+    /// Which process of its role (a shard's `shard-<i>`), if the role has several.
+    pub instance: Option<String>,
     node: Node<Svc>,
 }
+
+/// Publisher and node limits of a pub/sub service.
+#[derive(Clone, Copy)]
+struct Limits {
+    publishers: usize,
+    nodes: usize,
+}
+
+const SINGLE: Limits = Limits {
+    publishers: qos::MAX_PUBLISHERS,
+    nodes: qos::MAX_NODES,
+};
+const SHARDS: Limits = Limits {
+    publishers: qos::SHARD_PUBLISHERS,
+    nodes: qos::SHARD_NODES,
+};
 
 impl Endpoint {
     /// Create this process's node `klguard/<run-id>/<role>`. Dead nodes of crashed
     /// processes are cleaned by iceoryx2 when a node is created (its default config).
     /// Termination signals (SIGINT, SIGTERM) are left to the program.
     pub fn new(run: &RunId, role: Role) -> Result<Self, IpcError> {
-        let name = node_name(run, role);
+        Self::create(run, role, None)
+    }
+
+    /// The node `klguard/<run-id>/<role>/<instance>` of one of several processes of a
+    /// role (a shard: `shard-<i>`); its claim is `claim/<role>/<instance>`.
+    pub fn new_instance(run: &RunId, role: Role, instance: &str) -> Result<Self, IpcError> {
+        Self::create(run, role, Some(instance.to_string()))
+    }
+
+    fn create(run: &RunId, role: Role, instance: Option<String>) -> Result<Self, IpcError> {
+        let name = match &instance {
+            Some(i) => instance_node_name(run, role, i),
+            None => node_name(run, role),
+        };
         let node_name = NodeName::new(&name).map_err(|cause| IpcError::Name {
             name: name.clone(),
             cause,
@@ -288,6 +348,7 @@ impl Endpoint {
         Ok(Endpoint {
             run: run.clone(),
             role,
+            instance,
             node,
         })
     }
@@ -333,15 +394,25 @@ impl Endpoint {
         depth: usize,
         safe_overflow: bool,
     ) -> Result<ps_factory::PortFactory<Svc, T, ()>, IpcError> {
+        self.stream_service_with(leaf, depth, safe_overflow, SINGLE)
+    }
+
+    fn stream_service_with<T: core::fmt::Debug + ZeroCopySend>(
+        &self,
+        leaf: &str,
+        depth: usize,
+        safe_overflow: bool,
+        limits: Limits,
+    ) -> Result<ps_factory::PortFactory<Svc, T, ()>, IpcError> {
         self.node
             .service_builder(&self.iox_name(leaf)?)
             .publish_subscribe::<T>()
             .history_size(depth)
             .subscriber_max_buffer_size(depth)
             .enable_safe_overflow(safe_overflow)
-            .max_publishers(qos::MAX_PUBLISHERS)
+            .max_publishers(limits.publishers)
             .max_subscribers(qos::MAX_SUBSCRIBERS)
-            .max_nodes(qos::MAX_NODES)
+            .max_nodes(limits.nodes)
             .open_or_create()
             .map_err(|cause| IpcError::PublishSubscribe {
                 service: self.service(leaf),
@@ -370,26 +441,44 @@ impl Endpoint {
     pub fn snapshot_service(
         &self,
     ) -> Result<ps_factory::PortFactory<Svc, [SnapshotPoint], SnapshotHeader>, IpcError> {
+        self.snapshot_service_of(Stream::Single)
+    }
+
+    fn snapshot_service_of(
+        &self,
+        stream: Stream,
+    ) -> Result<ps_factory::PortFactory<Svc, [SnapshotPoint], SnapshotHeader>, IpcError> {
+        let (leaf, limits) = stream.snapshot();
         self.node
-            .service_builder(&self.iox_name(leaf::SNAPSHOT)?)
+            .service_builder(&self.iox_name(leaf)?)
             .publish_subscribe::<[SnapshotPoint]>()
             .user_header::<SnapshotHeader>()
             .history_size(qos::SNAPSHOT_DEPTH)
             .subscriber_max_buffer_size(qos::SNAPSHOT_DEPTH)
             .enable_safe_overflow(false)
-            .max_publishers(qos::MAX_PUBLISHERS)
+            .max_publishers(limits.publishers)
             .max_subscribers(qos::MAX_SUBSCRIBERS)
-            .max_nodes(qos::MAX_NODES)
+            .max_nodes(limits.nodes)
             .open_or_create()
             .map_err(|cause| IpcError::PublishSubscribe {
-                service: self.service(leaf::SNAPSHOT),
+                service: self.service(leaf),
                 cause,
             })
     }
 
     /// The snapshot publisher, sized for `cap` points per snapshot.
     pub fn snapshot_publisher(&self, cap: usize) -> Result<SnapshotPublisher, IpcError> {
-        self.snapshot_service()?
+        self.snapshot_publisher_of(Stream::Single, cap)
+    }
+
+    /// The snapshot publisher of a stream (the single producer's or the shards').
+    pub fn snapshot_publisher_of(
+        &self,
+        stream: Stream,
+        cap: usize,
+    ) -> Result<SnapshotPublisher, IpcError> {
+        let leaf = stream.snapshot().0;
+        self.snapshot_service_of(stream)?
             .publisher_builder()
             .initial_max_slice_len(cap.max(1))
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
@@ -397,21 +486,58 @@ impl Endpoint {
             .set_backpressure_handler(backpressure)
             .create()
             .map_err(|cause| IpcError::Publisher {
-                service: self.service(leaf::SNAPSHOT),
+                service: self.service(leaf),
                 cause,
             })
     }
 
     pub fn snapshot_subscriber(&self) -> Result<SnapshotSubscriber, IpcError> {
-        self.snapshot_service()?
+        self.snapshot_subscriber_of(Stream::Single)
+    }
+
+    pub fn snapshot_subscriber_of(&self, stream: Stream) -> Result<SnapshotSubscriber, IpcError> {
+        let leaf = stream.snapshot().0;
+        self.snapshot_service_of(stream)?
             .subscriber_builder()
             .buffer_size(qos::SNAPSHOT_DEPTH)
             .history_request(qos::SNAPSHOT_DEPTH)
             .create()
             .map_err(|cause| IpcError::Subscriber {
-                service: self.service(leaf::SNAPSHOT),
+                service: self.service(leaf),
                 cause,
             })
+    }
+
+    /// `shards/sums`: the shards' exact partial sums.
+    pub fn sums_service(&self) -> Result<ps_factory::PortFactory<Svc, ShardSums, ()>, IpcError> {
+        self.stream_service_with(leaf::SHARD_SUMS, qos::STREAM_DEPTH, false, SHARDS)
+    }
+
+    /// The end markers of a stream (the single producer's `end` or `shards/end`).
+    pub fn end_service_of(
+        &self,
+        stream: Stream,
+    ) -> Result<ps_factory::PortFactory<Svc, EndOfStream, ()>, IpcError> {
+        match stream {
+            Stream::Single => self.end_service(),
+            Stream::Shards => {
+                self.stream_service_with(leaf::SHARD_END, qos::END_DEPTH, false, SHARDS)
+            }
+        }
+    }
+
+    pub fn sums_publisher(&self) -> Result<SumsPublisher, IpcError> {
+        self.stream_publisher(self.sums_service()?, leaf::SHARD_SUMS)
+    }
+    pub fn sums_subscriber(&self) -> Result<SumsSubscriber, IpcError> {
+        self.stream_subscriber(self.sums_service()?, leaf::SHARD_SUMS, qos::STREAM_DEPTH)
+    }
+    pub fn end_publisher_of(&self, stream: Stream) -> Result<EndPublisher, IpcError> {
+        self.stream_publisher(self.end_service_of(stream)?, stream.end_leaf())
+    }
+    pub fn end_subscriber_of(&self, stream: Stream) -> Result<EndSubscriber, IpcError> {
+        let f = self.end_service_of(stream)?;
+        self.stream_subscriber(f, stream.end_leaf(), qos::END_DEPTH)
     }
 
     /// `events`: the wake-up channel. A dead notifier's cleanup emits PEER_DIED.
@@ -535,7 +661,16 @@ impl Endpoint {
     /// How many nodes of `role` in this run are alive and dead. Dead ones are cleaned
     /// up on the way (which notifies PEER_DIED to the run's listeners).
     pub fn peer_state(&self, role: Role) -> Result<PeerState, IpcError> {
-        let name = node_name(&self.run, role);
+        self.nodes_state(node_name(&self.run, role), true)
+    }
+
+    /// The same for one process of a role (`klguard/<run-id>/<role>/<instance>`).
+    pub fn instance_state(&self, role: Role, instance: &str) -> Result<PeerState, IpcError> {
+        self.nodes_state(instance_node_name(&self.run, role, instance), false)
+    }
+
+    /// Nodes named `name`, and with `below`, also `name/<anything>`.
+    fn nodes_state(&self, name: String, below: bool) -> Result<PeerState, IpcError> {
         let prefix = format!("{name}/");
         let mut st = PeerState::default();
         let mut dead = Vec::new();
@@ -543,7 +678,7 @@ impl Endpoint {
             let matches = |v: &dyn NodeView| {
                 v.details().as_ref().is_some_and(|d| {
                     let n = d.name().as_str();
-                    n == name || n.starts_with(&prefix)
+                    n == name || (below && n.starts_with(&prefix))
                 })
             };
             match s {
@@ -562,6 +697,30 @@ impl Endpoint {
             let _ = v.try_remove_stale_resources();
         }
         Ok(st)
+    }
+}
+
+/// Which services a truth stream travels on: the single producer's (`stats`, `end`,
+/// `snapshot`, for any simulator) or the shards' (`shards/...`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stream {
+    Single,
+    Shards,
+}
+
+impl Stream {
+    fn snapshot(self) -> (&'static str, Limits) {
+        match self {
+            Stream::Single => (leaf::SNAPSHOT, SINGLE),
+            Stream::Shards => (leaf::SHARD_SNAPSHOT, SHARDS),
+        }
+    }
+
+    fn end_leaf(self) -> &'static str {
+        match self {
+            Stream::Single => leaf::END,
+            Stream::Shards => leaf::SHARD_END,
+        }
     }
 }
 

@@ -6,8 +6,9 @@
 
 use crate::error::ContractError;
 use crate::messages::{
-    control_kind, role_code, Control, EndOfStream, NodeStats, PlanHeader, PlanNode, SnapshotHeader,
-    SnapshotPoint, EOS_ABORTED, MAX_GAMMAS, MAX_SNAPSHOTS,
+    control_kind, i128_of_words, role_code, Control, EndOfStream, NodeStats, PlanHeader, PlanNode,
+    ShardSums, SnapshotHeader, SnapshotPoint, EOS_ABORTED, MAX_GAMMAS, MAX_SNAPSHOTS,
+    SUMS_FRAC_BITS, SUMS_OUTER,
 };
 use crate::runid::{run_id_lossy, RunId, RunIdentity, RunToken};
 
@@ -386,6 +387,133 @@ pub fn check_stats(s: &NodeStats, run: &RunIdentity, node_count: u64) -> Result<
     }
     finite(k, "mean", &s.mean)?;
     check_covariance(k, "cov", &s.cov)?;
+    Ok(())
+}
+
+/// Most particles of a run whose exact sums cannot overflow (|q| < 2^48, so each
+/// product is below 2^96 and 2^31 of them below 2^127).
+pub const MAX_SUM_PARTICLES: u64 = 1 << 31;
+
+/// Position of (i, i) in the packed upper triangle (rows 0..i hold 6 + 5 + ...).
+fn diag_at(i: usize) -> usize {
+    i * 6 - i * (i + 1) / 2 + i
+}
+
+/// One shard's partial sums at one node, for a plan of `node_count` nodes split into
+/// `shards` shards: this run, its node, its shard and range (the partition of
+/// [`crate::shard::range`]), counts that add up to the range, and sums within what
+/// `count` particles of |q| < 2^48 can make.
+pub fn check_sums(
+    m: &ShardSums,
+    run: &RunIdentity,
+    node_count: u64,
+    shards: u64,
+) -> Result<(), ContractError> {
+    let k = Some(m.k);
+    check_identity(k, run, &m.run_id, m.run_token, Some(m.plan_version))?;
+    if m.k >= node_count {
+        return Err(err(
+            k,
+            "k",
+            format!(
+                "{} out of range: the plan has nodes 0..{}",
+                m.k,
+                node_count - 1
+            ),
+        ));
+    }
+    if m.shard_count != shards {
+        return Err(err(
+            k,
+            "shard_count",
+            format!("{} is not this run's {shards} shards", m.shard_count),
+        ));
+    }
+    if m.shard >= m.shard_count {
+        return Err(err(
+            k,
+            "shard",
+            format!(
+                "{} must be below the shard count {}",
+                m.shard, m.shard_count
+            ),
+        ));
+    }
+    if m.particles < MIN_COUNT.max(m.shard_count) || m.particles > MAX_SUM_PARTICLES {
+        return Err(err(
+            k,
+            "particles",
+            format!(
+                "{} must be in {}..={MAX_SUM_PARTICLES}",
+                m.particles,
+                MIN_COUNT.max(m.shard_count)
+            ),
+        ));
+    }
+    let r = crate::shard::range(m.particles, m.shard_count, m.shard);
+    if m.first != r.start || m.end != r.end {
+        return Err(err(
+            k,
+            "first",
+            format!(
+                "range {}..{} is not shard {} of {} of {} particles ({}..{})",
+                m.first, m.end, m.shard, m.shard_count, m.particles, r.start, r.end
+            ),
+        ));
+    }
+    if m.count.checked_add(m.diverged) != Some(r.end - r.start) {
+        return Err(err(
+            k,
+            "count",
+            format!(
+                "{} counted + {} diverged is not the range's {} particles",
+                m.count,
+                m.diverged,
+                r.end - r.start
+            ),
+        ));
+    }
+    for (name, v) in [
+        ("violations_ball", m.violations_ball),
+        ("violations_halfspace", m.violations_halfspace),
+    ] {
+        if v > m.count {
+            return Err(err(k, name, format!("{v} exceeds count {}", m.count)));
+        }
+    }
+    if m.frac_bits != SUMS_FRAC_BITS {
+        return Err(err(
+            k,
+            "frac_bits",
+            format!("{} is not the contract's {SUMS_FRAC_BITS}", m.frac_bits),
+        ));
+    }
+    finite(k, "center", &m.center)?;
+    for (i, v) in m.scale.iter().enumerate() {
+        positive(k, &format!("scale[{i}]"), *v)?;
+    }
+    let n = u128::from(m.count);
+    for i in 0..6 {
+        let v = i128_of_words([m.sum[2 * i], m.sum[2 * i + 1]]);
+        if v.unsigned_abs() > n << 48 {
+            return Err(err(
+                k,
+                format!("sum[{i}]"),
+                format!("{v} is beyond what {} particles can sum to", m.count),
+            ));
+        }
+    }
+    for p in 0..SUMS_OUTER {
+        let v = i128_of_words([m.sum_outer[2 * p], m.sum_outer[2 * p + 1]]);
+        let diagonal = (0..6).any(|i| diag_at(i) == p);
+        if v.unsigned_abs() > n << 96 || (diagonal && v < 0) {
+            return Err(err(
+                k,
+                format!("sum_outer[{p}]"),
+                format!("{v} is beyond what {} particles can sum to", m.count),
+            ));
+        }
+    }
     Ok(())
 }
 

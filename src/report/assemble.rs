@@ -4,7 +4,7 @@
 
 use std::collections::BTreeMap;
 
-use crate::report::{FigureData, PlanSummary, Rejection, Report, Snapshot, Summary};
+use crate::report::{FigureData, MissingShard, PlanSummary, Rejection, Report, Snapshot, Summary};
 use crate::scenario::Scenario;
 use crate::steering::Plan;
 use crate::verdict::{Flag, Verdict};
@@ -50,6 +50,8 @@ pub struct Collected {
     pub verdicts: Vec<Verdict>,
     pub missing_nodes: Vec<usize>,
     pub rejected: Vec<Rejection>,
+    /// Shards that did not deliver every node (sharded truth only).
+    pub missing_shards: Vec<MissingShard>,
     pub stage_seconds: BTreeMap<String, f64>,
     pub complete: bool,
 }
@@ -73,6 +75,7 @@ pub fn assemble(scenario: &Scenario, plan: &Plan, c: Collected) -> Report {
             rejected: c.rejected,
             stage_seconds: c.stage_seconds,
             complete: c.complete,
+            missing_shards: c.missing_shards,
         },
         nodes: c.verdicts,
     }

@@ -65,6 +65,23 @@ pub struct Summary {
     /// Whether the run completed (false: a peer died or timed out; see `missing_nodes`).
     #[serde(default)]
     pub complete: bool,
+    /// Shards of a sharded truth that did not deliver every node (absent when none).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub missing_shards: Vec<MissingShard>,
+}
+
+/// A shard of the truth side that did not deliver every node.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MissingShard {
+    /// Shard index, from 0.
+    pub shard: u64,
+    /// Its particles [first, end), when known.
+    pub particles: Option<[u64; 2]>,
+    /// What became of it: died, exited without ending its stream, ended its stream,
+    /// gave up, running (when the run stopped), never seen.
+    pub state: String,
+    /// The nodes it did not deliver.
+    pub missing_nodes: Vec<usize>,
 }
 
 /// DIR/report.json.

@@ -253,6 +253,7 @@ pub(crate) fn paper_run() -> (Report, FigureData) {
                 ("montecarlo".to_string(), 4.25),
             ]),
             complete: true,
+            missing_shards: vec![],
         },
         scenario,
     };
