@@ -408,8 +408,13 @@ fn run(
     if let Some(s) = seed {
         guidance.extend(["--seed".into(), s.to_string()]);
     }
+    // The run may take as long as the launcher allows (a large Monte Carlo outlasts
+    // the processes' own defaults).
+    let secs = timeout.as_secs_f64().to_string();
+    guidance.extend(["--linger".into(), secs.clone()]);
     let mut monitor: Vec<String> = ident.to_vec();
     monitor.extend(["--scenario".into(), scenario_arg, "--out".into(), out_arg]);
+    monitor.extend(["--timeout".into(), secs]);
     if let Some(n) = truth.shards {
         monitor.extend(["--shards".into(), n.to_string()]);
     }

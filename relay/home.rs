@@ -295,6 +295,7 @@ pub fn run(args: Args) -> Result<()> {
         .wait()
         .map_err(|e| anyhow::anyhow!("serve {plan_key}: {e}"))?;
     zs.put(&plan_key, plan)
+        .congestion_control(net::NO_DROP)
         .wait()
         .map_err(|e| anyhow::anyhow!("put {plan_key}: {e}"))?;
     log!("plan offered on {plan_key} ({} nodes)", header.node_count);
@@ -357,6 +358,7 @@ pub fn run(args: Args) -> Result<()> {
         })? {
             let key = net::control(&args.run_id);
             zs.put(&key, Frame::Control(c).encode())
+                .congestion_control(net::NO_DROP)
                 .wait()
                 .map_err(|e| anyhow::anyhow!("put {key}: {e}"))?;
             log!("run over: forwarded to the remote hosts");

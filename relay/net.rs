@@ -31,6 +31,11 @@ fn json_list(v: &[String]) -> String {
     format!("[{}]", items.join(","))
 }
 
+/// Every put of the relays: wait for a full transmission queue to drain rather than
+/// drop the frame (zenoh's default for puts drops; a dropped snapshot or end marker
+/// has no later frame to reveal the gap).
+pub const NO_DROP: zenoh::qos::CongestionControl = zenoh::qos::CongestionControl::Block;
+
 /// Open the zenoh session: peer mode, only the given endpoints (no listening when
 /// none is given), multicast scouting off unless asked; a `connect` endpoint that
 /// cannot be reached within the timeout fails the open.

@@ -135,6 +135,7 @@ pub fn run(args: Args) -> Result<()> {
     let forward = |shard: u64, bytes: Vec<u8>| -> Result<()> {
         let key = net::data(run, shard);
         zs.put(&key, bytes.clone())
+            .congestion_control(net::NO_DROP)
             .wait()
             .map_err(|e| anyhow::anyhow!("put {key}: {e}"))?;
         caches

@@ -110,8 +110,26 @@ pub trait Sink<V> {
 /// Wait before `Complete` for the end marker that follows the last node.
 const END_MARKER_WAIT: Duration = Duration::from_millis(200);
 
-/// Run the loop until the stream ends (see the module docs).
+/// Run the loop until the stream ends (see the module docs). End markers still held
+/// when it ends are decided last (a stray one is refused and counted).
 pub fn collect<V>(
+    ep: &Endpoint,
+    events: &Events,
+    ports: &Ports,
+    asm: &mut Assembler<V>,
+    limits: Limits,
+    sink: &mut impl Sink<V>,
+) -> Result<(), Failure> {
+    let ending = collect_until_the_end(ep, events, ports, asm, limits, sink);
+    for offer in asm.retry_deferred_ends() {
+        if let EndOffer::Rejected(err) = offer {
+            sink.refused(&err);
+        }
+    }
+    ending
+}
+
+fn collect_until_the_end<V>(
     ep: &Endpoint,
     events: &Events,
     ports: &Ports,
@@ -141,7 +159,10 @@ pub fn collect<V>(
         None => sink("a truth simulator is back; continuing the run"),
         Some(i) => sink(&format!("truth {i} is back; continuing the run")),
     };
-    loop {
+    // A producer sends node k's snapshot before node k's statistics, on another
+    // service: read after a round's statistics too, the last snapshots are not left
+    // behind when those statistics complete the run.
+    let snapshots = |asm: &mut Assembler<V>, sink: &mut dyn FnMut(&ContractError)| {
         while let Some(s) = ports
             .snapshot
             .receive()
@@ -151,9 +172,13 @@ pub fn collect<V>(
             })?
         {
             if let Err(e) = asm.offer_snapshot(s.user_header(), s.payload()) {
-                sink.refused(&e);
+                sink(&e);
             }
         }
+        Ok::<(), IpcError>(())
+    };
+    loop {
+        snapshots(asm, &mut |e| sink.refused(e))?;
         // Which watches the valid data of this round came from.
         let mut got: Vec<usize> = Vec::new();
         if let Some(stats) = &ports.stats {
@@ -217,13 +242,18 @@ pub fn collect<V>(
             let _ = events.notify(Event::StatsSubscribed);
             last_announce = Instant::now();
         }
+        // End markers held until these statistics were read, then the new ones.
+        let mut ends = asm.retry_deferred_ends();
         while let Some(s) = ports.end.receive().map_err(|cause| IpcError::Receive {
             service: ep.service(end_leaf),
             cause,
         })? {
             let e = *s.payload();
             drop(s);
-            match asm.offer_end(&e) {
+            ends.push(asm.offer_end(&e));
+        }
+        for offer in ends {
+            match offer {
                 EndOffer::Ended {
                     producer,
                     nodes_sent,
@@ -239,12 +269,14 @@ pub fn collect<V>(
                         sink.note(&format!("producer {producer} gave up"));
                     }
                 }
+                EndOffer::Deferred => {}
                 EndOffer::Rejected(err) => sink.refused(&err),
             }
         }
         if asm.complete() {
             let since = *complete_since.get_or_insert_with(Instant::now);
             if asm.any_ended() || since.elapsed() >= END_MARKER_WAIT {
+                snapshots(asm, &mut |e| sink.refused(e))?;
                 return Ok(());
             }
             let _ = events.wait(Duration::from_millis(20));
