@@ -368,7 +368,10 @@ impl<V> Assembler<V> {
                     .filter(|(_, &sh)| sh == i)
                     .map(|(p, _)| *p)
                     .collect();
-                let end = producers.iter().filter_map(|p| self.ended.get(p)).last();
+                let end = producers
+                    .iter()
+                    .filter_map(|p| self.ended.get(p))
+                    .next_back();
                 let state = match (end, s.liveness[i as usize]) {
                     (Some(e), _) if e.status == EOS_ABORTED => "gave up",
                     (Some(_), _) => "ended its stream",
