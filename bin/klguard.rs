@@ -1,7 +1,8 @@
 //! klguard: the launcher. `klguard run` claims the run id, starts klguard-guidance,
-//! klguard-truth and klguard-monitor as separate processes on it with a fresh run
-//! token, relays their logs, and exits non-zero naming the process that failed (the
-//! rule is `klguard_ipc::exit`); `klguard plan` only plans (no IPC); `klguard report
+//! klguard-truth (or the user's simulator, `--truth-cmd`: `klguard_cli::truth_cmd`)
+//! and klguard-monitor as separate processes on it with a fresh run token, relays
+//! their logs, and exits non-zero naming the process that failed (the rule is
+//! `klguard_ipc::exit`); `klguard plan` only plans (no IPC); `klguard report
 //! DIR` redraws a finished run's figures.
 //!
 //! The live view (progress bars on a terminal, plain lines otherwise, the monitor's
@@ -13,7 +14,8 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
-use clap::{Parser, Subcommand};
+use clap::{Args, Parser, Subcommand};
+use klguard_cli::truth_cmd::{self, TruthCommand};
 use klguard_cli::{live, log};
 use klguard_ipc::launch::{self, ChildSpec};
 use klguard_ipc::{exit, Endpoint, ExitStatus, Failure, Role, RunId, RunToken};
@@ -21,6 +23,7 @@ use klguard_ipc::{exit, Endpoint, ExitStatus, Failure, Role, RunId, RunToken};
 #[derive(Parser, Debug)]
 #[command(
     name = "klguard",
+    version = klguard::VERSION_TEXT,
     about = "Relative-entropy monitor for covariance-steering plans"
 )]
 struct Cli {
@@ -31,45 +34,7 @@ struct Cli {
 #[derive(Subcommand, Debug)]
 enum Cmd {
     /// Plan, simulate and monitor a scenario: three processes over iceoryx2.
-    Run {
-        /// Scenario file (TOML).
-        #[arg(long)]
-        scenario: PathBuf,
-        /// Output directory (plan.json, plan.bin, report.json).
-        #[arg(long)]
-        out: PathBuf,
-        /// Monte Carlo particles (default: the scenario's).
-        #[arg(long)]
-        particles: Option<u64>,
-        /// Monte Carlo seed (default: the scenario's).
-        #[arg(long)]
-        seed: Option<u64>,
-        /// Truth simulator threads (default: all cores).
-        #[arg(long)]
-        threads: Option<usize>,
-        /// Run id (default: generated from the scenario name, pid and time).
-        #[arg(long, value_parser = klguard_cli::run_id)]
-        run_id: Option<RunId>,
-        /// Split the Monte Carlo over this many truth processes, each a share of the
-        /// particles, merged exactly by the monitor (same report as one process).
-        #[arg(long, value_parser = klguard_cli::shard_count)]
-        shards: Option<u64>,
-        /// These shards run on other hosts (`klguard remote`), joined through the
-        /// relay over zenoh; the others run here (comma-separated indices).
-        #[arg(long, value_delimiter = ',', requires = "shards")]
-        remote_shards: Vec<u64>,
-        /// Where this host's relay listens for the remote hosts, e.g.
-        /// tcp/0.0.0.0:7447 (repeatable).
-        #[arg(long, requires = "remote_shards")]
-        listen: Vec<String>,
-        /// Run the remote shards on this machine, in a second iceoryx2 domain joined
-        /// only through zenoh on 127.0.0.1 (the cross-host path, on one host).
-        #[arg(long, requires = "remote_shards", conflicts_with = "listen")]
-        loopback: bool,
-        /// Kill everything and fail after this long, seconds.
-        #[arg(long, default_value = "300", value_parser = klguard_cli::seconds)]
-        timeout: Duration,
-    },
+    Run(RunArgs),
     /// Run shards of another host's run here: this host's relay, connected to that
     /// host's, and the shard processes.
     Remote {
@@ -126,33 +91,7 @@ fn main() {
             log!("figures redrawn in {}", dir.join("figures").display());
             Ok(())
         }
-        Cmd::Run {
-            scenario,
-            out,
-            particles,
-            seed,
-            threads,
-            run_id,
-            shards,
-            remote_shards,
-            listen,
-            loopback,
-            timeout,
-        } => run(
-            &scenario,
-            &out,
-            particles,
-            seed,
-            Truth {
-                threads,
-                shards,
-                remote: remote_shards,
-                listen,
-                loopback,
-            },
-            run_id,
-            timeout,
-        ),
+        Cmd::Run(args) => run(&args),
         Cmd::Remote {
             run_id,
             shards,
@@ -169,6 +108,53 @@ fn main() {
             timeout,
         ),
     })
+}
+
+#[derive(Args, Debug)]
+struct RunArgs {
+    /// Scenario file (TOML).
+    #[arg(long)]
+    scenario: PathBuf,
+    /// Output directory (plan.json, plan.bin, report.json).
+    #[arg(long)]
+    out: PathBuf,
+    /// Monte Carlo particles (default: the scenario's).
+    #[arg(long)]
+    particles: Option<u64>,
+    /// Monte Carlo seed (default: the scenario's).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Truth simulator threads (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Run id (default: generated from the scenario name, pid and time).
+    #[arg(long, value_parser = klguard_cli::run_id)]
+    run_id: Option<RunId>,
+    /// Split the Monte Carlo over this many truth processes, each a share of the
+    /// particles, merged exactly by the monitor (same report as one process).
+    #[arg(long, value_parser = klguard_cli::shard_count)]
+    shards: Option<u64>,
+    /// These shards run on other hosts (`klguard remote`), joined through the
+    /// relay over zenoh; the others run here (comma-separated indices).
+    #[arg(long, value_delimiter = ',', requires = "shards")]
+    remote_shards: Vec<u64>,
+    /// Where this host's relay listens for the remote hosts, e.g.
+    /// tcp/0.0.0.0:7447 (repeatable).
+    #[arg(long, requires = "remote_shards")]
+    listen: Vec<String>,
+    /// Run the remote shards on this machine, in a second iceoryx2 domain joined
+    /// only through zenoh on 127.0.0.1 (the cross-host path, on one host).
+    #[arg(long, requires = "remote_shards", conflicts_with = "listen")]
+    loopback: bool,
+    /// Kill everything and fail after this long, seconds.
+    #[arg(long, default_value = "300", value_parser = klguard_cli::seconds)]
+    timeout: Duration,
+    /// Start this truth simulator instead of klguard-truth: a command line, split as a
+    /// shell would but run without one; $KLGUARD_RUN_ID, $KLGUARD_RUN_TOKEN,
+    /// $KLGUARD_SCENARIO and $KLGUARD_OUT in it are replaced by the run's values (they
+    /// are in its environment too).
+    #[arg(long, value_name = "COMMAND", value_parser = TruthCommand::parse, conflicts_with_all = ["threads", "shards"])]
+    truth_cmd: Option<TruthCommand>,
 }
 
 /// A sibling executable of this one (the binaries are installed side by side).
@@ -363,21 +349,48 @@ fn remote(
     }
 }
 
-fn run(
-    scenario_path: &Path,
+/// The truth simulator of `--truth-cmd`, ready to start (its program found).
+fn foreign_truth(
+    cmd: &TruthCommand,
+    run: &RunId,
+    token: &str,
+    scenario: &Path,
     out: &Path,
-    particles: Option<u64>,
-    seed: Option<u64>,
-    truth: Truth,
-    run_id: Option<RunId>,
-    timeout: Duration,
-) -> Result<()> {
+) -> Result<ChildSpec> {
+    let values = truth_cmd::Values {
+        run_id: run.to_string(),
+        run_token: token.to_string(),
+        scenario: std::path::absolute(scenario)?,
+        out: std::path::absolute(out)?,
+    };
+    let spec = cmd
+        .child(&values)
+        .map_err(|e| Failure::new(ExitStatus::Usage, format!("--truth-cmd: {e}")))?;
+    log!(
+        "truth simulator: `{}` (as {}, program {}), in place of klguard-truth",
+        cmd.text(),
+        truth_cmd::NAME,
+        spec.program.display()
+    );
+    Ok(spec)
+}
+
+fn run(args: &RunArgs) -> Result<()> {
+    let (scenario_path, out, timeout) = (&args.scenario, &args.out, args.timeout);
     let scenario = klguard_cli::read_scenario(scenario_path)?;
-    let run = run_id.unwrap_or_else(|| RunId::generate(&scenario.name));
+    let run = args
+        .run_id
+        .clone()
+        .unwrap_or_else(|| RunId::generate(&scenario.name));
+    let token = RunToken::generate().to_string();
+    // A simulator of the user's is found before anything is claimed or started.
+    let foreign_truth = match &args.truth_cmd {
+        Some(cmd) => Some(foreign_truth(cmd, &run, &token, scenario_path, out)?),
+        None => None,
+    };
     // The run id is ours for the run's life, or the run does not start.
     let ep = Endpoint::new(&run, Role::Launcher)?;
     let _claim = ep.claim().map_err(Failure::from)?;
-    let token = RunToken::generate().to_string();
     std::fs::create_dir_all(out).with_context(|| format!("create {}", out.display()))?;
     let started = Instant::now();
     log!(
@@ -402,16 +415,23 @@ fn run(
         "--out".into(),
         out_arg.clone(),
     ]);
-    if let Some(p) = particles {
+    if let Some(p) = args.particles {
         guidance.extend(["--particles".into(), p.to_string()]);
     }
-    if let Some(s) = seed {
+    if let Some(s) = args.seed {
         guidance.extend(["--seed".into(), s.to_string()]);
     }
     // The run may take as long as the launcher allows (a large Monte Carlo outlasts
     // the processes' own defaults).
     let secs = timeout.as_secs_f64().to_string();
     guidance.extend(["--linger".into(), secs.clone()]);
+    let truth = Truth {
+        threads: args.threads,
+        shards: args.shards,
+        remote: args.remote_shards.clone(),
+        listen: args.listen.clone(),
+        loopback: args.loopback,
+    };
     let mut monitor: Vec<String> = ident.to_vec();
     monitor.extend(["--scenario".into(), scenario_arg, "--out".into(), out_arg]);
     monitor.extend(["--timeout".into(), secs]);
@@ -433,11 +453,15 @@ fn run(
             env: env.clone(),
         });
     }
+    // The second domain's directory (its config file) lives as long as the run.
     let domain = match truth.loopback {
         true => Some(klguard_cli::hosts::Domain::new()?),
         false => None,
     };
-    specs.extend(truth.specs(&ident, &env, domain.as_ref())?);
+    match foreign_truth {
+        Some(spec) => specs.push(spec),
+        None => specs.extend(truth.specs(&ident, &env, domain.as_ref())?),
+    }
 
     let view = live::View::detect();
     let done = launch::supervise(specs, timeout, |spec| Box::new(view.relay(spec.name)))?;

@@ -270,7 +270,8 @@ pub fn run(args: Args) -> Result<()> {
                     );
                 }
                 l if l.is_lost() || l == Liveness::Finished => {
-                    if token.take().is_some() && over.is_none() {
+                    let had_token = token.take().is_some();
+                    if had_token && over.is_none() {
                         log!("shard {s} {} without ending its run", l.verb());
                     }
                 }

@@ -3,7 +3,7 @@
 in a run through the IPC contract (``ipc/README.md``) alone.
 
 It waits for the plan of a run on ``klguard/<run-id>/plan``, propagates particles
-through the nonlinear CR3BP SDE of SPEC 9 under the plan's feedback,
+through the nonlinear CR3BP SDE under the plan's feedback (as `klguard::montecarlo`),
 
     dx = [ f(x) + B K(t) (x - mu(t)) ] dt + G dW,   B = [0; I3],  G = [0; sigma_n I3],
 
@@ -214,7 +214,11 @@ def wait_for_plan(ep: kc.Endpoint, events: kc.Events, sub, timeout_s: float, tok
             finally:
                 sample.delete()
             if plan is not None:
-                log(f"plan received after {time.monotonic() - start:.3f} s: {plan.n} nodes")
+                given = " (the one given)" if token is not None else ""
+                log(
+                    f"plan received after {time.monotonic() - start:.3f} s: {plan.n} nodes, "
+                    f"run token {plan.header.run_token:016x}{given}"
+                )
                 return plan
         now = time.monotonic()
         if now - last_announce >= kc.Qos.REANNOUNCE_S:
@@ -451,10 +455,12 @@ def linger(ep: kc.Endpoint, events: kc.Events, control, token: int, publishers, 
         alive, dead = ep.peer_state(kc.ROLE_MONITOR)
         if alive > 0:
             monitor_seen = True
-        elif dead > 0:
-            raise Failure(EXIT_PEER_DIED, "klguard-monitor died before announcing the end of the run")
-        elif monitor_seen:
-            return
+        elif dead > 0 or monitor_seen:
+            # The announcement precedes the monitor's exit: look once more.
+            if run_over(control, ep.run_bytes, token):
+                return
+            what = "died" if dead > 0 else "is gone (killed or exited)"
+            raise Failure(EXIT_PEER_DIED, f"klguard-monitor {what} before announcing the end of the run")
         elapsed = time.monotonic() - start
         if elapsed >= timeout_s:
             log(
@@ -615,12 +621,24 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
         prog=PROG, description="Python Monte Carlo truth simulator for a klguard run"
     )
-    ap.add_argument("--run-id", required=True, type=_run_id, help="run id shared by the processes of this run")
+    # Started by `klguard run --truth-cmd`, the run id and token are in the environment.
+    env_run_id = os.environ.get("KLGUARD_RUN_ID")
+    env_token = os.environ.get("KLGUARD_RUN_TOKEN")
+    ap.add_argument(
+        "--run-id",
+        required=env_run_id is None,
+        default=_run_id(env_run_id) if env_run_id else None,
+        type=_run_id,
+        help="run id shared by the processes of this run (default: $KLGUARD_RUN_ID)",
+    )
     ap.add_argument(
         "--particles", type=_positive_int(kc.MIN_COUNT), help="particles (default: the plan's suggestion)"
     )
     ap.add_argument(
-        "--run-token", type=_run_token, help="this launch's run token, hex (default: the plan's)"
+        "--run-token",
+        type=_run_token,
+        default=_run_token(env_token) if env_token else None,
+        help="this launch's run token, hex (default: $KLGUARD_RUN_TOKEN, else the plan's)",
     )
     ap.add_argument("--seed", type=_positive_int(0), help="seed (default: the plan's suggestion)")
     ap.add_argument("--substeps", type=_positive_int(1), help="RK4 steps per interval (default: the plan's)")

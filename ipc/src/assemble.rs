@@ -11,6 +11,9 @@
 //!   superseded: counted, not used;
 //! - only a producer that sent this run valid statistics may end its stream; an end
 //!   marker from anyone else is refused (field `producer_id`);
+//! - every refusal is kept with the kind of message it concerned ([`Rejection`]), and
+//!   per producer id the statistics that arrived and those refused are counted apart,
+//!   so an end marker's `nodes_sent` is compared with both;
 //! - the stream is complete when every node is accepted, and ended with gaps when a
 //!   producer that sent data ended it before that.
 //!
@@ -53,18 +56,103 @@ pub enum Offer {
 #[derive(Debug, Clone, PartialEq)]
 pub enum EndOffer {
     /// A producer's stream ended.
-    Ended {
-        producer: u64,
-        /// What the producer says it sent, and what arrived (valid or not).
-        nodes_sent: u64,
-        arrived: u64,
-        gave_up: bool,
-    },
+    Ended(StreamEnd),
     /// Valid, from a producer not heard yet: held until the next statistics have been
     /// read (see [`Assembler::retry_deferred_ends`]).
     Deferred,
     /// Refused (and counted).
     Rejected(ContractError),
+}
+
+/// A producer's accepted end marker, with what arrived of its stream.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StreamEnd {
+    pub producer: u64,
+    /// The kind of its data messages: statistics, or a shard's sums.
+    pub data: Message,
+    /// What the producer says it sent.
+    pub nodes_sent: u64,
+    /// Data messages with its producer id that arrived, valid or not.
+    pub arrived: u64,
+    /// Of those, the ones refused (invalid, duplicate, out of order, not evaluable).
+    pub rejected: u64,
+    /// Its end marker says it gave up (status 1).
+    pub gave_up: bool,
+}
+
+impl StreamEnd {
+    /// A log line when the end marker's account differs from what arrived, or when
+    /// some of the stream was refused; None when every message arrived and was taken.
+    pub fn note(&self) -> Option<String> {
+        let lost = self.nodes_sent.saturating_sub(self.arrived);
+        if self.nodes_sent == self.arrived && self.rejected == 0 {
+            return None;
+        }
+        let mut s = format!(
+            "producer {} says it sent {} {}: {} arrived",
+            self.producer,
+            self.nodes_sent,
+            self.data.plural(),
+            self.arrived
+        );
+        if self.rejected > 0 {
+            s += &format!(", {} of them rejected (see above)", self.rejected);
+        }
+        if lost > 0 {
+            s += &format!("; {lost} never arrived (a send that failed, e.g. a full queue)");
+        } else if self.arrived > self.nodes_sent {
+            s += &format!(
+                "; {} more than it counted (its `nodes_sent` is wrong)",
+                self.arrived - self.nodes_sent
+            );
+        }
+        Some(s)
+    }
+}
+
+/// The kind of message a rejection concerns.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Message {
+    Stats,
+    /// A shard's [`ShardSums`] (a sharded stream's data).
+    Sums,
+    Snapshot,
+    End,
+}
+
+impl Message {
+    /// As the logs and report.json name it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Message::Stats => "statistics message",
+            Message::Sums => "shard sums message",
+            Message::Snapshot => "snapshot",
+            Message::End => "end marker",
+        }
+    }
+
+    /// The plural of [`Message::name`].
+    pub fn plural(self) -> &'static str {
+        match self {
+            Message::Stats => "statistics messages",
+            Message::Sums => "shard sums messages",
+            Message::Snapshot => "snapshots",
+            Message::End => "end markers",
+        }
+    }
+}
+
+/// A refused message: its kind and what was wrong with it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Rejection {
+    pub message: Message,
+    pub error: ContractError,
+}
+
+impl core::fmt::Display for Rejection {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(f, "{}: {}", self.message.name(), self.error)
+    }
 }
 
 /// The consumer's state of one run's stream; `V` is what an accepted node evaluates
@@ -75,12 +163,15 @@ pub struct Assembler<V> {
     header: PlanHeader,
     results: Vec<Option<V>>,
     last_k: HashMap<u64, u64>,
-    received_from: HashMap<u64, u64>,
+    /// Per producer id: valid statistics, all statistics, refused statistics.
+    valid_from: HashMap<u64, u64>,
+    arrived_from: HashMap<u64, u64>,
+    rejected_from: HashMap<u64, u64>,
     ended: HashMap<u64, EndOfStream>,
     deferred_ends: Vec<EndOfStream>,
     first_end: Option<EndOfStream>,
     superseded: u64,
-    rejected: Vec<ContractError>,
+    rejected: Vec<Rejection>,
     snapshots: BTreeMap<u64, Vec<[f64; 3]>>,
     shards: Option<Shards>,
 }
@@ -141,7 +232,9 @@ impl<V> Assembler<V> {
             header,
             results: (0..n).map(|_| None).collect(),
             last_k: HashMap::new(),
-            received_from: HashMap::new(),
+            valid_from: HashMap::new(),
+            arrived_from: HashMap::new(),
+            rejected_from: HashMap::new(),
             ended: HashMap::new(),
             deferred_ends: Vec::new(),
             first_end: None,
@@ -175,13 +268,42 @@ impl<V> Assembler<V> {
         self.shards.as_ref().map(|s| s.count)
     }
 
-    fn reject(&mut self, e: ContractError) -> ContractError {
-        self.rejected.push(e.clone());
-        e
+    /// The kind of message this stream's data travels in: statistics, or a sharded
+    /// stream's shard sums.
+    pub fn data_message(&self) -> Message {
+        if self.shards.is_some() {
+            Message::Sums
+        } else {
+            Message::Stats
+        }
+    }
+
+    fn reject(&mut self, message: Message, error: ContractError) -> ContractError {
+        self.rejected.push(Rejection {
+            message,
+            error: error.clone(),
+        });
+        error
+    }
+
+    /// A refused data message (statistics or shard sums) of `producer`, counted
+    /// against it.
+    fn reject_data(&mut self, message: Message, producer: u64, e: ContractError) -> Offer {
+        *self.rejected_from.entry(producer).or_default() += 1;
+        Offer::Rejected(self.reject(message, e))
+    }
+
+    fn reject_stats(&mut self, producer: u64, e: ContractError) -> Offer {
+        self.reject_data(Message::Stats, producer, e)
+    }
+
+    fn reject_sums(&mut self, producer: u64, e: ContractError) -> Offer {
+        self.reject_data(Message::Sums, producer, e)
     }
 
     /// The ordering rule: a producer's node indices increase. `held`: the slot this
-    /// message is for is already filled (the refusal then says "duplicate").
+    /// message is for is already filled (the refusal then says "duplicate"). The
+    /// caller records the refusal.
     fn order(&mut self, producer: u64, k: u64, held: bool) -> Result<(), ContractError> {
         if let Some(&last) = self.last_k.get(&producer) {
             if k <= last {
@@ -190,7 +312,7 @@ impl<V> Assembler<V> {
                 } else {
                     format!("out of order: node {k} after node {last} from producer {producer}")
                 };
-                return Err(self.reject(ContractError::new(Some(k), "k", reason)));
+                return Err(ContractError::new(Some(k), "k", reason));
             }
         }
         self.last_k.insert(producer, k);
@@ -203,21 +325,22 @@ impl<V> Assembler<V> {
         m: &NodeStats,
         evaluate: impl FnOnce(&NodeStats) -> Result<V, ContractError>,
     ) -> Offer {
+        *self.arrived_from.entry(m.producer_id).or_default() += 1;
         if self.shards.is_some() {
             let e = ContractError::new(
                 Some(m.k),
                 "k",
                 "this run is sharded: its truth sends shard sums, not moments",
             );
-            return Offer::Rejected(self.reject(e));
+            return self.reject_stats(m.producer_id, e);
         }
         if let Err(e) = validate::check_stats(m, &self.run, self.results.len() as u64) {
-            return Offer::Rejected(self.reject(e));
+            return self.reject_stats(m.producer_id, e);
         }
-        *self.received_from.entry(m.producer_id).or_default() += 1;
+        *self.valid_from.entry(m.producer_id).or_default() += 1;
         let k = m.k as usize;
         if let Err(e) = self.order(m.producer_id, m.k, self.results[k].is_some()) {
-            return Offer::Rejected(e);
+            return self.reject_stats(m.producer_id, e);
         }
         if self.results[k].is_some() {
             self.superseded += 1;
@@ -228,7 +351,7 @@ impl<V> Assembler<V> {
                 self.results[k] = Some(v);
                 Offer::Accepted(k)
             }
-            Err(e) => Offer::Rejected(self.reject(e)),
+            Err(e) => self.reject_stats(m.producer_id, e),
         }
     }
 
@@ -243,16 +366,17 @@ impl<V> Assembler<V> {
         evaluate: impl FnOnce(&[ShardSums]) -> Result<V, ContractError>,
     ) -> Offer {
         let n = self.results.len() as u64;
+        *self.arrived_from.entry(m.producer_id).or_default() += 1;
         let Some(count) = self.shards.as_ref().map(|s| s.count) else {
             let e = ContractError::new(
                 Some(m.k),
                 "shard",
                 "this run is not sharded: its truth sends moments",
             );
-            return Offer::Rejected(self.reject(e));
+            return self.reject_sums(m.producer_id, e);
         };
         if let Err(e) = validate::check_sums(m, &self.run, n, count) {
-            return Offer::Rejected(self.reject(e));
+            return self.reject_sums(m.producer_id, e);
         }
         let sh = self.shards.as_ref().expect("sharded");
         if let Some(p) = sh.particles.filter(|&p| p != m.particles) {
@@ -261,7 +385,7 @@ impl<V> Assembler<V> {
                 "particles",
                 format!("{} differs from the shards' {p} already heard", m.particles),
             );
-            return Offer::Rejected(self.reject(e));
+            return self.reject_sums(m.producer_id, e);
         }
         if let Some(&s) = sh.producer_shard.get(&m.producer_id) {
             if s != m.shard {
@@ -273,14 +397,14 @@ impl<V> Assembler<V> {
                         m.shard, m.producer_id
                     ),
                 );
-                return Offer::Rejected(self.reject(e));
+                return self.reject_sums(m.producer_id, e);
             }
         }
         let (shard, k) = (m.shard, m.k as usize);
         let held = sh.delivered[shard as usize][k];
-        *self.received_from.entry(m.producer_id).or_default() += 1;
+        *self.valid_from.entry(m.producer_id).or_default() += 1;
         if let Err(e) = self.order(m.producer_id, m.k, held) {
-            return Offer::Rejected(e);
+            return self.reject_sums(m.producer_id, e);
         }
         let sh = self.shards.as_mut().expect("sharded");
         sh.particles = Some(m.particles);
@@ -318,7 +442,8 @@ impl<V> Assembler<V> {
                 self.results[k] = Some(v);
                 Offer::Accepted(k)
             }
-            Err(e) => Offer::Rejected(self.reject(e)),
+            // Counted against the producer whose sums completed the node.
+            Err(e) => self.reject_sums(m.producer_id, e),
         }
     }
 
@@ -399,9 +524,9 @@ impl<V> Assembler<V> {
     /// its two reads).
     pub fn offer_end(&mut self, e: &EndOfStream) -> EndOffer {
         if let Err(err) = validate::check_end(e, &self.run) {
-            return EndOffer::Rejected(self.reject(err));
+            return EndOffer::Rejected(self.reject(Message::End, err));
         }
-        if !self.received_from.contains_key(&e.producer_id) {
+        if !self.valid_from.contains_key(&e.producer_id) {
             self.deferred_ends.push(*e);
             return EndOffer::Deferred;
         }
@@ -416,33 +541,36 @@ impl<V> Assembler<V> {
         std::mem::take(&mut self.deferred_ends)
             .into_iter()
             .map(|e| {
-                if self.received_from.contains_key(&e.producer_id) {
+                if self.valid_from.contains_key(&e.producer_id) {
                     self.end_stream(&e)
                 } else {
                     let err = ContractError::new(
                         None,
                         "producer_id",
                         format!(
-                            "producer {} sent no statistics to this run: it cannot end a stream",
-                            e.producer_id
+                            "producer {} sent no {} to this run: it cannot end a stream",
+                            e.producer_id,
+                            self.data_message().plural()
                         ),
                     );
-                    EndOffer::Rejected(self.reject(err))
+                    EndOffer::Rejected(self.reject(Message::End, err))
                 }
             })
             .collect()
     }
 
     fn end_stream(&mut self, e: &EndOfStream) -> EndOffer {
-        let arrived = self.received_from.get(&e.producer_id).copied().unwrap_or(0);
         self.first_end.get_or_insert(*e);
         self.ended.insert(e.producer_id, *e);
-        EndOffer::Ended {
+        let count = |m: &HashMap<u64, u64>| m.get(&e.producer_id).copied().unwrap_or(0);
+        EndOffer::Ended(StreamEnd {
             producer: e.producer_id,
+            data: self.data_message(),
             nodes_sent: e.nodes_sent,
-            arrived,
+            arrived: count(&self.arrived_from),
+            rejected: count(&self.rejected_from),
             gave_up: e.status == EOS_ABORTED,
-        }
+        })
     }
 
     /// One snapshot; the first valid one per node is kept.
@@ -452,7 +580,7 @@ impl<V> Assembler<V> {
         points: &[SnapshotPoint],
     ) -> Result<(), ContractError> {
         if let Err(e) = validate::check_snapshot(h, points, &self.run, &self.header) {
-            return Err(self.reject(e));
+            return Err(self.reject(Message::Snapshot, e));
         }
         let pts = || points.iter().map(|p| p.r).collect();
         match &mut self.shards {
@@ -515,7 +643,7 @@ impl<V> Assembler<V> {
 
     /// Whether valid statistics arrived from anyone.
     pub fn heard_from_a_producer(&self) -> bool {
-        !self.received_from.is_empty()
+        !self.valid_from.is_empty()
     }
 
     /// The first accepted end marker (its producer's timing).
@@ -529,7 +657,7 @@ impl<V> Assembler<V> {
     }
 
     /// Every refused message, in arrival order.
-    pub fn rejected(&self) -> &[ContractError] {
+    pub fn rejected(&self) -> &[Rejection] {
         &self.rejected
     }
 
@@ -623,10 +751,11 @@ mod tests {
         assert_eq!(a.results().count(), N as usize);
         assert_eq!(a.result(3), Some(&(3, 1)));
         assert!(!a.ended_with_gaps());
-        assert!(matches!(
-            a.offer_end(&end(1, N)),
-            EndOffer::Ended { arrived: 6, .. }
-        ));
+        let EndOffer::Ended(e) = a.offer_end(&end(1, N)) else {
+            panic!("the end marker was refused")
+        };
+        assert_eq!((e.arrived, e.rejected), (6, 0));
+        assert_eq!(e.note(), None, "nothing to say about a clean stream");
         assert!(a.rejected().is_empty());
     }
 
@@ -741,12 +870,14 @@ mod tests {
         e.status = EOS_ABORTED;
         assert_eq!(
             a.offer_end(&e),
-            EndOffer::Ended {
+            EndOffer::Ended(StreamEnd {
                 producer: 1,
+                data: Message::Stats,
                 nodes_sent: 4,
                 arrived: 3,
+                rejected: 0,
                 gave_up: true
-            }
+            })
         );
         assert!(a.ended_with_gaps());
         assert_eq!(a.missing(), [3, 4, 5]);
@@ -910,6 +1041,17 @@ mod tests {
             panic!("duplicate accepted")
         };
         assert!(d.reason.starts_with("duplicate"), "{d}");
+        // Every refusal is of a shard sums message, counted against producer 10.
+        assert!(a.rejected().iter().all(|r| r.message == Message::Sums));
+        assert_eq!(a.rejected().len(), 12);
+        for k in 2..N {
+            a.offer_sums(&sums(10, 0, k), merge);
+        }
+        let EndOffer::Ended(e) = a.offer_end(&end(10, N)) else {
+            panic!("shard 0's end marker was not accepted")
+        };
+        assert_eq!((e.data, e.arrived, e.rejected), (Message::Sums, 18, 12));
+        assert!(e.note().unwrap().contains("shard sums messages"));
         // Each kind of stream takes its own messages only.
         let mut single = asm();
         let o = single.offer_sums(&sums(10, 0, 0), |_| Ok((0, 0)));
@@ -965,12 +1107,14 @@ mod tests {
         let held = a.retry_deferred_ends();
         assert_eq!(
             held[0],
-            EndOffer::Ended {
+            EndOffer::Ended(StreamEnd {
                 producer: 11,
+                data: Message::Sums,
                 nodes_sent: N,
                 arrived: N,
+                rejected: 0,
                 gave_up: false
-            }
+            })
         );
         assert!(
             matches!(&held[1], EndOffer::Rejected(e) if e.field == "producer_id"),
@@ -980,6 +1124,15 @@ mod tests {
         assert!(a.complete() && a.any_ended() && !a.ended_with_gaps());
         assert!(a.shard_gaps().is_empty());
         assert_eq!(a.rejected().len(), 1);
+        assert_eq!(a.rejected()[0].message, Message::End);
+        assert!(
+            a.rejected()[0]
+                .error
+                .reason
+                .contains("sent no shard sums messages"),
+            "{}",
+            a.rejected()[0]
+        );
     }
 
     /// Each shard's snapshot is its share of the run's first particles: put together
@@ -1023,12 +1176,14 @@ mod tests {
         }
         assert_eq!(
             a.retry_deferred_ends(),
-            [EndOffer::Ended {
+            [EndOffer::Ended(StreamEnd {
                 producer: 1,
+                data: Message::Stats,
                 nodes_sent: 6,
                 arrived: 6,
+                rejected: 0,
                 gave_up: false
-            }]
+            })]
         );
         assert!(a.complete() && a.any_ended() && !a.ended_with_gaps());
         assert!(a.rejected().is_empty());
@@ -1056,5 +1211,70 @@ mod tests {
         h.k = 2;
         h.run_token = 1;
         assert_eq!(a.offer_snapshot(&h, &p).unwrap_err().field, "run_token");
+    }
+
+    /// A stream of 6 of which one message is refused: the end marker's count agrees
+    /// with what arrived, and the note says one was refused, not that one was lost.
+    #[test]
+    fn arrivals_and_refusals_are_counted_apart_per_producer() {
+        let mut a = asm();
+        for k in 0..N {
+            let mut m = stats(1, k);
+            if k == 2 {
+                m.mean[0] = f64::NAN;
+            }
+            a.offer_stats(&m, eval);
+        }
+        let EndOffer::Ended(e) = a.offer_end(&end(1, N)) else {
+            panic!("the end marker was refused")
+        };
+        assert_eq!((e.nodes_sent, e.arrived, e.rejected), (6, 6, 1));
+        let note = e.note().unwrap();
+        assert!(note.contains("6 arrived, 1 of them rejected"), "{note}");
+        assert!(!note.contains("never arrived"), "{note}");
+        // One lost on the way and none refused.
+        let lost = StreamEnd {
+            producer: 1,
+            data: Message::Stats,
+            nodes_sent: 6,
+            arrived: 5,
+            rejected: 0,
+            gave_up: false,
+        };
+        let note = lost.note().unwrap();
+        assert!(note.contains("5 arrived; 1 never arrived"), "{note}");
+        assert!(!note.contains("rejected"), "{note}");
+    }
+
+    /// Each refusal is kept with the kind of message it concerned.
+    #[test]
+    fn rejections_name_the_message_they_concern() {
+        let mut a = asm();
+        a.offer_stats(&stats(1, 0), eval);
+        let mut h = SnapshotHeader::zeroed();
+        h.run_id = run().id.to_bytes();
+        h.run_token = run().token.get();
+        h.k = 3;
+        a.offer_snapshot(&h, &[]).unwrap_err();
+        assert_eq!(a.offer_end(&end(9, 1)), EndOffer::Deferred);
+        a.retry_deferred_ends();
+        let mut far = stats(1, 0);
+        far.k = N;
+        a.offer_stats(&far, eval);
+        let kinds: Vec<Message> = a.rejected().iter().map(|r| r.message).collect();
+        assert_eq!(kinds, [Message::Snapshot, Message::End, Message::Stats]);
+        let shown: Vec<String> = a.rejected().iter().map(|r| r.to_string()).collect();
+        assert!(
+            shown[0].starts_with("snapshot: node 3: field `k`"),
+            "{shown:?}"
+        );
+        assert!(
+            shown[1].starts_with("end marker: field `producer_id`"),
+            "{shown:?}"
+        );
+        assert!(
+            shown[2].starts_with("statistics message: node 6: field `k`"),
+            "{shown:?}"
+        );
     }
 }

@@ -176,6 +176,7 @@ pub fn plan_from_messages(h: &msg::PlanHeader, nodes: &[msg::PlanNode]) -> (Plan
                 gain: rowmajor::from_slice::<3, 6>(&m.gain).expect("18 numbers"),
             })
             .collect(),
+        chaser: nodes.iter().map(|m| Vec6::from(m.chaser)).collect(),
     };
     let chaser = nodes.iter().map(|m| m.chaser).collect();
     (plan, chaser)
@@ -361,11 +362,12 @@ pub fn verdict_to_message(run: &RunIdentity, v: &Verdict) -> msg::Verdict {
 }
 
 /// A refused message as the report lists it.
-pub fn rejection(e: &ContractError) -> klguard::report::Rejection {
+pub fn rejection(r: &crate::assemble::Rejection) -> klguard::report::Rejection {
     klguard::report::Rejection {
-        k: e.k,
-        field: e.field.clone(),
-        reason: e.reason.clone(),
+        message: r.message.name().to_string(),
+        k: r.error.k,
+        field: r.error.field.clone(),
+        reason: r.error.reason.clone(),
     }
 }
 
@@ -430,6 +432,7 @@ mod tests {
                     gain: Mat36::from_fn(|i, j| (10 * i + j) as f64 + k as f64 / 100.0),
                 })
                 .collect(),
+            chaser: (0..n).map(|k| Vec6::repeat(k as f64)).collect(),
         }
     }
 

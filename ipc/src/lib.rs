@@ -1,6 +1,6 @@
 //! klguard-ipc: the message contract between guidance, truth and monitor, and its
-//! rules, each written once (`ipc/README.md` is the contract in prose; SPEC 5 to 9
-//! say what flows).
+//! rules, each written once (`ipc/README.md` is the contract in prose; the library
+//! `klguard`'s docs state the mathematics of what flows).
 //!
 //! - [`messages`]: the `#[repr(C)]` zero-copy payloads, their versioned type names,
 //!   the flag bits;
@@ -8,6 +8,8 @@
 //! - [`validate`]: the checks a consumer runs before believing a message;
 //! - [`services`]: service and node names, the typed [`Event`]s, QoS, and
 //!   [`Endpoint`], through which every klguard process opens its ports;
+//! - [`settings`]: what the contract fixes about each service, and how an existing
+//!   service differs from it (named when an open fails);
 //! - [`claim`]: one live process per role and run id;
 //! - [`peer`]: is a named peer there, finished, gone early or dead;
 //! - [`assemble`]: the stream assembler (ordering, duplicates, restarts, who may end
@@ -36,6 +38,7 @@ pub mod produce;
 pub mod runid;
 pub mod services;
 pub mod session;
+pub mod settings;
 pub mod shard;
 pub mod validate;
 

@@ -1,4 +1,4 @@
-//! Shared look of the figures (presentation only, no SPEC section): the font, colours, the log-scale axis (drawn as a
+//! Shared look of the figures (presentation only): the font, colours, the log-scale axis (drawn as a
 //! linear axis of log10 values with 10ⁿ tick labels, so every tick is a decade and
 //! non-positive values can be clamped explicitly), and a legend drawn in its own strip
 //! below the chart so that it never hides data.
@@ -42,7 +42,7 @@ static FONTS: Mutex<Option<HashMap<PathBuf, &'static [u8]>>> = Mutex::new(None);
 /// layout was computed with) and its own sans-serif otherwise.
 pub(crate) const FAMILY: &str = "DejaVu Sans, sans-serif";
 
-/// Read the TrueType font at `path` and register it as [`FAMILY`].
+/// Read the TrueType font at `path` and register it as `FAMILY`.
 /// A missing or unreadable file is an error naming the path and the package.
 pub fn load_font(path: &Path) -> Result<()> {
     let mut guard = FONTS.lock().unwrap_or_else(|p| p.into_inner());

@@ -1,32 +1,42 @@
-//! The covariance-steering SDP (SPEC 5, \[eqn:convex_covariance_evolution\],
-//! \[eqn:psd_constraint\]) assembled directly as a clarabel conic program, and the
-//! recovery of the feedback gains K_k = U_k P_k^-1.
+//! The covariance-steering SDP (the paper's (45)-(49)) assembled directly as a
+//! clarabel conic program, and the recovery of the feedback gains K_k = U_k P_k^-1.
 //!
 //! Decision variables per node k = 0..N-1: P_k (6x6 symmetric), U_k = E[u x^T] (3x6),
 //! Y_k (3x3 symmetric, the relaxation of U_k P_k^-1 U_k^T). Constraints: the convex
 //! FOH covariance recursion for every interval, the 9x9 PSD cone
 //! [[P_k, U_k^T], [U_k, Y_k]] for every node, and P_0 = P0*, P_{N-1} = PN*. Objective:
-//! sum_k dt_k/2 (tr Y_k + tr Y_{k+1}), the trapezoidal expected control energy.
+//! sum_k dt_k/2 (tr Y_k + tr Y_{k+1}), the trapezoidal expected control energy
+//! (LU²/TU³, the paper's (49) over the N - 1 intervals k = 0..N-2). The recursion is
+//! the paper's (47):
+//!
+//! ```text
+//! P_{k+1} = A_k P_k A_k^T + A_k U_k^T B_k^-T + B_k^- U_k A_k^T + B_k^- Y_k B_k^-T
+//!           + B_k^+ U_{k+1} + U_{k+1}^T B_k^+T - B_k^+ Y_{k+1} B_k^+T + Q_k
+//! ```
+//!
+//! with U_k = K_k P_k and Y_k >= U_k P_k^-1 U_k^T (the PSD cone (48); (46) writes an
+//! equality, but the cone makes it a relaxation, whose tightness `diagnostics`
+//! measures).
 //!
 //! The pieces, in the order of a solve ([`solve`]):
-//! - [`inputs`]: finite FOH matrices, positive steps, SPD boundary covariances;
-//! - [`scaling`]: the problem is solved for x~ = S^-1 x, u~ = u / s_u with
+//! - `inputs`: finite FOH matrices, positive steps, SPD boundary covariances;
+//! - `scaling`: the problem is solved for x~ = S^-1 x, u~ = u / s_u with
 //!   S = diag(s_r I3, s_v I3). By default s_r^2, s_v^2 are the mean position and
 //!   velocity variances of P0* and s_u = s_v / horizon (the acceleration that removes
 //!   one velocity sigma over the horizon), so every block of the scaled problem is of
 //!   order one;
-//! - [`groups`]: when the data never couple some state/control components to the
+//! - `groups`: when the data never couple some state/control components to the
 //!   others (the planar DRO: z, vz, uz), each block gets its own, smaller cones; by the
 //!   sign-flip symmetry this is exact, and on the paper problem it is 4-5x faster than
 //!   the full 9x9 cones;
-//! - [`layout`] and [`assembly`]: where the variables sit, and the sparse conic program
+//! - `layout` and `assembly`: where the variables sit, and the sparse conic program
 //!   (P_0 and P_{N-1} are constants: they move to the right-hand side of the recursion
 //!   and of their PSD cones);
 //! - clarabel; only `Solved` is accepted, everything else (including `AlmostSolved`)
 //!   is [`Error::Solver`] with the typed [`SolveFailure`];
-//! - [`recovery`]: gains and the unscaled solution;
-//! - [`diagnostics`]: the relaxation gap and the consistency of the gains with the
-//!   exact FOH recursion \[eqn:covariance_evolution\].
+//! - `recovery`: gains and the unscaled solution;
+//! - `diagnostics`: the relaxation gap and the consistency of the gains with the
+//!   exact FOH recursion (the paper's (40)).
 //!
 //! `solve_seconds` is the wall time of the whole [`solve`] (checks, assembly,
 //! clarabel, recovery); [`SdpTiming`] splits it.
