@@ -76,9 +76,9 @@ fn main() {
     let cli = Cli::parse();
     klguard_cli::main_with(|| match cli.cmd {
         Cmd::Plan { scenario, out } => {
-            let s = klguard_cli::read_scenario(&scenario)?;
+            let s = klguard_cli::read_scenario_for_run(&scenario, None, None)?;
             let planned = klguard_cli::plan(&s)?;
-            klguard_cli::write_plan(&out, &planned.plan)?;
+            klguard_cli::write_plan(&out, &planned)?;
             log!(
                 "plan written to {} and plan.bin (SDP status {})",
                 out.join("plan.json").display(),
@@ -119,13 +119,13 @@ struct RunArgs {
     #[arg(long)]
     out: PathBuf,
     /// Monte Carlo particles (default: the scenario's).
-    #[arg(long)]
+    #[arg(long, value_parser = klguard_cli::particles)]
     particles: Option<u64>,
     /// Monte Carlo seed (default: the scenario's).
     #[arg(long)]
     seed: Option<u64>,
     /// Truth simulator threads (default: all cores).
-    #[arg(long)]
+    #[arg(long, value_parser = klguard_cli::threads)]
     threads: Option<usize>,
     /// Run id (default: generated from the scenario name, pid and time).
     #[arg(long, value_parser = klguard_cli::run_id)]
@@ -182,6 +182,8 @@ struct Truth {
     remote: Vec<u64>,
     listen: Vec<String>,
     loopback: bool,
+    /// Particles per cloud, from the home host's truth (remote shards send none).
+    cloud_points: usize,
 }
 
 /// Shard processes `shards` of `count`, with `threads` each.
@@ -190,6 +192,7 @@ fn shard_specs(
     count: u64,
     ident: &[String],
     threads: usize,
+    cloud_points: usize,
     env: &[(String, String)],
 ) -> Result<Vec<ChildSpec>> {
     let program = sibling("klguard-truth")?;
@@ -199,6 +202,7 @@ fn shard_specs(
             let mut args = ident.to_vec();
             args.extend(["--shard".into(), format!("{i}/{count}")]);
             args.extend(["--threads".into(), threads.to_string()]);
+            args.extend(["--cloud-points".into(), cloud_points.to_string()]);
             ChildSpec {
                 name: klguard_cli::shard_process_name(i),
                 role: Role::Truth,
@@ -243,6 +247,7 @@ impl Truth {
     ) -> Result<Vec<ChildSpec>> {
         let Some(n) = self.shards else {
             let mut args = ident.to_vec();
+            args.extend(["--cloud-points".into(), self.cloud_points.to_string()]);
             if let Some(t) = self.threads {
                 args.extend(["--threads".into(), t.to_string()]);
             }
@@ -264,7 +269,7 @@ impl Truth {
             local.len()
         };
         let threads = threads_each(self.threads, here);
-        let mut specs = shard_specs(&local, n, ident, threads, env)?;
+        let mut specs = shard_specs(&local, n, ident, threads, self.cloud_points, env)?;
         if self.remote.is_empty() {
             return Ok(specs);
         }
@@ -297,7 +302,7 @@ impl Truth {
             }
             args.extend(["--connect".into(), listen[0].clone()]);
             specs.push(relay_spec("klguard-relay[remote]", args, &env)?);
-            specs.extend(shard_specs(&self.remote, n, &run_id, threads, &env)?);
+            specs.extend(shard_specs(&self.remote, n, &run_id, threads, 0, &env)?);
         }
         Ok(specs)
     }
@@ -333,7 +338,8 @@ fn remote(
     let mut specs = vec![relay_spec("klguard-relay[remote]", args, &env)?];
     let indices: Vec<u64> = shards.iter().map(|s| s.index).collect();
     let threads = threads_each(threads, indices.len());
-    specs.extend(shard_specs(&indices, count, &ident, threads, &env)?);
+    // Clouds stay on the home host's shared memory: remote shards send none.
+    specs.extend(shard_specs(&indices, count, &ident, threads, 0, &env)?);
     log!("run {run}: shard(s) {indices:?} of {count} here, home relay at {connect:?}");
     let view = live::View::detect();
     let done = launch::supervise(specs, timeout, |spec| Box::new(view.relay(spec.name)))?;
@@ -377,7 +383,7 @@ fn foreign_truth(
 
 fn run(args: &RunArgs) -> Result<()> {
     let (scenario_path, out, timeout) = (&args.scenario, &args.out, args.timeout);
-    let scenario = klguard_cli::read_scenario(scenario_path)?;
+    let scenario = klguard_cli::read_scenario_for_run(scenario_path, args.particles, None)?;
     let run = args
         .run_id
         .clone()
@@ -431,6 +437,8 @@ fn run(args: &RunArgs) -> Result<()> {
         remote: args.remote_shards.clone(),
         listen: args.listen.clone(),
         loopback: args.loopback,
+        // The clouds the monitor's k-NN estimate uses (`[monitor] knn_points`).
+        cloud_points: scenario.monitor.knn_points,
     };
     let mut monitor: Vec<String> = ident.to_vec();
     monitor.extend(["--scenario".into(), scenario_arg, "--out".into(), out_arg]);

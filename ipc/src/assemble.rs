@@ -118,6 +118,7 @@ pub enum Message {
     Sums,
     Snapshot,
     End,
+    Cloud,
 }
 
 impl Message {
@@ -128,6 +129,7 @@ impl Message {
             Message::Sums => "shard sums message",
             Message::Snapshot => "snapshot",
             Message::End => "end marker",
+            Message::Cloud => "particle cloud",
         }
     }
 
@@ -138,6 +140,7 @@ impl Message {
             Message::Sums => "shard sums messages",
             Message::Snapshot => "snapshots",
             Message::End => "end markers",
+            Message::Cloud => "particle clouds",
         }
     }
 }

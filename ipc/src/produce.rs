@@ -1,15 +1,18 @@
 //! The producer's side of a stream (any truth simulator): statistics in increasing
-//! node order, each node's snapshot before its statistics, one end marker; every
+//! node order, each node's snapshot and particle cloud before its statistics, one
+//! end marker; every
 //! message with this run's identity and the producer's id; a count of the sends that
 //! did not reach every subscriber (ipc/README.md sections 6 and 9). A shard of a run
 //! ([`Producer::shard`]) sends its exact partial sums on the `shards/` services
 //! instead of moments.
 
 use crate::error::IpcError;
+use crate::messages::{CloudHeader, CloudPoint};
 use crate::messages::{
     EndOfStream, NodeStats, ShardSums, SnapshotHeader, SnapshotPoint, EOS_ABORTED, EOS_COMPLETE,
 };
 use crate::runid::{producer_id, RunIdentity};
+use crate::services::CloudPublisher;
 use crate::services::{
     leaf, EndPublisher, Endpoint, Event, Events, SnapshotPublisher, StatsPublisher, Stream,
     SumsPublisher,
@@ -26,6 +29,7 @@ pub struct Producer<'a> {
     sums: Option<SumsPublisher>,
     end: EndPublisher,
     snapshot: SnapshotPublisher,
+    cloud: Option<CloudPublisher>,
     sent: u64,
     undelivered: u64,
     delivered_any: bool,
@@ -49,6 +53,7 @@ impl<'a> Producer<'a> {
             sums: None,
             end: ep.end_publisher()?,
             snapshot: ep.snapshot_publisher(snapshot_cap)?,
+            cloud: None,
             sent: 0,
             undelivered: 0,
             delivered_any: false,
@@ -71,6 +76,7 @@ impl<'a> Producer<'a> {
             sums: Some(ep.sums_publisher()?),
             end: ep.end_publisher_of(Stream::Shards)?,
             snapshot: ep.snapshot_publisher_of(Stream::Shards, snapshot_cap)?,
+            cloud: None,
             sent: 0,
             undelivered: 0,
             delivered_any: false,
@@ -104,35 +110,88 @@ impl<'a> Producer<'a> {
         self.delivered_any
     }
 
-    /// The particle positions of node k (before its statistics).
+    /// The particle positions of node k (before its statistics), sent again until
+    /// every subscriber has it (`send_until_all_have`).
     pub fn send_snapshot(&self, k: u64, points: &[[f64; 3]]) -> Result<(), IpcError> {
-        let service = || {
-            self.ep.service(match self.stream() {
-                Stream::Single => leaf::SNAPSHOT,
-                Stream::Shards => leaf::SHARD_SNAPSHOT,
-            })
-        };
-        let mut sample = self
-            .snapshot
-            .loan_slice_uninit(points.len())
-            .map_err(|cause| IpcError::Loan {
+        let stream = self.stream();
+        let service = || self.ep.service(stream.snapshot_leaf());
+        let send_once = || {
+            let mut sample = self
+                .snapshot
+                .loan_slice_uninit(points.len())
+                .map_err(|cause| IpcError::Loan {
+                    service: service(),
+                    cause,
+                })?;
+            *sample.user_header_mut() = SnapshotHeader {
+                run_id: self.run.id.to_bytes(),
+                run_token: self.run.token.get(),
+                plan_version: self.run.plan_version,
+                producer_id: self.id,
+                k,
+                count: points.len() as u64,
+            };
+            let sample = sample.write_from_fn(|i| SnapshotPoint { r: points[i] });
+            sample.send().map_err(|cause| IpcError::Send {
                 service: service(),
                 cause,
-            })?;
-        *sample.user_header_mut() = SnapshotHeader {
-            run_id: self.run.id.to_bytes(),
-            run_token: self.run.token.get(),
-            plan_version: self.run.plan_version,
-            producer_id: self.id,
-            k,
-            count: points.len() as u64,
+            })
         };
-        let sample = sample.write_from_fn(|i| SnapshotPoint { r: points[i] });
-        sample.send().map_err(|cause| IpcError::Send {
-            service: service(),
-            cause,
-        })?;
+        send_until_all_have(service, || self.ep.snapshot_subscribers(stream), send_once)
+    }
+
+    /// Open the cloud publisher, for clouds of at most `cap` particles (with twins).
+    pub fn open_clouds(&mut self, cap: usize) -> Result<(), IpcError> {
+        self.cloud = Some(self.ep.cloud_publisher(2 * cap.max(1))?);
         Ok(())
+    }
+
+    /// The 6-D states of node k's first particles and, when there is one, their twin
+    /// cloud (the same length; before node k's statistics). Without
+    /// [`Producer::open_clouds`] this is an error. Sent again until every subscriber
+    /// has it (`send_until_all_have`).
+    pub fn send_cloud(
+        &self,
+        k: u64,
+        states: &[[f64; 6]],
+        twin: Option<&[[f64; 6]]>,
+    ) -> Result<(), IpcError> {
+        let service = || self.ep.service(leaf::CLOUD);
+        let publisher = self
+            .cloud
+            .as_ref()
+            .ok_or_else(|| IpcError::NotOpen { service: service() })?;
+        let n = states.len();
+        let twin = twin.filter(|t| t.len() == n);
+        let len = n * if twin.is_some() { 2 } else { 1 };
+        let send_once = || {
+            let mut sample = publisher
+                .loan_slice_uninit(len)
+                .map_err(|cause| IpcError::Loan {
+                    service: service(),
+                    cause,
+                })?;
+            *sample.user_header_mut() = CloudHeader {
+                run_id: self.run.id.to_bytes(),
+                run_token: self.run.token.get(),
+                plan_version: self.run.plan_version,
+                producer_id: self.id,
+                k,
+                count: n as u64,
+                twin: u64::from(twin.is_some()),
+            };
+            let sample = sample.write_from_fn(|i| CloudPoint {
+                x: match twin {
+                    Some(t) if i >= n => t[i - n],
+                    _ => states[i],
+                },
+            });
+            sample.send().map_err(|cause| IpcError::Send {
+                service: service(),
+                cause,
+            })
+        };
+        send_until_all_have(service, || self.ep.cloud_subscribers(), send_once)
     }
 
     /// One node's statistics: the identity fields are filled in here. A send that did
@@ -224,9 +283,40 @@ impl<'a> Producer<'a> {
         }
         session::update_connections(self.ep, &self.end, leaf::END)?;
         session::update_connections(self.ep, &self.snapshot, leaf::SNAPSHOT)?;
+        if let Some(c) = &self.cloud {
+            session::update_connections(self.ep, c, leaf::CLOUD)?;
+        }
         if woke.contains(&Event::StatsSubscribed) {
             self.events.notify(Event::EndOfStream)?;
         }
         Ok(())
+    }
+}
+
+/// Send with `send_once` (which returns the subscribers it reached) until it reached
+/// all `subscribers()`, for at most the backpressure timeout. iceoryx2 skips, without
+/// an error, a subscriber whose queue of samples not yet handed back is full (a burst
+/// of large samples); a repeat reaching a subscriber that already had the sample is
+/// ignored there (the consumer keeps the first per node).
+fn send_until_all_have(
+    service: impl Fn() -> String,
+    subscribers: impl Fn() -> Result<usize, IpcError>,
+    send_once: impl Fn() -> Result<usize, IpcError>,
+) -> Result<(), IpcError> {
+    let started = std::time::Instant::now();
+    loop {
+        let reached = send_once()?;
+        let wanted = subscribers()?;
+        if reached >= wanted {
+            return Ok(());
+        }
+        if started.elapsed() >= crate::services::qos::BACKPRESSURE_TIMEOUT {
+            return Err(IpcError::Undelivered {
+                service: service(),
+                reached,
+                wanted,
+            });
+        }
+        std::thread::sleep(std::time::Duration::from_millis(1));
     }
 }

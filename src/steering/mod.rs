@@ -17,12 +17,14 @@
 
 pub mod closed_loop;
 pub mod foh;
+pub mod nodes;
 pub mod plan;
 pub mod planner;
 pub mod reference;
+pub mod robust;
 pub mod sdp;
 
 pub use crate::dynamics::orbit::OrbitSummary;
 pub use foh::FohInterval;
-pub use plan::{Plan, PlanNode, PlanStatus, SdpSummary};
+pub use plan::{PSensitivity, Plan, PlanNode, PlanStatus, SdpSummary};
 pub use reference::{reference, Reference};

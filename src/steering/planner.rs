@@ -1,13 +1,88 @@
 //! The planner: scenario -> [`Plan`]. It glues the reference (corrected
 //! orbit, node times, means and FOH matrices, [`crate::steering::reference()`]) to the
 //! covariance-steering SDP ([`crate::steering::sdp`]) with the scenario's boundary
-//! covariances P0* and PN*.
+//! covariances P0* and PN*; with a `[robust]` section, [`plan_scenario`] goes on to the
+//! KL-robust plan ([`crate::steering::robust`]).
+
+use serde::Serialize;
 
 use crate::error::Result;
 use crate::scenario::Scenario;
+use crate::steering::robust::{self, RobustReport, RobustSettings};
 use crate::steering::sdp::{self, SdpOptions, SdpSolution};
 use crate::steering::{reference, Reference};
 use crate::steering::{Plan, PlanNode};
+
+/// A scenario's plan with what made it.
+#[derive(Debug, Clone)]
+pub struct Planned {
+    pub plan: Plan,
+    pub reference: Reference,
+    /// The SDP solution the plan is made of (the last accepted one when robust).
+    pub solution: SdpSolution,
+    /// The robust iterations, when the scenario asks for a robust plan.
+    pub robust: Option<RobustReport>,
+}
+
+/// The plan's fields, then `robust` when there is a report (absent, it serializes as
+/// the plan alone, byte for byte). plan.json is [`PlanFile::to_json`].
+#[derive(Debug, Serialize)]
+pub struct PlanFile<'a> {
+    #[serde(flatten)]
+    pub plan: &'a Plan,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub robust: Option<&'a RobustReport>,
+}
+
+impl PlanFile<'_> {
+    /// plan.json: pretty-printed JSON with the klguard that wrote it first under the
+    /// key `klguard` (as [`Plan::to_json`]), then the plan's fields and `robust`;
+    /// without a report it is [`Plan::to_json`] byte for byte, and reading it back as
+    /// a [`Plan`] ignores both keys.
+    pub fn to_json(&self) -> Result<Vec<u8>> {
+        #[derive(Serialize)]
+        struct File<'a, 'b> {
+            klguard: crate::version::BuildInfo,
+            #[serde(flatten)]
+            file: &'b PlanFile<'a>,
+        }
+        let file = File {
+            klguard: crate::version::BuildInfo::current(),
+            file: self,
+        };
+        serde_json::to_vec_pretty(&file)
+            .map_err(|e| crate::error::Error::input("plan (JSON)", e.to_string()))
+    }
+}
+
+/// Plan a scenario as it asks: the Gaussian plan, or the robust one when its
+/// `[robust]` section is present and enabled.
+pub fn plan_scenario(scenario: &Scenario, options: &SdpOptions) -> Result<Planned> {
+    let (plan, reference, solution) = plan_with(scenario, options)?;
+    let Some(set) = RobustSettings::from_scenario(scenario) else {
+        return Ok(Planned {
+            plan,
+            reference,
+            solution,
+            robust: None,
+        });
+    };
+    let rs = robust::plan_robust(
+        &reference,
+        &scenario.p0(),
+        &scenario.pn(),
+        scenario.keep_out_lu(),
+        solution,
+        &set,
+        options,
+    )?;
+    Ok(Planned {
+        plan: assemble_plan(&reference, &rs.solution),
+        reference,
+        solution: rs.solution,
+        robust: Some(rs.report),
+    })
+}
 
 /// Plan a scenario with the default SDP options: the corrected orbit, the FOH
 /// discretization on the scenario's nodes, the SDP from P0* to PN*, the gains, and the
@@ -62,6 +137,8 @@ mod tests {
 
     const PAPER_5E6: &str = include_str!("../../scenarios/paper-sigma5e-6.toml");
     const PAPER_1E6: &str = include_str!("../../scenarios/paper-sigma1e-6.toml");
+    const NRHO: &str = include_str!("../../scenarios/nrho-9-2-south.toml");
+    const HALO: &str = include_str!("../../scenarios/halo-l2-south.toml");
 
     fn check_paper_plan(text: &str) -> Plan {
         let s = Scenario::from_toml(text, "paper").unwrap();
@@ -131,6 +208,12 @@ mod tests {
         assert!(v["orbit"]["closure_error"].as_f64().unwrap() < 1e-10);
         assert_eq!(v["sdp"]["status"], "Solved");
         assert!(v["sdp"]["iterations"].is_u64());
+        let ps = &v["sdp"]["p_sensitivity"];
+        assert_eq!(ps["tolerance"].as_f64(), Some(1e-8));
+        assert_eq!(ps["compared_tolerance"].as_f64(), Some(1e-10));
+        // Measured 5.8e-5 on the paper scenarios (P_k of the 1e-8 solve against the
+        // 1e-10 one); the bound moves by about twice that.
+        assert!(ps["max_rel_change"].as_f64().unwrap() < 1e-3, "{ps}");
         for key in [
             "objective",
             "relaxation_gap",
@@ -162,6 +245,15 @@ mod tests {
         }
         // The gain is not symmetric, so row-major is distinguishable from column-major.
         assert_ne!(node.gain[(0, 1)], node.gain[(1, 0)]);
+        // plan.json without a robust report is the plan alone, byte for byte.
+        let file = PlanFile {
+            plan: &plan,
+            robust: None,
+        };
+        assert_eq!(
+            serde_json::to_vec_pretty(&file).unwrap(),
+            serde_json::to_vec_pretty(&plan).unwrap()
+        );
         // JSON and bincode round trips.
         let back: Plan = serde_json::from_value(v).unwrap();
         assert_eq!(back, plan);
@@ -177,5 +269,47 @@ mod tests {
         let text = String::from_utf8(bytes.clone()).unwrap();
         assert!(text.find("\"klguard\"") < text.find("\"units\""));
         assert_eq!(serde_json::from_slice::<Plan>(&bytes).unwrap(), plan);
+        let file = PlanFile {
+            plan: &plan,
+            robust: None,
+        };
+        assert_eq!(file.to_json().unwrap(), bytes);
+    }
+
+    #[test]
+    fn nrho_and_halo_plans_solve_the_coupled_problem() {
+        // Spatial orbits couple all nine components: one group, 9x9 cones. The NRHO's
+        // perilune stretches the covariance by orders of magnitude (the diagonal
+        // scaling stalls at AlmostSolved there); the bridge scaling must solve it with
+        // a tight relaxation and gains consistent with the exact recursion.
+        for (text, name) in [(NRHO, "nrho"), (HALO, "halo")] {
+            let s = Scenario::from_toml(text, name).unwrap();
+            let (plan, r, sol) = plan_with(&s, &SdpOptions::default()).unwrap();
+            let sd = &plan.sdp;
+            eprintln!("{name}: {sd:?} timing {:?}", sol.timing);
+            assert_eq!(sd.status, crate::steering::PlanStatus::Solved);
+            let groups = sdp::coupling_groups(&r.intervals, &s.p0(), &s.pn());
+            assert_eq!(groups.len(), 1, "{name}: {groups:?}");
+            assert_eq!((groups[0].state.len(), groups[0].control.len()), (6, 3));
+            // Measured: NRHO gap 2.8e-8, consistency 6e-13; halo 1.7e-10, 9e-14.
+            assert!(
+                sd.relaxation_gap < 1e-6,
+                "{name}: gap {:e}",
+                sd.relaxation_gap
+            );
+            assert!(
+                sd.recursion_consistency < 1e-9,
+                "{name}: {:e}",
+                sd.recursion_consistency
+            );
+            assert!(sd.iterations < 30, "{name}: {} iterations", sd.iterations);
+            let ps = sd.p_sensitivity.as_ref().expect("measured");
+            assert!(ps.max_rel_change < 1e-3, "{name}: {ps:?}");
+            for (k, node) in plan.nodes.iter().enumerate() {
+                assert!(node.cov.cholesky().is_some(), "{name}: P_{k} not PD");
+            }
+            assert_eq!(plan.nodes[0].cov, s.p0());
+            assert_eq!(*plan.nodes.last().map(|n| &n.cov).unwrap(), s.pn());
+        }
     }
 }

@@ -12,13 +12,16 @@ mod python;
 mod support;
 
 mod c_header;
+mod clouds;
 mod external;
 mod identity;
 mod isolation;
 mod messages;
+mod orbits;
 mod peers;
 mod pipeline;
 mod python_layout;
 mod python_truth;
+mod robust;
 mod scenarios;
 mod shards;

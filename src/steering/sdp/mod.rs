@@ -20,11 +20,13 @@
 //!
 //! The pieces, in the order of a solve ([`solve`]):
 //! - `inputs`: finite FOH matrices, positive steps, SPD boundary covariances;
-//! - `scaling`: the problem is solved for x~ = S^-1 x, u~ = u / s_u with
-//!   S = diag(s_r I3, s_v I3). By default s_r^2, s_v^2 are the mean position and
-//!   velocity variances of P0* and s_u = s_v / horizon (the acceleration that removes
-//!   one velocity sigma over the horizon), so every block of the scaled problem is of
-//!   order one;
+//! - `scaling`: the problem is solved for x~_k = L_k^-1 x_k, u~ = u / s_u, with
+//!   L_k = S L~_k: S = diag(s_r I3, s_v I3) from the mean position and velocity
+//!   variances of P0*, s_u = s_v / horizon, and, where the data couple all nine
+//!   components (spatial orbits), L~_k the Cholesky factor of the "bridge" covariance
+//!   (the free covariance pinned at P0* and PN*), so that every block of the scaled
+//!   problem is of order one at every node, also where the covariance stretches by
+//!   orders of magnitude (the perilune of an NRHO);
 //! - `groups`: when the data never couple some state/control components to the
 //!   others (the planar DRO: z, vz, uz), each block gets its own, smaller cones; by the
 //!   sign-flip symmetry this is exact, and on the paper problem it is 4-5x faster than
@@ -32,6 +34,10 @@
 //! - `layout` and `assembly`: where the variables sit, and the sparse conic program
 //!   (P_0 and P_{N-1} are constants: they move to the right-hand side of the recursion
 //!   and of their PSD cones);
+//! - `constraints`: optional convex constraints on the P_k (variance caps, linearized
+//!   bounds, log-determinants), pushed through the node scaling
+//!   ([`NodeScaling::cov_functional_to_scaled`]) and appended below and right of the
+//!   steering problem ([`solve_constrained`]);
 //! - clarabel; only `Solved` is accepted, everything else (including `AlmostSolved`)
 //!   is [`Error::Solver`] with the typed [`SolveFailure`];
 //! - `recovery`: gains and the unscaled solution;
@@ -44,14 +50,28 @@
 //! Solver settings: clarabel's defaults (tolerances 1e-8, equilibration) except:
 //! chordal decomposition off (the cones are small and dense), one iterative
 //! refinement step instead of up to ten. OpenBLAS runs single-threaded.
+//!
+//! The optimum is flat in P_k, so P_k is determined only to the accuracy the solve
+//! reaches; every plan carries that accuracy, measured
+//! ([`PSensitivity`](crate::steering::PSensitivity): a second solve at 1e-10 on
+//! another thread). Why 1e-8 stays the default (`cargo run --release --example
+//! sdp_tolerance -- scenarios/*.toml`, against the tightest `Solved` solve): on the
+//! paper's DRO (diagonal scaling) 1e-8 moves P_k by 6e-5 and the final bound by
+//! 1.4e-4 relative, 1e-10 by 1.6e-6 and 4e-6; on the 9:2 NRHO (bridge scaling) 1e-8
+//! moves P_k by 4e-6 and the bound by 3e-7; on the L2 halo by 4e-5 and 6e-5. These
+//! are far below the Monte Carlo's own error on the surrogate (a few percent at 4000
+//! particles), and 1e-12 comes back `AlmostSolved` everywhere: a tighter default
+//! would buy no accuracy the verdict can use.
 
 mod assembly;
+mod constraints;
 mod diagnostics;
 mod groups;
 mod inputs;
 mod layout;
 mod recovery;
 mod scaling;
+mod sensitivity;
 #[cfg(test)]
 mod tests;
 
@@ -64,8 +84,10 @@ use crate::error::{Error, Result};
 use crate::linalg::{Mat3, Mat36, Mat6};
 use crate::steering::{FohInterval, PlanStatus, SdpSummary};
 
-pub use groups::{coupling_groups, Group};
-pub use scaling::Scaling;
+pub(crate) use constraints::ln_det3;
+pub use constraints::CovConstraint;
+pub use groups::{coupling_groups, coupling_groups_with, Group};
+pub use scaling::{NodeScaling, Scaling, ScalingMode};
 
 // The distribution's OpenBLAS (linked by build.rs for clarabel's `sdp` cones).
 extern "C" {
@@ -84,14 +106,19 @@ fn single_threaded_blas() {
 /// Solver options. The defaults are those used for the paper scenario.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SdpOptions {
-    /// Scaling; `None` derives it from P0* and the horizon.
-    pub scaling: Option<Scaling>,
+    /// Scaling (see `scaling`): per-node bridge factors for coupled data, the
+    /// diagonal boundary scaling otherwise, by default.
+    pub scaling: ScalingMode,
     /// Interior-point iteration limit.
     pub max_iter: u32,
     /// Absolute and relative duality-gap tolerance.
     pub tol_gap: f64,
     /// Primal and dual feasibility tolerance.
     pub tol_feas: f64,
+    /// Measure the determinacy of P_k with a second solve at this (tighter) gap and
+    /// feasibility tolerance, run in parallel
+    /// ([`PSensitivity`](crate::steering::PSensitivity)); `None` skips it.
+    pub sensitivity_tolerance: Option<f64>,
     /// Let clarabel print its iteration log.
     pub verbose: bool,
     /// Solve independent blocks of the data as separate cones ([`coupling_groups`]);
@@ -107,10 +134,11 @@ pub struct SdpOptions {
 impl Default for SdpOptions {
     fn default() -> Self {
         SdpOptions {
-            scaling: None,
+            scaling: ScalingMode::Auto,
             max_iter: 200,
             tol_gap: 1e-8,
             tol_feas: 1e-8,
+            sensitivity_tolerance: Some(1e-10),
             verbose: false,
             decouple: true,
             iterative_refinement: true,
@@ -176,7 +204,8 @@ pub enum SolveFailure {
     /// clarabel stopped with a status other than `Solved`.
     #[error(
         "solver status {status:?} after {iterations} iterations \
-         (primal residual {primal_residual:e}, dual residual {dual_residual:e})"
+         (primal residual {primal_residual:e}, dual residual {dual_residual:e}){}",
+        status_hint(*status)
     )]
     Status {
         status: SolverStatus,
@@ -187,6 +216,33 @@ pub enum SolveFailure {
     /// clarabel said `Solved`, but the solution cannot be used.
     #[error("solver status Solved after {iterations} iterations, but {reason}")]
     Unusable { iterations: u32, reason: Unusable },
+}
+
+/// What a user can do about a status other than `Solved`.
+fn status_hint(status: SolverStatus) -> &'static str {
+    match status {
+        SolverStatus::AlmostSolved
+        | SolverStatus::InsufficientProgress
+        | SolverStatus::NumericalError => {
+            "; hint: the interior point stalled short of the tolerances, which points to a \
+             badly conditioned problem: boundary covariances far from what the dynamics and \
+             the noise produce, or nodes too sparse where the orbit is fast (try \
+             steering.spacing = { kind = \"sundman\", exponent = 1.5 } near a close \
+             perilune)"
+        }
+        SolverStatus::MaxIterations | SolverStatus::MaxTime => {
+            "; hint: raise the iteration limit, or condition the problem better (see \
+             AlmostSolved)"
+        }
+        SolverStatus::PrimalInfeasible
+        | SolverStatus::AlmostPrimalInfeasible
+        | SolverStatus::DualInfeasible
+        | SolverStatus::AlmostDualInfeasible => {
+            "; hint: no control meets the boundary covariances: relax the targets or \
+             lengthen the horizon"
+        }
+        _ => "",
+    }
 }
 
 impl SolveFailure {
@@ -212,14 +268,51 @@ pub enum Unusable {
 }
 
 /// Solve the covariance-steering SDP for the FOH `intervals` (N-1 of them) between
-/// the boundary covariances `p0` (node 0) and `pn` (node N-1).
+/// the boundary covariances `p0` (node 0) and `pn` (node N-1). With
+/// `options.sensitivity_tolerance`, a second solve at that tolerance runs on another
+/// thread and the summary carries the measured
+/// [`PSensitivity`](crate::steering::PSensitivity) (`None` if that solve fails: it
+/// never fails the plan).
 pub fn solve(
     intervals: &[FohInterval],
     p0: &Mat6,
     pn: &Mat6,
     options: &SdpOptions,
 ) -> Result<SdpSolution> {
-    solve_with_settings(intervals, p0, pn, options, options.settings())
+    let Some(other) = options.sensitivity_tolerance else {
+        return solve_with_settings(intervals, p0, pn, options, options.settings());
+    };
+    let compared_options = SdpOptions {
+        tol_gap: other,
+        tol_feas: other,
+        sensitivity_tolerance: None,
+        ..options.clone()
+    };
+    let (main, compared) = rayon::join(
+        || solve_with_settings(intervals, p0, pn, options, options.settings()),
+        || {
+            solve_with_settings(
+                intervals,
+                p0,
+                pn,
+                &compared_options,
+                compared_options.settings(),
+            )
+        },
+    );
+    let mut main = main?;
+    if let Ok(c) = compared {
+        let horizon: f64 = intervals.iter().map(|iv| iv.dt).sum();
+        let diag = Scaling::from_boundary(p0, horizon);
+        main.summary.p_sensitivity = Some(sensitivity::measure(
+            &main,
+            options.tol_gap.max(options.tol_feas),
+            &c,
+            other,
+            &diag,
+        ));
+    }
+    Ok(main)
 }
 
 /// [`solve`] with explicit clarabel settings (start from [`SdpOptions::settings`]);
@@ -231,29 +324,112 @@ pub fn solve_with_settings(
     options: &SdpOptions,
     settings: DefaultSettings<f64>,
 ) -> Result<SdpSolution> {
+    solve_full(intervals, p0, pn, &[], options, settings)
+}
+
+/// [`solve`] with convex constraints on the covariances appended (see
+/// [`CovConstraint`]). The objective is still the control energy alone.
+pub fn solve_constrained(
+    intervals: &[FohInterval],
+    p0: &Mat6,
+    pn: &Mat6,
+    constraints: &[CovConstraint],
+    options: &SdpOptions,
+) -> Result<SdpSolution> {
+    solve_full(intervals, p0, pn, constraints, options, options.settings())
+}
+
+/// The steering problem with `constraints`, minimizing the left-hand side of `target`
+/// (linear part and log-determinant) instead of the control energy: how far a
+/// constraint can be pushed given the others. The summary's objective is still the
+/// plan's control energy.
+pub fn minimize_constrained(
+    intervals: &[FohInterval],
+    p0: &Mat6,
+    pn: &Mat6,
+    constraints: &[CovConstraint],
+    target: &CovConstraint,
+    options: &SdpOptions,
+) -> Result<SdpSolution> {
+    let mut all = constraints.to_vec();
+    all.push(target.clone());
+    solve_general(intervals, p0, pn, &all, true, options, options.settings())
+}
+
+fn solve_full(
+    intervals: &[FohInterval],
+    p0: &Mat6,
+    pn: &Mat6,
+    constraints: &[CovConstraint],
+    options: &SdpOptions,
+    settings: DefaultSettings<f64>,
+) -> Result<SdpSolution> {
+    solve_general(intervals, p0, pn, constraints, false, options, settings)
+}
+
+/// The solve; with `epigraph`, the last constraint's row gets a free variable tau
+/// (lhs - tau <= rhs) and the objective is tau alone.
+fn solve_general(
+    intervals: &[FohInterval],
+    p0: &Mat6,
+    pn: &Mat6,
+    constraints: &[CovConstraint],
+    epigraph: bool,
+    options: &SdpOptions,
+    settings: DefaultSettings<f64>,
+) -> Result<SdpSolution> {
     let t_start = Instant::now();
     inputs::check_inputs(intervals, p0, pn)?;
-    let horizon: f64 = intervals.iter().map(|iv| iv.dt).sum();
-    let scaling = options
-        .scaling
-        .unwrap_or_else(|| Scaling::from_boundary(p0, horizon));
-    scaling.check()?;
+    constraints::check_all(constraints, intervals.len() + 1)?;
+    let scaling = NodeScaling::new(options.scaling, intervals, p0, pn)?;
     let scaled: Vec<scaling::Scaled> = intervals
         .iter()
-        .map(|iv| scaling.interval_to_scaled(iv))
+        .enumerate()
+        .map(|(k, iv)| scaling.interval_to_scaled(k, iv))
         .collect();
-    let p0s = scaling.cov_to_scaled(p0);
-    let pns = scaling.cov_to_scaled(pn);
+    let p0s = scaling.cov_to_scaled(0, p0);
+    let pns = scaling.cov_to_scaled(intervals.len(), pn);
     let groups = if options.decouple {
-        coupling_groups(intervals, p0, pn)
+        coupling_groups_with(intervals, p0, pn, &constraints::couplings(constraints))
     } else {
         vec![Group::all()]
     };
-    let conic = assembly::assemble(&scaled, &p0s, &pns, &groups);
+    let mut conic = assembly::assemble(&scaled, &p0s, &pns, &groups);
+    let nodes = scaled.len() + 1;
+    let scaled_constraints: Vec<_> = constraints
+        .iter()
+        .map(|c| scaling.constraint_to_scaled(c))
+        .collect();
+    let fixed = |k: usize| {
+        if k == 0 {
+            Some(p0s)
+        } else if k == nodes - 1 {
+            Some(pns)
+        } else {
+            None
+        }
+    };
+    let appended = constraints::build(
+        &scaled_constraints,
+        &conic.layout,
+        &fixed,
+        conic.a.m,
+        conic.a.n,
+        epigraph,
+    );
+    conic.a = constraints::stack(&conic.a, &appended);
+    conic.b.extend_from_slice(appended.b());
+    conic.cones.extend_from_slice(appended.cones());
+    if epigraph {
+        conic.c = vec![0.0; conic.a.n];
+        conic.c[conic.a.n - 1] = 1.0;
+    } else {
+        conic.c.resize(conic.a.n, 0.0);
+    }
     let t_assembled = Instant::now();
 
     single_threaded_blas();
-    let zero_p = CscMatrix::zeros((conic.layout.n, conic.layout.n));
+    let zero_p = CscMatrix::zeros((conic.a.n, conic.a.n));
     let mut solver = DefaultSolver::new(
         &zero_p,
         &conic.c,
@@ -281,7 +457,6 @@ pub fn solve_with_settings(
         }));
     }
 
-    let nodes = scaled.len() + 1;
     let sc = recovery::read_solution(&conic.layout, &sol.x, nodes, &p0s, &pns, sol.iterations)?;
     let gap = diagnostics::relaxation_gap(&sc);
     let consistency = diagnostics::recursion_consistency(&scaled, &sc, &p0s, sol.iterations)?;
@@ -305,6 +480,7 @@ pub fn solve_with_settings(
             relaxation_gap: gap,
             recursion_consistency: consistency,
             solve_seconds: (t_end - t_start).as_secs_f64(),
+            p_sensitivity: None,
         },
         timing: SdpTiming {
             assemble: (t_assembled - t_start).as_secs_f64(),
