@@ -520,11 +520,22 @@ impl Sink<Verdict> for Evaluator<'_> {
             .get(k as usize)
             .ok_or_else(|| ContractError::new(Some(k), "k", "beyond the plan's nodes"))?;
         let stats = convert::merged_stats(parts, node)?;
-        // The cloud (the run's first particles) comes from the shard that owns them.
-        let first = parts
-            .iter()
-            .find(|p| p.shard == 0)
-            .map_or(u64::MAX, |p| p.producer_id);
+        // The cloud (the run's first particles) comes from shard 0 when it holds them.
+        let first = parts.iter().find(|p| p.shard == 0);
+        let knn_points = self.scenario.monitor.knn_points as u64;
+        if let Some(p) = first.filter(|p| p.end - p.first < knn_points.min(p.particles)) {
+            self.knn.skipped.entry(k as usize).or_insert_with(|| {
+                format!(
+                    "no particle cloud of node {k}: shard 0 holds particles {}..{}, fewer than \
+                     the cloud's first {} (a sharded run has clouds only when shard 0 holds \
+                     them all)",
+                    p.first,
+                    p.end,
+                    knn_points.min(p.particles)
+                )
+            });
+        }
+        let first = first.map_or(u64::MAX, |p| p.producer_id);
         self.evaluate_node(t, stats, first)
     }
 
