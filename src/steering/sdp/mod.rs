@@ -282,12 +282,7 @@ pub fn solve(
     let Some(other) = options.sensitivity_tolerance else {
         return solve_with_settings(intervals, p0, pn, options, options.settings());
     };
-    let compared_options = SdpOptions {
-        tol_gap: other,
-        tol_feas: other,
-        sensitivity_tolerance: None,
-        ..options.clone()
-    };
+    let compared_options = compared_options(options, other);
     let (main, compared) = rayon::join(
         || solve_with_settings(intervals, p0, pn, options, options.settings()),
         || {
@@ -302,17 +297,59 @@ pub fn solve(
     );
     let mut main = main?;
     if let Ok(c) = compared {
-        let horizon: f64 = intervals.iter().map(|iv| iv.dt).sum();
-        let diag = Scaling::from_boundary(p0, horizon);
-        main.summary.p_sensitivity = Some(sensitivity::measure(
-            &main,
-            options.tol_gap.max(options.tol_feas),
-            &c,
-            other,
-            &diag,
-        ));
+        attach_sensitivity(&mut main, &c, intervals, p0, options, other);
     }
     Ok(main)
+}
+
+fn compared_options(options: &SdpOptions, other: f64) -> SdpOptions {
+    SdpOptions {
+        tol_gap: other,
+        tol_feas: other,
+        sensitivity_tolerance: None,
+        ..options.clone()
+    }
+}
+
+fn attach_sensitivity(
+    main: &mut SdpSolution,
+    compared: &SdpSolution,
+    intervals: &[FohInterval],
+    p0: &Mat6,
+    options: &SdpOptions,
+    other: f64,
+) {
+    let horizon: f64 = intervals.iter().map(|iv| iv.dt).sum();
+    let diag = Scaling::from_boundary(p0, horizon);
+    main.summary.p_sensitivity = Some(sensitivity::measure(
+        main,
+        options.tol_gap.max(options.tol_feas),
+        compared,
+        other,
+        &diag,
+    ));
+}
+
+/// Measure the [`PSensitivity`](crate::steering::PSensitivity) of `sol`, the solution
+/// of [`solve_constrained`] with `constraints`, by solving the same problem again at
+/// `options.sensitivity_tolerance` (nothing when that is `None`; left `None` if that
+/// solve fails: it never fails the plan). For a plan chosen among several solves (the
+/// robust iterations), once, for the one kept.
+pub fn measure_sensitivity(
+    intervals: &[FohInterval],
+    p0: &Mat6,
+    pn: &Mat6,
+    constraints: &[CovConstraint],
+    sol: &mut SdpSolution,
+    options: &SdpOptions,
+) {
+    let Some(other) = options.sensitivity_tolerance else {
+        return;
+    };
+    let co = compared_options(options, other);
+    if let Ok(c) = solve_full(intervals, p0, pn, constraints, &co, co.settings()) {
+        attach_sensitivity(sol, &c, intervals, p0, options, other);
+    }
 }
 
 /// [`solve`] with explicit clarabel settings (start from [`SdpOptions::settings`]);
