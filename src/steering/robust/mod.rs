@@ -112,6 +112,25 @@ pub enum RobustFailure {
         best: f64,
         how: String,
     },
+    /// Some node's constraint cannot be met with the earlier ones, and the diagnosis
+    /// of how far it can be pushed failed as well: both failures are named.
+    #[error(
+        "node {k} (t = {t_tu:.4} TU) cannot meet the robust tolerance {delta:e} \
+         ({constraint} keep-out bound at gamma = {gamma}) with the constraints of the \
+         earlier nodes (iteration {iteration}: {cause}); the smallest robust bound \
+         reachable there is unknown: minimizing the variance along the constraint \
+         direction there, subject to the earlier constraints, failed too ({diagnosis})"
+    )]
+    Undiagnosed {
+        k: usize,
+        t_tu: f64,
+        delta: f64,
+        gamma: f64,
+        constraint: &'static str,
+        iteration: usize,
+        cause: String,
+        diagnosis: String,
+    },
     /// An iteration's convexified problem failed although the node it names can meet
     /// the tolerance on its own: the iteration, not the request, failed.
     #[error(
@@ -328,6 +347,19 @@ impl Planner<'_> {
         sdp::solve_constrained(&self.r.intervals, &self.p0, &self.pn, rows, self.options)
     }
 
+    /// The kept plan's determinacy, by the same problem solved at the tighter
+    /// tolerance (the iterations themselves are not measured: only the one kept is).
+    fn measure(&self, rows: &[CovConstraint], sol: &mut SdpSolution) {
+        sdp::measure_sensitivity(
+            &self.r.intervals,
+            &self.p0,
+            &self.pn,
+            rows,
+            sol,
+            self.options,
+        );
+    }
+
     /// Drop the entries of a row's matrices that join two of the dynamics' blocks
     /// (where the covariance of a block-diagonal plan is zero).
     fn restrict(&self, mut c: CovConstraint) -> CovConstraint {
@@ -412,11 +444,16 @@ impl Planner<'_> {
                 cause: cause.to_string(),
             }),
             Ok(ev) => self.unreachable(k, ev.bound[k], how),
-            Err(e) => self.unreachable(
+            Err(e) => Error::Robust(RobustFailure::Undiagnosed {
                 k,
-                f64::NAN,
-                format!("not found: minimizing that variance failed too ({e}); {how}"),
-            ),
+                t_tu: self.r.times[k],
+                delta: self.set.delta,
+                gamma: self.set.gamma,
+                constraint: self.set.constraint.as_str(),
+                iteration,
+                cause: cause.to_string(),
+                diagnosis: e.to_string(),
+            }),
         }
     }
 
@@ -660,7 +697,7 @@ pub fn plan_robust(
         ev = planner.evaluate(&pbar)?;
     }
     let mut energy_prev = gaussian_energy;
-    let mut best: Option<(SdpSolution, usize)> = None;
+    let mut best: Option<(SdpSolution, usize, Vec<CovConstraint>)> = None;
     for it in 1..=set.max_iterations {
         let rows: Vec<CovConstraint> = planner
             .nodes
@@ -677,15 +714,16 @@ pub fn plan_robust(
         let trusted = if it > 1 {
             let mut all = rows.clone();
             all.extend(planner.trust_rows(&pbar));
-            planner.solve(&all).ok()
+            planner.solve(&all).ok().map(|s| (s, all))
         } else {
             None
         };
-        let sol = match trusted.map_or_else(|| planner.solve(&rows), Ok) {
-            Ok(s) => s,
-            Err(e @ Error::Solver(_)) => return Err(planner.diagnose(&rows, &pbar, it, &e)),
-            Err(e) => return Err(e),
-        };
+        let (sol, used) =
+            match trusted.map_or_else(|| planner.solve(&rows).map(|s| (s, rows.clone())), Ok) {
+                Ok(s) => s,
+                Err(e @ Error::Solver(_)) => return Err(planner.diagnose(&rows, &pbar, it, &e)),
+                Err(e) => return Err(e),
+            };
         let ev_new = planner.evaluate(&sol.p)?;
         iterations.push(planner.record(it, &sol, &ev_new, &design));
         let energy = sol.summary.objective;
@@ -694,9 +732,9 @@ pub fn plan_robust(
         if feasible
             && best
                 .as_ref()
-                .is_none_or(|(b, _)| energy < b.summary.objective)
+                .is_none_or(|(b, _, _)| energy < b.summary.objective)
         {
-            best = Some((sol.clone(), it));
+            best = Some((sol.clone(), it, used.clone()));
         }
         if feasible && change <= set.convergence {
             let stop = StopReason::Converged {
@@ -708,6 +746,8 @@ pub fn plan_robust(
                 ),
             };
             let rep = report(iterations, stop, &sol, &ev_new)?;
+            let mut sol = sol;
+            planner.measure(&used, &mut sol);
             return Ok(RobustSolution {
                 solution: sol,
                 report: rep,
@@ -718,7 +758,8 @@ pub fn plan_robust(
         ev = ev_new;
     }
     match best {
-        Some((sol, it)) => {
+        Some((mut sol, it, used)) => {
+            planner.measure(&used, &mut sol);
             let ev_best = planner.evaluate(&sol.p)?;
             let stop = StopReason::IterationLimit {
                 iterations: set.max_iterations,
@@ -835,6 +876,13 @@ mod tests {
             .fold(0.0, f64::max);
         assert!(top >= ACTIVE_SHARE * rep.tolerance, "largest bound {top:e}");
         assert!(rep.energy > 1.5 * rep.gaussian_energy);
+        // The kept plan's determinacy, measured by its own problem solved at 1e-10:
+        // two optimal solves of one problem agree on the energy far below the plan's
+        // 1e-8 tolerance.
+        let ps = p.plan.sdp.p_sensitivity.as_ref().expect("measured");
+        assert_eq!((ps.tolerance, ps.compared_tolerance), (1e-8, 1e-10));
+        assert!(ps.objective_rel_change < 1e-6, "{ps:?}");
+        assert!(ps.max_rel_change.is_finite() && ps.max_whitened_change.is_finite());
         assert_eq!(rep.iterations[0].energy, rep.gaussian_energy);
         assert_eq!(rep.iterations.last().unwrap().energy, rep.energy);
         assert_eq!(p.plan.sdp.objective, rep.energy);
@@ -1037,6 +1085,61 @@ mod tests {
             msg.contains("smallest robust bound reachable there is 5e-1"),
             "{msg}"
         );
+    }
+
+    /// A re-plan of the tail from a state measured worse than planned (covariance
+    /// 1.5 times, a non-Gaussian part) is planned robustly from the R measured there
+    /// and meets the tolerance at its constrained nodes.
+    #[test]
+    fn a_robust_replan_starts_from_the_measured_ambiguity() {
+        use crate::steering::replan::{replan, Measured};
+        let s = scenario(&[]);
+        let p = plan_scenario(&s, &SdpOptions::default()).unwrap();
+        let k = 30;
+        let m = Measured {
+            k,
+            mean: p.reference.means[k],
+            cov: p.plan.nodes[k].cov * 1.5,
+            nongaussian: Some(0.002),
+        };
+        let rp = replan(&s, &p.reference, &m, &SdpOptions::default()).unwrap();
+        assert_eq!(rp.r0, 0.002);
+        let rep = rp.robust.as_ref().expect("robust");
+        assert!(
+            matches!(rep.stop, StopReason::Converged { .. }),
+            "{:?}",
+            rep.stop
+        );
+        assert_eq!(rep.final_nodes[0].r, 0.002);
+        assert!(!rep.nodes.is_empty());
+        for &i in &rep.nodes {
+            let b = rep.final_nodes[i].bound;
+            assert!(b <= rep.tolerance, "node {}: {b:e}", i + k);
+        }
+        assert_eq!(rp.plan.nodes[0].cov, p.plan.nodes[k].cov * 1.5);
+        assert_eq!(rp.plan.nodes[0].k, k);
+    }
+
+    #[test]
+    fn an_undiagnosed_failure_names_both_failures_and_no_nan() {
+        let e = RobustFailure::Undiagnosed {
+            k: 51,
+            t_tu: 1.27,
+            delta: 1e-6,
+            gamma: 10.0,
+            constraint: "halfspace",
+            iteration: 2,
+            cause: "solver status NumericalError".into(),
+            diagnosis: "solver status InsufficientProgress".into(),
+        }
+        .to_string();
+        assert!(e.contains("node 51 "), "{e}");
+        assert!(
+            e.contains("NumericalError") && e.contains("InsufficientProgress"),
+            "{e}"
+        );
+        assert!(e.contains("is unknown"), "{e}");
+        assert!(!e.contains("NaN"), "{e}");
     }
 
     #[test]
