@@ -119,7 +119,44 @@ pub struct Scenario {
     /// the section existed).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub robust: Option<Robust>,
+    /// Re-planning online when a node's verdict passes a margin; absent: never (and
+    /// the same digest as before the section existed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub replan: Option<Replan>,
 }
+
+/// Re-planning online ([`crate::steering::replan`]): when the robust keep-out bound
+/// (at the `[robust]` section's gamma and tolerance, or the largest gamma and
+/// `risk.tolerance`) exceeds `margin` times the tolerance at a node, or the truth
+/// estimate exceeds `kld_margin` times the KLD bound there, guidance plans the rest of
+/// the horizon again from the state measured at that node.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Replan {
+    /// Re-plan; `false` keeps the section but never re-plans.
+    #[serde(default = "default_true")]
+    pub enabled: bool,
+    /// Share of the tolerance the robust bound may reach, in (0, 1].
+    #[serde(default = "default_replan_margin")]
+    pub margin: f64,
+    /// Multiple of the KLD bound the truth estimate may reach (absent: not watched).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kld_margin: Option<f64>,
+    /// Re-plans at most, 1..=8 (the contract's limit).
+    #[serde(default = "default_max_replans")]
+    pub max_replans: usize,
+}
+
+fn default_replan_margin() -> f64 {
+    1.0
+}
+
+fn default_max_replans() -> usize {
+    2
+}
+
+/// Most re-plans of one run (the process contract's limit as well).
+pub const MAX_REPLANS: usize = 8;
 
 /// The three-body system and its units.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -795,6 +832,22 @@ impl Scenario {
         }
         if let Some(rb) = &self.robust {
             self.validate_robust(rb)?;
+        }
+        if let Some(rp) = &self.replan {
+            finite("replan.margin", rp.margin)?;
+            if !(rp.margin > 0.0 && rp.margin <= 1.0) {
+                return Err(bad("replan.margin", rp.margin, "must be in (0, 1]"));
+            }
+            if let Some(m) = rp.kld_margin {
+                positive("replan.kld_margin", m)?;
+            }
+            if rp.max_replans == 0 || rp.max_replans > MAX_REPLANS {
+                return Err(bad(
+                    "replan.max_replans",
+                    rp.max_replans,
+                    &format!("must be in 1..={MAX_REPLANS}"),
+                ));
+            }
         }
         Ok(())
     }

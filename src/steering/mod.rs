@@ -21,6 +21,7 @@ pub mod nodes;
 pub mod plan;
 pub mod planner;
 pub mod reference;
+pub mod replan;
 pub mod robust;
 pub mod sdp;
 
