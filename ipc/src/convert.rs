@@ -291,6 +291,15 @@ mod tests {
 
     const PAPER: &str = include_str!("../../scenarios/paper-sigma5e-6.toml");
 
+    /// A scenario may ask for no more re-plans than the contract takes up.
+    #[test]
+    fn the_scenarios_replan_limit_is_the_contracts() {
+        assert_eq!(
+            klguard::scenario::MAX_REPLANS as u64,
+            crate::versions::MAX_REPLANS
+        );
+    }
+
     fn run() -> RunIdentity {
         RunIdentity {
             id: RunId::new("conv").unwrap(),

@@ -19,6 +19,8 @@
 //! - [`session`]: the waits of every process (for the plan, for the end of the run);
 //! - [`exit`]: exit statuses and the launcher's root-cause rule;
 //! - [`launch`]: the launcher's watch over the processes of a run;
+//! - [`versions`]: plan versions after re-plans (which plan a node belongs to, the
+//!   messages of a superseded plan, the limit on re-plans);
 //! - `convert` (feature `convert`): messages to and from the klguard library's types.
 //!
 //! This crate knows no mathematics: it only says how numbers travel.
@@ -39,6 +41,7 @@ pub mod services;
 pub mod session;
 pub mod settings;
 pub mod validate;
+pub mod versions;
 
 pub use error::{ContractError, IpcError};
 pub use exit::{ExitStatus, Failure};

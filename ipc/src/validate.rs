@@ -510,10 +510,10 @@ pub fn check_control(c: &Control, run: &RunIdentity) -> Result<(), ContractError
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    fn run() -> RunIdentity {
+    pub(crate) fn run() -> RunIdentity {
         RunIdentity {
             id: RunId::new("t1").unwrap(),
             token: RunToken::from_wire(0xfeed).unwrap(),
@@ -686,7 +686,8 @@ mod tests {
         }
     }
 
-    fn plan(n: usize, token: u64) -> (PlanHeader, Vec<PlanNode>) {
+    /// A valid plan of `n` nodes under `token` (version 0), for the tests.
+    pub(crate) fn plan(n: usize, token: u64) -> (PlanHeader, Vec<PlanNode>) {
         let mut h = PlanHeader::zeroed();
         h.run_id = run().id.to_bytes();
         h.run_token = token;
