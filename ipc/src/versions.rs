@@ -369,7 +369,8 @@ mod tests {
         assert_eq!(v.per_node(), vec![0, 0, 0, 0, 0, 0, 1, 1, 1, 1]);
 
         // Each breach is named by its field and leaves the versions unchanged.
-        let cases: Vec<(Box<dyn Fn(&mut PlanHeader, &mut Vec<PlanNode>)>, &str)> = vec![
+        type Edit = Box<dyn Fn(&mut PlanHeader, &mut Vec<PlanNode>)>;
+        let cases: Vec<(Edit, &str)> = vec![
             (Box::new(|h, _| h.plan_version = 3), "plan_version"),
             (Box::new(|h, _| h.node_count = 9), "node_count"),
             (Box::new(|_, n| n.truncate(2)), "node_count"),
