@@ -20,6 +20,8 @@
 //! - [`shard`]: how a run's particles are split among shard processes;
 //! - [`exit`]: exit statuses and the launcher's root-cause rule;
 //! - [`launch`]: the launcher's watch over the processes of a run;
+//! - [`versions`]: plan versions after re-plans (which plan a node belongs to, the
+//!   messages of a superseded plan, the limit on re-plans);
 //! - `convert` (feature `convert`): messages to and from the klguard library's types.
 //!
 //! This crate knows no mathematics: it only says how numbers travel.
@@ -41,6 +43,7 @@ pub mod session;
 pub mod settings;
 pub mod shard;
 pub mod validate;
+pub mod versions;
 
 pub use error::{ContractError, IpcError};
 pub use exit::{ExitStatus, Failure};
