@@ -482,6 +482,79 @@ mod tests {
         }
     }
 
+    /// The moments K_0..K_2 of the ray rule (Mills' ratio through erfc below d = 4,
+    /// Laplace's continued fraction above) against brute-force quadrature of
+    /// ∫_0^∞ w^n e^{-d w - w^2/2} dw, on both sides of the switch and far out.
+    #[test]
+    fn ray_moments_match_brute_force() {
+        for d in [
+            0.0, 0.5, 3.0, 3.99, 4.0, 6.0, 8.99, 11.0, 15.99, 16.0, 40.0, 1e3, 1e6,
+        ] {
+            let got = rays::moments(d);
+            // The integrand lives on w < 60 / max(d, 1): 2000 panels of 20 points.
+            let hi = 60.0 / f64::max(d, 1.0);
+            let (x, w) = gauss_legendre(20);
+            let panels = 2000;
+            let hw = hi / panels as f64;
+            let mut want = [0.0; 3];
+            for p in 0..panels {
+                for (xi, wi) in x.iter().zip(w) {
+                    let t = (p as f64 + 0.5 * (1.0 + xi)) * hw;
+                    let f = wi * 0.5 * hw * (-d * t - 0.5 * t * t).exp();
+                    want[0] += f;
+                    want[1] += f * t;
+                    want[2] += f * t * t;
+                }
+            }
+            for n in 0..3 {
+                // Below d = 4 the recurrence for K_1, K_2 loses up to three digits.
+                let tol = if d < 4.0 { 1e-12 } else { 1e-13 };
+                assert!(
+                    ((got[n] - want[n]) / want[n]).abs() < tol,
+                    "d={d} K_{n}: {:e} vs {:e}",
+                    got[n],
+                    want[n]
+                );
+            }
+        }
+    }
+
+    /// The NRHO's perilune geometry (the plan's position covariance 15.6 km x 0.52 km
+    /// x 31 m, a 5 km ball 40 km away, near the needle's axis): the ray rule against
+    /// its own doubled resolution (its stated 1e-9) and against 1e6 seeded samples.
+    #[test]
+    fn a_needle_against_a_small_ball_matches_monte_carlo() {
+        let lu = 384_400.0;
+        let r = nalgebra::Rotation3::from_euler_angles(0.4, 0.2, -0.3).into_inner();
+        let sig = Vec3::new(15.632, 0.031, 0.521) / lu;
+        let cov = r * Mat3::from_diagonal(&sig.component_mul(&sig)) * r.transpose();
+        let mean = Vec3::new(0.9, 0.1, -0.02);
+        let c = mean + r * Vec3::new(0.999, 0.03, 0.02).normalize() * (40.0 / lu);
+        let rho = 5.0 / lu;
+        assert!(!geo(&mean, &cov, &c, rho).spherical_fits());
+        let p = ball_probability(&mean, &cov, &c, rho).unwrap();
+        let tight = ball_probability_with(&mean, &cov, &c, rho, 4.0).unwrap();
+        assert!(
+            ((p.p - tight.p) / tight.p).abs() < 1e-9,
+            "{:e} vs {:e}",
+            p.p,
+            tight.p
+        );
+        let l = cov.cholesky().unwrap().l();
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(15);
+        let n = 1_000_000u64;
+        let hits = (0..n)
+            .filter(|_| {
+                let z = Vec3::from_fn(|_, _| StandardNormal.sample(&mut rng));
+                (mean + l * z - c).norm_squared() <= rho * rho
+            })
+            .count() as f64;
+        let f = hits / n as f64;
+        let se = (p.p * (1.0 - p.p) / n as f64).sqrt();
+        assert!(p.p > 1e-3 && p.p < 0.1, "{:e}", p.p);
+        assert!((f - p.p).abs() < 4.0 * se, "MC {f:e} vs rays {:e}", p.p);
+    }
+
     /// The isotropic closed form across the ray rule's whole range: radius from 6 to
     /// 1e4 sigmas, the mean at the chaser, inside, on the surface, outside, far away.
     #[test]

@@ -13,7 +13,7 @@
 //!
 //! and H is closed form (`ln_h`): a difference of two one-sided Gaussian moments, each
 //! e^{-d^2/2} times the moments K_0..K_2 of e^{-d w - w^2/2} on w >= 0 (Mills' ratio
-//! through erfc, or their asymptotic series for d >= 9), taken in logs so that a ball
+//! through erfc, or Laplace's continued fraction for d >= 4), taken in logs so that a ball
 //! thousands of sigmas away keeps its log-probability. Where both moments nearly
 //! cancel (a ray segment short against the Gaussian's scale) H is taken by
 //! Gauss–Legendre instead, which is exact there to rounding.
@@ -37,37 +37,41 @@ use crate::linalg::{Mat3, Vec3};
 use crate::risk::halfspace::Risk;
 use crate::risk::normal::{self, LN_SQRT_2PI};
 
-/// Most integrand evaluations of one probability (about 20 ms).
+/// Most integrand evaluations of one probability (about 0.2 s).
 pub(crate) const MAX_EVALS: usize = 400_000;
 /// Most 15-point rules per one-dimensional integral.
 const MAX_RULES: usize = 400;
 
 /// The moments K_n(d) = ∫_0^∞ w^n e^{-d w - w^2/2} dw, n = 0, 1, 2, for d >= 0.
-fn moments(d: f64) -> [f64; 3] {
+pub(super) fn moments(d: f64) -> [f64; 3] {
     debug_assert!(d >= 0.0);
-    if d < 9.0 {
+    if d < 4.0 {
         // K_0 is Mills' ratio; K_1 = 1 - d K_0 and K_2 = K_0 - d K_1 by parts (they
-        // lose at most two digits to cancellation below d = 9).
+        // lose at most three digits to cancellation below d = 4).
         let k0 = normal::upper_tail(d) / normal::pdf(d);
         let k1 = 1.0 - d * k0;
         [k0, k1, k0 - d * k1]
     } else {
-        // K_n = sum_j (-1/2)^j (n + 2j)! / (j! d^(n+2j+1)), asymptotic: summed to its
-        // smallest term, below e^{-d^2/2} < 3e-18 relative at d >= 9.
-        std::array::from_fn(|n| {
-            let mut term = [1.0, 1.0, 2.0][n] / d.powi(n as i32 + 1);
-            let mut sum = term;
-            for j in 1..200 {
-                let r = (n + 2 * j) as f64 * (n + 2 * j - 1) as f64;
-                let next = -0.5 * term * r / (j as f64 * d * d);
-                if next.abs() >= term.abs() || next.abs() < 1e-18 * sum.abs() {
-                    break;
-                }
-                term = next;
-                sum += term;
-            }
-            sum
-        })
+        // The ratios r_n = K_n / K_{n-1} obey r_n = n / (d + r_{n+1}) (from
+        // K_{n+1} = n K_{n-1} - d K_n, by parts), and d K_0 + K_1 = 1: Laplace's
+        // continued fraction for Mills' ratio, K_0 = 1 / (d + 1/(d + 2/(d + ...))),
+        // evaluated from the tail. Every step is a positive sum, so there is no
+        // cancellation. Levels that reach rounding: 40 at d = 4, 30 at 5, 20 at 7, 12
+        // at 16.
+        let depth = match d {
+            d if d < 5.0 => 40,
+            d if d < 7.0 => 30,
+            d if d < 16.0 => 20,
+            _ => 12,
+        };
+        let mut r = 0.0;
+        for k in (2..=depth).rev() {
+            r = k as f64 / (d + r);
+        }
+        let r2 = r;
+        let r1 = 1.0 / (d + r2);
+        let k0 = 1.0 / (d + r1);
+        [k0, r1 * k0, r2 * r1 * k0]
     }
 }
 
@@ -114,23 +118,24 @@ pub(super) fn ln_h(c: f64, b: f64) -> f64 {
     if minuend.is_finite() && sub == f64::NEG_INFINITY {
         return minuend;
     }
-    // A segment short against the Gaussian's scale: Gauss–Legendre, in logs.
+    // A segment short against the Gaussian's scale: Gauss–Legendre, scaled by the
+    // integrand's maximum on [0, b] (at the root of s^2 - c s - 2 = 0, clamped), so
+    // that no term overflows and the largest is of order one.
+    let root = if c >= 0.0 {
+        0.5 * (c + (c * c + 8.0).sqrt())
+    } else {
+        4.0 / ((c * c + 8.0).sqrt() - c)
+    };
+    let peak = root.min(b);
+    let top = 2.0 * peak.ln() - 0.5 * (peak - c) * (peak - c);
     let (x, w) = gauss_legendre(24);
     let h = 0.5 * b;
-    let terms: Vec<(f64, f64)> = x
-        .iter()
-        .zip(w)
-        .map(|(xi, wi)| {
-            let s = h * (1.0 + xi);
-            (wi * h, 2.0 * s.ln() - 0.5 * (s - c) * (s - c))
-        })
-        .collect();
-    let top = terms.iter().map(|t| t.1).fold(f64::NEG_INFINITY, f64::max);
-    top + terms
-        .iter()
-        .map(|(w, l)| w * (l - top).exp())
-        .sum::<f64>()
-        .ln()
+    let mut sum = 0.0;
+    for (xi, wi) in x.iter().zip(w) {
+        let s = h * (1.0 + xi);
+        sum += wi * (s * s) * (-0.5 * (s - c) * (s - c) - top).exp();
+    }
+    top + (h * sum).ln()
 }
 
 /// The log-integrand over directions, without the constant factor.
@@ -265,7 +270,8 @@ fn integrate(geo: &Geometry, tol: f64, evals: &std::cell::Cell<usize>) -> Result
     );
     let fxy = (along(h, h) - along(h, -h) - along(-h, h) + along(-h, -h)) / (4.0 * h * h);
     let hess = nalgebra::Matrix2::new(-fxx, -fxy, -fxy, -fyy);
-    let (axis, aspect) = match hess.symmetric_eigen() {
+    // (axis, aspect, the curvatures along e1 and e2 below; NaN when not a peak).
+    let (axis, aspect, slow, fast) = match hess.symmetric_eigen() {
         e if e.eigenvalues.iter().all(|l| l.is_finite() && *l > 0.0) => {
             let (slow, fast) = if e.eigenvalues[0] <= e.eigenvalues[1] {
                 (0, 1)
@@ -276,9 +282,11 @@ fn integrate(geo: &Geometry, tol: f64, evals: &std::cell::Cell<usize>) -> Result
             (
                 v[1].atan2(v[0]),
                 (e.eigenvalues[slow] / e.eigenvalues[fast]).sqrt(),
+                e.eigenvalues[slow],
+                e.eigenvalues[fast],
             )
         }
-        _ => (0.0, 1.0),
+        _ => (0.0, 1.0, f64::NAN, f64::NAN),
     };
     let e1 = t1 * axis.cos() + t2 * axis.sin();
     let e2 = pole.cross(&e1);
@@ -307,9 +315,23 @@ fn integrate(geo: &Geometry, tol: f64, evals: &std::cell::Cell<usize>) -> Result
             let (st, ct) = theta.sin_cos();
             rays.ln_f(&(pole * ct + dir * st)) - l0
         };
-        let mut w = 1e-12;
-        while w < PI && at(w) > -2.0 {
-            w *= 2.0;
+        // Bracket the drop to within a factor of two, from the width the pole's
+        // Hessian predicts along this azimuth (a few evaluations instead of a
+        // doubling from 1e-12).
+        let curv = slow * cp * cp + fast * sp * sp;
+        let mut w = if curv.is_finite() && curv > 0.0 {
+            (0.5 * (4.0 / curv).sqrt()).clamp(1e-12, 0.5 * PI)
+        } else {
+            1e-12
+        };
+        if at(w) > -2.0 {
+            while w < PI && at(w) > -2.0 {
+                w *= 2.0;
+            }
+        } else {
+            while w > 1e-12 && at(0.5 * w) <= -2.0 {
+                w *= 0.5;
+            }
         }
         let mut breaks = vec![0.0];
         let mut b = 0.25 * w;
