@@ -12,6 +12,7 @@ use crate::risk::ball::ball_probability;
 use crate::scenario::{num, Scenario};
 use crate::steering::Plan;
 use crate::verdict::FINE_SUBSTEPS;
+use rayon::prelude::*;
 
 /// Check `plan` (made from `scenario`) against what the monitor will compute from
 /// it; `chaser` is the chaser's position (LU) at each node.
@@ -41,19 +42,33 @@ pub fn check_plan(plan: &Plan, scenario: &Scenario, chaser: &[Vec3]) -> Result<(
         }
     }
     let radius = scenario.keep_out_lu();
-    for (k, (node, c)) in plan.nodes.iter().zip(chaser).enumerate() {
-        let mean = Vec3::new(node.mean[0], node.mean[1], node.mean[2]);
-        let cov: Mat3 = node.cov.fixed_view::<3, 3>(0, 0).into_owned();
-        if let Err(e) = ball_probability(&mean, &cov, c, radius) {
-            return Err(Error::Scenario {
-                field: "chaser.keep_out_km".to_string(),
-                value: num(scenario.chaser.keep_out_km),
-                reason: format!(
-                    "the keep-out probability at node {k} (day {:.2}) cannot be evaluated: {e}",
-                    node.t * days
-                ),
-            });
-        }
+    // The nodes in parallel (the quadrature costs up to tens of ms a node), the first
+    // failing one in order reported.
+    let failures: Vec<Option<String>> = plan
+        .nodes
+        .par_iter()
+        .zip(chaser)
+        .map(|(node, c)| {
+            let mean = Vec3::new(node.mean[0], node.mean[1], node.mean[2]);
+            let cov: Mat3 = node.cov.fixed_view::<3, 3>(0, 0).into_owned();
+            ball_probability(&mean, &cov, c, radius)
+                .err()
+                .map(|e| e.to_string())
+        })
+        .collect();
+    if let Some((k, e)) = failures
+        .iter()
+        .enumerate()
+        .find_map(|(k, f)| f.as_ref().map(|e| (k, e)))
+    {
+        return Err(Error::Scenario {
+            field: "chaser.keep_out_km".to_string(),
+            value: num(scenario.chaser.keep_out_km),
+            reason: format!(
+                "the keep-out probability at node {k} (day {:.2}) cannot be evaluated: {e}",
+                plan.nodes[k].t * days
+            ),
+        });
     }
     Ok(())
 }

@@ -73,6 +73,7 @@ use crate::risk::robust::{robust_bound_ln, RobustBound};
 use crate::scenario::Scenario;
 use crate::steering::Plan;
 use nalgebra::{Cholesky, U6};
+use rayon::prelude::*;
 
 /// RK4 substeps per interval of the fine bound integration (converged to ~1e-6
 /// relative on the paper grid; see `entropy::bound` tests).
@@ -193,38 +194,47 @@ impl Monitor {
         let gammas = scenario.risk.gammas.clone();
         let bounds = bound_table(plan, &gammas, scenario.risk.r0, FINE_SUBSTEPS)?;
         let radius = scenario.keep_out_lu();
-        let mut nodes = Vec::with_capacity(n);
-        for (k, nd) in plan.nodes.iter().enumerate() {
-            let chol = spd_cholesky(&format!("plan node {k} covariance"), &nd.cov)?;
-            let keepout = KeepOut {
-                center: chaser[k],
-                radius,
-            };
-            let mr = position(&nd.mean);
-            let p = prr(&nd.cov);
-            let tangent = keepout.tangent_halfspace(&mr);
-            let nominal_ball = ball_probability(&mr, &p, &keepout.center, radius)
-                .map_err(|e| Error::input(format!("plan node {k} ball risk"), e.to_string()))?;
-            let nominal_halfspace = tangent_risk(&tangent, &mr, &p)?;
-            let mut robust_ball = Vec::with_capacity(gammas.len());
-            let mut robust_halfspace = Vec::with_capacity(gammas.len());
-            for g in 0..gammas.len() {
-                let r = bounds.euler[g][k];
-                robust_ball.push(robust_bound_ln(nominal_ball.ln_p, r)?);
-                robust_halfspace.push(robust_bound_ln(nominal_halfspace.ln_p, r)?);
-            }
-            nodes.push(NodeRef {
-                t: nd.t,
-                mean: nd.mean,
-                chol,
-                keepout,
-                tangent,
-                nominal_ball,
-                nominal_halfspace,
-                robust_ball,
-                robust_halfspace,
-            });
-        }
+        // The nodes are independent (the keep-out quadrature dominates: tens of ms a
+        // node where the covariance is a needle against the ball); the first failing
+        // node in order is the one reported.
+        let nodes = plan
+            .nodes
+            .par_iter()
+            .enumerate()
+            .map(|(k, nd)| {
+                let chol = spd_cholesky(&format!("plan node {k} covariance"), &nd.cov)?;
+                let keepout = KeepOut {
+                    center: chaser[k],
+                    radius,
+                };
+                let mr = position(&nd.mean);
+                let p = prr(&nd.cov);
+                let tangent = keepout.tangent_halfspace(&mr);
+                let nominal_ball = ball_probability(&mr, &p, &keepout.center, radius)
+                    .map_err(|e| Error::input(format!("plan node {k} ball risk"), e.to_string()))?;
+                let nominal_halfspace = tangent_risk(&tangent, &mr, &p)?;
+                let mut robust_ball = Vec::with_capacity(gammas.len());
+                let mut robust_halfspace = Vec::with_capacity(gammas.len());
+                for g in 0..gammas.len() {
+                    let r = bounds.euler[g][k];
+                    robust_ball.push(robust_bound_ln(nominal_ball.ln_p, r)?);
+                    robust_halfspace.push(robust_bound_ln(nominal_halfspace.ln_p, r)?);
+                }
+                Ok(NodeRef {
+                    t: nd.t,
+                    mean: nd.mean,
+                    chol,
+                    keepout,
+                    tangent,
+                    nominal_ball,
+                    nominal_halfspace,
+                    robust_ball,
+                    robust_halfspace,
+                })
+            })
+            .collect::<Vec<Result<NodeRef>>>()
+            .into_iter()
+            .collect::<Result<Vec<NodeRef>>>()?;
         let monitor = Monitor {
             gammas,
             tolerance: scenario.risk.tolerance,
