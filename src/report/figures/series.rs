@@ -59,6 +59,26 @@ fn confidence_text(r: &Report) -> String {
     )
 }
 
+/// Fig. 2's axis: at most 8 decades below the largest value, but always down to
+/// half a decade below the sampling floor of R_MC, so that the surrogate and the
+/// truth estimate stay in view when the bound grows by many orders of magnitude (a
+/// close perilune takes it to 1e9 nats while the surrogate sits near 1e-2). What lies
+/// below the floor is sampling noise, clamped.
+fn kld_axis(
+    values: impl IntoIterator<Item = f64>,
+    floors: impl IntoIterator<Item = f64>,
+) -> LogAxis {
+    let mut axis = LogAxis::fit(values, 3.0, 8.0, None);
+    let floor = floors
+        .into_iter()
+        .filter(|f| *f > 0.0 && f.is_finite())
+        .fold(f64::INFINITY, f64::min);
+    if floor.is_finite() {
+        axis.lo = axis.lo.min((floor.log10() - 0.5).floor());
+    }
+    axis
+}
+
 /// Fig. 2: relative-entropy bound per gamma against the surrogate truth and the
 /// truth estimate.
 pub(crate) struct KldFigure<'a>(pub &'a Report);
@@ -90,7 +110,7 @@ impl super::Figure for KldFigure<'_> {
                 band(v).map_or(0.0, |b| b.1),
             ])
         });
-        let axis = LogAxis::fit(vals.clone(), 3.0, 8.0, None);
+        let axis = kld_axis(vals.clone(), r.nodes.iter().map(|v| v.kld_floor));
         let clamped = axis.clamps(vals);
 
         let mut entries: Vec<Entry> = r
@@ -492,5 +512,27 @@ impl super::Figure for LambdaFigure<'_> {
                 .ctx()?;
         }
         style::draw_legend(&legend, &entries, &notes)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_kld_axis_keeps_the_sampling_floor_in_view() {
+        // The paper's range: the bound up to 30 nats, values down to 1e-9, floor
+        // 1.6e-3: eight decades below the top, which already show the floor.
+        let paper = kld_axis([30.0, 1e-9, 5e-3, 1.6e-3], [1.6e-3, 1.7e-3]);
+        assert_eq!((paper.lo, paper.hi), (-6.0, 2.0));
+        // A close perilune: the bound at 1.1e9 nats, the surrogate from 4e-3 to 420,
+        // floor 1.6e-3. Eight decades below the top (1e2) would hide the surrogate
+        // below 100 nats and the floor; the axis reaches 10^-4 instead.
+        let nrho = kld_axis([1.1e9, 4e-3, 420.0, 1.6e-3, 9e-5], [1.6e-3]);
+        assert_eq!((nrho.lo, nrho.hi), (-4.0, 10.0));
+        assert!(nrho.y(4e-3) > nrho.lo && nrho.y(1.6e-3) > nrho.lo);
+        // Without a floor (no positive value), the plain fit.
+        let none = kld_axis([1e3, 1e-2], [0.0]);
+        assert_eq!((none.lo, none.hi), (-2.0, 4.0));
     }
 }
