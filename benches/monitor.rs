@@ -4,7 +4,11 @@
 //! non-Gaussian part of one node's cloud (4000 and 16384 particles, calibrated by
 //! the table or by a Gaussian twin; the run's cost is 150 times one node's).
 //!
-//! The plan is synthetic (node means from RK4 of the CR3BP drift over one period,
+//! The 9:2 NRHO's solved plan adds the case where the keep-out quadrature is
+//! expensive (a covariance stretched to 15 km by 30 m at perilune against a 5 km
+//! ball 40 km away): the per-plan precomputation and the verdict at perilune.
+//!
+//! The paper's plan is synthetic (node means from RK4 of the CR3BP drift over one period,
 //! constant P0, zero gains), which exercises exactly the same code as a solved plan.
 
 use criterion::{criterion_group, criterion_main, Criterion};
@@ -151,5 +155,32 @@ fn benches(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(monitor_benches, benches);
+fn nrho(c: &mut Criterion) {
+    let text = include_str!("../scenarios/nrho-9-2-south.toml");
+    let sc = Scenario::from_toml(text, "nrho-9-2-south").unwrap();
+    let plan = klguard::steering::planner::plan(&sc).unwrap();
+    let ch = plan.chaser_positions();
+    let monitor = Monitor::new(&plan, &sc, &ch).unwrap();
+    let mut g = c.benchmark_group("monitor-nrho");
+    g.sample_size(10);
+    g.bench_function("monitor_new_150_nodes", |b| {
+        b.iter(|| Monitor::new(black_box(&plan), &sc, &ch).unwrap())
+    });
+    // At perilune (node 75), moments slightly off the plan's.
+    let nd = &plan.nodes[75];
+    let stats = NodeStats {
+        k: 75,
+        count: 4000,
+        mean: nd.mean + Vec6::new(2e-8, -1e-8, 1e-8, 0.0, 0.0, 0.0),
+        cov: nd.cov * 1.05,
+        violations_ball: 40,
+        violations_halfspace: 60,
+    };
+    g.bench_function("verdict_perilune_node", |b| {
+        b.iter(|| monitor.evaluate(black_box(&stats), None).unwrap())
+    });
+    g.finish();
+}
+
+criterion_group!(monitor_benches, benches, nrho);
 criterion_main!(monitor_benches);
