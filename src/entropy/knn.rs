@@ -16,9 +16,9 @@
 //! J_raw = 3 ln(2 pi e) - H_hat,
 //! ```
 //!
-//! r_ik the distance from particle i to its k-th nearest other particle (a k-d tree,
-//! `kiddo`, queried in parallel; each query is exact and the sum runs in particle
-//! order, so the result is the same bits whatever the thread count).
+//! r_ik the distance from particle i to its k-th nearest other particle (an exact
+//! k-d tree search, [`super::neighbours`], queried in parallel; the sum runs in
+//! particle order, so the result is the same bits whatever the thread count).
 //!
 //! # Calibration
 //!
@@ -67,10 +67,8 @@
 //! cloud on a hyperplane), a twin of another size: errors that name the cloud and
 //! what was wrong. Never a silent zero.
 
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::{SMatrix, SVector};
 use rayon::prelude::*;
-use std::num::NonZeroUsize;
 
 use super::special::{digamma, ln_gamma, student_t_upper_quantile};
 use crate::error::{Error, Result};
@@ -81,9 +79,6 @@ pub const MAX_K: usize = 10;
 
 /// Disjoint sub-blocks of the standard error.
 pub const BLOCKS: usize = 8;
-
-/// Query points per rayon task.
-const QUERY_CHUNK: usize = 256;
 
 /// Smallest correlation pivot accepted before a covariance counts as singular.
 const MIN_PIVOT: f64 = 1e-6;
@@ -177,23 +172,14 @@ pub fn mean_log_radii<const D: usize>(
             format!("{n} particles; the k-NN estimate with k = {kmax} needs at least k + 2"),
         ));
     }
-    let tree: ImmutableKdTree<f64, D> = ImmutableKdTree::new_from_slice(white)
-        .map_err(|e| Error::input(what, format!("cannot index the particles: {e:?}")))?;
-    let q = NonZeroUsize::new(kmax + 1).unwrap_or(NonZeroUsize::MIN);
-    let rows: Vec<[f64; MAX_K]> = white
-        .par_iter()
-        .with_min_len(QUERY_CHUNK)
-        .map(|x| {
-            let nn = tree
-                .query(x)
-                .nearest_n::<SquaredEuclidean<f64>>(q)
-                .without_items()
-                .execute();
-            // The point itself is among its kmax + 1 nearest, at distance 0, so entry
-            // j >= 1 is the j-th nearest other point (duplicates included).
+    // The point itself excluded: entry j is the (j+1)-th nearest other point
+    // (duplicates included).
+    let rows: Vec<[f64; MAX_K]> = super::neighbours::nearest_sq_distances(white, kmax)
+        .into_iter()
+        .map(|d2| {
             let mut row = [0.0; MAX_K];
-            for (j, r) in row.iter_mut().enumerate().take(kmax) {
-                *r = 0.5 * nn[j + 1].distance.ln();
+            for (r, &d) in row.iter_mut().zip(&d2).take(kmax) {
+                *r = 0.5 * d.ln();
             }
             row
         })

@@ -11,4 +11,5 @@ pub mod bound;
 pub mod gaussian;
 pub mod knn;
 pub mod knn_table;
+pub mod neighbours;
 pub mod special;
