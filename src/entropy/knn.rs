@@ -325,12 +325,16 @@ pub fn non_gaussian(
         .map(|b| (b * m / BLOCKS, (b + 1) * m / BLOCKS))
         .collect();
     let ranges: Vec<(usize, usize)> = std::iter::once((0, m)).chain(bounds).collect();
+    // A twin identical to the cloud (the first node, before any dynamics) calibrates
+    // each estimate to exactly 0: its estimates are the cloud's own, not recomputed.
+    let same = matches!(cal, Calibration::Twin(t) if t == cloud);
     let est: Vec<Result<(f64, f64)>> = ranges
         .par_iter()
         .map(|&(a, b)| {
             let raw = raw_kld(what, &cloud[a..b], k, a)?;
             let c = match cal {
                 Calibration::Table => super::knn_table::gaussian_bias(b - a, k)?,
+                Calibration::Twin(_) if same => raw,
                 Calibration::Twin(t) => raw_kld(&twin_what, &t[a..b], k, a)?,
             };
             Ok((raw, c))

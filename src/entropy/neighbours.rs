@@ -21,8 +21,12 @@ use rayon::prelude::*;
 
 use super::knn::MAX_K;
 
-/// Most points per leaf.
-const LEAF: usize = 32;
+/// Most points per leaf. Measured (6-D Gaussian clouds, k = 5, one core): 64 is
+/// the fastest of 8 to 256 at 4000 and at 16384 points, 2.6 and 3.0 times faster than
+/// a brute-force scan and 1.45 times faster than kiddo's tree; at 500 points it is as
+/// fast as the brute-force scan (in six dimensions a k-NN ball of a few thousand
+/// points reaches across most splits, so the tree prunes only a part of the leaves).
+const LEAF: usize = 64;
 
 /// Query points per rayon task.
 const QUERY_CHUNK: usize = 128;
@@ -58,6 +62,7 @@ impl<const D: usize> Node<D> {
 
 /// The tree of one cloud.
 struct Tree<const D: usize> {
+    leaf: usize,
     nodes: Vec<Node<D>>,
     /// coords[d][slot]: coordinate d of the point in that slot (FAR for padding).
     coords: [Vec<f64>; D],
@@ -79,10 +84,11 @@ fn bounding_box<const D: usize>(points: &[[f64; D]], idx: &[u32]) -> ([f64; D], 
 }
 
 impl<const D: usize> Tree<D> {
-    fn new(points: &[[f64; D]]) -> Self {
+    fn new(points: &[[f64; D]], leaf: usize) -> Self {
         let mut idx: Vec<u32> = (0..points.len() as u32).collect();
         let mut t = Tree {
-            nodes: Vec::with_capacity(2 * points.len() / LEAF + 2),
+            leaf: leaf.max(4),
+            nodes: Vec::with_capacity(2 * points.len() / leaf.max(4) + 2),
             coords: std::array::from_fn(|_| Vec::with_capacity(points.len() + points.len() / 4)),
             index: Vec::with_capacity(points.len() + points.len() / 4),
         };
@@ -94,7 +100,7 @@ impl<const D: usize> Tree<D> {
     fn build(&mut self, points: &[[f64; D]], idx: &mut [u32]) -> u32 {
         let (lo, hi) = bounding_box(points, idx);
         let me = self.nodes.len() as u32;
-        if idx.len() <= LEAF {
+        if idx.len() <= self.leaf {
             let start = self.index.len() as u32;
             let len = idx.len().div_ceil(4) * 4;
             for slot in 0..len {
@@ -290,7 +296,7 @@ pub fn nearest_sq_distances_with<const D: usize>(
 ) -> Vec<[f64; MAX_K]> {
     let k = k.clamp(1, MAX_K);
     let avx2 = avx2 && avx2_available();
-    let tree = Tree::new(points);
+    let tree = Tree::new(points, LEAF);
     // Queries in leaf order (neighbouring queries share their tree paths in cache);
     // results scattered back to cloud order.
     let order: Vec<u32> = tree
