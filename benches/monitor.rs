@@ -2,7 +2,8 @@
 //! the per-plan precomputation (bounds by both integrations, keep-out geometry,
 //! nominal and robust risks) for the paper's 150 nodes, and the k-NN estimate of the
 //! non-Gaussian part of one node's cloud (4000 and 16384 particles, calibrated by
-//! the table or by a Gaussian twin; the run's cost is 150 times one node's).
+//! the table or by a Gaussian twin; the run's cost is 150 times one node's) and its
+//! k-NN search alone (the whole cloud, one of its 8 blocks).
 //!
 //! The plan is synthetic (node means from RK4 of the CR3BP drift over one period,
 //! constant P0, zero gains), which exercises exactly the same code as a solved plan.
@@ -10,7 +11,8 @@
 use criterion::{criterion_group, criterion_main, Criterion};
 use klguard::dynamics::Cr3bp;
 use klguard::entropy::bound::rk4_drift;
-use klguard::entropy::knn::{non_gaussian, Calibration};
+use klguard::entropy::knn::{non_gaussian, whiten, Calibration};
+use klguard::entropy::neighbours::nearest_sq_distances;
 use klguard::linalg::{Mat36, Mat6, Vec3, Vec6};
 use klguard::montecarlo::NodeStats;
 use klguard::scenario::Scenario;
@@ -141,6 +143,16 @@ fn benches(c: &mut Criterion) {
                 w
             })
             .collect();
+        // The exact k-NN search alone (6 nearest, the point itself excluded), on the
+        // whitened cloud, and on one of the 8 blocks.
+        let white = whiten("c", &cloud).unwrap();
+        g.bench_function(format!("neighbours_{m}"), |b| {
+            b.iter(|| nearest_sq_distances(black_box(&white), 5))
+        });
+        let block = whiten("c", &cloud[..m / 8]).unwrap();
+        g.bench_function(format!("neighbours_block_of_{m}"), |b| {
+            b.iter(|| nearest_sq_distances(black_box(&block), 5))
+        });
         g.bench_function(format!("non_gaussian_table_{m}"), |b| {
             b.iter(|| non_gaussian("c", black_box(&cloud), 5, Calibration::Table).unwrap())
         });

@@ -106,8 +106,8 @@ impl<const D: usize> Tree<D> {
             for slot in 0..len {
                 let i = idx.get(slot).copied();
                 self.index.push(i.unwrap_or(u32::MAX));
-                for d in 0..D {
-                    self.coords[d].push(i.map_or(FAR, |i| points[i as usize][d]));
+                for (d, col) in self.coords.iter_mut().enumerate() {
+                    col.push(i.map_or(FAR, |i| points[i as usize][d]));
                 }
             }
             self.nodes.push(Node::Leaf {
@@ -194,8 +194,8 @@ impl<const D: usize> Tree<D> {
     fn scan(&self, q: &[f64; D], me: u32, k: usize, s: usize, l: usize, best: &mut [f64; MAX_K]) {
         for slot in s..s + l {
             let mut dist = 0.0;
-            for d in 0..D {
-                let e = self.coords[d][slot] - q[d];
+            for (d, (col, &qd)) in self.coords.iter().zip(q).enumerate() {
+                let e = col[slot] - qd;
                 dist = if d == 0 { e * e } else { dist + e * e };
             }
             if dist < best[k - 1] && self.index[slot] != me {
@@ -222,11 +222,11 @@ impl<const D: usize> Tree<D> {
         let mut slot = s;
         while slot < s + l {
             let mut acc = _mm256_setzero_pd();
-            for d in 0..D {
-                // SAFETY: slot + 4 <= s + l <= the length of coords[d] (leaves are
+            for (d, (col, &qd)) in self.coords.iter().zip(&qv).enumerate() {
+                // SAFETY: slot + 4 <= s + l <= the length of the column (leaves are
                 // padded to multiples of 4).
-                let p = unsafe { _mm256_loadu_pd(self.coords[d].as_ptr().add(slot)) };
-                let e = _mm256_sub_pd(p, qv[d]);
+                let p = unsafe { _mm256_loadu_pd(col.as_ptr().add(slot)) };
+                let e = _mm256_sub_pd(p, qd);
                 let sq = _mm256_mul_pd(e, e);
                 acc = if d == 0 { sq } else { _mm256_add_pd(acc, sq) };
             }
