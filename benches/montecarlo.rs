@@ -22,12 +22,13 @@
 //! - the paper run, 4000 particles x 149 x 4: criterion median 113 ms at load 14
 //!   (its 2.4e6 particle-substeps are about 62 ms of CPU at 26 ns each).
 //!
-//! Arithmetic floor: a particle-substep costs 4 drift evaluations (8 sqrt, 8 div,
-//! about 120 fma/mul, 30 adds) and the RK4 combinations (about 40 fma, 20 adds).
-//! Measured here, `sqrtpd` and `divpd` take about 2 ns per 2-lane instruction, so
-//! the 16 of them alone cost about 16 ns per particle-substep per core; with the
-//! fma work overlapping, the floor is about 20 to 25 ns, against 26 ns for our step
-//! with its three deviates and the node tally.
+//! Where the time goes, measured by taking parts out of the step (one-shot mode,
+//! 1e5 particles, CPU time at load 9 to 15, so to about 10 %): the RK4 arithmetic
+//! about 45 %, the three normal deviates about 30 %, the node tally 12 %, the
+//! gravity's 8 square roots and 8 divisions about 15 % (29.5 ns with them, 25 ns
+//! without): the step is bound by its multiply-adds, not by the divider, so a
+//! common denominator for the two bodies' divisions buys little. Blocks of 16 or 4
+//! lanes are slower than 8 (1.88 s and 2.33 s of CPU against 1.76 s).
 //!
 //! One-shot mode for wall time and peak memory of a full run:
 //! `KLGUARD_MC_ONESHOT=1000000 /usr/bin/time -v target/release/deps/montecarlo-*`

@@ -8,7 +8,11 @@
 //!    same Brownian paths (s substeps whose increments sum two draws against 2s
 //!    substeps of one draw), nonlinear dynamics, in standard errors of the finer run,
 //!    at N = 4000 and at a larger N (default 64000, first argument), for the
-//!    coarse substep counts s given as the second argument (default 1,2,4,8).
+//!    coarse substep counts s given as the second argument (default 1,2,4,8);
+//! 3. the drift's own truncation error without the noise: the means of noise-free
+//!    particles at s substeps against 8 s, in standard errors of a million-particle
+//!    run (a bias, so it grows as sqrt(N) in standard errors; RK4 at 4 substeps:
+//!    0.01 % and 0.03 % for the two scenarios).
 //!
 //! `cargo run --release --example mc_step_check [-- N_LARGE [S,S,...]]`
 
@@ -117,6 +121,32 @@ fn main() {
              {kl:.2e}; RK4 32 vs 64 steps {conv:.1e}",
             at.0, at.1, at.2
         );
+
+        // The drift's own truncation error, without the noise (whose pathwise
+        // error dominates the halving above): noise-free particles from the same
+        // initial draws, s substeps against 8 s, the means' difference in standard
+        // errors of a million-particle run (the difference is deterministic, so
+        // 4000 particles measure it).
+        let mut quiet = plan.clone();
+        quiet.sigma_n = 0.0;
+        let se_1e6 = |k: usize, i: usize| (plan.nodes[k].cov[(i, i)] / 1e6).sqrt();
+        let mut line = String::from("drift bias of the means without noise, in SE at N = 1e6:");
+        for &s in &s_list {
+            let mut coarse = McConfig::new(4000, 9);
+            coarse.substeps = s;
+            let mut fine = coarse.clone();
+            fine.substeps = 8 * s;
+            let a = stats(&quiet, &chaser, r_min, &coarse);
+            let b = stats(&quiet, &chaser, r_min, &fine);
+            let mut z = 0.0f64;
+            for (k, (x, y)) in a.iter().zip(&b).enumerate() {
+                for i in 0..6 {
+                    z = z.max((x.mean[i] - y.mean[i]).abs() / se_1e6(k, i));
+                }
+            }
+            line += &format!(" s = {s}: {z:.4};");
+        }
+        println!("{line}");
 
         println!(
             "step halving, nonlinear, same Brownian paths (max over nodes, SE of the finer run):"
