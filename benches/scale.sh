@@ -8,7 +8,7 @@
 #   cargo build --release --workspace && benches/scale.sh OUTDIR N...
 #
 # Prints one line per run: particles, mode, wall seconds, peak total RSS (MB), and
-# keeps each run's report under OUTDIR/<mode>-<N>/ (the input of examples/scale_plot).
+# keeps each run's report under OUTDIR/<mode>-<N>/.
 set -euo pipefail
 out=${1:?usage: benches/scale.sh OUTDIR N...}
 shift
