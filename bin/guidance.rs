@@ -45,7 +45,7 @@ struct Args {
 }
 
 fn main() {
-    klguard_cli::init("klguard-guidance");
+    klguard_cli::init_run_process("klguard-guidance");
     let args = Args::parse();
     klguard_cli::main_with(|| run(args))
 }
@@ -86,7 +86,9 @@ fn publish_and_serve(
 
     let t0 = Instant::now();
     progress("solve", format_args!("start"));
-    let planned = klguard_cli::plan(scenario);
+    let to_plan = scenario.clone();
+    let planned =
+        klguard_ipc::stop::unless_stopped("planning", move || klguard_cli::plan(&to_plan))?;
     progress("solve", format_args!("end"));
     let planned = planned?;
     let plan_seconds = t0.elapsed().as_secs_f64();

@@ -154,13 +154,16 @@ fn run(args: &RunArgs) -> Result<()> {
         .run_id
         .clone()
         .unwrap_or_else(|| RunId::generate(&scenario.name));
-    let token = RunToken::generate().to_string();
+    let token_value = RunToken::generate();
+    let token = token_value.to_string();
     // A simulator of the user's is found before anything is claimed or started.
     let foreign_truth = match &args.truth_cmd {
         Some(cmd) => Some(foreign_truth(cmd, &run, &token, scenario_path, out)?),
         None => None,
     };
-    // The run id is ours for the run's life, or the run does not start.
+    // The run id is ours for the run's life, or the run does not start. Ctrl-C and
+    // SIGTERM from now on are forwarded to the children (`klguard_ipc::launch`).
+    klguard_ipc::stop::install(None)?;
     let ep = Endpoint::new(&run, Role::Launcher)?;
     let _claim = ep.claim().map_err(Failure::from)?;
     std::fs::create_dir_all(out).with_context(|| format!("create {}", out.display()))?;
@@ -226,9 +229,39 @@ fn run(args: &RunArgs) -> Result<()> {
     specs.extend(foreign_truth);
 
     let view = live::View::detect();
-    let done = launch::supervise(specs, timeout, |spec| Box::new(view.relay(spec.name)))?;
+    let mut messages = launch::RunMessages::open(&ep, token_value)?;
+    let watch = launch::Watch {
+        facts: || messages.poll(),
+        stop: klguard_ipc::stop::requested,
+    };
+    let done = launch::supervise(
+        specs,
+        timeout,
+        |spec| Box::new(view.relay(spec.name)),
+        watch,
+    )?;
+    // What a child killed before it could drop its ports left of the run.
+    if let Ok(n @ 1..) = ep.clean_dead_nodes() {
+        log!("removed the stale iceoryx2 resources of {n} killed process(es) of run {run}");
+    }
     let wall = started.elapsed().as_secs_f64();
-    if done.timed_out {
+    let result = exit::run_result(&done.ends, &done.facts, done.stopped_by);
+    if let Some(sig) = done.stopped_by.filter(|_| result.code != 0) {
+        let what = format!(
+            "run {run} stopped by {}{}",
+            klguard_ipc::stop::name(sig),
+            match done.facts.run_over {
+                Some(_) => format!(
+                    "; the monitor's partial report is in {}",
+                    out.join("report.json").display()
+                ),
+                None => String::new(),
+            }
+        );
+        let status = klguard_ipc::stop::status_of(sig);
+        return Err(Failure::new(status, what).into());
+    }
+    if done.timed_out && result.code != 0 {
         let waiting: Vec<&str> = done
             .ends
             .iter()
@@ -242,17 +275,23 @@ fn run(args: &RunArgs) -> Result<()> {
         );
         return Err(Failure::new(ExitStatus::Timeout, what).into());
     }
-    match exit::root_cause(&done.ends) {
-        None => {
+    match result.code {
+        0 => {
+            if !result.named.is_empty() {
+                log!(
+                    "after the complete report: {} (the run's result stands)",
+                    result.named.join("; ")
+                );
+            }
             log!(
                 "run {run} complete in {wall:.2} s: {}",
                 out.join("report.json").display()
             );
             Ok(())
         }
-        Some((code, named)) => {
+        code => {
             let status = ExitStatus::from_code(code).unwrap_or(ExitStatus::Failure);
-            let message = format!("run {run} failed: {}", named.join("; "));
+            let message = format!("run {run} failed: {}", result.named.join("; "));
             Err(Failure::new(status, message).into())
         }
     }

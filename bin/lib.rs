@@ -22,6 +22,22 @@ pub fn init(name: &'static str) {
     klguard_ipc::init_iceoryx_logging();
 }
 
+/// [`init`] for a process of a run (guidance, truth, monitor): a stop signal ends its
+/// waits with the signal's status, and ends it by force if it has not ended
+/// [`klguard_ipc::launch::CHILD_BACKSTOP`] later (`klguard_ipc::stop`).
+pub fn init_run_process(name: &'static str) {
+    init(name);
+    if let Err(e) = klguard_ipc::stop::install(Some(klguard_ipc::launch::CHILD_BACKSTOP)) {
+        log!("stop signals not caught: {e}");
+    }
+}
+
+/// Write one line to stderr; a closed stderr (a reader that went away, EPIPE) loses
+/// the line, never the process.
+pub fn err_line(line: std::fmt::Arguments<'_>) {
+    let _ = writeln!(std::io::stderr().lock(), "{line}");
+}
+
 pub fn process_name() -> &'static str {
     PROCESS.get().copied().unwrap_or("klguard")
 }
@@ -30,7 +46,7 @@ pub fn process_name() -> &'static str {
 #[macro_export]
 macro_rules! log {
     ($($arg:tt)*) => {
-        eprintln!("{}: {}", $crate::process_name(), format_args!($($arg)*))
+        $crate::err_line(format_args!("{}: {}", $crate::process_name(), format_args!($($arg)*)))
     };
 }
 
@@ -47,7 +63,7 @@ pub fn progress_wanted() -> bool {
 /// `what` is `start`, `end` or `<done>/<total>`. Nothing unless the launcher asked.
 pub fn progress(task: &str, what: std::fmt::Arguments<'_>) {
     if progress_wanted() {
-        eprintln!("{}: progress {task} {what}", process_name());
+        err_line(format_args!("{}: progress {task} {what}", process_name()));
     }
 }
 

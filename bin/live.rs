@@ -61,8 +61,8 @@ impl View {
             return;
         }
         match &self.multi {
-            Some(m) => m.suspend(|| eprintln!("{s}")),
-            None => eprintln!("{s}"),
+            Some(m) => m.suspend(|| crate::err_line(format_args!("{s}"))),
+            None => crate::err_line(format_args!("{s}")),
         }
     }
 

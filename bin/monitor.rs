@@ -77,7 +77,7 @@ struct Args {
 const MAX_QUEUED_POINTS: usize = 8 << 20;
 
 fn main() {
-    klguard_cli::init("klguard-monitor");
+    klguard_cli::init_run_process("klguard-monitor");
     let args = Args::parse();
     klguard_cli::main_with(|| run(args))
 }
@@ -174,10 +174,13 @@ fn monitor(
         restart_grace: args.restart_grace,
     };
     let ending = collect::collect(ep, events, &ports, &mut asm, limits, &mut sink);
-    // The estimates still running: the report waits for them.
+    // The estimates still running: the report waits for them, unless a stop signal
+    // ended the run (then it takes those that are done, and no figures: `klguard
+    // report DIR` draws them from the files).
+    let stopped = klguard_ipc::stop::requested().is_some();
     let t = Instant::now();
     sink.drain_clouds(&run, asm.node_count() as u64);
-    sink.finish_estimates();
+    sink.poll_estimates(!stopped);
     sink.knn.wait_seconds = t.elapsed().as_secs_f64();
     if asm.superseded() > 0 {
         log!(
@@ -185,13 +188,17 @@ fn monitor(
             asm.superseded()
         );
     }
-    let report = sink.write(&asm, ending.is_ok())?;
+    let report = sink.write(&asm, ending.is_ok(), !stopped)?;
     klguard_cli::table(&table::summary_lines(&report));
     let status = ending
         .as_ref()
         .map_or_else(|f| f.status, |()| ExitStatus::Ok);
     let n = asm.node_count();
-    session::announce_run_over(&control, events, &run, status, n, asm.accepted())?;
+    // The report is written: its `complete` is this process's status, whatever the
+    // announcement's fate (guidance and truth then find the monitor gone).
+    if let Err(e) = session::announce_run_over(&control, events, &run, status, n, asm.accepted()) {
+        log!("the end of the run could not be announced: {e}");
+    }
     log!(
         "report written to {}: {}/{n} nodes, {} rejected{}",
         args.out.join("report.json").display(),
@@ -259,7 +266,7 @@ struct Evaluator<'a> {
 }
 
 impl Evaluator<'_> {
-    fn write(&self, asm: &Assembler<Verdict>, complete: bool) -> Result<Report> {
+    fn write(&self, asm: &Assembler<Verdict>, complete: bool, figures: bool) -> Result<Report> {
         let wall = self.started.elapsed().as_secs_f64();
         let mut stage_seconds = BTreeMap::from([
             ("plan".to_string(), self.plan_seconds),
@@ -302,7 +309,11 @@ impl Evaluator<'_> {
             .iter()
             .map(|(k, p)| (*k as usize, p.clone()));
         let data = assemble::figure_data(self.plan, &self.chaser, snaps);
-        klguard::report::write_all(&self.args.out, &report, Some(&data))?;
+        if figures {
+            klguard::report::write_all(&self.args.out, &report, Some(&data))?;
+        } else {
+            klguard::report::write_files(&self.args.out, &report, Some(&data))?;
+        }
         Ok(report)
     }
 }
@@ -395,10 +406,6 @@ impl Evaluator<'_> {
         }
     }
 
-    fn finish_estimates(&mut self) {
-        self.poll_estimates(true);
-    }
-
     fn publish(&mut self, v: &Verdict) {
         if !self.table_started {
             self.table_started = true;
@@ -481,7 +488,7 @@ impl Sink<Verdict> for Evaluator<'_> {
     }
 
     fn partial(&mut self, asm: &Assembler<Verdict>) {
-        if let Err(e) = self.write(asm, false) {
+        if let Err(e) = self.write(asm, false, true) {
             log!("partial report not written: {e:#}");
         }
     }

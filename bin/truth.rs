@@ -21,8 +21,8 @@ use klguard::linalg::Vec3;
 use klguard::montecarlo::{McConfig, McSummary};
 use klguard_cli::{log, progress};
 use klguard_ipc::produce::Producer;
-use klguard_ipc::session::{self, Linger, RunEnd};
-use klguard_ipc::{convert, Endpoint, Events, ExitStatus, Failure, Role, RunId, RunToken};
+use klguard_ipc::session::{self, Linger, Next, RunEnd};
+use klguard_ipc::{convert, Endpoint, Events, Failure, Role, RunId, RunToken};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -65,7 +65,7 @@ struct Args {
 }
 
 fn main() {
-    klguard_cli::init("klguard-truth");
+    klguard_cli::init_run_process("klguard-truth");
     let args = Args::parse();
     klguard_cli::main_with(|| run(args))
 }
@@ -151,9 +151,13 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
 
     let t0 = Instant::now();
     let (tx, rx) = mpsc::channel();
-    let outcome = std::thread::scope(|s| -> Result<McSummary> {
-        let (plan, positions, mc) = (&plan, &positions, &mc);
-        let worker = s.spawn(move || {
+    // The Monte Carlo runs on a thread of its own that is not joined when the run ends
+    // early (a stop signal, a lost monitor): this thread then drops the run's ports
+    // and the process exits without waiting for it.
+    let outcome = (|| -> Result<Option<McSummary>> {
+        let (plan, positions, keep_out) = (plan.clone(), positions.clone(), h.keep_out_lu);
+        let mc_run = mc.clone();
+        let worker = std::thread::spawn(move || {
             // Progress for the launcher's bar: at every 5 % of the nodes, or after
             // 250 ms without a line, and always the last node.
             let mut last = (Instant::now(), 0usize);
@@ -169,23 +173,17 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
                 let on_node = |rep| {
                     let _ = tx.send(rep);
                 };
-                klguard::montecarlo::run(plan, positions, h.keep_out_lu, mc, on_node, on_progress)
+                klguard::montecarlo::run(&plan, &positions, keep_out, &mc_run, on_node, on_progress)
             })
         });
         // Publish from this thread (iceoryx2 ports stay on the thread that made them);
         // the channel closes when the worker returns.
+        let mut wait = session::WorkerWait::new(monitor_seen, args.timeout);
         loop {
-            let rep = match rx.recv_timeout(args.timeout) {
-                Ok(rep) => rep,
-                Err(mpsc::RecvTimeoutError::Disconnected) => break,
-                Err(mpsc::RecvTimeoutError::Timeout) => {
-                    let what = format!(
-                        "no node finished by the Monte Carlo within {:.0} s (after {} nodes)",
-                        args.timeout.as_secs_f64(),
-                        producer.sent()
-                    );
-                    return Err(Failure::new(ExitStatus::Timeout, what).into());
-                }
+            let rep = match wait.next(ep, &control, &received.identity, &rx, producer.sent())? {
+                Next::Item(rep) => rep,
+                Next::Done => break,
+                Next::RunOver => return Ok(None),
             };
             let k = rep.stats.k;
             if let Some(points) = &rep.snapshot {
@@ -214,11 +212,17 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
         let summary = worker
             .join()
             .map_err(|_| anyhow!("the Monte Carlo thread panicked"))?;
-        Ok(summary?)
-    });
+        Ok(Some(summary?))
+    })();
     let elapsed = t0.elapsed().as_secs_f64();
-    producer.end(outcome.is_ok(), elapsed)?;
-    let summary = outcome?;
+    producer.end(outcome.as_ref().is_ok_and(Option::is_some), elapsed)?;
+    let Some(summary) = outcome? else {
+        log!(
+            "the monitor ended the run after {} nodes; the Monte Carlo stopped",
+            producer.sent()
+        );
+        return Ok(());
+    };
     if summary.diverged > 0 {
         log!(
             "{} of {} particles diverged (left the statistics from their first bad node on)",

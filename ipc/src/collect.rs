@@ -10,7 +10,9 @@
 //! - a lost producer ([`ExitStatus::PeerDied`]): the truth simulator is gone without
 //!   ending its stream (see [`crate::peer`]); with a restart grace the partial result
 //!   is handed out first and a new producer may complete the run within the grace;
-//! - a timeout ([`ExitStatus::Timeout`]): the overall limit, or no data for `stall`.
+//! - a timeout ([`ExitStatus::Timeout`]): the overall limit, or no data for `stall`;
+//! - a stop signal ([`crate::stop`]; 130, 143 or 129): the nodes accepted so far are
+//!   kept for the partial report.
 //!
 //! A TRUTH_FAILED or PEER_DIED event only makes the loop look at the producer now.
 //!
@@ -122,6 +124,10 @@ fn collect_until_end<V>(
     let mut complete_since: Option<Instant> = None;
     let missing = |asm: &Assembler<V>| ranges(&asm.missing());
     loop {
+        if let Some(sig) = crate::stop::requested() {
+            let doing = format!("receiving statistics; missing nodes: {}", missing(asm));
+            return Err(crate::stop::failure(sig, &doing));
+        }
         while let Some(s) = ports
             .snapshot
             .receive()

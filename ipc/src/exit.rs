@@ -1,6 +1,7 @@
 //! Exit statuses of every klguard process, and the launcher's rules for a run whose
-//! children failed: when to stop the others, which failure is the likely cause, and
-//! the status the launcher exits with.
+//! children failed: when to stop the others ([`stop_others`]), which failure is the
+//! likely cause ([`root_cause`]), and the status the launcher exits with
+//! ([`run_result`]: it agrees with the monitor's report).
 
 use core::fmt;
 use core::time::Duration;
@@ -25,6 +26,12 @@ pub enum ExitStatus {
     Incomplete = 5,
     /// The run id is in use by another run (nothing was started or opened).
     InUse = 6,
+    /// Stopped by SIGHUP (128 + 1); partial output was written where possible.
+    HungUp = 129,
+    /// Stopped by SIGINT, Ctrl-C (128 + 2); partial output was written where possible.
+    Interrupted = 130,
+    /// Stopped by SIGTERM (128 + 15); partial output was written where possible.
+    Terminated = 143,
 }
 
 impl ExitStatus {
@@ -49,6 +56,9 @@ impl ExitStatus {
             ExitStatus::Timeout,
             ExitStatus::Incomplete,
             ExitStatus::InUse,
+            ExitStatus::HungUp,
+            ExitStatus::Interrupted,
+            ExitStatus::Terminated,
         ]
         .into_iter()
         .find(|s| s.code() == code)
@@ -129,19 +139,68 @@ impl fmt::Display for Outcome {
     }
 }
 
-/// How long the launcher leaves the other children after one failed before it stops
-/// them. Without guidance (no plan) or the monitor (no report) the others have
-/// nothing left to do when that one failed by itself, and a run whose id is in use
-/// (status 6, any role) must not go on; after a failed truth simulator or a
-/// consequence (3 to 5) the monitor may still be writing its partial report, and the
-/// process that caused it must have the time to exit and be named.
-pub fn grace_after_failure(role: Role, outcome: Outcome) -> Duration {
-    const GRACE: Duration = Duration::from_secs(5);
-    let in_use = outcome == Outcome::Code(ExitStatus::InUse.code());
-    if in_use || (role != Role::Truth && outcome.is_cause(false)) {
-        Duration::ZERO
+/// What the launcher knows of its run besides how its children ended: from the run's
+/// own token-bearing messages, which it subscribes to before it starts anybody.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct RunFacts {
+    /// A plan of this launch was published (truth and monitor can do without guidance).
+    pub plan_published: bool,
+    /// The monitor's RUN_OVER message: its report is written.
+    pub run_over: Option<RunOver>,
+}
+
+/// What the monitor's RUN_OVER message said.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RunOver {
+    /// Every node evaluated and the monitor about to exit 0: report.json says
+    /// `complete: true`.
+    pub complete: bool,
+    /// The status the monitor is about to exit with.
+    pub status: i32,
+}
+
+impl RunFacts {
+    /// The monitor announced a complete report.
+    pub fn report_complete(&self) -> bool {
+        self.run_over.is_some_and(|o| o.complete && o.status == 0)
+    }
+}
+
+/// When the launcher stops the other children after one failed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StopOthers {
+    /// At once: there is nothing left for them to do.
+    Now,
+    /// After this grace: they decide by themselves (their peer watches) within it.
+    After(Duration),
+    /// Not at all: the run goes on without the one that failed (its timeout stays).
+    Never,
+}
+
+/// How long the others may take to end by themselves after a failure
+/// ([`StopOthers::After`]).
+pub const GRACE: Duration = Duration::from_secs(5);
+
+/// The launcher's rule after a child of `role` ended with `outcome`:
+///
+/// - the run id in use (status 6, any role): at once, the run must not go on;
+/// - guidance, once its plan is published: never (truth and monitor hold the plan and
+///   complete the run without it);
+/// - guidance failed by itself before publishing: at once (no plan, nothing to do);
+/// - otherwise (the truth simulator, the monitor, a consequence 3 to 5, a report
+///   already announced): after [`GRACE`]. The monitor writes its partial report when
+///   a producer is lost; guidance and truth notice a lost monitor within a liveness
+///   period and exit with a message of their own, and the process that caused it has
+///   the time to exit and be named.
+pub fn stop_others(role: Role, outcome: Outcome, facts: &RunFacts) -> StopOthers {
+    if outcome == Outcome::Code(ExitStatus::InUse.code()) {
+        StopOthers::Now
+    } else if role == Role::Guidance && facts.plan_published && facts.run_over.is_none() {
+        StopOthers::Never
+    } else if role == Role::Guidance && outcome.is_cause(false) && facts.run_over.is_none() {
+        StopOthers::Now
     } else {
-        GRACE
+        StopOthers::After(GRACE)
     }
 }
 
@@ -199,6 +258,32 @@ pub fn root_cause(children: &[ChildEnd]) -> Option<(i32, Vec<String>)> {
     Some((code, failed.iter().map(|c| c.describe()).collect()))
 }
 
+/// The launcher's verdict on a whole run.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RunResult {
+    /// The status to exit with.
+    pub code: i32,
+    /// The failed children, likely causes first (see [`root_cause`]): why the run
+    /// failed, or, when `code` is 0, what failed after the report was complete.
+    pub named: Vec<String>,
+}
+
+/// The run's result: the monitor's complete report is the run's success whatever
+/// ended afterwards (a truth simulator killed while it lingered, guidance killed after
+/// its plan went out), so the status agrees with report.json; a stop signal gives its
+/// status (130, 143, 129); otherwise [`root_cause`] decides.
+pub fn run_result(children: &[ChildEnd], facts: &RunFacts, stopped_by: Option<i32>) -> RunResult {
+    let named = root_cause(children).map(|(_, n)| n).unwrap_or_default();
+    let code = if facts.report_complete() {
+        0
+    } else if let Some(sig) = stopped_by {
+        crate::stop::status_of(sig).code()
+    } else {
+        root_cause(children).map_or(0, |(c, _)| c)
+    };
+    RunResult { code, named }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -213,11 +298,13 @@ mod tests {
 
     #[test]
     fn codes_round_trip_and_causes_are_1_2_6() {
-        for c in 0..=6 {
+        for c in (0..=6).chain([129, 130, 143]) {
             assert_eq!(ExitStatus::from_code(c).unwrap().code(), c);
         }
         assert_eq!(ExitStatus::from_code(7), None);
+        assert_eq!(ExitStatus::from_code(131), None);
         let causes: Vec<i32> = (0..=6)
+            .chain([129, 130, 143])
             .filter(|&c| ExitStatus::from_code(c).unwrap().is_cause())
             .collect();
         assert_eq!(causes, [1, 2, 6]);
@@ -231,16 +318,95 @@ mod tests {
     }
 
     #[test]
-    fn the_others_are_stopped_at_once_only_after_guidance_or_monitor_failed_by_itself() {
-        let zero = Duration::ZERO;
-        assert_eq!(grace_after_failure(Role::Guidance, Outcome::Code(1)), zero);
-        assert_eq!(grace_after_failure(Role::Monitor, Outcome::Signal(9)), zero);
-        assert_eq!(grace_after_failure(Role::Monitor, Outcome::Code(6)), zero);
-        assert_eq!(grace_after_failure(Role::Truth, Outcome::Code(6)), zero);
-        assert!(grace_after_failure(Role::Truth, Outcome::Signal(9)) > zero);
-        assert!(grace_after_failure(Role::Truth, Outcome::Code(1)) > zero);
-        assert!(grace_after_failure(Role::Monitor, Outcome::Code(3)) > zero);
-        assert!(grace_after_failure(Role::Guidance, Outcome::Code(4)) > zero);
+    fn the_others_are_stopped_at_once_only_when_there_is_nothing_left_for_them() {
+        let none = RunFacts::default();
+        let planned = RunFacts {
+            plan_published: true,
+            run_over: None,
+        };
+        let over = RunFacts {
+            plan_published: true,
+            run_over: Some(RunOver {
+                complete: true,
+                status: 0,
+            }),
+        };
+        let g = |o, f: &RunFacts| stop_others(Role::Guidance, o, f);
+        // Guidance before its plan: at once; after it: the run goes on.
+        assert_eq!(g(Outcome::Code(1), &none), StopOthers::Now);
+        assert_eq!(g(Outcome::Signal(9), &none), StopOthers::Now);
+        assert_eq!(g(Outcome::Signal(9), &planned), StopOthers::Never);
+        assert_eq!(g(Outcome::Code(1), &planned), StopOthers::Never);
+        assert_eq!(g(Outcome::Code(4), &none), StopOthers::After(GRACE));
+        assert_eq!(g(Outcome::Signal(9), &over), StopOthers::After(GRACE));
+        // The run id in use: at once, whoever and whenever.
+        for role in [Role::Guidance, Role::Truth, Role::Monitor] {
+            assert_eq!(
+                stop_others(role, Outcome::Code(6), &planned),
+                StopOthers::Now
+            );
+        }
+        // A killed monitor: guidance and truth end by themselves, with a message.
+        let m = |o| stop_others(Role::Monitor, o, &planned);
+        assert_eq!(m(Outcome::Signal(9)), StopOthers::After(GRACE));
+        assert_eq!(m(Outcome::Code(1)), StopOthers::After(GRACE));
+        // A failed truth: the monitor writes its partial report first.
+        let t = |o| stop_others(Role::Truth, o, &planned);
+        assert_eq!(t(Outcome::Signal(9)), StopOthers::After(GRACE));
+        assert_eq!(t(Outcome::Code(1)), StopOthers::After(GRACE));
+    }
+
+    /// The status agrees with the report: a complete report is a success whatever
+    /// failed after it; a stop gives the signal's status; else the root cause's.
+    #[test]
+    fn the_runs_status_agrees_with_the_report() {
+        let killed_truth = [
+            child("klguard-monitor", Some(Outcome::Code(0)), false),
+            child("klguard-guidance", Some(Outcome::Code(0)), false),
+            child("klguard-truth", Some(Outcome::Signal(9)), false),
+        ];
+        let complete = RunFacts {
+            plan_published: true,
+            run_over: Some(RunOver {
+                complete: true,
+                status: 0,
+            }),
+        };
+        let r = run_result(&killed_truth, &complete, None);
+        assert_eq!(r.code, 0);
+        assert_eq!(r.named, ["klguard-truth (killed by signal 9)"]);
+        // Without the monitor's word the same ends are a failure.
+        assert_eq!(
+            run_result(&killed_truth, &RunFacts::default(), None).code,
+            3
+        );
+        let partial = RunFacts {
+            plan_published: true,
+            run_over: Some(RunOver {
+                complete: false,
+                status: 3,
+            }),
+        };
+        assert_eq!(run_result(&killed_truth, &partial, None).code, 3);
+        // Stopped by Ctrl-C: 130, the children's 130s named.
+        let stopped = [
+            child("klguard-monitor", Some(Outcome::Code(130)), false),
+            child("klguard-truth", Some(Outcome::Code(130)), false),
+        ];
+        let r = run_result(&stopped, &partial, Some(2));
+        assert_eq!(r.code, 130);
+        assert_eq!(r.named.len(), 2);
+        assert_eq!(run_result(&stopped, &partial, Some(15)).code, 143);
+        // A stop after the report was complete changes nothing.
+        assert_eq!(run_result(&stopped, &complete, Some(15)).code, 0);
+        let ok = [child("klguard-truth", Some(Outcome::Code(0)), false)];
+        assert_eq!(
+            run_result(&ok, &RunFacts::default(), None),
+            RunResult {
+                code: 0,
+                named: vec![]
+            }
+        );
     }
 
     #[test]

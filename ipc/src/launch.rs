@@ -1,18 +1,37 @@
 //! The launcher's watch over the processes of a run: start them with their stderr
 //! piped (each line handed to a [`LineSink`] as it comes), wait for them, and after
-//! the first failure stop the others after the grace of
-//! [`crate::exit::grace_after_failure`]; at the overall timeout stop everybody.
-//! What the run's outcome is comes from [`crate::exit::root_cause`].
+//! the first failure stop the others as [`crate::exit::stop_others`] says, from what
+//! the run's messages told ([`crate::exit::RunFacts`], polled at least every
+//! [`qos::LIVENESS_PERIOD`]); at the overall timeout stop everybody.
+//!
+//! A stop signal of the launcher's (Ctrl-C, SIGTERM, SIGHUP) is forwarded to every
+//! child still running, which ends by itself (the monitor writes its partial report);
+//! whoever is still there [`STOP_GRACE`] later is killed. Each child asks the kernel
+//! for a SIGTERM when the launcher dies (`PR_SET_PDEATHSIG`): a SIGKILLed launcher
+//! leaves no orphans, they end as if stopped. What the run's outcome is comes from
+//! [`crate::exit::run_result`].
 
 use core::time::Duration;
 use std::io::{BufRead, BufReader};
+use std::os::unix::process::CommandExt;
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
 use std::time::Instant;
 
-use crate::exit::{grace_after_failure, ChildEnd, Outcome};
-use crate::services::Role;
+use crate::error::IpcError;
+use crate::exit::{stop_others, ChildEnd, Outcome, RunFacts, RunOver, StopOthers};
+use crate::runid::{RunIdentity, RunToken};
+use crate::services::{qos, ControlSubscriber, Endpoint, PlanSubscriber, Role};
+use crate::{session, validate};
+
+/// How long the children have, after a forwarded stop, before they are killed (they
+/// end by themselves within [`crate::stop`]'s backstop, which is shorter).
+pub const STOP_GRACE: Duration = Duration::from_millis(1800);
+
+/// How long a child lets itself be after a stop signal before it exits by force
+/// (the backstop of [`crate::stop::install`]): shorter than [`STOP_GRACE`].
+pub const CHILD_BACKSTOP: Duration = Duration::from_millis(1500);
 
 /// Where a child's stderr lines go.
 pub trait LineSink: Send + 'static {
@@ -37,6 +56,18 @@ pub struct Supervised {
     pub ends: Vec<ChildEnd>,
     /// The overall timeout stopped them.
     pub timed_out: bool,
+    /// What the run's messages said, at the end.
+    pub facts: RunFacts,
+    /// The stop signal forwarded to the children, if one came.
+    pub stopped_by: Option<i32>,
+}
+
+/// What the supervisor asks of the run while it waits.
+pub struct Watch<F, S> {
+    /// What the run's messages say now.
+    pub facts: F,
+    /// A stop signal received by the launcher, if any.
+    pub stop: S,
 }
 
 struct Running {
@@ -55,6 +86,39 @@ fn outcome_of(s: &std::process::ExitStatus) -> Option<Outcome> {
     }
 }
 
+/// A child that gets SIGTERM when its parent (this thread's process) dies.
+fn command_dying_with_parent(spec: &ChildSpec) -> Command {
+    let mut cmd = Command::new(&spec.program);
+    cmd.args(&spec.args)
+        .envs(spec.env.iter().map(|(k, v)| (k, v)))
+        .stdin(Stdio::null())
+        .stdout(Stdio::inherit())
+        .stderr(Stdio::piped());
+    let parent = std::process::id() as libc::pid_t;
+    // SAFETY: between fork and exec only async-signal-safe calls: prctl(2) and
+    // getppid(2). If the parent died before the prctl, the child is already an orphan:
+    // the spawn fails instead of running one.
+    unsafe {
+        cmd.pre_exec(move || {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            if libc::getppid() != parent {
+                return Err(std::io::Error::other("the launcher died"));
+            }
+            Ok(())
+        });
+    }
+    cmd
+}
+
+fn signal(child: &Child, sig: i32) {
+    // SAFETY: kill(2) on a child not yet reaped (its pid cannot be reused).
+    unsafe {
+        libc::kill(child.id() as libc::pid_t, sig);
+    }
+}
+
 /// Start every child (if one cannot be started, the ones already running are
 /// killed and the error returned), relay their stderr, and wait as the module docs
 /// say.
@@ -62,19 +126,13 @@ pub fn supervise(
     specs: Vec<ChildSpec>,
     timeout: Duration,
     mut sink: impl FnMut(&ChildSpec) -> Box<dyn LineSink>,
+    mut watch: Watch<impl FnMut() -> RunFacts, impl Fn() -> Option<i32>>,
 ) -> std::io::Result<Supervised> {
     let started = Instant::now();
     let (done_tx, done_rx) = mpsc::channel();
     let mut procs: Vec<Running> = Vec::new();
     for (idx, spec) in specs.into_iter().enumerate() {
-        let spawned = Command::new(&spec.program)
-            .args(&spec.args)
-            .envs(spec.env.iter().map(|(k, v)| (k, v)))
-            .stdin(Stdio::null())
-            .stdout(Stdio::inherit())
-            .stderr(Stdio::piped())
-            .spawn();
-        let mut child = match spawned {
+        let mut child = match command_dying_with_parent(&spec).spawn() {
             Ok(c) => c,
             Err(e) => {
                 for p in &mut procs {
@@ -108,9 +166,19 @@ pub fn supervise(
     let deadline = started + timeout;
     let mut stop_at = deadline;
     let mut timed_out = false;
+    let mut stopped_by = None;
     // Whose stderr has been relayed to the end.
     let mut relayed = vec![false; procs.len()];
     while procs.iter().any(|p| p.outcome.is_none()) {
+        // Read the run's messages as they come (the watch remembers what it saw).
+        (watch.facts)();
+        if let (None, Some(sig)) = (stopped_by, (watch.stop)()) {
+            stopped_by = Some(sig);
+            for p in procs.iter().filter(|p| p.outcome.is_none()) {
+                signal(&p.child, sig);
+            }
+            stop_at = stop_at.min(Instant::now() + STOP_GRACE);
+        }
         let now = Instant::now();
         if now >= stop_at {
             timed_out = stop_at == deadline;
@@ -121,15 +189,19 @@ pub fn supervise(
             }
             break;
         }
-        match done_rx.recv_timeout(stop_at - now) {
+        match done_rx.recv_timeout((stop_at - now).min(qos::LIVENESS_PERIOD)) {
             Ok(idx) => {
                 relayed[idx] = true;
+                let facts = (watch.facts)();
                 let p = &mut procs[idx];
                 let o = p.child.wait()?;
                 let o = outcome_of(&o);
                 if let Some(failed) = o.filter(|o| !o.success()) {
-                    let grace = grace_after_failure(p.spec.role, failed);
-                    stop_at = stop_at.min(Instant::now() + grace);
+                    match stop_others(p.spec.role, failed, &facts) {
+                        StopOthers::Now => stop_at = Instant::now(),
+                        StopOthers::After(grace) => stop_at = stop_at.min(Instant::now() + grace),
+                        StopOthers::Never => {}
+                    }
                 }
                 p.outcome = Some(o);
             }
@@ -142,10 +214,16 @@ pub fn supervise(
             }
         }
     }
+    let facts = (watch.facts)();
     // Let the relays of the children stopped above reach the end of their streams (a
     // killed child's stderr closes with it), so that their last lines come before the
-    // launcher's verdict; bounded, in case a grandchild holds a stream open.
-    let drain_until = Instant::now() + Duration::from_secs(2);
+    // launcher's verdict; bounded, in case a grandchild holds a stream open (shortly
+    // after a stop: the launcher itself must be gone within 2 s of it).
+    let drain = match stopped_by {
+        Some(_) => Duration::from_millis(150),
+        None => Duration::from_secs(2),
+    };
+    let drain_until = Instant::now() + drain;
     while relayed.iter().any(|r| !r) {
         let now = Instant::now();
         match done_rx.recv_timeout(drain_until.saturating_duration_since(now)) {
@@ -161,7 +239,63 @@ pub fn supervise(
             killed_by_launcher: p.killed,
         })
         .collect();
-    Ok(Supervised { ends, timed_out })
+    Ok(Supervised {
+        ends,
+        timed_out,
+        facts,
+        stopped_by,
+    })
+}
+
+/// The launcher's view of its run's messages ([`RunFacts`]): a plan with this
+/// launch's token, and the monitor's RUN_OVER message. Open it before the children
+/// start, so that nothing they send is missed.
+pub struct RunMessages<'a> {
+    ep: &'a Endpoint,
+    plan: PlanSubscriber,
+    control: ControlSubscriber,
+    run: RunIdentity,
+    facts: RunFacts,
+}
+
+impl<'a> RunMessages<'a> {
+    pub fn open(ep: &'a Endpoint, token: RunToken) -> Result<Self, IpcError> {
+        Ok(RunMessages {
+            ep,
+            plan: ep.plan_subscriber()?,
+            control: ep.control_subscriber()?,
+            run: RunIdentity {
+                id: ep.run.clone(),
+                token,
+                plan_version: 0,
+            },
+            facts: RunFacts::default(),
+        })
+    }
+
+    /// What the messages said so far (read what arrived since the last call; a
+    /// message of another launch changes nothing).
+    pub fn poll(&mut self) -> RunFacts {
+        if !self.facts.plan_published {
+            while let Ok(Some(s)) = self.plan.receive() {
+                let ok = validate::check_plan(
+                    s.user_header(),
+                    s.payload(),
+                    &self.ep.run,
+                    Some(self.run.token),
+                )
+                .is_ok();
+                self.facts.plan_published |= ok;
+            }
+        }
+        if let Ok(Some(c)) = session::run_over_received(&self.control, &self.run, |_| {}) {
+            self.facts.run_over = Some(RunOver {
+                complete: c.complete == 1,
+                status: i32::try_from(c.status).unwrap_or(i32::MAX),
+            });
+        }
+        self.facts
+    }
 }
 
 #[cfg(test)]
@@ -176,6 +310,13 @@ mod tests {
             self.0.lock().unwrap().push(format!("{}: {line}", self.1));
         }
         fn close(&mut self) {}
+    }
+
+    fn quiet() -> Watch<impl FnMut() -> RunFacts, impl Fn() -> Option<i32>> {
+        Watch {
+            facts: RunFacts::default,
+            stop: || None,
+        }
     }
 
     fn sh(name: &'static str, role: Role, script: &str) -> ChildSpec {
@@ -202,9 +343,12 @@ mod tests {
             ),
         ];
         let t0 = Instant::now();
-        let s = supervise(specs, Duration::from_secs(60), |spec| {
-            Box::new(Collect(lines.clone(), spec.name))
-        })
+        let s = supervise(
+            specs,
+            Duration::from_secs(60),
+            |spec| Box::new(Collect(lines.clone(), spec.name)),
+            quiet(),
+        )
         .unwrap();
         assert!(t0.elapsed() < Duration::from_secs(10), "{:?}", t0.elapsed());
         assert!(!s.timed_out);
@@ -222,9 +366,12 @@ mod tests {
     #[test]
     fn the_overall_timeout_stops_everybody() {
         let specs = vec![sh("truth", Role::Truth, "sleep 30")];
-        let s = supervise(specs, Duration::from_millis(300), |spec| {
-            Box::new(Collect(Arc::default(), spec.name))
-        })
+        let s = supervise(
+            specs,
+            Duration::from_millis(300),
+            |spec| Box::new(Collect(Arc::default(), spec.name)),
+            quiet(),
+        )
         .unwrap();
         assert!(s.timed_out);
         assert!(s.ends[0].killed_by_launcher);
@@ -232,8 +379,76 @@ mod tests {
             vec![sh("t", Role::Truth, "true")],
             Duration::from_secs(5),
             |s| Box::new(Collect(Arc::default(), s.name)),
+            quiet(),
         )
         .unwrap();
         assert_eq!(crate::exit::root_cause(&ok.ends), None);
+    }
+
+    /// Guidance killed once its plan is out: the others are left to finish.
+    #[test]
+    fn guidance_lost_after_its_plan_stops_nobody() {
+        let specs = vec![
+            sh("monitor", Role::Monitor, "sleep 1; exit 0"),
+            sh("guidance", Role::Guidance, "kill -9 $$"),
+        ];
+        let facts = RunFacts {
+            plan_published: true,
+            run_over: None,
+        };
+        let watch = Watch {
+            facts: move || facts,
+            stop: || None,
+        };
+        let s = supervise(
+            specs,
+            Duration::from_secs(30),
+            |spec| Box::new(Collect(Arc::default(), spec.name)),
+            watch,
+        )
+        .unwrap();
+        assert_eq!(s.ends[0].outcome, Some(Outcome::Code(0)), "{:?}", s.ends);
+        assert!(!s.ends[0].killed_by_launcher);
+        assert_eq!(s.ends[1].outcome, Some(Outcome::Signal(9)));
+    }
+
+    /// A stop is forwarded as the same signal; a child that ends by itself gives its
+    /// own status, one that ignores it is killed after the grace.
+    #[test]
+    fn a_stop_is_forwarded_and_the_deaf_are_killed_after_the_grace() {
+        let specs = vec![
+            sh(
+                "monitor",
+                Role::Monitor,
+                "trap 'exit 143' TERM; while :; do sleep 0.05; done",
+            ),
+            sh(
+                "truth",
+                Role::Truth,
+                "trap '' TERM; sleep 30 & wait; sleep 30",
+            ),
+        ];
+        let t0 = Instant::now();
+        let watch = Watch {
+            facts: RunFacts::default,
+            stop: move || (t0.elapsed() > Duration::from_millis(300)).then_some(libc::SIGTERM),
+        };
+        let s = supervise(
+            specs,
+            Duration::from_secs(60),
+            |spec| Box::new(Collect(Arc::default(), spec.name)),
+            watch,
+        )
+        .unwrap();
+        let took = t0.elapsed();
+        assert!(took < Duration::from_secs(10), "{took:?}");
+        assert!(took >= STOP_GRACE, "{took:?}");
+        assert_eq!(s.stopped_by, Some(libc::SIGTERM));
+        assert!(!s.timed_out);
+        assert_eq!(s.ends[0].outcome, Some(Outcome::Code(143)), "{:?}", s.ends);
+        assert!(!s.ends[0].killed_by_launcher);
+        assert!(s.ends[1].killed_by_launcher, "{:?}", s.ends);
+        let r = crate::exit::run_result(&s.ends, &s.facts, s.stopped_by);
+        assert_eq!(r.code, 143);
     }
 }

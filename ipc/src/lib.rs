@@ -17,6 +17,7 @@
 //! - [`collect`]: the consumer's loop over a stream and how a stream ends;
 //! - [`produce`]: the producer's side of a stream (any truth simulator);
 //! - [`session`]: the waits of every process (for the plan, for the end of the run);
+//! - [`stop`]: a stop asked for by a signal (SIGINT, SIGTERM, SIGHUP);
 //! - [`exit`]: exit statuses and the launcher's root-cause rule;
 //! - [`launch`]: the launcher's watch over the processes of a run;
 //! - `convert` (feature `convert`): messages to and from the klguard library's types.
@@ -38,6 +39,7 @@ pub mod runid;
 pub mod services;
 pub mod session;
 pub mod settings;
+pub mod stop;
 pub mod validate;
 
 pub use error::{ContractError, IpcError};

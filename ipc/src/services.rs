@@ -757,6 +757,34 @@ impl Endpoint {
 }
 
 impl Endpoint {
+    /// Remove the stale resources of every dead node of this run, whatever its role
+    /// (a process killed before it could drop them: its services, ports and shared
+    /// memory); how many were found. Called at the start and the end of a run, so
+    /// that a run id is never left unusable by a crash.
+    pub fn clean_dead_nodes(&self) -> Result<usize, IpcError> {
+        let prefix = format!("klguard/{}/", self.run);
+        let mut dead = Vec::new();
+        Node::<Svc>::list(Config::global_config(), |s| {
+            if let NodeState::Dead(v) = s {
+                let ours = v
+                    .details()
+                    .as_ref()
+                    .is_some_and(|d| d.name().as_str().starts_with(&prefix));
+                if ours {
+                    dead.push(v);
+                }
+            }
+            CallbackProgression::Continue
+        })
+        .map_err(|cause| IpcError::NodeList { cause })?;
+        let n = dead.len();
+        for v in dead {
+            // Another process may be cleaning it at the same time; that is fine.
+            let _ = v.try_remove_stale_resources();
+        }
+        Ok(n)
+    }
+
     /// The live nodes of `role` in this run, each as `name (pid N)` (for messages).
     pub fn peer_names(&self, role: Role) -> Result<Vec<String>, IpcError> {
         let name = node_name(&self.run, role);
@@ -796,13 +824,17 @@ impl Events {
 
     /// Block until at least one event arrives or `timeout` passes; return the events
     /// received (empty on timeout; ids the contract does not define are dropped).
-    /// Never spins.
+    /// Never spins. A signal that interrupts the wait ends it early, empty: the caller
+    /// looks at its stop flag ([`crate::stop`]) next.
     pub fn wait(&self, timeout: Duration) -> Result<Vec<Event>, IpcError> {
         let mut ids = Vec::new();
-        self.listener
+        match self
+            .listener
             .timed_wait(|a| ids.extend(Event::try_from(a.id).ok()), timeout)
-            .map_err(|cause| IpcError::Wait { cause })?;
-        Ok(ids)
+        {
+            Ok(_) | Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => Ok(ids),
+            Err(cause) => Err(IpcError::Wait { cause }),
+        }
     }
 
     /// Collect the events already pending, without blocking.

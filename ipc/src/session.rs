@@ -2,7 +2,8 @@
 //! monitor, any simulator), and for the end of the run (guidance serving its plan,
 //! a producer keeping its history for a late monitor). Both block on the run's events
 //! with a period of [`qos::LIVENESS_PERIOD`], watch the named peer (see
-//! [`crate::peer`]) and give up after a timeout saying what was awaited. Events only
+//! [`crate::peer`]), end on a stop signal ([`crate::stop`]) and give up after a
+//! timeout saying what was awaited. Events only
 //! wake them up: the end of the run is the monitor's token-bearing RUN_OVER message,
 //! a failure is the peer's liveness.
 
@@ -45,6 +46,7 @@ pub fn wait_for_plan(
     let mut last_announce: Option<Instant> = None;
     let mut guidance = PeerWatch::new(Role::Guidance);
     loop {
+        crate::stop::check("waiting for the plan")?;
         let received = sub.receive().map_err(|cause| crate::IpcError::Receive {
             service: ep.service(leaf::PLAN),
             cause,
@@ -160,6 +162,7 @@ pub fn wait_for_run_over(
         if run_over_received(control, run, &mut on_refused)?.is_some() {
             return Ok(RunEnd::Over);
         }
+        crate::stop::check("waiting for the end of the run")?;
         if let Some(l) = monitor.poll(ep)?.filter(|l| l.is_lost()) {
             // The announcement precedes the monitor's exit: look once more.
             if run_over_received(control, run, &mut on_refused)?.is_some() {
@@ -181,6 +184,88 @@ pub fn wait_for_run_over(
         let woke = events.wait((timeout - elapsed).min(qos::LIVENESS_PERIOD))?;
         monitor.woke(&woke);
         on_wake(&woke)?;
+    }
+}
+
+/// What a producer's wait for its next node from a worker thread gave.
+#[derive(Debug)]
+pub enum Next<T> {
+    /// The worker's next item.
+    Item(T),
+    /// The worker finished (its channel closed).
+    Done,
+    /// The monitor ended the run (its RUN_OVER message) before the worker finished:
+    /// nobody needs the rest.
+    RunOver,
+}
+
+/// A producer's wait for the items of its computing thread (a Monte Carlo's nodes),
+/// which looks every [`qos::LIVENESS_PERIOD`] at what else may end it: a stop
+/// signal, the monitor's RUN_OVER message or its loss (an error naming what was
+/// published so far), no item for `timeout`.
+pub struct WorkerWait {
+    monitor: PeerWatch,
+    timeout: Duration,
+    last: Instant,
+}
+
+impl WorkerWait {
+    /// `monitor_seen`: the monitor is known to exist already (see [`Linger`]).
+    pub fn new(monitor_seen: bool, timeout: Duration) -> Self {
+        let mut monitor = PeerWatch::new(Role::Monitor);
+        if monitor_seen {
+            monitor.saw();
+        }
+        WorkerWait {
+            monitor,
+            timeout,
+            last: Instant::now(),
+        }
+    }
+
+    /// The next item of `rx`; `sent` (the nodes published so far) is for messages.
+    pub fn next<T>(
+        &mut self,
+        ep: &Endpoint,
+        control: &ControlSubscriber,
+        run: &RunIdentity,
+        rx: &std::sync::mpsc::Receiver<T>,
+        sent: u64,
+    ) -> Result<Next<T>, Failure> {
+        use std::sync::mpsc::RecvTimeoutError;
+        loop {
+            crate::stop::check(&format!("running (after {sent} nodes)"))?;
+            match rx.recv_timeout(qos::LIVENESS_PERIOD) {
+                Ok(item) => {
+                    self.last = Instant::now();
+                    return Ok(Next::Item(item));
+                }
+                Err(RecvTimeoutError::Disconnected) => return Ok(Next::Done),
+                Err(RecvTimeoutError::Timeout) => {}
+            }
+            if let Some(l) = self.monitor.poll(ep)?.filter(|l| l.is_lost()) {
+                if run_over_received(control, run, |_| {})?.is_some() {
+                    return Ok(Next::RunOver);
+                }
+                return Err(Failure::new(
+                    ExitStatus::PeerDied,
+                    format!(
+                        "klguard-monitor {} before announcing the end of the run; stopped \
+                         after {sent} nodes",
+                        self.monitor.gone(l)
+                    ),
+                ));
+            }
+            if self.last.elapsed() >= self.timeout {
+                return Err(Failure::new(
+                    ExitStatus::Timeout,
+                    format!(
+                        "no node finished within {:.0} s (after {sent} nodes)",
+                        self.timeout.as_secs_f64()
+                    ),
+                ));
+            }
+        }
     }
 }
 

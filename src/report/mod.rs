@@ -114,9 +114,9 @@ pub const FIGURES_DIR: &str = "figures";
 pub use figdata::{FigureData, Snapshot};
 pub use figures::FigureOptions;
 
-/// Write report.json, nodes.csv, figdata.json (when given) and the figures into
-/// `dir`; returns every file written.
-pub fn write_all(
+/// Write report.json, nodes.csv and figdata.json (when given) into `dir`, without
+/// the figures (`klguard report DIR` draws them later); returns every file written.
+pub fn write_files(
     dir: &Path,
     report: &Report,
     data: Option<&FigureData>,
@@ -128,6 +128,17 @@ pub fn write_all(
     if let Some(d) = data {
         files.push(json::write_figdata(dir, d)?);
     }
+    Ok(files)
+}
+
+/// Write report.json, nodes.csv, figdata.json (when given) and the figures into
+/// `dir`; returns every file written.
+pub fn write_all(
+    dir: &Path,
+    report: &Report,
+    data: Option<&FigureData>,
+) -> crate::error::Result<Vec<PathBuf>> {
+    let mut files = write_files(dir, report, data)?;
     files.extend(figures::draw_all(
         report,
         data,
