@@ -235,14 +235,7 @@ impl WorkerWait {
         use std::sync::mpsc::RecvTimeoutError;
         loop {
             crate::stop::check(&format!("running (after {sent} nodes)"))?;
-            match rx.recv_timeout(qos::LIVENESS_PERIOD) {
-                Ok(item) => {
-                    self.last = Instant::now();
-                    return Ok(Next::Item(item));
-                }
-                Err(RecvTimeoutError::Disconnected) => return Ok(Next::Done),
-                Err(RecvTimeoutError::Timeout) => {}
-            }
+            // At most every liveness period, however fast the items come.
             if let Some(l) = self.monitor.poll(ep)?.filter(|l| l.is_lost()) {
                 if run_over_received(control, run, |_| {})?.is_some() {
                     return Ok(Next::RunOver);
@@ -264,6 +257,14 @@ impl WorkerWait {
                         self.timeout.as_secs_f64()
                     ),
                 ));
+            }
+            match rx.recv_timeout(qos::LIVENESS_PERIOD) {
+                Ok(item) => {
+                    self.last = Instant::now();
+                    return Ok(Next::Item(item));
+                }
+                Err(RecvTimeoutError::Disconnected) => return Ok(Next::Done),
+                Err(RecvTimeoutError::Timeout) => {}
             }
         }
     }

@@ -24,3 +24,4 @@ mod python_layout;
 mod python_truth;
 mod robust;
 mod scenarios;
+mod signals;

@@ -329,3 +329,43 @@ pub fn kill_grandchild(pid: i32) {
     let r = unsafe { libc::kill(pid, libc::SIGKILL) };
     assert_eq!(r, 0, "kill -9 {pid}");
 }
+
+/// What of run `run` is still in iceoryx2: its nodes (alive or dead) and services,
+/// by name, without cleaning anything (listing only looks). Empty once every process
+/// of the run ended and its resources were removed.
+pub fn run_leftovers(run: &str) -> Vec<String> {
+    use iceoryx2::node::NodeView;
+    use iceoryx2::prelude::*;
+    type Svc = klguard_ipc::services::Svc;
+    klguard_ipc::init_iceoryx_logging();
+    let prefix = format!("klguard/{run}/");
+    let mut out = Vec::new();
+    Node::<Svc>::list(Config::global_config(), |s| {
+        let (state, v): (&str, Option<String>) = match &s {
+            NodeState::Alive(v) => (
+                "alive",
+                v.details().as_ref().map(|d| d.name().as_str().to_string()),
+            ),
+            NodeState::Dead(v) => (
+                "dead",
+                v.details().as_ref().map(|d| d.name().as_str().to_string()),
+            ),
+            _ => ("", None),
+        };
+        if let Some(n) = v.filter(|n| n.starts_with(&prefix)) {
+            out.push(format!("node {n} ({state})"));
+        }
+        CallbackProgression::Continue
+    })
+    .unwrap();
+    Svc::list(Config::global_config(), |d| {
+        let n = d.static_details.name().as_str();
+        if n.starts_with(&prefix) {
+            out.push(format!("service {n}"));
+        }
+        CallbackProgression::Continue
+    })
+    .unwrap();
+    out.sort();
+    out
+}
