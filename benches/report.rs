@@ -39,6 +39,7 @@ fn paper_run() -> (Report, FigureData) {
     .expect("monte carlo");
     let report = Report {
         run_id: "bench".into(),
+        run_token: String::new(),
         klguard: klguard::BuildInfo::current(),
         gammas: s.risk.gammas.clone(),
         plan: PlanSummary {
@@ -56,6 +57,8 @@ fn paper_run() -> (Report, FigureData) {
         scenario: s,
     };
     let data = FigureData {
+        run_id: String::new(),
+        run_token: String::new(),
         chaser: chaser.iter().map(|c| [c[0], c[1], c[2]]).collect(),
         plan,
         snapshots,

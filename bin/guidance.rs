@@ -54,6 +54,7 @@ fn run(args: Args) -> Result<()> {
     let scenario = klguard_cli::read_scenario_for_run(&args.scenario, args.particles, None)?;
     let ep = Endpoint::new(&args.run_id, Role::Guidance)?;
     let _claim = ep.claim().map_err(Failure::from)?;
+    klguard::report::remove_outputs(&args.out, &klguard::report::PLAN_OUTPUTS)?;
     let events = ep.events()?;
     session::announce_failure(&events, Role::Guidance, || {
         publish_and_serve(&args, &scenario, &ep, &events)

@@ -263,7 +263,10 @@ pub fn write_plan(dir: &Path, planned: &Planned) -> anyhow::Result<()> {
         robust: planned.robust.as_ref(),
     };
     write_atomic(&dir.join("plan.json"), &file.to_json()?)?;
-    write_atomic(&dir.join("plan.bin"), &planned.plan.to_bincode())
+    write_atomic(
+        &dir.join(klguard::report::PLAN_BIN),
+        &planned.plan.to_bincode(),
+    )
 }
 
 #[cfg(test)]

@@ -87,6 +87,7 @@ fn run(args: Args) -> Result<()> {
     let started = Instant::now();
     let ep = Endpoint::new(&args.run_id, Role::Monitor)?;
     let _claim = ep.claim().map_err(Failure::from)?;
+    klguard::report::remove_outputs(&args.out, &klguard::report::MONITOR_OUTPUTS)?;
     let events = ep.events()?;
     session::announce_failure(&events, Role::Monitor, || {
         monitor(&args, &scenario, started, &ep, &events)
@@ -280,6 +281,7 @@ impl Evaluator<'_> {
         }
         let collected = assemble::Collected {
             run_id: self.args.run_id.to_string(),
+            run_token: self.run.token.to_string(),
             nodes_expected: asm.node_count(),
             verdicts: asm
                 .results()
@@ -308,7 +310,8 @@ impl Evaluator<'_> {
             .snapshots()
             .iter()
             .map(|(k, p)| (*k as usize, p.clone()));
-        let data = assemble::figure_data(self.plan, &self.chaser, snaps);
+        let mut data = assemble::figure_data(self.plan, &self.chaser, snaps);
+        (data.run_id, data.run_token) = (report.run_id.clone(), report.run_token.clone());
         if figures {
             klguard::report::write_all(&self.args.out, &report, Some(&data))?;
         } else {

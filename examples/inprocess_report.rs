@@ -129,6 +129,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let n = plan.nodes.len();
     let report = Report {
         run_id: format!("inprocess-{}", s.name),
+        run_token: String::new(),
         klguard: klguard::BuildInfo::current(),
         gammas: s.risk.gammas.clone(),
         plan: PlanSummary {
@@ -149,6 +150,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         scenario: s,
     };
     let data = FigureData {
+        run_id: String::new(),
+        run_token: String::new(),
         chaser: chaser.iter().map(|c| [c[0], c[1], c[2]]).collect(),
         plan,
         snapshots,

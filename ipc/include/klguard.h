@@ -152,6 +152,10 @@
 #define KLGUARD_EXIT_TIMEOUT 4
 #define KLGUARD_EXIT_INCOMPLETE 5
 #define KLGUARD_EXIT_IN_USE 6
+/* Stopped by SIGHUP, SIGINT, SIGTERM: 128 + the signal. */
+#define KLGUARD_EXIT_HUNG_UP 129
+#define KLGUARD_EXIT_INTERRUPTED 130
+#define KLGUARD_EXIT_TERMINATED 143
 
 #ifdef __cplusplus
 #define KLGUARD_TYPE_NAME(name) static constexpr const char* IOX2_TYPE_NAME = name;

@@ -13,6 +13,7 @@ use crate::verdict::Verdict;
 #[derive(Debug, Clone)]
 pub struct Collected {
     pub run_id: String,
+    pub run_token: String,
     /// Nodes of the plan.
     pub nodes_expected: usize,
     /// The accepted verdicts, in node order.
@@ -27,6 +28,7 @@ pub struct Collected {
 pub fn assemble(scenario: &Scenario, plan: &Plan, c: Collected) -> Report {
     Report {
         run_id: c.run_id,
+        run_token: c.run_token,
         klguard: crate::version::BuildInfo::current(),
         scenario: scenario.clone(),
         gammas: scenario.risk.gammas.clone(),
@@ -56,6 +58,8 @@ pub fn figure_data(
     snapshots: impl IntoIterator<Item = (usize, Vec<[f64; 3]>)>,
 ) -> FigureData {
     FigureData {
+        run_id: String::new(),
+        run_token: String::new(),
         plan: plan.clone(),
         chaser: chaser.to_vec(),
         snapshots: snapshots

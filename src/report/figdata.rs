@@ -23,6 +23,12 @@ pub struct Snapshot {
 /// Input of the orbit figure (`fig1_orbit`, the paper's Fig. 2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FigureData {
+    /// The run and launch the data belongs to (as in report.json; empty when not
+    /// known, e.g. the data rebuilt from plan.json).
+    #[serde(default)]
+    pub run_id: String,
+    #[serde(default)]
+    pub run_token: String,
     /// The plan: per node time, reference mean and planned covariance.
     pub plan: Plan,
     /// Chaser position per node, LU (barycentric); empty when there is no chaser.

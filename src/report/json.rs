@@ -131,6 +131,8 @@ pub fn read_figdata(dir: &Path) -> Result<Option<FigureData>> {
         }
         let plan: Plan = read_json(&plan_path)?;
         let d = FigureData {
+            run_id: String::new(),
+            run_token: String::new(),
             chaser: super::figdata::chaser_positions(&plan.chaser),
             plan,
             snapshots: Vec::new(),

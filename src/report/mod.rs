@@ -91,6 +91,10 @@ impl Summary {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Report {
     pub run_id: String,
+    /// The launch's run token (16 hex digits; empty for a report made without one):
+    /// with `run_id`, which run and launch the report belongs to.
+    #[serde(default)]
+    pub run_token: String,
     /// The klguard that made the report: version and, when the build knew it, git
     /// commit ([`crate::version`]); empty in reports of builds that did not record it.
     #[serde(default)]
@@ -110,6 +114,34 @@ pub const NODES_CSV: &str = "nodes.csv";
 /// The plan as guidance writes it (the fallback input of the orbit figure).
 pub const PLAN_JSON: &str = "plan.json";
 pub const FIGURES_DIR: &str = "figures";
+/// The plan in bincode, beside plan.json.
+pub const PLAN_BIN: &str = "plan.bin";
+
+/// What the monitor writes into a run directory (the figures directory whole).
+pub const MONITOR_OUTPUTS: [&str; 4] = [REPORT_JSON, NODES_CSV, FIGDATA_JSON, FIGURES_DIR];
+/// What guidance writes into a run directory.
+pub const PLAN_OUTPUTS: [&str; 2] = [PLAN_JSON, PLAN_BIN];
+
+/// Remove the outputs `names` (files or directories) an earlier run left in `dir`,
+/// before this run writes any: a run that fails then never leaves another run's
+/// report beside its own files. What does not exist is no error.
+pub fn remove_outputs(dir: &Path, names: &[&str]) -> crate::error::Result<()> {
+    for name in names {
+        let p = dir.join(name);
+        let r = match std::fs::symlink_metadata(&p) {
+            Ok(m) if m.is_dir() => std::fs::remove_dir_all(&p),
+            Ok(_) => std::fs::remove_file(&p),
+            Err(_) => continue,
+        };
+        r.map_err(|e| {
+            crate::error::Error::input(
+                p.display().to_string(),
+                format!("cannot remove the previous run's output: {e}"),
+            )
+        })?;
+    }
+    Ok(())
+}
 
 pub use figdata::{FigureData, Snapshot};
 pub use figures::FigureOptions;
@@ -148,12 +180,33 @@ pub fn write_all(
     Ok(files)
 }
 
+/// report.json and figdata.json must be of one run and launch (where both say
+/// which): figures drawn from two runs would look right and be wrong.
+pub fn same_run(dir: &Path, report: &Report, data: &FigureData) -> crate::error::Result<()> {
+    let known = |s: &str| !s.is_empty();
+    let differ = |a: &str, b: &str| known(a) && known(b) && a != b;
+    if differ(&report.run_id, &data.run_id) || differ(&report.run_token, &data.run_token) {
+        return Err(crate::error::Error::input(
+            dir.join(FIGDATA_JSON).display().to_string(),
+            format!(
+                "is of run {} (token {}) but {} is of run {} (token {}): the two files come \
+                 from different runs; run the scenario again",
+                data.run_id, data.run_token, REPORT_JSON, report.run_id, report.run_token
+            ),
+        ));
+    }
+    Ok(())
+}
+
 /// Redraw the figures of a finished run from DIR/report.json and, when present,
 /// DIR/figdata.json (or, failing that, DIR/plan.json: the orbit figure without the
 /// chaser and particles; with neither, the orbit figure is skipped).
 pub fn redraw(dir: &Path) -> crate::error::Result<()> {
     let report = json::read_report(dir)?;
     let data = json::read_figdata(dir)?;
+    if let Some(d) = &data {
+        same_run(dir, &report, d)?;
+    }
     figures::draw_all(&report, data.as_ref(), dir, &FigureOptions::default())?;
     Ok(())
 }

@@ -259,6 +259,7 @@ pub(crate) fn paper_run() -> (Report, FigureData) {
     let flag_counts = Summary::flag_counts(&nodes);
     let report = Report {
         run_id: "synthetic-paper-sigma5e-6".into(),
+        run_token: String::new(),
         klguard: crate::version::BuildInfo::current(),
         gammas,
         plan: PlanSummary { units, orbit, sdp },
@@ -278,6 +279,8 @@ pub(crate) fn paper_run() -> (Report, FigureData) {
         scenario,
     };
     let data = FigureData {
+        run_id: String::new(),
+        run_token: String::new(),
         plan,
         chaser: super::figdata::chaser_positions(&chaser),
         snapshots,

@@ -478,3 +478,40 @@ fn a_far_point_is_refused_by_name_and_draws_nothing() {
         .unwrap_or_default();
     assert!(left.is_empty(), "{left:?}");
 }
+
+/// A run's outputs are removed before it writes (what is absent is no error), and
+/// report.json and figdata.json of different runs are refused together by name.
+#[test]
+fn outputs_of_an_earlier_run_are_removed_and_two_runs_files_are_not_mixed() {
+    use crate::report::{remove_outputs, same_run, MONITOR_OUTPUTS};
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::write(d.join("report.json"), "{}").unwrap();
+    std::fs::write(d.join("nodes.csv"), "").unwrap();
+    std::fs::create_dir(d.join("figures")).unwrap();
+    std::fs::write(d.join("figures/fig.png"), "").unwrap();
+    std::fs::write(d.join("plan.json"), "{}").unwrap();
+    remove_outputs(d, &MONITOR_OUTPUTS).unwrap();
+    let mut left: Vec<String> = std::fs::read_dir(d)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    left.sort();
+    assert_eq!(left, ["plan.json"]);
+    remove_outputs(d, &MONITOR_OUTPUTS).unwrap();
+
+    let (mut report, mut data) = super::synthetic::paper_run();
+    report.run_token = "00000000000000aa".into();
+    data.run_id = report.run_id.clone();
+    data.run_token = report.run_token.clone();
+    same_run(d, &report, &data).unwrap();
+    data.run_token = "00000000000000bb".into();
+    let e = same_run(d, &report, &data).unwrap_err().to_string();
+    assert!(e.contains("figdata.json"), "{e}");
+    assert!(e.contains("token 00000000000000bb"), "{e}");
+    assert!(e.contains("different runs"), "{e}");
+    // Files that do not say which run they are of (older files, plan.json's data)
+    // are not refused.
+    data.run_token.clear();
+    same_run(d, &report, &data).unwrap();
+}

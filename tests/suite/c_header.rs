@@ -107,11 +107,12 @@ static void constants(void) {
     name(KLGUARD_ROLE_MONITOR, KLGUARD_NODE_FMT, "RUN", KLGUARD_ROLE_MONITOR, 0);
     name(KLGUARD_ROLE_LAUNCHER, KLGUARD_NODE_FMT, "RUN", KLGUARD_ROLE_LAUNCHER, 1);
     printf("}, \"c_only\": {\"contract_version\": %d, \"max_nodes\": %d, "
-           "\"no_user_header\": \"%s\", \"exit\": [%d, %d, %d, %d, %d, %d, %d], "
+           "\"no_user_header\": \"%s\", \"exit\": [%d, %d, %d, %d, %d, %d, %d, %d, %d, %d], "
            "\"env\": [\"%s\", \"%s\", \"%s\", \"%s\"]}",
            KLGUARD_CONTRACT_VERSION, KLGUARD_MAX_NODES, KLGUARD_NO_USER_HEADER_TYPE_NAME,
            KLGUARD_EXIT_OK, KLGUARD_EXIT_FAILURE, KLGUARD_EXIT_USAGE, KLGUARD_EXIT_PEER_DIED,
            KLGUARD_EXIT_TIMEOUT, KLGUARD_EXIT_INCOMPLETE, KLGUARD_EXIT_IN_USE,
+           KLGUARD_EXIT_HUNG_UP, KLGUARD_EXIT_INTERRUPTED, KLGUARD_EXIT_TERMINATED,
            KLGUARD_ENV_RUN_ID, KLGUARD_ENV_RUN_TOKEN, KLGUARD_ENV_SCENARIO, KLGUARD_ENV_OUT);
 }
 "#;
@@ -244,7 +245,9 @@ fn check_c_only(v: &Value, who: &str) {
             "exit": [
                 ExitStatus::Ok.code(), ExitStatus::Failure.code(), ExitStatus::Usage.code(),
                 ExitStatus::PeerDied.code(), ExitStatus::Timeout.code(),
-                ExitStatus::Incomplete.code(), ExitStatus::InUse.code()
+                ExitStatus::Incomplete.code(), ExitStatus::InUse.code(),
+                ExitStatus::HungUp.code(), ExitStatus::Interrupted.code(),
+                ExitStatus::Terminated.code()
             ],
             "env": truth_cmd::VARIABLES,
         }),

@@ -320,3 +320,68 @@ fn a_truth_killed_after_the_complete_report_leaves_the_run_complete() {
     assert_eq!(report["summary"]["complete"], true);
     assert_no_panic(&log);
 }
+
+/// A run stopped while guidance plans, in the directory of an earlier complete run:
+/// none of the earlier run's outputs stays beside the stopped run's; and `klguard
+/// report` refuses a report.json and a figdata.json of two different runs.
+#[test]
+fn a_failed_run_leaves_no_earlier_report_and_two_runs_files_are_not_mixed() {
+    let dir = tempfile::tempdir().unwrap();
+    let (out, other) = (dir.path().join("out"), dir.path().join("other"));
+    let mut h = Harness::new(Duration::from_secs(90));
+    let fast = ["--particles", "1000"];
+    for (o, tag) in [(&out, "first"), (&other, "other")] {
+        let run = unique_run(tag);
+        let l = launch(&mut h, None, &run, o, &fast);
+        assert_eq!(
+            h.wait_exit(l, Duration::from_secs(40)).code(),
+            Some(0),
+            "{}",
+            h.logs()
+        );
+        check_complete_report(o, &run);
+    }
+    // figdata.json of another run beside this report.json: refused by name.
+    std::fs::copy(other.join("figdata.json"), out.join("figdata.json")).unwrap();
+    let r = h.run(
+        "report",
+        LAUNCHER,
+        &["report", out.to_str().unwrap()],
+        Duration::from_secs(30),
+    );
+    let log = h.log(r);
+    assert_eq!(h.code(r), Some(EXIT_FAILURE), "{log}");
+    assert!(
+        log.contains("figdata.json") && log.contains("different runs"),
+        "{log}"
+    );
+
+    // A second run into `out`, stopped while it plans.
+    let run = unique_run("second");
+    let l = launch(&mut h, None, &run, &out, &fast);
+    h.wait_line(l, "guidance planning", Duration::from_secs(30), |s| {
+        s.starts_with("klguard-guidance:") && s.contains("planning")
+    });
+    h.signal(l, libc::SIGTERM);
+    assert_eq!(
+        h.wait_exit(l, Duration::from_secs(10)).code(),
+        Some(143),
+        "{}",
+        h.logs()
+    );
+    let left = files_in(&out);
+    for stale in [
+        "report.json",
+        "nodes.csv",
+        "figdata.json",
+        "figures",
+        "plan.json",
+        "plan.bin",
+    ] {
+        assert!(
+            !left.contains(&stale.to_string()),
+            "{stale} of the first run left: {left:?}"
+        );
+    }
+    assert_eq!(temporaries(&out), Vec::<String>::new());
+}

@@ -284,6 +284,7 @@ pub fn without_timings(text: &str) -> String {
         if line.contains("\"solve_seconds\"")
             || line.contains("\"plan_seconds\"")
             || line.trim_start().starts_with("\"run_id\":")
+            || line.trim_start().starts_with("\"run_token\":")
         {
             continue;
         }
