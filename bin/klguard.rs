@@ -165,6 +165,9 @@ fn run(args: &RunArgs) -> Result<()> {
     // SIGTERM from now on are forwarded to the children (`klguard_ipc::launch`).
     klguard_ipc::stop::install(None)?;
     let ep = Endpoint::new(&run, Role::Launcher)?;
+    // What killed processes of an earlier launch on this id left (a fast-failing
+    // loop of runs must not make the id unusable).
+    ep.clean_dead_nodes()?;
     let _claim = ep.claim().map_err(Failure::from)?;
     std::fs::create_dir_all(out).with_context(|| format!("create {}", out.display()))?;
     let started = Instant::now();

@@ -385,3 +385,41 @@ fn a_failed_run_leaves_no_earlier_report_and_two_runs_files_are_not_mixed() {
     }
     assert_eq!(temporaries(&out), Vec::<String>::new());
 }
+
+/// A fast-failing loop on one run id (guidance fails at once, the launcher stops the
+/// others, again and again) never leaves the id unusable: every run fails for its
+/// own reason, a good run on the id then completes, and nothing of it stays behind.
+#[test]
+fn a_fast_failing_loop_on_one_run_id_leaves_it_usable() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("diverges.toml");
+    let text = scenario_text().replace(
+        "initial_state = [0.77819, 0.0, 0.0, 0.0, 0.55593, 0.0]",
+        "initial_state = [0.77819, 0.0, 0.0, 0.0, 3.0, 0.0]",
+    );
+    assert!(text.contains("3.0, 0.0]"));
+    std::fs::write(&bad, text).unwrap();
+    let run = unique_run("fastfail");
+    let out = dir.path().join("out");
+    let mut h = Harness::new(Duration::from_secs(120));
+    for i in 0..6 {
+        let l = launch(&mut h, Some(&bad), &run, &out, &[]);
+        let st = h.wait_exit(l, Duration::from_secs(30));
+        let log = h.log(l);
+        assert_eq!(st.code(), Some(EXIT_FAILURE), "run {i}:\n{log}");
+        assert!(log.contains("did not converge"), "run {i}:\n{log}");
+        for stale in ["HangsInCreation", "IsMarkedForDestruction", "is in use"] {
+            assert!(!log.contains(stale), "run {i}: {stale}\n{log}");
+        }
+    }
+    let l = launch(&mut h, None, &run, &out, &["--particles", "1000"]);
+    assert_eq!(
+        h.wait_exit(l, Duration::from_secs(40)).code(),
+        Some(0),
+        "{}",
+        h.logs()
+    );
+    check_complete_report(&out, &run);
+    assert_eq!(run_leftovers(&run), Vec::<String>::new());
+    assert_no_panic(&h.logs());
+}
