@@ -16,6 +16,11 @@
 //! As verdicts arrive it prints the per-node table (`klguard::report::table`: header
 //! and legend once, one row per node, the summary at the end) on stderr, each line
 //! marked `klguard-monitor: table ` so that the launcher prints it verbatim.
+//!
+//! With `--shards S` the truth side is S shard processes: the monitor takes their
+//! exact partial sums from `klguard/<run-id>/shards/sums`, merges a node once every
+//! shard has delivered it (the statistics of an unsharded run, bit for bit) and names
+//! in the report any shard that is missing or lost, with its nodes.
 
 use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 use std::path::PathBuf;
@@ -35,7 +40,7 @@ use klguard_ipc::assemble::Assembler;
 use klguard_ipc::collect::{self, Limits, Ports, Sink};
 use klguard_ipc::services::{leaf, CloudSubscriber, VerdictPublisher};
 use klguard_ipc::{convert, session, validate, ContractError, Endpoint, Event, Events, ExitStatus};
-use klguard_ipc::{Failure, NodeStats, Role, RunId, RunIdentity, RunToken};
+use klguard_ipc::{Failure, NodeStats, Role, RunId, RunIdentity, RunToken, ShardSums};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -66,6 +71,10 @@ struct Args {
     /// a restarted one to complete the run (0: exit at once), seconds.
     #[arg(long, default_value = "0", value_parser = klguard_cli::seconds_or_zero)]
     restart_grace: Duration,
+    /// The truth side is this many shard processes (`klguard-truth --shard I/S`)
+    /// sending exact partial sums; without it, one producer sending moments.
+    #[arg(long, value_parser = klguard_cli::shard_count)]
+    shards: Option<u64>,
     /// Threads of the k-NN estimates (default: all cores).
     #[arg(long)]
     knn_threads: Option<usize>,
@@ -103,7 +112,10 @@ fn monitor(
 ) -> Result<()> {
     // Subscribe to everything first, so nothing can be missed while we wait.
     let plan_sub = ep.plan_subscriber()?;
-    let ports = Ports::new(ep)?;
+    let ports = match args.shards {
+        Some(_) => Ports::sharded(ep)?,
+        None => Ports::new(ep)?,
+    };
     let clouds = ep.cloud_subscriber()?;
     let verdicts = ep.verdict_publisher()?;
     let control = ep.control_publisher()?;
@@ -168,7 +180,10 @@ fn monitor(
         table_started: false,
         evaluate_seconds: 0.0,
     };
-    let mut asm = Assembler::new(run.clone(), h);
+    let mut asm = match args.shards {
+        Some(n) => Assembler::sharded(run.clone(), h, n),
+        None => Assembler::new(run.clone(), h),
+    };
     let limits = Limits {
         timeout: args.timeout,
         stall: args.stall,
@@ -302,14 +317,21 @@ impl Evaluator<'_> {
                 .chain(&self.knn.rejected)
                 .map(convert::rejection)
                 .collect(),
+            missing_shards: asm
+                .shard_gaps()
+                .into_iter()
+                .map(|g| klguard::report::MissingShard {
+                    shard: g.shard,
+                    particles: g.particles.map(|(a, b)| [a, b]),
+                    state: g.state.to_string(),
+                    missing_nodes: g.missing,
+                })
+                .collect(),
             stage_seconds,
             complete,
         };
         let report = assemble::assemble(self.scenario, self.plan, collected);
-        let snaps = asm
-            .snapshots()
-            .iter()
-            .map(|(k, p)| (*k as usize, p.clone()));
+        let snaps = asm.snapshots().into_iter().map(|(k, p)| (k as usize, p));
         let mut data = assemble::figure_data(self.plan, &self.chaser, snaps);
         (data.run_id, data.run_token) = (report.run_id.clone(), report.run_token.clone());
         if figures {
@@ -375,6 +397,13 @@ impl Evaluator<'_> {
         }
     }
 
+    /// The clouds and finished estimates that arrived since the last node.
+    fn take_clouds(&mut self) {
+        let run = self.run.clone();
+        self.drain_clouds(&run, self.plan.nodes.len() as u64);
+        self.poll_estimates(false);
+    }
+
     fn events_service(&self, leaf: &str) -> String {
         format!("klguard/{}/{leaf}", self.args.run_id)
     }
@@ -433,20 +462,22 @@ impl Evaluator<'_> {
     }
 }
 
-impl Sink<Verdict> for Evaluator<'_> {
-    fn evaluate(&mut self, m: &NodeStats) -> Result<Verdict, ContractError> {
-        let t = Instant::now();
-        let run = self.run.clone();
-        self.drain_clouds(&run, self.plan.nodes.len() as u64);
-        self.poll_estimates(false);
-        let stats = convert::stats_from_message(m);
+impl Evaluator<'_> {
+    /// Evaluate a node's statistics from `producer` (the producer whose cloud may
+    /// go with them) and hand its cloud, if one came, to the k-NN workers.
+    fn evaluate_node(
+        &mut self,
+        t: Instant,
+        stats: klguard::montecarlo::NodeStats,
+        producer: u64,
+    ) -> Result<Verdict, ContractError> {
         let v = self.eval.evaluate(&stats, None);
         self.evaluate_seconds += t.elapsed().as_secs_f64();
-        let mut v = v.map_err(|e| convert::evaluation_refused(m.k, &e))?;
+        let mut v = v.map_err(|e| convert::evaluation_refused(stats.k as u64, &e))?;
         let k = stats.k;
         self.knn.seen.insert(k);
         match self.knn.stored.remove(&k) {
-            Some(c) if c.producer == m.producer_id && self.scenario.monitor.knn_points > 0 => {
+            Some(c) if c.producer == producer && self.scenario.monitor.knn_points > 0 => {
                 let points = c.states.len() + c.twin.as_ref().map_or(0, Vec::len);
                 self.knn.waiting.insert(k, (v.clone(), stats.count, points));
                 let (monitor, tx) = (Arc::clone(&self.eval), self.knn.tx.clone());
@@ -471,7 +502,7 @@ impl Sink<Verdict> for Evaluator<'_> {
                             format!(
                             "no particle cloud of node {k} from producer {} arrived before its \
                              statistics",
-                            m.producer_id
+                            producer
                         )
                         }));
                 }
@@ -479,6 +510,43 @@ impl Sink<Verdict> for Evaluator<'_> {
             }
         }
         Ok(v)
+    }
+}
+
+impl Sink<Verdict> for Evaluator<'_> {
+    fn evaluate(&mut self, m: &NodeStats) -> Result<Verdict, ContractError> {
+        let t = Instant::now();
+        self.take_clouds();
+        self.evaluate_node(t, convert::stats_from_message(m), m.producer_id)
+    }
+
+    fn evaluate_sums(&mut self, parts: &[ShardSums]) -> Result<Verdict, ContractError> {
+        let t = Instant::now();
+        self.take_clouds();
+        let k = parts.first().map_or(0, |p| p.k);
+        let node = self
+            .plan
+            .nodes
+            .get(k as usize)
+            .ok_or_else(|| ContractError::new(Some(k), "k", "beyond the plan's nodes"))?;
+        let stats = convert::merged_stats(parts, node)?;
+        // The cloud (the run's first particles) comes from shard 0 when it holds them.
+        let first = parts.iter().find(|p| p.shard == 0);
+        let knn_points = self.scenario.monitor.knn_points as u64;
+        if let Some(p) = first.filter(|p| p.end - p.first < knn_points.min(p.particles)) {
+            self.knn.skipped.entry(k as usize).or_insert_with(|| {
+                format!(
+                    "no particle cloud of node {k}: shard 0 holds particles {}..{}, fewer than \
+                     the cloud's first {} (a sharded run has clouds only when shard 0 holds \
+                     them all)",
+                    p.first,
+                    p.end,
+                    knn_points.min(p.particles)
+                )
+            });
+        }
+        let first = first.map_or(u64::MAX, |p| p.producer_id);
+        self.evaluate_node(t, stats, first)
     }
 
     fn accepted(&mut self, v: &Verdict) {

@@ -145,6 +145,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             rejected: vec![],
             stage_seconds: stages,
             complete: verdicts.len() == n,
+            missing_shards: vec![],
         },
         nodes: verdicts,
         scenario: s,

@@ -46,6 +46,11 @@
 #define KLGUARD_MIN_COUNT 7
 /* Most nodes a plan may have. */
 #define KLGUARD_MAX_NODES 100000
+/* ShardSums: fractional bits of the fixed-point deviations, entries of the packed
+   upper triangle of their products, most shards of a run. */
+#define KLGUARD_SUMS_FRAC_BITS 28
+#define KLGUARD_SUMS_OUTER 21
+#define KLGUARD_MAX_SHARDS 32
 
 /* ---- iceoryx2 type names (payloads and user headers) --------------------------- */
 
@@ -57,6 +62,8 @@
 #define KLGUARD_SNAPSHOT_HEADER_TYPE_NAME "klguard::SnapshotHeader::v2"
 #define KLGUARD_SNAPSHOT_POINT_TYPE_NAME "klguard::SnapshotPoint::v2"
 #define KLGUARD_CONTROL_TYPE_NAME "klguard::Control::v2"
+/* A sharded run's truth processes (its own layout version, 1). */
+#define KLGUARD_SHARD_SUMS_TYPE_NAME "klguard::ShardSums::v1"
 /* The user header of the services without one (what Rust's `()` is called). */
 #define KLGUARD_NO_USER_HEADER_TYPE_NAME "()"
 
@@ -71,6 +78,11 @@
 #define KLGUARD_LEAF_SNAPSHOT "snapshot"
 #define KLGUARD_LEAF_CONTROL "control"
 #define KLGUARD_LEAF_EVENTS "events"
+/* The services of a sharded run's truth processes (klguard-truth --shard I/S); an
+   outside simulator uses the single-producer services above. */
+#define KLGUARD_LEAF_SHARD_SUMS "shards/sums"
+#define KLGUARD_LEAF_SHARD_END "shards/end"
+#define KLGUARD_LEAF_SHARD_SNAPSHOT "shards/snapshot"
 /* The claim of a role: the event service snprintf(buf, n, KLGUARD_CLAIM_FMT, run_id,
    KLGUARD_ROLE_TRUTH), created (never opened) and held for the process's life. */
 #define KLGUARD_CLAIM_FMT "klguard/%s/claim/%s"
@@ -310,6 +322,34 @@ typedef struct KlguardControl {
     uint64_t nodes_received;
 } KlguardControl;
 
+/* One shard's exact partial sums at one node (payload of
+   klguard/<run-id>/shards/sums): each in-range particle contributes
+   q_i = round((x_i - center_i) / scale_i * 2^frac_bits); sum holds the 6 sums of q,
+   sum_outer the 21 sums of q_i q_j over the upper triangle, row-major. Each sum is a
+   signed 128-bit integer as two words, low word first (two's complement). */
+typedef struct KlguardShardSums {
+    KLGUARD_TYPE_NAME(KLGUARD_SHARD_SUMS_TYPE_NAME)
+    uint8_t run_id[KLGUARD_RUN_ID_BYTES];
+    uint64_t run_token;
+    uint64_t plan_version;
+    uint64_t producer_id; /* random per producer instance (a restart uses a new one) */
+    uint64_t k;
+    uint64_t shard;       /* 0..shard_count */
+    uint64_t shard_count;
+    uint64_t first;       /* the shard's particle range [first, end) */
+    uint64_t end;
+    uint64_t particles;   /* of the whole run */
+    uint64_t count;       /* of the range, in the statistics at node k */
+    uint64_t diverged;    /* count + diverged = end - first */
+    uint64_t violations_ball;
+    uint64_t violations_halfspace;
+    uint64_t frac_bits;   /* KLGUARD_SUMS_FRAC_BITS */
+    double center[6];     /* the plan's mean at node k */
+    double scale[6];      /* sqrt of the plan's covariance diagonal at node k */
+    uint64_t sum[12];
+    uint64_t sum_outer[2 * KLGUARD_SUMS_OUTER];
+} KlguardShardSums;
+
 #ifdef __cplusplus
 } /* extern "C" */
 #define KLGUARD_STATIC_ASSERT(cond, msg) static_assert(cond, msg)
@@ -326,5 +366,6 @@ KLGUARD_STATIC_ASSERT(sizeof(KlguardSnapshotHeader) == 104, "SnapshotHeader is 1
 KLGUARD_STATIC_ASSERT(sizeof(KlguardSnapshotPoint) == 24, "SnapshotPoint is 24 bytes");
 KLGUARD_STATIC_ASSERT(sizeof(KlguardVerdict) == 984, "Verdict is 984 bytes");
 KLGUARD_STATIC_ASSERT(sizeof(KlguardControl) == 120, "Control is 120 bytes");
+KLGUARD_STATIC_ASSERT(sizeof(KlguardShardSums) == 704, "ShardSums is 704 bytes");
 
 #endif /* KLGUARD_H */

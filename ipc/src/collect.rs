@@ -16,6 +16,11 @@
 //!
 //! A TRUTH_FAILED or PEER_DIED event only makes the loop look at the producer now.
 //!
+//! A sharded stream ([`Ports::sharded`], [`Assembler::sharded`]) is watched shard by
+//! shard (the node `klguard/<run-id>/truth/shard-<i>` of each): a lost shard ends
+//! the loop (or, with a restart grace, awaits that shard's restart) naming the shard,
+//! its particles and its missing nodes.
+//!
 //! What it says is written for the author of a simulator ([`Refusals`],
 //! [`Silence`]): every refused message with its kind, node and field, those refused
 //! for their identity (another run, launch or plan) once and then counted; a timeout
@@ -30,29 +35,52 @@ use std::collections::BTreeMap;
 use crate::assemble::{Assembler, EndOffer, Message, Offer, Rejection};
 use crate::error::{ContractError, IpcError};
 use crate::exit::{ExitStatus, Failure};
-use crate::messages::NodeStats;
+use crate::messages::{NodeStats, ShardSums};
 use crate::peer::{Liveness, PeerWatch};
 use crate::runid::RunId;
 use crate::services::{
     leaf, node_name, qos, EndSubscriber, Endpoint, Event, Events, Role, SnapshotSubscriber,
-    StatsSubscriber,
+    StatsSubscriber, Stream, SumsSubscriber,
 };
 
 /// The subscribers of a consumer (create them before waiting for the plan, so that
 /// nothing sent meanwhile is missed).
 pub struct Ports {
-    pub stats: StatsSubscriber,
+    /// The single producer's moments (None for a sharded stream).
+    pub stats: Option<StatsSubscriber>,
+    /// The shards' sums (None for a single-producer stream).
+    pub sums: Option<SumsSubscriber>,
     pub end: EndSubscriber,
     pub snapshot: SnapshotSubscriber,
 }
 
 impl Ports {
+    /// The single-producer stream (`stats`, `end`, `snapshot`).
     pub fn new(ep: &Endpoint) -> Result<Self, IpcError> {
         Ok(Ports {
-            stats: ep.stats_subscriber()?,
+            stats: Some(ep.stats_subscriber()?),
+            sums: None,
             end: ep.end_subscriber()?,
             snapshot: ep.snapshot_subscriber()?,
         })
+    }
+
+    /// The shards' stream (`shards/sums`, `shards/end`, `shards/snapshot`).
+    pub fn sharded(ep: &Endpoint) -> Result<Self, IpcError> {
+        Ok(Ports {
+            stats: None,
+            sums: Some(ep.sums_subscriber()?),
+            end: ep.end_subscriber_of(Stream::Shards)?,
+            snapshot: ep.snapshot_subscriber_of(Stream::Shards)?,
+        })
+    }
+
+    fn stream(&self) -> Stream {
+        if self.sums.is_some() {
+            Stream::Shards
+        } else {
+            Stream::Single
+        }
     }
 }
 
@@ -72,6 +100,14 @@ pub struct Limits {
 pub trait Sink<V> {
     /// Evaluate a valid message of a new node.
     fn evaluate(&mut self, m: &NodeStats) -> Result<V, ContractError>;
+    /// Evaluate a node of a sharded stream from every shard's sums (in shard order).
+    fn evaluate_sums(&mut self, parts: &[ShardSums]) -> Result<V, ContractError> {
+        Err(ContractError::new(
+            parts.first().map(|p| p.k),
+            "shard",
+            "this consumer takes no shard sums",
+        ))
+    }
     /// A node was accepted (its result is `v`).
     fn accepted(&mut self, v: &V);
     /// Something worth a log line (refusals among them, worded by [`Refusals`]).
@@ -117,55 +153,111 @@ fn collect_until_end<V>(
     let start = Instant::now();
     let mut last_data = Instant::now();
     let mut last_announce = Instant::now();
-    let mut truth = PeerWatch::new(Role::Truth);
-    // Unlike the watch's own memory, not reset by a restart: for the timeout's message.
-    let (mut truth_ever_seen, mut truth_alive) = (false, false);
-    let mut restart: Option<(Instant, String)> = None;
+    let stream = ports.stream();
+    let (data_leaf, snapshot_leaf, end_leaf) = match stream {
+        Stream::Single => (leaf::STATS, leaf::SNAPSHOT, leaf::END),
+        Stream::Shards => (leaf::SHARD_SUMS, leaf::SHARD_SNAPSHOT, leaf::SHARD_END),
+    };
+    // One watch over the single producer (any truth process), or one per shard.
+    let mut watches: Vec<PeerWatch> = match asm.shard_count() {
+        None => vec![PeerWatch::new(Role::Truth)],
+        Some(n) => (0..n)
+            .map(|i| PeerWatch::instance(Role::Truth, &crate::shard::instance(i)))
+            .collect(),
+    };
+    // Unlike the watches' own memory, not reset by a restart: for the timeout's
+    // message (per watch: seen ever, alive at the last look).
+    let mut truth_ever_seen = vec![false; watches.len()];
+    let mut truth_alive = vec![false; watches.len()];
+    let mut restart: Vec<Option<(Instant, String)>> = vec![None; watches.len()];
     let mut complete_since: Option<Instant> = None;
     let missing = |asm: &Assembler<V>| ranges(&asm.missing());
-    loop {
-        if let Some(sig) = crate::stop::requested() {
-            let doing = format!("receiving statistics; missing nodes: {}", missing(asm));
-            return Err(crate::stop::failure(sig, &doing));
-        }
+    let back = |sink: &mut dyn FnMut(&str), w: &PeerWatch| match &w.instance {
+        None => sink("a truth simulator is back; continuing the run"),
+        Some(i) => sink(&format!("truth {i} is back; continuing the run")),
+    };
+    // A producer sends node k's snapshot before node k's statistics, on another
+    // service: read after a round's statistics too, the last snapshots are not left
+    // behind when those statistics complete the run. A refused snapshot is in the
+    // assembler's refusal list.
+    let snapshots = |asm: &mut Assembler<V>| {
         while let Some(s) = ports
             .snapshot
             .receive()
             .map_err(|cause| IpcError::Receive {
-                service: ep.service(leaf::SNAPSHOT),
+                service: ep.service(snapshot_leaf),
                 cause,
             })?
         {
             let _ = asm.offer_snapshot(s.user_header(), s.payload());
         }
-        let mut got = false;
-        while let Some(s) = ports.stats.receive().map_err(|cause| IpcError::Receive {
-            service: ep.service(leaf::STATS),
-            cause,
-        })? {
-            let m = *s.payload();
-            drop(s);
-            match asm.offer_stats(&m, |m| sink.evaluate(m)) {
-                Offer::Accepted(k) => {
-                    got = true;
-                    if let Some(v) = asm.result(k) {
-                        sink.accepted(v);
+        Ok::<(), IpcError>(())
+    };
+    loop {
+        if let Some(sig) = crate::stop::requested() {
+            let doing = format!("receiving statistics; missing nodes: {}", missing(asm));
+            return Err(crate::stop::failure(sig, &doing));
+        }
+        snapshots(asm)?;
+        // Which watches the valid data of this round came from.
+        let mut got: Vec<usize> = Vec::new();
+        if let Some(stats) = &ports.stats {
+            while let Some(s) = stats.receive().map_err(|cause| IpcError::Receive {
+                service: ep.service(leaf::STATS),
+                cause,
+            })? {
+                let m = *s.payload();
+                drop(s);
+                match asm.offer_stats(&m, |m| sink.evaluate(m)) {
+                    Offer::Accepted(k) => {
+                        got.push(0);
+                        if let Some(v) = asm.result(k) {
+                            sink.accepted(v);
+                        }
                     }
+                    Offer::Superseded(_) | Offer::Part { .. } => got.push(0),
+                    Offer::Rejected(_) => {}
                 }
-                Offer::Superseded(_) => got = true,
-                Offer::Rejected(_) => {}
             }
         }
-        if got {
-            last_data = Instant::now();
-            // Valid statistics prove a producer lived, even if its node was cleaned
-            // up before a look saw it.
-            truth.saw();
-            truth_ever_seen = true;
-            if restart.take().is_some() {
-                sink.note("a truth simulator is back; continuing the run");
+        if let Some(sums) = &ports.sums {
+            while let Some(s) = sums.receive().map_err(|cause| IpcError::Receive {
+                service: ep.service(leaf::SHARD_SUMS),
+                cause,
+            })? {
+                let m = *s.payload();
+                drop(s);
+                match asm.offer_sums(&m, |parts| sink.evaluate_sums(parts)) {
+                    Offer::Accepted(k) => {
+                        got.push(m.shard as usize);
+                        if let Some(v) = asm.result(k) {
+                            sink.accepted(v);
+                        }
+                    }
+                    Offer::Superseded(_) | Offer::Part { .. } => got.push(m.shard as usize),
+                    Offer::Rejected(_) => {}
+                }
             }
-        } else if !asm.heard_from_a_producer() && last_announce.elapsed() >= qos::REANNOUNCE {
+        }
+        if !got.is_empty() {
+            last_data = Instant::now();
+        }
+        for &i in &got {
+            // Valid data prove a producer lived, even if its node was cleaned up
+            // before a look saw it.
+            watches[i].saw();
+            truth_ever_seen[i] = true;
+            if asm.shard_count().is_some() && asm.shard_done(i as u64) {
+                watches[i].finished();
+            }
+            if restart[i].take().is_some() {
+                back(&mut |w| sink.note(w), &watches[i]);
+            }
+        }
+        if got.is_empty()
+            && !asm.heard_from_a_producer()
+            && last_announce.elapsed() >= qos::REANNOUNCE
+        {
             // Nothing yet: a producer that finished before we subscribed delivers its
             // history when it hears this.
             let _ = events.notify(Event::StatsSubscribed);
@@ -175,7 +267,7 @@ fn collect_until_end<V>(
         // End markers held until these statistics were read, then the new ones.
         let mut ends = asm.retry_deferred_ends();
         while let Some(s) = ports.end.receive().map_err(|cause| IpcError::Receive {
-            service: ep.service(leaf::END),
+            service: ep.service(end_leaf),
             cause,
         })? {
             let e = *s.payload();
@@ -202,67 +294,81 @@ fn collect_until_end<V>(
         if asm.complete() {
             let since = *complete_since.get_or_insert_with(Instant::now);
             if asm.any_ended() || since.elapsed() >= END_MARKER_WAIT {
+                snapshots(asm)?;
                 return Ok(());
             }
             let _ = events.wait(Duration::from_millis(20));
             continue;
         }
-        if asm.ended_with_gaps() && restart.is_none() {
+        if asm.ended_with_gaps() && restart.iter().all(Option::is_none) {
             let why = match gave_up {
                 Some(p) => format!("producer {p} gave up"),
                 None => "the statistics stream ended".to_string(),
             };
-            return Err(Failure::new(
-                ExitStatus::Incomplete,
-                format!("{why} with nodes missing: {}", missing(asm)),
-            ));
+            let mut why = format!("{why} with nodes missing: {}", missing(asm));
+            for g in asm.shard_gaps() {
+                why.push_str(&format!("; {}", describe_gap(&g)));
+            }
+            return Err(Failure::new(ExitStatus::Incomplete, why));
         }
-        let look = truth.poll(ep)?;
-        if let Some(l) = look {
-            truth_alive = l == Liveness::Alive;
-            truth_ever_seen |= truth_alive;
-        }
-        match look {
-            Some(l @ (Liveness::Died | Liveness::Exited)) if restart.is_none() => {
-                let why = format!(
-                    "the truth simulator {} without ending its stream; missing nodes: {}",
-                    truth.gone(l),
-                    missing(asm)
-                );
-                if limits.restart_grace.is_zero() {
-                    return Err(Failure::new(ExitStatus::PeerDied, why));
+        for (i, w) in watches.iter_mut().enumerate() {
+            let Some(l) = w.poll(ep)? else { continue };
+            asm.shard_seen(i as u64, l);
+            truth_alive[i] = l == Liveness::Alive;
+            truth_ever_seen[i] |= truth_alive[i];
+            match l {
+                Liveness::Died | Liveness::Exited if restart[i].is_none() => {
+                    let why = match &w.instance {
+                        None => format!(
+                            "the truth simulator {} without ending its stream; missing nodes: {}",
+                            w.gone(l),
+                            missing(asm)
+                        ),
+                        Some(_) => format!(
+                            "truth {} {} without ending its stream; its missing nodes: {}; \
+                             the run's missing nodes: {}",
+                            shard_label(asm, i as u64),
+                            w.gone(l),
+                            ranges(&asm.shard_missing(i as u64)),
+                            missing(asm)
+                        ),
+                    };
+                    if limits.restart_grace.is_zero() {
+                        return Err(Failure::new(ExitStatus::PeerDied, why));
+                    }
+                    sink.note(&format!(
+                        "{why}; waiting up to {:.1} s for a restart",
+                        limits.restart_grace.as_secs_f64()
+                    ));
+                    sink.partial(asm);
+                    // Only a new producer counts from now on.
+                    w.reset();
+                    restart[i] = Some((Instant::now() + limits.restart_grace, why));
                 }
-                sink.note(&format!(
-                    "{why}; waiting up to {:.1} s for a restart",
-                    limits.restart_grace.as_secs_f64()
-                ));
-                sink.partial(asm);
-                // Only a new producer counts from now on.
-                truth.reset();
-                restart = Some((Instant::now() + limits.restart_grace, why));
+                Liveness::Alive if restart[i].is_some() => {
+                    restart[i] = None;
+                    back(&mut |m| sink.note(m), w);
+                }
+                _ => {}
             }
-            Some(Liveness::Alive) if restart.is_some() => {
-                restart = None;
-                sink.note("a truth simulator is back; continuing the run");
-            }
-            _ => {}
         }
-        if let Some((deadline, why)) = &restart {
+        for (deadline, why) in restart.iter().flatten() {
             if Instant::now() >= *deadline {
                 return Err(Failure::new(ExitStatus::PeerDied, why.clone()));
             }
         }
         let (total, stalled) = (start.elapsed(), last_data.elapsed());
         if total >= limits.timeout || stalled >= limits.stall {
-            let truth = if truth_alive {
+            let truth = if truth_alive.iter().any(|&a| a) {
                 TruthSeen::Alive(ep.peer_names(Role::Truth).unwrap_or_default())
-            } else if truth_ever_seen {
+            } else if truth_ever_seen.iter().any(|&s| s) {
                 TruthSeen::Gone
             } else {
                 TruthSeen::Never
             };
             let silence = Silence {
                 run: &ep.run,
+                leaf: data_leaf,
                 total,
                 stalled,
                 valid_data: asm.heard_from_a_producer(),
@@ -275,8 +381,26 @@ fn collect_until_end<V>(
         let wait = (limits.timeout - total)
             .min(limits.stall - stalled)
             .min(qos::LIVENESS_PERIOD);
-        truth.woke(&events.wait(wait)?);
+        let woke = events.wait(wait)?;
+        watches.iter_mut().for_each(|w| w.woke(&woke));
     }
+}
+
+/// `shard 1 (particles 2000..4000)`, or `shard 1` while the particle count is unknown.
+pub fn shard_label<V>(asm: &Assembler<V>, shard: u64) -> String {
+    match asm.shard_range(shard) {
+        Some((a, b)) => format!("shard {shard} (particles {a}..{b})"),
+        None => format!("shard {shard}"),
+    }
+}
+
+/// One line about a shard that lacks nodes.
+pub fn describe_gap(g: &crate::assemble::ShardGap) -> String {
+    let who = match g.particles {
+        Some((a, b)) => format!("shard {} (particles {a}..{b})", g.shard),
+        None => format!("shard {}", g.shard),
+    };
+    format!("{who} {}, missing nodes {}", g.state, ranges(&g.missing))
 }
 
 /// Fields that tie a message to a run, a launch and a plan: a message refused for one
@@ -396,6 +520,8 @@ pub enum TruthSeen {
 #[derive(Debug, Clone)]
 pub struct Silence<'a> {
     pub run: &'a RunId,
+    /// The data service's leaf (`stats`, or a sharded run's `shards/sums`).
+    pub leaf: &'static str,
     pub total: Duration,
     /// Since the last valid statistics (or the start).
     pub stalled: Duration,
@@ -447,7 +573,7 @@ impl Silence<'_> {
              missing nodes: {}",
             self.total.as_secs_f64(),
             self.stalled.as_secs_f64(),
-            crate::services::service_name(run, leaf::STATS),
+            crate::services::service_name(run, self.leaf),
             why.join("; "),
             self.missing
         )
@@ -547,6 +673,7 @@ mod tests {
         let run = RunId::new("R").unwrap();
         Silence {
             run: &run,
+            leaf: leaf::STATS,
             total: Duration::from_secs(30),
             stalled: Duration::from_secs(30),
             valid_data: false,

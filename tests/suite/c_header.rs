@@ -15,11 +15,12 @@ use std::process::Command;
 
 use iceoryx2::prelude::ZeroCopySend;
 use klguard_cli::truth_cmd;
-use klguard_ipc::messages::type_names;
-use klguard_ipc::{validate, ExitStatus};
+use klguard_ipc::messages::{self, type_names};
+use klguard_ipc::services::{leaf, service_name};
+use klguard_ipc::{validate, ExitStatus, RunId};
 use serde_json::{json, Value};
 
-use crate::layouts::{check_constants, check_layouts, rust_layouts};
+use crate::layouts::{check_constants, check_layouts_of, rust_layouts, shard_layouts};
 
 /// Everything but the per-struct part: type helpers, and the constants as JSON in the
 /// keys of the Python mirror's `layout()`.
@@ -106,6 +107,11 @@ static void constants(void) {
     name(KLGUARD_ROLE_TRUTH, KLGUARD_NODE_FMT, "RUN", KLGUARD_ROLE_TRUTH, 0);
     name(KLGUARD_ROLE_MONITOR, KLGUARD_NODE_FMT, "RUN", KLGUARD_ROLE_MONITOR, 0);
     name(KLGUARD_ROLE_LAUNCHER, KLGUARD_NODE_FMT, "RUN", KLGUARD_ROLE_LAUNCHER, 1);
+    printf("}, \"shards\": {\"frac_bits\": %d, \"outer\": %d, \"max_shards\": %d, ",
+           KLGUARD_SUMS_FRAC_BITS, KLGUARD_SUMS_OUTER, KLGUARD_MAX_SHARDS);
+    name(KLGUARD_LEAF_SHARD_SUMS, KLGUARD_SERVICE_FMT, "RUN", KLGUARD_LEAF_SHARD_SUMS, 0);
+    name(KLGUARD_LEAF_SHARD_END, KLGUARD_SERVICE_FMT, "RUN", KLGUARD_LEAF_SHARD_END, 0);
+    name(KLGUARD_LEAF_SHARD_SNAPSHOT, KLGUARD_SERVICE_FMT, "RUN", KLGUARD_LEAF_SHARD_SNAPSHOT, 1);
     printf("}, \"c_only\": {\"contract_version\": %d, \"max_nodes\": %d, "
            "\"no_user_header\": \"%s\", \"exit\": [%d, %d, %d, %d, %d, %d, %d, %d, %d, %d], "
            "\"env\": [\"%s\", \"%s\", \"%s\", \"%s\"]}",
@@ -130,11 +136,18 @@ fn type_name_macro(rust: &str) -> String {
     format!("KLGUARD_{snake}_TYPE_NAME")
 }
 
+/// Every payload the header declares: the contract's and the shards' `ShardSums`.
+fn header_layouts() -> Vec<(&'static str, Value, String)> {
+    let mut all = rust_layouts();
+    all.extend(shard_layouts());
+    all
+}
+
 /// The program: PRELUDE, then `main` printing every struct of the Rust layouts.
 fn program() -> String {
     let mut out = String::from(PRELUDE);
     out.push_str("int main(void) {\n    printf(\"{\\\"types\\\": {\");\n");
-    let layouts = rust_layouts();
+    let layouts = header_layouts();
     for (i, (name, rust, _)) in layouts.iter().enumerate() {
         let c = format!("Klguard{name}");
         out.push_str(&format!(
@@ -255,12 +268,31 @@ fn check_c_only(v: &Value, who: &str) {
     );
 }
 
+/// The constants of the shards' services and sums.
+fn check_shards(v: &Value, who: &str) {
+    let run = RunId::new("RUN").unwrap();
+    let name = |l: &str| service_name(&run, l);
+    assert_eq!(
+        v["shards"],
+        json!({
+            "frac_bits": messages::SUMS_FRAC_BITS,
+            "outer": messages::SUMS_OUTER,
+            "max_shards": klguard_ipc::shard::MAX_SHARDS,
+            leaf::SHARD_SUMS: name(leaf::SHARD_SUMS),
+            leaf::SHARD_END: name(leaf::SHARD_END),
+            leaf::SHARD_SNAPSHOT: name(leaf::SHARD_SNAPSHOT),
+        }),
+        "{who}: the shards' constants"
+    );
+}
+
 fn check(compiler: &str, std: &str, ext: &str) {
     let who = format!("klguard.h as {std}");
     let v = view(compiler, std, ext);
-    check_layouts(&v, &who);
+    check_layouts_of(&v, &who, &header_layouts());
     check_constants(&v, &who);
     check_c_only(&v, &who);
+    check_shards(&v, &who);
 }
 
 #[test]
