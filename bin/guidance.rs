@@ -45,7 +45,7 @@ struct Args {
 }
 
 fn main() {
-    klguard_cli::init("klguard-guidance");
+    klguard_cli::init_run_process("klguard-guidance");
     let args = Args::parse();
     klguard_cli::main_with(|| run(args))
 }
@@ -54,6 +54,7 @@ fn run(args: Args) -> Result<()> {
     let scenario = klguard_cli::read_scenario_for_run(&args.scenario, args.particles, None)?;
     let ep = Endpoint::new(&args.run_id, Role::Guidance)?;
     let _claim = ep.claim().map_err(Failure::from)?;
+    klguard::report::remove_outputs(&args.out, &klguard::report::PLAN_OUTPUTS)?;
     let events = ep.events()?;
     session::announce_failure(&events, Role::Guidance, || {
         publish_and_serve(&args, &scenario, &ep, &events)
@@ -86,7 +87,9 @@ fn publish_and_serve(
 
     let t0 = Instant::now();
     progress("solve", format_args!("start"));
-    let planned = klguard_cli::plan(scenario);
+    let to_plan = scenario.clone();
+    let planned =
+        klguard_ipc::stop::unless_stopped("planning", move || klguard_cli::plan(&to_plan))?;
     progress("solve", format_args!("end"));
     let planned = planned?;
     let plan_seconds = t0.elapsed().as_secs_f64();

@@ -10,7 +10,9 @@
 //! - a lost producer ([`ExitStatus::PeerDied`]): the truth simulator is gone without
 //!   ending its stream (see [`crate::peer`]); with a restart grace the partial result
 //!   is handed out first and a new producer may complete the run within the grace;
-//! - a timeout ([`ExitStatus::Timeout`]): the overall limit, or no data for `stall`.
+//! - a timeout ([`ExitStatus::Timeout`]): the overall limit, or no data for `stall`;
+//! - a stop signal ([`crate::stop`]; 130, 143 or 129): the nodes accepted so far are
+//!   kept for the partial report.
 //!
 //! A TRUTH_FAILED or PEER_DIED event only makes the loop look at the producer now.
 //!
@@ -192,6 +194,10 @@ fn collect_until_end<V>(
         Ok::<(), IpcError>(())
     };
     loop {
+        if let Some(sig) = crate::stop::requested() {
+            let doing = format!("receiving statistics; missing nodes: {}", missing(asm));
+            return Err(crate::stop::failure(sig, &doing));
+        }
         snapshots(asm)?;
         // Which watches the valid data of this round came from.
         let mut got: Vec<usize> = Vec::new();

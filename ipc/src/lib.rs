@@ -18,6 +18,7 @@
 //! - [`produce`]: the producer's side of a stream (any truth simulator);
 //! - [`session`]: the waits of every process (for the plan, for the end of the run);
 //! - [`shard`]: how a run's particles are split among shard processes;
+//! - [`stop`]: a stop asked for by a signal (SIGINT, SIGTERM, SIGHUP);
 //! - [`exit`]: exit statuses and the launcher's root-cause rule;
 //! - [`launch`]: the launcher's watch over the processes of a run;
 //! - [`versions`]: plan versions after re-plans (which plan a node belongs to, the
@@ -42,6 +43,7 @@ pub mod services;
 pub mod session;
 pub mod settings;
 pub mod shard;
+pub mod stop;
 pub mod validate;
 pub mod versions;
 

@@ -25,3 +25,4 @@ mod python_truth;
 mod robust;
 mod scenarios;
 mod shards;
+mod signals;
