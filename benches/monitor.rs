@@ -2,15 +2,21 @@
 //! the per-plan precomputation (bounds by both integrations, keep-out geometry,
 //! nominal and robust risks) for the paper's 150 nodes, and the k-NN estimate of the
 //! non-Gaussian part of one node's cloud (4000 and 16384 particles, calibrated by
-//! the table or by a Gaussian twin; the run's cost is 150 times one node's).
+//! the table or by a Gaussian twin; the run's cost is 150 times one node's) and its
+//! k-NN search alone (the whole cloud, one of its 8 blocks).
 //!
-//! The plan is synthetic (node means from RK4 of the CR3BP drift over one period,
+//! The 9:2 NRHO's solved plan adds the case where the keep-out quadrature is
+//! expensive (a covariance stretched to 15 km by 30 m at perilune against a 5 km
+//! ball 40 km away): the per-plan precomputation and the verdict at perilune.
+//!
+//! The paper's plan is synthetic (node means from RK4 of the CR3BP drift over one period,
 //! constant P0, zero gains), which exercises exactly the same code as a solved plan.
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use klguard::dynamics::Cr3bp;
 use klguard::entropy::bound::rk4_drift;
-use klguard::entropy::knn::{non_gaussian, Calibration};
+use klguard::entropy::knn::{non_gaussian, whiten, Calibration};
+use klguard::entropy::neighbours::nearest_sq_distances;
 use klguard::linalg::{Mat36, Mat6, Vec3, Vec6};
 use klguard::montecarlo::NodeStats;
 use klguard::scenario::Scenario;
@@ -141,6 +147,16 @@ fn benches(c: &mut Criterion) {
                 w
             })
             .collect();
+        // The exact k-NN search alone (6 nearest, the point itself excluded), on the
+        // whitened cloud, and on one of the 8 blocks.
+        let white = whiten("c", &cloud).unwrap();
+        g.bench_function(format!("neighbours_{m}"), |b| {
+            b.iter(|| nearest_sq_distances(black_box(&white), 5))
+        });
+        let block = whiten("c", &cloud[..m / 8]).unwrap();
+        g.bench_function(format!("neighbours_block_of_{m}"), |b| {
+            b.iter(|| nearest_sq_distances(black_box(&block), 5))
+        });
         g.bench_function(format!("non_gaussian_table_{m}"), |b| {
             b.iter(|| non_gaussian("c", black_box(&cloud), 5, Calibration::Table).unwrap())
         });
@@ -151,5 +167,32 @@ fn benches(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(monitor_benches, benches);
+fn nrho(c: &mut Criterion) {
+    let text = include_str!("../scenarios/nrho-9-2-south.toml");
+    let sc = Scenario::from_toml(text, "nrho-9-2-south").unwrap();
+    let plan = klguard::steering::planner::plan(&sc).unwrap();
+    let ch = plan.chaser_positions();
+    let monitor = Monitor::new(&plan, &sc, &ch).unwrap();
+    let mut g = c.benchmark_group("monitor-nrho");
+    g.sample_size(10);
+    g.bench_function("monitor_new_150_nodes", |b| {
+        b.iter(|| Monitor::new(black_box(&plan), &sc, &ch).unwrap())
+    });
+    // At perilune (node 75), moments slightly off the plan's.
+    let nd = &plan.nodes[75];
+    let stats = NodeStats {
+        k: 75,
+        count: 4000,
+        mean: nd.mean + Vec6::new(2e-8, -1e-8, 1e-8, 0.0, 0.0, 0.0),
+        cov: nd.cov * 1.05,
+        violations_ball: 40,
+        violations_halfspace: 60,
+    };
+    g.bench_function("verdict_perilune_node", |b| {
+        b.iter(|| monitor.evaluate(black_box(&stats), None).unwrap())
+    });
+    g.finish();
+}
+
+criterion_group!(monitor_benches, benches, nrho);
 criterion_main!(monitor_benches);

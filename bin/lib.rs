@@ -9,6 +9,7 @@ use std::sync::OnceLock;
 
 use klguard_ipc::{progress, ExitStatus, Failure};
 
+pub mod hosts;
 pub mod live;
 
 static PROCESS: OnceLock<&'static str> = OnceLock::new();
@@ -17,6 +18,26 @@ static PROCESS: OnceLock<&'static str> = OnceLock::new();
 pub fn init(name: &'static str) {
     let _ = PROCESS.set(name);
     klguard_ipc::init_iceoryx_logging();
+    if let Err(e) = klguard_ipc::use_iceoryx_config_from_env() {
+        log!("error: {e}");
+        std::process::exit(ExitStatus::Failure.code());
+    }
+}
+
+/// [`init`] for a process of a run (guidance, truth, monitor): a stop signal ends its
+/// waits with the signal's status, and ends it by force if it has not ended
+/// [`klguard_ipc::launch::CHILD_BACKSTOP`] later (`klguard_ipc::stop`).
+pub fn init_run_process(name: &'static str) {
+    init(name);
+    if let Err(e) = klguard_ipc::stop::install(Some(klguard_ipc::launch::CHILD_BACKSTOP)) {
+        log!("stop signals not caught: {e}");
+    }
+}
+
+/// Write one line to stderr; a closed stderr (a reader that went away, EPIPE) loses
+/// the line, never the process.
+pub fn err_line(line: std::fmt::Arguments<'_>) {
+    let _ = writeln!(std::io::stderr().lock(), "{line}");
 }
 
 pub fn process_name() -> &'static str {
@@ -27,7 +48,7 @@ pub fn process_name() -> &'static str {
 #[macro_export]
 macro_rules! log {
     ($($arg:tt)*) => {
-        eprintln!("{}: {}", $crate::process_name(), format_args!($($arg)*))
+        $crate::err_line(format_args!("{}: {}", $crate::process_name(), format_args!($($arg)*)))
     };
 }
 
@@ -42,7 +63,10 @@ pub fn progress_wanted() -> bool {
 /// `what` is `start`, `end` or `<done>/<total>`. Nothing unless the launcher asked.
 pub fn progress(task: &str, what: std::fmt::Arguments<'_>) {
     if progress_wanted() {
-        eprintln!("{}", progress::progress_line(process_name(), task, what));
+        err_line(format_args!(
+            "{}",
+            progress::progress_line(process_name(), task, what)
+        ));
     }
 }
 
@@ -80,4 +104,23 @@ pub fn plan(
         log!("robust plan: {}", r.summary());
     }
     Ok(planned)
+}
+
+/// The process name of truth shard `i`, `klguard-truth[i]` (its log prefix and the
+/// launcher's name for it). Made once per shard and kept for the process's life.
+pub fn shard_process_name(i: u64) -> &'static str {
+    Box::leak(format!("klguard-truth[{i}]").into_boxed_str())
+}
+
+/// Parse a shard `I/S` on the command line.
+pub fn shard_of(s: &str) -> Result<klguard_ipc::shard::ShardOf, String> {
+    s.parse().map_err(|e: klguard_ipc::ContractError| e.reason)
+}
+
+/// Parse a shard count on the command line (1 to the contract's most).
+pub fn shard_count(s: &str) -> Result<u64, String> {
+    let n: u64 = s.parse().map_err(|e| format!("`{s}`: {e}"))?;
+    klguard_ipc::shard::ShardOf::new(0, n)
+        .map(|_| n)
+        .map_err(|e| e.reason)
 }

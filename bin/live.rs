@@ -30,8 +30,8 @@ impl View {
     /// Print one line (above the bars when live).
     pub fn line(&self, s: &str) {
         match &self.multi {
-            Some(m) => m.suspend(|| eprintln!("{s}")),
-            None => eprintln!("{s}"),
+            Some(m) => m.suspend(|| crate::err_line(format_args!("{s}"))),
+            None => crate::err_line(format_args!("{s}")),
         }
     }
 

@@ -14,6 +14,11 @@
 //! As verdicts arrive it prints the per-node table (`klguard::report::table`: header
 //! and legend once, one row per node, the summary at the end) on stderr, each line
 //! marked `klguard-monitor: table ` so that the launcher prints it verbatim.
+//!
+//! With `--shards S` the truth side is S shard processes: the monitor takes their
+//! exact partial sums from `klguard/<run-id>/shards/sums`, merges a node once every
+//! shard has delivered it (the statistics of an unsharded run, bit for bit) and names
+//! in the report any shard that is missing or lost, with its nodes.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -33,7 +38,7 @@ use klguard_ipc::collect::{self, Limits, Ports, Sink};
 use klguard_ipc::estimates::Estimates;
 use klguard_ipc::services::{CloudSubscriber, VerdictPublisher};
 use klguard_ipc::{convert, session, ContractError, Endpoint, Event, Events, ExitStatus};
-use klguard_ipc::{Failure, NodeStats, Role, RunId, RunIdentity, RunToken};
+use klguard_ipc::{Failure, NodeStats, Role, RunId, RunIdentity, RunToken, ShardSums};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -64,13 +69,17 @@ struct Args {
     /// a restarted one to complete the run (0: exit at once), seconds.
     #[arg(long, default_value = "0", value_parser = klguard_ipc::args::seconds_or_zero)]
     restart_grace: Duration,
+    /// The truth side is this many shard processes (`klguard-truth --shard I/S`)
+    /// sending exact partial sums; without it, one producer sending moments.
+    #[arg(long, value_parser = klguard_cli::shard_count)]
+    shards: Option<u64>,
     /// Threads of the k-NN estimates (default: all cores).
     #[arg(long)]
     knn_threads: Option<usize>,
 }
 
 fn main() {
-    klguard_cli::init("klguard-monitor");
+    klguard_cli::init_run_process("klguard-monitor");
     let args = Args::parse();
     klguard_cli::main_with(|| run(args))
 }
@@ -80,6 +89,7 @@ fn run(args: Args) -> Result<()> {
     let started = Instant::now();
     let ep = Endpoint::new(&args.run_id, Role::Monitor)?;
     let _claim = ep.claim().map_err(Failure::from)?;
+    klguard::report::remove_outputs(&args.out, &klguard::report::MONITOR_OUTPUTS)?;
     let events = ep.events()?;
     session::announce_failure(&events, Role::Monitor, || {
         monitor(&args, &scenario, started, &ep, &events)
@@ -95,7 +105,10 @@ fn monitor(
 ) -> Result<()> {
     // Subscribe to everything first, so nothing can be missed while we wait.
     let plan_sub = ep.plan_subscriber()?;
-    let ports = Ports::new(ep)?;
+    let ports = match args.shards {
+        Some(_) => Ports::sharded(ep)?,
+        None => Ports::new(ep)?,
+    };
     let clouds = ep.cloud_subscriber()?;
     let verdicts = ep.verdict_publisher()?;
     let control = ep.control_publisher()?;
@@ -143,17 +156,23 @@ fn monitor(
         table_started: false,
         evaluate_seconds: 0.0,
     };
-    let mut asm = Assembler::new(run.clone(), h);
+    let mut asm = match args.shards {
+        Some(n) => Assembler::sharded(run.clone(), h, n),
+        None => Assembler::new(run.clone(), h),
+    };
     let limits = Limits {
         timeout: args.timeout,
         stall: args.stall,
         restart_grace: args.restart_grace,
     };
     let ending = collect::collect(ep, events, &ports, &mut asm, limits, &mut sink);
-    // The estimates still running: the report waits for them.
+    // The estimates still running: the report waits for them, unless a stop signal
+    // ended the run (then it takes those that are done, and no figures: `klguard
+    // report DIR` draws them from the files).
+    let stopped = klguard_ipc::stop::requested().is_some();
     let t = Instant::now();
     sink.drain_clouds();
-    for v in sink.knn.poll(true) {
+    for v in sink.knn.poll(!stopped) {
         sink.publish(&v);
     }
     sink.knn_wait_seconds = t.elapsed().as_secs_f64();
@@ -163,13 +182,17 @@ fn monitor(
             asm.superseded()
         );
     }
-    let report = sink.write(&asm, ending.is_ok())?;
+    let report = sink.write(&asm, ending.is_ok(), !stopped)?;
     klguard_cli::table(&table::summary_lines(&report));
     let status = ending
         .as_ref()
         .map_or_else(|f| f.status, |()| ExitStatus::Ok);
     let n = asm.node_count();
-    session::announce_run_over(&control, events, &run, status, n, asm.accepted())?;
+    // The report is written: its `complete` is this process's status, whatever the
+    // announcement's fate (guidance and truth then find the monitor gone).
+    if let Err(e) = session::announce_run_over(&control, events, &run, status, n, asm.accepted()) {
+        log!("the end of the run could not be announced: {e}");
+    }
     log!(
         "report written to {}: {}/{n} nodes, {} rejected{}",
         args.out.join("report.json").display(),
@@ -203,7 +226,7 @@ struct Evaluator<'a> {
 }
 
 impl Evaluator<'_> {
-    fn write(&self, asm: &Assembler<Verdict>, complete: bool) -> Result<Report> {
+    fn write(&self, asm: &Assembler<Verdict>, complete: bool, figures: bool) -> Result<Report> {
         let wall = self.started.elapsed().as_secs_f64();
         let mut stage_seconds = BTreeMap::from([
             ("plan".to_string(), self.plan_seconds),
@@ -217,6 +240,7 @@ impl Evaluator<'_> {
         }
         let collected = assemble::Collected {
             run_id: self.args.run_id.to_string(),
+            run_token: self.run.token.to_string(),
             nodes_expected: asm.node_count(),
             verdicts: asm.results().map(|v| self.knn.complete(v)).collect(),
             missing_nodes: asm.missing(),
@@ -226,16 +250,28 @@ impl Evaluator<'_> {
                 .chain(self.knn.rejected())
                 .map(convert::rejection)
                 .collect(),
+            missing_shards: asm
+                .shard_gaps()
+                .into_iter()
+                .map(|g| klguard::report::MissingShard {
+                    shard: g.shard,
+                    particles: g.particles.map(|(a, b)| [a, b]),
+                    state: g.state.to_string(),
+                    missing_nodes: g.missing,
+                })
+                .collect(),
             stage_seconds,
             complete,
         };
         let report = assemble::assemble(self.scenario, self.plan, collected);
-        let snaps = asm
-            .snapshots()
-            .iter()
-            .map(|(k, p)| (*k as usize, p.clone()));
-        let data = assemble::figure_data(self.plan, &self.chaser, snaps);
-        klguard::report::write_all(&self.args.out, &report, Some(&data))?;
+        let snaps = asm.snapshots().into_iter().map(|(k, p)| (k as usize, p));
+        let mut data = assemble::figure_data(self.plan, &self.chaser, snaps);
+        (data.run_id, data.run_token) = (report.run_id.clone(), report.run_token.clone());
+        if figures {
+            klguard::report::write_all(&self.args.out, &report, Some(&data))?;
+        } else {
+            klguard::report::write_files(&self.args.out, &report, Some(&data))?;
+        }
         Ok(report)
     }
 }
@@ -279,16 +315,56 @@ impl Evaluator<'_> {
     }
 }
 
+impl Evaluator<'_> {
+    /// Evaluate a node's statistics from `producer` (the producer whose cloud may
+    /// go with them) and hand its cloud, if one came, to the k-NN workers.
+    fn evaluate_node(
+        &mut self,
+        t: Instant,
+        stats: klguard::montecarlo::NodeStats,
+        producer: u64,
+    ) -> Result<Verdict, ContractError> {
+        self.drain_clouds();
+        self.publish_ready();
+        let v = self.eval.evaluate(&stats, None);
+        self.evaluate_seconds += t.elapsed().as_secs_f64();
+        let v = v.map_err(|e| convert::evaluation_refused(stats.k as u64, &e))?;
+        Ok(self.knn.start(v, producer, stats.count))
+    }
+}
+
 impl Sink<Verdict> for Evaluator<'_> {
     fn evaluate(&mut self, m: &NodeStats) -> Result<Verdict, ContractError> {
         let t = Instant::now();
-        self.drain_clouds();
-        self.publish_ready();
-        let stats = convert::stats_from_message(m);
-        let v = self.eval.evaluate(&stats, None);
-        self.evaluate_seconds += t.elapsed().as_secs_f64();
-        let v = v.map_err(|e| convert::evaluation_refused(m.k, &e))?;
-        Ok(self.knn.start(v, m.producer_id, stats.count))
+        self.evaluate_node(t, convert::stats_from_message(m), m.producer_id)
+    }
+
+    fn evaluate_sums(&mut self, parts: &[ShardSums]) -> Result<Verdict, ContractError> {
+        let t = Instant::now();
+        let k = parts.first().map_or(0, |p| p.k);
+        let node = self
+            .plan
+            .nodes
+            .get(k as usize)
+            .ok_or_else(|| ContractError::new(Some(k), "k", "beyond the plan's nodes"))?;
+        let stats = convert::merged_stats(parts, node)?;
+        // The cloud (the run's first particles) comes from shard 0 when it holds them.
+        let first = parts.iter().find(|p| p.shard == 0);
+        let knn_points = self.scenario.monitor.knn_points as u64;
+        if let Some(p) = first.filter(|p| p.end - p.first < knn_points.min(p.particles)) {
+            self.knn.no_cloud(k as usize, || {
+                format!(
+                    "no particle cloud of node {k}: shard 0 holds particles {}..{}, fewer than \
+                     the cloud's first {} (a sharded run has clouds only when shard 0 holds \
+                     them all)",
+                    p.first,
+                    p.end,
+                    knn_points.min(p.particles)
+                )
+            });
+        }
+        let first = first.map_or(u64::MAX, |p| p.producer_id);
+        self.evaluate_node(t, stats, first)
     }
 
     fn accepted(&mut self, v: &Verdict) {
@@ -301,7 +377,7 @@ impl Sink<Verdict> for Evaluator<'_> {
     }
 
     fn partial(&mut self, asm: &Assembler<Verdict>) {
-        if let Err(e) = self.write(asm, false) {
+        if let Err(e) = self.write(asm, false, true) {
             log!("partial report not written: {e:#}");
         }
     }

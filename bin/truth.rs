@@ -11,6 +11,13 @@
 //! monitor's estimate of the non-Gaussian part. Clouds are too large to keep a run's
 //! worth in shared memory, so it waits up to `--cloud-wait` for the monitor to
 //! subscribe before it starts.
+//!
+//! With `--shard I/S` it is shard I of S: it simulates only its range of the run's
+//! particles (`klguard_ipc::shard::range`) and publishes each node's exact partial
+//! sums on `klguard/<run-id>/shards/sums` for the monitor to merge, as the node
+//! `klguard/<run-id>/truth/shard-I` (claim `claim/truth/shard-I`). Shard 0
+//! publishes the clouds when its range holds all of them (the run's first
+//! `--cloud-points` particles); otherwise a sharded run has none.
 
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
@@ -21,7 +28,8 @@ use klguard::linalg::Vec3;
 use klguard::montecarlo::{McConfig, McSummary};
 use klguard_cli::{log, progress};
 use klguard_ipc::produce::Producer;
-use klguard_ipc::session::{self, Linger, RunEnd};
+use klguard_ipc::session::{self, Linger, Next, RunEnd};
+use klguard_ipc::shard::{self, ShardOf};
 use klguard_ipc::{convert, Endpoint, Events, ExitStatus, Failure, Role, RunId, RunToken};
 
 #[derive(Parser, Debug)]
@@ -46,6 +54,10 @@ struct Args {
     /// Integration steps per interval (default: the plan's suggestion).
     #[arg(long, value_parser = klguard_ipc::args::substeps)]
     substeps: Option<u64>,
+    /// Be shard I of S (I from 0): simulate only that share of the particles and
+    /// publish exact partial sums for the monitor to merge.
+    #[arg(long, value_name = "I/S", value_parser = klguard_cli::shard_of)]
+    shard: Option<ShardOf>,
     /// Worker threads (results do not depend on it; default: all cores).
     #[arg(long, value_parser = klguard_ipc::args::threads)]
     threads: Option<usize>,
@@ -65,13 +77,20 @@ struct Args {
 }
 
 fn main() {
-    klguard_cli::init("klguard-truth");
     let args = Args::parse();
+    // A shard's lines say which shard it is (the launcher relays them by this name).
+    klguard_cli::init_run_process(match args.shard {
+        Some(s) => klguard_cli::shard_process_name(s.index),
+        None => "klguard-truth",
+    });
     klguard_cli::main_with(|| run(args))
 }
 
 fn run(args: Args) -> Result<()> {
-    let ep = Endpoint::new(&args.run_id, Role::Truth)?;
+    let ep = match args.shard {
+        Some(s) => Endpoint::new_instance(&args.run_id, Role::Truth, &s.instance())?,
+        None => Endpoint::new(&args.run_id, Role::Truth)?,
+    };
     let _claim = ep.claim().map_err(Failure::from)?;
     let events = ep.events()?;
     session::announce_failure(&events, Role::Truth, || work(&args, &ep, &events))
@@ -102,16 +121,58 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
         .min(klguard::scenario::MAX_THREADS);
+    let id = received.identity.clone();
     mc.cloud_cap = args
         .cloud_points
         .min(mc.particles)
         .min(klguard_ipc::messages::MAX_CLOUD_POINTS as usize);
-    let mut producer = Producer::new(ep, events, received.identity.clone(), mc.snapshot_cap)?;
+    let mut producer = match args.shard {
+        None => Producer::new(ep, events, id, mc.snapshot_cap)?,
+        Some(s) => {
+            let r = s.range(mc.particles as u64);
+            if r.end - r.start < 2 {
+                let why = format!(
+                    "shard {s} of {} particles holds {} (each shard needs at least 2)",
+                    mc.particles,
+                    r.end - r.start
+                );
+                return Err(Failure::new(ExitStatus::Usage, why).into());
+            }
+            // Its share of the run's first particles, so that the shards' snapshots
+            // put together are the unsharded run's.
+            mc.snapshot_cap = shard::snapshot_share(&r, mc.snapshot_cap as u64) as usize;
+            if mc.snapshot_cap == 0 {
+                mc.snapshot_nodes.clear();
+            }
+            mc.shard = r.start as usize..r.end as usize;
+            Producer::shard(ep, events, id, mc.snapshot_cap)?
+        }
+    };
+    // The clouds are the run's first particles: a shard publishes them only when
+    // it holds them all (shard 0 of a run not split finer than the cloud).
+    if mc.cloud_cap > mc.shard.end - mc.shard.start || mc.shard.start > 0 {
+        if mc.cloud_cap > 0 && mc.shard.start == 0 {
+            log!(
+                "no particle clouds: shard {}..{} holds fewer than the cloud's {} particles",
+                mc.shard.start,
+                mc.shard.end,
+                mc.cloud_cap
+            );
+        }
+        mc.cloud_cap = 0;
+    }
     if mc.cloud_cap > 0 {
         producer.open_clouds(mc.cloud_cap)?;
     }
+    let part = match args.shard {
+        Some(s) => format!(
+            " (shard {s}: particles {}..{})",
+            mc.shard.start, mc.shard.end
+        ),
+        None => String::new(),
+    };
     log!(
-        "Monte Carlo: {} particles, seed {}, {} substeps, {threads} threads, {} nodes",
+        "Monte Carlo: {} particles{part}, seed {}, {} substeps, {threads} threads, {} nodes",
         mc.particles,
         mc.seed,
         mc.substeps,
@@ -151,9 +212,13 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
 
     let t0 = Instant::now();
     let (tx, rx) = mpsc::channel();
-    let outcome = std::thread::scope(|s| -> Result<McSummary> {
-        let (plan, positions, mc) = (&plan, &positions, &mc);
-        let worker = s.spawn(move || {
+    // The Monte Carlo runs on a thread of its own that is not joined when the run ends
+    // early (a stop signal, a lost monitor): this thread then drops the run's ports
+    // and the process exits without waiting for it.
+    let outcome = (|| -> Result<Option<McSummary>> {
+        let (plan, positions, keep_out) = (plan.clone(), positions.clone(), h.keep_out_lu);
+        let mc_run = mc.clone();
+        let worker = std::thread::spawn(move || {
             // Progress for the launcher's bar: at every 5 % of the nodes, or after
             // 250 ms without a line, and always the last node.
             let mut last = (Instant::now(), 0usize);
@@ -169,23 +234,17 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
                 let on_node = |rep| {
                     let _ = tx.send(rep);
                 };
-                klguard::montecarlo::run(plan, positions, h.keep_out_lu, mc, on_node, on_progress)
+                klguard::montecarlo::run(&plan, &positions, keep_out, &mc_run, on_node, on_progress)
             })
         });
         // Publish from this thread (iceoryx2 ports stay on the thread that made them);
         // the channel closes when the worker returns.
+        let mut wait = session::WorkerWait::new(monitor_seen, args.timeout);
         loop {
-            let rep = match rx.recv_timeout(args.timeout) {
-                Ok(rep) => rep,
-                Err(mpsc::RecvTimeoutError::Disconnected) => break,
-                Err(mpsc::RecvTimeoutError::Timeout) => {
-                    let what = format!(
-                        "no node finished by the Monte Carlo within {:.0} s (after {} nodes)",
-                        args.timeout.as_secs_f64(),
-                        producer.sent()
-                    );
-                    return Err(Failure::new(ExitStatus::Timeout, what).into());
-                }
+            let rep = match wait.next(ep, &control, &received.identity, &rx, producer.sent())? {
+                Next::Item(rep) => rep,
+                Next::Done => break,
+                Next::RunOver => return Ok(None),
             };
             let k = rep.stats.k;
             if let Some(points) = &rep.snapshot {
@@ -206,19 +265,33 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
                 }
             }
             let id = &received.identity;
-            let m = convert::stats_to_message(id, producer.id(), mc.particles as u64, &rep.stats);
-            if let Err(e) = producer.send_stats(m) {
+            let n = mc.particles as u64;
+            let sent = match args.shard {
+                None => {
+                    producer.send_stats(convert::stats_to_message(id, producer.id(), n, &rep.stats))
+                }
+                Some(s) => {
+                    producer.send_sums(convert::sums_to_message(id, producer.id(), s, n, &rep.sums))
+                }
+            };
+            if let Err(e) = sent {
                 log!("node {k}: statistics not delivered to every subscriber: {e}");
             }
         }
         let summary = worker
             .join()
             .map_err(|_| anyhow!("the Monte Carlo thread panicked"))?;
-        Ok(summary?)
-    });
+        Ok(Some(summary?))
+    })();
     let elapsed = t0.elapsed().as_secs_f64();
-    producer.end(outcome.is_ok(), elapsed)?;
-    let summary = outcome?;
+    producer.end(outcome.as_ref().is_ok_and(Option::is_some), elapsed)?;
+    let Some(summary) = outcome? else {
+        log!(
+            "the monitor ended the run after {} nodes; the Monte Carlo stopped",
+            producer.sent()
+        );
+        return Ok(());
+    };
     if summary.diverged > 0 {
         log!(
             "{} of {} particles diverged (left the statistics from their first bad node on)",

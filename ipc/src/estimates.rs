@@ -215,6 +215,12 @@ impl Estimates {
     }
 
     /// Node `k` was accepted by the assembler: its verdict is handed out in this order.
+    /// Node k will have no cloud, for this reason (said in its verdict unless a
+    /// cloud is estimated after all).
+    pub fn no_cloud(&mut self, k: usize, why: impl FnOnce() -> String) {
+        self.skipped.entry(k).or_insert_with(why);
+    }
+
     pub fn accepted(&mut self, k: usize) {
         self.order.push_back(k);
     }

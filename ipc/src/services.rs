@@ -15,6 +15,14 @@
 //! | `control` | pub/sub | `Control`                      | monitor    |
 //! | `events`  | event   | [`Event`] ids                  | everybody  |
 //! | `claim/<role>` | event | none: its existence is the claim ([`crate::claim`]) | the role's process |
+//! | `shards/sums` | pub/sub | `ShardSums` | truth shards |
+//! | `shards/end` | pub/sub | `EndOfStream` | truth shards |
+//! | `shards/snapshot` | pub/sub | `[SnapshotPoint]` + `SnapshotHeader` | truth shards |
+//!
+//! A sharded run's truth processes publish on the `shards/` services, whose publisher
+//! and node limits allow [`crate::shard::MAX_SHARDS`] shards (the single-producer
+//! services keep the limits external simulators open them with). A shard's node is
+//! `klguard/<run-id>/truth/shard-<i>` ([`Endpoint::new_instance`]).
 //!
 //! Liveness: each process names its iceoryx2 node `klguard/<run-id>/<role>`; peers
 //! find it with `Node::list` and see it Alive or Dead (a SIGKILLed process is Dead:
@@ -36,7 +44,7 @@ use iceoryx2::service::port_factory::{event as ev_factory, publish_subscribe as 
 
 use crate::error::IpcError;
 use crate::messages::{
-    role_code, Control, EndOfStream, NodeStats, PlanHeader, PlanNode, SnapshotHeader,
+    role_code, Control, EndOfStream, NodeStats, PlanHeader, PlanNode, ShardSums, SnapshotHeader,
     SnapshotPoint, Verdict, MAX_SNAPSHOTS,
 };
 use crate::messages::{CloudHeader, CloudPoint};
@@ -59,6 +67,10 @@ pub mod leaf {
     pub const EVENTS: &str = "events";
     /// Prefix of the claim services, `claim/<role>`.
     pub const CLAIM: &str = "claim";
+    /// The shards' partial sums, end markers and snapshots.
+    pub const SHARD_SUMS: &str = "shards/sums";
+    pub const SHARD_END: &str = "shards/end";
+    pub const SHARD_SNAPSHOT: &str = "shards/snapshot";
 }
 
 /// `klguard/<run-id>/<leaf>`.
@@ -73,6 +85,9 @@ pub enum Role {
     Truth,
     Monitor,
     Launcher,
+    /// The relay that joins a run's hosts (klguard-relay): on the main host it stands
+    /// for the remote shards, on a shard host for guidance and the monitor.
+    Relay,
 }
 
 impl Role {
@@ -82,6 +97,7 @@ impl Role {
             Role::Truth => "truth",
             Role::Monitor => "monitor",
             Role::Launcher => "launcher",
+            Role::Relay => "relay",
         }
     }
 
@@ -92,6 +108,7 @@ impl Role {
             Role::Truth => "the truth simulator",
             Role::Monitor => "klguard-monitor",
             Role::Launcher => "klguard run",
+            Role::Relay => "klguard-relay",
         }
     }
 
@@ -102,6 +119,7 @@ impl Role {
             Role::Truth => role_code::TRUTH,
             Role::Monitor => role_code::MONITOR,
             Role::Launcher => role_code::LAUNCHER,
+            Role::Relay => role_code::RELAY,
         }
     }
 
@@ -111,7 +129,7 @@ impl Role {
             Role::Guidance => Some(Event::GuidanceFailed),
             Role::Truth => Some(Event::TruthFailed),
             Role::Monitor => Some(Event::MonitorFailed),
-            Role::Launcher => None,
+            Role::Launcher | Role::Relay => None,
         }
     }
 }
@@ -119,6 +137,11 @@ impl Role {
 /// `klguard/<run-id>/<role>`. External producers may append `/<anything>`.
 pub fn node_name(run: &RunId, role: Role) -> String {
     format!("klguard/{run}/{}", role.as_str())
+}
+
+/// `klguard/<run-id>/<role>/<instance>`: one of several processes of a role (a shard).
+pub fn instance_node_name(run: &RunId, role: Role, instance: &str) -> String {
+    format!("{}/{instance}", node_name(run, role))
 }
 
 /// The event ids on `klguard/<run-id>/events`. An event only says "look": every
@@ -236,6 +259,10 @@ pub mod qos {
     pub const MAX_NODES: usize = 16;
     pub const MAX_NOTIFIERS: usize = 16;
     pub const MAX_LISTENERS: usize = 16;
+    /// Publishers and nodes of the `shards/` services: every shard, with room for
+    /// restarted ones while a dead one's port is being cleaned.
+    pub const SHARD_PUBLISHERS: usize = 2 * crate::shard::MAX_SHARDS as usize;
+    pub const SHARD_NODES: usize = SHARD_PUBLISHERS + 8;
     /// How long a publisher retries into a full subscriber queue before dropping the
     /// sample for that subscriber and reporting the failure.
     pub const BACKPRESSURE_TIMEOUT: Duration = Duration::from_secs(2);
@@ -316,6 +343,29 @@ pub mod spec {
         )
     }
 
+    /// A `shards/` service: `base` with the publisher and node limits of every shard
+    /// (and restarted ones).
+    fn sharded(base: PubSubSpec) -> PubSubSpec {
+        PubSubSpec {
+            max_publishers: qos::SHARD_PUBLISHERS,
+            max_nodes: qos::SHARD_NODES,
+            ..base
+        }
+    }
+
+    /// `shards/sums`: the shards' exact partial sums.
+    pub fn shard_sums() -> PubSubSpec {
+        sharded(stream::<ShardSums>(qos::STREAM_DEPTH, false))
+    }
+    /// `shards/end`: the shards' end markers.
+    pub fn shard_end() -> PubSubSpec {
+        sharded(end())
+    }
+    /// `shards/snapshot`: the shards' snapshots.
+    pub fn shard_snapshot() -> PubSubSpec {
+        sharded(snapshot())
+    }
+
     /// `events`: no notifier created or dropped events, no deadline; PEER_DIED when
     /// a dead notifier is cleaned up.
     pub fn events() -> EventSpec {
@@ -377,12 +427,16 @@ pub type CloudPublisher = Publisher<Svc, [CloudPoint], CloudHeader>;
 pub type CloudSubscriber = Subscriber<Svc, [CloudPoint], CloudHeader>;
 pub type ControlPublisher = Publisher<Svc, Control, ()>;
 pub type ControlSubscriber = Subscriber<Svc, Control, ()>;
+pub type SumsPublisher = Publisher<Svc, ShardSums, ()>;
+pub type SumsSubscriber = Subscriber<Svc, ShardSums, ()>;
 
 /// One process's presence in a run: its node and the run's services, opened with the
 /// contract's QoS.
 pub struct Endpoint {
     pub run: RunId,
     pub role: Role,
+    /// Which process of its role (a shard's `shard-<i>`), if the role has several.
+    pub instance: Option<String>,
     node: Node<Svc>,
 }
 
@@ -391,7 +445,20 @@ impl Endpoint {
     /// processes are cleaned by iceoryx2 when a node is created (its default config).
     /// Termination signals (SIGINT, SIGTERM) are left to the program.
     pub fn new(run: &RunId, role: Role) -> Result<Self, IpcError> {
-        let name = node_name(run, role);
+        Self::create(run, role, None)
+    }
+
+    /// The node `klguard/<run-id>/<role>/<instance>` of one of several processes of a
+    /// role (a shard: `shard-<i>`); its claim is `claim/<role>/<instance>`.
+    pub fn new_instance(run: &RunId, role: Role, instance: &str) -> Result<Self, IpcError> {
+        Self::create(run, role, Some(instance.to_string()))
+    }
+
+    fn create(run: &RunId, role: Role, instance: Option<String>) -> Result<Self, IpcError> {
+        let name = match &instance {
+            Some(i) => instance_node_name(run, role, i),
+            None => node_name(run, role),
+        };
         let node_name = NodeName::new(&name).map_err(|cause| IpcError::Name {
             name: name.clone(),
             cause,
@@ -404,6 +471,7 @@ impl Endpoint {
         Ok(Endpoint {
             run: run.clone(),
             role,
+            instance,
             node,
         })
     }
@@ -491,20 +559,37 @@ impl Endpoint {
     pub fn snapshot_service(
         &self,
     ) -> Result<ps_factory::PortFactory<Svc, [SnapshotPoint], SnapshotHeader>, IpcError> {
-        let spec = spec::snapshot();
+        self.snapshot_service_of(Stream::Single)
+    }
+
+    fn snapshot_service_of(
+        &self,
+        stream: Stream,
+    ) -> Result<ps_factory::PortFactory<Svc, [SnapshotPoint], SnapshotHeader>, IpcError> {
+        let (leaf, spec) = stream.snapshot();
         let b = self
             .node
-            .service_builder(&self.iox_name(leaf::SNAPSHOT)?)
+            .service_builder(&self.iox_name(leaf)?)
             .publish_subscribe::<[SnapshotPoint]>()
             .user_header::<SnapshotHeader>();
         with_spec(b, &spec)
             .open_or_create()
-            .map_err(|cause| self.pubsub_error(leaf::SNAPSHOT, &spec, cause))
+            .map_err(|cause| self.pubsub_error(leaf, &spec, cause))
     }
 
     /// The snapshot publisher, sized for `cap` points per snapshot.
     pub fn snapshot_publisher(&self, cap: usize) -> Result<SnapshotPublisher, IpcError> {
-        self.snapshot_service()?
+        self.snapshot_publisher_of(Stream::Single, cap)
+    }
+
+    /// The snapshot publisher of a stream (the single producer's or the shards').
+    pub fn snapshot_publisher_of(
+        &self,
+        stream: Stream,
+        cap: usize,
+    ) -> Result<SnapshotPublisher, IpcError> {
+        let leaf = stream.snapshot().0;
+        self.snapshot_service_of(stream)?
             .publisher_builder()
             .initial_max_slice_len(cap.max(1))
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
@@ -512,21 +597,56 @@ impl Endpoint {
             .set_backpressure_handler(backpressure)
             .create()
             .map_err(|cause| IpcError::Publisher {
-                service: self.service(leaf::SNAPSHOT),
+                service: self.service(leaf),
                 cause,
             })
     }
 
     pub fn snapshot_subscriber(&self) -> Result<SnapshotSubscriber, IpcError> {
-        self.snapshot_service()?
+        self.snapshot_subscriber_of(Stream::Single)
+    }
+
+    pub fn snapshot_subscriber_of(&self, stream: Stream) -> Result<SnapshotSubscriber, IpcError> {
+        let leaf = stream.snapshot().0;
+        self.snapshot_service_of(stream)?
             .subscriber_builder()
             .buffer_size(qos::SNAPSHOT_DEPTH)
             .history_request(qos::SNAPSHOT_DEPTH)
             .create()
             .map_err(|cause| IpcError::Subscriber {
-                service: self.service(leaf::SNAPSHOT),
+                service: self.service(leaf),
                 cause,
             })
+    }
+
+    /// `shards/sums`: the shards' exact partial sums.
+    pub fn sums_service(&self) -> Result<ps_factory::PortFactory<Svc, ShardSums, ()>, IpcError> {
+        self.stream_service(leaf::SHARD_SUMS, spec::shard_sums())
+    }
+
+    /// The end markers of a stream (the single producer's `end` or `shards/end`).
+    pub fn end_service_of(
+        &self,
+        stream: Stream,
+    ) -> Result<ps_factory::PortFactory<Svc, EndOfStream, ()>, IpcError> {
+        match stream {
+            Stream::Single => self.end_service(),
+            Stream::Shards => self.stream_service(leaf::SHARD_END, spec::shard_end()),
+        }
+    }
+
+    pub fn sums_publisher(&self) -> Result<SumsPublisher, IpcError> {
+        self.stream_publisher(self.sums_service()?, leaf::SHARD_SUMS)
+    }
+    pub fn sums_subscriber(&self) -> Result<SumsSubscriber, IpcError> {
+        self.stream_subscriber(self.sums_service()?, leaf::SHARD_SUMS, qos::STREAM_DEPTH)
+    }
+    pub fn end_publisher_of(&self, stream: Stream) -> Result<EndPublisher, IpcError> {
+        self.stream_publisher(self.end_service_of(stream)?, stream.end_leaf())
+    }
+    pub fn end_subscriber_of(&self, stream: Stream) -> Result<EndSubscriber, IpcError> {
+        let f = self.end_service_of(stream)?;
+        self.stream_subscriber(f, stream.end_leaf(), qos::END_DEPTH)
     }
 
     /// `cloud`: the 6-D states of a node's first particles (and their Gaussian
@@ -578,10 +698,10 @@ impl Endpoint {
             })
     }
 
-    /// Subscribers of this run's snapshot service now.
-    pub fn snapshot_subscribers(&self) -> Result<usize, IpcError> {
+    /// Subscribers of a stream's snapshot service now.
+    pub fn snapshot_subscribers(&self, stream: Stream) -> Result<usize, IpcError> {
         Ok(self
-            .snapshot_service()?
+            .snapshot_service_of(stream)?
             .dynamic_config()
             .number_of_subscribers())
     }
@@ -726,7 +846,16 @@ impl Endpoint {
     /// How many nodes of `role` in this run are alive and dead. Dead ones are cleaned
     /// up on the way (which notifies PEER_DIED to the run's listeners).
     pub fn peer_state(&self, role: Role) -> Result<PeerState, IpcError> {
-        let name = node_name(&self.run, role);
+        self.nodes_state(node_name(&self.run, role), true)
+    }
+
+    /// The same for one process of a role (`klguard/<run-id>/<role>/<instance>`).
+    pub fn instance_state(&self, role: Role, instance: &str) -> Result<PeerState, IpcError> {
+        self.nodes_state(instance_node_name(&self.run, role, instance), false)
+    }
+
+    /// Nodes named `name`, and with `below`, also `name/<anything>`.
+    fn nodes_state(&self, name: String, below: bool) -> Result<PeerState, IpcError> {
         let prefix = format!("{name}/");
         let mut st = PeerState::default();
         let mut dead = Vec::new();
@@ -734,7 +863,7 @@ impl Endpoint {
             let matches = |v: &dyn NodeView| {
                 v.details().as_ref().is_some_and(|d| {
                     let n = d.name().as_str();
-                    n == name || n.starts_with(&prefix)
+                    n == name || (below && n.starts_with(&prefix))
                 })
             };
             match s {
@@ -756,7 +885,64 @@ impl Endpoint {
     }
 }
 
+/// Which services a truth stream travels on: the single producer's (`stats`, `end`,
+/// `snapshot`, for any simulator) or the shards' (`shards/...`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stream {
+    Single,
+    Shards,
+}
+
+impl Stream {
+    fn snapshot(self) -> (&'static str, PubSubSpec) {
+        match self {
+            Stream::Single => (leaf::SNAPSHOT, spec::snapshot()),
+            Stream::Shards => (leaf::SHARD_SNAPSHOT, spec::shard_snapshot()),
+        }
+    }
+
+    /// The leaf of the stream's snapshot service.
+    pub fn snapshot_leaf(self) -> &'static str {
+        self.snapshot().0
+    }
+
+    fn end_leaf(self) -> &'static str {
+        match self {
+            Stream::Single => leaf::END,
+            Stream::Shards => leaf::SHARD_END,
+        }
+    }
+}
+
 impl Endpoint {
+    /// Remove the stale resources of every dead node of this run, whatever its role
+    /// (a process killed before it could drop them: its services, ports and shared
+    /// memory); how many were found. Called at the start and the end of a run, so
+    /// that a run id is never left unusable by a crash.
+    pub fn clean_dead_nodes(&self) -> Result<usize, IpcError> {
+        let prefix = format!("klguard/{}/", self.run);
+        let mut dead = Vec::new();
+        Node::<Svc>::list(Config::global_config(), |s| {
+            if let NodeState::Dead(v) = s {
+                let ours = v
+                    .details()
+                    .as_ref()
+                    .is_some_and(|d| d.name().as_str().starts_with(&prefix));
+                if ours {
+                    dead.push(v);
+                }
+            }
+            CallbackProgression::Continue
+        })
+        .map_err(|cause| IpcError::NodeList { cause })?;
+        let n = dead.len();
+        for v in dead {
+            // Another process may be cleaning it at the same time; that is fine.
+            let _ = v.try_remove_stale_resources();
+        }
+        Ok(n)
+    }
+
     /// The live nodes of `role` in this run, each as `name (pid N)` (for messages).
     pub fn peer_names(&self, role: Role) -> Result<Vec<String>, IpcError> {
         let name = node_name(&self.run, role);
@@ -796,13 +982,17 @@ impl Events {
 
     /// Block until at least one event arrives or `timeout` passes; return the events
     /// received (empty on timeout; ids the contract does not define are dropped).
-    /// Never spins.
+    /// Never spins. A signal that interrupts the wait ends it early, empty: the caller
+    /// looks at its stop flag ([`crate::stop`]) next.
     pub fn wait(&self, timeout: Duration) -> Result<Vec<Event>, IpcError> {
         let mut ids = Vec::new();
-        self.listener
+        match self
+            .listener
             .timed_wait(|a| ids.extend(Event::try_from(a.id).ok()), timeout)
-            .map_err(|cause| IpcError::Wait { cause })?;
-        Ok(ids)
+        {
+            Ok(_) | Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => Ok(ids),
+            Err(cause) => Err(IpcError::Wait { cause }),
+        }
     }
 
     /// Collect the events already pending, without blocking.
@@ -947,6 +1137,9 @@ mod tests {
             ep.control_service().unwrap(),
             ep.snapshot_service().unwrap(),
             ep.events_service().unwrap(),
+            ep.sums_service().unwrap(),
+            ep.end_service_of(Stream::Shards).unwrap(),
+            ep.snapshot_service_of(Stream::Shards).unwrap(),
         );
         for (l, s) in [
             (leaf::PLAN, spec::plan()),
@@ -955,6 +1148,9 @@ mod tests {
             (leaf::VERDICT, spec::verdict()),
             (leaf::CONTROL, spec::control()),
             (leaf::SNAPSHOT, spec::snapshot()),
+            (leaf::SHARD_SUMS, spec::shard_sums()),
+            (leaf::SHARD_END, spec::shard_end()),
+            (leaf::SHARD_SNAPSHOT, spec::shard_snapshot()),
         ] {
             let found = settings::inspect_pubsub(&ep.service(l), &s).expect(l);
             assert_eq!(found.differences, Vec::<String>::new(), "{l}");

@@ -4,7 +4,7 @@
 
 use std::collections::BTreeMap;
 
-use crate::report::{FigureData, PlanSummary, Rejection, Report, Snapshot, Summary};
+use crate::report::{FigureData, MissingShard, PlanSummary, Rejection, Report, Snapshot, Summary};
 use crate::scenario::Scenario;
 use crate::steering::Plan;
 use crate::verdict::Verdict;
@@ -13,12 +13,15 @@ use crate::verdict::Verdict;
 #[derive(Debug, Clone)]
 pub struct Collected {
     pub run_id: String,
+    pub run_token: String,
     /// Nodes of the plan.
     pub nodes_expected: usize,
     /// The accepted verdicts, in node order.
     pub verdicts: Vec<Verdict>,
     pub missing_nodes: Vec<usize>,
     pub rejected: Vec<Rejection>,
+    /// Shards that did not deliver every node (sharded truth only).
+    pub missing_shards: Vec<MissingShard>,
     pub stage_seconds: BTreeMap<String, f64>,
     pub complete: bool,
 }
@@ -27,6 +30,7 @@ pub struct Collected {
 pub fn assemble(scenario: &Scenario, plan: &Plan, c: Collected) -> Report {
     Report {
         run_id: c.run_id,
+        run_token: c.run_token,
         klguard: crate::version::BuildInfo::current(),
         scenario: scenario.clone(),
         gammas: scenario.risk.gammas.clone(),
@@ -43,6 +47,7 @@ pub fn assemble(scenario: &Scenario, plan: &Plan, c: Collected) -> Report {
             rejected: c.rejected,
             stage_seconds: c.stage_seconds,
             complete: c.complete,
+            missing_shards: c.missing_shards,
         },
         nodes: c.verdicts,
     }
@@ -56,6 +61,8 @@ pub fn figure_data(
     snapshots: impl IntoIterator<Item = (usize, Vec<[f64; 3]>)>,
 ) -> FigureData {
     FigureData {
+        run_id: String::new(),
+        run_token: String::new(),
         plan: plan.clone(),
         chaser: chaser.to_vec(),
         snapshots: snapshots

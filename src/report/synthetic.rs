@@ -259,6 +259,7 @@ pub(crate) fn paper_run() -> (Report, FigureData) {
     let flag_counts = Summary::flag_counts(&nodes);
     let report = Report {
         run_id: "synthetic-paper-sigma5e-6".into(),
+        run_token: String::new(),
         klguard: crate::version::BuildInfo::current(),
         gammas,
         plan: PlanSummary { units, orbit, sdp },
@@ -274,10 +275,13 @@ pub(crate) fn paper_run() -> (Report, FigureData) {
                 ("montecarlo".to_string(), 4.25),
             ]),
             complete: true,
+            missing_shards: vec![],
         },
         scenario,
     };
     let data = FigureData {
+        run_id: String::new(),
+        run_token: String::new(),
         plan,
         chaser: super::figdata::chaser_positions(&chaser),
         snapshots,

@@ -12,7 +12,7 @@ use iceoryx2::prelude::ZeroCopySend;
 use klguard_ipc::claim::claim_leaf;
 use klguard_ipc::messages::{
     self, flag_bits, CloudHeader, CloudPoint, Control, EndOfStream, NodeStats, PlanHeader,
-    PlanNode, SnapshotHeader, SnapshotPoint, Verdict,
+    PlanNode, ShardSums, SnapshotHeader, SnapshotPoint, Verdict,
 };
 use klguard_ipc::runid::{RUN_ID_BYTES, RUN_ID_MAX};
 use klguard_ipc::services::{leaf, node_name, qos, service_name};
@@ -132,6 +132,16 @@ pub fn rust_layouts() -> Vec<(&'static str, Value, String)> {
     ]
 }
 
+/// The layouts of the sharded run's messages (`klguard-truth --shard`), which the C
+/// header mirrors too (an outside simulator, the Python one among them, needs none).
+pub fn shard_layouts() -> Vec<(&'static str, Value, String)> {
+    vec![
+        layout!(ShardSums; run_id, run_token, plan_version, producer_id, k, shard,
+        shard_count, first, end, particles, count, diverged, violations_ball,
+        violations_halfspace, frac_bits, center, scale, sum, sum_outer),
+    ]
+}
+
 /// The particle-cloud payloads (the `cloud` service, ipc/README.md section 12).
 pub fn rust_cloud_layouts() -> Vec<(&'static str, Value, String)> {
     vec![
@@ -143,15 +153,19 @@ pub fn rust_cloud_layouts() -> Vec<(&'static str, Value, String)> {
 /// A mirror's `types` (and, when it has them, its byte `images`) against the Rust
 /// layouts; `who` names the mirror in failures.
 pub fn check_layouts(view: &Value, who: &str) {
+    check_layouts_of(view, who, &rust_layouts());
+}
+
+/// [`check_layouts`] against the given Rust layouts.
+pub fn check_layouts_of(view: &Value, who: &str, layouts: &[(&'static str, Value, String)]) {
     let py = view;
-    let layouts = rust_layouts();
     assert_eq!(
         py["types"].as_object().unwrap().len(),
         layouts.len(),
         "{who} mirrors {:?}",
         py["types"].as_object().unwrap().keys().collect::<Vec<_>>()
     );
-    for (name, rust, image) in &layouts {
+    for (name, rust, image) in layouts {
         let p = &py["types"][name];
         assert!(p.is_object(), "{who} has no mirror of {name}");
         for key in ["type_name", "size", "align"] {

@@ -24,3 +24,5 @@ mod python_layout;
 mod python_truth;
 mod robust;
 mod scenarios;
+mod shards;
+mod signals;
