@@ -341,6 +341,10 @@ class Qos:
     MAX_PUBLISHERS = 4
     MAX_SUBSCRIBERS = 4
     MAX_NODES = 16
+    # The services every process of a run reads (plan, control): every shard
+    # (MAX_SHARDS = 32), beside guidance, the monitor, the launcher and a relay.
+    RUN_WIDE_SUBSCRIBERS = 36
+    RUN_WIDE_NODES = 72
     MAX_NOTIFIERS = 16
     MAX_LISTENERS = 16
     BACKPRESSURE_TIMEOUT_S = 2.0
@@ -429,8 +433,8 @@ class Endpoint:
             .subscriber_max_buffer_size(Qos.PLAN_BUFFER)
             .enable_safe_overflow(True)
             .max_publishers(Qos.MAX_PUBLISHERS)
-            .max_subscribers(Qos.MAX_SUBSCRIBERS)
-            .max_nodes(Qos.MAX_NODES)
+            .max_subscribers(Qos.RUN_WIDE_SUBSCRIBERS)
+            .max_nodes(Qos.RUN_WIDE_NODES)
             .open_or_create()
         )
 
@@ -464,8 +468,8 @@ class Endpoint:
             .subscriber_max_buffer_size(Qos.CONTROL_DEPTH)
             .enable_safe_overflow(True)
             .max_publishers(Qos.MAX_PUBLISHERS)
-            .max_subscribers(Qos.MAX_SUBSCRIBERS)
-            .max_nodes(Qos.MAX_NODES)
+            .max_subscribers(Qos.RUN_WIDE_SUBSCRIBERS)
+            .max_nodes(Qos.RUN_WIDE_NODES)
             .open_or_create()
         )
 

@@ -126,6 +126,9 @@
 #define KLGUARD_QOS_MAX_PUBLISHERS 4
 #define KLGUARD_QOS_MAX_SUBSCRIBERS 4
 #define KLGUARD_QOS_MAX_NODES 16
+/* Subscribers and nodes of the plan and control services: every shard reads them. */
+#define KLGUARD_QOS_RUN_WIDE_SUBSCRIBERS 36
+#define KLGUARD_QOS_RUN_WIDE_NODES 72
 #define KLGUARD_QOS_MAX_NOTIFIERS 16
 #define KLGUARD_QOS_MAX_LISTENERS 16
 /* A publisher retries into a full queue at most this long, then drops that sample. */

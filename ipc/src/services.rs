@@ -263,6 +263,10 @@ pub mod qos {
     /// restarted ones while a dead one's port is being cleaned.
     pub const SHARD_PUBLISHERS: usize = 2 * crate::shard::MAX_SHARDS as usize;
     pub const SHARD_NODES: usize = SHARD_PUBLISHERS + 8;
+    /// Subscribers and nodes of the services every process of a run reads (plan,
+    /// control): every shard, beside guidance, the monitor, the launcher and a relay.
+    pub const RUN_WIDE_SUBSCRIBERS: usize = crate::shard::MAX_SHARDS as usize + 4;
+    pub const RUN_WIDE_NODES: usize = SHARD_NODES;
     /// How long a publisher retries into a full subscriber queue before dropping the
     /// sample for that subscriber and reporting the failure.
     pub const BACKPRESSURE_TIMEOUT: Duration = Duration::from_secs(2);
@@ -300,6 +304,8 @@ pub mod spec {
     pub fn plan() -> PubSubSpec {
         PubSubSpec {
             buffer: qos::PLAN_BUFFER,
+            max_subscribers: qos::RUN_WIDE_SUBSCRIBERS,
+            max_nodes: qos::RUN_WIDE_NODES,
             ..pubsub(
                 TypeSpec::slice_of::<PlanNode>(),
                 TypeSpec::of::<PlanHeader>(),
@@ -330,7 +336,11 @@ pub mod spec {
     }
     /// `control`: the oldest is replaced when full.
     pub fn control() -> PubSubSpec {
-        stream::<Control>(qos::CONTROL_DEPTH, true)
+        PubSubSpec {
+            max_subscribers: qos::RUN_WIDE_SUBSCRIBERS,
+            max_nodes: qos::RUN_WIDE_NODES,
+            ..stream::<Control>(qos::CONTROL_DEPTH, true)
+        }
     }
 
     /// `snapshot`: a slice of positions per sample.

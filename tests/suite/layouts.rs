@@ -212,6 +212,8 @@ pub fn check_constants(view: &Value, who: &str) {
         "MAX_PUBLISHERS": qos::MAX_PUBLISHERS,
         "MAX_SUBSCRIBERS": qos::MAX_SUBSCRIBERS,
         "MAX_NODES": qos::MAX_NODES,
+        "RUN_WIDE_SUBSCRIBERS": qos::RUN_WIDE_SUBSCRIBERS,
+        "RUN_WIDE_NODES": qos::RUN_WIDE_NODES,
         "MAX_NOTIFIERS": qos::MAX_NOTIFIERS,
         "MAX_LISTENERS": qos::MAX_LISTENERS,
         "CONTROL_DEPTH": qos::CONTROL_DEPTH,
