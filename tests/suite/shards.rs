@@ -16,8 +16,9 @@ use std::time::{Duration, Instant};
 use crate::harness::{Domain, Harness, P};
 use crate::support::*;
 
-/// The relay binary, built beside the others by `cargo test --workspace` (it is its
-/// own package, so that only it compiles zenoh).
+/// The relay binary, built beside the others by `cargo test --workspace` because its
+/// package has integration tests of its own (relay/tests/; it is its own package so
+/// that only it compiles zenoh).
 fn relay_exe() -> String {
     let p = Path::new(LAUNCHER).with_file_name("klguard-relay");
     assert!(
