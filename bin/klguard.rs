@@ -415,7 +415,9 @@ fn run(args: &RunArgs) -> Result<()> {
     let ep = Endpoint::new(&run, Role::Launcher)?;
     // What killed processes of an earlier launch on this id left (a fast-failing
     // loop of runs must not make the id unusable).
-    ep.clean_dead_nodes()?;
+    if let Some(line) = ep.clean_run()?.describe(&run) {
+        log!("{line}");
+    }
     let _claim = ep.claim().map_err(Failure::from)?;
     std::fs::create_dir_all(out).with_context(|| format!("create {}", out.display()))?;
     let started = Instant::now();
@@ -507,8 +509,8 @@ fn run(args: &RunArgs) -> Result<()> {
         watch,
     )?;
     // What a child killed before it could drop its ports left of the run.
-    if let Ok(n @ 1..) = ep.clean_dead_nodes() {
-        log!("removed the stale iceoryx2 resources of {n} killed process(es) of run {run}");
+    if let Some(line) = ep.clean_run().ok().and_then(|c| c.describe(&run)) {
+        log!("{line}");
     }
     let wall = started.elapsed().as_secs_f64();
     let report = out.join("report.json");

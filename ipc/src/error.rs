@@ -69,6 +69,11 @@ pub enum IpcError {
     },
     #[error("list iceoryx2 nodes: {cause:?}")]
     NodeList { cause: NodeListFailure },
+    #[error(
+        "the service {service}, which killed processes of the run left unusable, cannot be \
+         removed ({cause}); remove it by hand or choose another run id"
+    )]
+    StaleService { service: String, cause: String },
     #[error("open or create service {service}: {cause:?}")]
     PublishSubscribe {
         service: String,

@@ -122,9 +122,9 @@ impl Outcome {
     /// A likely cause of the run's failure: a signal (not sent by the launcher) or a
     /// status of the process's own failure (1, 2, 6). A 3, 4 or 5 is a consequence of
     /// another process's failure.
-    pub fn is_cause(self, killed_by_launcher: bool) -> bool {
+    pub fn is_cause(self, stopped_by_launcher: bool) -> bool {
         match self {
-            Outcome::Signal(_) => !killed_by_launcher,
+            Outcome::Signal(_) => !stopped_by_launcher,
             Outcome::Code(c) => ExitStatus::from_code(c).is_none_or(|s| s.is_cause()),
         }
     }
@@ -166,7 +166,10 @@ impl RunFacts {
     }
 }
 
-/// When the launcher stops the other children after one failed.
+/// When the launcher stops the other children after one failed. Stopping is SIGTERM
+/// first, which they end by (dropping their iceoryx2 resources on the way: a process
+/// killed while it creates a service would leave it half-created), and SIGKILL only
+/// for whoever is still there [`crate::launch::STOP_GRACE`] later.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum StopOthers {
     /// At once: there is nothing left for them to do.
@@ -209,16 +212,18 @@ pub fn stop_others(role: Role, outcome: Outcome, facts: &RunFacts) -> StopOthers
 pub struct ChildEnd {
     pub name: String,
     pub outcome: Option<Outcome>,
-    /// The launcher stopped it (after another's failure or at its timeout).
-    pub killed_by_launcher: bool,
+    /// The launcher stopped it by its own decision (after another's failure or at its
+    /// timeout: SIGTERM, and SIGKILL if it was still there after the grace), or killed
+    /// it after a forwarded stop signal it did not end by.
+    pub stopped_by_launcher: bool,
 }
 
 impl ChildEnd {
     /// 0: killed by a signal of its own; 1: its own failure; 2: a consequence.
     fn rank(&self) -> u8 {
         match self.outcome {
-            Some(Outcome::Signal(_)) if !self.killed_by_launcher => 0,
-            Some(o) if o.is_cause(self.killed_by_launcher) => 1,
+            Some(Outcome::Signal(_)) if !self.stopped_by_launcher => 0,
+            Some(o) if o.is_cause(self.stopped_by_launcher) => 1,
             _ => 2,
         }
     }
@@ -227,8 +232,8 @@ impl ChildEnd {
         let s = self
             .outcome
             .map_or_else(|| "no status".to_string(), |o| o.to_string());
-        if self.killed_by_launcher {
-            format!("{} ({s}, killed by the launcher)", self.name)
+        if self.stopped_by_launcher {
+            format!("{} ({s}, stopped by the launcher)", self.name)
         } else {
             format!("{} ({s})", self.name)
         }
@@ -292,7 +297,7 @@ mod tests {
         ChildEnd {
             name: name.into(),
             outcome,
-            killed_by_launcher: killed,
+            stopped_by_launcher: killed,
         }
     }
 
@@ -428,7 +433,7 @@ mod tests {
         );
         // Guidance failed by itself; the others were stopped by the launcher.
         let run = [
-            child("klguard-monitor", Some(Outcome::Signal(9)), true),
+            child("klguard-monitor", Some(Outcome::Code(143)), true),
             child("klguard-guidance", Some(Outcome::Code(1)), false),
             child("klguard-truth", Some(Outcome::Code(3)), false),
         ];
@@ -437,7 +442,7 @@ mod tests {
         assert_eq!(named[0], "klguard-guidance (exit status 1)");
         assert_eq!(
             named[1],
-            "klguard-monitor (killed by signal 9, killed by the launcher)"
+            "klguard-monitor (exit status 143, stopped by the launcher)"
         );
         // The run id in use: 6 outranks the consequences.
         let run = [

@@ -4,9 +4,12 @@
 //! the run's messages told ([`crate::exit::RunFacts`], polled at least every
 //! [`qos::LIVENESS_PERIOD`]); at the overall timeout stop everybody.
 //!
-//! A stop signal of the launcher's (Ctrl-C, SIGTERM, SIGHUP) is forwarded to every
-//! child still running, which ends by itself (the monitor writes its partial report);
-//! whoever is still there [`STOP_GRACE`] later is killed. Each child asks the kernel
+//! Stopping a child is always a signal it handles first: SIGTERM when the launcher
+//! decides (a failure, the timeout), the launcher's own stop signal (Ctrl-C, SIGTERM,
+//! SIGHUP) forwarded as it came. The child ends by itself, the monitor with its
+//! partial report, every process dropping its iceoryx2 resources (one SIGKILLed while
+//! it creates a service would leave the service half-created for the next run of the
+//! id); whoever is still there [`STOP_GRACE`] later is killed. Each child asks the kernel
 //! for a SIGTERM when the launcher dies (`PR_SET_PDEATHSIG`): a SIGKILLed launcher
 //! leaves no orphans, they end as if stopped. What the run's outcome is comes from
 //! [`crate::exit::run_result`].
@@ -101,7 +104,7 @@ impl Supervised {
             let waiting: Vec<&str> = self
                 .ends
                 .iter()
-                .filter(|c| c.killed_by_launcher)
+                .filter(|c| c.stopped_by_launcher)
                 .map(|c| c.name.as_str())
                 .collect();
             let what = format!(
@@ -126,7 +129,19 @@ struct Running {
     spec: ChildSpec,
     child: Child,
     outcome: Option<Option<Outcome>>,
+    /// The launcher asked it to stop (SIGTERM) by a decision of its own.
+    stopped: bool,
+    /// The launcher SIGKILLed it (still running after the grace).
     killed: bool,
+}
+
+/// Send `sig` to every child still running; `own`: by the launcher's own decision
+/// (after a failure, at the timeout), not a stop signal of the launcher's forwarded.
+fn terminate(procs: &mut [Running], sig: i32, own: bool) {
+    for p in procs.iter_mut().filter(|p| p.outcome.is_none()) {
+        signal(&p.child, sig);
+        p.stopped |= own;
+    }
 }
 
 fn outcome_of(s: &std::process::ExitStatus) -> Option<Outcome> {
@@ -210,13 +225,17 @@ pub fn supervise(
             spec,
             child,
             outcome: None,
+            stopped: false,
             killed: false,
         });
     }
     drop(done_tx);
 
     let deadline = started + timeout;
+    // When the launcher stops, by its own decision, the children still running
+    // (SIGTERM), and when it kills whoever is still there after the grace.
     let mut stop_at = deadline;
+    let mut kill_at: Option<Instant> = None;
     let mut timed_out = false;
     let mut stopped_by = None;
     // Whose stderr has been relayed to the end.
@@ -226,14 +245,17 @@ pub fn supervise(
         (watch.facts)();
         if let (None, Some(sig)) = (stopped_by, (watch.stop)()) {
             stopped_by = Some(sig);
-            for p in procs.iter().filter(|p| p.outcome.is_none()) {
-                signal(&p.child, sig);
-            }
-            stop_at = stop_at.min(Instant::now() + STOP_GRACE);
+            terminate(&mut procs, sig, false);
+            let grace_end = Instant::now() + STOP_GRACE;
+            kill_at = Some(kill_at.map_or(grace_end, |k| k.min(grace_end)));
         }
         let now = Instant::now();
-        if now >= stop_at {
+        if kill_at.is_none() && now >= stop_at {
             timed_out = stop_at == deadline;
+            terminate(&mut procs, libc::SIGTERM, true);
+            kill_at = Some(now + STOP_GRACE);
+        }
+        if kill_at.is_some_and(|at| now >= at) {
             for p in procs.iter_mut().filter(|p| p.outcome.is_none()) {
                 let _ = p.child.kill();
                 p.killed = true;
@@ -241,7 +263,11 @@ pub fn supervise(
             }
             break;
         }
-        match done_rx.recv_timeout((stop_at - now).min(qos::LIVENESS_PERIOD)) {
+        let wake = kill_at.unwrap_or(stop_at);
+        match done_rx.recv_timeout(
+            wake.saturating_duration_since(now)
+                .min(qos::LIVENESS_PERIOD),
+        ) {
             Ok(idx) => {
                 relayed[idx] = true;
                 let facts = (watch.facts)();
@@ -250,7 +276,7 @@ pub fn supervise(
                 let o = outcome_of(&o);
                 if let Some(failed) = o.filter(|o| !o.success()) {
                     match stop_others(p.spec.role, failed, &facts) {
-                        StopOthers::Now => stop_at = Instant::now(),
+                        StopOthers::Now => stop_at = stop_at.min(Instant::now()),
                         StopOthers::After(grace) => stop_at = stop_at.min(Instant::now() + grace),
                         StopOthers::Never => {}
                     }
@@ -288,7 +314,7 @@ pub fn supervise(
         .map(|p| ChildEnd {
             name: p.spec.name.to_string(),
             outcome: p.outcome.flatten(),
-            killed_by_launcher: p.killed,
+            stopped_by_launcher: p.stopped || p.killed,
         })
         .collect();
     Ok(Supervised {
@@ -381,17 +407,27 @@ mod tests {
         }
     }
 
-    /// A guidance that fails by itself stops the others at once; its lines are
-    /// relayed; the root cause is named first.
+    /// A guidance that fails by itself stops the others at once: SIGTERM, which a
+    /// child that handles it ends by (its own status), and SIGKILL after the grace for
+    /// one that does not; its lines are relayed; the root cause is named first.
     #[test]
-    fn a_failed_guidance_stops_the_others_at_once() {
+    fn a_failed_guidance_stops_the_others_at_once_by_sigterm_then_sigkill() {
         let lines = Arc::new(Mutex::new(Vec::new()));
         let specs = vec![
-            sh("monitor", Role::Monitor, "sleep 30"),
+            sh(
+                "monitor",
+                Role::Monitor,
+                "trap 'exit 143' TERM; while :; do sleep 0.05; done",
+            ),
             sh(
                 "guidance",
                 Role::Guidance,
-                "echo 'bad scenario' >&2; exit 1",
+                "sleep 0.3; echo 'bad scenario' >&2; exit 1",
+            ),
+            sh(
+                "truth",
+                Role::Truth,
+                "trap '' TERM; sleep 30 & wait; sleep 30",
             ),
         ];
         let t0 = Instant::now();
@@ -402,12 +438,27 @@ mod tests {
             quiet(),
         )
         .unwrap();
-        assert!(t0.elapsed() < Duration::from_secs(10), "{:?}", t0.elapsed());
+        let took = t0.elapsed();
+        assert!(took < Duration::from_secs(10), "{took:?}");
+        assert!(
+            took >= STOP_GRACE,
+            "the deaf truth was killed early: {took:?}"
+        );
         assert!(!s.timed_out);
+        assert_eq!(s.ends[0].outcome, Some(Outcome::Code(143)), "{:?}", s.ends);
+        assert!(s.ends[0].stopped_by_launcher);
+        assert_eq!(s.ends[2].outcome, Some(Outcome::Signal(9)), "{:?}", s.ends);
+        assert!(s.ends[2].stopped_by_launcher);
         let (code, named) = crate::exit::root_cause(&s.ends).unwrap();
         assert_eq!(code, 1);
         assert_eq!(named[0], "guidance (exit status 1)");
-        assert!(named[1].contains("killed by the launcher"), "{named:?}");
+        assert_eq!(
+            named[1..],
+            [
+                "monitor (exit status 143, stopped by the launcher)",
+                "truth (killed by signal 9, stopped by the launcher)"
+            ]
+        );
         let got = lines.lock().unwrap().clone();
         assert!(
             got.contains(&"guidance: bad scenario".to_string()),
@@ -436,7 +487,9 @@ mod tests {
         )
         .unwrap();
         assert!(s.timed_out);
-        assert!(s.ends[0].killed_by_launcher);
+        assert!(s.ends[0].stopped_by_launcher);
+        // SIGTERM first (it ends `sleep`), not SIGKILL.
+        assert_eq!(s.ends[0].outcome, Some(Outcome::Signal(libc::SIGTERM)));
         let f = s
             .outcome("r2", Duration::from_millis(300), std::path::Path::new("r2"))
             .unwrap_err();
@@ -479,7 +532,7 @@ mod tests {
         )
         .unwrap();
         assert_eq!(s.ends[0].outcome, Some(Outcome::Code(0)), "{:?}", s.ends);
-        assert!(!s.ends[0].killed_by_launcher);
+        assert!(!s.ends[0].stopped_by_launcher);
         assert_eq!(s.ends[1].outcome, Some(Outcome::Signal(9)));
     }
 
@@ -517,8 +570,8 @@ mod tests {
         assert_eq!(s.stopped_by, Some(libc::SIGTERM));
         assert!(!s.timed_out);
         assert_eq!(s.ends[0].outcome, Some(Outcome::Code(143)), "{:?}", s.ends);
-        assert!(!s.ends[0].killed_by_launcher);
-        assert!(s.ends[1].killed_by_launcher, "{:?}", s.ends);
+        assert!(!s.ends[0].stopped_by_launcher);
+        assert!(s.ends[1].stopped_by_launcher, "{:?}", s.ends);
         let r = crate::exit::run_result(&s.ends, &s.facts, s.stopped_by);
         assert_eq!(r.code, 143);
     }

@@ -12,6 +12,7 @@
 //! - [`settings`]: what the contract fixes about each service, and how an existing
 //!   service differs from it (named when an open fails);
 //! - [`claim`]: one live process per role and run id;
+//! - [`stale`]: a run's services left unusable by killed processes, removed;
 //! - [`peer`]: is a named peer there, finished, gone early or dead;
 //! - [`assemble`]: the stream assembler (ordering, duplicates, restarts, who may end
 //!   a stream), without iceoryx2;
@@ -52,6 +53,7 @@ pub mod services;
 pub mod session;
 pub mod settings;
 pub mod shard;
+pub mod stale;
 pub mod stop;
 pub mod validate;
 pub mod versions;

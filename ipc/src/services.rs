@@ -393,7 +393,7 @@ pub mod spec {
 }
 
 /// A publish-subscribe builder with the QoS of `spec` (its types are the builder's).
-fn with_spec<P, H>(b: PubSubBuilder<P, H>, spec: &PubSubSpec) -> PubSubBuilder<P, H>
+pub(crate) fn with_spec<P, H>(b: PubSubBuilder<P, H>, spec: &PubSubSpec) -> PubSubBuilder<P, H>
 where
     P: core::fmt::Debug + IceoryxSend + ?Sized,
     H: core::fmt::Debug + ZeroCopySend,

@@ -231,7 +231,7 @@ fn under_the_launcher_guidance_killed_after_its_plan_does_not_stop_the_run() {
         log.contains("after the complete report: klguard-guidance (killed by signal 9)"),
         "{log}"
     );
-    assert!(!log.contains("killed by the launcher"), "{log}");
+    assert!(!log.contains("stopped by the launcher"), "{log}");
     check_complete_report(&out, &run);
     assert_no_panic(&log);
 }
@@ -268,7 +268,7 @@ fn under_the_launcher_a_killed_monitor_lets_the_others_end_by_themselves() {
         last.contains("failed: klguard-monitor (killed by signal 9)"),
         "{log}"
     );
-    assert!(!log.contains("killed by the launcher"), "{log}");
+    assert!(!log.contains("stopped by the launcher"), "{log}");
     for child in ["klguard-guidance", "klguard-truth"] {
         assert!(
             log.lines().any(
@@ -388,9 +388,10 @@ fn a_failed_run_leaves_no_earlier_report_and_two_runs_files_are_not_mixed() {
 
 /// A fast-failing loop on one run id (guidance fails at once, the launcher stops the
 /// others, again and again) never leaves the id unusable: every run fails for its
-/// own reason, a good run on the id then completes, and nothing of it stays behind.
+/// own reason, the others end by the launcher's SIGTERM (none is SIGKILLed while it
+/// may be creating a service), a good run on the id then completes, and nothing of
+/// it stays behind.
 #[test]
-#[ignore = "known open fault: the launcher SIGKILLs monitor and truth at once when guidance fails before its plan; one caught while creating the snapshot service leaves it half-created and the next run on the id fails with HangsInCreation (seen about once in three full-suite runs); run with --ignored"]
 fn a_fast_failing_loop_on_one_run_id_leaves_it_usable() {
     let dir = tempfile::tempdir().unwrap();
     let bad = dir.path().join("diverges.toml");
@@ -412,6 +413,7 @@ fn a_fast_failing_loop_on_one_run_id_leaves_it_usable() {
         for stale in ["HangsInCreation", "IsMarkedForDestruction", "is in use"] {
             assert!(!log.contains(stale), "run {i}: {stale}\n{log}");
         }
+        assert!(!log.contains("killed by signal 9"), "run {i}:\n{log}");
     }
     let l = launch(&mut h, None, &run, &out, &["--particles", "1000"]);
     assert_eq!(
