@@ -16,6 +16,7 @@ mod clouds;
 mod external;
 mod identity;
 mod isolation;
+mod load;
 mod messages;
 mod orbits;
 mod peers;
