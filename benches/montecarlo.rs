@@ -26,9 +26,16 @@
 //! 1e5 particles, CPU time at load 9 to 15, so to about 10 %): the RK4 arithmetic
 //! about 45 %, the three normal deviates about 30 %, the node tally 12 %, the
 //! gravity's 8 square roots and 8 divisions about 15 % (29.5 ns with them, 25 ns
-//! without): the step is bound by its multiply-adds, not by the divider, so a
-//! common denominator for the two bodies' divisions buys little. Blocks of 16 or 4
-//! lanes are slower than 8 (1.88 s and 2.33 s of CPU against 1.76 s).
+//! without). Blocks of 16 or 4 lanes are slower than 8 (1.88 s and 2.33 s of CPU
+//! against 1.76 s). The step is bound by the throughput of the two multiply-add
+//! pipes, not by latency: `llvm-mca -mcpu=znver3` on the AVX2 build's loop bodies
+//! puts an RK4 substep of one block (8 particles: about 250 vector fma and
+//! multiplies, 16 square roots and 16 divisions, the last two on the second
+//! multiply pipe) at 430 cycles with pipes 0 and 1 the bottleneck, one Box–Muller
+//! pair of 8 lanes at 110 to 130 (1.5 pairs per particle-substep); per particle and
+//! substep the feedback K(t) x alone is 72 of the RK4's 140 multiplies and fmas.
+//! Interleaving the stages of two blocks (twice the independent work in flight)
+//! measured no faster.
 //!
 //! One-shot mode for wall time and peak memory of a full run:
 //! `KLGUARD_MC_ONESHOT=1000000 /usr/bin/time -v target/release/deps/montecarlo-*`
