@@ -205,6 +205,15 @@ fn axpy(x: &Soa, c: f64, k: &Soa, y: &mut Soa) {
     }
 }
 
+/// 2 k + a rounded once, as `2.0f64.mul_add(k, a)`: k + k is exact (a power-of-two
+/// scaling), so one rounded addition follows, the same bits for finite 2 k. Two
+/// additions instead of one fma, because the step is bound by the multiply-add
+/// units and leaves the adders idle.
+#[inline(always)]
+fn twice_plus(k: f64, a: f64) -> f64 {
+    a + (k + k)
+}
+
 /// One RK4 step of the drift.
 #[inline(always)]
 fn rk4<const LIN: bool>(mu: f64, st: &[Stage; 4], h: f64, x: &mut Soa) {
@@ -216,14 +225,14 @@ fn rk4<const LIN: bool>(mu: f64, st: &[Stage; 4], h: f64, x: &mut Soa) {
     drift::<LIN>(mu, &st[1], &y, &mut k);
     for i in 0..6 {
         for l in 0..LANES {
-            acc[i][l] = 2.0f64.mul_add(k[i][l], acc[i][l]);
+            acc[i][l] = twice_plus(k[i][l], acc[i][l]);
         }
     }
     axpy(x, 0.5 * h, &k, &mut y);
     drift::<LIN>(mu, &st[2], &y, &mut k);
     for i in 0..6 {
         for l in 0..LANES {
-            acc[i][l] = 2.0f64.mul_add(k[i][l], acc[i][l]);
+            acc[i][l] = twice_plus(k[i][l], acc[i][l]);
         }
     }
     axpy(x, h, &k, &mut y);
@@ -268,6 +277,31 @@ mod tests {
 
     fn block_of(x: &Vec6) -> Soa {
         std::array::from_fn(|i| [x[i]; LANES])
+    }
+
+    #[test]
+    fn twice_plus_is_the_fused_multiply_add_by_two() {
+        // Against the fma itself, on values across the exponent range with both
+        // signs, cancellation (a = -2 k) and rounding ties included.
+        let mut x = 0x2545_f491_4f6c_dd1du64;
+        let mut next = || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            x
+        };
+        for _ in 0..200_000 {
+            let (u, v) = (next(), next());
+            // Finite values with exponents from 2^-600 to 2^600.
+            let k = f64::from_bits((u & !(0x7ffu64 << 52)) | ((423 + u % 1200) << 52));
+            let a = f64::from_bits((v & !(0x7ffu64 << 52)) | ((423 + v % 1200) << 52));
+            for (k, a) in [(k, a), (k, -2.0 * k), (k, 2.0 * k * (1.0 + f64::EPSILON))] {
+                assert_eq!(twice_plus(k, a).to_bits(), 2.0f64.mul_add(k, a).to_bits());
+            }
+        }
+        // A tie (1 + eps / 2 rounds to even) and an exact cancellation.
+        assert_eq!(twice_plus(f64::EPSILON / 4.0, 1.0), 1.0);
+        assert_eq!(twice_plus(0.75, -1.5).to_bits(), 0.0f64.to_bits());
     }
 
     #[test]
