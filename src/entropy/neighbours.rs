@@ -1,73 +1,63 @@
 //! Exact k-nearest-neighbour distances of every point of a cloud among the others
 //! (the radii r_ik of the Kozachenko–Leonenko estimate, [`super::knn`]).
 //!
-//! A k-d tree of small leaves, built once per cloud: each node splits its points at
-//! the median of the coordinate of widest extent, and keeps the bounding box of its
-//! points (so points equal to the split value may sit on either side and the boxes
-//! stay exact). The points are stored leaf by leaf, coordinate by coordinate
-//! (structure of arrays, each leaf padded to a multiple of four with points at
-//! infinity), so a leaf is scanned four points at a time. A query descends to the
-//! nearer child first and skips a subtree whose box lies no closer than the current
-//! k-th distance; its k smallest squared distances are kept in a fixed sorted array
-//! (no heap, no allocation per query).
+//! The cloud is cut into leaves by a k-d tree (each split at the median of the
+//! coordinate of widest extent, down to [`leaf_size`] points; within a leaf the same
+//! splits, continued, order the points so that every four consecutive ones are close
+//! together). A leaf keeps the bounding box of its points and stores them coordinate
+//! by coordinate (structure of arrays, padded to a multiple of four with points at
+//! infinity).
 //!
-//! Every squared distance is summed in coordinate order, ((x_0 - y_0)^2 + (x_1 -
-//! y_1)^2) + ..., with no fused multiply-add, in the AVX2 scan and the portable one
-//! alike, and a box is pruned only when it holds no point strictly closer than the
-//! k-th: the result is the k smallest distances exactly, the same bits on every CPU,
-//! whatever the thread count (each query is independent).
+//! The queries are answered leaf by leaf, four at a time, one per lane of an AVX2
+//! vector: each target point's distance to the four queries is one vector, and each
+//! lane keeps its k smallest squared distances sorted by a pass of min/max pairs
+//! (no branch, no heap, no allocation per query). A query leaf first searches
+//! itself, then the other leaves in ascending order of their boxes' distance to its
+//! own box, stopping at the first whose box lies no closer than every query's k-th
+//! distance; four queries skip a leaf whose box lies no closer than each one's own
+//! k-th distance. Without AVX2 the same search runs one query at a time.
+//!
+//! Every squared distance is summed in coordinate order in f64, ((x_0 - y_0)^2 +
+//! (x_1 - y_1)^2) + ..., with no fused multiply-add, in the vector lanes and the
+//! scalar search alike; a box's distance is summed by the same operations, which are
+//! monotone in their arguments, so it is never above the distance of a point inside
+//! it, and a leaf is skipped only when it holds no point strictly closer than the
+//! k-th. The result is the k smallest distances exactly: the same bits on every CPU,
+//! whatever the order of the search and the thread count (each query leaf is
+//! independent).
 
 use rayon::prelude::*;
 
 use super::knn::MAX_K;
 
-/// Most points per leaf. Measured (6-D Gaussian clouds, k = 5, one core): 64 is
-/// the fastest of 8 to 256 at 4000 and at 16384 points, 2.6 and 3.0 times faster than
-/// a brute-force scan and 1.45 times faster than kiddo's tree; at 500 points it is as
-/// fast as the brute-force scan (in six dimensions a k-NN ball of a few thousand
-/// points reaches across most splits, so the tree prunes only a part of the leaves).
-const LEAF: usize = 64;
+/// Queries per vector (f64 lanes of AVX2); leaves are padded to a multiple of it.
+const LANES: usize = 4;
 
-/// Query points per rayon task.
-const QUERY_CHUNK: usize = 128;
-
-/// The padding's coordinate: its distance to any finite point is infinite, never
-/// among the k smallest.
-const FAR: f64 = f64::INFINITY;
-
-enum Node<const D: usize> {
-    Inner {
-        lo: [f64; D],
-        hi: [f64; D],
-        left: u32,
-        right: u32,
-    },
-    Leaf {
-        lo: [f64; D],
-        hi: [f64; D],
-        /// First slot in the stored (padded) arrays and the slots used (a multiple
-        /// of 4, padding included).
-        start: u32,
-        len: u32,
-    },
-}
-
-impl<const D: usize> Node<D> {
-    fn bounds(&self) -> (&[f64; D], &[f64; D]) {
-        match self {
-            Node::Inner { lo, hi, .. } | Node::Leaf { lo, hi, .. } => (lo, hi),
-        }
+/// Most points per leaf for a cloud of n points. Measured (6-D Gaussian clouds, k = 5,
+/// one core, CPU time): 32 is the fastest of 16, 32, 64 and 128 at 4000 points, 64 at
+/// 16384; at 500 they are within 5% of each other.
+pub fn leaf_size(n: usize) -> usize {
+    if n <= 8192 {
+        32
+    } else {
+        64
     }
 }
 
-/// The tree of one cloud.
-struct Tree<const D: usize> {
-    leaf: usize,
-    nodes: Vec<Node<D>>,
-    /// coords[d][slot]: coordinate d of the point in that slot (FAR for padding).
+/// The leaves of one cloud.
+struct Leaves<const D: usize> {
+    lo: Vec<[f64; D]>,
+    hi: Vec<[f64; D]>,
+    /// First slot, slots (a multiple of LANES) and points (padding excluded) of each
+    /// leaf.
+    start: Vec<u32>,
+    slots: Vec<u32>,
+    len: Vec<u32>,
+    /// coords[d][slot]: coordinate d of the point in that slot (infinite for padding).
     coords: [Vec<f64>; D],
     /// The cloud index of each slot (u32::MAX for padding).
     index: Vec<u32>,
+    leaf: usize,
 }
 
 fn bounding_box<const D: usize>(points: &[[f64; D]], idx: &[u32]) -> ([f64; D], [f64; D]) {
@@ -83,192 +73,340 @@ fn bounding_box<const D: usize>(points: &[[f64; D]], idx: &[u32]) -> ([f64; D], 
     (lo, hi)
 }
 
-impl<const D: usize> Tree<D> {
+/// Splits `idx` at the median of its widest coordinate into a first part of `mid`
+/// points (the smaller values) and the rest.
+fn split<const D: usize>(points: &[[f64; D]], idx: &mut [u32], mid: usize) {
+    let (lo, hi) = bounding_box(points, idx);
+    let dim = (0..D)
+        .max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b])))
+        .unwrap_or(0);
+    idx.select_nth_unstable_by(mid, |&a, &b| {
+        points[a as usize][dim].total_cmp(&points[b as usize][dim])
+    });
+}
+
+/// Orders a leaf's points by median splits into runs of LANES close points.
+fn lane_order<const D: usize>(points: &[[f64; D]], idx: &mut [u32]) {
+    if idx.len() <= LANES {
+        return;
+    }
+    let mid = (idx.len() / 2).div_ceil(LANES) * LANES;
+    if mid >= idx.len() {
+        return;
+    }
+    split(points, idx, mid);
+    let (a, b) = idx.split_at_mut(mid);
+    lane_order(points, a);
+    lane_order(points, b);
+}
+
+/// Per query-leaf working arrays, reused from leaf to leaf.
+#[derive(Default)]
+struct Scratch {
+    /// Candidate leaves with their boxes' squared distance to the query leaf's.
+    order: Vec<(f64, u32)>,
+    /// Each query slot's current k-th squared distance.
+    worst: Vec<f64>,
+    /// The k smallest squared distances of each query slot: [group][j][lane].
+    best: Vec<f64>,
+}
+
+impl<const D: usize> Leaves<D> {
     fn new(points: &[[f64; D]], leaf: usize) -> Self {
-        let mut idx: Vec<u32> = (0..points.len() as u32).collect();
-        let mut t = Tree {
-            leaf: leaf.max(4),
-            nodes: Vec::with_capacity(2 * points.len() / leaf.max(4) + 2),
-            coords: std::array::from_fn(|_| Vec::with_capacity(points.len() + points.len() / 4)),
-            index: Vec::with_capacity(points.len() + points.len() / 4),
+        let cap = points.len() + points.len() / 4 + LANES;
+        let mut t = Leaves {
+            lo: Vec::new(),
+            hi: Vec::new(),
+            start: Vec::new(),
+            slots: Vec::new(),
+            len: Vec::new(),
+            coords: std::array::from_fn(|_| Vec::with_capacity(cap)),
+            index: Vec::with_capacity(cap),
+            leaf: leaf.max(LANES),
         };
+        let mut idx: Vec<u32> = (0..points.len() as u32).collect();
         t.build(points, &mut idx);
         t
     }
 
-    /// Adds the subtree of `idx`'s points; returns its node.
-    fn build(&mut self, points: &[[f64; D]], idx: &mut [u32]) -> u32 {
+    fn build(&mut self, points: &[[f64; D]], idx: &mut [u32]) {
+        if idx.len() > self.leaf {
+            let mid = idx.len() / 2;
+            split(points, idx, mid);
+            let (a, b) = idx.split_at_mut(mid);
+            self.build(points, a);
+            self.build(points, b);
+            return;
+        }
+        lane_order(points, idx);
         let (lo, hi) = bounding_box(points, idx);
-        let me = self.nodes.len() as u32;
-        if idx.len() <= self.leaf {
-            let start = self.index.len() as u32;
-            let len = idx.len().div_ceil(4) * 4;
-            for slot in 0..len {
-                let i = idx.get(slot).copied();
-                self.index.push(i.unwrap_or(u32::MAX));
-                for (d, col) in self.coords.iter_mut().enumerate() {
-                    col.push(i.map_or(FAR, |i| points[i as usize][d]));
-                }
+        let start = self.index.len() as u32;
+        let slots = idx.len().div_ceil(LANES) * LANES;
+        for slot in 0..slots {
+            let i = idx.get(slot).copied();
+            self.index.push(i.unwrap_or(u32::MAX));
+            for (d, col) in self.coords.iter_mut().enumerate() {
+                col.push(i.map_or(f64::INFINITY, |i| points[i as usize][d]));
             }
-            self.nodes.push(Node::Leaf {
-                lo,
-                hi,
-                start,
-                len: len as u32,
-            });
-            return me;
         }
-        let dim = (0..D)
-            .max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b])))
-            .unwrap_or(0);
-        let mid = idx.len() / 2;
-        idx.select_nth_unstable_by(mid, |&a, &b| {
-            points[a as usize][dim].total_cmp(&points[b as usize][dim])
-        });
-        self.nodes.push(Node::Inner {
-            lo,
-            hi,
-            left: 0,
-            right: 0,
-        });
-        let (a, b) = idx.split_at_mut(mid);
-        let left = self.build(points, a);
-        let right = self.build(points, b);
-        if let Some(Node::Inner {
-            left: l, right: r, ..
-        }) = self.nodes.get_mut(me as usize)
-        {
-            *l = left;
-            *r = right;
-        }
-        me
+        self.lo.push(lo);
+        self.hi.push(hi);
+        self.start.push(start);
+        self.slots.push(slots as u32);
+        self.len.push(idx.len() as u32);
     }
 
-    /// The k smallest squared distances from `q` (cloud point `me`) to the other
-    /// points, ascending (entries past k are infinite).
-    fn query(&self, q: &[f64; D], me: u32, k: usize, avx2: bool) -> [f64; MAX_K] {
-        let mut best = [f64::INFINITY; MAX_K];
-        let mut stack = [0u32; 64];
-        let mut top = 1;
-        stack[0] = 0;
-        while top > 0 {
-            top -= 1;
-            let n = &self.nodes[stack[top] as usize];
-            if box_distance(q, n) >= best[k - 1] {
-                continue;
-            }
-            match *n {
-                Node::Leaf { start, len, .. } => {
-                    let (s, l) = (start as usize, len as usize);
-                    #[cfg(target_arch = "x86_64")]
-                    if avx2 {
+    /// The k smallest squared distances of every point of leaf `a` (`out`: one row
+    /// per slot of the leaf).
+    fn leaf_search(
+        &self,
+        a: usize,
+        k: usize,
+        avx2: bool,
+        sc: &mut Scratch,
+        out: &mut [[f64; MAX_K]],
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if avx2 {
+            macro_rules! lanes {
+                ($($k:literal)*) => {
+                    match k {
                         // SAFETY: `avx2` is true only when the CPU has AVX2.
-                        unsafe { self.scan_avx2(q, me, k, s, l, &mut best) };
-                        continue;
+                        $($k => return unsafe { self.leaf_lanes::<$k>(a, sc, out) },)*
+                        _ => {}
                     }
-                    let _ = avx2;
-                    self.scan(q, me, k, s, l, &mut best);
-                }
-                Node::Inner { left, right, .. } => {
-                    let (dl, dr) = (
-                        box_distance(q, &self.nodes[left as usize]),
-                        box_distance(q, &self.nodes[right as usize]),
-                    );
-                    // The nearer child is popped first.
-                    let (near, far) = if dl <= dr {
-                        (left, right)
-                    } else {
-                        (right, left)
-                    };
-                    if top + 2 <= stack.len() {
-                        stack[top] = far;
-                        stack[top + 1] = near;
-                        top += 2;
-                    }
+                };
+            }
+            lanes!(1 2 3 4 5 6 7 8 9 10);
+        }
+        let _ = avx2;
+        self.leaf_scalar(a, k, sc, out);
+    }
+
+    fn leaves(&self) -> usize {
+        self.start.len()
+    }
+
+    /// Squared distance between two leaves' boxes (0 if they overlap): never above
+    /// [`Self::point_box`] of a point of `a` to `b`, by the monotonicity of rounding.
+    fn box_box(&self, a: usize, b: usize) -> f64 {
+        let mut s = 0.0;
+        for d in 0..D {
+            let e = (self.lo[b][d] - self.hi[a][d])
+                .max(self.lo[a][d] - self.hi[b][d])
+                .max(0.0);
+            s += e * e;
+        }
+        s
+    }
+
+    /// Squared distance from slot `q` to leaf `b`'s box (0 inside).
+    fn point_box(&self, q: usize, b: usize) -> f64 {
+        let mut s = 0.0;
+        for d in 0..D {
+            let x = self.coords[d][q];
+            let e = (self.lo[b][d] - x).max(x - self.hi[b][d]).max(0.0);
+            s += e * e;
+        }
+        s
+    }
+
+    /// The other leaves whose box lies closer to leaf `a`'s than `bound`, nearest
+    /// first, into `order`.
+    fn candidates(&self, a: usize, bound: f64, order: &mut Vec<(f64, u32)>) {
+        order.clear();
+        for b in 0..self.leaves() {
+            if b != a {
+                let d = self.box_box(a, b);
+                if d < bound {
+                    order.push((d, b as u32));
                 }
             }
         }
-        best
+        order.sort_unstable_by(|x, y| x.0.total_cmp(&y.0));
     }
 
-    fn scan(&self, q: &[f64; D], me: u32, k: usize, s: usize, l: usize, best: &mut [f64; MAX_K]) {
-        for slot in s..s + l {
-            let mut dist = 0.0;
-            for (d, (col, &qd)) in self.coords.iter().zip(q).enumerate() {
-                let e = col[slot] - qd;
-                dist = if d == 0 { e * e } else { dist + e * e };
+    /// The k smallest squared distances of every point of leaf `a`, one query at a
+    /// time (`out`: one row per slot of the leaf).
+    fn leaf_scalar(&self, a: usize, k: usize, sc: &mut Scratch, out: &mut [[f64; MAX_K]]) {
+        let s = self.start[a] as usize;
+        let n = self.len[a] as usize;
+        let scan = |q: usize, b: usize, best: &mut [f64; MAX_K]| {
+            let t0 = self.start[b] as usize;
+            for t in t0..t0 + self.len[b] as usize {
+                if t == q {
+                    continue;
+                }
+                let mut dist = 0.0;
+                for (d, col) in self.coords.iter().enumerate() {
+                    let e = col[t] - col[q];
+                    dist = if d == 0 { e * e } else { dist + e * e };
+                }
+                if dist < best[k - 1] {
+                    insert(best, k, dist);
+                }
             }
-            if dist < best[k - 1] && self.index[slot] != me {
-                insert(best, k, dist);
+        };
+        for (i, best) in out.iter_mut().enumerate().take(n) {
+            *best = [f64::INFINITY; MAX_K];
+            scan(s + i, a, best);
+        }
+        let bound = out[..n].iter().map(|b| b[k - 1]).fold(0.0, f64::max);
+        self.candidates(a, bound, &mut sc.order);
+        for (i, best) in out.iter_mut().enumerate().take(n) {
+            for &(d, b) in &sc.order {
+                if d >= best[k - 1] {
+                    break;
+                }
+                if self.point_box(s + i, b as usize) < best[k - 1] {
+                    scan(s + i, b as usize, best);
+                }
             }
         }
     }
 
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
+    /// As [`Self::leaf_scalar`], four queries at a time in AVX2 lanes.
+    ///
     /// # Safety
     /// The CPU must have AVX2.
-    unsafe fn scan_avx2(
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn leaf_lanes<const K: usize>(
         &self,
-        q: &[f64; D],
-        me: u32,
-        k: usize,
-        s: usize,
-        l: usize,
-        best: &mut [f64; MAX_K],
+        a: usize,
+        sc: &mut Scratch,
+        out: &mut [[f64; MAX_K]],
     ) {
         use std::arch::x86_64::*;
-        let qv: [__m256d; D] = std::array::from_fn(|d| _mm256_set1_pd(q[d]));
-        let mut slot = s;
-        while slot < s + l {
+        let s = self.start[a] as usize;
+        let n = self.len[a] as usize;
+        let slots = self.slots[a] as usize;
+        let groups = slots / LANES;
+        sc.best.clear();
+        sc.best.resize(groups * K * LANES, f64::INFINITY);
+        sc.worst.clear();
+        sc.worst.resize(slots, f64::INFINITY);
+        for g in 0..groups {
+            // SAFETY: the CPU has AVX2 (this function's contract).
+            unsafe { self.group_scan::<K>(s + LANES * g, a, true, g, sc) };
+        }
+        let real_max = |w: &[f64]| w[..n].iter().copied().fold(0.0, f64::max);
+        let mut bound = real_max(&sc.worst);
+        let mut order = std::mem::take(&mut sc.order);
+        self.candidates(a, bound, &mut order);
+        for &(d, b) in &order {
+            if d >= bound {
+                break;
+            }
+            let b = b as usize;
+            let lo: [__m256d; D] = std::array::from_fn(|d| _mm256_set1_pd(self.lo[b][d]));
+            let hi: [__m256d; D] = std::array::from_fn(|d| _mm256_set1_pd(self.hi[b][d]));
+            for g in 0..groups {
+                let qs = s + LANES * g;
+                // The four queries' distances to b's box, as `point_box`.
+                let mut bd = _mm256_setzero_pd();
+                for (dim, col) in self.coords.iter().enumerate() {
+                    // SAFETY: qs + LANES <= s + slots <= the column's length.
+                    let x = unsafe { _mm256_loadu_pd(col.as_ptr().add(qs)) };
+                    let e = _mm256_max_pd(
+                        _mm256_max_pd(_mm256_sub_pd(lo[dim], x), _mm256_sub_pd(x, hi[dim])),
+                        _mm256_setzero_pd(),
+                    );
+                    bd = _mm256_add_pd(bd, _mm256_mul_pd(e, e));
+                }
+                // SAFETY: LANES * g + LANES <= slots = worst.len().
+                let w = unsafe { _mm256_loadu_pd(sc.worst.as_ptr().add(LANES * g)) };
+                if _mm256_movemask_pd(_mm256_cmp_pd::<_CMP_LT_OQ>(bd, w)) != 0 {
+                    // SAFETY: as above.
+                    unsafe { self.group_scan::<K>(qs, b, false, g, sc) };
+                }
+            }
+            bound = real_max(&sc.worst);
+        }
+        sc.order = order;
+        for (slot, row) in out.iter_mut().enumerate().take(n) {
+            let (g, lane) = (slot / LANES, slot % LANES);
+            for (j, v) in row.iter_mut().enumerate().take(K) {
+                *v = sc.best[(g * K + j) * LANES + lane];
+            }
+        }
+    }
+
+    /// Query slots `qs..qs + LANES` (group `g` of their leaf) against the points of
+    /// leaf `b` (`own`: their own leaf, where each query skips itself).
+    ///
+    /// # Safety
+    /// The CPU must have AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn group_scan<const K: usize>(
+        &self,
+        qs: usize,
+        b: usize,
+        own: bool,
+        g: usize,
+        sc: &mut Scratch,
+    ) {
+        use std::arch::x86_64::*;
+        // SAFETY (all loads and stores): qs + LANES is within the columns (leaves are
+        // padded to multiples of LANES), t is a slot of leaf b, and group g's K
+        // vectors lie within `best` (sized groups * K * LANES).
+        let qv: [__m256d; D] =
+            std::array::from_fn(|d| unsafe { _mm256_loadu_pd(self.coords[d].as_ptr().add(qs)) });
+        let row = unsafe { sc.best.as_mut_ptr().add(g * K * LANES) };
+        let mut best: [__m256d; K] =
+            std::array::from_fn(|j| unsafe { _mm256_loadu_pd(row.add(j * LANES)) });
+        let inf = _mm256_set1_pd(f64::INFINITY);
+        let t0 = self.start[b] as usize;
+        for t in t0..t0 + self.len[b] as usize {
             let mut acc = _mm256_setzero_pd();
-            for (d, (col, &qd)) in self.coords.iter().zip(&qv).enumerate() {
-                // SAFETY: slot + 4 <= s + l <= the length of the column (leaves are
-                // padded to multiples of 4).
-                let p = unsafe { _mm256_loadu_pd(col.as_ptr().add(slot)) };
-                let e = _mm256_sub_pd(p, qd);
+            for (d, col) in self.coords.iter().enumerate() {
+                let p = unsafe { _mm256_broadcast_sd(&*col.as_ptr().add(t)) };
+                let e = _mm256_sub_pd(p, qv[d]);
                 let sq = _mm256_mul_pd(e, e);
                 acc = if d == 0 { sq } else { _mm256_add_pd(acc, sq) };
             }
-            let worst = _mm256_set1_pd(best[k - 1]);
-            let mask = _mm256_movemask_pd(_mm256_cmp_pd::<_CMP_LT_OQ>(acc, worst));
-            if mask != 0 {
-                let mut lanes = [0.0; 4];
-                // SAFETY: four f64 fit in `lanes`.
-                unsafe { _mm256_storeu_pd(lanes.as_mut_ptr(), acc) };
-                for (j, &dist) in lanes.iter().enumerate() {
-                    if mask & (1 << j) != 0 && dist < best[k - 1] && self.index[slot + j] != me {
-                        insert(best, k, dist);
-                    }
-                }
+            if own && t.wrapping_sub(qs) < LANES {
+                acc = _mm256_blendv_pd(acc, inf, SELF[t - qs]);
             }
-            slot += 4;
+            let mut carry = acc;
+            for bj in best.iter_mut() {
+                let lo = _mm256_min_pd(*bj, carry);
+                carry = _mm256_max_pd(*bj, carry);
+                *bj = lo;
+            }
         }
+        for (j, v) in best.iter().enumerate() {
+            unsafe { _mm256_storeu_pd(row.add(j * LANES), *v) };
+        }
+        unsafe { _mm256_storeu_pd(sc.worst.as_mut_ptr().add(LANES * g), best[K - 1]) };
     }
 }
 
-/// Squared distance from `q` to a node's box (0 inside).
-#[inline]
-fn box_distance<const D: usize>(q: &[f64; D], n: &Node<D>) -> f64 {
-    let (lo, hi) = n.bounds();
-    let mut s = 0.0;
-    for d in 0..D {
-        let e = (lo[d] - q[d]).max(q[d] - hi[d]).max(0.0);
-        s += e * e;
-    }
-    s
-}
-
-/// Inserts `dist` into the ascending first k entries of `best` (dropping the k-th).
+/// Inserts `dist` into the ascending first k entries of `best`, dropping the largest
+/// (`dist` itself when it is no smaller than the k-th): min/max pairs, no branch.
 #[inline]
 fn insert(best: &mut [f64; MAX_K], k: usize, dist: f64) {
-    let mut j = k - 1;
-    while j > 0 && best[j - 1] > dist {
-        best[j] = best[j - 1];
-        j -= 1;
+    let mut carry = dist;
+    for b in best.iter_mut().take(k) {
+        let lo = b.min(carry);
+        carry = b.max(carry);
+        *b = lo;
     }
-    best[j] = dist;
 }
+
+/// SELF[l]: the mask of lane l alone.
+#[cfg(target_arch = "x86_64")]
+static SELF: [std::arch::x86_64::__m256d; LANES] = {
+    let mut t = [[0i64; LANES]; LANES];
+    let mut l = 0;
+    while l < LANES {
+        t[l][l] = -1;
+        l += 1;
+    }
+    // SAFETY: [i64; 4] and __m256d have the same size, and any bits are valid.
+    unsafe { std::mem::transmute::<[[i64; LANES]; LANES], [std::arch::x86_64::__m256d; LANES]>(t) }
+};
 
 #[cfg(target_arch = "x86_64")]
 fn avx2_available() -> bool {
@@ -284,41 +422,46 @@ fn avx2_available() -> bool {
 /// points, ascending (entries past k are 0). A duplicated point has a zero first
 /// distance. `points` must be finite and more than k.
 pub fn nearest_sq_distances<const D: usize>(points: &[[f64; D]], k: usize) -> Vec<[f64; MAX_K]> {
-    nearest_sq_distances_with(points, k, avx2_available())
+    nearest_sq_distances_with(points, k, true)
 }
 
-/// As [`nearest_sq_distances`], choosing the AVX2 scan (when the CPU has it) or the
-/// portable one: the same bits either way.
+/// As [`nearest_sq_distances`], choosing the AVX2 lanes (when the CPU has them) or
+/// the scalar search: the same bits either way.
 pub fn nearest_sq_distances_with<const D: usize>(
     points: &[[f64; D]],
     k: usize,
     avx2: bool,
 ) -> Vec<[f64; MAX_K]> {
+    nearest_with_leaf(points, k, avx2, leaf_size(points.len()))
+}
+
+fn nearest_with_leaf<const D: usize>(
+    points: &[[f64; D]],
+    k: usize,
+    avx2: bool,
+    leaf: usize,
+) -> Vec<[f64; MAX_K]> {
     let k = k.clamp(1, MAX_K);
     let avx2 = avx2 && avx2_available();
-    let tree = Tree::new(points, LEAF);
-    // Queries in leaf order (neighbouring queries share their tree paths in cache);
-    // results scattered back to cloud order.
-    let order: Vec<u32> = tree
-        .index
-        .iter()
-        .copied()
-        .filter(|&i| i != u32::MAX)
-        .collect();
-    let found: Vec<[f64; MAX_K]> = order
-        .par_iter()
-        .with_min_len(QUERY_CHUNK)
-        .map(|&i| {
-            let mut b = tree.query(&points[i as usize], i, k, avx2);
-            for v in b.iter_mut().skip(k) {
-                *v = 0.0;
-            }
-            b
-        })
-        .collect();
+    let lv = Leaves::new(points, leaf);
+    let mut rows = vec![[0.0; MAX_K]; lv.index.len()];
+    let mut parts: Vec<(usize, &mut [[f64; MAX_K]])> = Vec::with_capacity(lv.leaves());
+    let mut rest = rows.as_mut_slice();
+    for a in 0..lv.leaves() {
+        let (head, tail) = rest.split_at_mut(lv.slots[a] as usize);
+        parts.push((a, head));
+        rest = tail;
+    }
+    parts
+        .into_par_iter()
+        .for_each_init(Scratch::default, |sc, (a, out)| {
+            lv.leaf_search(a, k, avx2, sc, out)
+        });
     let mut out = vec![[0.0; MAX_K]; points.len()];
-    for (&i, b) in order.iter().zip(found) {
-        out[i as usize] = b;
+    for (&i, row) in lv.index.iter().zip(&rows) {
+        if let Some(o) = out.get_mut(i as usize) {
+            o[..k].copy_from_slice(&row[..k]);
+        }
     }
     out
 }
@@ -368,18 +511,33 @@ mod tests {
     }
 
     #[test]
-    fn the_distances_are_kiddos_to_the_bit_on_both_scans() {
+    fn the_distances_are_kiddos_to_the_bit_in_lanes_and_scalar() {
+        // Sizes below, at and beyond one leaf, not multiples of the four lanes; the
+        // larger leaves from 8193 points on; every k (each has its own vector code).
         for (seed, n, k) in [
             (1, 9, 1),
             (2, 33, 5),
             (3, 500, 5),
             (4, 4000, 6),
             (5, 1500, 10),
+            (6, 8195, 5),
         ] {
             let c = cloud(seed, n);
             let want = by_kiddo(&c, k);
             assert_eq!(nearest_sq_distances_with(&c, k, true), want, "n {n} k {k}");
             assert_eq!(nearest_sq_distances_with(&c, k, false), want, "n {n} k {k}");
+        }
+        let c = cloud(7, 301);
+        for k in 1..=MAX_K {
+            let want = by_kiddo(&c, k);
+            for leaf in [4, 13, 32, 400] {
+                assert_eq!(
+                    nearest_with_leaf(&c, k, true, leaf),
+                    want,
+                    "k {k} leaf {leaf}"
+                );
+            }
+            assert_eq!(nearest_with_leaf(&c, k, false, 13), want, "k {k}");
         }
     }
 
@@ -394,6 +552,7 @@ mod tests {
         c.push(c[10]);
         let got = nearest_sq_distances(&c, 4);
         assert_eq!(got, by_kiddo(&c, 4));
+        assert_eq!(nearest_sq_distances_with(&c, 4, false), got);
         assert_eq!((got[10][0], got[10][1]), (0.0, 0.0));
     }
 
