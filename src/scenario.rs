@@ -23,7 +23,7 @@
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use crate::dynamics::correction::{Correction, FreeVariable, Method};
+use crate::dynamics::correction::{Correction, FreeVariable, Method, MAX_SEGMENTS};
 use crate::error::{Error, Result};
 use crate::linalg::{Mat6, Vec6};
 use crate::steering::nodes::NodeSpacing;
@@ -188,7 +188,8 @@ pub struct OrbitGuess {
     /// Correct the orbit (differential correction, `method`).
     #[serde(default = "default_true")]
     pub correct: bool,
-    /// "xz_symmetric" (half-period, the default) or "single_shooting" (full period).
+    /// "xz_symmetric" (half-period, the default), "single_shooting" (full period) or
+    /// "multiple_shooting" (`segments` segments of the period).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub method: Option<Method>,
     /// The unknowns of the correction among "x0", "y0", "z0", "vx0", "vy0", "vz0" and
@@ -199,6 +200,11 @@ pub struct OrbitGuess {
     /// Number of periods in the planning horizon (default 1).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub revolutions: Option<u32>,
+    /// Segments of the multiple-shooting correction (default
+    /// [`DEFAULT_SEGMENTS`](crate::dynamics::shooting::DEFAULT_SEGMENTS); only with
+    /// `method = "multiple_shooting"`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub segments: Option<usize>,
 }
 
 impl OrbitGuess {
@@ -206,13 +212,14 @@ impl OrbitGuess {
     pub fn correction(&self) -> Correction {
         let method = self.method.unwrap_or_default();
         let guess = Vec6::from_column_slice(&self.initial_state);
-        match &self.free {
-            Some(free) => Correction {
-                method,
-                free: free.clone(),
-            },
-            None => Correction::default_for(method, &guess),
+        let mut c = Correction::default_for(method, &guess);
+        if let Some(free) = &self.free {
+            c.free = free.clone();
         }
+        if method == Method::MultipleShooting {
+            c.segments = self.segments.or(c.segments);
+        }
+        c
     }
 
     /// Periods in the horizon.
@@ -676,6 +683,22 @@ impl Scenario {
         if let Some(n) = r.revolutions {
             if !(1..=100).contains(&n) {
                 return Err(bad("reference.revolutions", n, "must be in 1..=100"));
+            }
+        }
+        if let Some(n) = r.segments {
+            if r.method != Some(Method::MultipleShooting) {
+                return Err(bad(
+                    "reference.segments",
+                    n,
+                    "applies only to method = \"multiple_shooting\"",
+                ));
+            }
+            if !(1..=MAX_SEGMENTS).contains(&n) {
+                return Err(bad(
+                    "reference.segments",
+                    n,
+                    &format!("must be in 1..={MAX_SEGMENTS}"),
+                ));
             }
         }
         if let Some(free) = &r.free {

@@ -15,6 +15,9 @@
 //! - **single shooting** over the full period, for orbits without that symmetry (or
 //!   started off the symmetry plane): F = x(T) - x0 (six rows), the unknowns any of
 //!   the six initial components and the period.
+//! - **multiple shooting** over N segments of the period, with continuity,
+//!   periodicity and a phase condition ([`crate::dynamics::shooting`]): any periodic
+//!   orbit, and the more robust alternative to single shooting for unstable ones.
 //!
 //! Newton step. With Phi = Phi(t_f, 0) at the end of the arc and f the drift there,
 //! the columns of dF/dv are the rows of F taken from Phi's column j (initial state
@@ -99,6 +102,8 @@ pub enum Method {
     XzSymmetric,
     /// Full-period single shooting, x(T) = x0.
     SingleShooting,
+    /// Multiple shooting over `Correction::segments` segments of the period.
+    MultipleShooting,
 }
 
 impl Method {
@@ -107,6 +112,7 @@ impl Method {
         match self {
             Method::XzSymmetric => "xz_symmetric",
             Method::SingleShooting => "single_shooting",
+            Method::MultipleShooting => "multiple_shooting",
         }
     }
 }
@@ -115,7 +121,11 @@ impl Method {
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Correction {
     pub method: Method,
+    /// The unknowns among the initial state (for multiple shooting: of its first patch
+    /// point; the interior patch points are always free) and the period.
     pub free: Vec<FreeVariable>,
+    /// Segments of multiple shooting (`None` for the other methods).
+    pub segments: Option<usize>,
 }
 
 impl Correction {
@@ -123,29 +133,45 @@ impl Correction {
     /// the period with x0 held, plus z0 for a spatial guess (z0 != 0), which is the
     /// classical choice for halo orbits and NRHOs; for single shooting every initial
     /// component and the period (the minimum-norm Newton step then picks the nearest
-    /// periodic orbit).
+    /// periodic orbit), and so for multiple shooting, with
+    /// [`DEFAULT_SEGMENTS`](crate::dynamics::shooting::DEFAULT_SEGMENTS) segments.
     pub fn default_for(method: Method, guess: &Vec6) -> Self {
         let free = match method {
             Method::XzSymmetric if guess[2] != 0.0 => {
                 vec![FreeVariable::Z0, FreeVariable::Vy0, FreeVariable::Period]
             }
             Method::XzSymmetric => vec![FreeVariable::Vy0, FreeVariable::Period],
-            Method::SingleShooting => {
+            Method::SingleShooting | Method::MultipleShooting => {
                 let mut v = FreeVariable::STATE.to_vec();
                 v.push(FreeVariable::Period);
                 v
             }
         };
-        Correction { method, free }
+        let segments = (method == Method::MultipleShooting)
+            .then_some(crate::dynamics::shooting::DEFAULT_SEGMENTS);
+        Correction {
+            method,
+            free,
+            segments,
+        }
     }
 
-    /// "xz_symmetric (free: z0, vy0, period)".
+    /// "xz_symmetric (free: z0, vy0, period)", "multiple_shooting (8 segments; free:
+    /// x0, ...)".
     pub fn describe(&self) -> String {
         let names: Vec<&str> = self.free.iter().map(|v| v.name()).collect();
-        format!("{} (free: {})", self.method.name(), names.join(", "))
+        let segments = match self.segments {
+            Some(n) => format!("{n} segments; "),
+            None => String::new(),
+        };
+        format!(
+            "{} ({segments}free: {})",
+            self.method.name(),
+            names.join(", ")
+        )
     }
 
-    fn what(&self) -> String {
+    pub(crate) fn what(&self) -> String {
         format!("orbit correction {}", self.describe())
     }
 
@@ -198,6 +224,21 @@ impl Correction {
                     }
                 }
                 Method::SingleShooting => 6,
+                Method::MultipleShooting => {
+                    // Continuity and periodicity hold for any free set: an X_0 with
+                    // fewer free components than independent rows is corrected by
+                    // Gauss-Newton, which converges where the orbit through it exists
+                    // (e.g. by the xz symmetry) and otherwise stops with its residual.
+                    let n = self.segments.unwrap_or(0);
+                    if !(1..=MAX_SEGMENTS).contains(&n) {
+                        return Err(Error::Scenario {
+                            field: "reference.segments".into(),
+                            value: n.to_string(),
+                            reason: format!("multiple shooting needs 1 to {MAX_SEGMENTS} segments"),
+                        });
+                    }
+                    return Ok(6 * n + 1);
+                }
             };
         // Single shooting loses one equation to the Jacobi integral.
         let needed = if self.method == Method::SingleShooting {
@@ -226,22 +267,25 @@ fn symmetric_rows(guess: &Vec6, free: &[FreeVariable]) -> usize {
     }
 }
 
-const MAX_ITER: usize = 40;
+/// Most segments of multiple shooting.
+pub const MAX_SEGMENTS: usize = 200;
+
+pub(crate) const MAX_ITER: usize = 40;
 /// Converged when |F|_inf is below this (LU, VU).
-const TOL: f64 = 1e-13;
+pub(crate) const TOL: f64 = 1e-13;
 /// Accepted as converged when no step reduces |F| any more and |F|_inf is below this.
-const NOISE_FLOOR: f64 = 1e-10;
-const MAX_HALVINGS: usize = 8;
+pub(crate) const NOISE_FLOOR: f64 = 1e-10;
+pub(crate) const MAX_HALVINGS: usize = 8;
 /// The period may move within this factor range of the guess: y = vx = vz = 0 holds
 /// trivially at T/2 -> 0, which a free period would otherwise slide towards from a
 /// poor guess.
-const PERIOD_RANGE: (f64, f64) = (0.5, 2.0);
+pub(crate) const PERIOD_RANGE: (f64, f64) = (0.5, 2.0);
 /// Step budget of one propagation: the orbits of interest take a few hundred to a few
 /// thousand DOP853 steps per period (the 9:2 NRHO about 600); a trial that needs far
 /// more is grazing a primary and is treated as a failed trial, quickly.
 const MAX_STEPS: usize = 20_000;
 
-fn tolerances() -> Tolerances {
+pub(crate) fn tolerances() -> Tolerances {
     Tolerances {
         max_steps: MAX_STEPS,
         ..orbit_tolerances()
@@ -249,13 +293,13 @@ fn tolerances() -> Tolerances {
 }
 
 /// One evaluation: the residual and its Jacobian with respect to the free variables.
-struct Eval {
-    f: DVector<f64>,
-    j: DMatrix<f64>,
+pub(crate) struct Eval {
+    pub(crate) f: DVector<f64>,
+    pub(crate) j: DMatrix<f64>,
 }
 
 impl Eval {
-    fn norm_inf(&self) -> f64 {
+    pub(crate) fn norm_inf(&self) -> f64 {
         self.f.amax()
     }
 }
@@ -266,7 +310,7 @@ const SYM_ROWS: [usize; 3] = [1, 3, 5];
 fn evaluate(model: &Cr3bp, c: &Correction, rows: usize, x0: &Vec6, period: f64) -> Result<Eval> {
     let (arc, sym) = match c.method {
         Method::XzSymmetric => (0.5 * period, true),
-        Method::SingleShooting => (period, false),
+        Method::SingleShooting | Method::MultipleShooting => (period, false),
     };
     let (xf, phi) = propagate_stm_with(model, x0, 0.0, arc, tolerances())?;
     let fx = model.drift(&xf);
@@ -299,6 +343,13 @@ fn newton_step(e: &Eval) -> Option<DVector<f64>> {
             }
         }
     }
+    least_norm_step(e)
+}
+
+/// The least-norm least-squares step -J^+ F, singular values below 1e-12 of the
+/// largest dropped.
+pub(crate) fn least_norm_step(e: &Eval) -> Option<DVector<f64>> {
+    let j = &e.j;
     let svd = j.clone().svd(true, true);
     let smax = svd.singular_values.max();
     if !(smax.is_finite() && smax > 0.0) {
@@ -345,6 +396,10 @@ pub fn correct(
         (Method::XzSymmetric, 3) => "|y, vx, vz| at T/2",
         (Method::XzSymmetric, _) => "|y, vx| at T/2",
         (Method::SingleShooting, _) => "|x(T) - x0|",
+        (Method::MultipleShooting, _) => {
+            let n = c.segments.expect("validated");
+            return crate::dynamics::shooting::correct(model, guess, period_guess, c, n, base);
+        }
     };
     let (mut x0, mut period) = (*guess, period_guess);
     let mut e = evaluate(model, c, rows, &x0, period).map_err(|err| Error::Convergence {
@@ -410,7 +465,7 @@ pub fn correct(
     ))
 }
 
-fn finish(
+pub(crate) fn finish(
     model: &Cr3bp,
     c: &Correction,
     base: CorrectedOrbit,
@@ -570,6 +625,7 @@ pub(crate) mod tests {
         let c = Correction {
             method: Method::XzSymmetric,
             free: vec![FreeVariable::X0, FreeVariable::Z0, FreeVariable::Vy0],
+            segments: None,
         };
         let o = correct(&model(), &g, t92, &c).unwrap();
         assert_eq!(o.period, t92);
@@ -587,6 +643,7 @@ pub(crate) mod tests {
         let c = Correction {
             method: Method::XzSymmetric,
             free: vec![FreeVariable::X0, FreeVariable::Vy0, FreeVariable::Period],
+            segments: None,
         };
         let o = correct(&model(), &g, 3.3611, &c).unwrap();
         assert_eq!(o.x0[2], -0.08);
@@ -669,6 +726,7 @@ pub(crate) mod tests {
             let c = Correction {
                 method: Method::XzSymmetric,
                 free: free.to_vec(),
+                segments: None,
             };
             let err = correct(&m, &g, t, &c).unwrap_err().to_string();
             assert!(

@@ -198,6 +198,7 @@ pub fn correct_symmetric(model: &Cr3bp, guess: &Vec6, period_guess: f64) -> Resu
     let c = Correction {
         method: Method::XzSymmetric,
         free: vec![FreeVariable::Vy0, FreeVariable::Period],
+        segments: None,
     };
     correct(model, guess, period_guess, &c)
 }

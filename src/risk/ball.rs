@@ -689,9 +689,10 @@ mod tests {
                 }
             }
         }
-        // The budget is checked between rules: a call stops a few thousand past it.
+        // The budget is checked between outer rules: a call stops at most one rule's
+        // 15 inner integrals past it.
         assert!(
-            worst <= rays::MAX_EVALS + 10_000,
+            worst <= rays::MAX_EVALS + 15 * rays::MAX_INNER_EVALS,
             "worst case took {worst} evaluations"
         );
     }

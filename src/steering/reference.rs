@@ -145,4 +145,48 @@ mod tests {
         assert_eq!(r.orbit.iterations, 0);
         assert!(r.orbit.closure > 1e-7);
     }
+
+    /// `reference.method = "multiple_shooting"` with `segments` in the NRHO scenario:
+    /// the same orbit as its xz-symmetric correction (same free variables, period
+    /// held), hence the same nodes; `segments` is refused with another method or out
+    /// of range, by name.
+    #[test]
+    fn multiple_shooting_from_the_scenario_gives_the_symmetric_orbit() {
+        const NRHO: &str = include_str!("../../scenarios/nrho-9-2-south.toml");
+        let from = "method = \"xz_symmetric\"";
+        assert!(NRHO.contains(from));
+        let sym = Scenario::from_toml(NRHO, "t").unwrap();
+        let text = NRHO.replace(from, "method = \"multiple_shooting\"\nsegments = 12");
+        let ms = Scenario::from_toml(&text, "t").unwrap();
+        let c = ms.reference.correction();
+        assert_eq!(c.segments, Some(12));
+        assert!(c
+            .describe()
+            .starts_with("multiple_shooting (12 segments; free: x0, z0, vy0)"));
+        let (a, b) = (reference(&sym).unwrap(), reference(&ms).unwrap());
+        assert!((a.orbit.x0 - b.orbit.x0).amax() < 1e-10);
+        assert_eq!(a.orbit.period, b.orbit.period);
+        assert!(b.orbit.closure < 1e-10, "{:e}", b.orbit.closure);
+        assert_eq!(a.times.len(), b.times.len());
+        let worst = a
+            .means
+            .iter()
+            .zip(&b.means)
+            .map(|(x, y)| (x - y).amax())
+            .fold(0.0, f64::max);
+        assert!(worst < 1e-9, "node means differ by {worst:e}");
+        for (text, want) in [
+            (NRHO.replace(from, "segments = 4"), "applies only to method"),
+            (
+                NRHO.replace(from, "method = \"multiple_shooting\"\nsegments = 0"),
+                "must be in 1..=200",
+            ),
+        ] {
+            let err = Scenario::from_toml(&text, "t").unwrap_err().to_string();
+            assert!(
+                err.contains("reference.segments") && err.contains(want),
+                "{err}"
+            );
+        }
+    }
 }

@@ -2,7 +2,9 @@
 //! 15-point Kronrod rule, QUADPACK's QK15 and QAG strategy): the interval with the
 //! largest error estimate is bisected until the total estimate is below a relative
 //! tolerance of the integral, or the budget of evaluations is spent. For the positive,
-//! smooth integrands of the ray rule.
+//! smooth integrands of the ray rule. [`integrate_par`] evaluates the 15 points of
+//! each rule in parallel (for an integrand that is itself an integral): the points
+//! are summed in the same order, so it returns the same bits as [`integrate`].
 
 /// Kronrod abscissae on [0, 1] (symmetric about 0; odd indices are the Gauss nodes).
 const XGK: [f64; 8] = [
@@ -34,22 +36,55 @@ const WG: [f64; 4] = [
     0.417_959_183_673_469_4,
 ];
 
-/// One 15-point rule on [a, b]: (Kronrod estimate, |Kronrod - Gauss|).
-fn rule(f: &mut impl FnMut(f64) -> f64, a: f64, b: f64) -> (f64, f64) {
+/// The 15 abscissae of the rule on [a, b]: the centre, then c - dx_j, c + dx_j.
+fn abscissae(a: f64, b: f64) -> [f64; 15] {
     let c = 0.5 * (a + b);
     let h = 0.5 * (b - a);
-    let fc = f(c);
+    let mut x = [c; 15];
+    for j in 0..7 {
+        let dx = h * XGK[j];
+        x[1 + 2 * j] = c - dx;
+        x[2 + 2 * j] = c + dx;
+    }
+    x
+}
+
+/// The rule from the integrand at [`abscissae`]: (Kronrod estimate,
+/// |Kronrod - Gauss|).
+fn combine(fx: &[f64; 15], a: f64, b: f64) -> (f64, f64) {
+    let h = 0.5 * (b - a);
+    let fc = fx[0];
     let mut k = WGK[7] * fc;
     let mut g = WG[3] * fc;
     for j in 0..7 {
-        let dx = h * XGK[j];
-        let s = f(c - dx) + f(c + dx);
+        let s = fx[1 + 2 * j] + fx[2 + 2 * j];
         k += WGK[j] * s;
         if j % 2 == 1 {
             g += WG[j / 2] * s;
         }
     }
     (k * h, ((k - g) * h).abs())
+}
+
+/// One 15-point rule on [a, b]: (Kronrod estimate, |Kronrod - Gauss|).
+fn rule(f: &mut impl FnMut(f64) -> f64, a: f64, b: f64) -> (f64, f64) {
+    let x = abscissae(a, b);
+    let mut fx = [0.0; 15];
+    for (v, &xi) in fx.iter_mut().zip(&x) {
+        *v = f(xi);
+    }
+    combine(&fx, a, b)
+}
+
+/// The same with the 15 points evaluated in parallel.
+fn rule_par(f: &(impl Fn(f64) -> f64 + Sync), a: f64, b: f64) -> (f64, f64) {
+    use rayon::prelude::*;
+    let x = abscissae(a, b);
+    let mut fx = [0.0; 15];
+    fx.par_iter_mut()
+        .zip(x.par_iter())
+        .for_each(|(v, &xi)| *v = f(xi));
+    combine(&fx, a, b)
 }
 
 /// The integral of `f` over [breaks[0], breaks[last]], starting from the intervals
@@ -62,10 +97,36 @@ pub(crate) fn integrate(
     tol: f64,
     max_rules: usize,
 ) -> Option<f64> {
-    let mut parts: Vec<(f64, f64, (f64, f64))> = breaks
-        .windows(2)
-        .map(|w| (w[0], w[1], rule(&mut f, w[0], w[1])))
-        .collect();
+    adapt(|a, b| rule(&mut f, a, b), breaks, tol, max_rules, || false)
+}
+
+/// [`integrate`] with the points of each rule evaluated in parallel, stopping (None)
+/// as soon as `exhausted` says so after a rule (a budget the integrand counts).
+pub(crate) fn integrate_par(
+    f: impl Fn(f64) -> f64 + Sync,
+    breaks: &[f64],
+    tol: f64,
+    max_rules: usize,
+    exhausted: impl Fn() -> bool,
+) -> Option<f64> {
+    adapt(|a, b| rule_par(&f, a, b), breaks, tol, max_rules, exhausted)
+}
+
+/// The adaptive strategy over a rule on [a, b].
+fn adapt(
+    mut rule: impl FnMut(f64, f64) -> (f64, f64),
+    breaks: &[f64],
+    tol: f64,
+    max_rules: usize,
+    exhausted: impl Fn() -> bool,
+) -> Option<f64> {
+    let mut parts = Vec::with_capacity(breaks.len());
+    for w in breaks.windows(2) {
+        parts.push((w[0], w[1], rule(w[0], w[1])));
+        if exhausted() {
+            return None;
+        }
+    }
     let mut rules = parts.len();
     loop {
         let (total, err): (f64, f64) = parts
@@ -91,9 +152,12 @@ pub(crate) fn integrate(
             // No room left to bisect: the estimate is as good as double precision.
             return Some(total);
         }
-        parts.push((lo, mid, rule(&mut f, lo, mid)));
-        parts.push((mid, hi, rule(&mut f, mid, hi)));
+        parts.push((lo, mid, rule(lo, mid)));
+        parts.push((mid, hi, rule(mid, hi)));
         rules += 2;
+        if exhausted() {
+            return None;
+        }
     }
 }
 
@@ -138,5 +202,23 @@ mod tests {
         let want = 1e-6 * (std::f64::consts::PI / 2.0).sqrt();
         let got = integrate(narrow, &[0.0, 1e-6, 1e-5, 1.0], 1e-12, 400).unwrap();
         assert!(((got - want) / want).abs() < 1e-11, "{got} vs {want}");
+    }
+
+    /// The parallel rule returns the serial one's bits, and stops when its budget says.
+    #[test]
+    fn the_parallel_rule_is_the_serial_one() {
+        let f = |x: f64| (-1e3 * (1.0 - x)).exp() + x.abs().sqrt();
+        let breaks = [-1.0, 0.0, 0.9, 1.0];
+        let serial = integrate(f, &breaks, 1e-12, 400).unwrap();
+        let parallel = integrate_par(f, &breaks, 1e-12, 400, || false).unwrap();
+        assert_eq!(serial.to_bits(), parallel.to_bits());
+        let calls = std::sync::atomic::AtomicUsize::new(0);
+        let counted = |x: f64| {
+            calls.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            f(x)
+        };
+        let exhausted = || calls.load(std::sync::atomic::Ordering::Relaxed) >= 45;
+        assert!(integrate_par(counted, &breaks, 1e-12, 400, exhausted).is_none());
+        assert_eq!(calls.into_inner(), 45);
     }
 }

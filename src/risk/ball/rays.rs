@@ -27,9 +27,12 @@
 //! theta = 0, and each theta integral starts from intervals growing geometrically
 //! from the peak's width along that azimuth, so no rule can miss it. A budget of
 //! evaluations bounds the cost; a case that would exceed it is an error, not a
-//! silent approximation.
+//! silent approximation. The inner (theta) integrals of each outer rule run in
+//! parallel (rayon), and the budget is checked between outer rules, so the result
+//! and the decision to refuse are the same for any thread count.
 
 use std::f64::consts::PI;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use super::{gauss_legendre, kronrod, Geometry};
 use crate::error::{Error, Result};
@@ -41,6 +44,10 @@ use crate::risk::normal::{self, LN_SQRT_2PI};
 pub(crate) const MAX_EVALS: usize = 400_000;
 /// Most 15-point rules per one-dimensional integral.
 const MAX_RULES: usize = 400;
+/// Most evaluations of one inner integral: its rules and the bracketing of its peak
+/// (at most 2 log2(pi / 1e-12) halvings or doublings).
+#[cfg(test)]
+pub(crate) const MAX_INNER_EVALS: usize = 15 * MAX_RULES + 90;
 
 /// The moments K_n(d) = ∫_0^∞ w^n e^{-d w - w^2/2} dw, n = 0, 1, 2, for d >= 0.
 pub(super) fn moments(d: f64) -> [f64; 3] {
@@ -206,11 +213,12 @@ pub(super) fn probability(geo: &Geometry, tol: f64) -> Result<Risk> {
 
 /// The same, with the integrand evaluations it took.
 pub(super) fn counted(geo: &Geometry, tol: f64) -> (Result<Risk>, usize) {
-    let evals = std::cell::Cell::new(0usize);
-    (integrate(geo, tol, &evals), evals.get())
+    let evals = AtomicUsize::new(0);
+    let r = integrate(geo, tol, &evals);
+    (r, evals.into_inner())
 }
 
-fn integrate(geo: &Geometry, tol: f64, evals: &std::cell::Cell<usize>) -> Result<Risk> {
+fn integrate(geo: &Geometry, tol: f64, evals: &AtomicUsize) -> Result<Risk> {
     let rays = Rays { geo };
     let cov = geo.chol.l() * geo.chol.l().transpose();
     let mut poles: Vec<Vec3> = [geo.m, geo.g]
@@ -305,13 +313,12 @@ fn integrate(geo: &Geometry, tol: f64, evals: &std::cell::Cell<usize>) -> Result
     // dropped by 2 from the pole, doubling from 1e-12 rad), and the theta integral
     // starts from intervals that grow geometrically from that scale.
     let inner = |phi: f64| -> f64 {
-        if evals.get() > MAX_EVALS {
-            return f64::NAN;
-        }
         let (sp, cp) = phi.sin_cos();
         let dir = e1 * cp + e2 * sp;
+        // Counted here, added to the shared count once per inner integral.
+        let count = std::cell::Cell::new(0usize);
         let at = |theta: f64| {
-            evals.set(evals.get() + 1);
+            count.set(count.get() + 1);
             let (st, ct) = theta.sin_cos();
             rays.ln_f(&(pole * ct + dir * st)) - l0
         };
@@ -341,11 +348,14 @@ fn integrate(geo: &Geometry, tol: f64, evals: &std::cell::Cell<usize>) -> Result
         }
         breaks.push(PI);
         let f = |theta: f64| at(theta).exp() * theta.sin();
-        kronrod::integrate(f, &breaks, tol, MAX_RULES).unwrap_or(f64::NAN)
+        let v = kronrod::integrate(f, &breaks, tol, MAX_RULES).unwrap_or(f64::NAN);
+        evals.fetch_add(count.get(), Ordering::Relaxed);
+        v
     };
-    let total = kronrod::integrate(inner, &phi_breaks, tol, MAX_RULES);
+    let exhausted = || evals.load(Ordering::Relaxed) > MAX_EVALS;
+    let total = kronrod::integrate_par(inner, &phi_breaks, tol, MAX_RULES, exhausted);
     let total = match total {
-        Some(t) if t.is_finite() && t > 0.0 && evals.get() <= MAX_EVALS => t,
+        Some(t) if t.is_finite() && t > 0.0 => t,
         _ => {
             return Err(Error::input(
                 "keep-out ball",
