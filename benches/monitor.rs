@@ -66,6 +66,7 @@ fn plan(sc: &Scenario) -> Plan {
             recursion_consistency: 0.0,
             solve_seconds: 0.0,
             p_sensitivity: None,
+            p_sensitivity_skipped: None,
         },
         nodes,
         chaser: Vec::new(),

@@ -62,7 +62,14 @@ fn meminfo_available(text: &str) -> Option<f64> {
 /// correction or an integration fails; a scenario or robust failure names its own
 /// field, node and smallest reachable bound.
 pub fn plan_run(s: &Scenario) -> Result<Planned> {
-    let planned = plan_scenario(s, &SdpOptions::default()).map_err(|e| match e {
+    let measure = s.steering.p_sensitivity.unwrap_or(true);
+    let options = SdpOptions {
+        sensitivity_tolerance: SdpOptions::default()
+            .sensitivity_tolerance
+            .filter(|_| measure),
+        ..SdpOptions::default()
+    };
+    let mut planned = plan_scenario(s, &options).map_err(|e| match e {
         Error::Solver(_) => e.context(format!(
             "the steering targets (steering.target_sigma_pos_km = {}, \
              steering.target_sigma_vel_km_s = {}, with noise.sigma_km_s32 = {}) \
@@ -80,6 +87,11 @@ pub fn plan_run(s: &Scenario) -> Result<Planned> {
             s.steering.nodes
         )),
     })?;
+    if !measure {
+        let why = Some("steering.p_sensitivity = false".to_string());
+        planned.plan.sdp.p_sensitivity_skipped = why.clone();
+        planned.solution.summary.p_sensitivity_skipped = why;
+    }
     check_plan(&planned.plan, s, &planned.plan.chaser_positions())?;
     Ok(planned)
 }
@@ -196,6 +208,38 @@ mod tests {
         let (_, plan, _) = planned(PAPER);
         let got = plan_run(&s).unwrap().plan;
         assert_eq!((got.nodes, got.chaser), (plan.nodes, plan.chaser));
+    }
+
+    /// `steering.p_sensitivity = false` skips the comparison solve, and the plan says
+    /// so; the plan itself is the one made with it (the same solve at the same
+    /// tolerance), and by default the determinacy is measured.
+    #[test]
+    fn the_sensitivity_solve_can_be_skipped_and_the_plan_says_so() {
+        let s = Scenario::from_toml(PAPER, "t").unwrap();
+        let mut off = s.clone();
+        off.steering.p_sensitivity = Some(false);
+        let (with, without) = (plan_run(&s).unwrap().plan, plan_run(&off).unwrap().plan);
+        assert!(with.sdp.p_sensitivity.is_some() && with.sdp.p_sensitivity_skipped.is_none());
+        assert!(without.sdp.p_sensitivity.is_none());
+        assert_eq!(
+            without.sdp.p_sensitivity_skipped.as_deref(),
+            Some("steering.p_sensitivity = false")
+        );
+        assert_eq!(with.nodes, without.nodes);
+        let json = String::from_utf8(without.to_json().unwrap()).unwrap();
+        assert!(json.contains("\"p_sensitivity_skipped\": \"steering.p_sensitivity = false\""));
+        let text = PAPER.replace(
+            "target_sigma_vel_km_s = 6e-3",
+            "target_sigma_vel_km_s = 6e-3\np_sensitivity = false",
+        );
+        assert_ne!(text, PAPER);
+        assert_eq!(
+            Scenario::from_toml(&text, "t")
+                .unwrap()
+                .steering
+                .p_sensitivity,
+            Some(false)
+        );
     }
 
     #[test]

@@ -249,6 +249,12 @@ pub struct Steering {
     pub target_sigma_pos_km: f64,
     /// Target 1-sigma velocity per axis at the final node, km/s.
     pub target_sigma_vel_km_s: f64,
+    /// Measure the determinacy of the planned covariances by a second SDP solve at a
+    /// tighter tolerance (plan.json `sdp.p_sensitivity`; default true). It runs beside
+    /// the plan's own solve and costs about as much CPU; `false` skips it, and
+    /// plan.json says so (`sdp.p_sensitivity_skipped`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub p_sensitivity: Option<bool>,
 }
 
 /// Process noise: a velocity random walk G dW, G = [0; sigma I3].

@@ -166,6 +166,7 @@ pub fn plan_from_messages(h: &msg::PlanHeader, nodes: &[msg::PlanNode]) -> (Plan
             recursion_consistency: h.sdp_recursion_consistency,
             solve_seconds: h.sdp_solve_seconds,
             p_sensitivity: None,
+            p_sensitivity_skipped: None,
         },
         nodes: nodes
             .iter()
@@ -448,6 +449,7 @@ mod tests {
                 recursion_consistency: 6e-10,
                 solve_seconds: 0.4,
                 p_sensitivity: None,
+                p_sensitivity_skipped: None,
             },
             nodes: (0..n)
                 .map(|k| PlanNode {

@@ -427,6 +427,7 @@ pub(crate) mod tests {
                 recursion_consistency: 0.0,
                 solve_seconds: 0.0,
                 p_sensitivity: None,
+                p_sensitivity_skipped: None,
             },
             nodes: out,
             chaser: Vec::new(),

@@ -118,6 +118,7 @@ impl OpenLoop {
                 recursion_consistency: 0.0,
                 solve_seconds: 0.0,
                 p_sensitivity: None,
+                p_sensitivity_skipped: None,
             },
             nodes,
             chaser: Vec::new(),

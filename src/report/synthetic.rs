@@ -209,6 +209,7 @@ pub(crate) fn paper_run() -> (Report, FigureData) {
         recursion_consistency: 3e-6,
         solve_seconds: 1.5,
         p_sensitivity: None,
+        p_sensitivity_skipped: None,
     };
     let plan = Plan {
         units,

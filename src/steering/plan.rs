@@ -88,6 +88,11 @@ pub struct SdpSummary {
     /// their bytes).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub p_sensitivity: Option<PSensitivity>,
+    /// Why a plan that guidance publishes has no `p_sensitivity`: the scenario turned
+    /// the comparison solve off (`steering.p_sensitivity = false`), or that solve
+    /// failed (its error). Absent otherwise.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub p_sensitivity_skipped: Option<String>,
 }
 
 /// The determinacy of the planned covariances: the optimum is flat in P_k (many
@@ -162,15 +167,79 @@ impl Plan {
     }
 
     /// Compact binary form (bincode, standard configuration) for the other processes.
+    /// Every optional field is written, present or not (bincode does not describe
+    /// itself: a skipped field would shift everything after it).
     pub fn to_bincode(&self) -> Vec<u8> {
-        bincode::serde::encode_to_vec(self, bincode::config::standard())
+        let sdp = &self.sdp;
+        let bin = BinPlan {
+            units: self.units,
+            mu: self.mu,
+            sigma_n: self.sigma_n,
+            orbit: self.orbit.clone(),
+            sdp: BinSdp {
+                status: sdp.status,
+                iterations: sdp.iterations,
+                objective: sdp.objective,
+                relaxation_gap: sdp.relaxation_gap,
+                recursion_consistency: sdp.recursion_consistency,
+                solve_seconds: sdp.solve_seconds,
+                p_sensitivity: sdp.p_sensitivity.clone(),
+                p_sensitivity_skipped: sdp.p_sensitivity_skipped.clone(),
+            },
+            nodes: self.nodes.clone(),
+            chaser: self.chaser.clone(),
+        };
+        bincode::serde::encode_to_vec(&bin, bincode::config::standard())
             .expect("a plan of finite numbers always encodes")
     }
 
     /// Decode the binary form.
     pub fn from_bincode(bytes: &[u8]) -> crate::error::Result<Self> {
-        bincode::serde::decode_from_slice(bytes, bincode::config::standard())
-            .map(|(p, _)| p)
-            .map_err(|e| crate::error::Error::input("plan (bincode)", e.to_string()))
+        let (b, _): (BinPlan, usize) =
+            bincode::serde::decode_from_slice(bytes, bincode::config::standard())
+                .map_err(|e| crate::error::Error::input("plan (bincode)", e.to_string()))?;
+        Ok(Plan {
+            units: b.units,
+            mu: b.mu,
+            sigma_n: b.sigma_n,
+            orbit: b.orbit,
+            sdp: SdpSummary {
+                status: b.sdp.status,
+                iterations: b.sdp.iterations,
+                objective: b.sdp.objective,
+                relaxation_gap: b.sdp.relaxation_gap,
+                recursion_consistency: b.sdp.recursion_consistency,
+                solve_seconds: b.sdp.solve_seconds,
+                p_sensitivity: b.sdp.p_sensitivity,
+                p_sensitivity_skipped: b.sdp.p_sensitivity_skipped,
+            },
+            nodes: b.nodes,
+            chaser: b.chaser,
+        })
     }
+}
+
+/// [`Plan`] as bincode writes it: the same fields, none skipped.
+#[derive(Serialize, Deserialize)]
+struct BinPlan {
+    units: Units,
+    mu: f64,
+    sigma_n: f64,
+    orbit: OrbitSummary,
+    sdp: BinSdp,
+    nodes: Vec<PlanNode>,
+    chaser: Vec<Vec6>,
+}
+
+/// [`SdpSummary`] as bincode writes it.
+#[derive(Serialize, Deserialize)]
+struct BinSdp {
+    status: PlanStatus,
+    iterations: u32,
+    objective: f64,
+    relaxation_gap: f64,
+    recursion_consistency: f64,
+    solve_seconds: f64,
+    p_sensitivity: Option<PSensitivity>,
+    p_sensitivity_skipped: Option<String>,
 }

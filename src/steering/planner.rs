@@ -273,6 +273,12 @@ mod tests {
         let back: Plan = serde_json::from_value(v).unwrap();
         assert_eq!(back, plan);
         assert_eq!(Plan::from_bincode(&plan.to_bincode()).unwrap(), plan);
+        // Also without the optional fields, and with the other one.
+        let mut bare = plan.clone();
+        bare.sdp.p_sensitivity = None;
+        assert_eq!(Plan::from_bincode(&bare.to_bincode()).unwrap(), bare);
+        bare.sdp.p_sensitivity_skipped = Some("steering.p_sensitivity = false".into());
+        assert_eq!(Plan::from_bincode(&bare.to_bincode()).unwrap(), bare);
         // plan.json: the build first, then the plan, which reads back exactly.
         let bytes = plan.to_json().unwrap();
         let file: serde_json::Value = serde_json::from_slice(&bytes).unwrap();

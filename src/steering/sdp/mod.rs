@@ -272,7 +272,7 @@ pub enum Unusable {
 /// `options.sensitivity_tolerance`, a second solve at that tolerance runs on another
 /// thread and the summary carries the measured
 /// [`PSensitivity`](crate::steering::PSensitivity) (`None` if that solve fails: it
-/// never fails the plan).
+/// never fails the plan; `p_sensitivity_skipped` then holds its error).
 pub fn solve(
     intervals: &[FohInterval],
     p0: &Mat6,
@@ -296,8 +296,12 @@ pub fn solve(
         },
     );
     let mut main = main?;
-    if let Ok(c) = compared {
-        attach_sensitivity(&mut main, &c, intervals, p0, options, other);
+    match compared {
+        Ok(c) => attach_sensitivity(&mut main, &c, intervals, p0, options, other),
+        Err(e) => {
+            main.summary.p_sensitivity_skipped =
+                Some(format!("the comparison solve at {other:e} failed: {e}"))
+        }
     }
     Ok(main)
 }
@@ -518,6 +522,7 @@ fn solve_general(
             recursion_consistency: consistency,
             solve_seconds: (t_end - t_start).as_secs_f64(),
             p_sensitivity: None,
+            p_sensitivity_skipped: None,
         },
         timing: SdpTiming {
             assemble: (t_assembled - t_start).as_secs_f64(),
