@@ -42,7 +42,7 @@ enum Cmd {
         #[arg(long, value_parser = klguard_ipc::args::run_id)]
         run_id: RunId,
         /// A shard to run here, I/S (repeatable).
-        #[arg(long = "shard", value_name = "I/S", required = true, value_parser = klguard_cli::shard_of)]
+        #[arg(long = "shard", value_name = "I/S", required = true, value_parser = klguard_ipc::args::shard_of)]
         shards: Vec<klguard_ipc::shard::ShardOf>,
         /// The zenoh endpoint of the run's host relay, e.g. tcp/10.0.0.1:7447.
         #[arg(long, required = true)]
@@ -132,7 +132,7 @@ struct RunArgs {
     run_id: Option<RunId>,
     /// Split the Monte Carlo over this many truth processes, each a share of the
     /// particles, merged exactly by the monitor (same report as one process).
-    #[arg(long, value_parser = klguard_cli::shard_count)]
+    #[arg(long, value_parser = klguard_ipc::args::shard_count)]
     shards: Option<u64>,
     /// These shards run on other hosts (`klguard remote`), joined through the
     /// relay over zenoh; the others run here (comma-separated indices).
@@ -204,7 +204,7 @@ fn shard_specs(
             args.extend(["--threads".into(), threads.to_string()]);
             args.extend(["--cloud-points".into(), cloud_points.to_string()]);
             ChildSpec {
-                name: klguard_cli::shard_process_name(i),
+                name: klguard_ipc::shard::process_name(i),
                 role: Role::Truth,
                 program: program.clone(),
                 args,

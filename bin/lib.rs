@@ -105,22 +105,3 @@ pub fn plan(
     }
     Ok(planned)
 }
-
-/// The process name of truth shard `i`, `klguard-truth[i]` (its log prefix and the
-/// launcher's name for it). Made once per shard and kept for the process's life.
-pub fn shard_process_name(i: u64) -> &'static str {
-    Box::leak(format!("klguard-truth[{i}]").into_boxed_str())
-}
-
-/// Parse a shard `I/S` on the command line.
-pub fn shard_of(s: &str) -> Result<klguard_ipc::shard::ShardOf, String> {
-    s.parse().map_err(|e: klguard_ipc::ContractError| e.reason)
-}
-
-/// Parse a shard count on the command line (1 to the contract's most).
-pub fn shard_count(s: &str) -> Result<u64, String> {
-    let n: u64 = s.parse().map_err(|e| format!("`{s}`: {e}"))?;
-    klguard_ipc::shard::ShardOf::new(0, n)
-        .map(|_| n)
-        .map_err(|e| e.reason)
-}

@@ -71,7 +71,7 @@ struct Args {
     restart_grace: Duration,
     /// The truth side is this many shard processes (`klguard-truth --shard I/S`)
     /// sending exact partial sums; without it, one producer sending moments.
-    #[arg(long, value_parser = klguard_cli::shard_count)]
+    #[arg(long, value_parser = klguard_ipc::args::shard_count)]
     shards: Option<u64>,
     /// Threads of the k-NN estimates (default: all cores).
     #[arg(long)]

@@ -56,7 +56,7 @@ struct Args {
     substeps: Option<u64>,
     /// Be shard I of S (I from 0): simulate only that share of the particles and
     /// publish exact partial sums for the monitor to merge.
-    #[arg(long, value_name = "I/S", value_parser = klguard_cli::shard_of)]
+    #[arg(long, value_name = "I/S", value_parser = klguard_ipc::args::shard_of)]
     shard: Option<ShardOf>,
     /// Worker threads (results do not depend on it; default: all cores).
     #[arg(long, value_parser = klguard_ipc::args::threads)]
@@ -80,7 +80,7 @@ fn main() {
     let args = Args::parse();
     // A shard's lines say which shard it is (the launcher relays them by this name).
     klguard_cli::init_run_process(match args.shard {
-        Some(s) => klguard_cli::shard_process_name(s.index),
+        Some(s) => klguard_ipc::shard::process_name(s.index),
         None => "klguard-truth",
     });
     klguard_cli::main_with(|| run(args))

@@ -1,6 +1,6 @@
 //! Command-line values of a run, parsed and bounded once for every process that takes
 //! them (klguard's binaries, an outside simulator written in Rust): durations in
-//! seconds, run ids and tokens, and (feature `convert`) the particle, substep and
+//! seconds, run ids and tokens, shards and shard counts, and (feature `convert`) the particle, substep and
 //! thread counts within the scenario's limits. Each parser has the shape a
 //! command-line parser takes (`clap`'s `value_parser`): text in, the value or a
 //! message naming the text and the accepted range out.
@@ -8,6 +8,7 @@
 use core::time::Duration;
 
 use crate::runid::{RunId, RunToken};
+use crate::shard::ShardOf;
 use crate::ContractError;
 
 /// Longest duration a command-line option takes: a year.
@@ -43,6 +44,17 @@ pub fn run_id(s: &str) -> Result<RunId, String> {
 /// A run token: 1 to 16 hex digits, not 0.
 pub fn run_token(s: &str) -> Result<RunToken, String> {
     s.parse().map_err(|e: ContractError| e.to_string())
+}
+
+/// A shard `I/S` ([`ShardOf`]'s text).
+pub fn shard_of(s: &str) -> Result<ShardOf, String> {
+    s.parse().map_err(|e: ContractError| e.reason)
+}
+
+/// A shard count, 1 to the contract's most ([`crate::shard::MAX_SHARDS`]).
+pub fn shard_count(s: &str) -> Result<u64, String> {
+    let n: u64 = s.parse().map_err(|e| format!("`{s}`: {e}"))?;
+    ShardOf::new(0, n).map(|_| n).map_err(|e| e.reason)
 }
 
 /// A count checked by one of the scenario's bounds, named `field` in the message.
@@ -107,6 +119,17 @@ mod tests {
         for bad in ["0", "xy", "12345678901234567"] {
             assert!(run_token(bad).is_err(), "{bad}");
         }
+    }
+
+    #[test]
+    fn shards_and_shard_counts_are_bounded() {
+        assert_eq!(shard_of("2/3").unwrap(), ShardOf::new(2, 3).unwrap());
+        assert!(shard_of("3/3").unwrap_err().contains("below the shard count 3"));
+        assert_eq!(shard_count("32").unwrap(), 32);
+        for bad in ["0", "33", "x", "-1"] {
+            assert!(shard_count(bad).is_err(), "{bad}");
+        }
+        assert!(shard_count("33").unwrap_err().contains("1..=32"));
     }
 
     #[cfg(feature = "convert")]

@@ -72,6 +72,12 @@ pub fn instance(i: u64) -> String {
     format!("shard-{i}")
 }
 
+/// The process name of shard `i`, `klguard-truth[i]` (its log prefix and the
+/// launcher's name for it). Made once per shard and kept for the process's life.
+pub fn process_name(i: u64) -> &'static str {
+    Box::leak(format!("klguard-truth[{i}]").into_boxed_str())
+}
+
 impl fmt::Display for ShardOf {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(f, "{}/{}", self.index, self.count)
@@ -142,6 +148,7 @@ mod tests {
         assert_eq!((s.index, s.count), (1, 3));
         assert_eq!(s.to_string(), "1/3");
         assert_eq!(s.instance(), "shard-1");
+        assert_eq!(process_name(s.index), "klguard-truth[1]");
         for bad in ["3/3", "0/0", "1", "a/2", "0/33", "-1/2"] {
             assert!(bad.parse::<ShardOf>().is_err(), "{bad}");
         }
