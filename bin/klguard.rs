@@ -13,11 +13,11 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
 use klguard_cli::{live, log};
 use klguard_ipc::launch::truth_cmd::{self, TruthCommand};
-use klguard_ipc::launch::{self, ChildSpec};
+use klguard_ipc::launch::{self, plan, ChildSpec};
 use klguard_ipc::{Endpoint, ExitStatus, Failure, Role, RunId, RunToken};
 
 #[derive(Parser, Debug)]
@@ -99,14 +99,16 @@ fn main() {
             connect_timeout,
             threads,
             timeout,
-        } => remote(
-            &run_id,
-            &shards,
-            &connect,
-            connect_timeout,
-            threads,
-            timeout,
-        ),
+        } => {
+            let r = plan::Remote {
+                run: &run_id,
+                shards: &shards,
+                connect: &connect,
+                connect_timeout,
+                threads,
+            };
+            remote(&r, timeout)
+        }
     })
 }
 
@@ -157,192 +159,14 @@ struct RunArgs {
     truth_cmd: Option<TruthCommand>,
 }
 
-/// A sibling executable of this one (the binaries are installed side by side).
-fn sibling(name: &str) -> Result<PathBuf> {
-    let me = std::env::current_exe().context("locate the klguard executable")?;
-    let p = me
-        .parent()
-        .map(|d| d.join(name))
-        .context("the klguard executable has no directory")?;
-    if !p.is_file() {
-        bail!(
-            "{name} not found next to {} (looked for {})",
-            me.display(),
-            p.display()
-        );
-    }
-    Ok(p)
-}
-
-/// How the truth side of a run is made up.
-struct Truth {
-    threads: Option<usize>,
-    shards: Option<u64>,
-    /// Shards run on other hosts (or, with `loopback`, in a second domain here).
-    remote: Vec<u64>,
-    listen: Vec<String>,
-    loopback: bool,
-    /// Particles per cloud, from the home host's truth (remote shards send none).
-    cloud_points: usize,
-}
-
-/// Shard processes `shards` of `count`, with `threads` each.
-fn shard_specs(
-    shards: &[u64],
-    count: u64,
-    ident: &[String],
-    threads: usize,
-    cloud_points: usize,
-    env: &[(String, String)],
-) -> Result<Vec<ChildSpec>> {
-    let program = sibling("klguard-truth")?;
-    Ok(shards
-        .iter()
-        .map(|&i| {
-            let mut args = ident.to_vec();
-            args.extend(["--shard".into(), format!("{i}/{count}")]);
-            args.extend(["--threads".into(), threads.to_string()]);
-            args.extend(["--cloud-points".into(), cloud_points.to_string()]);
-            ChildSpec {
-                name: klguard_ipc::shard::process_name(i),
-                role: Role::Truth,
-                program: program.clone(),
-                args,
-                env: env.to_vec(),
-            }
-        })
-        .collect())
-}
-
-/// The threads of each of `n` shards sharing this machine, unless given.
-fn threads_each(given: Option<usize>, n: usize) -> usize {
-    let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
-    given.unwrap_or((cores / n.max(1)).max(1))
-}
-
-/// A relay process (`home` or `remote`).
-fn relay_spec(
-    name: &'static str,
-    args: Vec<String>,
-    env: &[(String, String)],
-) -> Result<ChildSpec> {
-    Ok(ChildSpec {
-        name,
-        role: Role::Relay,
-        program: sibling("klguard-relay")?,
-        args,
-        env: env.to_vec(),
-    })
-}
-
-impl Truth {
-    /// The truth processes: one, or one per local shard (each with its share of the
-    /// cores unless the threads are given); with remote shards, the home relay, and
-    /// in the loopback mode the remote side in `domain`.
-    fn specs(
-        &self,
-        ident: &[String],
-        env: &[(String, String)],
-        domain: Option<&klguard_cli::hosts::Domain>,
-    ) -> Result<Vec<ChildSpec>> {
-        let Some(n) = self.shards else {
-            let mut args = ident.to_vec();
-            args.extend(["--cloud-points".into(), self.cloud_points.to_string()]);
-            if let Some(t) = self.threads {
-                args.extend(["--threads".into(), t.to_string()]);
-            }
-            return Ok(vec![ChildSpec {
-                name: "klguard-truth",
-                role: Role::Truth,
-                program: sibling("klguard-truth")?,
-                args,
-                env: env.to_vec(),
-            }]);
-        };
-        if let Some(&bad) = self.remote.iter().find(|&&i| i >= n) {
-            bail!("--remote-shards: shard {bad} is not one of the {n} shards (0..{n})");
-        }
-        let local: Vec<u64> = (0..n).filter(|i| !self.remote.contains(i)).collect();
-        let here = if self.loopback {
-            n as usize
-        } else {
-            local.len()
-        };
-        let threads = threads_each(self.threads, here);
-        let mut specs = shard_specs(&local, n, ident, threads, self.cloud_points, env)?;
-        if self.remote.is_empty() {
-            return Ok(specs);
-        }
-        let port = match domain {
-            Some(_) => Some(klguard_cli::hosts::free_loopback_port()?),
-            None => None,
-        };
-        let listen: Vec<String> = match port {
-            Some(p) => vec![format!("tcp/127.0.0.1:{p}")],
-            None if self.listen.is_empty() => {
-                bail!("--remote-shards needs --listen tcp/HOST:PORT (or --loopback)")
-            }
-            None => self.listen.clone(),
-        };
-        let mut args: Vec<String> = vec!["home".into()];
-        args.extend(ident.iter().cloned());
-        for l in &listen {
-            args.extend(["--listen".into(), l.clone()]);
-        }
-        specs.push(relay_spec("klguard-relay", args, env)?);
-        if let Some(d) = domain {
-            // The remote host, simulated: its own iceoryx2 world, zenoh only.
-            let mut env = env.to_vec();
-            env.push(d.env());
-            let run_id = ident[..2].to_vec();
-            let mut args: Vec<String> = vec!["remote".into()];
-            args.extend(run_id.iter().cloned());
-            for &i in &self.remote {
-                args.extend(["--shard".into(), format!("{i}/{n}")]);
-            }
-            args.extend(["--connect".into(), listen[0].clone()]);
-            specs.push(relay_spec("klguard-relay[remote]", args, &env)?);
-            specs.extend(shard_specs(&self.remote, n, &run_id, threads, 0, &env)?);
-        }
-        Ok(specs)
-    }
-}
-
 /// `klguard remote`: this host's relay and shard processes of another host's run.
-fn remote(
-    run: &RunId,
-    shards: &[klguard_ipc::shard::ShardOf],
-    connect: &[String],
-    connect_timeout: Duration,
-    threads: Option<usize>,
-    timeout: Duration,
-) -> Result<()> {
-    let count = shards[0].count;
-    if let Some(s) = shards.iter().find(|s| s.count != count) {
-        bail!("--shard {s}: all shards must be of the same count ({count})");
-    }
-    let ident = ["--run-id".to_string(), run.to_string()];
-    let env = vec![(
-        klguard_ipc::progress::PROGRESS_ENV.to_string(),
-        "1".to_string(),
-    )];
-    let mut args: Vec<String> = vec!["remote".into()];
-    args.extend(ident.iter().cloned());
-    for s in shards {
-        args.extend(["--shard".into(), s.to_string()]);
-    }
-    for c in connect {
-        args.extend(["--connect".into(), c.clone()]);
-    }
-    args.extend([
-        "--connect-timeout".into(),
-        connect_timeout.as_secs_f64().to_string(),
-    ]);
-    let mut specs = vec![relay_spec("klguard-relay[remote]", args, &env)?];
-    let indices: Vec<u64> = shards.iter().map(|s| s.index).collect();
-    let threads = threads_each(threads, indices.len());
-    // Clouds stay on the home host's shared memory: remote shards send none.
-    specs.extend(shard_specs(&indices, count, &ident, threads, 0, &env)?);
+fn remote(r: &plan::Remote, timeout: Duration) -> Result<()> {
+    let programs = plan::Programs::beside_current_exe()?;
+    let specs = plan::remote_children(&programs, r, plan::cores())?;
+    programs.check(&specs)?;
+    let (run, connect) = (r.run, r.connect);
+    let indices: Vec<u64> = r.shards.iter().map(|s| s.index).collect();
+    let count = r.shards[0].count;
     log!("run {run}: shard(s) {indices:?} of {count} here, home relay at {connect:?}");
     let view = live::View::detect();
     // This host sees none of the run's token-bearing messages: its children's ends
@@ -373,7 +197,7 @@ fn remote(
 fn foreign_truth(
     cmd: &TruthCommand,
     run: &RunId,
-    token: &str,
+    token: RunToken,
     scenario: &Path,
     out: &Path,
 ) -> Result<ChildSpec> {
@@ -402,11 +226,10 @@ fn run(args: &RunArgs) -> Result<()> {
         .run_id
         .clone()
         .unwrap_or_else(|| RunId::generate(&scenario.name));
-    let token_value = RunToken::generate();
-    let token = token_value.to_string();
+    let token = RunToken::generate();
     // A simulator of the user's is found before anything is claimed or started.
     let foreign_truth = match &args.truth_cmd {
-        Some(cmd) => Some(foreign_truth(cmd, &run, &token, scenario_path, out)?),
+        Some(cmd) => Some(foreign_truth(cmd, &run, token, scenario_path, out)?),
         None => None,
     };
     // The run id is ours for the run's life, or the run does not start. Ctrl-C and
@@ -424,78 +247,34 @@ fn run(args: &RunArgs) -> Result<()> {
         scenario_path.display(),
         out.display()
     );
-    let (scenario_arg, out_arg) = (
-        scenario_path.display().to_string(),
-        out.display().to_string(),
-    );
-    let ident = [
-        "--run-id".to_string(),
-        run.to_string(),
-        "--run-token".into(),
-        token,
-    ];
-    let mut guidance: Vec<String> = ident.to_vec();
-    guidance.extend([
-        "--scenario".into(),
-        scenario_arg.clone(),
-        "--out".into(),
-        out_arg.clone(),
-    ]);
-    if let Some(p) = args.particles {
-        guidance.extend(["--particles".into(), p.to_string()]);
-    }
-    if let Some(s) = args.seed {
-        guidance.extend(["--seed".into(), s.to_string()]);
-    }
-    // The run may take as long as the launcher allows (a large Monte Carlo outlasts
-    // the processes' own defaults).
-    let secs = timeout.as_secs_f64().to_string();
-    guidance.extend(["--linger".into(), secs.clone()]);
-    let truth = Truth {
+    let programs = plan::Programs::beside_current_exe()?;
+    // The second domain's directory (its config file) lives as long as the run.
+    let domain = args.loopback.then(plan::Domain::new).transpose()?;
+    let truth = plan::Truth {
         threads: args.threads,
         shards: args.shards,
         remote: args.remote_shards.clone(),
         listen: args.listen.clone(),
-        loopback: args.loopback,
+        loopback: domain.as_ref().map(plan::Domain::loopback).transpose()?,
         // The clouds the monitor's k-NN estimate uses (`[monitor] knn_points`).
         cloud_points: scenario.monitor.knn_points,
     };
-    let mut monitor: Vec<String> = ident.to_vec();
-    monitor.extend(["--scenario".into(), scenario_arg, "--out".into(), out_arg]);
-    monitor.extend(["--timeout".into(), secs]);
-    if let Some(n) = truth.shards {
-        monitor.extend(["--shards".into(), n.to_string()]);
-    }
-    let env = vec![(
-        klguard_ipc::progress::PROGRESS_ENV.to_string(),
-        "1".to_string(),
-    )];
-    let mut specs = Vec::new();
-    for (name, role, args) in [
-        ("klguard-monitor", Role::Monitor, monitor),
-        ("klguard-guidance", Role::Guidance, guidance),
-    ] {
-        let program = sibling(name)?;
-        specs.push(ChildSpec {
-            name,
-            role,
-            program,
-            args,
-            env: env.clone(),
-        });
-    }
-    // The second domain's directory (its config file) lives as long as the run.
-    let domain = match truth.loopback {
-        true => Some(klguard_cli::hosts::Domain::new()?),
-        false => None,
+    let launch_plan = plan::Run {
+        run: &run,
+        token,
+        scenario: scenario_path,
+        out,
+        particles: args.particles,
+        seed: args.seed,
+        timeout,
     };
-    match foreign_truth {
-        Some(spec) => specs.push(spec),
-        None => specs.extend(truth.specs(&ident, &env, domain.as_ref())?),
-    }
+    let own_truth = foreign_truth.is_none().then_some(&truth);
+    let mut specs = plan::run_children(&programs, &launch_plan, own_truth, plan::cores())?;
+    programs.check(&specs)?;
+    specs.extend(foreign_truth);
 
     let view = live::View::detect();
-    let mut messages = launch::RunMessages::open(&ep, token_value)?;
+    let mut messages = launch::RunMessages::open(&ep, token)?;
     let watch = launch::Watch {
         facts: || messages.poll(),
         stop: klguard_ipc::stop::requested,

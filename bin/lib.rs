@@ -9,7 +9,6 @@ use std::sync::OnceLock;
 
 use klguard_ipc::{progress, ExitStatus, Failure};
 
-pub mod hosts;
 pub mod live;
 
 static PROCESS: OnceLock<&'static str> = OnceLock::new();

@@ -10,7 +10,8 @@
 //! for a SIGTERM when the launcher dies (`PR_SET_PDEATHSIG`): a SIGKILLed launcher
 //! leaves no orphans, they end as if stopped. What the run's outcome is comes from
 //! [`crate::exit::run_result`].
-//! A user's own truth simulator becomes one of these children through [`truth_cmd`].
+//! Which children a run has is [`plan`]'s; a user's own truth simulator becomes one
+//! of them through [`truth_cmd`].
 
 use core::time::Duration;
 use std::io::{BufRead, BufReader};
@@ -36,6 +37,7 @@ pub const STOP_GRACE: Duration = Duration::from_millis(1800);
 /// (the backstop of [`crate::stop::install`]): shorter than [`STOP_GRACE`].
 pub const CHILD_BACKSTOP: Duration = Duration::from_millis(1500);
 
+pub mod plan;
 pub mod truth_cmd;
 
 /// Where a child's stderr lines go.

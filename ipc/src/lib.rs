@@ -22,8 +22,8 @@
 //! - [`shard`]: how a run's particles are split among shard processes;
 //! - [`stop`]: a stop asked for by a signal (SIGINT, SIGTERM, SIGHUP);
 //! - [`exit`]: exit statuses and the launcher's root-cause rule;
-//! - [`launch`]: the launcher's watch over the processes of a run, and a user's
-//!   truth command ([`launch::truth_cmd`]);
+//! - [`launch`]: the launcher's watch over the processes of a run, which processes
+//!   a run has ([`launch::plan`]) and a user's truth command ([`launch::truth_cmd`]);
 //! - [`versions`]: plan versions after re-plans (which plan a node belongs to, the
 //!   messages of a superseded plan, the limit on re-plans);
 //! - `convert` (feature `convert`): messages to and from the klguard library's types;
