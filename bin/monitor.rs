@@ -20,25 +20,21 @@
 //! shard has delivered it (the statistics of an unsharded run, bit for bit) and names
 //! in the report any shard that is missing or lost, with its nodes.
 
-use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
 use clap::Parser;
 use klguard::linalg::Vec3;
-use klguard::report::{assemble, table, Report};
+use klguard::report::table;
 use klguard::scenario::Scenario;
-use klguard::steering::Plan;
-use klguard::verdict::{Monitor, Verdict};
+use klguard::verdict::Verdict;
 use klguard_cli::log;
 use klguard_ipc::assemble::Assembler;
-use klguard_ipc::collect::{self, Limits, Ports, Sink};
-use klguard_ipc::estimates::Estimates;
-use klguard_ipc::services::{CloudSubscriber, VerdictPublisher};
-use klguard_ipc::{convert, session, ContractError, Endpoint, Event, Events, ExitStatus};
-use klguard_ipc::{Failure, NodeStats, Role, RunId, RunIdentity, RunToken, ShardSums};
+use klguard_ipc::collect::{self, Limits, Ports};
+use klguard_ipc::evaluate::{self, Evaluator};
+use klguard_ipc::{convert, session, Endpoint, Event, Events, ExitStatus, Failure};
+use klguard_ipc::{Role, RunId, RunToken};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -137,25 +133,26 @@ fn monitor(
     }
     let (plan, chaser) = convert::plan_from_messages(&h, &received.nodes);
     let positions: Vec<Vec3> = chaser.iter().map(|c| Vec3::new(c[0], c[1], c[2])).collect();
-    let eval = Arc::new(Monitor::new(&plan, scenario, &positions)?);
-    let knn_on = scenario.monitor.knn_points > 0;
-    let mut sink = Evaluator {
-        knn: Estimates::new(Arc::clone(&eval), knn_on, args.knn_threads)?,
-        knn_wait_seconds: 0.0,
-        eval,
-        clouds: &clouds,
-        args,
+    let evaluated = evaluate::Run {
         scenario,
         plan: &plan,
-        chaser: positions.iter().map(|c| [c[0], c[1], c[2]]).collect(),
+        chaser: &positions,
+        identity: &run,
+        out: &args.out,
         plan_seconds: h.plan_seconds,
         started,
+    };
+    let to = evaluate::Ports {
+        clouds: &clouds,
         verdicts: &verdicts,
         events,
-        run: &run,
-        table_started: false,
-        evaluate_seconds: 0.0,
     };
+    let table = Table {
+        started: false,
+        units: plan.units,
+        gammas: &scenario.risk.gammas,
+    };
+    let mut sink = Evaluator::new(evaluated, to, args.knn_threads, table)?;
     let mut asm = match args.shards {
         Some(n) => Assembler::sharded(run.clone(), h, n),
         None => Assembler::new(run.clone(), h),
@@ -167,22 +164,9 @@ fn monitor(
     };
     let ending = collect::collect(ep, events, &ports, &mut asm, limits, &mut sink);
     // The estimates still running: the report waits for them, unless a stop signal
-    // ended the run (then it takes those that are done, and no figures: `klguard
-    // report DIR` draws them from the files).
+    // ended the run (then it takes those that are done, and no figures).
     let stopped = klguard_ipc::stop::requested().is_some();
-    let t = Instant::now();
-    sink.drain_clouds();
-    for v in sink.knn.poll(!stopped) {
-        sink.publish(&v);
-    }
-    sink.knn_wait_seconds = t.elapsed().as_secs_f64();
-    if asm.superseded() > 0 {
-        log!(
-            "{} repeated node(s) from a restarted producer ignored",
-            asm.superseded()
-        );
-    }
-    let report = sink.write(&asm, ending.is_ok(), !stopped)?;
+    let report = sink.finish(&asm, ending.is_ok(), stopped)?;
     klguard_cli::table(&table::summary_lines(&report));
     let status = ending
         .as_ref()
@@ -203,182 +187,25 @@ fn monitor(
     Ok(ending?)
 }
 
-/// The monitor's side of the stream: evaluate, print the table, publish verdicts;
-/// and the report of what was assembled so far.
-struct Evaluator<'a> {
-    eval: Arc<Monitor>,
-    knn: Estimates,
-    /// Seconds spent waiting for the last estimates after the stream ended.
-    knn_wait_seconds: f64,
-    clouds: &'a CloudSubscriber,
-    args: &'a Args,
-    scenario: &'a Scenario,
-    plan: &'a Plan,
-    chaser: Vec<[f64; 3]>,
-    plan_seconds: f64,
-    started: Instant,
-    verdicts: &'a VerdictPublisher,
-    events: &'a Events,
-    run: &'a RunIdentity,
-    /// The table's header and legend precede its first row.
-    table_started: bool,
-    evaluate_seconds: f64,
+/// The per-node table on stderr, for the launcher to print verbatim: its header and
+/// legend before the first row.
+struct Table<'a> {
+    started: bool,
+    units: klguard::units::Units,
+    gammas: &'a [f64],
 }
 
-impl Evaluator<'_> {
-    fn write(&self, asm: &Assembler<Verdict>, complete: bool, figures: bool) -> Result<Report> {
-        let wall = self.started.elapsed().as_secs_f64();
-        let mut stage_seconds = BTreeMap::from([
-            ("plan".to_string(), self.plan_seconds),
-            ("monitor_evaluate".to_string(), self.evaluate_seconds),
-            ("monitor_knn".to_string(), self.knn.seconds),
-            ("monitor_knn_wait".to_string(), self.knn_wait_seconds),
-            ("monitor_wall".to_string(), wall),
-        ]);
-        if let Some(e) = asm.first_end() {
-            stage_seconds.insert("montecarlo".to_string(), e.elapsed_seconds);
-        }
-        let collected = assemble::Collected {
-            run_id: self.args.run_id.to_string(),
-            run_token: self.run.token.to_string(),
-            nodes_expected: asm.node_count(),
-            verdicts: asm.results().map(|v| self.knn.complete(v)).collect(),
-            missing_nodes: asm.missing(),
-            rejected: asm
-                .rejected()
-                .iter()
-                .chain(self.knn.rejected())
-                .map(convert::rejection)
-                .collect(),
-            missing_shards: asm
-                .shard_gaps()
-                .into_iter()
-                .map(|g| klguard::report::MissingShard {
-                    shard: g.shard,
-                    particles: g.particles.map(|(a, b)| [a, b]),
-                    state: g.state.to_string(),
-                    missing_nodes: g.missing,
-                })
-                .collect(),
-            stage_seconds,
-            complete,
-        };
-        let report = assemble::assemble(self.scenario, self.plan, collected);
-        let snaps = asm.snapshots().into_iter().map(|(k, p)| (k as usize, p));
-        let mut data = assemble::figure_data(self.plan, &self.chaser, snaps);
-        (data.run_id, data.run_token) = (report.run_id.clone(), report.run_token.clone());
-        if figures {
-            klguard::report::write_all(&self.args.out, &report, Some(&data))?;
-        } else {
-            klguard::report::write_files(&self.args.out, &report, Some(&data))?;
-        }
-        Ok(report)
-    }
-}
-
-impl Evaluator<'_> {
-    /// Take every cloud waiting on the service.
-    fn drain_clouds(&mut self) {
-        let n = self.plan.nodes.len() as u64;
-        self.knn
-            .drain(self.clouds, self.run, n, &mut |what| log!("{what}"));
-    }
-
-    /// Publish the verdicts whose estimate has finished, in acceptance order.
-    fn publish_ready(&mut self) {
-        for v in self.knn.poll(false) {
-            self.publish(&v);
-        }
-    }
-
-    fn publish(&mut self, v: &Verdict) {
-        if !self.table_started {
-            self.table_started = true;
+impl evaluate::Show for Table<'_> {
+    fn verdict(&mut self, v: &Verdict) {
+        if !self.started {
+            self.started = true;
             klguard_cli::table(&table::table_header());
             klguard_cli::table(&table::table_legend());
         }
-        klguard_cli::table(&table::table_row(
-            v,
-            &self.plan.units,
-            &self.scenario.risk.gammas,
-        ));
-        if let Err(e) = self
-            .verdicts
-            .send_copy(convert::verdict_to_message(self.run, v))
-        {
-            log!(
-                "node {}: verdict not delivered to every subscriber: {e:?}",
-                v.k
-            );
-        }
-        let _ = self.events.notify(Event::Verdict);
-    }
-}
-
-impl Evaluator<'_> {
-    /// Evaluate a node's statistics from `producer` (the producer whose cloud may
-    /// go with them) and hand its cloud, if one came, to the k-NN workers.
-    fn evaluate_node(
-        &mut self,
-        t: Instant,
-        stats: klguard::montecarlo::NodeStats,
-        producer: u64,
-    ) -> Result<Verdict, ContractError> {
-        self.drain_clouds();
-        self.publish_ready();
-        let v = self.eval.evaluate(&stats, None);
-        self.evaluate_seconds += t.elapsed().as_secs_f64();
-        let v = v.map_err(|e| convert::evaluation_refused(stats.k as u64, &e))?;
-        Ok(self.knn.start(v, producer, stats.count))
-    }
-}
-
-impl Sink<Verdict> for Evaluator<'_> {
-    fn evaluate(&mut self, m: &NodeStats) -> Result<Verdict, ContractError> {
-        let t = Instant::now();
-        self.evaluate_node(t, convert::stats_from_message(m), m.producer_id)
-    }
-
-    fn evaluate_sums(&mut self, parts: &[ShardSums]) -> Result<Verdict, ContractError> {
-        let t = Instant::now();
-        let k = parts.first().map_or(0, |p| p.k);
-        let node = self
-            .plan
-            .nodes
-            .get(k as usize)
-            .ok_or_else(|| ContractError::new(Some(k), "k", "beyond the plan's nodes"))?;
-        let stats = convert::merged_stats(parts, node)?;
-        // The cloud (the run's first particles) comes from shard 0 when it holds them.
-        let first = parts.iter().find(|p| p.shard == 0);
-        let knn_points = self.scenario.monitor.knn_points as u64;
-        if let Some(p) = first.filter(|p| p.end - p.first < knn_points.min(p.particles)) {
-            self.knn.no_cloud(k as usize, || {
-                format!(
-                    "no particle cloud of node {k}: shard 0 holds particles {}..{}, fewer than \
-                     the cloud's first {} (a sharded run has clouds only when shard 0 holds \
-                     them all)",
-                    p.first,
-                    p.end,
-                    knn_points.min(p.particles)
-                )
-            });
-        }
-        let first = first.map_or(u64::MAX, |p| p.producer_id);
-        self.evaluate_node(t, stats, first)
-    }
-
-    fn accepted(&mut self, v: &Verdict) {
-        self.knn.accepted(v.k);
-        self.publish_ready();
+        klguard_cli::table(&table::table_row(v, &self.units, self.gammas));
     }
 
     fn note(&mut self, what: &str) {
         log!("{what}");
-    }
-
-    fn partial(&mut self, asm: &Assembler<Verdict>) {
-        if let Err(e) = self.write(asm, false, true) {
-            log!("partial report not written: {e:#}");
-        }
     }
 }

@@ -28,7 +28,9 @@
 //!   messages of a superseded plan, the limit on re-plans);
 //! - `convert` (feature `convert`): messages to and from the klguard library's types;
 //! - `estimates` (feature `convert`): the monitor's k-NN estimates on particle clouds,
-//!   off its collect loop.
+//!   off its collect loop;
+//! - `evaluate` (feature `convert`): the monitor's side of a stream (each node's
+//!   verdict through the library, published) and the run's report.
 //!
 //! This crate knows no mathematics: it only says how numbers travel.
 
@@ -41,6 +43,8 @@ pub mod convert;
 pub mod error;
 #[cfg(feature = "convert")]
 pub mod estimates;
+#[cfg(feature = "convert")]
+pub mod evaluate;
 pub mod exit;
 pub mod launch;
 pub mod messages;

@@ -1,0 +1,402 @@
+//! The monitor's side of a stream (feature `convert`): each node's statistics
+//! evaluated through the library (`klguard::verdict::Monitor`), a sharded node's
+//! exact partial sums merged first ([`crate::convert::merged_stats`]), its particle
+//! cloud handed to the k-NN estimates ([`crate::estimates`]), and each verdict, once
+//! its estimate is attached, published on `klguard/<run-id>/verdict` and shown, in
+//! the order the nodes were accepted; and the run's report of what was assembled
+//! (report.json, nodes.csv, figdata.json and the figures: `klguard::report`).
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::Arc;
+use std::time::Instant;
+
+use klguard::linalg::Vec3;
+use klguard::report::{assemble, Report};
+use klguard::scenario::Scenario;
+use klguard::steering::Plan;
+use klguard::verdict::{Monitor, Verdict};
+
+use crate::assemble::Assembler;
+use crate::collect::Sink;
+use crate::estimates::Estimates;
+use crate::messages::{NodeStats, ShardSums};
+use crate::services::{CloudSubscriber, Event, Events, VerdictPublisher};
+use crate::{convert, ContractError, RunIdentity};
+
+/// Why the evaluator cannot start.
+#[derive(Debug, thiserror::Error)]
+pub enum EvaluateError {
+    #[error(transparent)]
+    Library(#[from] klguard::error::Error),
+    #[error(transparent)]
+    Workers(#[from] rayon::ThreadPoolBuildError),
+}
+
+/// Where the evaluator's results are shown (the monitor's table and log).
+pub trait Show {
+    /// A complete verdict, in acceptance order.
+    fn verdict(&mut self, v: &Verdict);
+    /// A line for the log.
+    fn note(&mut self, what: &str);
+}
+
+/// The run a monitor evaluates.
+pub struct Run<'a> {
+    pub scenario: &'a Scenario,
+    pub plan: &'a Plan,
+    /// The chaser's position at each node.
+    pub chaser: &'a [Vec3],
+    pub identity: &'a RunIdentity,
+    /// The output directory (report.json and the rest).
+    pub out: &'a Path,
+    /// The planning time the plan reports.
+    pub plan_seconds: f64,
+    /// When the monitor started (its wall time in the report).
+    pub started: Instant,
+}
+
+/// The ports the evaluator takes clouds from and publishes verdicts on.
+pub struct Ports<'a> {
+    pub clouds: &'a CloudSubscriber,
+    pub verdicts: &'a VerdictPublisher,
+    pub events: &'a Events,
+}
+
+/// Evaluates a stream's nodes, publishes their verdicts, writes the report.
+pub struct Evaluator<'a, S: Show> {
+    eval: Arc<Monitor>,
+    knn: Estimates,
+    /// Seconds spent waiting for the last estimates after the stream ended.
+    knn_wait_seconds: f64,
+    evaluate_seconds: f64,
+    run: Run<'a>,
+    ports: Ports<'a>,
+    show: S,
+}
+
+impl<'a, S: Show> Evaluator<'a, S> {
+    /// The evaluator of `run`, its k-NN estimates on `knn_threads` workers (all cores
+    /// when None; none made when the scenario's `[monitor] knn_points` is 0).
+    pub fn new(
+        run: Run<'a>,
+        ports: Ports<'a>,
+        knn_threads: Option<usize>,
+        show: S,
+    ) -> Result<Self, EvaluateError> {
+        let eval = Arc::new(Monitor::new(run.plan, run.scenario, run.chaser)?);
+        let knn_on = run.scenario.monitor.knn_points > 0;
+        Ok(Evaluator {
+            knn: Estimates::new(Arc::clone(&eval), knn_on, knn_threads)?,
+            eval,
+            knn_wait_seconds: 0.0,
+            evaluate_seconds: 0.0,
+            run,
+            ports,
+            show,
+        })
+    }
+
+    /// After the stream: the estimates still running waited for (all of them, or
+    /// with `stopped` only those done), their verdicts published, and the report of
+    /// `asm` written (its figures too unless `stopped`: `klguard report DIR` draws
+    /// them from the files).
+    pub fn finish(
+        &mut self,
+        asm: &Assembler<Verdict>,
+        complete: bool,
+        stopped: bool,
+    ) -> klguard::error::Result<Report> {
+        let t = Instant::now();
+        self.drain_clouds();
+        for v in self.knn.poll(!stopped) {
+            self.publish(&v);
+        }
+        self.knn_wait_seconds = t.elapsed().as_secs_f64();
+        if asm.superseded() > 0 {
+            let what = format!(
+                "{} repeated node(s) from a restarted producer ignored",
+                asm.superseded()
+            );
+            self.show.note(&what);
+        }
+        self.write(asm, complete, !stopped)
+    }
+
+    fn write(
+        &self,
+        asm: &Assembler<Verdict>,
+        complete: bool,
+        figures: bool,
+    ) -> klguard::error::Result<Report> {
+        let wall = self.run.started.elapsed().as_secs_f64();
+        let mut stage_seconds = BTreeMap::from([
+            ("plan".to_string(), self.run.plan_seconds),
+            ("monitor_evaluate".to_string(), self.evaluate_seconds),
+            ("monitor_knn".to_string(), self.knn.seconds),
+            ("monitor_knn_wait".to_string(), self.knn_wait_seconds),
+            ("monitor_wall".to_string(), wall),
+        ]);
+        if let Some(e) = asm.first_end() {
+            stage_seconds.insert("montecarlo".to_string(), e.elapsed_seconds);
+        }
+        let collected = assemble::Collected {
+            run_id: self.run.identity.id.to_string(),
+            run_token: self.run.identity.token.to_string(),
+            nodes_expected: asm.node_count(),
+            verdicts: asm.results().map(|v| self.knn.complete(v)).collect(),
+            missing_nodes: asm.missing(),
+            rejected: asm
+                .rejected()
+                .iter()
+                .chain(self.knn.rejected())
+                .map(convert::rejection)
+                .collect(),
+            missing_shards: asm
+                .shard_gaps()
+                .into_iter()
+                .map(|g| klguard::report::MissingShard {
+                    shard: g.shard,
+                    particles: g.particles.map(|(a, b)| [a, b]),
+                    state: g.state.to_string(),
+                    missing_nodes: g.missing,
+                })
+                .collect(),
+            stage_seconds,
+            complete,
+        };
+        let report = assemble::assemble(self.run.scenario, self.run.plan, collected);
+        let snaps = asm.snapshots().into_iter().map(|(k, p)| (k as usize, p));
+        let chaser: Vec<[f64; 3]> = self.run.chaser.iter().map(|c| [c[0], c[1], c[2]]).collect();
+        let mut data = assemble::figure_data(self.run.plan, &chaser, snaps);
+        (data.run_id, data.run_token) = (report.run_id.clone(), report.run_token.clone());
+        if figures {
+            klguard::report::write_all(self.run.out, &report, Some(&data))?;
+        } else {
+            klguard::report::write_files(self.run.out, &report, Some(&data))?;
+        }
+        Ok(report)
+    }
+
+    /// Take every cloud waiting on the service.
+    fn drain_clouds(&mut self) {
+        let n = self.run.plan.nodes.len() as u64;
+        let show = &mut self.show;
+        self.knn.drain(
+            self.ports.clouds,
+            self.run.identity,
+            n,
+            &mut |what| show.note(&what),
+        );
+    }
+
+    /// Publish the verdicts whose estimate has finished, in acceptance order.
+    fn publish_ready(&mut self) {
+        for v in self.knn.poll(false) {
+            self.publish(&v);
+        }
+    }
+
+    fn publish(&mut self, v: &Verdict) {
+        self.show.verdict(v);
+        let message = convert::verdict_to_message(self.run.identity, v);
+        if let Err(e) = self.ports.verdicts.send_copy(message) {
+            let what = format!("node {}: verdict not delivered to every subscriber: {e:?}", v.k);
+            self.show.note(&what);
+        }
+        let _ = self.ports.events.notify(Event::Verdict);
+    }
+
+    /// Evaluate a node's statistics from `producer` (the producer whose cloud may
+    /// go with them) and hand its cloud, if one came, to the k-NN workers.
+    fn evaluate_node(
+        &mut self,
+        t: Instant,
+        stats: klguard::montecarlo::NodeStats,
+        producer: u64,
+    ) -> Result<Verdict, ContractError> {
+        self.drain_clouds();
+        self.publish_ready();
+        let v = self.eval.evaluate(&stats, None);
+        self.evaluate_seconds += t.elapsed().as_secs_f64();
+        let v = v.map_err(|e| convert::evaluation_refused(stats.k as u64, &e))?;
+        Ok(self.knn.start(v, producer, stats.count))
+    }
+}
+
+impl<S: Show> Sink<Verdict> for Evaluator<'_, S> {
+    fn evaluate(&mut self, m: &NodeStats) -> Result<Verdict, ContractError> {
+        let t = Instant::now();
+        self.evaluate_node(t, convert::stats_from_message(m), m.producer_id)
+    }
+
+    fn evaluate_sums(&mut self, parts: &[ShardSums]) -> Result<Verdict, ContractError> {
+        let t = Instant::now();
+        let k = parts.first().map_or(0, |p| p.k);
+        let node = self
+            .run
+            .plan
+            .nodes
+            .get(k as usize)
+            .ok_or_else(|| ContractError::new(Some(k), "k", "beyond the plan's nodes"))?;
+        let stats = convert::merged_stats(parts, node)?;
+        // The cloud (the run's first particles) comes from shard 0 when it holds them.
+        let first = parts.iter().find(|p| p.shard == 0);
+        let knn_points = self.run.scenario.monitor.knn_points as u64;
+        if let Some(p) = first.filter(|p| p.end - p.first < knn_points.min(p.particles)) {
+            self.knn.no_cloud(k as usize, || {
+                format!(
+                    "no particle cloud of node {k}: shard 0 holds particles {}..{}, fewer than \
+                     the cloud's first {} (a sharded run has clouds only when shard 0 holds \
+                     them all)",
+                    p.first,
+                    p.end,
+                    knn_points.min(p.particles)
+                )
+            });
+        }
+        let first = first.map_or(u64::MAX, |p| p.producer_id);
+        self.evaluate_node(t, stats, first)
+    }
+
+    fn accepted(&mut self, v: &Verdict) {
+        self.knn.accepted(v.k);
+        self.publish_ready();
+    }
+
+    fn note(&mut self, what: &str) {
+        self.show.note(what);
+    }
+
+    fn partial(&mut self, asm: &Assembler<Verdict>) {
+        if let Err(e) = self.write(asm, false, true) {
+            self.show
+                .note(&format!("partial report not written: {e:#}"));
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::services::{Endpoint, Role};
+    use crate::{RunId, RunToken};
+    use klguard::scenario::PaperCase;
+
+    #[derive(Default)]
+    struct Seen {
+        verdicts: Vec<usize>,
+        notes: Vec<String>,
+    }
+
+    impl Show for &mut Seen {
+        fn verdict(&mut self, v: &Verdict) {
+            self.verdicts.push(v.k);
+        }
+        fn note(&mut self, what: &str) {
+            self.notes.push(what.to_string());
+        }
+    }
+
+    fn unique_run(tag: &str) -> RunId {
+        crate::init_iceoryx_logging();
+        let nanos = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .unwrap()
+            .subsec_nanos();
+        RunId::new(&format!("ut-{tag}-{}-{nanos}", std::process::id())).unwrap()
+    }
+
+    /// Each accepted node's verdict is the library's evaluation of the statistics
+    /// sent, published on the verdict service and shown in acceptance order; the
+    /// report written holds those verdicts and names the nodes that never came.
+    #[test]
+    fn nodes_are_evaluated_published_and_reported_as_the_library_evaluates_them() {
+        let mut s = Scenario::paper(PaperCase::Sigma5e6);
+        s.set_nodes(12);
+        s.monitor.knn_points = 0;
+        let plan = klguard::steering::planner::plan(&s).unwrap();
+        let chaser = plan.chaser_positions();
+        let id = unique_run("evaluate");
+        let identity = RunIdentity {
+            id: id.clone(),
+            token: RunToken::generate(),
+            plan_version: 0,
+        };
+        let chaser6: Vec<[f64; 6]> = plan.chaser.iter().map(|&c| c.into()).collect();
+        let sugg = convert::Suggestions {
+            particles: 1000,
+            seed: 1,
+            substeps: 4,
+        };
+        let (header, _) =
+            convert::plan_to_messages(&identity, &s, &plan, &chaser6, sugg, 1.5).unwrap();
+        let ep = Endpoint::new(&id, Role::Monitor).unwrap();
+        let (clouds, verdicts) = (ep.cloud_subscriber().unwrap(), ep.verdict_publisher().unwrap());
+        let (published, events) = (ep.verdict_subscriber().unwrap(), ep.events().unwrap());
+        let out = tempfile::tempdir().unwrap();
+        let run = Run {
+            scenario: &s,
+            plan: &plan,
+            chaser: &chaser,
+            identity: &identity,
+            out: out.path(),
+            plan_seconds: 1.5,
+            started: Instant::now(),
+        };
+        let ports = Ports {
+            clouds: &clouds,
+            verdicts: &verdicts,
+            events: &events,
+        };
+        let mut seen = Seen::default();
+        let mut e = Evaluator::new(run, ports, Some(1), &mut seen).unwrap();
+        let library = Monitor::new(&plan, &s, &chaser).unwrap();
+        let mut asm = Assembler::new(identity.clone(), header);
+        let mut expected = Vec::new();
+        for k in [0, 1, 3] {
+            // The plan's moments, the mean moved by a tenth of a standard deviation.
+            let n = &plan.nodes[k];
+            let mut mean = n.mean;
+            mean[0] += 0.1 * n.cov[(0, 0)].sqrt();
+            let stats = klguard::montecarlo::NodeStats {
+                k,
+                count: 1000,
+                mean,
+                cov: n.cov,
+                violations_ball: 0,
+                violations_halfspace: 0,
+            };
+            let m = convert::stats_to_message(&identity, 7, 1000, &stats);
+            asm.offer_stats(&m, |m| e.evaluate(m));
+            let v = asm.result(k).expect("accepted").clone();
+            e.accepted(&v);
+            assert_eq!(v, library.evaluate(&stats, None).unwrap(), "node {k}");
+            expected.push(v);
+        }
+        let report = e.finish(&asm, false, true).unwrap();
+        drop(e);
+        assert_eq!(seen.verdicts, [0, 1, 3]);
+        assert!(seen.notes.is_empty(), "{:?}", seen.notes);
+        assert_eq!(report.nodes, expected);
+        let mut missing = vec![2];
+        missing.extend(4..12);
+        assert_eq!(report.summary.missing_nodes, missing);
+        assert!(!report.summary.complete);
+        assert_eq!(report.summary.stage_seconds["plan"], 1.5);
+        assert_eq!(report.run_token, identity.token.to_string());
+        let written = klguard::report::json::read_report(out.path()).unwrap();
+        assert_eq!(written.nodes, expected);
+        assert!(out.path().join(klguard::report::NODES_CSV).is_file());
+        assert!(out.path().join(klguard::report::FIGDATA_JSON).is_file());
+        // Stopped: no figures drawn.
+        assert!(!out.path().join(klguard::report::FIGURES_DIR).exists());
+        for v in &expected {
+            let got = published.receive().unwrap().expect("verdict published");
+            // Debug text, since the estimates left out are NaN (never equal to itself).
+            let want = convert::verdict_to_message(&identity, v);
+            assert_eq!(format!("{:?}", got.payload()), format!("{want:?}"));
+        }
+        assert!(published.receive().unwrap().is_none());
+    }
+}
