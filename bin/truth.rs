@@ -25,12 +25,12 @@ use std::time::{Duration, Instant};
 use anyhow::{anyhow, Result};
 use clap::Parser;
 use klguard::linalg::Vec3;
-use klguard::montecarlo::{McConfig, McSummary};
+use klguard::montecarlo::McSummary;
 use klguard_cli::{log, progress};
 use klguard_ipc::produce::Producer;
 use klguard_ipc::session::{self, Linger, Next, RunEnd};
-use klguard_ipc::shard::{self, ShardOf};
-use klguard_ipc::{convert, Endpoint, Events, ExitStatus, Failure, Role, RunId, RunToken};
+use klguard_ipc::shard::ShardOf;
+use klguard_ipc::{convert, simulate, Endpoint, Events, Failure, Role, RunId, RunToken};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -107,59 +107,25 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
     let h = &received.header;
     log!("plan received: {} nodes", h.node_count);
     let (plan, chaser) = convert::plan_from_messages(h, &received.nodes);
-    let mut mc = McConfig::new(
-        args.particles.unwrap_or(h.particles) as usize,
-        args.seed.unwrap_or(h.seed),
-    );
-    mc.substeps = args.substeps.unwrap_or(h.substeps) as usize;
-    mc.snapshot_nodes = h.snapshot_nodes[..h.snapshot_count as usize]
-        .iter()
-        .map(|&k| k as usize)
-        .collect();
-    mc.snapshot_cap = h.snapshot_cap as usize;
+    let options = simulate::Options {
+        particles: args.particles,
+        seed: args.seed,
+        substeps: args.substeps,
+        shard: args.shard,
+        cloud_points: args.cloud_points,
+    };
+    let (mc, no_clouds) = simulate::config(h, &options)?;
     let threads = args
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
         .min(klguard::scenario::MAX_THREADS);
     let id = received.identity.clone();
-    mc.cloud_cap = args
-        .cloud_points
-        .min(mc.particles)
-        .min(klguard_ipc::messages::MAX_CLOUD_POINTS as usize);
     let mut producer = match args.shard {
         None => Producer::new(ep, events, id, mc.snapshot_cap)?,
-        Some(s) => {
-            let r = s.range(mc.particles as u64);
-            if r.end - r.start < 2 {
-                let why = format!(
-                    "shard {s} of {} particles holds {} (each shard needs at least 2)",
-                    mc.particles,
-                    r.end - r.start
-                );
-                return Err(Failure::new(ExitStatus::Usage, why).into());
-            }
-            // Its share of the run's first particles, so that the shards' snapshots
-            // put together are the unsharded run's.
-            mc.snapshot_cap = shard::snapshot_share(&r, mc.snapshot_cap as u64) as usize;
-            if mc.snapshot_cap == 0 {
-                mc.snapshot_nodes.clear();
-            }
-            mc.shard = r.start as usize..r.end as usize;
-            Producer::shard(ep, events, id, mc.snapshot_cap)?
-        }
+        Some(_) => Producer::shard(ep, events, id, mc.snapshot_cap)?,
     };
-    // The clouds are the run's first particles: a shard publishes them only when
-    // it holds them all (shard 0 of a run not split finer than the cloud).
-    if mc.cloud_cap > mc.shard.end - mc.shard.start || mc.shard.start > 0 {
-        if mc.cloud_cap > 0 && mc.shard.start == 0 {
-            log!(
-                "no particle clouds: shard {}..{} holds fewer than the cloud's {} particles",
-                mc.shard.start,
-                mc.shard.end,
-                mc.cloud_cap
-            );
-        }
-        mc.cloud_cap = 0;
+    if let Some(why) = no_clouds {
+        log!("{why}");
     }
     if mc.cloud_cap > 0 {
         producer.open_clouds(mc.cloud_cap)?;
@@ -195,18 +161,12 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
     } else {
         Vec::new()
     };
-    if mc.cloud_cap > 0 {
-        let t = Instant::now();
-        while ep.cloud_subscribers()? == 0 && t.elapsed() < args.cloud_wait {
-            std::thread::sleep(Duration::from_millis(5));
-        }
-        if ep.cloud_subscribers()? == 0 {
-            log!(
-                "no subscriber to klguard/{}/cloud after {:.1} s: a monitor that joins later gets only the last clouds",
-                args.run_id,
-                args.cloud_wait.as_secs_f64()
-            );
-        }
+    if mc.cloud_cap > 0 && !simulate::wait_for_cloud_subscriber(ep, args.cloud_wait)? {
+        log!(
+            "no subscriber to klguard/{}/cloud after {:.1} s: a monitor that joins later gets only the last clouds",
+            args.run_id,
+            args.cloud_wait.as_secs_f64()
+        );
     }
     let monitor_seen = ep.peer_state(Role::Monitor)?.alive > 0;
 
@@ -246,37 +206,9 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
                 Next::Done => break,
                 Next::RunOver => return Ok(None),
             };
-            let k = rep.stats.k;
-            if let Some(points) = &rep.snapshot {
-                let pts: Vec<[f64; 3]> = points.iter().map(|p| [p[0], p[1], p[2]]).collect();
-                if let Err(e) = producer.send_snapshot(k as u64, &pts) {
-                    log!("node {k}: snapshot not delivered: {e}");
-                }
-            }
-            if let Some(cloud) = &rep.cloud {
-                let states: Vec<[f64; 6]> = cloud.states.iter().map(|x| (*x).into()).collect();
-                let twin: Option<Vec<[f64; 6]>> = twins
-                    .get(k)
-                    .and_then(|t| t.as_ref())
-                    .and_then(|t| cloud.paired(t))
-                    .map(|t| t.iter().map(|x| (*x).into()).collect());
-                if let Err(e) = producer.send_cloud(k as u64, &states, twin.as_deref()) {
-                    log!("node {k}: particle cloud not delivered: {e}");
-                }
-            }
-            let id = &received.identity;
-            let n = mc.particles as u64;
-            let sent = match args.shard {
-                None => {
-                    producer.send_stats(convert::stats_to_message(id, producer.id(), n, &rep.stats))
-                }
-                Some(s) => {
-                    producer.send_sums(convert::sums_to_message(id, producer.id(), s, n, &rep.sums))
-                }
-            };
-            if let Err(e) = sent {
-                log!("node {k}: statistics not delivered to every subscriber: {e}");
-            }
+            let (id, n) = (&received.identity, mc.particles as u64);
+            let note = &mut |what: String| log!("{what}");
+            simulate::publish_node(&mut producer, id, args.shard, n, &rep, &twins, note);
         }
         let summary = worker
             .join()

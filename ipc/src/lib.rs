@@ -30,7 +30,9 @@
 //! - `estimates` (feature `convert`): the monitor's k-NN estimates on particle clouds,
 //!   off its collect loop;
 //! - `evaluate` (feature `convert`): the monitor's side of a stream (each node's
-//!   verdict through the library, published) and the run's report.
+//!   verdict through the library, published) and the run's report;
+//! - `simulate` (feature `convert`): the library's Monte Carlo as a truth simulator
+//!   (the run a plan asks for, a shard's part, each node's report published).
 //!
 //! This crate knows no mathematics: it only says how numbers travel.
 
@@ -56,6 +58,8 @@ pub mod services;
 pub mod session;
 pub mod settings;
 pub mod shard;
+#[cfg(feature = "convert")]
+pub mod simulate;
 pub mod stop;
 pub mod validate;
 pub mod versions;
