@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use clap::Parser;
 use klguard_cli::{log, progress};
-use klguard_ipc::services::{leaf, PlanPublisher};
+use klguard_ipc::services::leaf;
 use klguard_ipc::session::{self, RunEnd};
 use klguard_ipc::{convert, validate, Endpoint, Event, Events, Role, RunId, RunIdentity};
 use klguard_ipc::{Failure, RunToken};
@@ -114,7 +114,11 @@ fn publish_and_serve(
     // Never publish what a consumer would have to reject.
     validate::check_plan(&header, &nodes, &run.id, Some(run.token))
         .context("the plan breaks the IPC contract")?;
-    publish(ep, &publisher, header, &nodes)?;
+    let delivered = ep.send_plan(&publisher, header, &nodes)?;
+    log!(
+        "plan published ({} nodes, {delivered} subscriber(s) connected)",
+        nodes.len()
+    );
     events.notify(Event::PlanPublished)?;
 
     let end = session::wait_for_run_over(
@@ -145,32 +149,5 @@ fn publish_and_serve(
             args.linger.as_secs_f64()
         ),
     }
-    Ok(())
-}
-
-/// One sample: the header and every node.
-fn publish(
-    ep: &Endpoint,
-    publisher: &PlanPublisher,
-    header: klguard_ipc::PlanHeader,
-    nodes: &[klguard_ipc::PlanNode],
-) -> Result<()> {
-    let service = ep.service(leaf::PLAN);
-    let mut sample =
-        publisher
-            .loan_slice_uninit(nodes.len())
-            .map_err(|cause| klguard_ipc::IpcError::Loan {
-                service: service.clone(),
-                cause,
-            })?;
-    *sample.user_header_mut() = header;
-    let delivered = sample
-        .write_from_fn(|i| nodes[i])
-        .send()
-        .map_err(|cause| klguard_ipc::IpcError::Send { service, cause })?;
-    log!(
-        "plan published ({} nodes, {delivered} subscriber(s) connected)",
-        nodes.len()
-    );
     Ok(())
 }

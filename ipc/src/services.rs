@@ -767,6 +767,29 @@ impl Endpoint {
             })
     }
 
+    /// Send the plan, `header` and every node, as one sample on `publisher`;
+    /// returns how many subscribers it reached.
+    pub fn send_plan(
+        &self,
+        publisher: &PlanPublisher,
+        header: PlanHeader,
+        nodes: &[PlanNode],
+    ) -> Result<usize, IpcError> {
+        let service = self.service(leaf::PLAN);
+        let mut sample =
+            publisher
+                .loan_slice_uninit(nodes.len())
+                .map_err(|cause| IpcError::Loan {
+                    service: service.clone(),
+                    cause,
+                })?;
+        *sample.user_header_mut() = header;
+        sample
+            .write_from_fn(|i| nodes[i])
+            .send()
+            .map_err(|cause| IpcError::Send { service, cause })
+    }
+
     pub fn plan_subscriber(&self) -> Result<PlanSubscriber, IpcError> {
         self.plan_service()?
             .subscriber_builder()
@@ -1055,10 +1078,7 @@ mod tests {
         let g = Endpoint::new(&run, Role::Guidance).unwrap();
         let (h, nodes) = plan_of(&run, 150);
         let publisher = g.plan_publisher(nodes.len()).unwrap();
-        let mut s = publisher.loan_slice_uninit(nodes.len()).unwrap();
-        *s.user_header_mut() = h;
-        let s = s.write_from_fn(|i| nodes[i]);
-        s.send().unwrap();
+        assert_eq!(g.send_plan(&publisher, h, &nodes).unwrap(), 0, "nobody yet");
 
         let t = Endpoint::new(&run, Role::Truth).unwrap();
         let sub = t.plan_subscriber().unwrap();
