@@ -124,7 +124,9 @@ mod tests {
     #[test]
     fn shards_and_shard_counts_are_bounded() {
         assert_eq!(shard_of("2/3").unwrap(), ShardOf::new(2, 3).unwrap());
-        assert!(shard_of("3/3").unwrap_err().contains("below the shard count 3"));
+        assert!(shard_of("3/3")
+            .unwrap_err()
+            .contains("below the shard count 3"));
         assert_eq!(shard_count("32").unwrap(), 32);
         for bad in ["0", "33", "x", "-1"] {
             assert!(shard_count(bad).is_err(), "{bad}");

@@ -182,12 +182,10 @@ impl<'a, S: Show> Evaluator<'a, S> {
     fn drain_clouds(&mut self) {
         let n = self.run.plan.nodes.len() as u64;
         let show = &mut self.show;
-        self.knn.drain(
-            self.ports.clouds,
-            self.run.identity,
-            n,
-            &mut |what| show.note(&what),
-        );
+        self.knn
+            .drain(self.ports.clouds, self.run.identity, n, &mut |what| {
+                show.note(&what)
+            });
     }
 
     /// Publish the verdicts whose estimate has finished, in acceptance order.
@@ -201,7 +199,10 @@ impl<'a, S: Show> Evaluator<'a, S> {
         self.show.verdict(v);
         let message = convert::verdict_to_message(self.run.identity, v);
         if let Err(e) = self.ports.verdicts.send_copy(message) {
-            let what = format!("node {}: verdict not delivered to every subscriber: {e:?}", v.k);
+            let what = format!(
+                "node {}: verdict not delivered to every subscriber: {e:?}",
+                v.k
+            );
             self.show.note(&what);
         }
         let _ = self.ports.events.notify(Event::Verdict);
@@ -332,7 +333,10 @@ mod tests {
         let (header, _) =
             convert::plan_to_messages(&identity, &s, &plan, &chaser6, sugg, 1.5).unwrap();
         let ep = Endpoint::new(&id, Role::Monitor).unwrap();
-        let (clouds, verdicts) = (ep.cloud_subscriber().unwrap(), ep.verdict_publisher().unwrap());
+        let (clouds, verdicts) = (
+            ep.cloud_subscriber().unwrap(),
+            ep.verdict_publisher().unwrap(),
+        );
         let (published, events) = (ep.verdict_subscriber().unwrap(), ep.events().unwrap());
         let out = tempfile::tempdir().unwrap();
         let run = Run {

@@ -248,7 +248,15 @@ impl Truth {
             }
             flag(&mut args, "--connect", &listen[0]);
             specs.push(relay_spec(programs, "klguard-relay[remote]", args, &env));
-            specs.extend(shard_specs(programs, &self.remote, n, &run_id, threads, 0, &env));
+            specs.extend(shard_specs(
+                programs,
+                &self.remote,
+                n,
+                &run_id,
+                threads,
+                0,
+                &env,
+            ));
         }
         Ok(specs)
     }
@@ -476,9 +484,8 @@ mod tests {
         assert_eq!(roles, [Role::Monitor, Role::Guidance, Role::Truth]);
         let m = format!("{IDENT} --scenario s.toml --out out --timeout 2.5");
         assert_eq!(specs[0].args, words(&m));
-        let g = format!(
-            "{IDENT} --scenario s.toml --out out --particles 500 --seed 7 --linger 2.5"
-        );
+        let g =
+            format!("{IDENT} --scenario s.toml --out out --particles 500 --seed 7 --linger 2.5");
         assert_eq!(specs[1].args, words(&g));
         assert_eq!(specs[2].args, words(&format!("{IDENT} --cloud-points 64")));
         for s in &specs {
@@ -512,7 +519,9 @@ mod tests {
         }
         truth.threads = Some(5);
         let specs = run_children(&programs(), &run(&id), Some(&truth), 7).unwrap();
-        assert!(specs[2].args.ends_with(&words("--threads 5 --cloud-points 16")));
+        assert!(specs[2]
+            .args
+            .ends_with(&words("--threads 5 --cloud-points 16")));
         assert_eq!(threads_each(None, 4, 2), 1, "never fewer than one thread");
         assert_eq!(threads_each(None, 0, 6), 6);
     }
@@ -536,7 +545,9 @@ mod tests {
             "klguard-relay",
         ];
         assert_eq!(names(&specs), want);
-        assert!(specs[3].args.ends_with(&words("--shard 2/4 --threads 2 --cloud-points 8")));
+        assert!(specs[3]
+            .args
+            .ends_with(&words("--shard 2/4 --threads 2 --cloud-points 8")));
         let relay = &specs[4];
         assert_eq!(relay.role, Role::Relay);
         assert_eq!(relay.program, Path::new("/opt/kl/bin/klguard-relay"));
@@ -547,7 +558,10 @@ mod tests {
     #[test]
     fn the_loopback_mode_runs_the_remote_side_in_the_second_domain() {
         let id = run_id();
-        let domain = ("KLGUARD_ICEORYX2_CONFIG".to_string(), "/d/x.toml".to_string());
+        let domain = (
+            "KLGUARD_ICEORYX2_CONFIG".to_string(),
+            "/d/x.toml".to_string(),
+        );
         let truth = Truth {
             shards: Some(2),
             remote: vec![1],
@@ -613,7 +627,11 @@ mod tests {
             threads: None,
         };
         let specs = remote_children(&programs(), &remote, 5).unwrap();
-        let want = ["klguard-relay[remote]", "klguard-truth[1]", "klguard-truth[2]"];
+        let want = [
+            "klguard-relay[remote]",
+            "klguard-truth[1]",
+            "klguard-truth[2]",
+        ];
         assert_eq!(names(&specs), want);
         let relay = "remote --run-id r1 --shard 1/3 --shard 2/3 --connect tcp/10.0.0.1:7447 \
                      --connect-timeout 30";
@@ -658,7 +676,10 @@ mod tests {
         let (name, path) = d.env();
         assert_eq!(name, crate::ICEORYX2_CONFIG_ENV);
         let text = std::fs::read_to_string(&path).unwrap();
-        assert!(text.contains(&format!("prefix = \"{}\"", d.prefix)), "{text}");
+        assert!(
+            text.contains(&format!("prefix = \"{}\"", d.prefix)),
+            "{text}"
+        );
         assert!(d.loopback().unwrap().port > 0);
         drop(d);
         assert!(!Path::new(&path).exists());
