@@ -23,13 +23,17 @@
 //! - [`shard`]: how a run's particles are split among shard processes;
 //! - [`stop`]: a stop asked for by a signal (SIGINT, SIGTERM, SIGHUP);
 //! - [`exit`]: exit statuses and the launcher's root-cause rule;
-//! - [`launch`]: the launcher's watch over the processes of a run, and a user's
-//!   truth command ([`launch::truth_cmd`]);
+//! - [`launch`]: the launcher's watch over the processes of a run, which processes
+//!   a run has ([`launch::plan`]) and a user's truth command ([`launch::truth_cmd`]);
 //! - [`versions`]: plan versions after re-plans (which plan a node belongs to, the
 //!   messages of a superseded plan, the limit on re-plans);
 //! - `convert` (feature `convert`): messages to and from the klguard library's types;
 //! - `estimates` (feature `convert`): the monitor's k-NN estimates on particle clouds,
-//!   off its collect loop.
+//!   off its collect loop;
+//! - `evaluate` (feature `convert`): the monitor's side of a stream (each node's
+//!   verdict through the library, published) and the run's report;
+//! - `simulate` (feature `convert`): the library's Monte Carlo as a truth simulator
+//!   (the run a plan asks for, a shard's part, each node's report published).
 //!
 //! This crate knows no mathematics: it only says how numbers travel.
 
@@ -42,6 +46,8 @@ pub mod convert;
 pub mod error;
 #[cfg(feature = "convert")]
 pub mod estimates;
+#[cfg(feature = "convert")]
+pub mod evaluate;
 pub mod exit;
 pub mod launch;
 pub mod messages;
@@ -53,6 +59,8 @@ pub mod services;
 pub mod session;
 pub mod settings;
 pub mod shard;
+#[cfg(feature = "convert")]
+pub mod simulate;
 pub mod stale;
 pub mod stop;
 pub mod validate;
