@@ -12,6 +12,7 @@
 //! - [`settings`]: what the contract fixes about each service, and how an existing
 //!   service differs from it (named when an open fails);
 //! - [`claim`]: one live process per role and run id;
+//! - [`stale`]: a run's services left unusable by killed processes, removed;
 //! - [`peer`]: is a named peer there, finished, gone early or dead;
 //! - [`assemble`]: the stream assembler (ordering, duplicates, restarts, who may end
 //!   a stream), without iceoryx2;
@@ -60,6 +61,7 @@ pub mod settings;
 pub mod shard;
 #[cfg(feature = "convert")]
 pub mod simulate;
+pub mod stale;
 pub mod stop;
 pub mod validate;
 pub mod versions;
