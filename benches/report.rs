@@ -41,6 +41,7 @@ fn paper_run() -> (Report, FigureData) {
         run_id: "bench".into(),
         run_token: String::new(),
         klguard: klguard::BuildInfo::current(),
+        settings: None,
         gammas: s.risk.gammas.clone(),
         plan: PlanSummary {
             units: plan.units,

@@ -39,6 +39,10 @@ struct Args {
     /// Seed to suggest to the truth side (default: the scenario's).
     #[arg(long)]
     seed: Option<u64>,
+    /// The truth simulator's threads per process, as the launcher chose them (recorded
+    /// in plan.json; unknown without it).
+    #[arg(long, value_parser = klguard_ipc::args::threads)]
+    truth_threads: Option<usize>,
     /// Keep serving the plan at most this long, seconds.
     #[arg(long, default_value = "120", value_parser = klguard_ipc::args::seconds)]
     linger: Duration,
@@ -98,8 +102,6 @@ fn publish_and_serve(
         planned.plan.sdp.status,
         planned.plan.sdp.iterations,
     );
-    planned.write(&args.out)?;
-
     // The truth's run as the library configures it from the scenario, with the
     // command line's particles and seed.
     let mc = klguard::montecarlo::McConfig::from_scenario(scenario);
@@ -108,6 +110,14 @@ fn publish_and_serve(
         seed: args.seed.unwrap_or(mc.seed),
         substeps: mc.substeps as u64,
     };
+    let settings = klguard::report::RunSettings::new(
+        run.token.to_string(),
+        sugg.particles,
+        sugg.seed,
+        sugg.substeps,
+        args.truth_threads.map(|t| t as u64),
+    );
+    planned.write_run(&args.out, Some(&settings))?;
     let chaser: Vec<[f64; 6]> = planned.plan.chaser.iter().map(|&c| c.into()).collect();
     let (header, nodes) =
         convert::plan_to_messages(&run, scenario, &planned.plan, &chaser, sugg, plan_seconds)?;

@@ -69,6 +69,10 @@ struct Args {
     /// sending exact partial sums; without it, one producer sending moments.
     #[arg(long, value_parser = klguard_ipc::args::shard_count)]
     shards: Option<u64>,
+    /// The truth simulator's threads per process, as the launcher chose them
+    /// (recorded in report.json; unknown without it).
+    #[arg(long, value_parser = klguard_ipc::args::threads)]
+    truth_threads: Option<usize>,
     /// Threads of the k-NN estimates (default: all cores).
     #[arg(long)]
     knn_threads: Option<usize>,
@@ -141,6 +145,7 @@ fn monitor(
         out: &args.out,
         plan_seconds: h.plan_seconds,
         started,
+        truth_threads: args.truth_threads.map(|t| t as u64),
     };
     let to = evaluate::Ports {
         clouds: &clouds,

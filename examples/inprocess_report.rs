@@ -131,6 +131,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         run_id: format!("inprocess-{}", s.name),
         run_token: String::new(),
         klguard: klguard::BuildInfo::current(),
+        settings: None,
         gammas: s.risk.gammas.clone(),
         plan: PlanSummary {
             units: plan.units,

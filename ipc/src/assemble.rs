@@ -177,6 +177,8 @@ pub struct Assembler<V> {
     rejected: Vec<Rejection>,
     snapshots: BTreeMap<u64, Vec<[f64; 3]>>,
     shards: Option<Shards>,
+    /// The particles of the last accepted statistics (single-producer stream).
+    particles: Option<u64>,
 }
 
 /// The state of a sharded stream.
@@ -245,6 +247,7 @@ impl<V> Assembler<V> {
             rejected: Vec::new(),
             snapshots: BTreeMap::new(),
             shards: None,
+            particles: None,
         }
     }
 
@@ -264,6 +267,21 @@ impl<V> Assembler<V> {
             liveness: vec![None; shards as usize],
         });
         a
+    }
+
+    /// The particles the truth side ran: as its accepted statistics (or a sharded
+    /// stream's sums) say, the plan's suggestion before any arrived.
+    pub fn particles(&self) -> u64 {
+        let heard = match &self.shards {
+            Some(sh) => sh.particles,
+            None => self.particles,
+        };
+        heard.unwrap_or(self.header.particles)
+    }
+
+    /// The plan header of the stream.
+    pub fn header(&self) -> &PlanHeader {
+        &self.header
     }
 
     /// The shard count of a sharded stream (None: a single-producer stream).
@@ -352,6 +370,7 @@ impl<V> Assembler<V> {
         match evaluate(m) {
             Ok(v) => {
                 self.results[k] = Some(v);
+                self.particles = Some(m.particles);
                 Offer::Accepted(k)
             }
             Err(e) => self.reject_stats(m.producer_id, e),
@@ -760,6 +779,23 @@ mod tests {
         assert_eq!((e.arrived, e.rejected), (6, 0));
         assert_eq!(e.note(), None, "nothing to say about a clean stream");
         assert!(a.rejected().is_empty());
+    }
+
+    /// The particles recorded are the plan's suggestion until statistics are
+    /// accepted, then theirs (a truth told other particles than the plan's); a
+    /// refused message does not change them.
+    #[test]
+    fn the_particles_are_the_accepted_statistics_else_the_plans() {
+        let mut h = header();
+        h.particles = 4000;
+        let mut a: Assembler<(u64, u64)> = Assembler::new(run(), h);
+        assert_eq!(a.particles(), 4000);
+        let mut bad = stats(1, 0);
+        bad.particles = 1;
+        assert!(matches!(a.offer_stats(&bad, eval), Offer::Rejected(_)));
+        assert_eq!(a.particles(), 4000);
+        assert_eq!(a.offer_stats(&stats(1, 0), eval), Offer::Accepted(0));
+        assert_eq!(a.particles(), 100);
     }
 
     #[test]

@@ -54,6 +54,9 @@ pub struct Run<'a> {
     pub plan_seconds: f64,
     /// When the monitor started (its wall time in the report).
     pub started: Instant,
+    /// The truth's threads per process, when the launcher said (report.json's
+    /// `settings.threads`; null with the reason otherwise).
+    pub truth_threads: Option<u64>,
 }
 
 /// The ports the evaluator takes clouds from and publishes verdicts on.
@@ -61,6 +64,25 @@ pub struct Ports<'a> {
     pub clouds: &'a CloudSubscriber,
     pub verdicts: &'a VerdictPublisher,
     pub events: &'a Events,
+}
+
+/// The settings run `id`'s Monte Carlo used as the monitor knows them: the particles
+/// of the statistics that arrived, the seed and substeps of the plan (a truth takes
+/// them unless its own command line says otherwise, which the contract does not carry),
+/// the truth's threads when told.
+pub fn settings(
+    asm: &Assembler<Verdict>,
+    id: &RunIdentity,
+    threads: Option<u64>,
+) -> klguard::report::RunSettings {
+    let h = asm.header();
+    klguard::report::RunSettings::new(
+        id.token.to_string(),
+        asm.particles(),
+        h.seed,
+        h.substeps,
+        threads,
+    )
 }
 
 /// Evaluates a stream's nodes, publishes their verdicts, writes the report.
@@ -143,6 +165,7 @@ impl<'a, S: Show> Evaluator<'a, S> {
         let collected = assemble::Collected {
             run_id: self.run.identity.id.to_string(),
             run_token: self.run.identity.token.to_string(),
+            settings: Some(settings(asm, self.run.identity, self.run.truth_threads)),
             nodes_expected: asm.node_count(),
             verdicts: asm.results().map(|v| self.knn.complete(v)).collect(),
             missing_nodes: asm.missing(),
@@ -325,8 +348,9 @@ mod tests {
             plan_version: 0,
         };
         let chaser6: Vec<[f64; 6]> = plan.chaser.iter().map(|&c| c.into()).collect();
+        // The plan suggests other particles than the truth then runs.
         let sugg = convert::Suggestions {
-            particles: 1000,
+            particles: 4000,
             seed: 1,
             substeps: 4,
         };
@@ -347,6 +371,7 @@ mod tests {
             out: out.path(),
             plan_seconds: 1.5,
             started: Instant::now(),
+            truth_threads: Some(3),
         };
         let ports = Ports {
             clouds: &clouds,
@@ -389,6 +414,13 @@ mod tests {
         assert!(!report.summary.complete);
         assert_eq!(report.summary.stage_seconds["plan"], 1.5);
         assert_eq!(report.run_token, identity.token.to_string());
+        let set = report.settings.as_ref().expect("settings recorded");
+        let want =
+            klguard::report::RunSettings::new(identity.token.to_string(), 1000, 1, 4, Some(3));
+        assert_eq!(
+            set, &want,
+            "the statistics' particles, the plan's seed and substeps"
+        );
         let written = klguard::report::json::read_report(out.path()).unwrap();
         assert_eq!(written.nodes, expected);
         assert!(out.path().join(klguard::report::NODES_CSV).is_file());

@@ -14,6 +14,8 @@ use crate::verdict::Verdict;
 pub struct Collected {
     pub run_id: String,
     pub run_token: String,
+    /// The settings the Monte Carlo used, when known.
+    pub settings: Option<super::RunSettings>,
     /// Nodes of the plan.
     pub nodes_expected: usize,
     /// The accepted verdicts, in node order.
@@ -33,6 +35,7 @@ pub fn assemble(scenario: &Scenario, plan: &Plan, c: Collected) -> Report {
         run_token: c.run_token,
         klguard: crate::version::BuildInfo::current(),
         scenario: scenario.clone(),
+        settings: c.settings,
         gammas: scenario.risk.gammas.clone(),
         plan: PlanSummary {
             units: plan.units,

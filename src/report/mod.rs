@@ -11,6 +11,7 @@ pub mod csv;
 pub mod figdata;
 pub mod figures;
 pub mod json;
+pub mod settings;
 pub mod table;
 
 #[cfg(test)]
@@ -27,6 +28,8 @@ use crate::scenario::Scenario;
 use crate::steering::{OrbitSummary, SdpSummary};
 use crate::units::Units;
 use crate::verdict::Verdict;
+
+pub use settings::RunSettings;
 
 /// The plan's summary as it appears in report.json.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -118,6 +121,11 @@ pub struct Report {
     pub klguard: crate::version::BuildInfo,
     /// The scenario as read.
     pub scenario: Scenario,
+    /// The settings the run's Monte Carlo used (the command line's overrides of the
+    /// scenario's `[montecarlo]`, the truth's threads); absent in reports of builds
+    /// that did not record them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub settings: Option<RunSettings>,
     pub gammas: Vec<f64>,
     pub plan: PlanSummary,
     pub nodes: Vec<Verdict>,

@@ -261,6 +261,7 @@ pub(crate) fn paper_run() -> (Report, FigureData) {
         run_id: "synthetic-paper-sigma5e-6".into(),
         run_token: String::new(),
         klguard: crate::version::BuildInfo::current(),
+        settings: None,
         gammas,
         plan: PlanSummary { units, orbit, sdp },
         nodes,

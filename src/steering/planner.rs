@@ -29,10 +29,21 @@ impl Planned {
     /// robust iterations when there are) and DIR/plan.bin (the plan alone,
     /// [`Plan::to_bincode`]), each written atomically.
     pub fn write(&self, dir: &std::path::Path) -> Result<()> {
+        self.write_run(dir, None)
+    }
+
+    /// As [`Planned::write`], plan.json also recording the settings of the run the
+    /// plan is for (under the key `settings`).
+    pub fn write_run(
+        &self,
+        dir: &std::path::Path,
+        settings: Option<&crate::report::RunSettings>,
+    ) -> Result<()> {
         use crate::report::json::write_atomic;
         let file = PlanFile {
             plan: &self.plan,
             robust: self.robust.as_ref(),
+            settings,
         };
         write_atomic(&dir.join("plan.json"), &file.to_json()?)?;
         write_atomic(&dir.join("plan.bin"), &self.plan.to_bincode())
@@ -47,6 +58,9 @@ pub struct PlanFile<'a> {
     pub plan: &'a Plan,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub robust: Option<&'a RobustReport>,
+    /// The run's effective settings, when the plan is a run's.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub settings: Option<&'a crate::report::RunSettings>,
 }
 
 impl PlanFile<'_> {
@@ -264,6 +278,7 @@ mod tests {
         let file = PlanFile {
             plan: &plan,
             robust: None,
+            settings: None,
         };
         assert_eq!(
             serde_json::to_vec_pretty(&file).unwrap(),
@@ -287,6 +302,7 @@ mod tests {
         let file = PlanFile {
             plan: &plan,
             robust: None,
+            settings: None,
         };
         assert_eq!(file.to_json().unwrap(), bytes);
     }

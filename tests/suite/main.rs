@@ -25,5 +25,6 @@ mod python_layout;
 mod python_truth;
 mod robust;
 mod scenarios;
+mod settings;
 mod shards;
 mod signals;

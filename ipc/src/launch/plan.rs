@@ -186,6 +186,22 @@ fn relay_spec(
 }
 
 impl Truth {
+    /// The threads of each truth process run from this machine (one truth: all the
+    /// cores unless given; shards: their share), passed to each explicitly so that
+    /// guidance and the monitor can record them; None when shards run on another
+    /// host, whose `klguard remote` chooses theirs.
+    pub fn threads_per_process(&self, cores: usize) -> Option<usize> {
+        let Some(n) = self.shards else {
+            return Some(threads_each(self.threads, 1, cores));
+        };
+        let here = match self.loopback {
+            Some(_) => n as usize,
+            None if !self.remote.is_empty() => return None,
+            None => n as usize,
+        };
+        Some(threads_each(self.threads, here, cores))
+    }
+
     /// The truth processes of a run whose processes are identified by `ident`.
     fn specs(
         &self,
@@ -197,9 +213,7 @@ impl Truth {
         let Some(n) = self.shards else {
             let mut args = ident.to_vec();
             flag(&mut args, "--cloud-points", self.cloud_points);
-            if let Some(t) = self.threads {
-                flag(&mut args, "--threads", t);
-            }
+            flag(&mut args, "--threads", threads_each(self.threads, 1, cores));
             return Ok(vec![ChildSpec {
                 name: "klguard-truth",
                 role: Role::Truth,
@@ -291,6 +305,11 @@ pub fn run_children(
     flag(&mut monitor, "--scenario", &scenario);
     flag(&mut monitor, "--out", &out);
     flag(&mut monitor, "--timeout", secs);
+    // Recorded in plan.json and report.json (a user's simulator chooses its own).
+    if let Some(t) = truth.and_then(|t| t.threads_per_process(cores)) {
+        flag(&mut guidance, "--truth-threads", t);
+        flag(&mut monitor, "--truth-threads", t);
+    }
     if let Some(n) = truth.and_then(|t| t.shards) {
         flag(&mut monitor, "--shards", n);
     }
@@ -482,20 +501,42 @@ mod tests {
         );
         let roles: Vec<Role> = specs.iter().map(|s| s.role).collect();
         assert_eq!(roles, [Role::Monitor, Role::Guidance, Role::Truth]);
-        let m = format!("{IDENT} --scenario s.toml --out out --timeout 2.5");
+        // The truth's threads (all the cores unless given) told to truth, and to
+        // guidance and the monitor, which record them.
+        let m = format!("{IDENT} --scenario s.toml --out out --timeout 2.5 --truth-threads 2");
         assert_eq!(specs[0].args, words(&m));
-        let g =
-            format!("{IDENT} --scenario s.toml --out out --particles 500 --seed 7 --linger 2.5");
+        let g = format!(
+            "{IDENT} --scenario s.toml --out out --particles 500 --seed 7 --linger 2.5 \
+             --truth-threads 2"
+        );
         assert_eq!(specs[1].args, words(&g));
-        assert_eq!(specs[2].args, words(&format!("{IDENT} --cloud-points 64")));
+        let t = format!("{IDENT} --cloud-points 64 --threads 2");
+        assert_eq!(specs[2].args, words(&t));
         for s in &specs {
             assert_eq!(s.program, Path::new("/opt/kl/bin").join(s.name));
             let progress = (crate::progress::PROGRESS_ENV.to_string(), "1".to_string());
             assert_eq!(s.env, [progress]);
         }
-        // A user's simulator in place of klguard-truth: the launcher adds it.
+        let one = Truth {
+            threads: Some(1),
+            ..truth
+        };
+        let specs = run_children(&programs(), &r, Some(&one), 2).unwrap();
+        for s in &specs[..2] {
+            assert!(
+                s.args.ends_with(&words("--truth-threads 1")),
+                "{:?}",
+                s.args
+            );
+        }
+        assert!(specs[2].args.ends_with(&words("--threads 1")));
+        // A user's simulator in place of klguard-truth: the launcher adds it, and
+        // its threads are not told (it chooses them).
         let specs = run_children(&programs(), &r, None, 2).unwrap();
         assert_eq!(names(&specs), ["klguard-monitor", "klguard-guidance"]);
+        assert!(specs
+            .iter()
+            .all(|s| !s.args.contains(&"--truth-threads".to_string())));
     }
 
     #[test]
@@ -511,7 +552,9 @@ mod tests {
             names(&specs)[2..],
             ["klguard-truth[0]", "klguard-truth[1]", "klguard-truth[2]"]
         );
-        assert!(specs[0].args.ends_with(&words("--shards 3")));
+        assert!(specs[0]
+            .args
+            .ends_with(&words("--truth-threads 2 --shards 3")));
         for (i, s) in specs[2..].iter().enumerate() {
             let want = format!("{IDENT} --shard {i}/3 --threads 2 --cloud-points 16");
             assert_eq!(s.args, words(&want), "7 cores over 3 shards: 2 each");
@@ -548,6 +591,11 @@ mod tests {
         assert!(specs[3]
             .args
             .ends_with(&words("--shard 2/4 --threads 2 --cloud-points 8")));
+        // The other host chooses its shards' threads: not recorded as known.
+        assert_eq!(truth.threads_per_process(4), None);
+        assert!(specs[..2]
+            .iter()
+            .all(|s| !s.args.contains(&"--truth-threads".to_string())));
         let relay = &specs[4];
         assert_eq!(relay.role, Role::Relay);
         assert_eq!(relay.program, Path::new("/opt/kl/bin/klguard-relay"));
