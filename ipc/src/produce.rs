@@ -18,6 +18,7 @@ use crate::services::{
     SumsPublisher,
 };
 use crate::session;
+use iceoryx2::service::port_factory::PortFactory as _;
 
 /// One producer instance of a run.
 pub struct Producer<'a> {
@@ -32,6 +33,8 @@ pub struct Producer<'a> {
     cloud: Option<CloudPublisher>,
     sent: u64,
     undelivered: u64,
+    /// The nodes whose data did not reach every connected subscriber.
+    lost: Vec<u64>,
     delivered_any: bool,
 }
 
@@ -56,6 +59,7 @@ impl<'a> Producer<'a> {
             cloud: None,
             sent: 0,
             undelivered: 0,
+            lost: Vec::new(),
             delivered_any: false,
         })
     }
@@ -79,6 +83,7 @@ impl<'a> Producer<'a> {
             cloud: None,
             sent: 0,
             undelivered: 0,
+            lost: Vec::new(),
             delivered_any: false,
         })
     }
@@ -103,6 +108,12 @@ impl<'a> Producer<'a> {
     /// Sends that did not reach every subscriber.
     pub fn undelivered(&self) -> u64 {
         self.undelivered
+    }
+
+    /// The nodes whose statistics (or sums) did not reach every subscriber connected
+    /// when they were sent, in sending order.
+    pub fn lost(&self) -> &[u64] {
+        &self.lost
     }
 
     /// Whether a subscriber (the monitor) took any statistics.
@@ -209,7 +220,12 @@ impl<'a> Producer<'a> {
             });
         };
         let r = p.send_copy(m);
-        self.sent_one(r, leaf::STATS)
+        let connected = self
+            .ep
+            .stats_service()?
+            .dynamic_config()
+            .number_of_subscribers();
+        self.sent_one(m.k, r, connected, leaf::STATS)
     }
 
     /// One node's partial sums of this shard: the identity fields are filled in
@@ -226,28 +242,33 @@ impl<'a> Producer<'a> {
             });
         };
         let r = p.send_copy(m);
-        self.sent_one(r, leaf::SHARD_SUMS)
+        let connected = self
+            .ep
+            .sums_service()?
+            .dynamic_config()
+            .number_of_subscribers();
+        self.sent_one(m.k, r, connected, leaf::SHARD_SUMS)
     }
 
+    /// Node k's data sent with outcome `r`, `connected` subscribers connected after
+    /// the send: counted as lost unless it reached them all.
     fn sent_one(
         &mut self,
+        k: u64,
         r: Result<usize, iceoryx2::port::SendError>,
+        connected: usize,
         leaf: &str,
     ) -> Result<(), IpcError> {
         self.sent += 1;
-        let r = match r {
-            Ok(n) => {
-                self.delivered_any |= n > 0;
-                Ok(())
-            }
-            Err(cause) => {
+        let r = delivery(r, connected).map_err(|e| e.on(self.ep.service(leaf)));
+        match &r {
+            Ok(n) => self.delivered_any |= *n > 0,
+            Err(_) => {
                 self.undelivered += 1;
-                Err(IpcError::Send {
-                    service: self.ep.service(leaf),
-                    cause,
-                })
+                self.lost.push(k);
             }
-        };
+        }
+        let r = r.map(|_| ());
         self.events.notify(Event::Stats)?;
         r
     }
@@ -293,6 +314,44 @@ impl<'a> Producer<'a> {
     }
 }
 
+/// Why one data send did not reach every subscriber, before the service is named.
+#[derive(Debug)]
+enum Undelivered {
+    Failed(iceoryx2::port::SendError),
+    Short { reached: usize, wanted: usize },
+}
+
+impl Undelivered {
+    fn on(self, service: String) -> IpcError {
+        match self {
+            Undelivered::Failed(cause) => IpcError::Send { service, cause },
+            Undelivered::Short { reached, wanted } => IpcError::Undelivered {
+                service,
+                reached,
+                wanted,
+            },
+        }
+    }
+}
+
+/// The subscribers a send reached, or why it did not reach all `connected`: iceoryx2
+/// returns success with the number reached when it drops a sample for a subscriber
+/// that cannot take it (a closed or disconnected channel), so success alone is not
+/// delivery.
+fn delivery(
+    r: Result<usize, iceoryx2::port::SendError>,
+    connected: usize,
+) -> Result<usize, Undelivered> {
+    match r {
+        Ok(n) if n >= connected => Ok(n),
+        Ok(n) => Err(Undelivered::Short {
+            reached: n,
+            wanted: connected,
+        }),
+        Err(cause) => Err(Undelivered::Failed(cause)),
+    }
+}
+
 /// Send with `send_once` (which returns the subscribers it reached) until it reached
 /// all `subscribers()`, for at most the backpressure timeout. iceoryx2 skips, without
 /// an error, a subscriber whose queue of samples not yet handed back is full (a burst
@@ -318,5 +377,42 @@ fn send_until_all_have(
             });
         }
         std::thread::sleep(std::time::Duration::from_millis(1));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A send is delivered only when it reached every connected subscriber: fewer
+    /// (with success from iceoryx2) and a failure are both lost; none connected is
+    /// not a loss (the history holds the sample for a late subscriber).
+    #[test]
+    fn a_send_that_reached_fewer_subscribers_than_connected_is_lost() {
+        assert!(matches!(delivery(Ok(1), 1), Ok(1)));
+        assert!(matches!(delivery(Ok(2), 1), Ok(2)));
+        assert!(matches!(delivery(Ok(0), 0), Ok(0)));
+        assert!(matches!(
+            delivery(Ok(0), 1),
+            Err(Undelivered::Short {
+                reached: 0,
+                wanted: 1
+            })
+        ));
+        assert!(matches!(
+            delivery(Ok(1), 2),
+            Err(Undelivered::Short {
+                reached: 1,
+                wanted: 2
+            })
+        ));
+        let failed = delivery(Err(iceoryx2::port::SendError::UnableToDeliver), 1);
+        let e = failed.unwrap_err().on("klguard/r/stats".into());
+        assert!(e.to_string().contains("klguard/r/stats"), "{e}");
+        let short = delivery(Ok(0), 1).unwrap_err().on("klguard/r/stats".into());
+        assert_eq!(
+            short.to_string(),
+            "send on klguard/r/stats: reached 0 of 1 subscribers"
+        );
     }
 }
