@@ -39,6 +39,15 @@
 //!   independent N(0, h/r) increments: a run with s substeps and r = 2 follows
 //!   exactly the Brownian paths of a run with 2s substeps and r = 1 (convergence
 //!   check). Production runs use r = 1.
+//! - Re-plans ([`run_schedule`]): a run may follow one plan up to node f and a
+//!   re-plan of nodes f..N-1 from there on (`steering::replan`). The particles and
+//!   their streams are the same whatever the gains (the k-th deviate is a function
+//!   of (seed, i, k)), so resuming at node f is a run of the whole schedule whose
+//!   nodes before f are not reported: it re-simulates them, keeping no particle
+//!   states, and the nodes from f on are bit for bit those of a run that switched
+//!   gains at f without stopping. Interval k..k+1 and node k's tally use the plan
+//!   of the newest segment starting at or before k, so node f is measured against
+//!   the re-plan's P_f.
 
 use std::ops::Range;
 
@@ -54,7 +63,7 @@ use crate::montecarlo::sums::{
 };
 use crate::montecarlo::NodeStats;
 use crate::risk::keepout::{HalfSpace, KeepOut};
-use crate::steering::Plan;
+use crate::steering::{Plan, PlanNode};
 
 /// Blocks of particles per parallel task (one batch of the exact tally).
 const CHUNK_BLOCKS: usize = LANE_BLOCKS;
@@ -525,8 +534,7 @@ fn validate(
     })
 }
 
-fn frame(plan: &Plan, k: usize, chaser: &[Vec3], r_min: f64) -> (NodeFrame, NodeSums) {
-    let node = &plan.nodes[k];
+fn frame(node: &PlanNode, k: usize, chaser: &[Vec3], r_min: f64) -> (NodeFrame, NodeSums) {
     let scale: [f64; 6] = std::array::from_fn(|i| node.cov[(i, i)].sqrt());
     let keepout = KeepOut {
         center: chaser[k],
@@ -543,6 +551,101 @@ fn frame(plan: &Plan, k: usize, chaser: &[Vec3], r_min: f64) -> (NodeFrame, Node
     (f, NodeSums::empty(k, node.mean, scale))
 }
 
+/// One plan of a run's schedule: `plan` holds nodes `first`..N-1 (its node i has
+/// k = first + i), as a re-plan does; the first segment is the whole plan.
+#[derive(Debug, Clone, Copy)]
+pub struct Segment<'a> {
+    pub first: usize,
+    pub plan: &'a Plan,
+}
+
+/// The segments in force: the node of the newest segment starting at or before `k`.
+fn node_at<'a>(segments: &[Segment<'a>], k: usize) -> &'a PlanNode {
+    let s = segments
+        .iter()
+        .rev()
+        .find(|s| s.first <= k)
+        .unwrap_or(&segments[0]);
+    &s.plan.nodes[k - s.first]
+}
+
+/// Check the segments after the first against it: increasing first nodes, each a
+/// plan of nodes first..N-1 at the first plan's times, with finite entries, the
+/// same dynamics.
+fn validate_segments(segments: &[Segment]) -> Result<()> {
+    let Some(base) = segments.first() else {
+        return Err(bad("schedule", "no plan"));
+    };
+    if base.first != 0 {
+        return Err(bad(
+            "schedule[0].first",
+            format!("is {}: the first plan starts at node 0", base.first),
+        ));
+    }
+    let n = base.plan.nodes.len();
+    for (i, pair) in segments.windows(2).enumerate() {
+        let (prev, seg) = (pair[0], pair[1]);
+        let w = |f: &str| format!("schedule[{}].{f}", i + 1);
+        if seg.first <= prev.first || seg.first + 1 >= n {
+            return Err(bad(
+                w("first"),
+                format!(
+                    "node {} must follow node {} and leave an interval before node {}",
+                    seg.first,
+                    prev.first,
+                    n - 1
+                ),
+            ));
+        }
+        if seg.plan.nodes.len() != n - seg.first {
+            return Err(bad(
+                w("plan.nodes"),
+                format!(
+                    "{} nodes, expected {} (nodes {}..{})",
+                    seg.plan.nodes.len(),
+                    n - seg.first,
+                    seg.first,
+                    n - 1
+                ),
+            ));
+        }
+        if seg.plan.mu != base.plan.mu || seg.plan.sigma_n != base.plan.sigma_n {
+            return Err(bad(w("plan"), "mu or sigma_n differ from the first plan's"));
+        }
+        for (j, node) in seg.plan.nodes.iter().enumerate() {
+            let k = seg.first + j;
+            let wk = |f: &str| w(&format!("plan.nodes[{j}].{f}"));
+            if node.k != k {
+                return Err(bad(wk("k"), format!("is {}, expected {k}", node.k)));
+            }
+            if node.t != base.plan.nodes[k].t {
+                return Err(bad(
+                    wk("t"),
+                    format!(
+                        "{} is not the first plan's time {}",
+                        node.t, base.plan.nodes[k].t
+                    ),
+                ));
+            }
+            let finite = node
+                .mean
+                .iter()
+                .chain(node.gain.iter())
+                .chain(node.cov.iter());
+            if !finite.into_iter().all(|v| v.is_finite()) {
+                return Err(bad(wk("mean, gain, cov"), "has a non-finite entry"));
+            }
+            if let Some(i) = (0..6).find(|&i| node.cov[(i, i)] <= 0.0) {
+                return Err(bad(
+                    wk("cov"),
+                    format!("diagonal entry {i} is {} (must be > 0)", node.cov[(i, i)]),
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Run the Monte Carlo of `plan` (or the shard `cfg.shard` of it) against the chaser
 /// positions `chaser` (one per node, LU: [`Plan::chaser_positions`]) and keep-out
 /// radius `r_min` (LU: [`crate::scenario::Scenario::keep_out_lu`]). See
@@ -556,11 +659,37 @@ pub fn run(
     chaser: &[Vec3],
     r_min: f64,
     cfg: &McConfig,
+    on_node: impl FnMut(NodeReport),
+    on_progress: impl FnMut(usize, usize),
+) -> Result<McSummary> {
+    let whole = [Segment { first: 0, plan }];
+    run_schedule(&whole, 0, chaser, r_min, cfg, on_node, on_progress)
+}
+
+/// [`run`] through a schedule of plans (module docs, re-plans): the first segment's
+/// plan from node 0, each later one from its first node on; reports the nodes from
+/// `report_from` on (`on_progress(done, total)` counts those), the earlier ones are
+/// simulated only. A run resumed at a re-plan's first node f is
+/// `run_schedule(&[old, new], f, ..)`.
+pub fn run_schedule(
+    segments: &[Segment],
+    report_from: usize,
+    chaser: &[Vec3],
+    r_min: f64,
+    cfg: &McConfig,
     mut on_node: impl FnMut(NodeReport),
     mut on_progress: impl FnMut(usize, usize),
 ) -> Result<McSummary> {
+    validate_segments(segments)?;
+    let plan = segments[0].plan;
     let chol = validate(plan, chaser, r_min, cfg)?;
     let n_nodes = plan.nodes.len();
+    if report_from >= n_nodes {
+        return Err(bad(
+            "report_from",
+            format!("node {report_from} is beyond the last node {}", n_nodes - 1),
+        ));
+    }
     let model = Cr3bp::new(plan.mu);
     let shard = cfg.shard.clone();
     let n_part = shard.len();
@@ -582,6 +711,9 @@ pub fn run(
         .collect();
 
     let mut emit = |k: usize, sums: NodeSums, blocks: &[Block]| -> Result<()> {
+        if k < report_from {
+            return Ok(());
+        }
         let stats = sums.stats()?;
         let snapshot = cfg.snapshot_nodes.contains(&k).then(|| {
             let cap = cfg.snapshot_cap.min(n_part);
@@ -617,11 +749,11 @@ pub fn run(
             snapshot,
             cloud,
         });
-        on_progress(k + 1, n_nodes);
+        on_progress(k + 1 - report_from, n_nodes - report_from);
         Ok(())
     };
 
-    let (f0, empty0) = frame(plan, 0, chaser, r_min);
+    let (f0, empty0) = frame(node_at(segments, 0), 0, chaser, r_min);
     let sums0 = blocks
         .par_chunks_mut(CHUNK_BLOCKS)
         .map(|chunk| tally(chunk, &f0, empty0, avx2))
@@ -636,7 +768,12 @@ pub fn run(
 
     let mut stages: Vec<[Stage; 4]> = Vec::with_capacity(cfg.substeps);
     for k in 0..n_nodes - 1 {
-        let (a, b) = (&plan.nodes[k], &plan.nodes[k + 1]);
+        // The interval's plan is the one in force at its start: a re-plan from node
+        // k + 1 takes over only after the particles reach that node.
+        let (a, b) = match segments.iter().rev().find(|s| s.first <= k) {
+            Some(s) => (&s.plan.nodes[k - s.first], &s.plan.nodes[k + 1 - s.first]),
+            None => (&plan.nodes[k], &plan.nodes[k + 1]),
+        };
         let h = (b.t - a.t) / cfg.substeps as f64;
         interval_stages(
             &model,
@@ -656,7 +793,7 @@ pub fn run(
             mu: plan.mu,
             avx2,
         };
-        let (f, empty) = frame(plan, k + 1, chaser, r_min);
+        let (f, empty) = frame(node_at(segments, k + 1), k + 1, chaser, r_min);
         let sums = blocks
             .par_chunks_mut(CHUNK_BLOCKS)
             .map(|chunk| {

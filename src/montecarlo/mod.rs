@@ -62,13 +62,17 @@ pub mod stats;
 pub mod sums;
 pub mod twin;
 
-pub use engine::{merge_shards, run, Cloud, Divergence, McConfig, McSummary, NodeReport};
+pub use engine::{
+    merge_shards, run, run_schedule, Cloud, Divergence, McConfig, McSummary, NodeReport, Segment,
+};
 pub use sde::Dynamics;
 pub use stats::NodeStats;
 pub use sums::NodeSums;
-pub use twin::twin_clouds;
+pub use twin::{twin_clouds, twin_clouds_schedule};
 
 #[cfg(test)]
 mod deviate_tests;
+#[cfg(test)]
+mod resume_tests;
 #[cfg(test)]
 mod tests;

@@ -6,7 +6,7 @@
 
 use crate::error::Result;
 use crate::linalg::{Vec3, Vec6};
-use crate::montecarlo::engine::{run, Cloud, McConfig};
+use crate::montecarlo::engine::{run_schedule, Cloud, McConfig, Segment};
 use crate::montecarlo::sde::Dynamics;
 use crate::steering::Plan;
 
@@ -18,13 +18,28 @@ pub fn twin_clouds(
     r_min: f64,
     cfg: &McConfig,
 ) -> Result<Vec<Option<Cloud>>> {
+    twin_clouds_schedule(&[Segment { first: 0, plan }], 0, chaser, r_min, cfg)
+}
+
+/// [`twin_clouds`] of a run through a schedule of plans ([`run_schedule`]), for the
+/// nodes from `report_from` on: a twin that switches gains where its cloud does, so
+/// it stays exactly Gaussian (linear dynamics) and paired draw for draw.
+pub fn twin_clouds_schedule(
+    segments: &[Segment],
+    report_from: usize,
+    chaser: &[Vec3],
+    r_min: f64,
+    cfg: &McConfig,
+) -> Result<Vec<Option<Cloud>>> {
     let mut lin = cfg.clone();
     lin.dynamics = Dynamics::Linearized;
     lin.shard = 0..cfg.cloud_cap.min(cfg.particles);
     lin.snapshot_nodes.clear();
-    let mut twins = vec![None; plan.nodes.len()];
-    run(
-        plan,
+    let n = segments.first().map_or(0, |s| s.plan.nodes.len());
+    let mut twins = vec![None; n];
+    run_schedule(
+        segments,
+        report_from,
         chaser,
         r_min,
         &lin,

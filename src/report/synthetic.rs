@@ -196,6 +196,8 @@ pub(crate) fn paper_run() -> (Report, FigureData) {
             lambda_star_ball: ls,
             risk_bound_halfspace: rbh,
             lambda_star_halfspace: lsh,
+            plan_version: 0,
+            replan: None,
             flags,
         });
     }

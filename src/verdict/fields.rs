@@ -455,6 +455,14 @@ verdict_fields! {
         pub lambda_star_halfspace: Vec<Option<f64>>,
         /// Conditions raised at this node.
         pub flags: Vec<Flag>,
+        /// The plan version this node was evaluated against: 0, the first plan, or a
+        /// re-plan's (`steering::replan`).
+        #[serde(default)]
+        pub plan_version: usize,
+        /// At a re-plan's first node, why the run re-planned from it (the trigger's
+        /// reason, `steering::replan::Reason`); None elsewhere.
+        #[serde(default)]
+        pub replan: Option<String>,
     }
 }
 
@@ -528,6 +536,8 @@ mod tests {
             lambda_star_ball: vec![Some(7.5), None],
             risk_bound_halfspace: vec![0.2, 1.0],
             lambda_star_halfspace: vec![None, Some(3.0)],
+            plan_version: 1,
+            replan: Some("node 3: a reason, with a comma".into()),
             flags: vec![Flag::RobustBoundExceedsTolerance, Flag::BoundNearlyTight],
         };
         let json = serde_json::to_value(&v).unwrap();

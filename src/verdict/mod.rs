@@ -48,6 +48,12 @@
 //! `kld_truth_estimate_se` combines s and sd(R_MC) (the exact spread of the null law;
 //! to first order the spread at a truth near the reference) in quadrature.
 //!
+//! A re-plan's monitor ([`Monitor::tail`]) covers the nodes f..N-1 of a plan that
+//! starts at node f (`steering::replan`): its bounds are integrated from that node
+//! on, from the relative entropy the re-plan measured there (the paper's (34)-(35)
+//! restarted at t_f), and it takes and reports the nodes by their index in the whole
+//! horizon.
+//!
 //! The keep-out flags use the exact ball (the tangent half-space is the paper's
 //! conservative linearization, reported alongside with its own robust bound, the
 //! paper's). Where the reference mean sits exactly on the chaser the tangent
@@ -125,6 +131,11 @@ pub struct Monitor {
     knn_k: usize,
     tight_fraction: f64,
     bounds: BoundTable,
+    /// Index of `nodes[0]` in the whole horizon (0, or a re-plan's first node).
+    first: usize,
+    /// The plan version its verdicts name, and why that version was made.
+    version: usize,
+    reason: Option<String>,
     nodes: Vec<NodeRef>,
     /// Null-law summaries by particle count (the law's quantile costs ~1 ms to
     /// invert; counts rarely change between nodes).
@@ -178,6 +189,49 @@ impl Monitor {
     /// # Ok::<(), klguard::Error>(())
     /// ```
     pub fn new(plan: &Plan, scenario: &Scenario, chaser: &[Vec3]) -> Result<Self> {
+        Self::build(plan, scenario, chaser, scenario.risk.r0, 0)
+    }
+
+    /// The monitor of a re-plan: `plan` holds the nodes f..N-1 (node i has k = f + i,
+    /// as `steering::replan` makes them), `chaser` the chaser's positions at those
+    /// nodes, and the bounds start at node f from `r0` (the re-plan's measured
+    /// relative entropy, nats). Statistics and verdicts keep their indices in the
+    /// whole horizon; a node before f is refused.
+    pub fn tail(plan: &Plan, scenario: &Scenario, chaser: &[Vec3], r0: f64) -> Result<Self> {
+        let first = plan.nodes.first().map_or(0, |n| n.k);
+        let mut local = plan.clone();
+        for (i, nd) in local.nodes.iter_mut().enumerate() {
+            if nd.k != first + i {
+                return Err(Error::input(
+                    format!("re-plan node {i}"),
+                    format!("k = {}, expected {}", nd.k, first + i),
+                ));
+            }
+            nd.k = i;
+        }
+        Self::build(&local, scenario, chaser, r0, first)
+    }
+
+    /// The same monitor for plan version `version`, made because of `reason`: its
+    /// verdicts carry the version, and its first node's the reason.
+    pub fn versioned(mut self, version: usize, reason: Option<String>) -> Self {
+        self.version = version;
+        self.reason = reason;
+        self
+    }
+
+    /// The index in the whole horizon of this monitor's first node.
+    pub fn first_node(&self) -> usize {
+        self.first
+    }
+
+    fn build(
+        plan: &Plan,
+        scenario: &Scenario,
+        chaser: &[Vec3],
+        r0: f64,
+        first: usize,
+    ) -> Result<Self> {
         let n = plan.nodes.len();
         if chaser.len() != n {
             return Err(Error::input(
@@ -192,7 +246,7 @@ impl Monitor {
             ));
         }
         let gammas = scenario.risk.gammas.clone();
-        let bounds = bound_table(plan, &gammas, scenario.risk.r0, FINE_SUBSTEPS)?;
+        let bounds = bound_table(plan, &gammas, r0, FINE_SUBSTEPS)?;
         let radius = scenario.keep_out_lu();
         // The nodes are independent (the keep-out quadrature dominates: tens of ms a
         // node where the covariance is a needle against the ball); the first failing
@@ -243,6 +297,9 @@ impl Monitor {
             knn_k: scenario.monitor.knn_k,
             tight_fraction: scenario.monitor.tight_fraction,
             bounds,
+            first,
+            version: 0,
+            reason: None,
             nodes,
             null_cache: Mutex::new(Vec::new()),
         };
@@ -253,7 +310,8 @@ impl Monitor {
         Ok(monitor)
     }
 
-    /// The bound table (both integrations, every gamma).
+    /// The bound table (both integrations, every gamma), indexed from this monitor's
+    /// first node.
     pub fn bounds(&self) -> &BoundTable {
         &self.bounds
     }
@@ -270,7 +328,12 @@ impl Monitor {
 
     /// The keep-out ball at node k.
     pub fn keepout(&self, k: usize) -> Option<KeepOut> {
-        self.nodes.get(k).map(|n| n.keepout)
+        self.local(k).map(|n| n.keepout)
+    }
+
+    /// This monitor's node k (an index in the whole horizon).
+    fn local(&self, k: usize) -> Option<&NodeRef> {
+        self.nodes.get(k.checked_sub(self.first)?)
     }
 
     fn null_summary(&self, count: u64) -> Result<NullSummary> {
@@ -315,15 +378,17 @@ impl Monitor {
     /// one, its particle cloud (else the non-Gaussian part is unavailable).
     pub fn evaluate(&self, stats: &NodeStats, cloud: Option<NodeCloud<'_>>) -> Result<Verdict> {
         let k = stats.k;
-        let nd = self.nodes.get(k).ok_or_else(|| {
+        let nd = self.local(k).ok_or_else(|| {
             Error::input(
                 "node stats `k`",
                 format!(
-                    "node index {k} out of range (plan has {} nodes)",
-                    self.nodes.len()
+                    "node index {k} out of range (plan has nodes {}..{})",
+                    self.first,
+                    self.first + self.nodes.len() - 1
                 ),
             )
         })?;
+        let local = k - self.first;
         let field = |f: &str| format!("node stats `{f}` at node {k}");
         if stats.count <= crate::linalg::N as u64 {
             return Err(Error::input(
@@ -358,8 +423,8 @@ impl Monitor {
         let kld_surrogate = gaussian_kld_chol(&stats.mean, &chol_mc, &nd.mean, &nd.chol);
 
         let g = self.gammas.len();
-        let kld_bound: Vec<f64> = (0..g).map(|i| self.bounds.euler[i][k]).collect();
-        let kld_bound_fine: Vec<f64> = (0..g).map(|i| self.bounds.fine[i][k]).collect();
+        let kld_bound: Vec<f64> = (0..g).map(|i| self.bounds.euler[i][local]).collect();
+        let kld_bound_fine: Vec<f64> = (0..g).map(|i| self.bounds.fine[i][local]).collect();
 
         let mr_mc = position(&stats.mean);
         let p_mc = prr(&(0.5 * (stats.cov + stats.cov.transpose())));
@@ -415,6 +480,10 @@ impl Monitor {
             risk_bound_halfspace: nd.robust_halfspace.iter().map(|r| r.bound).collect(),
             lambda_star_halfspace: nd.robust_halfspace.iter().map(|r| r.lambda_star).collect(),
             flags,
+            plan_version: self.version,
+            replan: (local == 0 && self.version > 0)
+                .then(|| self.reason.clone())
+                .flatten(),
         };
         let ng = cloud.and_then(|c| self.non_gaussian(k, &c));
         self.attach_non_gaussian(&mut v, stats.count, ng)?;
@@ -467,7 +536,7 @@ impl Monitor {
 
     /// The tangent half-space at node k (None where undefined).
     pub fn tangent_halfspace(&self, k: usize) -> Option<HalfSpace> {
-        self.nodes.get(k).and_then(|n| n.tangent)
+        self.local(k).and_then(|n| n.tangent)
     }
 }
 
@@ -869,5 +938,70 @@ mod tests {
         // Chaser list of the wrong length.
         let sc = Scenario::from_toml(PAPER, "paper").unwrap();
         assert!(Monitor::new(&plan, &sc, &[Vec3::zeros(); 3]).is_err());
+    }
+
+    /// A re-plan's monitor restarted from the whole plan's own bound at node f is the
+    /// whole monitor from f on: the Euler recursion restarted from its own value
+    /// gives the same numbers, per gamma; the nodes keep their whole-horizon index,
+    /// and one before f is refused.
+    #[test]
+    fn a_tail_monitor_restarted_from_the_bound_continues_it() {
+        let mut sc = Scenario::from_toml(PAPER, "paper").unwrap();
+        sc.set_nodes(30);
+        let plan = crate::steering::planner::plan(&sc).unwrap();
+        let whole = Monitor::new(&plan, &sc, &plan.chaser_positions()).unwrap();
+        let f = 11;
+        let mut tail = plan.clone();
+        tail.nodes.drain(..f);
+        let chaser = plan.chaser_positions()[f..].to_vec();
+        for (g, &gamma) in sc.risk.gammas.clone().iter().enumerate() {
+            let mut one = sc.clone();
+            one.risk.gammas = vec![gamma];
+            let r0 = whole.bounds().euler[g][f];
+            let m = Monitor::tail(&tail, &one, &chaser, r0).unwrap();
+            assert_eq!(m.first_node(), f);
+            assert_eq!(m.len(), 30 - f);
+            for k in f..30 {
+                let nd = &plan.nodes[k];
+                let stats = NodeStats {
+                    k,
+                    count: 4000,
+                    mean: nd.mean,
+                    cov: nd.cov,
+                    violations_ball: 3,
+                    violations_halfspace: 5,
+                };
+                let (a, b) = (
+                    m.evaluate(&stats, None).unwrap(),
+                    whole.evaluate(&stats, None).unwrap(),
+                );
+                assert_eq!(a.k, k);
+                assert_eq!(a.t_tu, b.t_tu);
+                assert_eq!(a.kld_bound[0], b.kld_bound[g], "node {k} gamma {gamma}");
+                assert_eq!(a.risk_bound_halfspace[0], b.risk_bound_halfspace[g]);
+                assert_eq!(a.risk_nominal_ball, b.risk_nominal_ball);
+                assert_eq!(a.kld_surrogate, b.kld_surrogate);
+                assert_eq!(m.keepout(k), whole.keepout(k));
+            }
+            let mut early = NodeStats {
+                k: f - 1,
+                count: 4000,
+                mean: plan.nodes[f - 1].mean,
+                cov: plan.nodes[f - 1].cov,
+                violations_ball: 0,
+                violations_halfspace: 0,
+            };
+            let e = m.evaluate(&early, None).unwrap_err().to_string();
+            assert!(e.contains("out of range") && e.contains("11..29"), "{e}");
+            early.k = 30;
+            assert!(m.evaluate(&early, None).is_err());
+        }
+        // A larger restart raises every later bound.
+        let m0 = Monitor::tail(&tail, &sc, &chaser, 0.0).unwrap();
+        let m1 = Monitor::tail(&tail, &sc, &chaser, 0.5).unwrap();
+        for g in 0..sc.risk.gammas.len() {
+            assert_eq!(m1.bounds().euler[g][0], 0.5);
+            assert!((0..30 - f).all(|i| m1.bounds().euler[g][i] > m0.bounds().euler[g][i]));
+        }
     }
 }
