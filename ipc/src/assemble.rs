@@ -17,6 +17,17 @@
 //! - the stream is complete when every node is accepted, and ended with gaps when a
 //!   producer that sent data ended it before that.
 //!
+//! Plan versions (ipc/README.md section 13, [`crate::versions`]): a re-plan taken up
+//! ([`Assembler::take_up`]) reopens its nodes (their results are kept apart as
+//! superseded, [`Assembler::replaced`]); a message of an older version for a node a
+//! newer one owns is superseded (counted, not used); one of a version not received
+//! yet is held until that plan arrives; the ordering rule holds per producer and
+//! version (a producer resumes at the re-plan's first node). While a re-plan is
+//! expected ([`Assembler::expect_replan`]) the stream is neither complete nor ended
+//! with gaps, and an end marker counts for the gaps only when its producer sent
+//! statistics of the version in use (an end sent before it took a re-plan up ended
+//! the older version). A sharded stream has version 0 only.
+//!
 //! A sharded stream ([`Assembler::sharded`]) applies the same rules to (shard, node)
 //! slots: each producer belongs to one shard (its first valid message says which)
 //! and sends that shard's nodes in increasing order; the first valid sums of a slot
@@ -37,6 +48,7 @@ use crate::messages::{
 use crate::peer::Liveness;
 use crate::runid::RunIdentity;
 use crate::validate;
+use crate::versions::{NodeVersion, PlanVersions};
 
 /// What became of one NodeStats.
 #[derive(Debug, Clone, PartialEq)]
@@ -48,6 +60,8 @@ pub enum Offer {
     Superseded(usize),
     /// A shard's part of node k, kept until every shard has delivered the node.
     Part { shard: u64, k: usize },
+    /// Of a plan version not received yet: held until it arrives.
+    Held,
     /// Refused (and counted).
     Rejected(ContractError),
 }
@@ -165,7 +179,21 @@ pub struct Assembler<V> {
     run: RunIdentity,
     header: PlanHeader,
     results: Vec<Option<V>>,
-    last_k: HashMap<u64, u64>,
+    /// Per (producer, plan version): the last node taken.
+    last_k: HashMap<(u64, u64), u64>,
+    versions: PlanVersions,
+    /// Results of reopened nodes, in the order they were reopened.
+    replaced: Vec<V>,
+    /// Statistics of a plan version not received yet.
+    held: Vec<NodeStats>,
+    /// The first node of a re-plan the consumer expects.
+    expected: Option<u64>,
+    /// Per producer: the newest plan version it sent valid statistics for.
+    producer_version: HashMap<u64, u64>,
+    /// Per producer that ended its stream: that version, when it ended.
+    ended_version: HashMap<u64, u64>,
+    /// Messages of versions superseded for their node.
+    superseded_versions: u64,
     /// Per producer id: valid statistics, all statistics, refused statistics.
     valid_from: HashMap<u64, u64>,
     arrived_from: HashMap<u64, u64>,
@@ -235,6 +263,13 @@ impl<V> Assembler<V> {
             header,
             results: (0..n).map(|_| None).collect(),
             last_k: HashMap::new(),
+            versions: PlanVersions::new(n as u64, 0),
+            replaced: Vec::new(),
+            held: Vec::new(),
+            expected: None,
+            producer_version: HashMap::new(),
+            ended_version: HashMap::new(),
+            superseded_versions: 0,
             valid_from: HashMap::new(),
             arrived_from: HashMap::new(),
             rejected_from: HashMap::new(),
@@ -307,8 +342,14 @@ impl<V> Assembler<V> {
     /// The ordering rule: a producer's node indices increase. `held`: the slot this
     /// message is for is already filled (the refusal then says "duplicate"). The
     /// caller records the refusal.
-    fn order(&mut self, producer: u64, k: u64, held: bool) -> Result<(), ContractError> {
-        if let Some(&last) = self.last_k.get(&producer) {
+    fn order(
+        &mut self,
+        producer: u64,
+        version: u64,
+        k: u64,
+        held: bool,
+    ) -> Result<(), ContractError> {
+        if let Some(&last) = self.last_k.get(&(producer, version)) {
             if k <= last {
                 let reason = if held {
                     format!("duplicate: node {k} already received from producer {producer}")
@@ -318,7 +359,7 @@ impl<V> Assembler<V> {
                 return Err(ContractError::new(Some(k), "k", reason));
             }
         }
-        self.last_k.insert(producer, k);
+        self.last_k.insert((producer, version), k);
         Ok(())
     }
 
@@ -337,12 +378,48 @@ impl<V> Assembler<V> {
             );
             return self.reject_stats(m.producer_id, e);
         }
-        if let Err(e) = validate::check_stats(m, &self.run, self.results.len() as u64) {
+        let n = self.results.len() as u64;
+        let version = m.plan_version;
+        let belongs = match self.versions.classify(version, m.k.min(n)) {
+            // Only the next version can arrive; a message for it waits for its plan
+            // (a bounded wait: at most one message per node).
+            NodeVersion::Ahead
+                if version == self.versions.current() + 1
+                    && self.versions.may_replan()
+                    && (self.held.len() as u64) < n =>
+            {
+                self.held.push(*m);
+                *self.arrived_from.entry(m.producer_id).or_default() -= 1;
+                return Offer::Held;
+            }
+            NodeVersion::Belongs => true,
+            NodeVersion::Superseded { .. } => false,
+            // Refused by the checks below (version or node).
+            NodeVersion::Ahead | NodeVersion::BeforeFirst { .. } => true,
+        };
+        let run = RunIdentity {
+            plan_version: if self.versions.first_node(version).is_some() {
+                version
+            } else {
+                self.versions.current()
+            },
+            ..self.run.clone()
+        };
+        if let Err(e) = validate::check_stats(m, &run, n) {
+            return self.reject_stats(m.producer_id, e);
+        }
+        if let Err(e) = self.versions.check(version, m.k) {
             return self.reject_stats(m.producer_id, e);
         }
         *self.valid_from.entry(m.producer_id).or_default() += 1;
+        let newest = self.producer_version.entry(m.producer_id).or_default();
+        *newest = (*newest).max(version);
         let k = m.k as usize;
-        if let Err(e) = self.order(m.producer_id, m.k, self.results[k].is_some()) {
+        if !belongs {
+            self.superseded_versions += 1;
+            return Offer::Superseded(k);
+        }
+        if let Err(e) = self.order(m.producer_id, version, m.k, self.results[k].is_some()) {
             return self.reject_stats(m.producer_id, e);
         }
         if self.results[k].is_some() {
@@ -356,6 +433,75 @@ impl<V> Assembler<V> {
             }
             Err(e) => self.reject_stats(m.producer_id, e),
         }
+    }
+
+    /// Allow `limit` re-plans (the scenario's `[replan] max_replans`; 0: never, the
+    /// default).
+    pub fn allow_replans(&mut self, limit: u64) {
+        if self.versions.current() == 0 {
+            self.versions = PlanVersions::new(self.results.len() as u64, limit);
+        }
+    }
+
+    /// The plan versions taken up.
+    pub fn versions(&self) -> &PlanVersions {
+        &self.versions
+    }
+
+    /// A re-plan from node `first` is expected (the consumer's own trigger fired):
+    /// until it is taken up the stream is not complete.
+    pub fn expect_replan(&mut self, first: u64) {
+        let current_first = self.versions.first_node(self.versions.current());
+        if self.versions.may_replan() && current_first.is_some_and(|f| f < first) {
+            self.expected = Some(first);
+        }
+    }
+
+    /// The first node of the re-plan expected, if any.
+    pub fn expected_replan(&self) -> Option<u64> {
+        self.expected
+    }
+
+    /// Take up a re-plan that arrived on the plan service
+    /// ([`PlanVersions::take_up`]): its nodes reopen (their results move to
+    /// [`Assembler::replaced`]). Returns the new version's identity and the reopened
+    /// nodes; a refusal changes nothing. The statistics held for it are then to be
+    /// offered again ([`Assembler::take_held`]).
+    pub fn take_up(
+        &mut self,
+        h: &PlanHeader,
+        nodes: &[crate::messages::PlanNode],
+    ) -> Result<(RunIdentity, std::ops::Range<u64>), ContractError> {
+        if self.shards.is_some() {
+            return Err(ContractError::new(
+                None,
+                "plan_version",
+                "a sharded run has one plan version only",
+            ));
+        }
+        let (id, reopened) = self.versions.take_up(h, nodes, &self.run)?;
+        for k in reopened.clone() {
+            if let Some(v) = self.results[k as usize].take() {
+                self.replaced.push(v);
+            }
+        }
+        self.expected = None;
+        Ok((id, reopened))
+    }
+
+    /// The statistics held for a plan version not received when they arrived.
+    pub fn take_held(&mut self) -> Vec<NodeStats> {
+        std::mem::take(&mut self.held)
+    }
+
+    /// Results of nodes a re-plan reopened.
+    pub fn replaced(&self) -> &[V] {
+        &self.replaced
+    }
+
+    /// Messages of a plan version a newer one supersedes for their node.
+    pub fn superseded_versions(&self) -> u64 {
+        self.superseded_versions
     }
 
     /// One shard's sums at one node: validate, check it agrees with the shards heard
@@ -406,7 +552,7 @@ impl<V> Assembler<V> {
         let (shard, k) = (m.shard, m.k as usize);
         let held = sh.delivered[shard as usize][k];
         *self.valid_from.entry(m.producer_id).or_default() += 1;
-        if let Err(e) = self.order(m.producer_id, m.k, held) {
+        if let Err(e) = self.order(m.producer_id, m.plan_version, m.k, held) {
             return self.reject_sums(m.producer_id, e);
         }
         let sh = self.shards.as_mut().expect("sharded");
@@ -563,6 +709,9 @@ impl<V> Assembler<V> {
     }
 
     fn end_stream(&mut self, e: &EndOfStream) -> EndOffer {
+        let version = self.producer_version.get(&e.producer_id).copied();
+        self.ended_version
+            .insert(e.producer_id, version.unwrap_or_default());
         self.first_end.get_or_insert(*e);
         self.ended.insert(e.producer_id, *e);
         let count = |m: &HashMap<u64, u64>| m.get(&e.producer_id).copied().unwrap_or(0);
@@ -582,11 +731,26 @@ impl<V> Assembler<V> {
         h: &SnapshotHeader,
         points: &[SnapshotPoint],
     ) -> Result<(), ContractError> {
-        if let Err(e) = validate::check_snapshot(h, points, &self.run, &self.header) {
+        // A snapshot of a version taken up is checked as that version's; one of a
+        // version superseded at its node is not used.
+        let version = match self.versions.classify(h.plan_version, h.k) {
+            NodeVersion::Superseded { .. } => return Ok(()),
+            NodeVersion::Belongs => h.plan_version,
+            _ => self.run.plan_version,
+        };
+        let run = RunIdentity {
+            plan_version: version,
+            ..self.run.clone()
+        };
+        if let Err(e) = validate::check_snapshot(h, points, &run, &self.header) {
             return Err(self.reject(Message::Snapshot, e));
         }
         let pts = || points.iter().map(|p| p.r).collect();
         match &mut self.shards {
+            None if version > 0 => {
+                // A re-plan's node: its snapshot replaces the older version's.
+                self.snapshots.insert(h.k, pts());
+            }
             None => {
                 self.snapshots.entry(h.k).or_insert_with(pts);
             }
@@ -611,7 +775,7 @@ impl<V> Assembler<V> {
     }
 
     pub fn complete(&self) -> bool {
-        self.accepted() == self.results.len()
+        self.expected.is_none() && self.accepted() == self.results.len()
     }
 
     /// Nodes not accepted (yet).
@@ -624,11 +788,13 @@ impl<V> Assembler<V> {
     /// A producer that sent data ended its stream, and nodes are missing. Sharded: a
     /// shard's producer ended with that shard's nodes missing, or every shard ended.
     pub fn ended_with_gaps(&self) -> bool {
-        if self.ended.is_empty() || self.complete() {
+        if self.ended.is_empty() || self.complete() || self.expected.is_some() {
             return false;
         }
         let Some(s) = &self.shards else {
-            return true;
+            // Only an end after statistics of the version in use ends it.
+            let current = self.versions.current();
+            return self.ended_version.values().any(|&v| v == current);
         };
         let ended_shards: Vec<u64> = self
             .ended
@@ -685,6 +851,7 @@ impl<V> Assembler<V> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::messages::PlanNode;
     use crate::runid::{RunId, RunToken};
 
     const N: u64 = 6;
@@ -738,6 +905,91 @@ mod tests {
 
     fn asm() -> Assembler<(u64, u64)> {
         Assembler::new(run(), header())
+    }
+
+    /// A re-plan of a 10-node run from node 6 (ipc/README.md section 13): held
+    /// statistics of the new version, reopened nodes, superseded old-version
+    /// messages, an end marker of the old version that no longer ends the stream.
+    #[test]
+    fn a_replan_reopens_its_nodes_and_sorts_the_messages_by_version() {
+        let vrun = validate::tests::run();
+        let (h, nodes) = validate::tests::plan(10, vrun.token.get());
+        let mut a: Assembler<(u64, u64)> = Assembler::new(vrun.clone(), h);
+        a.allow_replans(1);
+        let st = |k: u64, version: u64| {
+            let mut m = stats(7, k);
+            m.run_id = vrun.id.to_bytes();
+            m.run_token = vrun.token.get();
+            m.plan_version = version;
+            m
+        };
+        for k in 0..10 {
+            assert_eq!(a.offer_stats(&st(k, 0), eval), Offer::Accepted(k as usize));
+        }
+        let mut e = end(7, 10);
+        e.run_id = vrun.id.to_bytes();
+        e.run_token = vrun.token.get();
+        assert!(matches!(a.offer_end(&e), EndOffer::Ended(_)));
+        assert!(a.complete());
+        // Expected from node 6: neither complete nor ended with gaps until it comes.
+        a.expect_replan(6);
+        assert!(!a.complete() && !a.ended_with_gaps());
+        // Version 1's statistics before its plan: held, not refused.
+        assert_eq!(a.offer_stats(&st(6, 1), eval), Offer::Held);
+        assert!(a.rejected().is_empty());
+        let mut h1 = h;
+        h1.plan_version = 1;
+        let tail: Vec<PlanNode> = nodes[6..]
+            .iter()
+            .map(|n| PlanNode {
+                plan_version: 1,
+                ..*n
+            })
+            .collect();
+        // A refused re-plan changes nothing.
+        let mut bad = tail.clone();
+        bad[1].k = 3;
+        assert_eq!(a.take_up(&h1, &bad).unwrap_err().field, "k");
+        assert_eq!(a.versions().current(), 0);
+        let (id, reopened) = a.take_up(&h1, &tail).unwrap();
+        assert_eq!((id.plan_version, reopened), (1, 6..10));
+        assert_eq!(a.replaced().len(), 4);
+        assert_eq!(a.missing(), vec![6, 7, 8, 9]);
+        assert_eq!(a.expected_replan(), None);
+        assert!(!a.ended_with_gaps(), "the end marker ended version 0");
+        for m in a.take_held() {
+            assert_eq!(a.offer_stats(&m, eval), Offer::Accepted(6));
+        }
+        // Version 0 at a node version 1 owns: superseded, not used.
+        assert_eq!(a.offer_stats(&st(7, 0), eval), Offer::Superseded(7));
+        assert_eq!(a.superseded_versions(), 1);
+        // Version 1 before its first node: refused (field k).
+        match a.offer_stats(&st(5, 1), eval) {
+            Offer::Rejected(e) => assert_eq!(e.field, "k"),
+            o => panic!("{o:?}"),
+        }
+        for k in 7..10 {
+            assert_eq!(a.offer_stats(&st(k, 1), eval), Offer::Accepted(k as usize));
+        }
+        assert!(a.complete());
+        assert_eq!(a.versions().per_node(), vec![0, 0, 0, 0, 0, 0, 1, 1, 1, 1]);
+        // The limit (1) is reached: another version is refused, another
+        // expectation ignored.
+        a.expect_replan(8);
+        assert!(a.complete());
+        let mut h2 = h;
+        h2.plan_version = 2;
+        let tail2: Vec<PlanNode> = nodes[8..]
+            .iter()
+            .map(|n| PlanNode {
+                plan_version: 2,
+                ..*n
+            })
+            .collect();
+        assert_eq!(a.take_up(&h2, &tail2).unwrap_err().field, "plan_version");
+        // Now its end marker, after version 1's statistics, ends the stream: a gap
+        // would count.
+        assert!(matches!(a.offer_end(&e), EndOffer::Ended(_)));
     }
 
     #[test]

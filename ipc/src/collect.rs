@@ -16,6 +16,14 @@
 //!
 //! A TRUTH_FAILED or PEER_DIED event only makes the loop look at the producer now.
 //!
+//! Re-plans (ipc/README.md section 13): with the plan service among its ports
+//! ([`Ports::with_plan`]) the loop takes up each new plan version as it arrives
+//! ([`Assembler::take_up`], then [`Sink::replanned`]) and offers the statistics held
+//! for it again; a re-plan the consumer expects ([`Sink::poll`]) keeps the stream
+//! open until it arrives, and the stream is complete only once every accepted node's
+//! result has been handed on ([`Sink::settled`]: a re-plan may follow from any of
+//! them). Waiting for an expected re-plan counts as a stall.
+//!
 //! A sharded stream ([`Ports::sharded`], [`Assembler::sharded`]) is watched shard by
 //! shard (the node `klguard/<run-id>/truth/shard-<i>` of each): a lost shard ends
 //! the loop (or, with a restart grace, awaits that shard's restart) naming the shard,
@@ -35,12 +43,12 @@ use std::collections::BTreeMap;
 use crate::assemble::{Assembler, EndOffer, Message, Offer, Rejection};
 use crate::error::{ContractError, IpcError};
 use crate::exit::{ExitStatus, Failure};
-use crate::messages::{NodeStats, ShardSums};
+use crate::messages::{NodeStats, PlanHeader, PlanNode, ShardSums};
 use crate::peer::{Liveness, PeerWatch};
-use crate::runid::RunId;
+use crate::runid::{RunId, RunIdentity};
 use crate::services::{
-    leaf, node_name, qos, EndSubscriber, Endpoint, Event, Events, Role, SnapshotSubscriber,
-    StatsSubscriber, Stream, SumsSubscriber,
+    leaf, node_name, qos, EndSubscriber, Endpoint, Event, Events, PlanSubscriber, Role,
+    SnapshotSubscriber, StatsSubscriber, Stream, SumsSubscriber,
 };
 
 /// The subscribers of a consumer (create them before waiting for the plan, so that
@@ -52,6 +60,8 @@ pub struct Ports {
     pub sums: Option<SumsSubscriber>,
     pub end: EndSubscriber,
     pub snapshot: SnapshotSubscriber,
+    /// The plan service, for re-plans (None: the first plan is the only one).
+    pub plan: Option<PlanSubscriber>,
 }
 
 impl Ports {
@@ -62,7 +72,15 @@ impl Ports {
             sums: None,
             end: ep.end_subscriber()?,
             snapshot: ep.snapshot_subscriber()?,
+            plan: None,
         })
+    }
+
+    /// Also follow the plan service (the subscriber the first plan came on) for
+    /// re-plans.
+    pub fn with_plan(mut self, plan: PlanSubscriber) -> Self {
+        self.plan = Some(plan);
+        self
     }
 
     /// The shards' stream (`shards/sums`, `shards/end`, `shards/snapshot`).
@@ -72,6 +90,7 @@ impl Ports {
             sums: Some(ep.sums_subscriber()?),
             end: ep.end_subscriber_of(Stream::Shards)?,
             snapshot: ep.snapshot_subscriber_of(Stream::Shards)?,
+            plan: None,
         })
     }
 
@@ -114,6 +133,33 @@ pub trait Sink<V> {
     fn note(&mut self, what: &str);
     /// A producer was lost and a restart is awaited: keep the partial result now.
     fn partial(&mut self, asm: &Assembler<V>);
+    /// A re-plan was taken up: plan version `id.plan_version` of nodes
+    /// `nodes[0].k`..N-1 (header `h`); evaluate its nodes from now on. An error ends
+    /// the loop.
+    fn replanned(
+        &mut self,
+        id: &RunIdentity,
+        h: &PlanHeader,
+        nodes: &[PlanNode],
+    ) -> Result<(), Failure> {
+        let _ = (h, nodes);
+        Err(Failure::new(
+            ExitStatus::Failure,
+            format!(
+                "plan version {} arrived: this consumer does not re-plan",
+                id.plan_version
+            ),
+        ))
+    }
+    /// Called every round: hand on the results that are ready; returns the first node
+    /// of a re-plan the consumer now expects (its own trigger fired), if any.
+    fn poll(&mut self) -> Option<u64> {
+        None
+    }
+    /// Whether every accepted node's result has been handed on.
+    fn settled(&mut self) -> bool {
+        true
+    }
 }
 
 /// Wait before `Complete` for the end marker that follows the last node.
@@ -201,6 +247,35 @@ fn collect_until_end<V>(
         snapshots(asm)?;
         // Which watches the valid data of this round came from.
         let mut got: Vec<usize> = Vec::new();
+        if let Some(plan) = &ports.plan {
+            while let Some(s) = plan.receive().map_err(|cause| IpcError::Receive {
+                service: ep.service(leaf::PLAN),
+                cause,
+            })? {
+                let (h, nodes) = (*s.user_header(), s.payload().to_vec());
+                drop(s);
+                // The history's repeat of a version already in use.
+                if h.plan_version <= asm.versions().current() {
+                    continue;
+                }
+                match asm.take_up(&h, &nodes) {
+                    Ok((id, reopened)) => {
+                        sink.replanned(&id, &h, &nodes)?;
+                        sink.note(&format!(
+                            "plan version {} taken up: nodes {}..{} reopened",
+                            id.plan_version,
+                            reopened.start,
+                            reopened.end - 1
+                        ));
+                        last_data = Instant::now();
+                        for m in asm.take_held() {
+                            offer_stats(asm, sink, &m, &mut got);
+                        }
+                    }
+                    Err(e) => sink.note(&format!("re-plan refused: {e}")),
+                }
+            }
+        }
         if let Some(stats) = &ports.stats {
             while let Some(s) = stats.receive().map_err(|cause| IpcError::Receive {
                 service: ep.service(leaf::STATS),
@@ -208,16 +283,7 @@ fn collect_until_end<V>(
             })? {
                 let m = *s.payload();
                 drop(s);
-                match asm.offer_stats(&m, |m| sink.evaluate(m)) {
-                    Offer::Accepted(k) => {
-                        got.push(0);
-                        if let Some(v) = asm.result(k) {
-                            sink.accepted(v);
-                        }
-                    }
-                    Offer::Superseded(_) | Offer::Part { .. } => got.push(0),
-                    Offer::Rejected(_) => {}
-                }
+                offer_stats(asm, sink, &m, &mut got);
             }
         }
         if let Some(sums) = &ports.sums {
@@ -234,7 +300,9 @@ fn collect_until_end<V>(
                             sink.accepted(v);
                         }
                     }
-                    Offer::Superseded(_) | Offer::Part { .. } => got.push(m.shard as usize),
+                    Offer::Superseded(_) | Offer::Part { .. } | Offer::Held => {
+                        got.push(m.shard as usize)
+                    }
                     Offer::Rejected(_) => {}
                 }
             }
@@ -290,6 +358,14 @@ fn collect_until_end<V>(
         }
         for line in refusals.offer_new(asm.rejected()) {
             sink.note(&line);
+        }
+        if let Some(first) = sink.poll() {
+            asm.expect_replan(first);
+        }
+        if asm.complete() && !sink.settled() {
+            // A result not handed on yet may still ask for a re-plan.
+            let _ = events.wait(Duration::from_millis(20));
+            continue;
         }
         if asm.complete() {
             let since = *complete_since.get_or_insert_with(Instant::now);
@@ -358,6 +434,18 @@ fn collect_until_end<V>(
             }
         }
         let (total, stalled) = (start.elapsed(), last_data.elapsed());
+        if let Some(first) = asm.expected_replan() {
+            if stalled >= limits.stall || total >= limits.timeout {
+                return Err(Failure::new(
+                    ExitStatus::Timeout,
+                    format!(
+                        "awaited plan version {} (a re-plan from node {first}) from                          klguard-guidance for {:.0} s",
+                        asm.versions().current() + 1,
+                        stalled.as_secs_f64()
+                    ),
+                ));
+            }
+        }
         if total >= limits.timeout || stalled >= limits.stall {
             let truth = if truth_alive.iter().any(|&a| a) {
                 TruthSeen::Alive(ep.peer_names(Role::Truth).unwrap_or_default())
@@ -383,6 +471,25 @@ fn collect_until_end<V>(
             .min(qos::LIVENESS_PERIOD);
         let woke = events.wait(wait)?;
         watches.iter_mut().for_each(|w| w.woke(&woke));
+    }
+}
+
+/// Offer one statistics message; `got` records that valid data came (watch 0).
+fn offer_stats<V>(
+    asm: &mut Assembler<V>,
+    sink: &mut impl Sink<V>,
+    m: &NodeStats,
+    got: &mut Vec<usize>,
+) {
+    match asm.offer_stats(m, |m| sink.evaluate(m)) {
+        Offer::Accepted(k) => {
+            got.push(0);
+            if let Some(v) = asm.result(k) {
+                sink.accepted(v);
+            }
+        }
+        Offer::Superseded(_) | Offer::Part { .. } | Offer::Held => got.push(0),
+        Offer::Rejected(_) => {}
     }
 }
 

@@ -362,6 +362,67 @@ pub fn verdict_to_message(run: &RunIdentity, v: &Verdict) -> msg::Verdict {
     m
 }
 
+/// A verdict from the wire, for a consumer's decisions (a re-plan's trigger): NaN
+/// back to None, +inf lambda* to None, the flags from their bits; `gammas` entries
+/// per gamma. The text fields (not on the wire) are None.
+pub fn verdict_from_message(m: &msg::Verdict) -> Verdict {
+    let g = (m.gamma_count as usize).min(MAX_GAMMAS);
+    let opt = |x: f64| (!x.is_nan()).then_some(x);
+    let lam = |l: &[f64]| -> Vec<Option<f64>> {
+        l[..g].iter().map(|&x| x.is_finite().then_some(x)).collect()
+    };
+    Verdict {
+        k: m.k as usize,
+        t_tu: m.t,
+        kld_bound: m.kld_bound[..g].to_vec(),
+        kld_bound_fine: m.kld_bound_fine[..g].to_vec(),
+        kld_surrogate: m.kld_surrogate,
+        kld_floor: m.kld_floor,
+        kld_threshold: m.kld_threshold,
+        kld_nongaussian: opt(m.kld_nongaussian),
+        kld_nongaussian_se: opt(m.kld_nongaussian_se),
+        kld_truth_estimate: opt(m.kld_truth_estimate),
+        kld_truth_estimate_se: opt(m.kld_truth_estimate_se),
+        kld_nongaussian_error: None,
+        risk_nominal_halfspace: m.risk_nominal_halfspace,
+        risk_nominal_ball: m.risk_nominal_ball,
+        risk_surrogate_ball: m.risk_surrogate_ball,
+        risk_empirical: m.risk_empirical,
+        risk_empirical_ci: m.risk_empirical_ci,
+        risk_bound_ball: m.risk_bound_ball[..g].to_vec(),
+        lambda_star_ball: lam(&m.lambda_star_ball),
+        risk_bound_halfspace: m.risk_bound_halfspace[..g].to_vec(),
+        lambda_star_halfspace: lam(&m.lambda_star_halfspace),
+        flags: Flag::ALL
+            .into_iter()
+            .filter(|f| m.flags & f.bit() != 0)
+            .collect(),
+        plan_version: m.plan_version as usize,
+        replan: None,
+    }
+}
+
+/// A re-plan as messages (ipc/README.md section 13): the header of the run's
+/// `node_count` nodes with the re-plan's version (`run.plan_version`) and its
+/// restarted relative entropy `r0`, and the nodes f..N-1 of `tail` (node i has
+/// k = f + i) with the chaser states at them.
+#[allow(clippy::too_many_arguments)]
+pub fn replan_to_messages(
+    run: &RunIdentity,
+    scenario: &Scenario,
+    tail: &Plan,
+    r0: f64,
+    node_count: u64,
+    chaser: &[[f64; 6]],
+    sugg: Suggestions,
+    plan_seconds: f64,
+) -> Result<(msg::PlanHeader, Vec<msg::PlanNode>), ContractError> {
+    let (mut h, nodes) = plan_to_messages(run, scenario, tail, chaser, sugg, plan_seconds)?;
+    h.node_count = node_count;
+    h.r0 = r0;
+    Ok((h, nodes))
+}
+
 /// A refused message as the report lists it.
 pub fn rejection(r: &crate::assemble::Rejection) -> klguard::report::Rejection {
     klguard::report::Rejection {

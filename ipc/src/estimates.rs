@@ -7,6 +7,11 @@
 //! estimate is attached (or known unavailable, with the reason); complete verdicts
 //! are handed out in the order their nodes were accepted.
 //!
+//! A re-plan ([`Estimates::reopen`]) reopens its nodes: what was held or pending for
+//! them under the older version is dropped (an estimate still running for one is
+//! discarded when it finishes), their clouds are taken again from the new version,
+//! and the new version's monitor makes their verdicts.
+//!
 //! What decides an unavailable estimate: no cloud of that node from the producer of
 //! its statistics arrived first, the queue was full when it arrived, or estimates are
 //! off (`[monitor] knn_points = 0`, no reason given then).
@@ -42,8 +47,8 @@ impl StoredCloud {
     }
 }
 
-/// A finished estimate: node, result, seconds it took.
-type Estimate = (usize, Option<klguard::error::Result<NonGaussian>>, f64);
+/// A finished estimate: node, generation, result, seconds it took.
+type Estimate = (usize, u64, Option<klguard::error::Result<NonGaussian>>, f64);
 
 /// Clouds by node, the worker pool, the verdicts waiting for their estimate and those
 /// complete.
@@ -62,9 +67,11 @@ pub struct Estimates {
     /// Nodes whose cloud was not estimated, and why.
     skipped: HashMap<usize, String>,
     rejected: Vec<Rejection>,
-    /// Verdicts waiting for their estimate (with the node's particle count and the
-    /// points queued for it).
-    waiting: HashMap<usize, (Verdict, u64, usize)>,
+    /// Verdicts waiting for their estimate (with the node's particle count, the
+    /// points queued for it and the generation of the estimate).
+    waiting: HashMap<usize, (Verdict, u64, usize, u64)>,
+    /// Estimates started so far (tags each, so a reopened node ignores an old one).
+    generation: u64,
     /// Complete verdicts, by node.
     finals: BTreeMap<usize, Verdict>,
     /// Accepted nodes not yet handed out, in acceptance order.
@@ -98,6 +105,7 @@ impl Estimates {
             skipped: HashMap::new(),
             rejected: Vec::new(),
             waiting: HashMap::new(),
+            generation: 0,
             finals: BTreeMap::new(),
             order: VecDeque::new(),
             seconds: 0.0,
@@ -114,6 +122,22 @@ impl Estimates {
         node_count: u64,
         note: &mut dyn FnMut(String),
     ) {
+        let versions = crate::versions::PlanVersions::new(node_count, 0);
+        self.drain_versions(clouds, run, &versions, note)
+    }
+
+    /// [`Estimates::drain`] of a run with plan versions: a cloud of the version its
+    /// node belongs to is kept, one of a version superseded at its node is not used,
+    /// any other is refused (as another version's).
+    pub fn drain_versions(
+        &mut self,
+        clouds: &CloudSubscriber,
+        run: &RunIdentity,
+        versions: &crate::versions::PlanVersions,
+        note: &mut dyn FnMut(String),
+    ) {
+        use crate::versions::NodeVersion;
+        let node_count = versions.per_node().len() as u64;
         loop {
             let s = match clouds.receive() {
                 Ok(Some(s)) => s,
@@ -128,7 +152,16 @@ impl Estimates {
                 }
             };
             let h = *s.user_header();
-            if let Err(e) = validate::check_cloud(&h, s.payload(), run, node_count) {
+            let version = match versions.classify(h.plan_version, h.k.min(node_count)) {
+                NodeVersion::Superseded { .. } => continue,
+                NodeVersion::Belongs => h.plan_version,
+                _ => versions.current(),
+            };
+            let run = RunIdentity {
+                plan_version: version,
+                ..run.clone()
+            };
+            if let Err(e) = validate::check_cloud(&h, s.payload(), &run, node_count) {
                 note(format!("rejected: {e}"));
                 self.rejected.push(Rejection {
                     message: Message::Cloud,
@@ -183,7 +216,10 @@ impl Estimates {
         self.seen.insert(k);
         match self.stored.remove(&k) {
             Some(c) if c.producer == producer && self.enabled => {
-                self.waiting.insert(k, (v.clone(), count, c.points()));
+                self.generation += 1;
+                let generation = self.generation;
+                self.waiting
+                    .insert(k, (v.clone(), count, c.points(), generation));
                 let (monitor, tx) = (Arc::clone(&self.eval), self.tx.clone());
                 self.running += 1;
                 self.pool.spawn(move || {
@@ -193,7 +229,7 @@ impl Estimates {
                         twin: c.twin.as_deref(),
                     };
                     let ng = monitor.non_gaussian(k, &cloud);
-                    let _ = tx.send((k, ng, t.elapsed().as_secs_f64()));
+                    let _ = tx.send((k, generation, ng, t.elapsed().as_secs_f64()));
                 });
             }
             other => {
@@ -234,10 +270,16 @@ impl Estimates {
             } else {
                 self.rx.try_recv().ok()
             };
-            let Some((k, ng, secs)) = got else { break };
+            let Some((k, generation, ng, secs)) = got else {
+                break;
+            };
             self.running -= 1;
             self.seconds += secs;
-            if let Some((mut v, count, points)) = self.waiting.remove(&k) {
+            if self.waiting.get(&k).is_none_or(|w| w.3 != generation) {
+                // The estimate of a node reopened since it started.
+                continue;
+            }
+            if let Some((mut v, count, points, _)) = self.waiting.remove(&k) {
                 self.queued_points -= points;
                 if let Err(e) = self.eval.attach_non_gaussian(&mut v, count, ng) {
                     v.kld_nongaussian_error = Some(e.to_string());
@@ -261,6 +303,30 @@ impl Estimates {
                 Some(format!("node {}: the k-NN estimate had not finished", v.k));
             v
         })
+    }
+
+    /// A re-plan reopened the nodes `reopened`; `eval` is its monitor. What was held
+    /// or pending for them is dropped (results not handed out yet are never handed
+    /// out: a newer version owns their nodes).
+    pub fn reopen(&mut self, reopened: std::ops::Range<usize>, eval: Arc<Monitor>) {
+        for k in reopened.clone() {
+            self.seen.remove(&k);
+            self.skipped.remove(&k);
+            self.finals.remove(&k);
+            if let Some(c) = self.stored.remove(&k) {
+                self.queued_points -= c.points();
+            }
+            if let Some(w) = self.waiting.remove(&k) {
+                self.queued_points -= w.2;
+            }
+        }
+        self.order.retain(|k| !reopened.contains(k));
+        self.eval = eval;
+    }
+
+    /// Whether every accepted node's verdict has been handed out.
+    pub fn settled(&self) -> bool {
+        self.order.is_empty()
     }
 
     /// The clouds refused.

@@ -47,6 +47,8 @@ pub mod messages;
 pub mod peer;
 pub mod produce;
 pub mod progress;
+#[cfg(feature = "convert")]
+pub mod replan;
 pub mod runid;
 pub mod services;
 pub mod session;

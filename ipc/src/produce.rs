@@ -91,6 +91,12 @@ impl<'a> Producer<'a> {
         }
     }
 
+    /// Send under plan version `run.plan_version` from now on (a re-plan taken up:
+    /// the same producer resumes, ipc/README.md section 13).
+    pub fn take_up(&mut self, run: RunIdentity) {
+        self.run = run;
+    }
+
     pub fn id(&self) -> u64 {
         self.id
     }

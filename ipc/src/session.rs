@@ -151,8 +151,32 @@ pub fn wait_for_run_over(
     run: &RunIdentity,
     linger: Linger,
     mut on_wake: impl FnMut(&[Event]) -> Result<(), Failure>,
-    mut on_refused: impl FnMut(&crate::ContractError),
+    on_refused: impl FnMut(&crate::ContractError),
 ) -> Result<RunEnd, Failure> {
+    let end = wait_for_run_over_or(
+        ep,
+        events,
+        control,
+        run,
+        linger,
+        |woke| on_wake(woke).map(|()| false),
+        on_refused,
+    )?;
+    // This `on_wake` never ends the wait early.
+    Ok(end.unwrap_or(RunEnd::TimedOut))
+}
+
+/// [`wait_for_run_over`] whose `on_wake` may end the wait early by returning true
+/// (a re-plan to resume for): then `None`.
+pub fn wait_for_run_over_or(
+    ep: &Endpoint,
+    events: &Events,
+    control: &ControlSubscriber,
+    run: &RunIdentity,
+    linger: Linger,
+    mut on_wake: impl FnMut(&[Event]) -> Result<bool, Failure>,
+    mut on_refused: impl FnMut(&crate::ContractError),
+) -> Result<Option<RunEnd>, Failure> {
     let (start, timeout) = (Instant::now(), linger.timeout);
     let mut monitor = PeerWatch::new(Role::Monitor);
     if linger.monitor_seen {
@@ -160,13 +184,13 @@ pub fn wait_for_run_over(
     }
     loop {
         if run_over_received(control, run, &mut on_refused)?.is_some() {
-            return Ok(RunEnd::Over);
+            return Ok(Some(RunEnd::Over));
         }
         crate::stop::check("waiting for the end of the run")?;
         if let Some(l) = monitor.poll(ep)?.filter(|l| l.is_lost()) {
             // The announcement precedes the monitor's exit: look once more.
             if run_over_received(control, run, &mut on_refused)?.is_some() {
-                return Ok(RunEnd::Over);
+                return Ok(Some(RunEnd::Over));
             }
             let what = match l {
                 Liveness::Died => monitor.gone(l),
@@ -179,11 +203,13 @@ pub fn wait_for_run_over(
         }
         let elapsed = start.elapsed();
         if elapsed >= timeout {
-            return Ok(RunEnd::TimedOut);
+            return Ok(Some(RunEnd::TimedOut));
         }
         let woke = events.wait((timeout - elapsed).min(qos::LIVENESS_PERIOD))?;
         monitor.woke(&woke);
-        on_wake(&woke)?;
+        if on_wake(&woke)? {
+            return Ok(None);
+        }
     }
 }
 

@@ -49,8 +49,9 @@ fn check_run(k: Option<u64>, run: &RunId, field: &[u8; 64]) -> Result<(), Contra
     }
 }
 
-/// Run id, then token, then (for per-node messages) plan version.
-fn check_identity(
+/// Run id, then token, then (for per-node messages, `plan_version` given) plan
+/// version: the identity every message of a run carries.
+pub fn check_identity(
     k: Option<u64>,
     run: &RunIdentity,
     id: &[u8; 64],
