@@ -9,6 +9,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use clap::Parser;
 use klguard_cli::{log, progress};
+use klguard_ipc::replan::Replanner;
 use klguard_ipc::services::{leaf, PlanPublisher};
 use klguard_ipc::session::{self, RunEnd};
 use klguard_ipc::{convert, validate, Endpoint, Event, Events, Role, RunId, RunIdentity};
@@ -116,6 +117,9 @@ fn publish_and_serve(
         .context("the plan breaks the IPC contract")?;
     publish(ep, &publisher, header, &nodes)?;
     events.notify(Event::PlanPublished)?;
+    // With `[replan]`, the monitor's verdicts may ask for a re-plan (ipc/README.md
+    // section 13): read them while serving the plan.
+    let mut replanner = Replanner::new(ep, scenario, &planned.reference, &run, sugg)?;
 
     let end = session::wait_for_run_over(
         ep,
@@ -131,6 +135,29 @@ fn publish_and_serve(
             // connect to it, which delivers the history. Cheap when nothing changed.
             session::update_connections(ep, &publisher, leaf::PLAN)?;
             if woke.contains(&Event::PlanRequest) {
+                events.notify(Event::PlanPublished)?;
+            }
+            let refused = |e: &klguard_ipc::ContractError| log!("message refused: {e}");
+            if let Some(rp) = replanner
+                .as_mut()
+                .map(|r| r.poll(ep, refused))
+                .transpose()?
+            {
+                let Some(rp) = rp else { return Ok(()) };
+                log!("re-planning: {}", rp.reason);
+                if let Some(r) = &rp.replanned.robust {
+                    log!("robust re-plan: {}", r.summary());
+                }
+                publish(ep, &publisher, rp.header, &rp.nodes).map_err(|e| {
+                    Failure::new(klguard_ipc::ExitStatus::Failure, format!("{e:#}"))
+                })?;
+                log!(
+                    "plan version {} from node {} published ({:.3} s, R = {:e} nats there)",
+                    rp.header.plan_version,
+                    rp.replanned.first,
+                    rp.seconds,
+                    rp.replanned.r0
+                );
                 events.notify(Event::PlanPublished)?;
             }
             Ok(())

@@ -36,7 +36,9 @@ use klguard_cli::log;
 use klguard_ipc::assemble::Assembler;
 use klguard_ipc::collect::{self, Limits, Ports, Sink};
 use klguard_ipc::estimates::Estimates;
+use klguard_ipc::replan::Watch;
 use klguard_ipc::services::{CloudSubscriber, VerdictPublisher};
+use klguard_ipc::versions::PlanVersions;
 use klguard_ipc::{convert, session, ContractError, Endpoint, Event, Events, ExitStatus};
 use klguard_ipc::{Failure, NodeStats, Role, RunId, RunIdentity, RunToken, ShardSums};
 
@@ -117,7 +119,6 @@ fn monitor(
         session::wait_for_plan(ep, events, &plan_sub, args.run_token, args.timeout, |e| {
             log!("plan refused: {e}")
         })?;
-    drop(plan_sub);
     let (h, run) = (received.header, received.identity);
     log!(
         "plan received: {} nodes (run token {})",
@@ -139,9 +140,20 @@ fn monitor(
     let positions: Vec<Vec3> = chaser.iter().map(|c| Vec3::new(c[0], c[1], c[2])).collect();
     let eval = Arc::new(Monitor::new(&plan, scenario, &positions)?);
     let knn_on = scenario.monitor.knn_points > 0;
+    // Re-plans follow the single producer's stream (ipc/README.md section 13).
+    let watch = match args.shards {
+        None => Watch::from_scenario(scenario, h.node_count as usize),
+        Some(_) => None,
+    };
+    let limit = watch.as_ref().map_or(0, Watch::max_replans);
     let mut sink = Evaluator {
         knn: Estimates::new(Arc::clone(&eval), knn_on, args.knn_threads)?,
         knn_wait_seconds: 0.0,
+        evals: vec![Arc::clone(&eval)],
+        versions: PlanVersions::new(h.node_count, limit),
+        watch,
+        due: None,
+        reasons: Vec::new(),
         eval,
         clouds: &clouds,
         args,
@@ -159,6 +171,12 @@ fn monitor(
     let mut asm = match args.shards {
         Some(n) => Assembler::sharded(run.clone(), h, n),
         None => Assembler::new(run.clone(), h),
+    };
+    asm.allow_replans(limit);
+    let ports = if limit > 0 {
+        ports.with_plan(plan_sub)
+    } else {
+        ports
     };
     let limits = Limits {
         timeout: args.timeout,
@@ -181,6 +199,9 @@ fn monitor(
             "{} repeated node(s) from a restarted producer ignored",
             asm.superseded()
         );
+    }
+    for r in &sink.reasons {
+        log!("re-planned: {r}");
     }
     let report = sink.write(&asm, ending.is_ok(), !stopped)?;
     klguard_cli::table(&table::summary_lines(&report));
@@ -206,7 +227,15 @@ fn monitor(
 /// The monitor's side of the stream: evaluate, print the table, publish verdicts;
 /// and the report of what was assembled so far.
 struct Evaluator<'a> {
+    /// The monitor of the newest plan version, and of every version by number.
     eval: Arc<Monitor>,
+    evals: Vec<Arc<Monitor>>,
+    versions: PlanVersions,
+    /// When to expect a re-plan, the first node of one now expected, and the
+    /// reasons of the re-plans so far.
+    watch: Option<Watch>,
+    due: Option<u64>,
+    reasons: Vec<klguard::steering::replan::Reason>,
     knn: Estimates,
     /// Seconds spent waiting for the last estimates after the stream ended.
     knn_wait_seconds: f64,
@@ -279,9 +308,10 @@ impl Evaluator<'_> {
 impl Evaluator<'_> {
     /// Take every cloud waiting on the service.
     fn drain_clouds(&mut self) {
-        let n = self.plan.nodes.len() as u64;
         self.knn
-            .drain(self.clouds, self.run, n, &mut |what| log!("{what}"));
+            .drain_versions(self.clouds, self.run, &self.versions, &mut |what| {
+                log!("{what}")
+            });
     }
 
     /// Publish the verdicts whose estimate has finished, in acceptance order.
@@ -302,16 +332,27 @@ impl Evaluator<'_> {
             &self.plan.units,
             &self.scenario.risk.gammas,
         ));
-        if let Err(e) = self
-            .verdicts
-            .send_copy(convert::verdict_to_message(self.run, v))
-        {
+        let id = RunIdentity {
+            plan_version: v.plan_version as u64,
+            ..self.run.clone()
+        };
+        if let Err(e) = self.verdicts.send_copy(convert::verdict_to_message(&id, v)) {
             log!(
                 "node {}: verdict not delivered to every subscriber: {e:?}",
                 v.k
             );
         }
         let _ = self.events.notify(Event::Verdict);
+        // Guidance runs the same rule on this verdict: a re-plan from its node follows.
+        if let Some(why) = self
+            .watch
+            .as_mut()
+            .and_then(|w| w.offer(id.plan_version, v))
+        {
+            log!("re-plan expected: {why}");
+            self.due = Some(why.node() as u64);
+            self.reasons.push(why);
+        }
     }
 }
 
@@ -323,10 +364,12 @@ impl Evaluator<'_> {
         t: Instant,
         stats: klguard::montecarlo::NodeStats,
         producer: u64,
+        version: usize,
     ) -> Result<Verdict, ContractError> {
         self.drain_clouds();
         self.publish_ready();
-        let v = self.eval.evaluate(&stats, None);
+        let eval = self.evals.get(version).unwrap_or(&self.eval);
+        let v = eval.evaluate(&stats, None);
         self.evaluate_seconds += t.elapsed().as_secs_f64();
         let v = v.map_err(|e| convert::evaluation_refused(stats.k as u64, &e))?;
         Ok(self.knn.start(v, producer, stats.count))
@@ -336,7 +379,8 @@ impl Evaluator<'_> {
 impl Sink<Verdict> for Evaluator<'_> {
     fn evaluate(&mut self, m: &NodeStats) -> Result<Verdict, ContractError> {
         let t = Instant::now();
-        self.evaluate_node(t, convert::stats_from_message(m), m.producer_id)
+        let version = m.plan_version as usize;
+        self.evaluate_node(t, convert::stats_from_message(m), m.producer_id, version)
     }
 
     fn evaluate_sums(&mut self, parts: &[ShardSums]) -> Result<Verdict, ContractError> {
@@ -364,7 +408,7 @@ impl Sink<Verdict> for Evaluator<'_> {
             });
         }
         let first = first.map_or(u64::MAX, |p| p.producer_id);
-        self.evaluate_node(t, stats, first)
+        self.evaluate_node(t, stats, first, 0)
     }
 
     fn accepted(&mut self, v: &Verdict) {
@@ -380,5 +424,50 @@ impl Sink<Verdict> for Evaluator<'_> {
         if let Err(e) = self.write(asm, false, true) {
             log!("partial report not written: {e:#}");
         }
+    }
+
+    fn replanned(
+        &mut self,
+        id: &RunIdentity,
+        h: &klguard_ipc::PlanHeader,
+        nodes: &[klguard_ipc::PlanNode],
+    ) -> Result<(), Failure> {
+        let (tail, chaser) = convert::plan_from_messages(h, nodes);
+        let first = tail.nodes.first().map_or(0, |n| n.k);
+        let positions: Vec<Vec3> = chaser.iter().map(|c| Vec3::new(c[0], c[1], c[2])).collect();
+        let reason = self
+            .reasons
+            .iter()
+            .rev()
+            .find(|r| r.node() == first)
+            .map(ToString::to_string);
+        let version = id.plan_version as usize;
+        let eval = Monitor::tail(&tail, self.scenario, &positions, h.r0)
+            .map_err(|e| {
+                Failure::new(
+                    ExitStatus::Failure,
+                    format!("plan version {version} from node {first}: {e}"),
+                )
+            })?
+            .versioned(version, reason);
+        let _ = self.versions.admit(id.plan_version, first as u64);
+        self.eval = Arc::new(eval);
+        self.evals.push(Arc::clone(&self.eval));
+        self.knn
+            .reopen(first..self.plan.nodes.len(), Arc::clone(&self.eval));
+        if let Some(w) = self.watch.as_mut() {
+            w.taken_up(id.plan_version, first as u64);
+        }
+        Ok(())
+    }
+
+    fn poll(&mut self) -> Option<u64> {
+        self.publish_ready();
+        self.due.take()
+    }
+
+    fn settled(&mut self) -> bool {
+        self.publish_ready();
+        self.knn.settled()
     }
 }

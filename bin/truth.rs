@@ -25,12 +25,15 @@ use std::time::{Duration, Instant};
 use anyhow::{anyhow, Result};
 use clap::Parser;
 use klguard::linalg::Vec3;
-use klguard::montecarlo::{McConfig, McSummary};
+use klguard::montecarlo::{McConfig, McSummary, NodeReport, Segment};
+use klguard::steering::Plan;
 use klguard_cli::{log, progress};
 use klguard_ipc::produce::Producer;
+use klguard_ipc::replan::{Followed, PlanFollower};
 use klguard_ipc::session::{self, Linger, Next, RunEnd};
 use klguard_ipc::shard::{self, ShardOf};
-use klguard_ipc::{convert, Endpoint, Events, ExitStatus, Failure, Role, RunId, RunToken};
+use klguard_ipc::RunToken;
+use klguard_ipc::{convert, Endpoint, Events, ExitStatus, Failure, Role, RunId, RunIdentity};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -103,7 +106,6 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
         session::wait_for_plan(ep, events, &plan_sub, args.run_token, args.timeout, |e| {
             log!("plan refused: {e}")
         })?;
-    drop(plan_sub);
     let h = &received.header;
     log!("plan received: {} nodes", h.node_count);
     let (plan, chaser) = convert::plan_from_messages(h, &received.nodes);
@@ -179,9 +181,11 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
         plan.nodes.len()
     );
     let positions: Vec<Vec3> = chaser.iter().map(|c| Vec3::new(c[0], c[1], c[2])).collect();
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build()?;
+    let pool = std::sync::Arc::new(
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()?,
+    );
     let twins = if mc.cloud_cap > 0 && !args.no_twin {
         let t = Instant::now();
         let twins = pool
@@ -210,14 +214,169 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
     }
     let monitor_seen = ep.peer_state(Role::Monitor)?.alive > 0;
 
+    // A re-plan (ipc/README.md section 13) resumes the same particles from its first
+    // node with its gains: the schedule of plans grows, the run restarts and reports
+    // from that node on. A sharded run has one plan version.
+    let mut follower = args
+        .shard
+        .is_none()
+        .then(|| PlanFollower::new(plan_sub, &received.identity, h.node_count));
+    let mut plans = vec![plan.clone()];
+    let mut twins = twins;
+    let mut report_from = 0;
     let t0 = Instant::now();
+    loop {
+        let run = Segments {
+            plans: &plans,
+            report_from,
+            positions: &positions,
+            keep_out: h.keep_out_lu,
+            mc: &mc,
+            twins: &twins,
+        };
+        let (outcome, replan) = simulate(
+            args,
+            ep,
+            &control,
+            &received.identity,
+            &mut producer,
+            follower.as_mut(),
+            &pool,
+            &run,
+            monitor_seen,
+        );
+        let mut replan = replan;
+        if replan.is_none() {
+            let elapsed = t0.elapsed().as_secs_f64();
+            producer.end(outcome.as_ref().is_ok_and(Option::is_some), elapsed)?;
+            let Some(summary) = outcome? else {
+                log!(
+                    "the monitor ended the run after {} nodes; the Monte Carlo stopped",
+                    producer.sent()
+                );
+                return Ok(());
+            };
+            log_summary(&summary, &producer, elapsed);
+            // Keep the stream's history for a late monitor until it is done with it,
+            // and take up a re-plan that comes meanwhile.
+            let linger = Linger {
+                timeout: args.timeout,
+                monitor_seen: monitor_seen || producer.delivered_any(),
+            };
+            let end = session::wait_for_run_over_or(
+                ep,
+                events,
+                &control,
+                &received.identity,
+                linger,
+                |woke| {
+                    producer.redeliver(woke)?;
+                    if let Some(f) = follower.as_mut() {
+                        replan = f.poll(ep, |e| log!("re-plan refused: {e}"))?;
+                    }
+                    Ok(replan.is_some())
+                },
+                |e| log!("control message refused: {e}"),
+            )?;
+            if end == Some(RunEnd::TimedOut) {
+                log!(
+                    "no end of run announced within {:.0} s (awaited RUN_OVER from klguard-monitor); exiting",
+                    args.timeout.as_secs_f64()
+                );
+            }
+            if replan.is_none() {
+                break;
+            }
+        }
+        let Some(f) = replan else { continue };
+        log!(
+            "plan version {} taken up: resuming from node {} with its gains",
+            f.identity.plan_version,
+            f.first
+        );
+        producer.take_up(f.identity.clone());
+        report_from = f.first;
+        plans.push(f.plan);
+        if !twins.is_empty() {
+            let segments = segments_of(&plans);
+            twins = pool.install(|| {
+                klguard::montecarlo::twin_clouds_schedule(
+                    &segments,
+                    report_from,
+                    &positions,
+                    h.keep_out_lu,
+                    &mc,
+                )
+            })?;
+        }
+    }
+    Ok(())
+}
+
+fn log_summary(summary: &McSummary, producer: &Producer, elapsed: f64) {
+    if summary.diverged > 0 {
+        log!(
+            "{} of {} particles diverged (left the statistics from their first bad node on)",
+            summary.diverged,
+            summary.particles
+        );
+    }
+    let lost = match producer.undelivered() {
+        0 => String::new(),
+        n => format!(" ({n} not delivered to every subscriber)"),
+    };
+    log!(
+        "{} nodes published in {elapsed:.3} s{lost}",
+        producer.sent()
+    );
+}
+
+/// The plans of a run and what its Monte Carlo reports: the first plan, then each
+/// re-plan from its first node.
+struct Segments<'a> {
+    plans: &'a [Plan],
+    report_from: usize,
+    positions: &'a [Vec3],
+    keep_out: f64,
+    mc: &'a McConfig,
+    twins: &'a [Option<klguard::montecarlo::Cloud>],
+}
+
+fn segments_of(plans: &[Plan]) -> Vec<Segment<'_>> {
+    plans
+        .iter()
+        .map(|plan| Segment {
+            first: plan.nodes.first().map_or(0, |n| n.k),
+            plan,
+        })
+        .collect()
+}
+
+/// Run the Monte Carlo of `run` on a thread of its own and publish its nodes as they
+/// come; returns its outcome (None: the monitor ended the run) and a re-plan taken
+/// up meanwhile (then the nodes from its first one are not published).
+#[allow(clippy::too_many_arguments)]
+fn simulate(
+    args: &Args,
+    ep: &Endpoint,
+    control: &klguard_ipc::services::ControlSubscriber,
+    base: &RunIdentity,
+    producer: &mut Producer,
+    mut follower: Option<&mut PlanFollower>,
+    pool: &std::sync::Arc<rayon::ThreadPool>,
+    run: &Segments,
+    monitor_seen: bool,
+) -> (Result<Option<McSummary>>, Option<Followed>) {
     let (tx, rx) = mpsc::channel();
+    let mut replan: Option<Followed> = None;
     // The Monte Carlo runs on a thread of its own that is not joined when the run ends
     // early (a stop signal, a lost monitor): this thread then drops the run's ports
     // and the process exits without waiting for it.
     let outcome = (|| -> Result<Option<McSummary>> {
-        let (plan, positions, keep_out) = (plan.clone(), positions.clone(), h.keep_out_lu);
-        let mc_run = mc.clone();
+        let plans = run.plans.to_vec();
+        let (positions, keep_out, from) = (run.positions.to_vec(), run.keep_out, run.report_from);
+        let mc_run = run.mc.clone();
+        let pool = std::sync::Arc::clone(pool);
         let worker = std::thread::spawn(move || {
             // Progress for the launcher's bar: at every 5 % of the nodes, or after
             // 250 ms without a line, and always the last node.
@@ -230,23 +389,41 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
                     progress("montecarlo", format_args!("{done}/{total}"));
                 }
             };
+            let segments = segments_of(&plans);
             pool.install(|| {
                 let on_node = |rep| {
                     let _ = tx.send(rep);
                 };
-                klguard::montecarlo::run(&plan, &positions, keep_out, &mc_run, on_node, on_progress)
+                klguard::montecarlo::run_schedule(
+                    &segments,
+                    from,
+                    &positions,
+                    keep_out,
+                    &mc_run,
+                    on_node,
+                    on_progress,
+                )
             })
         });
         // Publish from this thread (iceoryx2 ports stay on the thread that made them);
         // the channel closes when the worker returns.
         let mut wait = session::WorkerWait::new(monitor_seen, args.timeout);
         loop {
-            let rep = match wait.next(ep, &control, &received.identity, &rx, producer.sent())? {
+            if let Some(f) = follower.as_deref_mut() {
+                if let Some(next) = f.poll(ep, |e| log!("re-plan refused: {e}"))? {
+                    replan = Some(next);
+                }
+            }
+            let rep: NodeReport = match wait.next(ep, control, base, &rx, producer.sent())? {
                 Next::Item(rep) => rep,
                 Next::Done => break,
                 Next::RunOver => return Ok(None),
             };
             let k = rep.stats.k;
+            // A newer plan owns the node: the resumed run sends it.
+            if replan.as_ref().is_some_and(|f| k >= f.first) {
+                continue;
+            }
             if let Some(points) = &rep.snapshot {
                 let pts: Vec<[f64; 3]> = points.iter().map(|p| [p[0], p[1], p[2]]).collect();
                 if let Err(e) = producer.send_snapshot(k as u64, &pts) {
@@ -255,7 +432,8 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
             }
             if let Some(cloud) = &rep.cloud {
                 let states: Vec<[f64; 6]> = cloud.states.iter().map(|x| (*x).into()).collect();
-                let twin: Option<Vec<[f64; 6]>> = twins
+                let twin: Option<Vec<[f64; 6]>> = run
+                    .twins
                     .get(k)
                     .and_then(|t| t.as_ref())
                     .and_then(|t| cloud.paired(t))
@@ -264,8 +442,8 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
                     log!("node {k}: particle cloud not delivered: {e}");
                 }
             }
-            let id = &received.identity;
-            let n = mc.particles as u64;
+            // The producer fills in the identity of the version it sends under.
+            let (n, id) = (run.mc.particles as u64, base);
             let sent = match args.shard {
                 None => {
                     producer.send_stats(convert::stats_to_message(id, producer.id(), n, &rep.stats))
@@ -283,50 +461,5 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
             .map_err(|_| anyhow!("the Monte Carlo thread panicked"))?;
         Ok(Some(summary?))
     })();
-    let elapsed = t0.elapsed().as_secs_f64();
-    producer.end(outcome.as_ref().is_ok_and(Option::is_some), elapsed)?;
-    let Some(summary) = outcome? else {
-        log!(
-            "the monitor ended the run after {} nodes; the Monte Carlo stopped",
-            producer.sent()
-        );
-        return Ok(());
-    };
-    if summary.diverged > 0 {
-        log!(
-            "{} of {} particles diverged (left the statistics from their first bad node on)",
-            summary.diverged,
-            summary.particles
-        );
-    }
-    let lost = match producer.undelivered() {
-        0 => String::new(),
-        n => format!(" ({n} not delivered to every subscriber)"),
-    };
-    log!(
-        "{} nodes published in {elapsed:.3} s{lost}",
-        producer.sent()
-    );
-
-    // Keep the stream's history for a late monitor until it is done with it.
-    let linger = Linger {
-        timeout: args.timeout,
-        monitor_seen: monitor_seen || producer.delivered_any(),
-    };
-    let end = session::wait_for_run_over(
-        ep,
-        events,
-        &control,
-        &received.identity,
-        linger,
-        |woke| Ok(producer.redeliver(woke)?),
-        |e| log!("control message refused: {e}"),
-    )?;
-    if end == RunEnd::TimedOut {
-        log!(
-            "no end of run announced within {:.0} s (awaited RUN_OVER from klguard-monitor); exiting",
-            args.timeout.as_secs_f64()
-        );
-    }
-    Ok(())
+    (outcome, replan)
 }

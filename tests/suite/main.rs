@@ -22,6 +22,7 @@ mod peers;
 mod pipeline;
 mod python_layout;
 mod python_truth;
+mod replan;
 mod robust;
 mod scenarios;
 mod shards;
