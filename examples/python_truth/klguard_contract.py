@@ -39,6 +39,8 @@ RUN_ID_MAX = 48
 MAX_GAMMAS = 16
 STATUS_BYTES = 32
 MAX_SNAPSHOTS = 8
+# Most re-plans of one run: plan versions 1..MAX_REPLANS (ipc/README.md section 13).
+MAX_REPLANS = 8
 
 u8 = ctypes.c_uint8
 u64 = ctypes.c_uint64
@@ -674,6 +676,7 @@ def layout() -> Dict[str, Any]:
         "max_gammas": MAX_GAMMAS,
         "max_snapshots": MAX_SNAPSHOTS,
         "max_cloud_points": MAX_CLOUD_POINTS,
+        "max_replans": MAX_REPLANS,
         "status_bytes": STATUS_BYTES,
         "eos": {"complete": EOS_COMPLETE, "aborted": EOS_ABORTED},
         "flag_bits": FLAG_BITS,

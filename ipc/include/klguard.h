@@ -51,6 +51,9 @@
 #define KLGUARD_SUMS_FRAC_BITS 28
 #define KLGUARD_SUMS_OUTER 21
 #define KLGUARD_MAX_SHARDS 32
+/* Most re-plans of one run: plan versions 1..KLGUARD_MAX_REPLANS (ipc/README.md
+   section 13). */
+#define KLGUARD_MAX_REPLANS 8
 
 /* ---- iceoryx2 type names (payloads and user headers) --------------------------- */
 

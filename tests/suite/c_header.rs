@@ -115,9 +115,10 @@ static void constants(void) {
     name(KLGUARD_LEAF_SHARD_END, KLGUARD_SERVICE_FMT, "RUN", KLGUARD_LEAF_SHARD_END, 0);
     name(KLGUARD_LEAF_SHARD_SNAPSHOT, KLGUARD_SERVICE_FMT, "RUN", KLGUARD_LEAF_SHARD_SNAPSHOT, 1);
     printf("}, \"c_only\": {\"contract_version\": %d, \"max_nodes\": %d, "
-           "\"no_user_header\": \"%s\", \"exit\": [%d, %d, %d, %d, %d, %d, %d, %d, %d, %d], "
+           "\"max_replans\": %d, \"no_user_header\": \"%s\", \"exit\": [%d, %d, %d, %d, %d, %d, %d, %d, %d, %d], "
            "\"env\": [\"%s\", \"%s\", \"%s\", \"%s\"]}",
-           KLGUARD_CONTRACT_VERSION, KLGUARD_MAX_NODES, KLGUARD_NO_USER_HEADER_TYPE_NAME,
+           KLGUARD_CONTRACT_VERSION, KLGUARD_MAX_NODES, KLGUARD_MAX_REPLANS,
+           KLGUARD_NO_USER_HEADER_TYPE_NAME,
            KLGUARD_EXIT_OK, KLGUARD_EXIT_FAILURE, KLGUARD_EXIT_USAGE, KLGUARD_EXIT_PEER_DIED,
            KLGUARD_EXIT_TIMEOUT, KLGUARD_EXIT_INCOMPLETE, KLGUARD_EXIT_IN_USE,
            KLGUARD_EXIT_HUNG_UP, KLGUARD_EXIT_INTERRUPTED, KLGUARD_EXIT_TERMINATED,
@@ -256,6 +257,7 @@ fn check_c_only(v: &Value, who: &str) {
         json!({
             "contract_version": version,
             "max_nodes": validate::MAX_NODES,
+            "max_replans": klguard_ipc::versions::MAX_REPLANS,
             "no_user_header": unit,
             "exit": [
                 ExitStatus::Ok.code(), ExitStatus::Failure.code(), ExitStatus::Usage.code(),

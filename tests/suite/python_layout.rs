@@ -119,6 +119,10 @@ fn python_and_rust_cloud_layouts_agree() {
         serde_json::json!(qos::CLOUD_SUBSCRIBERS)
     );
     assert_eq!(py["max_cloud_points"], serde_json::json!(MAX_CLOUD_POINTS));
+    assert_eq!(
+        py["max_replans"],
+        serde_json::json!(klguard_ipc::versions::MAX_REPLANS)
+    );
     let run = klguard_ipc::RunId::new("RUN").unwrap();
     assert_eq!(
         py["service_names"][leaf::CLOUD].as_str(),
