@@ -19,6 +19,9 @@
 //! exact partial sums from `klguard/<run-id>/shards/sums`, merges a node once every
 //! shard has delivered it (the statistics of an unsharded run, bit for bit) and names
 //! in the report any shard that is missing or lost, with its nodes.
+//!
+//! Unsharded, with `[replan]`, it takes up each plan version guidance publishes and
+//! evaluates that version's nodes against it (`klguard_ipc::evaluate`).
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -33,6 +36,7 @@ use klguard_cli::log;
 use klguard_ipc::assemble::Assembler;
 use klguard_ipc::collect::{self, Limits, Ports};
 use klguard_ipc::evaluate::{self, Evaluator};
+use klguard_ipc::replan::Watch;
 use klguard_ipc::{convert, session, Endpoint, Event, Events, ExitStatus, Failure};
 use klguard_ipc::{Role, RunId, RunToken};
 
@@ -113,7 +117,6 @@ fn monitor(
         session::wait_for_plan(ep, events, &plan_sub, args.run_token, args.timeout, |e| {
             log!("plan refused: {e}")
         })?;
-    drop(plan_sub);
     let (h, run) = (received.header, received.identity);
     log!(
         "plan received: {} nodes (run token {})",
@@ -141,6 +144,11 @@ fn monitor(
         out: &args.out,
         plan_seconds: h.plan_seconds,
         started,
+        // Re-plans follow the single producer's stream (ipc/README.md section 13).
+        watch: match args.shards {
+            None => Watch::from_scenario(scenario, h.node_count as usize),
+            Some(_) => None,
+        },
     };
     let to = evaluate::Ports {
         clouds: &clouds,
@@ -156,6 +164,12 @@ fn monitor(
     let mut asm = match args.shards {
         Some(n) => Assembler::sharded(run.clone(), h, n),
         None => Assembler::new(run.clone(), h),
+    };
+    let limit = sink.max_replans();
+    asm.allow_replans(limit);
+    let ports = match limit {
+        0 => ports,
+        _ => ports.with_plan(plan_sub),
     };
     let limits = Limits {
         timeout: args.timeout,

@@ -18,17 +18,19 @@
 //! `klguard/<run-id>/truth/shard-I` (claim `claim/truth/shard-I`). Shard 0
 //! publishes the clouds when its range holds all of them (the run's first
 //! `--cloud-points` particles); otherwise a sharded run has none.
+//!
+//! Unsharded, it takes up each re-plan guidance publishes (`klguard_ipc::simulate`):
+//! the same particles resume from the re-plan's first node with its gains.
 
-use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-use anyhow::{anyhow, Result};
+use anyhow::Result;
 use clap::Parser;
 use klguard::linalg::Vec3;
-use klguard::montecarlo::McSummary;
 use klguard_cli::{log, progress};
 use klguard_ipc::produce::Producer;
-use klguard_ipc::session::{self, Linger, Next, RunEnd};
+use klguard_ipc::replan::PlanFollower;
+use klguard_ipc::session;
 use klguard_ipc::shard::ShardOf;
 use klguard_ipc::{convert, simulate, Endpoint, Events, Failure, Role, RunId, RunToken};
 
@@ -103,7 +105,6 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
         session::wait_for_plan(ep, events, &plan_sub, args.run_token, args.timeout, |e| {
             log!("plan refused: {e}")
         })?;
-    drop(plan_sub);
     let h = &received.header;
     log!("plan received: {} nodes", h.node_count);
     let (plan, chaser) = convert::plan_from_messages(h, &received.nodes);
@@ -145,9 +146,11 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
         plan.nodes.len()
     );
     let positions: Vec<Vec3> = chaser.iter().map(|c| Vec3::new(c[0], c[1], c[2])).collect();
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build()?;
+    let pool = std::sync::Arc::new(
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()?,
+    );
     let twins = if mc.cloud_cap > 0 && !args.no_twin {
         let t = Instant::now();
         let twins = pool
@@ -170,95 +173,35 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
     }
     let monitor_seen = ep.peer_state(Role::Monitor)?.alive > 0;
 
-    let t0 = Instant::now();
-    let (tx, rx) = mpsc::channel();
-    // The Monte Carlo runs on a thread of its own that is not joined when the run ends
-    // early (a stop signal, a lost monitor): this thread then drops the run's ports
-    // and the process exits without waiting for it.
-    let outcome = (|| -> Result<Option<McSummary>> {
-        let (plan, positions, keep_out) = (plan.clone(), positions.clone(), h.keep_out_lu);
-        let mc_run = mc.clone();
-        let worker = std::thread::spawn(move || {
-            // Progress for the launcher's bar: at every 5 % of the nodes, or after
-            // 250 ms without a line, and always the last node.
-            let mut last = (Instant::now(), 0usize);
-            let on_progress = |done: usize, total: usize| {
-                let step = done * 20 / total.max(1);
-                if done == total || step > last.1 || last.0.elapsed() >= Duration::from_millis(250)
-                {
-                    last = (Instant::now(), step);
-                    progress("montecarlo", format_args!("{done}/{total}"));
-                }
-            };
-            pool.install(|| {
-                let on_node = |rep| {
-                    let _ = tx.send(rep);
-                };
-                klguard::montecarlo::run(&plan, &positions, keep_out, &mc_run, on_node, on_progress)
-            })
-        });
-        // Publish from this thread (iceoryx2 ports stay on the thread that made them);
-        // the channel closes when the worker returns.
-        let mut wait = session::WorkerWait::new(monitor_seen, args.timeout);
-        loop {
-            let rep = match wait.next(ep, &control, &received.identity, &rx, producer.sent())? {
-                Next::Item(rep) => rep,
-                Next::Done => break,
-                Next::RunOver => return Ok(None),
-            };
-            let (id, n) = (&received.identity, mc.particles as u64);
-            let note = &mut |what: String| log!("{what}");
-            simulate::publish_node(&mut producer, id, args.shard, n, &rep, &twins, note);
-        }
-        let summary = worker
-            .join()
-            .map_err(|_| anyhow!("the Monte Carlo thread panicked"))?;
-        Ok(Some(summary?))
-    })();
-    let elapsed = t0.elapsed().as_secs_f64();
-    producer.end(outcome.as_ref().is_ok_and(Option::is_some), elapsed)?;
-    let Some(summary) = outcome? else {
-        log!(
-            "the monitor ended the run after {} nodes; the Monte Carlo stopped",
-            producer.sent()
-        );
-        return Ok(());
-    };
-    if summary.diverged > 0 {
-        log!(
-            "{} of {} particles diverged (left the statistics from their first bad node on)",
-            summary.diverged,
-            summary.particles
-        );
-    }
-    let lost = match producer.undelivered() {
-        0 => String::new(),
-        n => format!(" ({n} not delivered to every subscriber)"),
-    };
-    log!(
-        "{} nodes published in {elapsed:.3} s{lost}",
-        producer.sent()
-    );
-
-    // Keep the stream's history for a late monitor until it is done with it.
-    let linger = Linger {
-        timeout: args.timeout,
-        monitor_seen: monitor_seen || producer.delivered_any(),
-    };
-    let end = session::wait_for_run_over(
+    // Re-plans follow the single producer's stream (ipc/README.md section 13).
+    let follower = args
+        .shard
+        .is_none()
+        .then(|| PlanFollower::new(plan_sub, &received.identity, h.node_count));
+    let sim = simulate::Simulation {
         ep,
         events,
-        &control,
-        &received.identity,
-        linger,
-        |woke| Ok(producer.redeliver(woke)?),
-        |e| log!("control message refused: {e}"),
-    )?;
-    if end == RunEnd::TimedOut {
-        log!(
-            "no end of run announced within {:.0} s (awaited RUN_OVER from klguard-monitor); exiting",
-            args.timeout.as_secs_f64()
-        );
-    }
-    Ok(())
+        control: &control,
+        identity: &received.identity,
+        shard: args.shard,
+        positions: &positions,
+        keep_out: h.keep_out_lu,
+        mc: &mc,
+        pool,
+        monitor_seen,
+        timeout: args.timeout,
+    };
+    // Progress for the launcher's bar.
+    let progress =
+        |done: usize, total: usize| progress("montecarlo", format_args!("{done}/{total}"));
+    let note = |what: &str| log!("{what}");
+    Ok(simulate::serve(
+        &sim,
+        plan,
+        twins,
+        follower,
+        &mut producer,
+        progress,
+        &note,
+    )?)
 }

@@ -5,6 +5,11 @@
 //! its estimate is attached, published on `klguard/<run-id>/verdict` and shown, in
 //! the order the nodes were accepted; and the run's report of what was assembled
 //! (report.json, nodes.csv, figdata.json and the figures: `klguard::report`).
+//!
+//! With the online re-plan loop (ipc/README.md section 13) it runs guidance's rule
+//! on each verdict to know when a re-plan is due ([`crate::replan::Watch`]), and
+//! takes up each plan version that comes: its nodes are evaluated from then on by
+//! the monitor of that version's tail (`klguard::verdict::Monitor::tail`).
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -20,8 +25,11 @@ use klguard::verdict::{Monitor, Verdict};
 use crate::assemble::Assembler;
 use crate::collect::Sink;
 use crate::estimates::Estimates;
-use crate::messages::{NodeStats, ShardSums};
+use crate::exit::{ExitStatus, Failure};
+use crate::messages::{NodeStats, PlanHeader, PlanNode, ShardSums};
+use crate::replan::Watch;
 use crate::services::{CloudSubscriber, Event, Events, VerdictPublisher};
+use crate::versions::PlanVersions;
 use crate::{convert, ContractError, RunIdentity};
 
 /// Why the evaluator cannot start.
@@ -54,6 +62,9 @@ pub struct Run<'a> {
     pub plan_seconds: f64,
     /// When the monitor started (its wall time in the report).
     pub started: Instant,
+    /// When to expect a re-plan (`Watch::from_scenario`); None: the run keeps its
+    /// first plan (no `[replan]`, or a sharded run).
+    pub watch: Option<Watch>,
 }
 
 /// The ports the evaluator takes clouds from and publishes verdicts on.
@@ -65,7 +76,14 @@ pub struct Ports<'a> {
 
 /// Evaluates a stream's nodes, publishes their verdicts, writes the report.
 pub struct Evaluator<'a, S: Show> {
+    /// The monitor of the newest plan version, and of every version by number.
     eval: Arc<Monitor>,
+    evals: Vec<Arc<Monitor>>,
+    versions: PlanVersions,
+    /// The first node of a re-plan now expected, and the reasons of the re-plans
+    /// so far.
+    due: Option<u64>,
+    reasons: Vec<klguard::steering::replan::Reason>,
     knn: Estimates,
     /// Seconds spent waiting for the last estimates after the stream ended.
     knn_wait_seconds: f64,
@@ -86,8 +104,13 @@ impl<'a, S: Show> Evaluator<'a, S> {
     ) -> Result<Self, EvaluateError> {
         let eval = Arc::new(Monitor::new(run.plan, run.scenario, run.chaser)?);
         let knn_on = run.scenario.monitor.knn_points > 0;
+        let limit = run.watch.as_ref().map_or(0, Watch::max_replans);
         Ok(Evaluator {
             knn: Estimates::new(Arc::clone(&eval), knn_on, knn_threads)?,
+            evals: vec![Arc::clone(&eval)],
+            versions: PlanVersions::new(run.plan.nodes.len() as u64, limit),
+            due: None,
+            reasons: Vec::new(),
             eval,
             knn_wait_seconds: 0.0,
             evaluate_seconds: 0.0,
@@ -95,6 +118,11 @@ impl<'a, S: Show> Evaluator<'a, S> {
             ports,
             show,
         })
+    }
+
+    /// How many re-plans the run may take up (0: none).
+    pub fn max_replans(&self) -> u64 {
+        self.run.watch.as_ref().map_or(0, Watch::max_replans)
     }
 
     /// After the stream: the estimates still running waited for (all of them, or
@@ -119,6 +147,9 @@ impl<'a, S: Show> Evaluator<'a, S> {
                 asm.superseded()
             );
             self.show.note(&what);
+        }
+        for r in &self.reasons {
+            self.show.note(&format!("re-planned: {r}"));
         }
         self.write(asm, complete, !stopped)
     }
@@ -180,12 +211,13 @@ impl<'a, S: Show> Evaluator<'a, S> {
 
     /// Take every cloud waiting on the service.
     fn drain_clouds(&mut self) {
-        let n = self.run.plan.nodes.len() as u64;
         let show = &mut self.show;
-        self.knn
-            .drain(self.ports.clouds, self.run.identity, n, &mut |what| {
-                show.note(&what)
-            });
+        self.knn.drain_versions(
+            self.ports.clouds,
+            self.run.identity,
+            &self.versions,
+            &mut |what| show.note(&what),
+        );
     }
 
     /// Publish the verdicts whose estimate has finished, in acceptance order.
@@ -197,7 +229,11 @@ impl<'a, S: Show> Evaluator<'a, S> {
 
     fn publish(&mut self, v: &Verdict) {
         self.show.verdict(v);
-        let message = convert::verdict_to_message(self.run.identity, v);
+        let id = RunIdentity {
+            plan_version: v.plan_version as u64,
+            ..self.run.identity.clone()
+        };
+        let message = convert::verdict_to_message(&id, v);
         if let Err(e) = self.ports.verdicts.send_copy(message) {
             let what = format!(
                 "node {}: verdict not delivered to every subscriber: {e:?}",
@@ -206,19 +242,33 @@ impl<'a, S: Show> Evaluator<'a, S> {
             self.show.note(&what);
         }
         let _ = self.ports.events.notify(Event::Verdict);
+        // Guidance runs the same rule on this verdict: a re-plan from its node follows.
+        if let Some(why) = self
+            .run
+            .watch
+            .as_mut()
+            .and_then(|w| w.offer(id.plan_version, v))
+        {
+            self.show.note(&format!("re-plan expected: {why}"));
+            self.due = Some(why.node() as u64);
+            self.reasons.push(why);
+        }
     }
 
     /// Evaluate a node's statistics from `producer` (the producer whose cloud may
-    /// go with them) and hand its cloud, if one came, to the k-NN workers.
+    /// go with them) under plan `version`, and hand its cloud, if one came, to the
+    /// k-NN workers.
     fn evaluate_node(
         &mut self,
         t: Instant,
         stats: klguard::montecarlo::NodeStats,
         producer: u64,
+        version: usize,
     ) -> Result<Verdict, ContractError> {
         self.drain_clouds();
         self.publish_ready();
-        let v = self.eval.evaluate(&stats, None);
+        let eval = self.evals.get(version).unwrap_or(&self.eval);
+        let v = eval.evaluate(&stats, None);
         self.evaluate_seconds += t.elapsed().as_secs_f64();
         let v = v.map_err(|e| convert::evaluation_refused(stats.k as u64, &e))?;
         Ok(self.knn.start(v, producer, stats.count))
@@ -228,7 +278,8 @@ impl<'a, S: Show> Evaluator<'a, S> {
 impl<S: Show> Sink<Verdict> for Evaluator<'_, S> {
     fn evaluate(&mut self, m: &NodeStats) -> Result<Verdict, ContractError> {
         let t = Instant::now();
-        self.evaluate_node(t, convert::stats_from_message(m), m.producer_id)
+        let version = m.plan_version as usize;
+        self.evaluate_node(t, convert::stats_from_message(m), m.producer_id, version)
     }
 
     fn evaluate_sums(&mut self, parts: &[ShardSums]) -> Result<Verdict, ContractError> {
@@ -257,7 +308,8 @@ impl<S: Show> Sink<Verdict> for Evaluator<'_, S> {
             });
         }
         let first = first.map_or(u64::MAX, |p| p.producer_id);
-        self.evaluate_node(t, stats, first)
+        // A sharded run keeps its first plan.
+        self.evaluate_node(t, stats, first, 0)
     }
 
     fn accepted(&mut self, v: &Verdict) {
@@ -274,6 +326,51 @@ impl<S: Show> Sink<Verdict> for Evaluator<'_, S> {
             self.show
                 .note(&format!("partial report not written: {e:#}"));
         }
+    }
+
+    fn replanned(
+        &mut self,
+        id: &RunIdentity,
+        h: &PlanHeader,
+        nodes: &[PlanNode],
+    ) -> Result<(), Failure> {
+        let (tail, chaser) = convert::plan_from_messages(h, nodes);
+        let first = tail.nodes.first().map_or(0, |n| n.k);
+        let positions: Vec<Vec3> = chaser.iter().map(|c| Vec3::new(c[0], c[1], c[2])).collect();
+        let reason = self
+            .reasons
+            .iter()
+            .rev()
+            .find(|r| r.node() == first)
+            .map(ToString::to_string);
+        let version = id.plan_version as usize;
+        let eval = Monitor::tail(&tail, self.run.scenario, &positions, h.r0)
+            .map_err(|e| {
+                Failure::new(
+                    ExitStatus::Failure,
+                    format!("plan version {version} from node {first}: {e}"),
+                )
+            })?
+            .versioned(version, reason);
+        let _ = self.versions.admit(id.plan_version, first as u64);
+        self.eval = Arc::new(eval);
+        self.evals.push(Arc::clone(&self.eval));
+        self.knn
+            .reopen(first..self.run.plan.nodes.len(), Arc::clone(&self.eval));
+        if let Some(w) = self.run.watch.as_mut() {
+            w.taken_up(id.plan_version, first as u64);
+        }
+        Ok(())
+    }
+
+    fn poll(&mut self) -> Option<u64> {
+        self.publish_ready();
+        self.due.take()
+    }
+
+    fn settled(&mut self) -> bool {
+        self.publish_ready();
+        self.knn.settled()
     }
 }
 
@@ -347,6 +444,7 @@ mod tests {
             out: out.path(),
             plan_seconds: 1.5,
             started: Instant::now(),
+            watch: None,
         };
         let ports = Ports {
             clouds: &clouds,
