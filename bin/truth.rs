@@ -263,21 +263,28 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
                 timeout: args.timeout,
                 monitor_seen: monitor_seen || producer.delivered_any(),
             };
-            let end = session::wait_for_run_over_or(
-                ep,
-                events,
-                &control,
-                &received.identity,
-                linger,
-                |woke| {
-                    producer.redeliver(woke)?;
-                    if let Some(f) = follower.as_mut() {
-                        replan = f.poll(ep, |e| log!("re-plan refused: {e}"))?;
-                    }
-                    Ok(replan.is_some())
-                },
-                |e| log!("control message refused: {e}"),
-            )?;
+            let end = loop {
+                let end = session::wait_for_run_over_or(
+                    ep,
+                    events,
+                    &control,
+                    &received.identity,
+                    linger,
+                    |woke| {
+                        producer.redeliver(woke)?;
+                        if let Some(f) = follower.as_mut() {
+                            replan = f.poll(ep, |e| log!("re-plan refused: {e}"))?;
+                        }
+                        Ok(replan.is_some())
+                    },
+                    |e| log!("control message refused: {e}"),
+                )?;
+                // A re-plan can come as long as the monitor lives: keep lingering.
+                let monitor_alive = ep.peer_state(Role::Monitor)?.alive > 0;
+                if end != Some(RunEnd::TimedOut) || follower.is_none() || !monitor_alive {
+                    break end;
+                }
+            };
             if end == Some(RunEnd::TimedOut) {
                 log!(
                     "no end of run announced within {:.0} s (awaited RUN_OVER from klguard-monitor); exiting",

@@ -361,6 +361,10 @@ fn collect_until_end<V>(
         }
         if let Some(first) = sink.poll() {
             asm.expect_replan(first);
+            // Guidance is planning: the stall clock starts again, from the trigger.
+            if asm.expected_replan().is_some() {
+                last_data = Instant::now();
+            }
         }
         if asm.complete() && !sink.settled() {
             // A result not handed on yet may still ask for a re-plan.
@@ -435,7 +439,9 @@ fn collect_until_end<V>(
         }
         let (total, stalled) = (start.elapsed(), last_data.elapsed());
         if let Some(first) = asm.expected_replan() {
-            if stalled >= limits.stall || total >= limits.timeout {
+            // A robust re-plan may take longer than a stall: only the run's limit
+            // (or guidance's end, which ends the run) stops the wait.
+            if total >= limits.timeout {
                 return Err(Failure::new(
                     ExitStatus::Timeout,
                     format!(
@@ -446,7 +452,8 @@ fn collect_until_end<V>(
                 ));
             }
         }
-        if total >= limits.timeout || stalled >= limits.stall {
+        let waiting_for_replan = asm.expected_replan().is_some();
+        if !waiting_for_replan && (total >= limits.timeout || stalled >= limits.stall) {
             let truth = if truth_alive.iter().any(|&a| a) {
                 TruthSeen::Alive(ep.peer_names(Role::Truth).unwrap_or_default())
             } else if truth_ever_seen.iter().any(|&s| s) {

@@ -627,12 +627,12 @@ fn validate_segments(segments: &[Segment]) -> Result<()> {
                     ),
                 ));
             }
-            let finite = node
+            let mut finite = node
                 .mean
                 .iter()
                 .chain(node.gain.iter())
                 .chain(node.cov.iter());
-            if !finite.into_iter().all(|v| v.is_finite()) {
+            if !finite.all(|v| v.is_finite()) {
                 return Err(bad(wk("mean, gain, cov"), "has a non-finite entry"));
             }
             if let Some(i) = (0..6).find(|&i| node.cov[(i, i)] <= 0.0) {

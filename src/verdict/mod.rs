@@ -961,8 +961,7 @@ mod tests {
             let m = Monitor::tail(&tail, &one, &chaser, r0).unwrap();
             assert_eq!(m.first_node(), f);
             assert_eq!(m.len(), 30 - f);
-            for k in f..30 {
-                let nd = &plan.nodes[k];
+            for (k, nd) in plan.nodes.iter().enumerate().skip(f) {
                 let stats = NodeStats {
                     k,
                     count: 4000,

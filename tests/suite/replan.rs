@@ -69,9 +69,9 @@ fn a_tight_margin_triggers_a_replan_that_the_report_follows() {
         );
     }
     // Versions only grow and only change at those nodes; no reason elsewhere.
-    for k in 0..150 {
+    for (k, n) in nodes.iter().enumerate() {
         if !firsts.contains(&k) {
-            assert!(nodes[k]["replan"].is_null(), "node {k}");
+            assert!(n["replan"].is_null(), "node {k}");
             if k > 0 {
                 assert_eq!(version(k), version(k - 1), "node {k}");
             }
