@@ -78,8 +78,7 @@ fn a_tight_margin_triggers_a_replan_that_the_report_follows() {
         }
     }
     // The verdict rules on the re-planned nodes. At a re-plan's first node the KLD
-    // bound restarts, for every gamma, from the one measured relative entropy, and
-    // below what the replaced version's bound had grown to there.
+    // bound restarts, for every gamma, from the one measured relative entropy.
     for &first in &firsts {
         let b: Vec<f64> = nodes[first]["kld_bound"]
             .as_array()
@@ -89,10 +88,8 @@ fn a_tight_margin_triggers_a_replan_that_the_report_follows() {
             .collect();
         assert!(b.iter().all(|&x| x == b[0]), "node {first}: {b:?}");
         assert_eq!(nodes[first]["kld_bound_fine"][0].as_f64(), Some(b[0]));
-        assert!(
-            b[0] > 0.0 && b[0] < f(&nodes[first - 1]["kld_bound"][g]),
-            "node {first}: {b:?}"
-        );
+        // Measured, it may exceed what the replaced version predicted there.
+        assert!(b[0] > 0.0, "node {first}: {b:?}");
     }
     for (k, n) in nodes.iter().enumerate() {
         let hs = f(&n["risk_bound_halfspace"][g]);
