@@ -22,7 +22,7 @@ use crate::exit::{ExitStatus, Failure};
 use crate::messages::{PlanHeader, MAX_CLOUD_POINTS};
 use crate::produce::Producer;
 use crate::replan::{Followed, PlanFollower};
-use crate::services::{ControlSubscriber, Events};
+use crate::services::{ControlSubscriber, Events, Role};
 use crate::session::{self, Linger, Next, RunEnd};
 use crate::shard::{self, ShardOf};
 use crate::{convert, Endpoint, IpcError, RunIdentity};
@@ -217,21 +217,28 @@ pub fn serve(
                 timeout: sim.timeout,
                 monitor_seen: sim.monitor_seen || producer.delivered_any(),
             };
-            let end = session::wait_for_run_over_or(
-                sim.ep,
-                sim.events,
-                sim.control,
-                sim.identity,
-                linger,
-                |woke| {
-                    producer.redeliver(woke)?;
-                    if let Some(f) = follower.as_mut() {
-                        replan = f.poll(sim.ep, |e| note(&format!("re-plan refused: {e}")))?;
-                    }
-                    Ok(replan.is_some())
-                },
-                |e| note(&format!("control message refused: {e}")),
-            )?;
+            let end = loop {
+                let end = session::wait_for_run_over_or(
+                    sim.ep,
+                    sim.events,
+                    sim.control,
+                    sim.identity,
+                    linger,
+                    |woke| {
+                        producer.redeliver(woke)?;
+                        if let Some(f) = follower.as_mut() {
+                            replan = f.poll(sim.ep, |e| note(&format!("re-plan refused: {e}")))?;
+                        }
+                        Ok(replan.is_some())
+                    },
+                    |e| note(&format!("control message refused: {e}")),
+                )?;
+                // A re-plan can come as long as the monitor lives: keep lingering.
+                let monitor_alive = sim.ep.peer_state(Role::Monitor)?.alive > 0;
+                if end != Some(RunEnd::TimedOut) || follower.is_none() || !monitor_alive {
+                    break end;
+                }
+            };
             if end == Some(RunEnd::TimedOut) {
                 note(&format!(
                     "no end of run announced within {:.0} s (awaited RUN_OVER from klguard-monitor); exiting",

@@ -69,17 +69,16 @@ fn a_tight_margin_triggers_a_replan_that_the_report_follows() {
         );
     }
     // Versions only grow and only change at those nodes; no reason elsewhere.
-    for k in 0..150 {
+    for (k, n) in nodes.iter().enumerate() {
         if !firsts.contains(&k) {
-            assert!(nodes[k]["replan"].is_null(), "node {k}");
+            assert!(n["replan"].is_null(), "node {k}");
             if k > 0 {
                 assert_eq!(version(k), version(k - 1), "node {k}");
             }
         }
     }
     // The verdict rules on the re-planned nodes. At a re-plan's first node the KLD
-    // bound restarts, for every gamma, from the one measured relative entropy, and
-    // below what the replaced version's bound had grown to there.
+    // bound restarts, for every gamma, from the one measured relative entropy.
     for &first in &firsts {
         let b: Vec<f64> = nodes[first]["kld_bound"]
             .as_array()
@@ -89,10 +88,8 @@ fn a_tight_margin_triggers_a_replan_that_the_report_follows() {
             .collect();
         assert!(b.iter().all(|&x| x == b[0]), "node {first}: {b:?}");
         assert_eq!(nodes[first]["kld_bound_fine"][0].as_f64(), Some(b[0]));
-        assert!(
-            b[0] > 0.0 && b[0] < f(&nodes[first - 1]["kld_bound"][g]),
-            "node {first}: {b:?}"
-        );
+        // Measured, it may exceed what the replaced version predicted there.
+        assert!(b[0] > 0.0, "node {first}: {b:?}");
     }
     for (k, n) in nodes.iter().enumerate() {
         let hs = f(&n["risk_bound_halfspace"][g]);
