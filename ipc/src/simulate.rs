@@ -4,15 +4,26 @@
 //! node's report published as it comes through a [`Producer`]: the positions
 //! snapshot, the particle cloud with its Gaussian twin (the same particles through
 //! the linearized dynamics), then the statistics or the shard's exact partial sums.
+//!
+//! A re-plan (ipc/README.md section 13) resumes the same particles from its first
+//! node with its gains: the schedule of plans grows (`klguard::montecarlo::Segment`),
+//! the run restarts and reports from that node on, and the nodes the older run
+//! still passes from there are not published. A sharded run has one plan version.
 
 use core::time::Duration;
+use std::sync::{mpsc, Arc};
 use std::time::Instant;
 
-use klguard::montecarlo::{Cloud, McConfig, NodeReport};
+use klguard::linalg::Vec3;
+use klguard::montecarlo::{Cloud, McConfig, McSummary, NodeReport, Segment};
+use klguard::steering::Plan;
 
 use crate::exit::{ExitStatus, Failure};
 use crate::messages::{PlanHeader, MAX_CLOUD_POINTS};
 use crate::produce::Producer;
+use crate::replan::{Followed, PlanFollower};
+use crate::services::{ControlSubscriber, Events, Role};
+use crate::session::{self, Linger, Next, RunEnd};
 use crate::shard::{self, ShardOf};
 use crate::{convert, Endpoint, IpcError, RunIdentity};
 
@@ -137,6 +148,254 @@ pub fn wait_for_cloud_subscriber(ep: &Endpoint, wait: Duration) -> Result<bool, 
         std::thread::sleep(Duration::from_millis(5));
     }
     Ok(ep.cloud_subscribers()? > 0)
+}
+
+/// A truth simulator's run: where it publishes and what it simulates.
+pub struct Simulation<'a> {
+    pub ep: &'a Endpoint,
+    pub events: &'a Events,
+    pub control: &'a ControlSubscriber,
+    /// The identity of the run's first plan.
+    pub identity: &'a RunIdentity,
+    pub shard: Option<ShardOf>,
+    /// The chaser's position at each node.
+    pub positions: &'a [Vec3],
+    /// The keep-out radius, LU.
+    pub keep_out: f64,
+    pub mc: &'a McConfig,
+    pub pool: Arc<rayon::ThreadPool>,
+    /// Whether the monitor was up before the Monte Carlo started.
+    pub monitor_seen: bool,
+    /// How long to wait for the monitor, and for the end of the run.
+    pub timeout: Duration,
+}
+
+/// Run the Monte Carlo of `plan` (its Gaussian `twins` by node, none when empty) and
+/// publish each node through `producer`, then the end of the stream, and keep the
+/// history for a late monitor until the run is over. With a `follower`, each plan
+/// version that comes is taken up, until then or meanwhile (module docs).
+/// `progress(done, total)` is called from the Monte Carlo's thread, at every 5 % of
+/// the nodes or after 250 ms without a call, and at the last node; `note` gets the
+/// log lines.
+pub fn serve(
+    sim: &Simulation,
+    plan: Plan,
+    mut twins: Vec<Option<Cloud>>,
+    mut follower: Option<PlanFollower>,
+    producer: &mut Producer,
+    progress: fn(usize, usize),
+    note: &dyn Fn(&str),
+) -> Result<(), Failure> {
+    let mut plans = vec![plan];
+    let mut report_from = 0;
+    let t0 = Instant::now();
+    loop {
+        let (outcome, mut replan) = run_segments(
+            sim,
+            &plans,
+            report_from,
+            &twins,
+            producer,
+            follower.as_mut(),
+            progress,
+            note,
+        );
+        if replan.is_none() {
+            let elapsed = t0.elapsed().as_secs_f64();
+            producer.end(outcome.as_ref().is_ok_and(Option::is_some), elapsed)?;
+            let Some(summary) = outcome? else {
+                note(&format!(
+                    "the monitor ended the run after {} nodes; the Monte Carlo stopped",
+                    producer.sent()
+                ));
+                return Ok(());
+            };
+            note_summary(&summary, producer, elapsed, note);
+            // Keep the stream's history for a late monitor until it is done with it,
+            // and take up a re-plan that comes meanwhile.
+            let linger = Linger {
+                timeout: sim.timeout,
+                monitor_seen: sim.monitor_seen || producer.delivered_any(),
+            };
+            let end = loop {
+                let end = session::wait_for_run_over_or(
+                    sim.ep,
+                    sim.events,
+                    sim.control,
+                    sim.identity,
+                    linger,
+                    |woke| {
+                        producer.redeliver(woke)?;
+                        if let Some(f) = follower.as_mut() {
+                            replan = f.poll(sim.ep, |e| note(&format!("re-plan refused: {e}")))?;
+                        }
+                        Ok(replan.is_some())
+                    },
+                    |e| note(&format!("control message refused: {e}")),
+                )?;
+                // A re-plan can come as long as the monitor lives: keep lingering.
+                let monitor_alive = sim.ep.peer_state(Role::Monitor)?.alive > 0;
+                if end != Some(RunEnd::TimedOut) || follower.is_none() || !monitor_alive {
+                    break end;
+                }
+            };
+            if end == Some(RunEnd::TimedOut) {
+                note(&format!(
+                    "no end of run announced within {:.0} s (awaited RUN_OVER from klguard-monitor); exiting",
+                    sim.timeout.as_secs_f64()
+                ));
+            }
+            if replan.is_none() {
+                return Ok(());
+            }
+        }
+        let Some(f) = replan else { continue };
+        note(&format!(
+            "plan version {} taken up: resuming from node {} with its gains",
+            f.identity.plan_version, f.first
+        ));
+        producer.take_up(f.identity.clone());
+        report_from = f.first;
+        plans.push(f.plan);
+        if !twins.is_empty() {
+            let segments = segments_of(&plans);
+            let (positions, keep_out, mc) = (sim.positions, sim.keep_out, sim.mc);
+            twins = sim
+                .pool
+                .install(|| {
+                    klguard::montecarlo::twin_clouds_schedule(
+                        &segments,
+                        report_from,
+                        positions,
+                        keep_out,
+                        mc,
+                    )
+                })
+                .map_err(library_failure)?;
+        }
+    }
+}
+
+fn note_summary(summary: &McSummary, producer: &Producer, elapsed: f64, note: &dyn Fn(&str)) {
+    if summary.diverged > 0 {
+        note(&format!(
+            "{} of {} particles diverged (left the statistics from their first bad node on)",
+            summary.diverged, summary.particles
+        ));
+    }
+    let lost = match producer.undelivered() {
+        0 => String::new(),
+        n => format!(" ({n} not delivered to every subscriber)"),
+    };
+    note(&format!(
+        "{} nodes published in {elapsed:.3} s{lost}",
+        producer.sent()
+    ));
+}
+
+/// A library error as the run's failure, with the chain of its causes.
+fn library_failure(e: klguard::error::Error) -> Failure {
+    let mut what = e.to_string();
+    let mut cause = std::error::Error::source(&e);
+    while let Some(c) = cause {
+        what = format!("{what}: {c}");
+        cause = c.source();
+    }
+    Failure::new(ExitStatus::Failure, what)
+}
+
+/// The schedule of `plans`: the first plan, then each re-plan from its first node.
+fn segments_of(plans: &[Plan]) -> Vec<Segment<'_>> {
+    plans
+        .iter()
+        .map(|plan| Segment {
+            first: plan.nodes.first().map_or(0, |n| n.k),
+            plan,
+        })
+        .collect()
+}
+
+/// Run the Monte Carlo of `plans` from node `report_from` on a thread of its own
+/// and publish its nodes as they come; returns its outcome (None: the monitor ended
+/// the run) and a re-plan taken up meanwhile (then the nodes from its first one are
+/// not published).
+#[allow(clippy::too_many_arguments)]
+fn run_segments(
+    sim: &Simulation,
+    plans: &[Plan],
+    report_from: usize,
+    twins: &[Option<Cloud>],
+    producer: &mut Producer,
+    mut follower: Option<&mut PlanFollower>,
+    progress: fn(usize, usize),
+    note: &dyn Fn(&str),
+) -> (Result<Option<McSummary>, Failure>, Option<Followed>) {
+    let (tx, rx) = mpsc::channel();
+    let mut replan: Option<Followed> = None;
+    // The Monte Carlo runs on a thread of its own that is not joined when the run ends
+    // early (a stop signal, a lost monitor): the caller then drops the run's ports
+    // and the process exits without waiting for it.
+    let outcome = (|| -> Result<Option<McSummary>, Failure> {
+        let plans = plans.to_vec();
+        let (positions, keep_out) = (sim.positions.to_vec(), sim.keep_out);
+        let mc_run = sim.mc.clone();
+        let pool = Arc::clone(&sim.pool);
+        let worker = std::thread::spawn(move || {
+            let mut last = (Instant::now(), 0usize);
+            let on_progress = |done: usize, total: usize| {
+                let step = done * 20 / total.max(1);
+                if done == total || step > last.1 || last.0.elapsed() >= Duration::from_millis(250)
+                {
+                    last = (Instant::now(), step);
+                    progress(done, total);
+                }
+            };
+            let segments = segments_of(&plans);
+            pool.install(|| {
+                let on_node = |rep| {
+                    let _ = tx.send(rep);
+                };
+                klguard::montecarlo::run_schedule(
+                    &segments,
+                    report_from,
+                    &positions,
+                    keep_out,
+                    &mc_run,
+                    on_node,
+                    on_progress,
+                )
+            })
+        });
+        // Publish from this thread (iceoryx2 ports stay on the thread that made them);
+        // the channel closes when the worker returns.
+        let mut wait = session::WorkerWait::new(sim.monitor_seen, sim.timeout);
+        loop {
+            if let Some(f) = follower.as_deref_mut() {
+                if let Some(next) = f.poll(sim.ep, |e| note(&format!("re-plan refused: {e}")))? {
+                    replan = Some(next);
+                }
+            }
+            let rep: NodeReport =
+                match wait.next(sim.ep, sim.control, sim.identity, &rx, producer.sent())? {
+                    Next::Item(rep) => rep,
+                    Next::Done => break,
+                    Next::RunOver => return Ok(None),
+                };
+            // A newer plan owns the node: the resumed run sends it.
+            if replan.as_ref().is_some_and(|f| rep.stats.k >= f.first) {
+                continue;
+            }
+            // The producer fills in the identity of the version it sends under.
+            let n = sim.mc.particles as u64;
+            let tell = &mut |what: String| note(&what);
+            publish_node(producer, sim.identity, sim.shard, n, &rep, twins, tell);
+        }
+        let summary = worker
+            .join()
+            .map_err(|_| Failure::new(ExitStatus::Failure, "the Monte Carlo thread panicked"))?;
+        summary.map(Some).map_err(library_failure)
+    })();
+    (outcome, replan)
 }
 
 #[cfg(test)]

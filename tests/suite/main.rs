@@ -23,6 +23,7 @@ mod peers;
 mod pipeline;
 mod python_layout;
 mod python_truth;
+mod replan;
 mod robust;
 mod scenarios;
 mod settings;
