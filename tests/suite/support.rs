@@ -262,8 +262,10 @@ pub fn check_partial(report: &Value) -> Vec<u64> {
 
 /// A report.json's text without what legitimately differs between two runs of one
 /// seed: the timings (every line of the `"stage_seconds": { ... }` block, the
-/// `"solve_seconds"` and `"plan_seconds"` lines) and the run id line. The rest is
-/// compared byte for byte.
+/// `"solve_seconds"` and `"plan_seconds"` lines), the run id and token lines, and the
+/// truth's threads that `settings` records (the runs compared differ in them by
+/// design: the same bytes whatever the thread count). The rest is compared byte for
+/// byte.
 pub fn without_timings(text: &str) -> String {
     let mut out = String::new();
     let mut skipping: Option<usize> = None;
@@ -285,6 +287,8 @@ pub fn without_timings(text: &str) -> String {
             || line.contains("\"plan_seconds\"")
             || line.trim_start().starts_with("\"run_id\":")
             || line.trim_start().starts_with("\"run_token\":")
+            || line.trim_start().starts_with("\"threads\":")
+            || line.trim_start().starts_with("\"threads_unknown\":")
         {
             continue;
         }
