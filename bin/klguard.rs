@@ -10,15 +10,15 @@
 //! the children's progress and table lines from their stderr, which it relays anyway:
 //! the solve has no service to watch, and the table is the monitor's own rendering.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use clap::Parser;
 use klguard_cli::{live, log};
-use klguard_ipc::launch::truth_cmd;
+use klguard_ipc::launch::truth_cmd::{self, TruthCommand};
 use klguard_ipc::launch::{self, plan, ChildSpec};
-use klguard_ipc::{Endpoint, ExitStatus, Failure, Role, RunToken};
+use klguard_ipc::{Endpoint, ExitStatus, Failure, Role, RunId, RunToken};
 
 mod launcher_args;
 use launcher_args::{Cli, Cmd, RunArgs};
