@@ -15,9 +15,10 @@ use crate::runid::{producer_id, RunIdentity};
 use crate::services::CloudPublisher;
 use crate::services::{
     leaf, EndPublisher, Endpoint, Event, Events, SnapshotPublisher, StatsPublisher, Stream,
-    SumsPublisher,
+    SumsPublisher, Svc,
 };
 use crate::session;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use iceoryx2::service::port_factory::PortFactory as _;
 
 /// One producer instance of a run.
@@ -26,8 +27,10 @@ pub struct Producer<'a> {
     events: &'a Events,
     run: RunIdentity,
     id: u64,
-    stats: Option<StatsPublisher>,
-    sums: Option<SumsPublisher>,
+    /// The stream's publisher and its service, opened once: the service says how
+    /// many subscribers a send should have reached.
+    stats: Option<(StatsPublisher, PortFactory<Svc, NodeStats, ()>)>,
+    sums: Option<(SumsPublisher, PortFactory<Svc, ShardSums, ()>)>,
     end: EndPublisher,
     snapshot: SnapshotPublisher,
     cloud: Option<CloudPublisher>,
@@ -52,7 +55,7 @@ impl<'a> Producer<'a> {
             events,
             run,
             id: producer_id(),
-            stats: Some(ep.stats_publisher()?),
+            stats: Some((ep.stats_publisher()?, ep.stats_service()?)),
             sums: None,
             end: ep.end_publisher()?,
             snapshot: ep.snapshot_publisher(snapshot_cap)?,
@@ -77,7 +80,7 @@ impl<'a> Producer<'a> {
             run,
             id: producer_id(),
             stats: None,
-            sums: Some(ep.sums_publisher()?),
+            sums: Some((ep.sums_publisher()?, ep.sums_service()?)),
             end: ep.end_publisher_of(Stream::Shards)?,
             snapshot: ep.snapshot_publisher_of(Stream::Shards, snapshot_cap)?,
             cloud: None,
@@ -219,18 +222,14 @@ impl<'a> Producer<'a> {
         m.run_token = self.run.token.get();
         m.plan_version = self.run.plan_version;
         m.producer_id = self.id;
-        let Some(p) = &self.stats else {
+        let Some((p, service)) = &self.stats else {
             return Err(IpcError::WrongStream {
                 what: "moments",
                 service: self.ep.service(leaf::SHARD_SUMS),
             });
         };
         let r = p.send_copy(m);
-        let connected = self
-            .ep
-            .stats_service()?
-            .dynamic_config()
-            .number_of_subscribers();
+        let connected = service.dynamic_config().number_of_subscribers();
         self.sent_one(m.k, r, connected, leaf::STATS)
     }
 
@@ -241,18 +240,14 @@ impl<'a> Producer<'a> {
         m.run_token = self.run.token.get();
         m.plan_version = self.run.plan_version;
         m.producer_id = self.id;
-        let Some(p) = &self.sums else {
+        let Some((p, service)) = &self.sums else {
             return Err(IpcError::WrongStream {
                 what: "shard sums",
                 service: self.ep.service(leaf::STATS),
             });
         };
         let r = p.send_copy(m);
-        let connected = self
-            .ep
-            .sums_service()?
-            .dynamic_config()
-            .number_of_subscribers();
+        let connected = service.dynamic_config().number_of_subscribers();
         self.sent_one(m.k, r, connected, leaf::SHARD_SUMS)
     }
 
@@ -302,10 +297,10 @@ impl<'a> Producer<'a> {
     /// Deliver the history to subscribers that appeared since the last send (and,
     /// after STATS_SUBSCRIBED, wake them).
     pub fn redeliver(&self, woke: &[Event]) -> Result<(), IpcError> {
-        if let Some(p) = &self.stats {
+        if let Some((p, _)) = &self.stats {
             session::update_connections(self.ep, p, leaf::STATS)?;
         }
-        if let Some(p) = &self.sums {
+        if let Some((p, _)) = &self.sums {
             session::update_connections(self.ep, p, leaf::SHARD_SUMS)?;
         }
         session::update_connections(self.ep, &self.end, leaf::END)?;
