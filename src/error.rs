@@ -24,6 +24,9 @@ pub enum Error {
     /// An iterative method (differential correction, integrator) did not converge.
     #[error("{what} did not converge: {reason}")]
     Convergence { what: String, reason: String },
+    /// A computation its caller asked to stop before it finished (`what`).
+    #[error("{what}: stopped before it finished")]
+    Stopped { what: String },
     /// A failure with the inputs it came from named first (`context`), then the cause.
     #[error("{context}: {cause}")]
     Context { context: String, cause: Box<Error> },

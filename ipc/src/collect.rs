@@ -239,10 +239,17 @@ fn collect_until_end<V>(
         }
         Ok::<(), IpcError>(())
     };
-    loop {
-        if let Some(sig) = crate::stop::requested() {
+    // A stop is the reason the run ends even when a peer, stopped by the same
+    // signal, is seen gone first: looked at before every decision of the round.
+    let stopped = |asm: &Assembler<V>| {
+        crate::stop::requested().map(|sig| {
             let doing = format!("receiving statistics; missing nodes: {}", missing(asm));
-            return Err(crate::stop::failure(sig, &doing));
+            crate::stop::failure(sig, &doing)
+        })
+    };
+    loop {
+        if let Some(f) = stopped(asm) {
+            return Err(f);
         }
         snapshots(asm)?;
         // Which watches the valid data of this round came from.
@@ -380,6 +387,9 @@ fn collect_until_end<V>(
             let _ = events.wait(Duration::from_millis(20));
             continue;
         }
+        if let Some(f) = stopped(asm) {
+            return Err(f);
+        }
         if asm.ended_with_gaps() && restart.iter().all(Option::is_none) {
             let why = match gave_up {
                 Some(p) => format!("producer {p} gave up"),
@@ -445,7 +455,8 @@ fn collect_until_end<V>(
                 return Err(Failure::new(
                     ExitStatus::Timeout,
                     format!(
-                        "awaited plan version {} (a re-plan from node {first}) from                          klguard-guidance for {:.0} s",
+                        "awaited plan version {} (a re-plan from node {first}) from klguard-guidance \
+                         for {:.0} s",
                         asm.versions().current() + 1,
                         stalled.as_secs_f64()
                     ),

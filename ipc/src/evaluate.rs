@@ -291,7 +291,9 @@ impl<'a, S: Show> Evaluator<'a, S> {
         self.drain_clouds();
         self.publish_ready();
         let eval = self.evals.get(version).unwrap_or(&self.eval);
-        let v = eval.evaluate(&stats, None);
+        // A stop must not wait for a slow node (the ray rule near a close perilune):
+        // the node is then refused as not evaluated and the run ends with its stop.
+        let v = eval.evaluate_until(&stats, None, &|| crate::stop::requested().is_some());
         self.evaluate_seconds += t.elapsed().as_secs_f64();
         let v = v.map_err(|e| convert::evaluation_refused(stats.k as u64, &e))?;
         Ok(self.knn.start(v, producer, stats.count))

@@ -102,7 +102,26 @@ fn ladder(n: f64) -> usize {
 
 /// P[||r - center|| <= radius] for r ~ N(mean, cov), with its logarithm.
 pub fn ball_probability(mean: &Vec3, cov: &Mat3, center: &Vec3, radius: f64) -> Result<Risk> {
-    ball_probability_with(mean, cov, center, radius, 1.0)
+    ball_probability_until(mean, cov, center, radius, &|| false)
+}
+
+/// [`ball_probability`], given up ([`Error::Stopped`]) as soon as `stop` says so: the
+/// ray rule asks it after each of its outer rules (at most one rule's inner integrals,
+/// milliseconds, past the request), so a caller that must stop in bounded time can
+/// wait for the answer. The result, when there is one, has the same bits.
+pub fn ball_probability_until(
+    mean: &Vec3,
+    cov: &Mat3,
+    center: &Vec3,
+    radius: f64,
+    stop: &(dyn Fn() -> bool + Sync),
+) -> Result<Risk> {
+    let g = Geometry::new(mean, cov, center, radius)?;
+    if g.spherical_fits() {
+        spherical(&g, 1.0)
+    } else {
+        rays::probability_until(&g, RAYS_TOL, stop)
+    }
 }
 
 /// The same with the resolution scaled by `resolution` (>= 1; tests use 2 to check
@@ -517,6 +536,41 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// A stop asked for is honoured at the next outer rule of the ray rule (an
+    /// error naming it, after fewer looks than the whole integral takes), and a stop
+    /// never asked for leaves the result's bits as they are.
+    #[test]
+    fn a_stopped_ray_rule_gives_up_at_its_next_outer_rule() {
+        use std::sync::atomic::{AtomicUsize, Ordering};
+        let lu = 384_400.0;
+        let r = nalgebra::Rotation3::from_euler_angles(0.4, 0.2, -0.3).into_inner();
+        let sig = Vec3::new(15.632, 0.031, 0.521) / lu;
+        let cov = r * Mat3::from_diagonal(&sig.component_mul(&sig)) * r.transpose();
+        let mean = Vec3::new(0.9, 0.1, -0.02);
+        let c = mean + r * Vec3::new(0.999, 0.03, 0.02).normalize() * (40.0 / lu);
+        let rho = 5.0 / lu;
+        assert!(!geo(&mean, &cov, &c, rho).spherical_fits());
+        let looks = AtomicUsize::new(0);
+        let never = || {
+            looks.fetch_add(1, Ordering::Relaxed);
+            false
+        };
+        let full = ball_probability_until(&mean, &cov, &c, rho, &never).unwrap();
+        let plain = ball_probability(&mean, &cov, &c, rho).unwrap();
+        assert_eq!(full.p.to_bits(), plain.p.to_bits());
+        assert_eq!(full.ln_p.to_bits(), plain.ln_p.to_bits());
+        let whole = looks.load(Ordering::Relaxed);
+        assert!(whole > 4, "{whole} outer rules");
+        // Asked for after the second rule.
+        let asked = AtomicUsize::new(0);
+        let soon = || asked.fetch_add(1, Ordering::Relaxed) >= 2;
+        let e = ball_probability_until(&mean, &cov, &c, rho, &soon).unwrap_err();
+        assert!(matches!(e, Error::Stopped { .. }), "{e}");
+        assert!(e.to_string().contains("stopped before it finished"), "{e}");
+        // Two looks that said go on, the one that said stop, the one naming why.
+        assert_eq!(asked.load(Ordering::Relaxed), 4);
     }
 
     /// The NRHO's perilune geometry (the plan's position covariance 15.6 km x 0.52 km

@@ -71,7 +71,7 @@ use crate::entropy::knn::{non_gaussian, Calibration, NonGaussian};
 use crate::error::{Error, Result};
 use crate::linalg::{Mat3, Vec3, Vec6};
 use crate::montecarlo::NodeStats;
-use crate::risk::ball::ball_probability;
+use crate::risk::ball::{ball_probability, ball_probability_until};
 use crate::risk::binomial::wilson_interval;
 use crate::risk::halfspace::{halfspace_risk, Risk};
 use crate::risk::keepout::{HalfSpace, KeepOut};
@@ -377,6 +377,20 @@ impl Monitor {
     /// The verdict at one node from its empirical statistics and, when there is
     /// one, its particle cloud (else the non-Gaussian part is unavailable).
     pub fn evaluate(&self, stats: &NodeStats, cloud: Option<NodeCloud<'_>>) -> Result<Verdict> {
+        self.evaluate_until(stats, cloud, &|| false)
+    }
+
+    /// [`Self::evaluate`], given up ([`Error::Stopped`]) as soon as `stop` says so
+    /// within its one long computation, the keep-out ball probability of the
+    /// surrogate (seconds near a close perilune on a loaded machine): what a caller
+    /// that must stop in bounded time evaluates with. A verdict, when there is one,
+    /// has the same bits.
+    pub fn evaluate_until(
+        &self,
+        stats: &NodeStats,
+        cloud: Option<NodeCloud<'_>>,
+        stop: &(dyn Fn() -> bool + Sync),
+    ) -> Result<Verdict> {
         let k = stats.k;
         let nd = self.local(k).ok_or_else(|| {
             Error::input(
@@ -428,8 +442,12 @@ impl Monitor {
 
         let mr_mc = position(&stats.mean);
         let p_mc = prr(&(0.5 * (stats.cov + stats.cov.transpose())));
-        let surrogate_ball = ball_probability(&mr_mc, &p_mc, &nd.keepout.center, nd.keepout.radius)
-            .map_err(|e| Error::input(field("cov"), e.to_string()))?;
+        let surrogate_ball =
+            ball_probability_until(&mr_mc, &p_mc, &nd.keepout.center, nd.keepout.radius, stop)
+                .map_err(|e| match e {
+                    Error::Stopped { .. } => e.context(format!("the verdict at node {k}")),
+                    e => Error::input(field("cov"), e.to_string()),
+                })?;
         let risk_empirical = stats.violations_ball as f64 / stats.count as f64;
         let ci = wilson_interval(stats.violations_ball, stats.count, self.false_alarm)?;
 

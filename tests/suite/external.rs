@@ -77,12 +77,25 @@ fn the_launcher_runs_the_python_simulator_given_as_truth_cmd() {
     // The Python statistics: floors of 1000 particles ((n + n(n+1)/2)/(2N) with n = 6),
     // and a surrogate KLD of the size python_truth measures (largest node 0.11 to 0.17
     // for both simulators), far below a nat (a simulator ignoring the gains gives
-    // thousands).
+    // thousands). Near a close perilune (the NRHO) the truth itself leaves the
+    // Gaussian family and the surrogate passes a nat there too, for klguard's truth as
+    // for this one, but it stays below that node's smallest KLD bound.
     let floor = 27.0 / (2.0 * PARTICLES as f64);
     for n in report["nodes"].as_array().unwrap() {
         let (d, fl) = (f(&n["kld_surrogate"]), f(&n["kld_floor"]));
         assert!((fl - floor).abs() < 0.02 * floor, "floor {fl}");
-        assert!((0.0..1.0).contains(&d), "node {}: surrogate {d}", n["k"]);
+        let bound = n["kld_bound"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(f)
+            .fold(f64::INFINITY, f64::min);
+        let ceiling = bound.max(1.0);
+        assert!(
+            (0.0..ceiling).contains(&d),
+            "node {}: surrogate {d}, ceiling {ceiling}",
+            n["k"]
+        );
     }
 }
 

@@ -178,7 +178,7 @@ fn cases() -> Vec<(&'static str, Edit, Vec<&'static str>, Caught)> {
 #[test]
 fn every_bad_scenario_field_is_named_and_nothing_is_written() {
     let dir = tempfile::tempdir().unwrap();
-    let base = scenario_text();
+    let base = paper_scenario_text();
     for (i, (what, edit, words, caught)) in cases().into_iter().enumerate() {
         let path = dir.path().join(format!("bad{i}.toml"));
         std::fs::write(&path, edit(&base)).unwrap();

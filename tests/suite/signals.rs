@@ -395,7 +395,7 @@ fn a_failed_run_leaves_no_earlier_report_and_two_runs_files_are_not_mixed() {
 fn a_fast_failing_loop_on_one_run_id_leaves_it_usable() {
     let dir = tempfile::tempdir().unwrap();
     let bad = dir.path().join("diverges.toml");
-    let text = scenario_text().replace(
+    let text = paper_scenario_text().replace(
         "initial_state = [0.77819, 0.0, 0.0, 0.0, 0.55593, 0.0]",
         "initial_state = [0.77819, 0.0, 0.0, 0.0, 3.0, 0.0]",
     );

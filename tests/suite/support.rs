@@ -30,27 +30,39 @@ pub fn paper_scenario() -> PathBuf {
     repo().join("scenarios/paper-sigma5e-6.toml")
 }
 
-/// The paper scenario without the k-NN estimate (`[monitor] knn_points = 0`), the one
-/// the other multi-process tests run: the estimate of 150 clouds of up to 16384
-/// points costs minutes on a loaded two-core machine and is not what they test.
+/// The scenario the process tests run, as a file of the repository: the paper's
+/// (sigma = 5e-6), or the one `KLGUARD_SUITE_SCENARIO` names (e.g.
+/// `scenarios/nrho-9-2-south.toml`: the same process rules on a spatial orbit).
+pub fn process_scenario() -> PathBuf {
+    match std::env::var_os("KLGUARD_SUITE_SCENARIO") {
+        Some(file) => repo().join(file),
+        None => paper_scenario(),
+    }
+}
+
+/// [`process_scenario`] without the k-NN estimate (`[monitor] knn_points = 0`), the
+/// one the multi-process tests run unless they test that estimate: the estimate of
+/// 150 clouds of up to 16384 points costs minutes on a loaded two-core machine and is
+/// not what they test.
 pub fn scenario() -> PathBuf {
     static FILE: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
     FILE.get_or_init(|| {
-        let text = std::fs::read_to_string(paper_scenario()).unwrap();
+        let text = std::fs::read_to_string(process_scenario()).unwrap();
         let text = text.replacen("[monitor]\n", "[monitor]\nknn_points = 0\n", 1);
         assert!(text.contains("knn_points = 0"), "no [monitor] section");
-        let path = std::env::temp_dir().join(format!(
-            "klguard-suite-{}-paper-no-knn.toml",
-            std::process::id()
-        ));
+        let path =
+            std::env::temp_dir().join(format!("klguard-suite-{}-no-knn.toml", std::process::id()));
         std::fs::write(&path, text).unwrap();
         path
     })
     .clone()
 }
 
-pub fn scenario_text() -> String {
-    std::fs::read_to_string(scenario()).unwrap()
+/// The paper scenario's text, whatever [`process_scenario`] is: for the tests that
+/// edit its fields (a bad value, a diverging orbit) to test how a scenario is read,
+/// not an orbit.
+pub fn paper_scenario_text() -> String {
+    std::fs::read_to_string(paper_scenario()).unwrap()
 }
 
 /// A run id no other run on the machine uses (the test process's pid, a counter and

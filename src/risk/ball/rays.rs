@@ -211,14 +211,28 @@ pub(super) fn probability(geo: &Geometry, tol: f64) -> Result<Risk> {
     counted(geo, tol).0
 }
 
+/// The same, given up (an error) as soon as `stop` says so after an outer rule.
+pub(super) fn probability_until(
+    geo: &Geometry,
+    tol: f64,
+    stop: &(dyn Fn() -> bool + Sync),
+) -> Result<Risk> {
+    integrate(geo, tol, &AtomicUsize::new(0), stop)
+}
+
 /// The same, with the integrand evaluations it took.
 pub(super) fn counted(geo: &Geometry, tol: f64) -> (Result<Risk>, usize) {
     let evals = AtomicUsize::new(0);
-    let r = integrate(geo, tol, &evals);
+    let r = integrate(geo, tol, &evals, &|| false);
     (r, evals.into_inner())
 }
 
-fn integrate(geo: &Geometry, tol: f64, evals: &AtomicUsize) -> Result<Risk> {
+fn integrate(
+    geo: &Geometry,
+    tol: f64,
+    evals: &AtomicUsize,
+    stop: &(dyn Fn() -> bool + Sync),
+) -> Result<Risk> {
     let rays = Rays { geo };
     let cov = geo.chol.l() * geo.chol.l().transpose();
     let mut poles: Vec<Vec3> = [geo.m, geo.g]
@@ -352,10 +366,15 @@ fn integrate(geo: &Geometry, tol: f64, evals: &AtomicUsize) -> Result<Risk> {
         evals.fetch_add(count.get(), Ordering::Relaxed);
         v
     };
-    let exhausted = || evals.load(Ordering::Relaxed) > MAX_EVALS;
+    let exhausted = || evals.load(Ordering::Relaxed) > MAX_EVALS || stop();
     let total = kronrod::integrate_par(inner, &phi_breaks, tol, MAX_RULES, exhausted);
     let total = match total {
         Some(t) if t.is_finite() && t > 0.0 => t,
+        None if stop() => {
+            return Err(Error::Stopped {
+                what: "the keep-out ball's ray rule".into(),
+            })
+        }
         _ => {
             return Err(Error::input(
                 "keep-out ball",
