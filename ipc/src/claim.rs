@@ -155,14 +155,7 @@ impl Endpoint {
 mod tests {
     use super::*;
 
-    fn unique_run(tag: &str) -> RunId {
-        crate::init_iceoryx_logging();
-        let nanos = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .unwrap()
-            .subsec_nanos();
-        RunId::new(&format!("ut-{tag}-{}-{nanos}", std::process::id())).unwrap()
-    }
+    use crate::runid::unique_test_run as unique_run;
 
     /// One holder per role and run; the claim is free again once released; other
     /// roles and other runs are independent.

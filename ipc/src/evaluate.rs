@@ -421,14 +421,7 @@ mod tests {
         }
     }
 
-    fn unique_run(tag: &str) -> RunId {
-        crate::init_iceoryx_logging();
-        let nanos = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .unwrap()
-            .subsec_nanos();
-        RunId::new(&format!("ut-{tag}-{}-{nanos}", std::process::id())).unwrap()
-    }
+    use crate::runid::unique_test_run as unique_run;
 
     /// Each accepted node's verdict is the library's evaluation of the statistics
     /// sent, published on the verdict service and shown in acceptance order; the

@@ -204,6 +204,18 @@ pub fn run_id_lossy(field: &[u8; RUN_ID_BYTES]) -> String {
     String::from_utf8_lossy(&field[..end]).into_owned()
 }
 
+/// A run id no other test's run uses (its tag, the process id and the time), with
+/// iceoryx2's logging set up: for the unit tests that open a run's services.
+#[cfg(test)]
+pub(crate) fn unique_test_run(tag: &str) -> RunId {
+    crate::init_iceoryx_logging();
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .subsec_nanos();
+    RunId::new(&format!("ut-{tag}-{}-{nanos}", std::process::id())).unwrap()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -1044,14 +1044,7 @@ mod tests {
     use crate::messages::PlanNode;
     use iceoryx2::port::update_connections::UpdateConnections;
 
-    fn unique_run(tag: &str) -> RunId {
-        crate::init_iceoryx_logging();
-        let nanos = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .unwrap()
-            .subsec_nanos();
-        RunId::new(&format!("ut-{tag}-{}-{nanos}", std::process::id())).unwrap()
-    }
+    use crate::runid::unique_test_run as unique_run;
 
     fn plan_of(run: &RunId, n: usize) -> (PlanHeader, Vec<PlanNode>) {
         let mut h = PlanHeader::zeroed();

@@ -243,14 +243,7 @@ mod tests {
     use core::time::Duration;
     use iceoryx2::service::port_factory::PortFactory;
 
-    fn unique_run(tag: &str) -> RunId {
-        crate::init_iceoryx_logging();
-        let nanos = SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .unwrap()
-            .subsec_nanos();
-        RunId::new(&format!("ut-{tag}-{}-{nanos}", std::process::id())).unwrap()
-    }
+    use crate::runid::unique_test_run as unique_run;
 
     fn backdate(file: &std::path::Path, by: Duration) {
         let f = std::fs::File::open(file).unwrap();
