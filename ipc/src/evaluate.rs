@@ -403,7 +403,7 @@ impl<S: Show> Sink<Verdict> for Evaluator<'_, S> {
 mod tests {
     use super::*;
     use crate::services::{Endpoint, Role};
-    use crate::{RunId, RunToken};
+    use crate::RunToken;
     use klguard::scenario::PaperCase;
 
     #[derive(Default)]
