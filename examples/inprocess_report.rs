@@ -147,6 +147,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             stage_seconds: stages,
             complete: verdicts.len() == n,
             missing_shards: vec![],
+            lost_to_backpressure: vec![],
         },
         nodes: verdicts,
         scenario: s,

@@ -147,7 +147,7 @@ class NodeStats(_Payload):
 class EndOfStream(_Payload):
     """Sent by a producer after its last ``NodeStats``."""
 
-    TYPE_NAME = "klguard::EndOfStream::v2"
+    TYPE_NAME = "klguard::EndOfStream::v3"
     _fields_ = [
         ("run_id", _arr(u8, RUN_ID_BYTES)),
         ("run_token", u64),
@@ -155,6 +155,9 @@ class EndOfStream(_Payload):
         ("nodes_sent", u64),
         ("status", u64),
         ("elapsed_seconds", f64),
+        ("nodes_undelivered", u64),
+        ("first_undelivered", u64),
+        ("last_undelivered", u64),
     ]
 
 

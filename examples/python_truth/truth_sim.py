@@ -571,10 +571,11 @@ def produce(ep: kc.Endpoint, events: kc.Events, args: argparse.Namespace, done: 
     )
 
     sent = 0
-    undelivered = 0
+    # The nodes whose statistics reached fewer subscribers than were connected.
+    undelivered: list = []
 
     def publish(s: Stats, P: np.ndarray) -> None:
-        nonlocal sent, undelivered
+        nonlocal sent
         if s.k in snapshot_nodes:
             # Before the node's statistics: a monitor with every node has every snapshot.
             cap = min(h.snapshot_cap, P.shape[1])
@@ -591,7 +592,7 @@ def produce(ep: kc.Endpoint, events: kc.Events, args: argparse.Namespace, done: 
         subscribers = stats_service.dynamic_config.number_of_subscribers
         delivered = stats_pub.send_copy(stats_message(ep.run_bytes, h, producer_id, particles, s))
         if delivered < subscribers:
-            undelivered += 1
+            undelivered.append(s.k)
             log(f"node {s.k}: statistics delivered to {delivered} of {subscribers} subscribers")
         sent += 1
         events.notify(kc.Event.STATS)
@@ -612,12 +613,16 @@ def produce(ep: kc.Endpoint, events: kc.Events, args: argparse.Namespace, done: 
     eos.nodes_sent = sent
     eos.status = kc.EOS_COMPLETE if outcome is None else kc.EOS_ABORTED
     eos.elapsed_seconds = elapsed
+    eos.nodes_undelivered = len(undelivered)
+    if undelivered:
+        eos.first_undelivered = min(undelivered)
+        eos.last_undelivered = max(undelivered)
     end_pub.send_copy(eos)
     events.notify(kc.Event.END_OF_STREAM)
     if outcome is not None:
         raise outcome
     done["stream_complete"] = True
-    extra = f" ({undelivered} not delivered to every subscriber)" if undelivered else ""
+    extra = f" ({len(undelivered)} not delivered to every subscriber)" if undelivered else ""
     log(
         f"{sent} nodes published in {elapsed:.3f} s{extra}; reference vs plan means: "
         f"max gap {ref_gap:.2e} over an interval"

@@ -60,11 +60,12 @@
 #define KLGUARD_PLAN_HEADER_TYPE_NAME "klguard::PlanHeader::v2"
 #define KLGUARD_PLAN_NODE_TYPE_NAME "klguard::PlanNode::v2"
 #define KLGUARD_NODE_STATS_TYPE_NAME "klguard::NodeStats::v2"
-#define KLGUARD_END_OF_STREAM_TYPE_NAME "klguard::EndOfStream::v2"
 #define KLGUARD_VERDICT_TYPE_NAME "klguard::Verdict::v2"
 #define KLGUARD_SNAPSHOT_HEADER_TYPE_NAME "klguard::SnapshotHeader::v2"
 #define KLGUARD_SNAPSHOT_POINT_TYPE_NAME "klguard::SnapshotPoint::v2"
 #define KLGUARD_CONTROL_TYPE_NAME "klguard::Control::v2"
+/* The end marker, with its own layout version, 3 (the undelivered count and range). */
+#define KLGUARD_END_OF_STREAM_TYPE_NAME "klguard::EndOfStream::v3"
 /* A sharded run's truth processes (its own layout version, 1). */
 #define KLGUARD_SHARD_SUMS_TYPE_NAME "klguard::ShardSums::v1"
 /* The user header of the services without one (what Rust's `()` is called). */
@@ -266,6 +267,11 @@ typedef struct KlguardEndOfStream {
     uint64_t nodes_sent;
     uint64_t status; /* KLGUARD_EOS_COMPLETE or KLGUARD_EOS_ABORTED */
     double elapsed_seconds;
+    /* Of the nodes_sent NodeStats, those that reached fewer subscribers than were
+       connected (send_copy's count), and the first and last such node (0 if none). */
+    uint64_t nodes_undelivered;
+    uint64_t first_undelivered;
+    uint64_t last_undelivered;
 } KlguardEndOfStream;
 
 /* User header of a snapshot sample (payload: count KlguardSnapshotPoints). */
@@ -367,7 +373,7 @@ typedef struct KlguardShardSums {
 KLGUARD_STATIC_ASSERT(sizeof(KlguardPlanHeader) == 592, "PlanHeader is 592 bytes");
 KLGUARD_STATIC_ASSERT(sizeof(KlguardPlanNode) == 624, "PlanNode is 624 bytes");
 KLGUARD_STATIC_ASSERT(sizeof(KlguardNodeStats) == 464, "NodeStats is 464 bytes");
-KLGUARD_STATIC_ASSERT(sizeof(KlguardEndOfStream) == 104, "EndOfStream is 104 bytes");
+KLGUARD_STATIC_ASSERT(sizeof(KlguardEndOfStream) == 128, "EndOfStream is 128 bytes");
 KLGUARD_STATIC_ASSERT(sizeof(KlguardSnapshotHeader) == 104, "SnapshotHeader is 104 bytes");
 KLGUARD_STATIC_ASSERT(sizeof(KlguardSnapshotPoint) == 24, "SnapshotPoint is 24 bytes");
 KLGUARD_STATIC_ASSERT(sizeof(KlguardVerdict) == 984, "Verdict is 984 bytes");

@@ -92,6 +92,8 @@ pub struct StreamEnd {
     pub rejected: u64,
     /// Its end marker says it gave up (status 1).
     pub gave_up: bool,
+    /// What the producer says did not reach every subscriber.
+    pub undelivered: u64,
 }
 
 impl StreamEnd {
@@ -112,7 +114,13 @@ impl StreamEnd {
         if self.rejected > 0 {
             s += &format!(", {} of them rejected (see above)", self.rejected);
         }
-        if lost > 0 {
+        if lost > 0 && self.undelivered > 0 {
+            s += &format!(
+                "; {lost} never arrived (it counted {} sends that did not reach every \
+                 subscriber: lost to back-pressure)",
+                self.undelivered
+            );
+        } else if lost > 0 {
             s += &format!("; {lost} never arrived (a send that failed, e.g. a full queue)");
         } else if self.arrived > self.nodes_sent {
             s += &format!(
@@ -741,7 +749,39 @@ impl<V> Assembler<V> {
             arrived: count(&self.arrived_from),
             rejected: count(&self.rejected_from),
             gave_up: e.status == EOS_ABORTED,
+            undelivered: e.nodes_undelivered,
         })
+    }
+
+    /// The nodes lost to back-pressure, in order: from the first to the last node
+    /// that a producer which ended its stream counted as not delivered to every
+    /// subscriber, those this consumer lacks (a sharded stream: that producer's
+    /// shard lacks), unless a message of theirs arrived and was refused. Nodes a
+    /// producer never sent (it died, a shard is missing) are not among them.
+    pub fn lost_to_backpressure(&self) -> Vec<usize> {
+        let refused: Vec<u64> = self
+            .rejected
+            .iter()
+            .filter(|r| matches!(r.message, Message::Stats | Message::Sums))
+            .filter_map(|r| r.error.k)
+            .collect();
+        let n = self.results.len();
+        let mut lost: Vec<usize> = Vec::new();
+        for e in self.ended.values().filter(|e| e.nodes_undelivered > 0) {
+            let lacks = |k: usize| match &self.shards {
+                None => self.results[k].is_none(),
+                Some(s) => s
+                    .producer_shard
+                    .get(&e.producer_id)
+                    .is_some_and(|&sh| !s.delivered[sh as usize][k]),
+            };
+            let first = e.first_undelivered as usize;
+            let end = (e.last_undelivered as usize).saturating_add(1).min(n);
+            lost.extend((first..end).filter(|&k| lacks(k) && !refused.contains(&(k as u64))));
+        }
+        lost.sort_unstable();
+        lost.dedup();
+        lost
     }
 
     /// One snapshot; the first valid one per node is kept.
@@ -1167,7 +1207,8 @@ mod tests {
                 nodes_sent: 4,
                 arrived: 3,
                 rejected: 0,
-                gave_up: true
+                gave_up: true,
+                undelivered: 0
             })
         );
         assert!(a.ended_with_gaps());
@@ -1404,7 +1445,8 @@ mod tests {
                 nodes_sent: N,
                 arrived: N,
                 rejected: 0,
-                gave_up: false
+                gave_up: false,
+                undelivered: 0
             })
         );
         assert!(
@@ -1473,7 +1515,8 @@ mod tests {
                 nodes_sent: 6,
                 arrived: 6,
                 rejected: 0,
-                gave_up: false
+                gave_up: false,
+                undelivered: 0
             })]
         );
         assert!(a.complete() && a.any_ended() && !a.ended_with_gaps());
@@ -1531,10 +1574,43 @@ mod tests {
             arrived: 5,
             rejected: 0,
             gave_up: false,
+            undelivered: 0,
         };
         let note = lost.note().unwrap();
         assert!(note.contains("5 arrived; 1 never arrived"), "{note}");
         assert!(!note.contains("rejected"), "{note}");
+        let counted = StreamEnd {
+            undelivered: 1,
+            ..lost
+        };
+        let note = counted.note().unwrap();
+        assert!(note.contains("lost to back-pressure"), "{note}");
+    }
+
+    /// Back-pressure: the nodes lacking from the first to the last the producer
+    /// counted as undelivered, without one that arrived and was refused, one that
+    /// reached this consumer (another subscriber missed it) or one never sent; none
+    /// before the end marker says so.
+    #[test]
+    fn nodes_lost_to_backpressure_are_the_gaps_in_the_producers_undelivered_range() {
+        let mut a = asm();
+        for k in [0, 1, 3, 4] {
+            let mut m = stats(1, k);
+            if k == 3 {
+                m.mean[0] = f64::NAN;
+            }
+            a.offer_stats(&m, eval);
+        }
+        assert!(a.lost_to_backpressure().is_empty(), "no end marker yet");
+        let mut e = end(1, 5);
+        e.status = EOS_ABORTED;
+        (e.nodes_undelivered, e.first_undelivered, e.last_undelivered) = (3, 1, 3);
+        let EndOffer::Ended(ended) = a.offer_end(&e) else {
+            panic!("the end marker was refused")
+        };
+        assert_eq!(ended.undelivered, 3);
+        assert_eq!(a.missing(), [2, 3, 5]);
+        assert_eq!(a.lost_to_backpressure(), [2]);
     }
 
     /// Each refusal is kept with the kind of message it concerned.

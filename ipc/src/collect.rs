@@ -389,6 +389,13 @@ fn collect_until_end<V>(
             for g in asm.shard_gaps() {
                 why.push_str(&format!("; {}", describe_gap(&g)));
             }
+            let lost = asm.lost_to_backpressure();
+            if !lost.is_empty() {
+                why.push_str(&format!(
+                    "; lost to back-pressure (sent, never arrived): {}",
+                    ranges(&lost)
+                ));
+            }
             return Err(Failure::new(ExitStatus::Incomplete, why));
         }
         for (i, w) in watches.iter_mut().enumerate() {

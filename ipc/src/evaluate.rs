@@ -216,6 +216,7 @@ impl<'a, S: Show> Evaluator<'a, S> {
                     missing_nodes: g.missing,
                 })
                 .collect(),
+            lost_to_backpressure: asm.lost_to_backpressure(),
             stage_seconds,
             complete,
         };

@@ -25,7 +25,7 @@ pub mod type_names {
     pub const PLAN_HEADER: &str = "klguard::PlanHeader::v2";
     pub const PLAN_NODE: &str = "klguard::PlanNode::v2";
     pub const NODE_STATS: &str = "klguard::NodeStats::v2";
-    pub const END_OF_STREAM: &str = "klguard::EndOfStream::v2";
+    pub const END_OF_STREAM: &str = "klguard::EndOfStream::v3";
     pub const VERDICT: &str = "klguard::Verdict::v2";
     pub const SNAPSHOT_HEADER: &str = "klguard::SnapshotHeader::v2";
     pub const SNAPSHOT_POINT: &str = "klguard::SnapshotPoint::v2";
@@ -177,7 +177,7 @@ pub struct NodeStats {
 
 /// Sent by a producer after its last `NodeStats`, on the `end` service.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("klguard::EndOfStream::v2")]
+#[type_name("klguard::EndOfStream::v3")]
 #[repr(C)]
 pub struct EndOfStream {
     /// Run id, ASCII, NUL-padded.
@@ -192,6 +192,13 @@ pub struct EndOfStream {
     pub status: u64,
     /// Wall time of the producer's simulation, s.
     pub elapsed_seconds: f64,
+    /// Of the `nodes_sent` data messages, those that did not reach every subscriber
+    /// connected when they were sent (a queue full for the whole back-pressure wait).
+    pub nodes_undelivered: u64,
+    /// The first and the last node of those (both 0 when there are none): the
+    /// consumer names the nodes it lacks between them as lost to back-pressure.
+    pub first_undelivered: u64,
+    pub last_undelivered: u64,
 }
 
 /// User header of a snapshot sample (payload: `[SnapshotPoint]`, one per particle).
@@ -559,8 +566,10 @@ mod tests {
         assert_eq!(offset_of!(NodeStats, producer_id), 80);
         assert_eq!(offset_of!(NodeStats, mean), 128);
         assert_eq!(offset_of!(NodeStats, cov), 176);
-        assert_eq!(size_of::<EndOfStream>(), 64 + 8 + 4 * 8);
+        assert_eq!(size_of::<EndOfStream>(), 64 + 8 + 7 * 8);
         assert_eq!(offset_of!(EndOfStream, elapsed_seconds), 96);
+        assert_eq!(offset_of!(EndOfStream, nodes_undelivered), 104);
+        assert_eq!(offset_of!(EndOfStream, last_undelivered), 120);
         let header_fields =
             ID + 32 + 8 * 2 + 8 * MAX_GAMMAS + 8 * 8 + 8 * 3 + 8 * 6 + 8 * 5 + STATUS_BYTES + 8 * 6;
         let header_fields = header_fields + 8 + 8 * MAX_SNAPSHOTS + 8;

@@ -2,7 +2,9 @@
 //! node order, each node's snapshot and particle cloud before its statistics, one
 //! end marker; every
 //! message with this run's identity and the producer's id; a count of the sends that
-//! did not reach every subscriber (ipc/README.md sections 6 and 9). A shard of a run
+//! did not reach every subscriber, with their nodes, in the end marker (ipc/README.md
+//! sections 3, 6 and 9). A statistics send that reached nobody while a subscriber is
+//! connected is repeated for at most the back-pressure timeout. A shard of a run
 //! ([`Producer::shard`]) sends its exact partial sums on the `shards/` services
 //! instead of moments.
 
@@ -35,10 +37,24 @@ pub struct Producer<'a> {
     snapshot: SnapshotPublisher,
     cloud: Option<CloudPublisher>,
     sent: u64,
-    undelivered: u64,
-    /// The nodes whose data did not reach every connected subscriber.
-    lost: Vec<u64>,
+    /// The sends of node data that did not reach every connected subscriber.
+    lost: Vec<Lost>,
+    /// The nodes whose data reached every subscriber only after waiting for a full
+    /// queue.
+    late: Vec<u64>,
     delivered_any: bool,
+}
+
+/// A node whose statistics (or sums) did not reach every subscriber connected when
+/// they were sent.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Lost {
+    pub k: u64,
+    /// The subscribers the send reached (None: the send failed, e.g. the queue was
+    /// still full after the back-pressure wait).
+    pub reached: Option<usize>,
+    /// The subscribers connected.
+    pub wanted: usize,
 }
 
 impl<'a> Producer<'a> {
@@ -61,8 +77,8 @@ impl<'a> Producer<'a> {
             snapshot: ep.snapshot_publisher(snapshot_cap)?,
             cloud: None,
             sent: 0,
-            undelivered: 0,
             lost: Vec::new(),
+            late: Vec::new(),
             delivered_any: false,
         })
     }
@@ -85,8 +101,8 @@ impl<'a> Producer<'a> {
             snapshot: ep.snapshot_publisher_of(Stream::Shards, snapshot_cap)?,
             cloud: None,
             sent: 0,
-            undelivered: 0,
             lost: Vec::new(),
+            late: Vec::new(),
             delivered_any: false,
         })
     }
@@ -116,13 +132,19 @@ impl<'a> Producer<'a> {
 
     /// Sends that did not reach every subscriber.
     pub fn undelivered(&self) -> u64 {
-        self.undelivered
+        self.lost.len() as u64
     }
 
     /// The nodes whose statistics (or sums) did not reach every subscriber connected
     /// when they were sent, in sending order.
-    pub fn lost(&self) -> &[u64] {
+    pub fn lost(&self) -> &[Lost] {
         &self.lost
+    }
+
+    /// The nodes whose statistics (or sums) reached every subscriber only after
+    /// waiting for a full queue, in sending order.
+    pub fn late(&self) -> &[u64] {
+        &self.late
     }
 
     /// Whether a subscriber (the monitor) took any statistics.
@@ -228,9 +250,11 @@ impl<'a> Producer<'a> {
                 service: self.ep.service(leaf::SHARD_SUMS),
             });
         };
-        let r = p.send_copy(m);
-        let connected = service.dynamic_config().number_of_subscribers();
-        self.sent_one(m.k, r, connected, leaf::STATS)
+        let (r, connected, waited) = send_while_none_took(
+            || p.send_copy(m),
+            || service.dynamic_config().number_of_subscribers(),
+        );
+        self.sent_one(m.k, r, connected, waited, leaf::STATS)
     }
 
     /// One node's partial sums of this shard: the identity fields are filled in
@@ -246,29 +270,47 @@ impl<'a> Producer<'a> {
                 service: self.ep.service(leaf::STATS),
             });
         };
-        let r = p.send_copy(m);
-        let connected = service.dynamic_config().number_of_subscribers();
-        self.sent_one(m.k, r, connected, leaf::SHARD_SUMS)
+        let (r, connected, waited) = send_while_none_took(
+            || p.send_copy(m),
+            || service.dynamic_config().number_of_subscribers(),
+        );
+        self.sent_one(m.k, r, connected, waited, leaf::SHARD_SUMS)
     }
 
     /// Node k's data sent with outcome `r`, `connected` subscribers connected after
-    /// the send: counted as lost unless it reached them all.
+    /// the send, `waited` whether it waited for a full queue: counted as lost unless
+    /// it reached them all, as late when it reached them after a wait.
     fn sent_one(
         &mut self,
         k: u64,
         r: Result<usize, iceoryx2::port::SendError>,
         connected: usize,
+        waited: bool,
         leaf: &str,
     ) -> Result<(), IpcError> {
         self.sent += 1;
-        let r = delivery(r, connected).map_err(|e| e.on(self.ep.service(leaf)));
+        let r = delivery(r, connected);
         match &r {
-            Ok(n) => self.delivered_any |= *n > 0,
-            Err(_) => {
-                self.undelivered += 1;
-                self.lost.push(k);
+            Ok(n) => {
+                self.delivered_any |= *n > 0;
+                if waited {
+                    self.late.push(k);
+                }
+            }
+            Err(why) => {
+                let reached = match why {
+                    Undelivered::Short { reached, .. } => Some(*reached),
+                    Undelivered::Failed(_) => None,
+                };
+                self.delivered_any |= reached.is_some_and(|n| n > 0);
+                self.lost.push(Lost {
+                    k,
+                    reached,
+                    wanted: connected,
+                });
             }
         }
+        let r = r.map_err(|e| e.on(self.ep.service(leaf)));
         let r = r.map(|_| ());
         self.events.notify(Event::Stats)?;
         r
@@ -283,6 +325,12 @@ impl<'a> Producer<'a> {
         e.nodes_sent = self.sent;
         e.status = if finished { EOS_COMPLETE } else { EOS_ABORTED };
         e.elapsed_seconds = elapsed_seconds;
+        e.nodes_undelivered = self.undelivered();
+        // A re-plan resumes at an earlier node: the range is over all of them.
+        let ks = self.lost.iter().map(|l| l.k);
+        if let (Some(first), Some(last)) = (ks.clone().min(), ks.max()) {
+            (e.first_undelivered, e.last_undelivered) = (first, last);
+        }
         let end_leaf = match self.stream() {
             Stream::Single => leaf::END,
             Stream::Shards => leaf::SHARD_END,
@@ -312,6 +360,65 @@ impl<'a> Producer<'a> {
             self.events.notify(Event::EndOfStream)?;
         }
         Ok(())
+    }
+}
+
+/// The undelivered nodes `lost` as ranges per outcome, e.g. "nodes 1024-1999 reached
+/// 1 of 2 subscribers"; None when there are none.
+pub fn lost_ranges(lost: &[Lost]) -> Option<String> {
+    let mut outcomes: Vec<(Option<usize>, usize)> =
+        lost.iter().map(|l| (l.reached, l.wanted)).collect();
+    outcomes.sort_unstable();
+    outcomes.dedup();
+    let parts: Vec<String> = outcomes
+        .into_iter()
+        .map(|(reached, wanted)| {
+            let mut ks: Vec<usize> = lost
+                .iter()
+                .filter(|l| (l.reached, l.wanted) == (reached, wanted))
+                .map(|l| l.k as usize)
+                .collect();
+            ks.sort_unstable();
+            ks.dedup();
+            let nodes = match ks.len() {
+                1 => "node",
+                _ => "nodes",
+            };
+            let ks = crate::collect::ranges(&ks);
+            match reached {
+                Some(r) => format!("{nodes} {ks} reached {r} of {wanted} subscribers"),
+                None => format!(
+                    "{nodes} {ks} reached fewer than {wanted} subscribers (the send failed)"
+                ),
+            }
+        })
+        .collect();
+    (!parts.is_empty()).then(|| parts.join("; "))
+}
+
+/// Send with `send_once` again while it reached no subscriber although some are
+/// connected, for at most the back-pressure timeout: iceoryx2 0.10 skips without
+/// waiting, and reports success, a subscriber whose queue is full while that
+/// subscriber has not taken up the connection yet (it does so when it next receives:
+/// a stopped or busy monitor); the back-pressure handler applies only once both ends
+/// are connected. A send that reached some but not all is not repeated: a subscriber
+/// that has the node would see a duplicate. The outcome, the subscribers connected
+/// after it, and whether it waited.
+fn send_while_none_took(
+    send_once: impl Fn() -> Result<usize, iceoryx2::port::SendError>,
+    connected: impl Fn() -> usize,
+) -> (Result<usize, iceoryx2::port::SendError>, usize, bool) {
+    let started = std::time::Instant::now();
+    let mut waited = false;
+    loop {
+        let r = send_once();
+        let wanted = connected();
+        let none_took = matches!(r, Ok(0)) && wanted > 0;
+        if !none_took || started.elapsed() >= crate::services::qos::BACKPRESSURE_TIMEOUT {
+            return (r, wanted, waited);
+        }
+        waited = true;
+        std::thread::sleep(std::time::Duration::from_millis(1));
     }
 }
 
@@ -384,6 +491,34 @@ fn send_until_all_have(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The ranges are grouped by outcome and sorted by node, whatever the sending
+    /// order (a re-plan resends earlier nodes).
+    #[test]
+    fn lost_nodes_are_named_as_ranges_per_outcome() {
+        assert_eq!(lost_ranges(&[]), None);
+        let l = |k, reached, wanted| Lost { k, reached, wanted };
+        let mut lost: Vec<Lost> = (1024..2000).map(|k| l(k, Some(1), 2)).collect();
+        assert_eq!(
+            lost_ranges(&lost).unwrap(),
+            "nodes 1024-1999 reached 1 of 2 subscribers"
+        );
+        lost.extend([
+            l(7, None, 1),
+            l(3, Some(1), 2),
+            l(5, None, 1),
+            l(6, None, 1),
+        ]);
+        assert_eq!(
+            lost_ranges(&lost).unwrap(),
+            "nodes 5-7 reached fewer than 1 subscribers (the send failed); \
+             nodes 3, 1024-1999 reached 1 of 2 subscribers"
+        );
+        assert_eq!(
+            lost_ranges(&[l(9, Some(0), 1)]).unwrap(),
+            "node 9 reached 0 of 1 subscribers"
+        );
+    }
 
     /// A send is delivered only when it reached every connected subscriber: fewer
     /// (with success from iceoryx2) and a failure are both lost; none connected is

@@ -283,12 +283,27 @@ fn note_summary(summary: &McSummary, producer: &Producer, elapsed: f64, note: &d
             summary.diverged, summary.particles
         ));
     }
-    let lost = match producer.undelivered() {
-        0 => String::new(),
-        n => format!(" ({n} not delivered to every subscriber)"),
+    let lost = match crate::produce::lost_ranges(producer.lost()) {
+        None => String::new(),
+        Some(ranges) => format!(
+            "; {} not delivered to every subscriber: {ranges}",
+            producer.undelivered()
+        ),
+    };
+    let late = match producer.late() {
+        [] => String::new(),
+        ks => {
+            let mut ks: Vec<usize> = ks.iter().map(|&k| k as usize).collect();
+            ks.sort_unstable();
+            let n = ks.len();
+            format!(
+                "; {n} delivered late, after waiting for a full queue: {}",
+                crate::collect::ranges(&ks)
+            )
+        }
     };
     note(&format!(
-        "{} nodes published in {elapsed:.3} s{lost}",
+        "{} nodes published in {elapsed:.3} s{lost}{late}",
         producer.sent()
     ));
 }

@@ -619,6 +619,22 @@ pub fn check_end(e: &EndOfStream, run: &RunIdentity) -> Result<(), ContractError
             format!("{} is implausible", e.nodes_sent),
         ));
     }
+    if e.nodes_undelivered > e.nodes_sent {
+        let why = format!(
+            "{} is more than nodes_sent ({})",
+            e.nodes_undelivered, e.nodes_sent
+        );
+        return Err(err(None, "nodes_undelivered", why));
+    }
+    let (first, last) = (e.first_undelivered, e.last_undelivered);
+    if e.nodes_undelivered == 0 && (first, last) != (0, 0) {
+        let why = format!("{first} (last {last}) with no undelivered nodes: both must be 0");
+        return Err(err(None, "first_undelivered", why));
+    }
+    if first > last || last >= MAX_NODES {
+        let why = format!("{last} is below first_undelivered ({first}) or implausible");
+        return Err(err(None, "last_undelivered", why));
+    }
     Ok(())
 }
 
@@ -891,6 +907,34 @@ pub(crate) mod tests {
         e.run_id = run().id.to_bytes();
         e.run_token = run().token.get();
         check_end(&e, &run()).unwrap();
+        // The undelivered count and range: at most what was sent, a range in order,
+        // none without a count.
+        (e.nodes_sent, e.nodes_undelivered) = (2000, 976);
+        (e.first_undelivered, e.last_undelivered) = (1024, 1999);
+        check_end(&e, &run()).unwrap();
+        for (mutate, field) in [
+            (
+                Box::new(|e: &mut EndOfStream| e.nodes_undelivered = 2001)
+                    as Box<dyn Fn(&mut EndOfStream)>,
+                "nodes_undelivered",
+            ),
+            (
+                Box::new(|e: &mut EndOfStream| e.first_undelivered = 2000),
+                "last_undelivered",
+            ),
+            (
+                Box::new(|e: &mut EndOfStream| e.last_undelivered = MAX_NODES),
+                "last_undelivered",
+            ),
+            (
+                Box::new(|e: &mut EndOfStream| e.nodes_undelivered = 0),
+                "first_undelivered",
+            ),
+        ] {
+            let mut bad = e;
+            mutate(&mut bad);
+            assert_eq!(check_end(&bad, &run()).unwrap_err().field, field);
+        }
         e.run_token += 1;
         assert_eq!(check_end(&e, &run()).unwrap_err().field, "run_token");
     }

@@ -24,6 +24,8 @@ pub struct Collected {
     pub rejected: Vec<Rejection>,
     /// Shards that did not deliver every node (sharded truth only).
     pub missing_shards: Vec<MissingShard>,
+    /// Missing nodes lost to back-pressure.
+    pub lost_to_backpressure: Vec<usize>,
     pub stage_seconds: BTreeMap<String, f64>,
     pub complete: bool,
 }
@@ -51,6 +53,7 @@ pub fn assemble(scenario: &Scenario, plan: &Plan, c: Collected) -> Report {
             stage_seconds: c.stage_seconds,
             complete: c.complete,
             missing_shards: c.missing_shards,
+            lost_to_backpressure: c.lost_to_backpressure,
         },
         nodes: c.verdicts,
     }

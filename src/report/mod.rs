@@ -75,6 +75,10 @@ pub struct Summary {
     /// Shards of a sharded truth that did not deliver every node (absent when none).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub missing_shards: Vec<MissingShard>,
+    /// Of `missing_nodes`, those the truth side sent and counted as not delivered to
+    /// every subscriber (a queue that stayed full: back-pressure); absent when none.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub lost_to_backpressure: Vec<usize>,
 }
 
 /// A shard of the truth side that did not deliver every node.

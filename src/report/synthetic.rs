@@ -280,6 +280,7 @@ pub(crate) fn paper_run() -> (Report, FigureData) {
             ]),
             complete: true,
             missing_shards: vec![],
+            lost_to_backpressure: vec![],
         },
         scenario,
     };

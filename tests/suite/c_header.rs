@@ -235,11 +235,11 @@ fn view(compiler: &str, std: &str, ext: &str) -> Value {
 /// header", exit statuses, the environment of `--truth-cmd`.
 fn check_c_only(v: &Value, who: &str) {
     let version = v["c_only"]["contract_version"].as_u64().unwrap();
+    // The end marker and the shards' sums have layout versions of their own.
     for name in [
         type_names::PLAN_HEADER,
         type_names::PLAN_NODE,
         type_names::NODE_STATS,
-        type_names::END_OF_STREAM,
         type_names::VERDICT,
         type_names::SNAPSHOT_HEADER,
         type_names::SNAPSHOT_POINT,

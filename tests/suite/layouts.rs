@@ -118,7 +118,7 @@ pub fn rust_layouts() -> Vec<(&'static str, Value, String)> {
         layout!(NodeStats; run_id, run_token, plan_version, producer_id, k, particles, count,
             violations_ball, violations_halfspace, mean, cov),
         layout!(EndOfStream; run_id, run_token, producer_id, nodes_sent, status,
-            elapsed_seconds),
+            elapsed_seconds, nodes_undelivered, first_undelivered, last_undelivered),
         layout!(SnapshotHeader; run_id, run_token, plan_version, producer_id, k, count),
         layout!(SnapshotPoint; r),
         layout!(Verdict; run_id, run_token, plan_version, k, t, gamma_count, flags, kld_bound,
