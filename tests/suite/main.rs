@@ -11,6 +11,7 @@ mod peer;
 mod python;
 mod support;
 
+mod backpressure;
 mod c_header;
 mod clouds;
 mod external;
