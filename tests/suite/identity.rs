@@ -83,9 +83,10 @@ fn a_second_process_of_a_role_is_refused() {
         &["--run-id", &run, "--scenario", s, "--out", d],
     );
     let probe = Probe::new(&run);
-    g.wait_until("the first monitor", Duration::from_secs(10), |_| {
-        probe.alive(Role::Monitor)
+    g.wait_until("the first monitor's claim", Duration::from_secs(10), |_| {
+        probe.claimed(Role::Monitor)
     });
+    assert!(probe.alive(Role::Monitor), "{}", g.logs());
     let m2 = g.spawn(
         "monitor2",
         MONITOR,

@@ -71,4 +71,18 @@ impl Probe {
     pub fn alive(&self, role: Role) -> bool {
         self.ep.peer_state(role).unwrap().alive > 0
     }
+
+    /// Whether the claim of `role` in the run exists (a process holds it: a process
+    /// is alive before it claims, so liveness alone does not say this).
+    pub fn claimed(&self, role: Role) -> bool {
+        use iceoryx2::prelude::*;
+        let name = self.ep.service(&klguard_ipc::claim::claim_leaf(role));
+        let name = ServiceName::new(&name).unwrap();
+        <klguard_ipc::services::Svc as Service>::does_exist(
+            &name,
+            Config::global_config(),
+            MessagingPattern::Event,
+        )
+        .unwrap()
+    }
 }

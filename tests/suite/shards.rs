@@ -160,6 +160,13 @@ fn check_shard_1_named(report: &serde_json::Value, log: &str) -> String {
     lost["state"].as_str().unwrap_or_default().to_string()
 }
 
+/// The Monte Carlo nodes done in a truth's progress line (`montecarlo D/N`).
+fn montecarlo_done(line: &str) -> Option<(u64, u64)> {
+    let (_, what) = line.split_once("progress montecarlo ")?;
+    let (done, total) = what.trim().split_once('/')?;
+    Some((done.parse().ok()?, total.parse().ok()?))
+}
+
 #[test]
 fn a_killed_shard_is_named_with_its_particles_and_missing_nodes() {
     let dir = tempfile::tempdir().unwrap();
@@ -167,7 +174,23 @@ fn a_killed_shard_is_named_with_its_particles_and_missing_nodes() {
     let run = unique_run("killshard");
     let mut h = Harness::new(Duration::from_secs(120));
     h.in_domain(&domain);
-    let [m, g, s0, s1] = start_two(&mut h, &run, dir.path(), &[]);
+    let m = monitor(&mut h, &run, dir.path(), &["--shards", "2"]);
+    let g = guidance(
+        &mut h,
+        &run,
+        dir.path(),
+        &["--particles", SLOW, "--seed", "11"],
+    );
+    let s0 = truth(&mut h, &run, &["--shard", "0/2", "--threads", "1"]);
+    let progress = [(klguard_ipc::progress::PROGRESS_ENV, "1")];
+    let args = ["--run-id", &run, "--shard", "1/2", "--threads", "1"];
+    let s1 = h.spawn_env("truth", TRUTH, &args, &progress);
+    // Stopped at a node count it cannot have finished by (20 of 150 nodes of 50000
+    // particles on one thread): the nodes it has not sent stay unsent.
+    h.wait_line(s1, "20 nodes done", Duration::from_secs(60), |l| {
+        montecarlo_done(l).is_some_and(|(done, _)| done >= 20)
+    });
+    h.signal(s1, libc::SIGSTOP);
     // A row is a node both shards delivered.
     wait_rows(&mut h, m, 3, Duration::from_secs(60));
     h.kill(s1);
@@ -187,6 +210,18 @@ fn a_killed_shard_is_named_with_its_particles_and_missing_nodes() {
     assert_eq!(h.code(g), Some(0), "{}", h.logs());
     assert!(h.status(s0).is_some(), "shard 0 hung");
     assert_no_panic(&h.logs());
+    // Its whole output, read after its end: the Monte Carlo had not reached its last
+    // node when it was stopped, so the last node is among the missing (checked above).
+    let (done, total) = h
+        .log(s1)
+        .lines()
+        .filter_map(montecarlo_done)
+        .last()
+        .unwrap();
+    assert!(
+        done < total,
+        "shard 1 finished before it was stopped: {done}/{total}"
+    );
 }
 
 #[test]
