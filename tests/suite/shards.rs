@@ -212,12 +212,7 @@ fn a_killed_shard_is_named_with_its_particles_and_missing_nodes() {
     assert_no_panic(&h.logs());
     // Its whole output, read after its end: the Monte Carlo had not reached its last
     // node when it was stopped, so the last node is among the missing (checked above).
-    let (done, total) = h
-        .log(s1)
-        .lines()
-        .filter_map(montecarlo_done)
-        .last()
-        .unwrap();
+    let (done, total) = h.log(s1).lines().rev().find_map(montecarlo_done).unwrap();
     assert!(
         done < total,
         "shard 1 finished before it was stopped: {done}/{total}"
