@@ -24,9 +24,11 @@ const EXIT_INCOMPLETE: i32 = 5;
 /// queue full for several back-pressure waits.
 const NODES: usize = qos::STREAM_DEPTH + 64;
 
-/// The paper scenario (without the k-NN estimate) with `nodes` nodes, in `dir`.
+/// The paper scenario (without the k-NN estimate) with `nodes` nodes, in `dir`:
+/// the paper's whatever the suite's scenario, as planning 1088 nodes of a spatial
+/// orbit takes long and the queue, not the orbit, is under test.
 fn scenario_with(dir: &Path, nodes: usize) -> std::path::PathBuf {
-    let text = scenario_text();
+    let text = without_knn(&paper_scenario_text());
     let changed = text.replacen("nodes = 150\n", &format!("nodes = {nodes}\n"), 1);
     assert_ne!(changed, text, "no `nodes = 150` in the scenario");
     let path = dir.join("scenario.toml");

@@ -47,15 +47,20 @@ pub fn process_scenario() -> PathBuf {
 pub fn scenario() -> PathBuf {
     static FILE: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
     FILE.get_or_init(|| {
-        let text = std::fs::read_to_string(process_scenario()).unwrap();
-        let text = text.replacen("[monitor]\n", "[monitor]\nknn_points = 0\n", 1);
-        assert!(text.contains("knn_points = 0"), "no [monitor] section");
+        let text = without_knn(&std::fs::read_to_string(process_scenario()).unwrap());
         let path =
             std::env::temp_dir().join(format!("klguard-suite-{}-no-knn.toml", std::process::id()));
         std::fs::write(&path, text).unwrap();
         path
     })
     .clone()
+}
+
+/// A scenario's `text` with the k-NN estimate off (`[monitor] knn_points = 0`).
+pub fn without_knn(text: &str) -> String {
+    let text = text.replacen("[monitor]\n", "[monitor]\nknn_points = 0\n", 1);
+    assert!(text.contains("knn_points = 0"), "no [monitor] section");
+    text
 }
 
 /// The paper scenario's text, whatever [`process_scenario`] is: for the tests that
