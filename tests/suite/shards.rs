@@ -124,8 +124,21 @@ fn start_two(h: &mut Harness, run: &str, out: &Path, monitor_extra: &[&str]) -> 
     let m = monitor(h, run, out, &margs);
     let g = guidance(h, run, out, &["--particles", SLOW, "--seed", "11"]);
     let s0 = truth(h, run, &["--shard", "0/2", "--threads", "1"]);
-    let s1 = truth(h, run, &["--shard", "1/2", "--threads", "1"]);
+    // With its progress lines, for [`stop_early`].
+    let progress = [(klguard_ipc::progress::PROGRESS_ENV, "1")];
+    let args = ["--run-id", run, "--shard", "1/2", "--threads", "1"];
+    let s1 = h.spawn_env("truth", TRUTH, &args, &progress);
     [m, g, s0, s1]
+}
+
+/// Shard `s1` of [`start_two`] SIGSTOPped at a node count it cannot have finished by
+/// (20 of 150 nodes of 50000 particles on one thread): the nodes it has not sent stay
+/// unsent, however fast the machine, when it is killed next.
+fn stop_early(h: &mut Harness, s1: P) {
+    h.wait_line(s1, "20 nodes done", Duration::from_secs(60), |l| {
+        montecarlo_done(l).is_some_and(|(done, _)| done >= 20)
+    });
+    h.signal(s1, libc::SIGSTOP);
 }
 
 /// The report's entry for shard 1 of 2 of 100000 particles, checked: its range, and
@@ -174,23 +187,8 @@ fn a_killed_shard_is_named_with_its_particles_and_missing_nodes() {
     let run = unique_run("killshard");
     let mut h = Harness::new(Duration::from_secs(120));
     h.in_domain(&domain);
-    let m = monitor(&mut h, &run, dir.path(), &["--shards", "2"]);
-    let g = guidance(
-        &mut h,
-        &run,
-        dir.path(),
-        &["--particles", SLOW, "--seed", "11"],
-    );
-    let s0 = truth(&mut h, &run, &["--shard", "0/2", "--threads", "1"]);
-    let progress = [(klguard_ipc::progress::PROGRESS_ENV, "1")];
-    let args = ["--run-id", &run, "--shard", "1/2", "--threads", "1"];
-    let s1 = h.spawn_env("truth", TRUTH, &args, &progress);
-    // Stopped at a node count it cannot have finished by (20 of 150 nodes of 50000
-    // particles on one thread): the nodes it has not sent stay unsent.
-    h.wait_line(s1, "20 nodes done", Duration::from_secs(60), |l| {
-        montecarlo_done(l).is_some_and(|(done, _)| done >= 20)
-    });
-    h.signal(s1, libc::SIGSTOP);
+    let [m, g, s0, s1] = start_two(&mut h, &run, dir.path(), &[]);
+    stop_early(&mut h, s1);
     // A row is a node both shards delivered.
     wait_rows(&mut h, m, 3, Duration::from_secs(60));
     h.kill(s1);
@@ -228,6 +226,7 @@ fn a_restarted_shard_fills_its_gap_without_double_counting() {
     let mut h = Harness::new(Duration::from_secs(240));
     h.in_domain(&domain);
     let [m, _, _, s1] = start_two(&mut h, &run, &out, &["--restart-grace", "60"]);
+    stop_early(&mut h, s1);
     wait_rows(&mut h, m, 3, Duration::from_secs(60));
     h.kill(s1);
     // The partial report names shard 1, then a new shard 1 completes the run.
