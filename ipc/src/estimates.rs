@@ -47,8 +47,14 @@ impl StoredCloud {
     }
 }
 
-/// A finished estimate: node, generation, result, seconds it took.
-type Estimate = (usize, u64, Option<klguard::error::Result<NonGaussian>>, f64);
+/// A finished estimate: node, generation, result, when it started and ended.
+type Estimate = (
+    usize,
+    u64,
+    Option<klguard::error::Result<NonGaussian>>,
+    Instant,
+    Instant,
+);
 
 /// Clouds by node, the worker pool, the verdicts waiting for their estimate and those
 /// complete.
@@ -76,8 +82,12 @@ pub struct Estimates {
     finals: BTreeMap<usize, Verdict>,
     /// Accepted nodes not yet handed out, in acceptance order.
     order: VecDeque<usize>,
-    /// Seconds of k-NN work, summed over the estimates.
+    /// Wall seconds from the first estimate's start to the last one's end. (A sum of
+    /// the estimates' own durations would count the work a worker takes up from the
+    /// others while it waits inside an estimate, and the overlaps, many times over.)
     pub seconds: f64,
+    /// The first start and the last end so far.
+    span: Option<(Instant, Instant)>,
 }
 
 impl Estimates {
@@ -109,6 +119,7 @@ impl Estimates {
             finals: BTreeMap::new(),
             order: VecDeque::new(),
             seconds: 0.0,
+            span: None,
         })
     }
 
@@ -229,7 +240,7 @@ impl Estimates {
                         twin: c.twin.as_deref(),
                     };
                     let ng = monitor.non_gaussian(k, &cloud);
-                    let _ = tx.send((k, generation, ng, t.elapsed().as_secs_f64()));
+                    let _ = tx.send((k, generation, ng, t, Instant::now()));
                 });
             }
             other => {
@@ -270,11 +281,14 @@ impl Estimates {
             } else {
                 self.rx.try_recv().ok()
             };
-            let Some((k, generation, ng, secs)) = got else {
+            let Some((k, generation, ng, start, end)) = got else {
                 break;
             };
             self.running -= 1;
-            self.seconds += secs;
+            let (first, last) = self.span.get_or_insert((start, end));
+            *first = (*first).min(start);
+            *last = (*last).max(end);
+            self.seconds = last.duration_since(*first).as_secs_f64();
             if self.waiting.get(&k).is_none_or(|w| w.3 != generation) {
                 // The estimate of a node reopened since it started.
                 continue;
@@ -386,6 +400,7 @@ mod tests {
     fn verdicts_complete_in_acceptance_order_and_say_why_an_estimate_is_missing() {
         let (eval, plan) = setup();
         let mut e = Estimates::new(Arc::clone(&eval), true, Some(1)).unwrap();
+        let began = Instant::now();
         let c1 = cloud(&plan, 1);
         e.store(1, 7, 256, false, &c1);
         e.store(2, 8, 256, false, &cloud(&plan, 2));
@@ -432,7 +447,12 @@ mod tests {
         let out: Vec<usize> = e.poll(true).iter().map(|v| v.k).collect();
         assert_eq!(out, [1, 0, 2]);
         assert_eq!(e.queued_points, 0);
-        assert!(e.seconds > 0.0);
+        // One estimate ran: its span is within the test's own wall time.
+        assert!(
+            e.seconds > 0.0 && e.seconds <= began.elapsed().as_secs_f64(),
+            "{} s",
+            e.seconds
+        );
         // Node 1 now carries the estimate's outcome: a value or the reason for none.
         let done = e.complete(&v1);
         assert!(
