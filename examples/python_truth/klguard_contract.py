@@ -332,8 +332,9 @@ class Event:
 class Qos:
     """QoS of every service, as the Rust crate defines it."""
 
-    PLAN_HISTORY = 1
-    PLAN_BUFFER = 1
+    # Every plan version of a run (the first plan and MAX_REPLANS re-plans).
+    PLAN_HISTORY = MAX_REPLANS + 1
+    PLAN_BUFFER = PLAN_HISTORY
     STREAM_DEPTH = 1024
     END_DEPTH = 8
     SNAPSHOT_DEPTH = MAX_SNAPSHOTS

@@ -120,8 +120,8 @@
 
 /* ---- QoS: open every service with exactly these (ipc/README.md section 3) -------- */
 
-#define KLGUARD_QOS_PLAN_HISTORY 1
-#define KLGUARD_QOS_PLAN_BUFFER 1 /* plan: safe overflow on */
+#define KLGUARD_QOS_PLAN_HISTORY 9 /* every plan version: KLGUARD_MAX_REPLANS + 1 */
+#define KLGUARD_QOS_PLAN_BUFFER 9 /* plan: safe overflow on */
 #define KLGUARD_QOS_STREAM_DEPTH 1024 /* stats, verdict: history = buffer */
 #define KLGUARD_QOS_END_DEPTH 8
 #define KLGUARD_QOS_SNAPSHOT_DEPTH 8

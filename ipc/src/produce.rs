@@ -109,6 +109,11 @@ impl<'a> Producer<'a> {
         self.id
     }
 
+    /// The plan version it sends under.
+    pub fn version(&self) -> u64 {
+        self.run.plan_version
+    }
+
     /// NodeStats sent so far.
     pub fn sent(&self) -> u64 {
         self.sent

@@ -276,14 +276,15 @@ impl PlanFollower {
         &self.versions
     }
 
-    /// The newest new version on the service, if one arrived (a sample of a version
-    /// already taken up is a repeat and ignored; a refused one goes to `on_refused`).
+    /// The new versions on the service, oldest first (a late joiner finds the whole
+    /// chain there: the plan service keeps every version); a sample of a version
+    /// already taken up is a repeat and ignored, a refused one goes to `on_refused`.
     pub fn poll(
         &mut self,
         ep: &Endpoint,
         mut on_refused: impl FnMut(&ContractError),
-    ) -> Result<Option<Followed>, IpcError> {
-        let mut newest = None;
+    ) -> Result<Vec<Followed>, IpcError> {
+        let mut new = Vec::new();
         while let Some(s) = self.sub.receive().map_err(|cause| IpcError::Receive {
             service: ep.service(leaf::PLAN),
             cause,
@@ -297,7 +298,7 @@ impl PlanFollower {
             match self.versions.take_up(&h, &nodes, &self.run) {
                 Ok((identity, reopened)) => {
                     let (plan, chaser) = convert::plan_from_messages(&h, &nodes);
-                    newest = Some(Followed {
+                    new.push(Followed {
                         identity,
                         plan,
                         chaser,
@@ -308,7 +309,7 @@ impl PlanFollower {
                 Err(e) => on_refused(&e),
             }
         }
-        Ok(newest)
+        Ok(new)
     }
 }
 

@@ -237,9 +237,11 @@ impl TryFrom<EventId> for Event {
 pub mod qos {
     use core::time::Duration;
 
-    /// Plan: the latest plan only; overflow replaces (safe overflow), never blocks.
-    pub const PLAN_HISTORY: usize = 1;
-    pub const PLAN_BUFFER: usize = 1;
+    /// Plan: every version a run may publish (the first plan and its re-plans), so
+    /// that a late subscriber gets the whole chain in order; overflow replaces the
+    /// oldest (safe overflow), never blocks.
+    pub const PLAN_HISTORY: usize = crate::versions::MAX_REPLANS as usize + 1;
+    pub const PLAN_BUFFER: usize = PLAN_HISTORY;
     /// Stats and verdict streams: history and subscriber buffer depth.
     pub const STREAM_DEPTH: usize = 1024;
     /// End-of-stream markers kept for late subscribers.
@@ -300,7 +302,7 @@ pub mod spec {
         }
     }
 
-    /// `plan`: one sample, the latest replaces the one before.
+    /// `plan`: one sample per plan version, every version kept.
     pub fn plan() -> PubSubSpec {
         PubSubSpec {
             buffer: qos::PLAN_BUFFER,
@@ -519,7 +521,8 @@ impl Endpoint {
         }
     }
 
-    /// `plan`: one sample = the whole plan (header + node slice), history 1.
+    /// `plan`: one sample = one plan version (header + node slice), the history every
+    /// version.
     pub fn plan_service(
         &self,
     ) -> Result<ps_factory::PortFactory<Svc, [PlanNode], PlanHeader>, IpcError> {
@@ -1091,6 +1094,43 @@ mod tests {
         drop(got);
         publisher.update_connections().unwrap();
         assert!(sub.receive().unwrap().is_none(), "history delivered twice");
+    }
+
+    /// The history holds every version a run may publish: a subscriber that comes
+    /// after the last re-plan gets the first plan and each re-plan, oldest first, and
+    /// one more sample than that pushes the oldest out.
+    #[test]
+    fn a_late_plan_subscriber_gets_every_version_in_order() {
+        let run = unique_run("chain");
+        let g = Endpoint::new(&run, Role::Guidance).unwrap();
+        let (h, nodes) = plan_of(&run, 150);
+        let publisher = g.plan_publisher(nodes.len()).unwrap();
+        let versions = crate::versions::MAX_REPLANS;
+        for v in 0..=versions {
+            let first = (10 * v) as usize;
+            let mut hv = h;
+            hv.plan_version = v;
+            g.send_plan(&publisher, hv, &nodes[first..]).unwrap();
+        }
+        let t = Endpoint::new(&run, Role::Truth).unwrap();
+        let sub = t.plan_subscriber().unwrap();
+        publisher.update_connections().unwrap();
+        let mut got = Vec::new();
+        while let Some(s) = sub.receive().unwrap() {
+            got.push((s.user_header().plan_version, s.payload()[0].k));
+        }
+        let want: Vec<(u64, u64)> = (0..=versions).map(|v| (v, 10 * v)).collect();
+        assert_eq!(got, want);
+        assert_eq!(got.len(), qos::PLAN_HISTORY);
+        // Beyond the contract's versions the oldest goes first.
+        let mut hv = h;
+        hv.plan_version = versions + 1;
+        g.send_plan(&publisher, hv, &nodes[100..]).unwrap();
+        let late = Endpoint::new(&run, Role::Monitor).unwrap();
+        let sub = late.plan_subscriber().unwrap();
+        publisher.update_connections().unwrap();
+        let first = sub.receive().unwrap().unwrap().user_header().plan_version;
+        assert_eq!(first, 1);
     }
 
     /// Events wake a listener of another endpoint; the node of a live endpoint is

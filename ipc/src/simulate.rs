@@ -188,9 +188,46 @@ pub fn serve(
 ) -> Result<(), Failure> {
     let mut plans = vec![plan];
     let mut report_from = 0;
+    // A producer that joins after a re-plan (a restarted truth) finds every version
+    // published so far on the plan service: it runs their schedule from the start and
+    // sends each node under the version that owns it.
+    let mut pending = match follower.as_mut() {
+        Some(f) => f.poll(sim.ep, |e| note(&format!("re-plan refused: {e}")))?,
+        None => Vec::new(),
+    };
+    let mut joined = !pending.is_empty();
     let t0 = Instant::now();
     loop {
-        let (outcome, mut replan) = run_segments(
+        if !pending.is_empty() {
+            let from = if joined { 0 } else { pending[0].first };
+            for f in pending.drain(..) {
+                note(&format!(
+                    "plan version {} taken up: resuming from node {} with its gains",
+                    f.identity.plan_version, f.first
+                ));
+                producer.take_up(f.identity.clone());
+                plans.push(f.plan);
+            }
+            report_from = from;
+            joined = false;
+            if !twins.is_empty() {
+                let segments = segments_of(&plans);
+                let (positions, keep_out, mc) = (sim.positions, sim.keep_out, sim.mc);
+                twins = sim
+                    .pool
+                    .install(|| {
+                        klguard::montecarlo::twin_clouds_schedule(
+                            &segments,
+                            report_from,
+                            positions,
+                            keep_out,
+                            mc,
+                        )
+                    })
+                    .map_err(library_failure)?;
+            }
+        }
+        let (outcome, replans) = run_segments(
             sim,
             &plans,
             report_from,
@@ -200,78 +237,56 @@ pub fn serve(
             progress,
             note,
         );
-        if replan.is_none() {
-            let elapsed = t0.elapsed().as_secs_f64();
-            producer.end(outcome.as_ref().is_ok_and(Option::is_some), elapsed)?;
-            let Some(summary) = outcome? else {
-                note(&format!(
-                    "the monitor ended the run after {} nodes; the Monte Carlo stopped",
-                    producer.sent()
-                ));
-                return Ok(());
-            };
-            note_summary(&summary, producer, elapsed, note);
-            // Keep the stream's history for a late monitor until it is done with it,
-            // and take up a re-plan that comes meanwhile.
-            let linger = Linger {
-                timeout: sim.timeout,
-                monitor_seen: sim.monitor_seen || producer.delivered_any(),
-            };
-            let end = loop {
-                let end = session::wait_for_run_over_or(
-                    sim.ep,
-                    sim.events,
-                    sim.control,
-                    sim.identity,
-                    linger,
-                    |woke| {
-                        producer.redeliver(woke)?;
-                        if let Some(f) = follower.as_mut() {
-                            replan = f.poll(sim.ep, |e| note(&format!("re-plan refused: {e}")))?;
-                        }
-                        Ok(replan.is_some())
-                    },
-                    |e| note(&format!("control message refused: {e}")),
-                )?;
-                // A re-plan can come as long as the monitor lives: keep lingering.
-                let monitor_alive = sim.ep.peer_state(Role::Monitor)?.alive > 0;
-                if end != Some(RunEnd::TimedOut) || follower.is_none() || !monitor_alive {
-                    break end;
-                }
-            };
-            if end == Some(RunEnd::TimedOut) {
-                note(&format!(
-                    "no end of run announced within {:.0} s (awaited RUN_OVER from klguard-monitor); exiting",
-                    sim.timeout.as_secs_f64()
-                ));
-            }
-            if replan.is_none() {
-                return Ok(());
-            }
+        pending = replans;
+        if !pending.is_empty() {
+            continue;
         }
-        let Some(f) = replan else { continue };
-        note(&format!(
-            "plan version {} taken up: resuming from node {} with its gains",
-            f.identity.plan_version, f.first
-        ));
-        producer.take_up(f.identity.clone());
-        report_from = f.first;
-        plans.push(f.plan);
-        if !twins.is_empty() {
-            let segments = segments_of(&plans);
-            let (positions, keep_out, mc) = (sim.positions, sim.keep_out, sim.mc);
-            twins = sim
-                .pool
-                .install(|| {
-                    klguard::montecarlo::twin_clouds_schedule(
-                        &segments,
-                        report_from,
-                        positions,
-                        keep_out,
-                        mc,
-                    )
-                })
-                .map_err(library_failure)?;
+        let elapsed = t0.elapsed().as_secs_f64();
+        producer.end(outcome.as_ref().is_ok_and(Option::is_some), elapsed)?;
+        let Some(summary) = outcome? else {
+            note(&format!(
+                "the monitor ended the run after {} nodes; the Monte Carlo stopped",
+                producer.sent()
+            ));
+            return Ok(());
+        };
+        note_summary(&summary, producer, elapsed, note);
+        // Keep the stream's history for a late monitor until it is done with it, and
+        // take up a re-plan that comes meanwhile.
+        let linger = Linger {
+            timeout: sim.timeout,
+            monitor_seen: sim.monitor_seen || producer.delivered_any(),
+        };
+        let end = loop {
+            let end = session::wait_for_run_over_or(
+                sim.ep,
+                sim.events,
+                sim.control,
+                sim.identity,
+                linger,
+                |woke| {
+                    producer.redeliver(woke)?;
+                    if let Some(f) = follower.as_mut() {
+                        pending = f.poll(sim.ep, |e| note(&format!("re-plan refused: {e}")))?;
+                    }
+                    Ok(!pending.is_empty())
+                },
+                |e| note(&format!("control message refused: {e}")),
+            )?;
+            // A re-plan can come as long as the monitor lives: keep lingering.
+            let monitor_alive = sim.ep.peer_state(Role::Monitor)?.alive > 0;
+            if end != Some(RunEnd::TimedOut) || follower.is_none() || !monitor_alive {
+                break end;
+            }
+        };
+        if end == Some(RunEnd::TimedOut) {
+            note(&format!(
+                "no end of run announced within {:.0} s (awaited RUN_OVER from klguard-monitor); exiting",
+                sim.timeout.as_secs_f64()
+            ));
+        }
+        if pending.is_empty() {
+            return Ok(());
         }
     }
 }
@@ -316,9 +331,9 @@ fn segments_of(plans: &[Plan]) -> Vec<Segment<'_>> {
 }
 
 /// Run the Monte Carlo of `plans` from node `report_from` on a thread of its own
-/// and publish its nodes as they come; returns its outcome (None: the monitor ended
-/// the run) and a re-plan taken up meanwhile (then the nodes from its first one are
-/// not published).
+/// and publish its nodes as they come, each under the version that owns it; returns
+/// its outcome (None: the monitor ended the run) and the re-plans taken up meanwhile,
+/// oldest first (then the nodes from the first one's first node are not published).
 #[allow(clippy::too_many_arguments)]
 fn run_segments(
     sim: &Simulation,
@@ -329,9 +344,10 @@ fn run_segments(
     mut follower: Option<&mut PlanFollower>,
     progress: fn(usize, usize),
     note: &dyn Fn(&str),
-) -> (Result<Option<McSummary>, Failure>, Option<Followed>) {
+) -> (Result<Option<McSummary>, Failure>, Vec<Followed>) {
     let (tx, rx) = mpsc::channel();
-    let mut replan: Option<Followed> = None;
+    let mut replans: Vec<Followed> = Vec::new();
+    let firsts: Vec<usize> = segments_of(plans).iter().map(|s| s.first).collect();
     // The Monte Carlo runs on a thread of its own that is not joined when the run ends
     // early (a stop signal, a lost monitor): the caller then drops the run's ports
     // and the process exits without waiting for it.
@@ -371,9 +387,7 @@ fn run_segments(
         let mut wait = session::WorkerWait::new(sim.monitor_seen, sim.timeout);
         loop {
             if let Some(f) = follower.as_deref_mut() {
-                if let Some(next) = f.poll(sim.ep, |e| note(&format!("re-plan refused: {e}")))? {
-                    replan = Some(next);
-                }
+                replans.extend(f.poll(sim.ep, |e| note(&format!("re-plan refused: {e}")))?);
             }
             let rep: NodeReport =
                 match wait.next(sim.ep, sim.control, sim.identity, &rx, producer.sent())? {
@@ -382,10 +396,19 @@ fn run_segments(
                     Next::RunOver => return Ok(None),
                 };
             // A newer plan owns the node: the resumed run sends it.
-            if replan.as_ref().is_some_and(|f| rep.stats.k >= f.first) {
+            let k = rep.stats.k;
+            if replans.first().is_some_and(|f| k >= f.first) {
                 continue;
             }
-            // The producer fills in the identity of the version it sends under.
+            // The producer fills in the identity of the version it sends under: the
+            // newest of the schedule whose first node is at most k.
+            let version = (firsts.partition_point(|&f| f <= k) - 1) as u64;
+            if producer.version() != version {
+                producer.take_up(RunIdentity {
+                    plan_version: version,
+                    ..sim.identity.clone()
+                });
+            }
             let n = sim.mc.particles as u64;
             let tell = &mut |what: String| note(&what);
             publish_node(producer, sim.identity, sim.shard, n, &rep, twins, tell);
@@ -395,7 +418,7 @@ fn run_segments(
             .map_err(|_| Failure::new(ExitStatus::Failure, "the Monte Carlo thread panicked"))?;
         summary.map(Some).map_err(library_failure)
     })();
-    (outcome, replan)
+    (outcome, replans)
 }
 
 #[cfg(test)]
