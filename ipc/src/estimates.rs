@@ -10,7 +10,11 @@
 //! A re-plan ([`Estimates::reopen`]) reopens its nodes: what was held or pending for
 //! them under the older version is dropped (an estimate still running for one is
 //! discarded when it finishes), their clouds are taken again from the new version,
-//! and the new version's monitor makes their verdicts.
+//! and the new version's monitor makes their verdicts. A cloud of the next version
+//! that arrives before its plan (plan and clouds travel on different services) is
+//! held, as the assembler holds statistics: at most one per node, its points counted
+//! against [`MAX_QUEUED_POINTS`]; the re-plan then keeps those of its nodes and
+//! refuses the others (field `k`).
 //!
 //! What decides an unavailable estimate: no cloud of that node from the producer of
 //! its statistics arrived first, the queue was full when it arrived, or estimates are
@@ -25,7 +29,7 @@ use klguard::linalg::Vec6;
 use klguard::verdict::{Monitor, NodeCloud, Verdict};
 
 use crate::assemble::{Message, Rejection};
-use crate::messages::CloudPoint;
+use crate::messages::{CloudHeader, CloudPoint};
 use crate::services::{leaf, CloudSubscriber};
 use crate::{validate, RunIdentity};
 
@@ -60,6 +64,10 @@ pub struct Estimates {
     tx: mpsc::Sender<Estimate>,
     rx: mpsc::Receiver<Estimate>,
     stored: HashMap<usize, StoredCloud>,
+    /// Clouds of the next plan version, by node, held until it is taken up, and the
+    /// nodes of that version whose cloud did not fit (with why).
+    ahead: HashMap<usize, StoredCloud>,
+    ahead_skipped: HashMap<usize, String>,
     /// Nodes already evaluated (a later cloud for them is not kept).
     seen: HashSet<usize>,
     queued_points: usize,
@@ -99,6 +107,8 @@ impl Estimates {
             tx,
             rx,
             stored: HashMap::new(),
+            ahead: HashMap::new(),
+            ahead_skipped: HashMap::new(),
             seen: HashSet::new(),
             queued_points: 0,
             running: 0,
@@ -128,7 +138,8 @@ impl Estimates {
 
     /// [`Estimates::drain`] of a run with plan versions: a cloud of the version its
     /// node belongs to is kept, one of a version superseded at its node is not used,
-    /// any other is refused (as another version's).
+    /// one of the next version is held until that version is taken up, any other is
+    /// refused (as another version's).
     pub fn drain_versions(
         &mut self,
         clouds: &CloudSubscriber,
@@ -136,8 +147,6 @@ impl Estimates {
         versions: &crate::versions::PlanVersions,
         note: &mut dyn FnMut(String),
     ) {
-        use crate::versions::NodeVersion;
-        let node_count = versions.per_node().len() as u64;
         loop {
             let s = match clouds.receive() {
                 Ok(Some(s)) => s,
@@ -151,32 +160,74 @@ impl Estimates {
                     return;
                 }
             };
-            let h = *s.user_header();
-            let version = match versions.classify(h.plan_version, h.k.min(node_count)) {
-                NodeVersion::Superseded { .. } => continue,
-                NodeVersion::Belongs => h.plan_version,
-                _ => versions.current(),
-            };
-            let run = RunIdentity {
-                plan_version: version,
-                ..run.clone()
-            };
-            if let Err(e) = validate::check_cloud(&h, s.payload(), &run, node_count) {
-                note(format!("rejected: {e}"));
-                self.rejected.push(Rejection {
-                    message: Message::Cloud,
-                    error: e,
-                });
-                continue;
-            }
-            self.store(
-                h.k as usize,
-                h.producer_id,
-                h.count as usize,
-                h.twin == 1,
-                s.payload(),
-            );
+            self.offer(s.user_header(), s.payload(), run, versions, note);
         }
+    }
+
+    /// One cloud as [`Estimates::drain_versions`] takes it.
+    fn offer(
+        &mut self,
+        h: &CloudHeader,
+        points: &[CloudPoint],
+        run: &RunIdentity,
+        versions: &crate::versions::PlanVersions,
+        note: &mut dyn FnMut(String),
+    ) {
+        use crate::versions::NodeVersion;
+        let node_count = versions.per_node().len() as u64;
+        let (version, ahead) = match versions.classify(h.plan_version, h.k.min(node_count)) {
+            NodeVersion::Superseded { .. } => return,
+            NodeVersion::Belongs => (h.plan_version, false),
+            NodeVersion::Ahead
+                if h.plan_version == versions.current() + 1 && versions.may_replan() =>
+            {
+                (h.plan_version, true)
+            }
+            _ => (versions.current(), false),
+        };
+        let run = RunIdentity {
+            plan_version: version,
+            ..run.clone()
+        };
+        if let Err(e) = validate::check_cloud(h, points, &run, node_count) {
+            note(format!("rejected: {e}"));
+            self.rejected.push(Rejection {
+                message: Message::Cloud,
+                error: e,
+            });
+            return;
+        }
+        let (k, n, twin) = (h.k as usize, h.count as usize, h.twin == 1);
+        if ahead {
+            self.hold(k, h.producer_id, n, twin, points);
+        } else {
+            self.store(k, h.producer_id, n, twin, points);
+        }
+    }
+
+    /// Node `k`'s cloud copied out, unless the queue has no room for it (then why).
+    fn copy(
+        &mut self,
+        k: usize,
+        producer: u64,
+        n: usize,
+        twin: bool,
+        points: &[CloudPoint],
+    ) -> Result<StoredCloud, String> {
+        if self.queued_points + points.len() > MAX_QUEUED_POINTS {
+            return Err(format!(
+                "particle cloud at node {k}: not estimated, {} points already wait for \
+                 the k-NN workers (at most {MAX_QUEUED_POINTS})",
+                self.queued_points
+            ));
+        }
+        let to_vec = |p: &[CloudPoint]| p.iter().map(|q| Vec6::from(q.x)).collect::<Vec<_>>();
+        self.queued_points += points.len();
+        Ok(StoredCloud {
+            producer,
+            states: to_vec(&points[..n]),
+            twin: twin.then(|| to_vec(&points[n..])),
+        })
     }
 
     /// Keep node `k`'s cloud (`n` states, then as many twin states when `twin`), unless
@@ -185,27 +236,30 @@ impl Estimates {
         if self.seen.contains(&k) || self.stored.contains_key(&k) {
             return;
         }
-        if self.queued_points + points.len() > MAX_QUEUED_POINTS {
-            self.skipped.insert(
-                k,
-                format!(
-                    "particle cloud at node {k}: not estimated, {} points already wait for \
-                     the k-NN workers (at most {MAX_QUEUED_POINTS})",
-                    self.queued_points
-                ),
-            );
+        match self.copy(k, producer, n, twin, points) {
+            Ok(c) => {
+                self.stored.insert(k, c);
+            }
+            Err(why) => {
+                self.skipped.insert(k, why);
+            }
+        }
+    }
+
+    /// Hold node `k`'s cloud of the next plan version until it is taken up (the first
+    /// per node; as [`Estimates::store`] when the queue is full).
+    fn hold(&mut self, k: usize, producer: u64, n: usize, twin: bool, points: &[CloudPoint]) {
+        if self.ahead.contains_key(&k) || self.ahead_skipped.contains_key(&k) {
             return;
         }
-        let to_vec = |p: &[CloudPoint]| p.iter().map(|q| Vec6::from(q.x)).collect::<Vec<_>>();
-        self.queued_points += points.len();
-        self.stored.insert(
-            k,
-            StoredCloud {
-                producer,
-                states: to_vec(&points[..n]),
-                twin: twin.then(|| to_vec(&points[n..])),
-            },
-        );
+        match self.copy(k, producer, n, twin, points) {
+            Ok(c) => {
+                self.ahead.insert(k, c);
+            }
+            Err(why) => {
+                self.ahead_skipped.insert(k, why);
+            }
+        }
     }
 
     /// Node `v.k` was evaluated from `count` particles of `producer`: start its
@@ -307,7 +361,8 @@ impl Estimates {
 
     /// A re-plan reopened the nodes `reopened`; `eval` is its monitor. What was held
     /// or pending for them is dropped (results not handed out yet are never handed
-    /// out: a newer version owns their nodes).
+    /// out: a newer version owns their nodes), and the clouds held for the re-plan
+    /// are taken (those of its nodes) or refused (the others).
     pub fn reopen(&mut self, reopened: std::ops::Range<usize>, eval: Arc<Monitor>) {
         for k in reopened.clone() {
             self.seen.remove(&k);
@@ -322,6 +377,31 @@ impl Estimates {
         }
         self.order.retain(|k| !reopened.contains(k));
         self.eval = eval;
+        // The clouds held for this version: kept for its nodes, refused before them.
+        for (k, c) in std::mem::take(&mut self.ahead) {
+            if reopened.contains(&k) {
+                self.stored.insert(k, c);
+                continue;
+            }
+            self.queued_points -= c.points();
+            self.rejected.push(Rejection {
+                message: Message::Cloud,
+                error: crate::ContractError::new(
+                    Some(k as u64),
+                    "k",
+                    format!(
+                        "node {k} precedes the first node {} of the plan version its cloud \
+                         was sent under",
+                        reopened.start
+                    ),
+                ),
+            });
+        }
+        for (k, why) in std::mem::take(&mut self.ahead_skipped) {
+            if reopened.contains(&k) {
+                self.skipped.insert(k, why);
+            }
+        }
     }
 
     /// Whether every accepted node's verdict has been handed out.
@@ -443,5 +523,106 @@ mod tests {
         e.store(1, 7, 256, false, &c1);
         assert_eq!(e.queued_points, 0);
         assert!(e.poll(true).is_empty());
+    }
+
+    /// A cloud of the next plan version that comes before its plan is held, not
+    /// refused: once the version is taken up, the held clouds of its nodes are
+    /// estimated with its statistics as if they had come after it; one before its
+    /// first node is refused then (field `k`); one of a version further ahead, or of
+    /// the next one when the run may not re-plan, is refused at once (field
+    /// `plan_version`). Held clouds count against the queue's bound.
+    #[test]
+    fn clouds_of_the_next_plan_version_are_held_until_it_is_taken_up() {
+        use crate::versions::PlanVersions;
+        let (eval, plan) = setup();
+        let run = crate::validate::tests::run();
+        let header = |version: u64, k: usize| {
+            let mut h = CloudHeader::zeroed();
+            (h.run_id, h.run_token) = (run.id.to_bytes(), run.token.get());
+            (h.plan_version, h.producer_id, h.k, h.count) = (version, 7, k as u64, 256);
+            h
+        };
+        let mut notes = Vec::new();
+        let mut note = |s: String| notes.push(s);
+        let mut versions = PlanVersions::new(40, 2);
+        let mut e = Estimates::new(Arc::clone(&eval), true, Some(1)).unwrap();
+        for k in [5, 30, 31] {
+            e.offer(&header(1, k), &cloud(&plan, k), &run, &versions, &mut note);
+        }
+        // A repeat of a held node is not kept twice.
+        e.offer(
+            &header(1, 30),
+            &cloud(&plan, 30),
+            &run,
+            &versions,
+            &mut note,
+        );
+        e.offer(
+            &header(2, 32),
+            &cloud(&plan, 32),
+            &run,
+            &versions,
+            &mut note,
+        );
+        assert_eq!(e.ahead.len(), 3);
+        assert_eq!(e.queued_points, 3 * 256);
+        assert_eq!(e.rejected().len(), 1);
+        assert_eq!(e.rejected()[0].error.field, "plan_version");
+        assert_eq!(e.rejected()[0].error.k, Some(32));
+        // The run may not re-plan: the next version's cloud is refused.
+        let mut none = Estimates::new(Arc::clone(&eval), true, Some(1)).unwrap();
+        let once = PlanVersions::new(40, 0);
+        none.offer(&header(1, 30), &cloud(&plan, 30), &run, &once, &mut note);
+        assert_eq!(none.rejected().len(), 1);
+        assert!(none.ahead.is_empty());
+
+        // Version 1 from node 20: nodes 30 and 31 keep their clouds, node 5 is refused.
+        assert_eq!(versions.admit(1, 20), Ok(20..40));
+        e.reopen(20..40, Arc::clone(&eval));
+        assert!(e.ahead.is_empty());
+        assert_eq!(e.queued_points, 2 * 256);
+        let refused = &e.rejected()[1].error;
+        assert_eq!((refused.k, refused.field.as_str()), (Some(5), "k"));
+        let v30 = e.start(verdict(&eval, &plan, 30), 7, 1000);
+        assert_eq!(
+            v30.kld_nongaussian_error, None,
+            "the held cloud is estimated"
+        );
+        e.accepted(30);
+        let done = e.poll(true);
+        assert_eq!(done.len(), 1);
+        // The same cloud stored after the plan gives the same estimate.
+        let mut after = Estimates::new(Arc::clone(&eval), true, Some(1)).unwrap();
+        after.offer(
+            &header(1, 30),
+            &cloud(&plan, 30),
+            &run,
+            &versions,
+            &mut note,
+        );
+        after.start(verdict(&eval, &plan, 30), 7, 1000);
+        after.accepted(30);
+        let want = after.poll(true);
+        assert_eq!(format!("{:?}", done[0]), format!("{:?}", want[0]));
+        assert!(done[0].kld_nongaussian.is_some() || done[0].kld_nongaussian_error.is_some());
+
+        // Held clouds beyond the queue's bound: the node says why after the take-up.
+        let mut full = Estimates::new(Arc::clone(&eval), true, Some(1)).unwrap();
+        let mut v = PlanVersions::new(40, 2);
+        full.queued_points = MAX_QUEUED_POINTS - 10;
+        full.offer(&header(1, 30), &cloud(&plan, 30), &run, &v, &mut note);
+        assert!(full.ahead.is_empty());
+        full.queued_points = 0;
+        v.admit(1, 20).unwrap();
+        full.reopen(20..40, Arc::clone(&eval));
+        let why = full
+            .start(verdict(&eval, &plan, 30), 7, 1000)
+            .kld_nongaussian_error
+            .unwrap();
+        assert!(why.contains("not estimated"), "{why}");
+        assert!(
+            notes.iter().all(|n| n.starts_with("rejected:")),
+            "{notes:?}"
+        );
     }
 }
