@@ -102,6 +102,9 @@ pub struct Evaluator<'a, S: Show> {
     eval: Arc<Monitor>,
     evals: Vec<Arc<Monitor>>,
     versions: PlanVersions,
+    /// The re-plans taken up, in version order (nodes f..N-1 of each): with the
+    /// first plan, the plan flown that figdata.json carries.
+    tails: Vec<Plan>,
     /// The first node of a re-plan now expected, and the reasons of the re-plans
     /// so far.
     due: Option<u64>,
@@ -131,6 +134,7 @@ impl<'a, S: Show> Evaluator<'a, S> {
             knn: Estimates::new(Arc::clone(&eval), knn_on, knn_threads)?,
             evals: vec![Arc::clone(&eval)],
             versions: PlanVersions::new(run.plan.nodes.len() as u64, limit),
+            tails: Vec::new(),
             due: None,
             reasons: Vec::new(),
             eval,
@@ -222,8 +226,19 @@ impl<'a, S: Show> Evaluator<'a, S> {
         let report = assemble::assemble(self.run.scenario, self.run.plan, collected);
         let snaps = asm.snapshots().into_iter().map(|(k, p)| (k as usize, p));
         let chaser: Vec<[f64; 3]> = self.run.chaser.iter().map(|c| [c[0], c[1], c[2]]).collect();
-        let mut data = assemble::figure_data(self.run.plan, &chaser, snaps);
+        let chain: Vec<&Plan> = std::iter::once(self.run.plan).chain(&self.tails).collect();
+        let flown = klguard::steering::replan::flown(&chain)?;
+        let mut data = assemble::figure_data(&flown, &chaser, snaps);
         (data.run_id, data.run_token) = (report.run_id.clone(), report.run_token.clone());
+        data.versions = self
+            .tails
+            .iter()
+            .enumerate()
+            .map(|(i, t)| klguard::report::VersionStart {
+                version: i + 1,
+                first: t.nodes.first().map_or(0, |n| n.k),
+            })
+            .collect();
         if figures {
             klguard::report::write_all(self.run.out, &report, Some(&data))?;
         } else {
@@ -376,6 +391,7 @@ impl<S: Show> Sink<Verdict> for Evaluator<'_, S> {
             })?
             .versioned(version, reason);
         let _ = self.versions.admit(id.plan_version, first as u64);
+        self.tails.push(tail);
         self.eval = Arc::new(eval);
         self.evals.push(Arc::clone(&self.eval));
         self.knn
@@ -387,6 +403,11 @@ impl<S: Show> Sink<Verdict> for Evaluator<'_, S> {
     }
 
     fn poll(&mut self) -> Option<u64> {
+        // Take the clouds on every turn of the loop, not only with statistics: clouds
+        // a re-plan superseded (whose statistics are never evaluated) would otherwise
+        // fill the subscriber's queue, and the producer's next cloud, the resumed
+        // version's first, would wait for room until its send gives up.
+        self.drain_clouds();
         self.publish_ready();
         self.due.take()
     }
