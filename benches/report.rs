@@ -62,6 +62,7 @@ fn paper_run() -> (Report, FigureData) {
         run_token: String::new(),
         chaser: chaser.iter().map(|c| [c[0], c[1], c[2]]).collect(),
         plan,
+        versions: Vec::new(),
         snapshots,
     };
     (report, data)

@@ -1,5 +1,6 @@
 //! klguard-guidance: plans the run through the library, writes
-//! DIR/plan.json and DIR/plan.bin, publishes the plan on `klguard/<run-id>/plan` and
+//! DIR/plan.json and DIR/plan.bin (and each re-plan's DIR/plan-v<v>.json and
+//! DIR/plan-v<v>.bin), publishes the plan on `klguard/<run-id>/plan` and
 //! keeps it available to late joiners until the monitor announces the end of the run,
 //! the monitor is gone, or `--linger` passes.
 
@@ -60,6 +61,11 @@ fn run(args: Args) -> Result<()> {
     let ep = Endpoint::new(&args.run_id, Role::Guidance)?;
     let _claim = ep.claim().map_err(Failure::from)?;
     klguard::report::remove_outputs(&args.out, &klguard::report::PLAN_OUTPUTS)?;
+    let versions: Vec<String> = (1..=klguard::scenario::MAX_REPLANS)
+        .flat_map(klguard::steering::replan::version_files)
+        .collect();
+    let versions: Vec<&str> = versions.iter().map(String::as_str).collect();
+    klguard::report::remove_outputs(&args.out, &versions)?;
     let events = ep.events()?;
     session::announce_failure(&events, Role::Guidance, || {
         publish_and_serve(&args, &scenario, &ep, &events)
@@ -162,6 +168,15 @@ fn publish_and_serve(
                 if let Some(r) = &rp.replanned.robust {
                     log!("robust re-plan: {}", r.summary());
                 }
+                let version = rp.header.plan_version as usize;
+                rp.replanned
+                    .write_version(&args.out, version, &rp.reason.to_string(), Some(&settings))
+                    .map_err(|e| {
+                        Failure::new(
+                            klguard_ipc::ExitStatus::Failure,
+                            format!("plan version {version} not written: {e}"),
+                        )
+                    })?;
                 let delivered = ep.send_plan(&publisher, rp.header, &rp.nodes)?;
                 log!(
                     "plan version {} from node {} published to {delivered} subscriber(s) \

@@ -156,6 +156,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         run_token: String::new(),
         chaser: chaser.iter().map(|c| [c[0], c[1], c[2]]).collect(),
         plan,
+        versions: Vec::new(),
         snapshots,
     };
     let t = Instant::now();

@@ -68,6 +68,7 @@ pub fn figure_data(
         run_token: String::new(),
         plan: plan.clone(),
         chaser: chaser.to_vec(),
+        versions: Vec::new(),
         snapshots: snapshots
             .into_iter()
             .map(|(k, positions)| Snapshot { k, positions })

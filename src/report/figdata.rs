@@ -20,6 +20,15 @@ pub struct Snapshot {
     pub positions: Vec<[f64; 3]>,
 }
 
+/// Where a plan version after the first starts in a re-planned run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct VersionStart {
+    /// The plan version, from 1.
+    pub version: usize,
+    /// Its first node: the version is flown from here to the next one's first node.
+    pub first: usize,
+}
+
 /// Input of the orbit figure (`fig1_orbit`, the paper's Fig. 2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FigureData {
@@ -29,8 +38,13 @@ pub struct FigureData {
     pub run_id: String,
     #[serde(default)]
     pub run_token: String,
-    /// The plan: per node time, reference mean and planned covariance.
+    /// The plan flown: per node time, reference mean and planned covariance, each
+    /// node from the plan version in force there (the first plan up to the first
+    /// re-plan's first node, then each re-plan from its first node on).
     pub plan: Plan,
+    /// The re-plans flown, in version order (absent for a run of one plan).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub versions: Vec<VersionStart>,
     /// Chaser position per node, LU (barycentric); empty when there is no chaser.
     #[serde(default)]
     pub chaser: Vec<[f64; 3]>,
@@ -102,6 +116,22 @@ impl FigureData {
         }
         for (i, p) in self.chaser.iter().enumerate() {
             finite3(|| format!("figdata.chaser[{i}]"), p)?;
+        }
+        let mut after = 0;
+        for (i, v) in self.versions.iter().enumerate() {
+            if v.version != i + 1 || v.first <= after || v.first >= n {
+                return Err(Error::input(
+                    format!("figdata.versions[{i}]"),
+                    format!(
+                        "version {} from node {}: must be version {} from a node after {after} \
+                         and before {n}",
+                        v.version,
+                        v.first,
+                        i + 1
+                    ),
+                ));
+            }
+            after = v.first;
         }
         for (s, snap) in self.snapshots.iter().enumerate() {
             if snap.k >= n {

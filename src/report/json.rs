@@ -120,8 +120,9 @@ pub fn write_figdata(dir: &Path, data: &FigureData) -> Result<PathBuf> {
 }
 
 /// Read DIR/figdata.json; without it, fall back to DIR/plan.json (the plan guidance
-/// writes, with its chaser: the orbit figure then lacks only the particles);
-/// `Ok(None)` when neither exists.
+/// writes, with its chaser: the orbit figure then lacks only the particles) and the
+/// re-plans beside it, DIR/plan-v1.json on, spliced into the plan flown
+/// (`steering::replan::flown`); `Ok(None)` when neither exists.
 pub fn read_figdata(dir: &Path) -> Result<Option<FigureData>> {
     let path = dir.join(FIGDATA_JSON);
     if !path.exists() {
@@ -129,12 +130,32 @@ pub fn read_figdata(dir: &Path) -> Result<Option<FigureData>> {
         if !plan_path.exists() {
             return Ok(None);
         }
-        let plan: Plan = read_json(&plan_path)?;
+        let first: Plan = read_json(&plan_path)?;
+        let mut tails: Vec<Plan> = Vec::new();
+        loop {
+            let [name, _] = crate::steering::replan::version_files(tails.len() + 1);
+            let p = dir.join(name);
+            if !p.exists() {
+                break;
+            }
+            tails.push(read_json(&p)?);
+        }
+        let all: Vec<&Plan> = std::iter::once(&first).chain(&tails).collect();
+        let plan = crate::steering::replan::flown(&all)?;
+        let versions = tails
+            .iter()
+            .enumerate()
+            .map(|(i, t)| super::figdata::VersionStart {
+                version: i + 1,
+                first: t.nodes.first().map_or(0, |n| n.k),
+            })
+            .collect();
         let d = FigureData {
             run_id: String::new(),
             run_token: String::new(),
-            chaser: super::figdata::chaser_positions(&plan.chaser),
+            chaser: super::figdata::chaser_positions(&first.chaser),
             plan,
+            versions,
             snapshots: Vec::new(),
         };
         d.validate()

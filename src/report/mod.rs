@@ -168,7 +168,7 @@ pub fn remove_outputs(dir: &Path, names: &[&str]) -> crate::error::Result<()> {
     Ok(())
 }
 
-pub use figdata::{FigureData, Snapshot};
+pub use figdata::{FigureData, Snapshot, VersionStart};
 pub use figures::FigureOptions;
 
 /// Write report.json, nodes.csv and figdata.json (when given) into `dir`, without

@@ -288,6 +288,7 @@ pub(crate) fn paper_run() -> (Report, FigureData) {
         run_token: String::new(),
         plan,
         chaser: super::figdata::chaser_positions(&chaser),
+        versions: Vec::new(),
         snapshots,
     };
     (report, data)

@@ -44,6 +44,7 @@ impl Planned {
             plan: &self.plan,
             robust: self.robust.as_ref(),
             settings,
+            replan: None,
         };
         write_atomic(&dir.join("plan.json"), &file.to_json()?)?;
         write_atomic(&dir.join("plan.bin"), &self.plan.to_bincode())
@@ -61,6 +62,9 @@ pub struct PlanFile<'a> {
     /// The run's effective settings, when the plan is a run's.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub settings: Option<&'a crate::report::RunSettings>,
+    /// A re-plan's version, first node, restarted R and reason (plan-v<v>.json).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub replan: Option<&'a crate::steering::replan::VersionRecord>,
 }
 
 impl PlanFile<'_> {
@@ -279,6 +283,7 @@ mod tests {
             plan: &plan,
             robust: None,
             settings: None,
+            replan: None,
         };
         assert_eq!(
             serde_json::to_vec_pretty(&file).unwrap(),
@@ -309,6 +314,7 @@ mod tests {
             plan: &plan,
             robust: None,
             settings: None,
+            replan: None,
         };
         assert_eq!(file.to_json().unwrap(), bytes);
     }

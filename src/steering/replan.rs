@@ -176,6 +176,92 @@ pub fn replan(
     })
 }
 
+/// The plan a run flew through its versions: node k from the newest of `versions`
+/// (the first plan, then each re-plan's tail in version order) whose first node is
+/// at most k. Units, orbit, SDP summary and chaser are the first plan's (a re-plan
+/// keeps the reference and the chaser). Versions that do not chain (a tail that does
+/// not start after the previous version's first node or does not run to the last
+/// node) are an error naming the version.
+pub fn flown(versions: &[&Plan]) -> Result<Plan> {
+    let Some(first) = versions.first() else {
+        return Err(Error::input("flown plan", "no plan version"));
+    };
+    let n = first.nodes.len();
+    let mut out = (*first).clone();
+    let mut start = 0;
+    for (v, tail) in versions.iter().enumerate().skip(1) {
+        let f = tail.nodes.first().map_or(n, |x| x.k);
+        let chained = f > start
+            && f < n
+            && tail.nodes.len() == n - f
+            && tail.nodes.iter().enumerate().all(|(i, x)| x.k == f + i);
+        if !chained {
+            return Err(Error::input(
+                format!("flown plan: version {v}"),
+                format!(
+                    "its {} nodes from node {f} do not continue version {} (from node \
+                     {start}) to node {}",
+                    tail.nodes.len(),
+                    v - 1,
+                    n.saturating_sub(1)
+                ),
+            ));
+        }
+        out.nodes.truncate(f);
+        out.nodes.extend(tail.nodes.iter().cloned());
+        start = f;
+    }
+    Ok(out)
+}
+
+/// The file names of plan version `v`'s plan beside plan.json and plan.bin (v >= 1):
+/// `plan-v<v>.json` and `plan-v<v>.bin`.
+pub fn version_files(v: usize) -> [String; 2] {
+    [format!("plan-v{v}.json"), format!("plan-v{v}.bin")]
+}
+
+/// What plan-v<v>.json records beside the tail plan: the version, its first node,
+/// the relative entropy its KLD bound restarts from there, and why it was made.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct VersionRecord {
+    pub version: usize,
+    pub first: usize,
+    /// R at the first node, nats.
+    pub r0: f64,
+    pub reason: String,
+}
+
+impl Replanned {
+    /// DIR/plan-v<v>.json (the klguard that wrote it, the tail plan, `replan`: the
+    /// [`VersionRecord`], the robust iterations when there are, the run's settings)
+    /// and DIR/plan-v<v>.bin (the tail plan alone, [`Plan::to_bincode`]), each written
+    /// atomically ([`version_files`]).
+    pub fn write_version(
+        &self,
+        dir: &std::path::Path,
+        version: usize,
+        reason: &str,
+        settings: Option<&crate::report::RunSettings>,
+    ) -> Result<()> {
+        use crate::report::json::write_atomic;
+        let record = VersionRecord {
+            version,
+            first: self.first,
+            r0: self.r0,
+            reason: reason.to_string(),
+        };
+        let file = crate::steering::planner::PlanFile {
+            plan: &self.plan,
+            robust: self.robust.as_ref(),
+            settings,
+            replan: Some(&record),
+        };
+        let [json, bin] = version_files(version);
+        write_atomic(&dir.join(json), &file.to_json()?)?;
+        write_atomic(&dir.join(bin), &self.plan.to_bincode())
+    }
+}
+
 /// When a node's verdict asks for a re-plan: the `[replan]` section in the terms of
 /// the verdict.
 #[derive(Debug, Clone, PartialEq)]

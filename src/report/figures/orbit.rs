@@ -9,6 +9,10 @@
 //! the Mahalanobis-3 contour of the x-y marginal of the position covariance. In the
 //! top panel the ellipses (a few thousand km on an orbit of ~10⁵ km) are magnified by
 //! a stated factor so that their shape can be read; the lower panels are to scale.
+//!
+//! A re-planned run draws the plan it flew (figdata.json's `plan`: each version from
+//! its first node on), with each re-plan's first node marked on the orbit and its
+//! planned ellipse drawn there.
 
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -218,7 +222,17 @@ impl super::Figure for OrbitFigure<'_> {
         };
         let n = plan.nodes.len();
         let step = (n / 15).max(1);
-        let ellipse_nodes: Vec<usize> = (0..n).step_by(step).collect();
+        let switches: Vec<(usize, usize)> = self
+            .data
+            .versions
+            .iter()
+            .filter(|v| v.first < n)
+            .map(|v| (v.version, v.first))
+            .collect();
+        let mut ellipse_nodes: Vec<usize> = (0..n).step_by(step).collect();
+        ellipse_nodes.extend(switches.iter().map(|s| s.1));
+        ellipse_nodes.sort_unstable();
+        ellipse_nodes.dedup();
 
         let snaps: Vec<_> = self.data.snapshots.iter().take(3).collect();
 
@@ -235,6 +249,12 @@ impl super::Figure for OrbitFigure<'_> {
                 "planned 3σ ellipse".into()
             },
         ));
+        for (v, f) in &switches {
+            entries.push(entry(
+                Mark::Triangle(style::VERMILLION),
+                format!("re-plan: version {v} from node {f}"),
+            ));
+        }
         if !snaps.is_empty() {
             entries.push(entry(
                 Mark::Dashed(style::VERMILLION, 2),
@@ -357,6 +377,25 @@ impl super::Figure for OrbitFigure<'_> {
                 style::font(style::TICK).pos(Pos::new(HPos::Left, VPos::Center)),
             )))
             .ctx()?;
+        for (v, f) in &switches {
+            let p = k1(&orbit[*f]);
+            chart
+                .draw_series(std::iter::once(TriangleMarker::new(
+                    p,
+                    8,
+                    style::VERMILLION.filled(),
+                )))
+                .ctx()?;
+            chart
+                .draw_series(std::iter::once(Text::new(
+                    format!("  v{v}"),
+                    p,
+                    style::font(style::TICK)
+                        .color(&style::VERMILLION)
+                        .pos(Pos::new(HPos::Left, VPos::Center)),
+                )))
+                .ctx()?;
+        }
         for (i, s) in snaps.iter().enumerate() {
             let p = k1(&orbit[s.k]);
             chart
