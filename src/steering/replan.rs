@@ -517,6 +517,77 @@ mod tests {
         assert!(rp.plan.sdp.objective > tail_energy);
     }
 
+    /// The plan flown takes node k from the newest version whose first node is at
+    /// most k; versions that do not chain are refused. Written beside plan.json, the
+    /// re-plans read back as they were, and the figures' data rebuilt from the files
+    /// alone is the plan flown with the re-plans' first nodes.
+    #[test]
+    fn the_flown_plan_takes_each_node_from_the_version_in_force() {
+        let s = coarse(40);
+        let options = SdpOptions::default();
+        let (p0, r, sol) = plan_with(&s, &options).unwrap();
+        let worse = |k: usize, cov: Mat6, mut mean: Vec6| {
+            mean[3] += cov[(3, 3)].sqrt();
+            let m = Measured {
+                k,
+                mean,
+                cov: cov * 1.5,
+                nongaussian: None,
+            };
+            replan(&s, &r, &m, &options).unwrap()
+        };
+        let v1 = worse(12, sol.p[12], r.means[12]);
+        let n25 = &v1.plan.nodes[25 - 12];
+        let v2 = worse(25, n25.cov, n25.mean);
+        let flown = flown(&[&p0, &v1.plan, &v2.plan]).unwrap();
+        assert_eq!(flown.nodes.len(), 40);
+        for (k, node) in flown.nodes.iter().enumerate() {
+            let own = match k {
+                0..12 => &p0.nodes[k],
+                12..25 => &v1.plan.nodes[k - 12],
+                _ => &v2.plan.nodes[k - 25],
+            };
+            assert_eq!(node, own, "node {k}");
+        }
+        assert_ne!(flown.nodes[12].cov, p0.nodes[12].cov);
+        assert_ne!(flown.nodes[25].cov, v1.plan.nodes[13].cov);
+        assert_eq!((&flown.sdp, &flown.chaser), (&p0.sdp, &p0.chaser));
+        assert!(
+            super::flown(&[&p0, &v2.plan, &v1.plan]).is_err(),
+            "not later"
+        );
+        let mut short = v1.plan.clone();
+        short.nodes.pop();
+        let e = super::flown(&[&p0, &short]).unwrap_err().to_string();
+        assert!(e.contains("version 1"), "{e}");
+
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("plan.json"), p0.to_json().unwrap()).unwrap();
+        v1.write_version(dir.path(), 1, "why 1", None).unwrap();
+        v2.write_version(dir.path(), 2, "why 2", None).unwrap();
+        let [json, bin] = version_files(2);
+        let text: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.path().join(json)).unwrap()).unwrap();
+        assert_eq!(text["replan"]["first"], 25);
+        assert_eq!(text["replan"]["reason"], "why 2");
+        assert_eq!(serde_json::from_value::<Plan>(text).unwrap(), v2.plan);
+        let bytes = std::fs::read(dir.path().join(bin)).unwrap();
+        assert_eq!(Plan::from_bincode(&bytes).unwrap(), v2.plan);
+        let data = crate::report::json::read_figdata(dir.path())
+            .unwrap()
+            .unwrap();
+        assert_eq!(data.plan, flown);
+        let starts: Vec<(usize, usize)> =
+            data.versions.iter().map(|v| (v.version, v.first)).collect();
+        assert_eq!(starts, [(1, 12), (2, 25)]);
+        let mut bad = data.clone();
+        bad.versions[1].first = 12;
+        assert!(
+            bad.validate().is_err(),
+            "a re-plan not after the one before"
+        );
+    }
+
     #[test]
     fn the_trigger_fires_past_its_margins_only_at_interior_nodes() {
         let text = format!(

@@ -6,9 +6,15 @@
 //! truth resumes its particles with the new gains; the monitor evaluates the reopened
 //! nodes against the new plan, its bound restarted from the measured relative
 //! entropy. The report must show each version from its trigger node on, with the
-//! reason there, and the verdict rules must hold on the re-planned nodes.
+//! reason there, and the verdict rules must hold on the re-planned nodes; the figures
+//! must show the plan flown; a truth restarted after a re-plan must take the chain of
+//! versions up and leave the report as it would have been.
 
+use std::path::Path;
 use std::time::Duration;
+
+use klguard::steering::Plan;
+use serde_json::Value;
 
 use crate::harness::Harness;
 use crate::support::*;
@@ -115,6 +121,7 @@ fn a_tight_margin_triggers_a_replan_that_the_report_follows() {
             .iter()
             .all(|x| x != "truth_estimate_exceeds_bound" && x != "surrogate_exceeds_bound"));
     }
+    check_flown_plan(&out, &report, &firsts);
     // nodes.csv carries the same per node.
     let csv = std::fs::read_to_string(out.join("nodes.csv")).unwrap();
     let mut lines = csv.lines();
@@ -124,4 +131,161 @@ fn a_tight_margin_triggers_a_replan_that_the_report_follows() {
         let cell = line.split(',').nth(col).unwrap();
         assert_eq!(cell, version(k).to_string(), "nodes.csv node {k}");
     }
+}
+
+/// The plan flown, in figdata.json and in the figures: node by node the plan of the
+/// version that owns the node, as guidance wrote it (plan.json for version 0,
+/// plan-v<v>.json for the re-plans, whose plan-v<v>.bin holds the same plan); the
+/// re-plans' first nodes listed and marked in Fig. 1, drawn by the monitor and again
+/// by `klguard report DIR` (from figdata.json, and from the plan files without it).
+fn check_flown_plan(out: &Path, report: &Value, firsts: &[usize]) {
+    let nodes = report["nodes"].as_array().unwrap();
+    let mut plans = vec![read_json(&out.join("plan.json"))];
+    for (i, &first) in firsts.iter().enumerate() {
+        let v = i + 1;
+        let file = read_json(&out.join(format!("plan-v{v}.json")));
+        assert_eq!(file["replan"]["version"], v as u64);
+        assert_eq!(file["replan"]["first"], first as u64);
+        assert_eq!(file["replan"]["reason"], nodes[first]["replan"]);
+        assert_eq!(file["nodes"][0]["k"], first as u64);
+        let json: Plan = serde_json::from_value(file.clone()).unwrap();
+        let bin = std::fs::read(out.join(format!("plan-v{v}.bin"))).unwrap();
+        assert_eq!(Plan::from_bincode(&bin).unwrap(), json, "plan-v{v}.bin");
+        plans.push(file);
+    }
+    assert!(!out
+        .join(format!("plan-v{}.json", firsts.len() + 1))
+        .exists());
+    let fig = read_json(&out.join("figdata.json"));
+    let flown = fig["plan"]["nodes"].as_array().unwrap();
+    assert_eq!(flown.len(), 150);
+    for (k, node) in flown.iter().enumerate() {
+        let v = nodes[k]["plan_version"].as_u64().unwrap() as usize;
+        let own = plans[v]["nodes"].as_array().unwrap();
+        let first = own[0]["k"].as_u64().unwrap() as usize;
+        assert_eq!(node, &own[k - first], "node {k} is not version {v}'s");
+        assert_eq!(node["k"], k as u64);
+    }
+    // The re-plans changed the plan where they took over (else this proves nothing).
+    for (i, &first) in firsts.iter().enumerate() {
+        let older = plans[i]["nodes"].as_array().unwrap();
+        let base = older[0]["k"].as_u64().unwrap() as usize;
+        assert_ne!(
+            flown[first]["cov"],
+            older[first - base]["cov"],
+            "node {first}"
+        );
+    }
+    let starts: Vec<(u64, u64)> = fig["versions"]
+        .as_array()
+        .map(|a| {
+            a.iter()
+                .map(|x| (x["version"].as_u64().unwrap(), x["first"].as_u64().unwrap()))
+                .collect()
+        })
+        .unwrap_or_default();
+    let want: Vec<(u64, u64)> = firsts
+        .iter()
+        .enumerate()
+        .map(|(i, &f)| (i as u64 + 1, f as u64))
+        .collect();
+    assert_eq!(starts, want);
+    let svg = || std::fs::read_to_string(out.join("figures/fig1_orbit.svg")).unwrap();
+    let marked = |svg: &str| {
+        firsts
+            .iter()
+            .enumerate()
+            .all(|(i, f)| svg.contains(&format!("re-plan: version {} from node {f}", i + 1)))
+    };
+    assert!(marked(&svg()), "the monitor's Fig. 1 marks no re-plan");
+    let redraw = |why: &str| {
+        let mut h = Harness::new(Duration::from_secs(120));
+        let r = h.spawn("report", LAUNCHER, &["report", out.to_str().unwrap()]);
+        let st = h.wait_exit(r, Duration::from_secs(110));
+        assert!(st.success(), "klguard report ({why}):\n{}", h.logs());
+        std::fs::remove_file(out.join("figures/fig1_orbit.png")).ok();
+        assert!(
+            marked(&svg()),
+            "klguard report's Fig. 1 ({why}) marks no re-plan"
+        );
+    };
+    std::fs::remove_file(out.join("figures/fig1_orbit.svg")).unwrap();
+    redraw("from figdata.json");
+    std::fs::remove_file(out.join("figures/fig1_orbit.svg")).unwrap();
+    std::fs::remove_file(out.join("figdata.json")).unwrap();
+    redraw("from plan.json and plan-v<v>.json");
+}
+
+/// paper-replan.toml without the k-NN estimate: its re-plans do not depend on it
+/// (the trigger is the robust bound), and a run's report is then a function of the
+/// seed alone.
+fn replan_scenario_without_knn() -> std::path::PathBuf {
+    let text = std::fs::read_to_string(repo().join("scenarios/paper-replan.toml")).unwrap();
+    let text = text.replacen("[monitor]\n", "[monitor]\nknn_points = 0\n", 1);
+    assert!(text.contains("knn_points = 0"));
+    let path = std::env::temp_dir().join(format!(
+        "klguard-suite-{}-replan-no-knn.toml",
+        std::process::id()
+    ));
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// A truth that joins after a re-plan (here, one restarted once guidance published
+/// plan version 1) finds every version on the plan service, runs their schedule and
+/// sends each node under the version that owns it: the run completes, and its report
+/// is byte for byte that of a run whose truth lived throughout (timings, run id and
+/// token aside).
+#[test]
+fn a_truth_restarted_after_a_replan_takes_up_the_chain_and_changes_nothing() {
+    let sc = replan_scenario_without_knn();
+    let limit = ["--timeout", "500"];
+    let run_once = |restart: bool| -> (String, String) {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("out");
+        let run = unique_run(if restart { "rpjoin" } else { "rpref" });
+        let mut h = Harness::new(Duration::from_secs(900));
+        let mut margs = vec!["--restart-grace", "500"];
+        margs.extend_from_slice(&limit);
+        let m = monitor_on(&mut h, &sc, &run, &out, &margs);
+        let g = guidance_on(&mut h, &sc, &run, &out, &["--linger", "500"]);
+        let targs = ["--threads", "1", "--cloud-points", "0", "--timeout", "500"];
+        let t = truth(&mut h, &run, &targs);
+        if restart {
+            h.wait_until("plan version 1", Duration::from_secs(600), |h| {
+                h.log(g).contains("plan version 1 from node")
+            });
+            h.kill(t);
+            let t2 = truth(&mut h, &run, &targs);
+            h.wait_all(Duration::from_secs(850));
+            // It took version 1 up before it simulated anything.
+            let log = h.log(t2);
+            let took = log.find("plan version 1 taken up: resuming from node");
+            let first_node = log.find("nodes published");
+            assert!(took.is_some() && took < first_node, "{log}");
+        }
+        h.wait_all(Duration::from_secs(850));
+        let logs = h.logs();
+        assert_eq!(h.code(m), Some(0), "{logs}");
+        assert_eq!(h.code(g), Some(0), "{logs}");
+        assert_no_panic(&logs);
+        let text = std::fs::read_to_string(out.join("report.json")).unwrap();
+        (text, logs)
+    };
+    let (reference, _) = run_once(false);
+    let (joined, logs) = run_once(true);
+    let r: Value = serde_json::from_str(&joined).unwrap();
+    assert_eq!(r["summary"]["complete"], true, "{logs}");
+    let versions: Vec<u64> = r["nodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|n| n["plan_version"].as_u64().unwrap())
+        .collect();
+    assert!(versions.contains(&1), "no re-plan: {versions:?}");
+    assert_eq!(
+        without_timings(&joined),
+        without_timings(&reference),
+        "{logs}"
+    );
 }
