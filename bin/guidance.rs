@@ -1,6 +1,6 @@
 //! klguard-guidance: plans the run through the library, writes
-//! DIR/plan.json and DIR/plan.bin (and each re-plan's DIR/plan-v<v>.json and
-//! DIR/plan-v<v>.bin), publishes the plan on `klguard/<run-id>/plan` and
+//! DIR/plan.json and DIR/plan.bin (and each re-plan's `DIR/plan-v<v>.json` and
+//! `DIR/plan-v<v>.bin`), publishes the plan on `klguard/<run-id>/plan` and
 //! keeps it available to late joiners until the monitor announces the end of the run,
 //! the monitor is gone, or `--linger` passes.
 

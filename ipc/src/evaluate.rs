@@ -226,19 +226,10 @@ impl<'a, S: Show> Evaluator<'a, S> {
         let report = assemble::assemble(self.run.scenario, self.run.plan, collected);
         let snaps = asm.snapshots().into_iter().map(|(k, p)| (k as usize, p));
         let chaser: Vec<[f64; 3]> = self.run.chaser.iter().map(|c| [c[0], c[1], c[2]]).collect();
-        let chain: Vec<&Plan> = std::iter::once(self.run.plan).chain(&self.tails).collect();
-        let flown = klguard::steering::replan::flown(&chain)?;
+        let (flown, versions) = klguard::report::figdata::flown(self.run.plan, &self.tails)?;
         let mut data = assemble::figure_data(&flown, &chaser, snaps);
         (data.run_id, data.run_token) = (report.run_id.clone(), report.run_token.clone());
-        data.versions = self
-            .tails
-            .iter()
-            .enumerate()
-            .map(|(i, t)| klguard::report::VersionStart {
-                version: i + 1,
-                first: t.nodes.first().map_or(0, |n| n.k),
-            })
-            .collect();
+        data.versions = versions;
         if figures {
             klguard::report::write_all(self.run.out, &report, Some(&data))?;
         } else {

@@ -63,6 +63,23 @@ impl Snapshot {
     }
 }
 
+/// The plan flown through the first plan `first` and its re-plans `tails` (nodes
+/// f..N-1 of each, in version order; `steering::replan::flown`), with the re-plans'
+/// first nodes: what [`FigureData`]'s `plan` and `versions` hold.
+pub fn flown(first: &Plan, tails: &[Plan]) -> Result<(Plan, Vec<VersionStart>)> {
+    let chain: Vec<&Plan> = std::iter::once(first).chain(tails).collect();
+    let plan = crate::steering::replan::flown(&chain)?;
+    let versions = tails
+        .iter()
+        .enumerate()
+        .map(|(i, t)| VersionStart {
+            version: i + 1,
+            first: t.nodes.first().map_or(0, |n| n.k),
+        })
+        .collect();
+    Ok((plan, versions))
+}
+
 /// Chaser positions (LU) from its states at the nodes.
 pub fn chaser_positions(states: &[Vec6]) -> Vec<[f64; 3]> {
     states.iter().map(|x| [x[0], x[1], x[2]]).collect()

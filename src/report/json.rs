@@ -140,16 +140,7 @@ pub fn read_figdata(dir: &Path) -> Result<Option<FigureData>> {
             }
             tails.push(read_json(&p)?);
         }
-        let all: Vec<&Plan> = std::iter::once(&first).chain(&tails).collect();
-        let plan = crate::steering::replan::flown(&all)?;
-        let versions = tails
-            .iter()
-            .enumerate()
-            .map(|(i, t)| super::figdata::VersionStart {
-                version: i + 1,
-                first: t.nodes.first().map_or(0, |n| n.k),
-            })
-            .collect();
+        let (plan, versions) = super::figdata::flown(&first, &tails)?;
         let d = FigureData {
             run_id: String::new(),
             run_token: String::new(),

@@ -62,7 +62,7 @@ pub struct PlanFile<'a> {
     /// The run's effective settings, when the plan is a run's.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub settings: Option<&'a crate::report::RunSettings>,
-    /// A re-plan's version, first node, restarted R and reason (plan-v<v>.json).
+    /// A re-plan's version, first node, restarted R and reason (`plan-v<v>.json`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub replan: Option<&'a crate::steering::replan::VersionRecord>,
 }

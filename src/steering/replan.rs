@@ -220,7 +220,7 @@ pub fn version_files(v: usize) -> [String; 2] {
     [format!("plan-v{v}.json"), format!("plan-v{v}.bin")]
 }
 
-/// What plan-v<v>.json records beside the tail plan: the version, its first node,
+/// What `plan-v<v>.json` records beside the tail plan: the version, its first node,
 /// the relative entropy its KLD bound restarts from there, and why it was made.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct VersionRecord {
@@ -232,9 +232,9 @@ pub struct VersionRecord {
 }
 
 impl Replanned {
-    /// DIR/plan-v<v>.json (the klguard that wrote it, the tail plan, `replan`: the
+    /// `DIR/plan-v<v>.json` (the klguard that wrote it, the tail plan, `replan`: the
     /// [`VersionRecord`], the robust iterations when there are, the run's settings)
-    /// and DIR/plan-v<v>.bin (the tail plan alone, [`Plan::to_bincode`]), each written
+    /// and `DIR/plan-v<v>.bin` (the tail plan alone, [`Plan::to_bincode`]), each written
     /// atomically ([`version_files`]).
     pub fn write_version(
         &self,
