@@ -121,6 +121,14 @@ fn a_tight_margin_triggers_a_replan_that_the_report_follows() {
             .iter()
             .all(|x| x != "truth_estimate_exceeds_bound" && x != "surrogate_exceeds_bound"));
     }
+    // Every node's cloud reached the monitor, those of the resumed versions too: the
+    // monitor takes clouds on every turn of its loop, so the superseded version's
+    // clouds never fill its queue ahead of the resumed version's first one.
+    assert!(!log.contains("particle cloud not delivered"), "{log}");
+    for (k, n) in nodes.iter().enumerate() {
+        let why = n["kld_nongaussian_error"].as_str().unwrap_or_default();
+        assert!(!why.contains("no particle cloud"), "node {k}: {why}");
+    }
     check_flown_plan(&out, &report, &firsts);
     // nodes.csv carries the same per node.
     let csv = std::fs::read_to_string(out.join("nodes.csv")).unwrap();
