@@ -176,6 +176,92 @@ pub fn replan(
     })
 }
 
+/// The plan a run flew through its versions: node k from the newest of `versions`
+/// (the first plan, then each re-plan's tail in version order) whose first node is
+/// at most k. Units, orbit, SDP summary and chaser are the first plan's (a re-plan
+/// keeps the reference and the chaser). Versions that do not chain (a tail that does
+/// not start after the previous version's first node or does not run to the last
+/// node) are an error naming the version.
+pub fn flown(versions: &[&Plan]) -> Result<Plan> {
+    let Some(first) = versions.first() else {
+        return Err(Error::input("flown plan", "no plan version"));
+    };
+    let n = first.nodes.len();
+    let mut out = (*first).clone();
+    let mut start = 0;
+    for (v, tail) in versions.iter().enumerate().skip(1) {
+        let f = tail.nodes.first().map_or(n, |x| x.k);
+        let chained = f > start
+            && f < n
+            && tail.nodes.len() == n - f
+            && tail.nodes.iter().enumerate().all(|(i, x)| x.k == f + i);
+        if !chained {
+            return Err(Error::input(
+                format!("flown plan: version {v}"),
+                format!(
+                    "its {} nodes from node {f} do not continue version {} (from node \
+                     {start}) to node {}",
+                    tail.nodes.len(),
+                    v - 1,
+                    n.saturating_sub(1)
+                ),
+            ));
+        }
+        out.nodes.truncate(f);
+        out.nodes.extend(tail.nodes.iter().cloned());
+        start = f;
+    }
+    Ok(out)
+}
+
+/// The file names of plan version `v`'s plan beside plan.json and plan.bin (v >= 1):
+/// `plan-v<v>.json` and `plan-v<v>.bin`.
+pub fn version_files(v: usize) -> [String; 2] {
+    [format!("plan-v{v}.json"), format!("plan-v{v}.bin")]
+}
+
+/// What `plan-v<v>.json` records beside the tail plan: the version, its first node,
+/// the relative entropy its KLD bound restarts from there, and why it was made.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct VersionRecord {
+    pub version: usize,
+    pub first: usize,
+    /// R at the first node, nats.
+    pub r0: f64,
+    pub reason: String,
+}
+
+impl Replanned {
+    /// `DIR/plan-v<v>.json` (the klguard that wrote it, the tail plan, `replan`: the
+    /// [`VersionRecord`], the robust iterations when there are, the run's settings)
+    /// and `DIR/plan-v<v>.bin` (the tail plan alone, [`Plan::to_bincode`]), each written
+    /// atomically ([`version_files`]).
+    pub fn write_version(
+        &self,
+        dir: &std::path::Path,
+        version: usize,
+        reason: &str,
+        settings: Option<&crate::report::RunSettings>,
+    ) -> Result<()> {
+        use crate::report::json::write_atomic;
+        let record = VersionRecord {
+            version,
+            first: self.first,
+            r0: self.r0,
+            reason: reason.to_string(),
+        };
+        let file = crate::steering::planner::PlanFile {
+            plan: &self.plan,
+            robust: self.robust.as_ref(),
+            settings,
+            replan: Some(&record),
+        };
+        let [json, bin] = version_files(version);
+        write_atomic(&dir.join(json), &file.to_json()?)?;
+        write_atomic(&dir.join(bin), &self.plan.to_bincode())
+    }
+}
+
 /// When a node's verdict asks for a re-plan: the `[replan]` section in the terms of
 /// the verdict.
 #[derive(Debug, Clone, PartialEq)]
@@ -429,6 +515,77 @@ mod tests {
             .map(|(i, iv)| 0.5 * iv.dt * (sol.y[k + i].trace() + sol.y[k + i + 1].trace()))
             .sum();
         assert!(rp.plan.sdp.objective > tail_energy);
+    }
+
+    /// The plan flown takes node k from the newest version whose first node is at
+    /// most k; versions that do not chain are refused. Written beside plan.json, the
+    /// re-plans read back as they were, and the figures' data rebuilt from the files
+    /// alone is the plan flown with the re-plans' first nodes.
+    #[test]
+    fn the_flown_plan_takes_each_node_from_the_version_in_force() {
+        let s = coarse(40);
+        let options = SdpOptions::default();
+        let (p0, r, sol) = plan_with(&s, &options).unwrap();
+        let worse = |k: usize, cov: Mat6, mut mean: Vec6| {
+            mean[3] += cov[(3, 3)].sqrt();
+            let m = Measured {
+                k,
+                mean,
+                cov: cov * 1.5,
+                nongaussian: None,
+            };
+            replan(&s, &r, &m, &options).unwrap()
+        };
+        let v1 = worse(12, sol.p[12], r.means[12]);
+        let n25 = &v1.plan.nodes[25 - 12];
+        let v2 = worse(25, n25.cov, n25.mean);
+        let flown = flown(&[&p0, &v1.plan, &v2.plan]).unwrap();
+        assert_eq!(flown.nodes.len(), 40);
+        for (k, node) in flown.nodes.iter().enumerate() {
+            let own = match k {
+                0..12 => &p0.nodes[k],
+                12..25 => &v1.plan.nodes[k - 12],
+                _ => &v2.plan.nodes[k - 25],
+            };
+            assert_eq!(node, own, "node {k}");
+        }
+        assert_ne!(flown.nodes[12].cov, p0.nodes[12].cov);
+        assert_ne!(flown.nodes[25].cov, v1.plan.nodes[13].cov);
+        assert_eq!((&flown.sdp, &flown.chaser), (&p0.sdp, &p0.chaser));
+        assert!(
+            super::flown(&[&p0, &v2.plan, &v1.plan]).is_err(),
+            "not later"
+        );
+        let mut short = v1.plan.clone();
+        short.nodes.pop();
+        let e = super::flown(&[&p0, &short]).unwrap_err().to_string();
+        assert!(e.contains("version 1"), "{e}");
+
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("plan.json"), p0.to_json().unwrap()).unwrap();
+        v1.write_version(dir.path(), 1, "why 1", None).unwrap();
+        v2.write_version(dir.path(), 2, "why 2", None).unwrap();
+        let [json, bin] = version_files(2);
+        let text: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.path().join(json)).unwrap()).unwrap();
+        assert_eq!(text["replan"]["first"], 25);
+        assert_eq!(text["replan"]["reason"], "why 2");
+        assert_eq!(serde_json::from_value::<Plan>(text).unwrap(), v2.plan);
+        let bytes = std::fs::read(dir.path().join(bin)).unwrap();
+        assert_eq!(Plan::from_bincode(&bytes).unwrap(), v2.plan);
+        let data = crate::report::json::read_figdata(dir.path())
+            .unwrap()
+            .unwrap();
+        assert_eq!(data.plan, flown);
+        let starts: Vec<(usize, usize)> =
+            data.versions.iter().map(|v| (v.version, v.first)).collect();
+        assert_eq!(starts, [(1, 12), (2, 25)]);
+        let mut bad = data.clone();
+        bad.versions[1].first = 12;
+        assert!(
+            bad.validate().is_err(),
+            "a re-plan not after the one before"
+        );
     }
 
     #[test]
