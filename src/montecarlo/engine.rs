@@ -57,7 +57,7 @@ use crate::dynamics::Cr3bp;
 use crate::error::{Error, Result};
 use crate::linalg::{Vec3, Vec6};
 use crate::montecarlo::normal::Normals;
-use crate::montecarlo::sde::{interval_stages, substep, Dynamics, Soa, Stage, LANES};
+use crate::montecarlo::sde::{interval_stages, substep, Dynamics, Feedback, Soa, Stage, LANES};
 use crate::montecarlo::sums::{
     add_split, split, NodeSums, SplitBlocks, LANE_BLOCKS, MAX_PARTICLES, Z_LIMIT,
 };
@@ -218,6 +218,8 @@ struct Interval<'a> {
     kick: f64,
     refine: usize,
     dynamics: Dynamics,
+    /// The gain entries the step multiplies (the same bits either way).
+    feedback: Feedback,
     mu: f64,
     /// Use the AVX2+FMA build of the step (same results, faster).
     avx2: bool,
@@ -297,7 +299,15 @@ impl Block {
                 kick[a][l] = iv.kick * z[a][l];
             }
         }
-        substep(iv.dynamics, iv.mu, st, iv.h, &kick, &mut self.x);
+        substep(
+            iv.dynamics,
+            iv.feedback,
+            iv.mu,
+            st,
+            iv.h,
+            &kick,
+            &mut self.x,
+        );
     }
 
     /// The next deviates; AVX2 = true only inside `advance_avx2` (inlined there).
@@ -677,6 +687,31 @@ pub fn run_schedule(
     chaser: &[Vec3],
     r_min: f64,
     cfg: &McConfig,
+    on_node: impl FnMut(NodeReport),
+    on_progress: impl FnMut(usize, usize),
+) -> Result<McSummary> {
+    run_with(
+        segments,
+        report_from,
+        chaser,
+        r_min,
+        cfg,
+        true,
+        on_node,
+        on_progress,
+    )
+}
+
+/// [`run_schedule`], taking [`Feedback::Planar`] where the gains allow it only when
+/// `planar` (false: the full product everywhere, to compare the two).
+#[allow(clippy::too_many_arguments)]
+pub(super) fn run_with(
+    segments: &[Segment],
+    report_from: usize,
+    chaser: &[Vec3],
+    r_min: f64,
+    cfg: &McConfig,
+    planar: bool,
     mut on_node: impl FnMut(NodeReport),
     mut on_progress: impl FnMut(usize, usize),
 ) -> Result<McSummary> {
@@ -790,6 +825,11 @@ pub fn run_schedule(
             kick: 0.5 * plan.sigma_n * (h / cfg.brownian_refine as f64).sqrt(),
             refine: cfg.brownian_refine,
             dynamics: cfg.dynamics,
+            feedback: if planar {
+                Feedback::for_stages(&stages)
+            } else {
+                Feedback::Full
+            },
             mu: plan.mu,
             avx2,
         };

@@ -41,6 +41,21 @@
 //! the AVX2+FMA build of the engine turns them into `vfmadd`, the portable build
 //! into the exact software fma, so both give the same bits for a seed (a test checks).
 //!
+//! Feedback of planar plans ([`Feedback::Planar`]): a plan about a planar reference
+//! with mirror-symmetric boundaries has gains that never couple the in-plane
+//! components (x, y, vx, vy; accelerations x, y) to the out-of-plane ones (z, vz;
+//! acceleration z), so 8 of the 18 entries of K(t) are zero. When every stage's gain
+//! has exact zeros there, the nonlinear step leaves those 8 multiply-adds out and
+//! gives the same bits as the full product: with p finite, fma(+-0, p, a) is a
+//! exactly except for the sign of a zero a, so both sums agree in value after every
+//! term, and the feedback is taken as the sum plus 0.0 (a zero of either sign
+//! becomes +0, any other value is unchanged) in both kernels. A non-finite stage
+//! value (where the full product would give NaN for a zero entry) puts a
+//! non-finite value into the same stage's drift in both kernels (the velocity
+//! itself, or the gravity of an infinite position), hence into the substep's
+//! result, which stays non-finite to the node, where the particle is retired
+//! either way (its state reset, never counted again).
+//!
 //! [`Dynamics::Linearized`] replaces f by f(mu) + A(mu)(x - mu) (the paper's (5)-(7):
 //! the consistency check against the planned covariances); the rotating-frame terms are linear already, so only the
 //! gravity is linearized.
@@ -64,6 +79,39 @@ pub enum Dynamics {
     Nonlinear,
     /// Its linearization about the reference mean (for the consistency check).
     Linearized,
+}
+
+/// Which entries of the gain K(t) the nonlinear step multiplies (module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Feedback {
+    /// All 18.
+    Full,
+    /// The in-plane block (accelerations x, y from x, y, vx, vy) and the
+    /// out-of-plane block (acceleration z from z, vz): 10 of 18, for gains whose
+    /// other entries are zero, with the same bits as [`Feedback::Full`].
+    Planar,
+}
+
+/// Whether entry (i, j) of the gain is in the in-plane or out-of-plane block.
+pub(crate) const IN_BLOCK: [[bool; 6]; 3] = {
+    let plane = [true, true, false, true, true, false];
+    let out = [false, false, true, false, false, true];
+    [plane, plane, out]
+};
+
+impl Feedback {
+    /// [`Feedback::Planar`] when every stage's gain is zero outside the two blocks.
+    pub fn for_stages(stages: &[[Stage; 4]]) -> Self {
+        let planar = stages
+            .iter()
+            .flatten()
+            .all(|s| (0..3).all(|i| (0..6).all(|j| IN_BLOCK[i][j] || s.k[i][j] == 0.0)));
+        if planar {
+            Feedback::Planar
+        } else {
+            Feedback::Full
+        }
+    }
 }
 
 /// What every particle needs at one RK4 stage.
@@ -144,9 +192,9 @@ pub fn interval_stages(
     m
 }
 
-/// Drift of a block at one stage.
+/// Drift of a block at one stage; `PLANAR` multiplies only the gain's two blocks.
 #[inline(always)]
-fn drift<const LIN: bool>(mu: f64, s: &Stage, x: &Soa, out: &mut Soa) {
+fn drift<const LIN: bool, const PLANAR: bool>(mu: f64, s: &Stage, x: &Soa, out: &mut Soa) {
     let m1 = 1.0 - mu;
     for l in 0..LANES {
         let p = [x[0][l], x[1][l], x[2][l], x[3][l], x[4][l], x[5][l]];
@@ -156,12 +204,15 @@ fn drift<const LIN: bool>(mu: f64, s: &Stage, x: &Soa, out: &mut Soa) {
         // the feedback for |x - m| ~ 1e-3.
         let lin = if LIN { &s.k } else { &s.kc };
         let mut u = [0.0; 3];
-        for ((ui, ki), kmi) in u.iter_mut().zip(lin).zip(&s.km) {
+        for (i, ((ui, ki), kmi)) in u.iter_mut().zip(lin).zip(&s.km).enumerate() {
             let mut acc = -kmi;
             for j in 0..6 {
-                acc = ki[j].mul_add(p[j], acc);
+                if !PLANAR || IN_BLOCK[i][j] {
+                    acc = ki[j].mul_add(p[j], acc);
+                }
             }
-            *ui = acc;
+            // +0 for a zero of either sign, so both kernels agree to the bit.
+            *ui = acc + 0.0;
         }
         let a = if LIN {
             let d: [f64; 6] = std::array::from_fn(|i| p[i] - s.m[i]);
@@ -216,27 +267,27 @@ fn twice_plus(k: f64, a: f64) -> f64 {
 
 /// One RK4 step of the drift.
 #[inline(always)]
-fn rk4<const LIN: bool>(mu: f64, st: &[Stage; 4], h: f64, x: &mut Soa) {
+fn rk4<const LIN: bool, const PLANAR: bool>(mu: f64, st: &[Stage; 4], h: f64, x: &mut Soa) {
     let mut k = [[0.0; LANES]; 6];
     let mut y = [[0.0; LANES]; 6];
-    drift::<LIN>(mu, &st[0], x, &mut k);
+    drift::<LIN, PLANAR>(mu, &st[0], x, &mut k);
     let mut acc = k;
     axpy(x, 0.5 * h, &k, &mut y);
-    drift::<LIN>(mu, &st[1], &y, &mut k);
+    drift::<LIN, PLANAR>(mu, &st[1], &y, &mut k);
     for i in 0..6 {
         for l in 0..LANES {
             acc[i][l] = twice_plus(k[i][l], acc[i][l]);
         }
     }
     axpy(x, 0.5 * h, &k, &mut y);
-    drift::<LIN>(mu, &st[2], &y, &mut k);
+    drift::<LIN, PLANAR>(mu, &st[2], &y, &mut k);
     for i in 0..6 {
         for l in 0..LANES {
             acc[i][l] = twice_plus(k[i][l], acc[i][l]);
         }
     }
     axpy(x, h, &k, &mut y);
-    drift::<LIN>(mu, &st[3], &y, &mut k);
+    drift::<LIN, PLANAR>(mu, &st[3], &y, &mut k);
     let c = h / 6.0;
     for i in 0..6 {
         for l in 0..LANES {
@@ -246,9 +297,12 @@ fn rk4<const LIN: bool>(mu: f64, st: &[Stage; 4], h: f64, x: &mut Soa) {
 }
 
 /// One substep: half kick, RK4 drift, half kick. `kick[a][l]` = sigma_n dW_a / 2.
+/// `feedback` [`Feedback::Planar`] only for stages where [`Feedback::for_stages`]
+/// gives it (the linearized drift always multiplies the whole gain).
 #[inline(always)]
 pub fn substep(
     dynamics: Dynamics,
+    feedback: Feedback,
     mu: f64,
     st: &[Stage; 4],
     h: f64,
@@ -260,9 +314,10 @@ pub fn substep(
             x[3 + a][l] += kick[a][l];
         }
     }
-    match dynamics {
-        Dynamics::Nonlinear => rk4::<false>(mu, st, h, x),
-        Dynamics::Linearized => rk4::<true>(mu, st, h, x),
+    match (dynamics, feedback) {
+        (Dynamics::Nonlinear, Feedback::Full) => rk4::<false, false>(mu, st, h, x),
+        (Dynamics::Nonlinear, Feedback::Planar) => rk4::<false, true>(mu, st, h, x),
+        (Dynamics::Linearized, _) => rk4::<true, false>(mu, st, h, x),
     }
     for a in 0..3 {
         for l in 0..LANES {
@@ -305,6 +360,108 @@ mod tests {
     }
 
     #[test]
+    #[allow(clippy::needless_range_loop)] // lane index into several arrays
+    fn planar_feedback_gives_the_bits_of_the_full_product() {
+        // Block-diagonal gains (zeros of both signs outside the blocks) about a
+        // planar reference, the full and the planar kernel over two substeps, on
+        // lanes that include the exact reference (z = vz = 0: sums of signed
+        // zeros), exact zeros in single components, and lanes that become
+        // non-finite (an infinite or NaN component, a huge state, a particle on the
+        // Moon's centre): finite lanes agree to the bit, the others are non-finite
+        // in both.
+        let model = Cr3bp::new(0.012151);
+        let m = Vec6::new(0.77819, 0.0, 0.0, 0.0, 0.55593, 0.0);
+        let mut seed = 0x853c_49e6_748f_ea9bu64;
+        let mut next = || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            seed
+        };
+        let mut uniform = move || (next() >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0;
+        let (mut finite, mut odd) = (0, 0);
+        let h = 0.025 / 2.0;
+        let mut st = Vec::new();
+        for trial in 0..3000 {
+            let mut gain = || {
+                Mat36::from_fn(|i, j| {
+                    let v = uniform();
+                    if IN_BLOCK[i][j] {
+                        3.0 * v
+                    } else if v < 0.0 {
+                        -0.0
+                    } else {
+                        0.0
+                    }
+                })
+            };
+            let (g0, g1) = (gain(), gain());
+            interval_stages(&model, &m, &g0, &g1, 2, h, &mut st);
+            assert_eq!(Feedback::for_stages(&st), Feedback::Planar);
+            let mut x = block_of(&m);
+            for l in 1..LANES {
+                for i in 0..6 {
+                    x[i][l] += 1e-3 * uniform();
+                }
+            }
+            // Lane 0 on the reference; then a zero in one component.
+            let c = trial % 6;
+            x[c][1] = if trial % 2 == 0 { 0.0 } else { -0.0 };
+            match trial % 5 {
+                0 => x[c][7] = f64::INFINITY,
+                1 => x[c][7] = f64::NAN,
+                2 => x[c][7] = 1e200,
+                3 => (x[0][7], x[1][7], x[2][7]) = (-model.mu, 0.0, 0.0),
+                _ => {}
+            }
+            let kick: [[f64; LANES]; 3] =
+                std::array::from_fn(|_| std::array::from_fn(|l| if l == 0 { 0.0 } else { 1e-6 }));
+            let (mut full, mut planar) = (x, x);
+            for s in &st {
+                substep(
+                    Dynamics::Nonlinear,
+                    Feedback::Full,
+                    model.mu,
+                    s,
+                    h,
+                    &kick,
+                    &mut full,
+                );
+                substep(
+                    Dynamics::Nonlinear,
+                    Feedback::Planar,
+                    model.mu,
+                    s,
+                    h,
+                    &kick,
+                    &mut planar,
+                );
+            }
+            for l in 0..LANES {
+                let ok = |y: &Soa| (0..6).all(|i| y[i][l].is_finite());
+                assert_eq!(ok(&full), ok(&planar), "trial {trial} lane {l}");
+                if ok(&full) {
+                    finite += 1;
+                    for i in 0..6 {
+                        assert_eq!(
+                            full[i][l].to_bits(),
+                            planar[i][l].to_bits(),
+                            "trial {trial} lane {l} component {i}"
+                        );
+                    }
+                } else {
+                    odd += 1;
+                }
+            }
+        }
+        assert!(finite > 20_000 && odd > 1000, "{finite} finite, {odd} not");
+        // Any nonzero coupling entry at any stage takes the full product.
+        let mut coupled = st.clone();
+        coupled[1][2].k[2][3] = 1e-300;
+        assert_eq!(Feedback::for_stages(&coupled), Feedback::Full);
+    }
+
+    #[test]
     fn lane_drift_matches_the_model() {
         // Independent check: the block drift with zero gain against Cr3bp::drift,
         // and the linearized drift against f(m) + A(m)(x - m) built from the
@@ -318,10 +475,10 @@ mod tests {
         interval_stages(&model, &m, &z, &z, 1, 0.01, &mut st);
         let s = st[0][0];
         let mut out = [[0.0; LANES]; 6];
-        drift::<false>(model.mu, &s, &block_of(&x), &mut out);
+        drift::<false, false>(model.mu, &s, &block_of(&x), &mut out);
         let f = model.drift(&x);
         let mut lin = [[0.0; LANES]; 6];
-        drift::<true>(model.mu, &s, &block_of(&x), &mut lin);
+        drift::<true, false>(model.mu, &s, &block_of(&x), &mut lin);
         let fl = model.drift(&m) + model.jacobian(&m) * dx;
         for i in 0..6 {
             assert!((out[i][3] - f[i]).abs() < 1e-13, "nonlinear {i}");
@@ -339,9 +496,9 @@ mod tests {
         interval_stages(&model, &m, &g, &g, 1, 0.01, &mut st);
         let mut with = [[0.0; LANES]; 6];
         let mut without = [[0.0; LANES]; 6];
-        drift::<false>(model.mu, &st[0][0], &block_of(&(m + dx)), &mut with);
+        drift::<false, false>(model.mu, &st[0][0], &block_of(&(m + dx)), &mut with);
         let s0 = Stage::new(&model, &m, &Mat36::zeros());
-        drift::<false>(model.mu, &s0, &block_of(&(m + dx)), &mut without);
+        drift::<false, false>(model.mu, &s0, &block_of(&(m + dx)), &mut without);
         let u = g * dx;
         for i in 0..3 {
             assert_eq!(with[i][0], without[i][0]);
@@ -363,6 +520,7 @@ mod tests {
         for s in &st {
             substep(
                 Dynamics::Nonlinear,
+                Feedback::Full,
                 model.mu,
                 s,
                 h,

@@ -142,6 +142,57 @@ fn threads_and_shards_give_bit_identical_results() {
     assert_eq!(one[74].snapshot.as_ref().map(Vec::len), Some(1000));
 }
 
+#[test]
+fn the_planar_feedback_of_the_real_plan_gives_the_bits_of_the_full_product() {
+    // The paper's plan (a planar reference) has gains that are exactly zero
+    // outside the in-plane and out-of-plane blocks, so the run takes the planar
+    // kernel; against a run that multiplies the whole gain: the same reports to the
+    // bit (sums, snapshots, clouds).
+    let (plan, chaser, r_min, substeps) = real_plan();
+    for n in &plan.nodes {
+        for i in 0..3 {
+            for j in 0..6 {
+                if !super::sde::IN_BLOCK[i][j] {
+                    assert_eq!(n.gain[(i, j)], 0.0, "node {} gain ({i}, {j})", n.k);
+                }
+            }
+        }
+    }
+    let mut cfg = McConfig::new(3000, 11);
+    cfg.substeps = *substeps;
+    cfg.snapshot_nodes = vec![0, 74, 149];
+    cfg.cloud_cap = 500;
+    let whole = [super::engine::Segment { first: 0, plan }];
+    let reports = |planar: bool| {
+        let mut out = Vec::new();
+        super::engine::run_with(
+            &whole,
+            0,
+            chaser,
+            *r_min,
+            &cfg,
+            planar,
+            |r| out.push(r),
+            |_, _| {},
+        )
+        .unwrap();
+        out
+    };
+    let (fast, full) = (reports(true), reports(false));
+    assert_eq!(fast, full);
+    let bits = |r: &[NodeReport]| -> Vec<u64> {
+        r.iter()
+            .flat_map(|n| {
+                let cloud = n.cloud.iter().flat_map(|c| c.states.iter().flatten());
+                let snap = n.snapshot.iter().flatten().flatten();
+                cloud.chain(snap).map(|v| v.to_bits()).collect::<Vec<_>>()
+            })
+            .collect()
+    };
+    assert_eq!(bits(&fast), bits(&full));
+    assert_eq!(fast[149].cloud.as_ref().map(|c| c.states.len()), Some(500));
+}
+
 /// Largest |difference| / standard error of the means and covariance entries over
 /// all nodes, the standard errors from the covariance `se_cov` and the Wishart variance
 /// var(S_ij) = (P_ii P_jj + P_ij^2) / (N - 1).
