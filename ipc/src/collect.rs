@@ -415,6 +415,10 @@ fn collect_until_end<V>(
             truth_ever_seen[i] |= truth_alive[i];
             match l {
                 Liveness::Died | Liveness::Exited if restart[i].is_none() => {
+                    // An event sent just before its sender ended (TRUTH_FAILED, then
+                    // the exit) is read before that end is judged, so the reason names
+                    // it.
+                    w.woke(&events.drain()?);
                     let why = match &w.instance {
                         None => format!(
                             "the truth simulator {} without ending its stream; missing nodes: {}",
