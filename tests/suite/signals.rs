@@ -356,6 +356,8 @@ fn a_failed_run_leaves_no_earlier_report_and_two_runs_files_are_not_mixed() {
         "{log}"
     );
 
+    let first_token = read_json(&out.join("plan.json"))["settings"]["run_token"].clone();
+    assert!(first_token.is_string(), "{first_token}");
     // A second run into `out`, stopped while it plans.
     let run = unique_run("second");
     let l = launch(&mut h, None, &run, &out, &fast);
@@ -370,17 +372,24 @@ fn a_failed_run_leaves_no_earlier_report_and_two_runs_files_are_not_mixed() {
         h.logs()
     );
     let left = files_in(&out);
-    for stale in [
-        "report.json",
-        "nodes.csv",
-        "figdata.json",
-        "figures",
-        "plan.json",
-        "plan.bin",
-    ] {
+    for stale in ["report.json", "nodes.csv", "figdata.json", "figures"] {
         assert!(
             !left.contains(&stale.to_string()),
             "{stale} of the first run left: {left:?}"
+        );
+    }
+    // On a loaded machine the plan can be written before the stop arrives: then the
+    // plan files are the second run's own, never the first's.
+    if left.contains(&"plan.json".to_string()) {
+        let token = &read_json(&out.join("plan.json"))["settings"]["run_token"];
+        assert_ne!(
+            token, &first_token,
+            "plan.json of the first run left: {left:?}"
+        );
+    } else {
+        assert!(
+            !left.contains(&"plan.bin".to_string()),
+            "plan.bin of the first run left: {left:?}"
         );
     }
     assert_eq!(temporaries(&out), Vec::<String>::new());
