@@ -538,19 +538,26 @@ mod tests {
         }
     }
 
-    /// A stop asked for is honoured at the next outer rule of the ray rule (an
-    /// error naming it, after fewer looks than the whole integral takes), and a stop
-    /// never asked for leaves the result's bits as they are.
-    #[test]
-    fn a_stopped_ray_rule_gives_up_at_its_next_outer_rule() {
-        use std::sync::atomic::{AtomicUsize, Ordering};
+    /// The NRHO's perilune geometry (the plan's position covariance 15.6 km x 0.52 km
+    /// x 31 m, a 5 km ball 40 km away, near the needle's axis): (mean, covariance,
+    /// ball centre, radius), in Earth-Moon units.
+    fn perilune_needle() -> (Vec3, Mat3, Vec3, f64) {
         let lu = 384_400.0;
         let r = nalgebra::Rotation3::from_euler_angles(0.4, 0.2, -0.3).into_inner();
         let sig = Vec3::new(15.632, 0.031, 0.521) / lu;
         let cov = r * Mat3::from_diagonal(&sig.component_mul(&sig)) * r.transpose();
         let mean = Vec3::new(0.9, 0.1, -0.02);
         let c = mean + r * Vec3::new(0.999, 0.03, 0.02).normalize() * (40.0 / lu);
-        let rho = 5.0 / lu;
+        (mean, cov, c, 5.0 / lu)
+    }
+
+    /// A stop asked for is honoured at the next outer rule of the ray rule (an
+    /// error naming it, after fewer looks than the whole integral takes), and a stop
+    /// never asked for leaves the result's bits as they are.
+    #[test]
+    fn a_stopped_ray_rule_gives_up_at_its_next_outer_rule() {
+        use std::sync::atomic::{AtomicUsize, Ordering};
+        let (mean, cov, c, rho) = perilune_needle();
         assert!(!geo(&mean, &cov, &c, rho).spherical_fits());
         let looks = AtomicUsize::new(0);
         let never = || {
@@ -573,18 +580,11 @@ mod tests {
         assert_eq!(asked.load(Ordering::Relaxed), 4);
     }
 
-    /// The NRHO's perilune geometry (the plan's position covariance 15.6 km x 0.52 km
-    /// x 31 m, a 5 km ball 40 km away, near the needle's axis): the ray rule against
+    /// The NRHO's perilune geometry ([`perilune_needle`]): the ray rule against
     /// its own doubled resolution (its stated 1e-9) and against 1e6 seeded samples.
     #[test]
     fn a_needle_against_a_small_ball_matches_monte_carlo() {
-        let lu = 384_400.0;
-        let r = nalgebra::Rotation3::from_euler_angles(0.4, 0.2, -0.3).into_inner();
-        let sig = Vec3::new(15.632, 0.031, 0.521) / lu;
-        let cov = r * Mat3::from_diagonal(&sig.component_mul(&sig)) * r.transpose();
-        let mean = Vec3::new(0.9, 0.1, -0.02);
-        let c = mean + r * Vec3::new(0.999, 0.03, 0.02).normalize() * (40.0 / lu);
-        let rho = 5.0 / lu;
+        let (mean, cov, c, rho) = perilune_needle();
         assert!(!geo(&mean, &cov, &c, rho).spherical_fits());
         let p = ball_probability(&mean, &cov, &c, rho).unwrap();
         let tight = ball_probability_with(&mean, &cov, &c, rho, 4.0).unwrap();
