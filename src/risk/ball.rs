@@ -116,12 +116,7 @@ pub fn ball_probability_until(
     radius: f64,
     stop: &(dyn Fn() -> bool + Sync),
 ) -> Result<Risk> {
-    let g = Geometry::new(mean, cov, center, radius)?;
-    if g.spherical_fits() {
-        spherical(&g, 1.0)
-    } else {
-        rays::probability_until(&g, RAYS_TOL, stop)
-    }
+    resolved(mean, cov, center, radius, 1.0, stop)
 }
 
 /// The same with the resolution scaled by `resolution` (>= 1; tests use 2 to check
@@ -134,11 +129,23 @@ pub fn ball_probability_with(
     radius: f64,
     resolution: f64,
 ) -> Result<Risk> {
+    resolved(mean, cov, center, radius, resolution, &|| false)
+}
+
+/// The rule that fits the ball at `resolution`, given up when `stop` says so.
+fn resolved(
+    mean: &Vec3,
+    cov: &Mat3,
+    center: &Vec3,
+    radius: f64,
+    resolution: f64,
+    stop: &(dyn Fn() -> bool + Sync),
+) -> Result<Risk> {
     let g = Geometry::new(mean, cov, center, radius)?;
     if g.spherical_fits() {
         spherical(&g, resolution)
     } else {
-        rays::probability(&g, (RAYS_TOL / resolution).max(1e-13))
+        rays::probability_until(&g, (RAYS_TOL / resolution).max(1e-13), stop)
     }
 }
 

@@ -207,8 +207,9 @@ fn design_direction(cov: &Mat3, m: &Vec3, rho: f64) -> Option<Vec3> {
 }
 
 /// The ball probability by the ray rule, to relative tolerance `tol`.
+#[cfg(test)]
 pub(super) fn probability(geo: &Geometry, tol: f64) -> Result<Risk> {
-    counted(geo, tol).0
+    probability_until(geo, tol, &|| false)
 }
 
 /// The same, given up (an error) as soon as `stop` says so after an outer rule.
@@ -221,6 +222,7 @@ pub(super) fn probability_until(
 }
 
 /// The same, with the integrand evaluations it took.
+#[cfg(test)]
 pub(super) fn counted(geo: &Geometry, tol: f64) -> (Result<Risk>, usize) {
     let evals = AtomicUsize::new(0);
     let r = integrate(geo, tol, &evals, &|| false);
