@@ -217,6 +217,8 @@ fn collect_until_end<V>(
     let mut truth_alive = vec![false; watches.len()];
     let mut restart: Vec<Option<(Instant, String)>> = vec![None; watches.len()];
     let mut complete_since: Option<Instant> = None;
+    // Kept across rounds: a gap is judged a round after the end marker that reveals it.
+    let mut gave_up = None;
     let missing = |asm: &Assembler<V>| ranges(&asm.missing());
     let back = |sink: &mut dyn FnMut(&str), w: &PeerWatch| match &w.instance {
         None => sink("a truth simulator is back; continuing the run"),
@@ -338,7 +340,6 @@ fn collect_until_end<V>(
             let _ = events.notify(Event::StatsSubscribed);
             last_announce = Instant::now();
         }
-        let mut gave_up = None;
         // End markers held until these statistics were read, then the new ones.
         let mut ends = asm.retry_deferred_ends();
         while let Some(s) = ports.end.receive().map_err(|cause| IpcError::Receive {
@@ -349,6 +350,7 @@ fn collect_until_end<V>(
             drop(s);
             ends.push(asm.offer_end(&e));
         }
+        let fresh_end = ends.iter().any(|o| matches!(o, EndOffer::Ended(_)));
         for offer in ends {
             if let EndOffer::Ended(end) = offer {
                 if let Some(note) = end.note() {
@@ -391,6 +393,12 @@ fn collect_until_end<V>(
             return Err(f);
         }
         if asm.ended_with_gaps() && restart.iter().all(Option::is_none) {
+            if fresh_end {
+                // The producer may have sent its last statistics and its end marker
+                // between this round's read of the statistics and of the end
+                // markers: read the statistics once more before calling them missing.
+                continue;
+            }
             let why = match gave_up {
                 Some(p) => format!("producer {p} gave up"),
                 None => "the statistics stream ended".to_string(),
