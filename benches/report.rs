@@ -47,6 +47,7 @@ fn paper_run() -> (Report, FigureData) {
             units: plan.units,
             orbit: plan.orbit.clone(),
             sdp: plan.sdp.clone(),
+            versions: Vec::new(),
         },
         summary: Summary {
             nodes_expected: nodes.len(),

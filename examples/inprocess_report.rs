@@ -137,6 +137,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             units: plan.units,
             orbit: plan.orbit.clone(),
             sdp: plan.sdp.clone(),
+            versions: Vec::new(),
         },
         summary: Summary {
             nodes_expected: n,

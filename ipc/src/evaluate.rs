@@ -105,6 +105,8 @@ pub struct Evaluator<'a, S: Show> {
     /// The re-plans taken up, in version order (nodes f..N-1 of each): with the
     /// first plan, the plan flown that figdata.json carries.
     tails: Vec<Plan>,
+    /// Each re-plan's summary for report.json, in version order.
+    replans: Vec<klguard::report::VersionSummary>,
     /// The first node of a re-plan now expected, and the reasons of the re-plans
     /// so far.
     due: Option<u64>,
@@ -135,6 +137,7 @@ impl<'a, S: Show> Evaluator<'a, S> {
             evals: vec![Arc::clone(&eval)],
             versions: PlanVersions::new(run.plan.nodes.len() as u64, limit),
             tails: Vec::new(),
+            replans: Vec::new(),
             due: None,
             reasons: Vec::new(),
             eval,
@@ -224,7 +227,19 @@ impl<'a, S: Show> Evaluator<'a, S> {
             stage_seconds,
             complete,
         };
-        let report = assemble::assemble(self.run.scenario, self.run.plan, collected);
+        let mut report = assemble::assemble(self.run.scenario, self.run.plan, collected);
+        if !self.replans.is_empty() {
+            let first = klguard::report::VersionSummary {
+                version: 0,
+                first: 0,
+                replan: None,
+                r0: asm.header().r0,
+                sdp: self.run.plan.sdp.clone(),
+            };
+            report.plan.versions = std::iter::once(first)
+                .chain(self.replans.iter().cloned())
+                .collect();
+        }
         let snaps = asm.snapshots().into_iter().map(|(k, p)| (k as usize, p));
         let chaser: Vec<[f64; 3]> = self.run.chaser.iter().map(|c| [c[0], c[1], c[2]]).collect();
         let (flown, versions) = klguard::report::figdata::flown(self.run.plan, &self.tails)?;
@@ -383,8 +398,15 @@ impl<S: Show> Sink<Verdict> for Evaluator<'_, S> {
                     format!("plan version {version} from node {first}: {e}"),
                 )
             })?
-            .versioned(version, reason);
+            .versioned(version, reason.clone());
         let _ = self.versions.admit(id.plan_version, first as u64);
+        self.replans.push(klguard::report::VersionSummary {
+            version,
+            first,
+            replan: reason,
+            r0: h.r0,
+            sdp: tail.sdp.clone(),
+        });
         self.tails.push(tail);
         self.eval = Arc::new(eval);
         self.evals.push(Arc::clone(&self.eval));

@@ -43,6 +43,7 @@ pub fn assemble(scenario: &Scenario, plan: &Plan, c: Collected) -> Report {
             units: plan.units,
             orbit: plan.orbit.clone(),
             sdp: plan.sdp.clone(),
+            versions: Vec::new(),
         },
         summary: Summary {
             nodes_expected: c.nodes_expected,

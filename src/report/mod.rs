@@ -36,6 +36,30 @@ pub use settings::RunSettings;
 pub struct PlanSummary {
     pub units: Units,
     pub orbit: OrbitSummary,
+    /// The first plan's solve (version 0).
+    pub sdp: SdpSummary,
+    /// Every plan version flown, in version order from version 0, for a re-planned
+    /// run (absent for a run of one plan: `sdp` is its whole story, and its report
+    /// keeps its bytes).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub versions: Vec<VersionSummary>,
+}
+
+/// One plan version of a re-planned run: where it was flown from, why it was made
+/// and its solve.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct VersionSummary {
+    /// The plan version, from 0.
+    pub version: usize,
+    /// Its first node: flown from here to the next version's first node.
+    pub first: usize,
+    /// Why it was made: the verdict at `first` that crossed its margin
+    /// (`steering::replan::Reason`, as in the node's `replan`); null for version 0.
+    pub replan: Option<String>,
+    /// The relative entropy its KLD bound starts from at `first`, nats (the
+    /// scenario's `r0` for version 0, the measured one for a re-plan).
+    pub r0: f64,
+    /// Its solve: status, iterations, control energy (`objective`), accuracy, time.
     pub sdp: SdpSummary,
 }
 

@@ -266,7 +266,12 @@ pub(crate) fn paper_run() -> (Report, FigureData) {
         klguard: crate::version::BuildInfo::current(),
         settings: None,
         gammas,
-        plan: PlanSummary { units, orbit, sdp },
+        plan: PlanSummary {
+            units,
+            orbit,
+            sdp,
+            versions: Vec::new(),
+        },
         nodes,
         summary: Summary {
             nodes_expected: n,

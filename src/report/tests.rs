@@ -517,3 +517,160 @@ fn outputs_of_an_earlier_run_are_removed_and_two_runs_files_are_not_mixed() {
     data.run_token.clear();
     same_run(d, &report, &data).unwrap();
 }
+
+/// The synthetic run re-planned at nodes 40, 80 and 120: each node from a version's
+/// first node on under that version, the reason at its first node, the versions in
+/// report.json's plan summary and in figdata.json.
+fn replanned_run() -> (Report, FigureData) {
+    let (mut report, mut data) = paper_run();
+    let firsts = [40, 80, 120];
+    for v in &mut report.nodes {
+        v.plan_version = firsts.iter().filter(|&&f| f <= v.k).count();
+        v.replan = firsts
+            .contains(&v.k)
+            .then(|| format!("node {}: a reason", v.k));
+    }
+    let sdp = report.plan.sdp.clone();
+    report.plan.versions = std::iter::once(0)
+        .chain(firsts)
+        .enumerate()
+        .map(|(version, first)| VersionSummary {
+            version,
+            first,
+            replan: (version > 0).then(|| format!("node {first}: a reason")),
+            r0: 1e-3 * version as f64,
+            sdp: SdpSummary {
+                iterations: 20 + version as u32,
+                objective: sdp.objective * (1.0 + 0.1 * version as f64),
+                ..sdp.clone()
+            },
+        })
+        .collect();
+    data.versions = firsts
+        .iter()
+        .enumerate()
+        .map(|(i, &first)| VersionStart {
+            version: i + 1,
+            first,
+        })
+        .collect();
+    (report, data)
+}
+
+/// The plan summary of a re-planned run lists every version and reads back exactly;
+/// a run of one plan writes no `versions` (its report keeps its bytes).
+#[test]
+fn the_plan_summary_lists_every_version_of_a_replanned_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let (report, _) = replanned_run();
+    write_report(dir.path(), &report).unwrap();
+    let back = read_report(dir.path()).unwrap();
+    assert_eq!(back.plan.versions, report.plan.versions);
+    let text = std::fs::read_to_string(dir.path().join(REPORT_JSON)).unwrap();
+    let json: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let versions = json["plan"]["versions"].as_array().unwrap();
+    assert_eq!(versions.len(), 4);
+    assert_eq!(versions[2]["first"], 80);
+    assert_eq!(versions[2]["replan"], "node 80: a reason");
+    assert!(versions[0]["replan"].is_null());
+    assert_eq!(versions[3]["sdp"]["iterations"], 23);
+    let (plain, _) = paper_run();
+    write_report(dir.path(), &plain).unwrap();
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join(REPORT_JSON)).unwrap())
+            .unwrap();
+    assert!(json["plan"].get("versions").is_none(), "{}", json["plan"]);
+}
+
+/// The x of each vertical one-pixel vermillion line of an SVG (the re-plans' marks).
+fn vertical_marks(svg: &str) -> Vec<f64> {
+    let mut xs = Vec::new();
+    for el in svg.split("<polyline").skip(1) {
+        let el = &el[..el.find("/>").unwrap_or(el.len())];
+        if !(el.contains(r##"stroke="#D55E00""##) && el.contains(r#"stroke-width="1""#)) {
+            continue;
+        }
+        let Some(pts) = el
+            .split("points=\"")
+            .nth(1)
+            .and_then(|p| p.split('"').next())
+        else {
+            continue;
+        };
+        let p: Vec<(f64, f64)> = pts
+            .split_whitespace()
+            .filter_map(|xy| {
+                let (x, y) = xy.split_once(',')?;
+                Some((x.parse().ok()?, y.parse().ok()?))
+            })
+            .collect();
+        if p.len() == 2 && p[0].0 == p[1].0 && p[0].1 != p[1].1 {
+            xs.push(p[0].0);
+        }
+    }
+    xs
+}
+
+/// Figs. 2 to 4 mark each re-plan's first node, as Fig. 1 does, with its legend
+/// entry, at the node's time (the marks lie on one linear time axis); the same
+/// figures are redrawn from the files, with figdata.json and without it (then from
+/// report.json's plan versions). A run of one plan draws no mark.
+#[test]
+fn the_time_series_mark_each_replan_at_its_first_node() {
+    let (report, data) = replanned_run();
+    let (_keep, dir) = scratch();
+    let dir = dir.join("replanned");
+    write_all(&dir, &report, Some(&data)).unwrap();
+    let figs = dir.join(FIGURES_DIR);
+    let series = ["fig2_kld", "fig3_risk", "fig4_lambda"];
+    let t = |k: usize| report.nodes[k].t_tu;
+    let drawn: Vec<Vec<u8>> = series
+        .iter()
+        .map(|stem| std::fs::read(figs.join(format!("{stem}.png"))).unwrap())
+        .collect();
+    for stem in series.iter().chain(["fig1_orbit"].iter()) {
+        let svg = std::fs::read_to_string(figs.join(format!("{stem}.svg"))).unwrap();
+        for (v, f) in [(1, 40), (2, 80), (3, 120)] {
+            let label = format!("re-plan: version {v} from node {f}");
+            assert!(svg.contains(&label), "{stem}.svg lacks `{label}`");
+        }
+        if *stem == "fig1_orbit" {
+            continue;
+        }
+        let xs = vertical_marks(&svg);
+        assert_eq!(xs.len(), 3, "{stem}: {xs:?}");
+        // x = a + b t: equal pixels per unit time between the marks, within the
+        // rounding of a pixel.
+        let b1 = (xs[1] - xs[0]) / (t(80) - t(40));
+        let b2 = (xs[2] - xs[1]) / (t(120) - t(80));
+        assert!(
+            b1 > 0.0 && ((b1 - b2) / b1).abs() < 2.0 / (xs[2] - xs[0]),
+            "{stem}: {xs:?}"
+        );
+    }
+    // klguard report DIR: from figdata.json, then from report.json alone.
+    let redrawn = |why: &str| {
+        std::fs::remove_dir_all(&figs).unwrap();
+        redraw(&dir).unwrap();
+        for (stem, first) in series.iter().zip(&drawn) {
+            let again = std::fs::read(figs.join(format!("{stem}.png"))).unwrap();
+            assert!(&again == first, "{stem}.png redrawn {why} differs");
+        }
+    };
+    redrawn("from figdata.json");
+    std::fs::remove_file(dir.join(FIGDATA_JSON)).unwrap();
+    redrawn("from report.json");
+
+    // The same run without its re-plans: no mark, no entry.
+    let (plain, plain_data) = paper_run();
+    let pdir = dir.with_file_name("one-plan");
+    write_all(&pdir, &plain, Some(&plain_data)).unwrap();
+    for (stem, marked) in series.iter().zip(&drawn) {
+        let svg =
+            std::fs::read_to_string(pdir.join(FIGURES_DIR).join(format!("{stem}.svg"))).unwrap();
+        assert!(!svg.contains("re-plan"), "{stem}");
+        assert!(vertical_marks(&svg).is_empty(), "{stem}");
+        let png = std::fs::read(pdir.join(FIGURES_DIR).join(format!("{stem}.png"))).unwrap();
+        assert!(&png != marked, "{stem}: the marks drew nothing");
+    }
+}

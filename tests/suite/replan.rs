@@ -164,6 +164,39 @@ fn check_flown_plan(out: &Path, report: &Value, firsts: &[usize]) {
     assert!(!out
         .join(format!("plan-v{}.json", firsts.len() + 1))
         .exists());
+    // report.json's plan summary: every version flown, from the headers the monitor
+    // took up, against the plan files guidance wrote (its reason the node's).
+    let summary = report["plan"]["versions"]
+        .as_array()
+        .expect("plan.versions of a re-planned run");
+    assert_eq!(summary.len(), plans.len());
+    for (v, (s, p)) in summary.iter().zip(&plans).enumerate() {
+        let first = if v == 0 { 0 } else { firsts[v - 1] };
+        assert_eq!(s["version"], v as u64);
+        assert_eq!(s["first"], first as u64, "version {v}");
+        let why = if v == 0 {
+            Value::Null
+        } else {
+            nodes[first]["replan"].clone()
+        };
+        assert_eq!(s["replan"], why, "version {v}");
+        let r0 = if v == 0 {
+            report["scenario"]["risk"]["r0"].clone()
+        } else {
+            p["replan"]["r0"].clone()
+        };
+        assert_eq!(s["r0"], r0, "version {v}");
+        for key in [
+            "status",
+            "iterations",
+            "objective",
+            "relaxation_gap",
+            "recursion_consistency",
+        ] {
+            assert_eq!(s["sdp"][key], p["sdp"][key], "version {v}: sdp.{key}");
+        }
+    }
+    assert_eq!(summary[0]["sdp"], report["plan"]["sdp"]);
     let fig = read_json(&out.join("figdata.json"));
     let flown = fig["plan"]["nodes"].as_array().unwrap();
     assert_eq!(flown.len(), 150);
@@ -198,28 +231,35 @@ fn check_flown_plan(out: &Path, report: &Value, firsts: &[usize]) {
         .map(|(i, &f)| (i as u64 + 1, f as u64))
         .collect();
     assert_eq!(starts, want);
-    let svg = || std::fs::read_to_string(out.join("figures/fig1_orbit.svg")).unwrap();
-    let marked = |svg: &str| {
+    // Fig. 1 and the time series (Figs. 2 to 4) mark each re-plan's first node.
+    let stems = ["fig1_orbit", "fig2_kld", "fig3_risk", "fig4_lambda"];
+    let svg = |stem: &str| std::fs::read_to_string(out.join(format!("figures/{stem}.svg")));
+    let marked = |stem: &str| {
+        let svg = svg(stem).unwrap();
         firsts
             .iter()
             .enumerate()
             .all(|(i, f)| svg.contains(&format!("re-plan: version {} from node {f}", i + 1)))
     };
-    assert!(marked(&svg()), "the monitor's Fig. 1 marks no re-plan");
+    for stem in stems {
+        assert!(marked(stem), "the monitor's {stem} marks no re-plan");
+    }
     let redraw = |why: &str| {
+        for stem in stems {
+            std::fs::remove_file(out.join(format!("figures/{stem}.svg"))).unwrap();
+        }
         let mut h = Harness::new(Duration::from_secs(120));
         let r = h.spawn("report", LAUNCHER, &["report", out.to_str().unwrap()]);
         let st = h.wait_exit(r, Duration::from_secs(110));
         assert!(st.success(), "klguard report ({why}):\n{}", h.logs());
-        std::fs::remove_file(out.join("figures/fig1_orbit.png")).ok();
-        assert!(
-            marked(&svg()),
-            "klguard report's Fig. 1 ({why}) marks no re-plan"
-        );
+        for stem in stems {
+            assert!(
+                marked(stem),
+                "klguard report's {stem} ({why}) marks no re-plan"
+            );
+        }
     };
-    std::fs::remove_file(out.join("figures/fig1_orbit.svg")).unwrap();
     redraw("from figdata.json");
-    std::fs::remove_file(out.join("figures/fig1_orbit.svg")).unwrap();
     std::fs::remove_file(out.join("figdata.json")).unwrap();
     redraw("from plan.json and plan-v<v>.json");
 }

@@ -111,12 +111,43 @@ pub fn draw_all(
         files.extend(write_both(&orbit::OrbitFigure { report, data: d }, &out)?);
     }
     if !report.nodes.is_empty() {
-        files.extend(write_both(&series::KldFigure(report), &out)?);
-        files.extend(write_both(&series::RiskFigure(report), &out)?);
-        files.extend(write_both(&series::LambdaFigure(report), &out)?);
+        let sw = switches(report, data);
+        files.extend(write_both(&series::KldFigure(report, &sw), &out)?);
+        files.extend(write_both(&series::RiskFigure(report, &sw), &out)?);
+        files.extend(write_both(&series::LambdaFigure(report, &sw), &out)?);
     }
     files.extend(write_both(&bound::BoundFigure(report), &out)?);
     Ok(files)
+}
+
+/// Each re-plan's first node with its time, for the time series: figdata.json's
+/// `versions` (without it, report.json's plan versions), timed by the flown plan's
+/// node (or the report's; a node known to neither is not marked).
+pub(crate) fn switches(report: &Report, data: Option<&FigureData>) -> Vec<series::Switch> {
+    let starts: Vec<(usize, usize)> = match data {
+        Some(d) => d.versions.iter().map(|v| (v.version, v.first)).collect(),
+        None => report
+            .plan
+            .versions
+            .iter()
+            .filter(|v| v.version > 0)
+            .map(|v| (v.version, v.first))
+            .collect(),
+    };
+    starts
+        .into_iter()
+        .filter_map(|(version, first)| {
+            let t_tu = data
+                .and_then(|d| d.plan.nodes.get(first))
+                .map(|n| n.t)
+                .or_else(|| report.nodes.iter().find(|v| v.k == first).map(|v| v.t_tu))?;
+            Some(series::Switch {
+                version,
+                first,
+                t_tu,
+            })
+        })
+        .collect()
 }
 
 #[cfg(test)]

@@ -7,12 +7,88 @@
 //! Log axes cannot show zero: values below the axis floor (the bound's R0 = 0 at
 //! t = 0, an empirical fraction of zero, nominal risks of 1e-200 far from the
 //! conjunction) are drawn on the floor, and the figure says so in a note.
+//!
+//! A re-planned run marks each re-plan's first node as Fig. 1 does (a triangle,
+//! labelled with the version, and its legend entry), on the bottom edge with a thin
+//! vertical line across the chart: from there each node is the new version's, its
+//! bound restarted from the relative entropy measured there. A run of one plan draws
+//! no mark, no entry and no note.
 
 use plotters::coord::Shift;
 use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
 
-use super::style::{self, entry, Ctx, DResult, Entry, LogAxis, Mark};
+use super::style::{self, entry, Chart2d, Ctx, DResult, Entry, LogAxis, Mark};
 use crate::report::Report;
+
+/// A re-plan's first node on the time axis.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Switch {
+    /// The plan version, from 1.
+    pub version: usize,
+    /// Its first node.
+    pub first: usize,
+    /// That node's time, TU.
+    pub t_tu: f64,
+}
+
+/// Fig. 1's legend entries of the re-plans.
+fn switch_entries(entries: &mut Vec<Entry>, switches: &[Switch]) {
+    for s in switches {
+        entries.push(entry(
+            Mark::Triangle(style::VERMILLION),
+            format!("re-plan: version {} from node {}", s.version, s.first),
+        ));
+    }
+}
+
+/// The note that says what a re-plan's line means (none without re-plans).
+fn switch_note(notes: &mut Vec<String>, switches: &[Switch]) {
+    if !switches.is_empty() {
+        notes.push(
+            "Thin vertical lines: each re-plan's first node; from there the new plan version, \
+             its bound restarted from the relative entropy measured there."
+                .into(),
+        );
+    }
+}
+
+/// Each re-plan's first node: a thin vertical line across the chart and Fig. 1's
+/// triangle on the bottom edge, labelled with the version.
+fn draw_switches<DB: DrawingBackend>(
+    chart: &mut Chart2d<'_, DB>,
+    switches: &[Switch],
+    days: &dyn Fn(f64) -> f64,
+    axis: &LogAxis,
+) -> DResult<()> {
+    let lift = 0.02 * (axis.hi - axis.lo);
+    for s in switches {
+        let t = days(s.t_tu);
+        chart
+            .draw_series(std::iter::once(PathElement::new(
+                vec![(t, axis.lo), (t, axis.hi)],
+                style::VERMILLION.stroke_width(1),
+            )))
+            .ctx()?;
+        chart
+            .draw_series(std::iter::once(TriangleMarker::new(
+                (t, axis.lo + lift),
+                7,
+                style::VERMILLION.filled(),
+            )))
+            .ctx()?;
+        chart
+            .draw_series(std::iter::once(Text::new(
+                format!("  v{}", s.version),
+                (t, axis.lo + lift),
+                style::font(style::TICK)
+                    .color(&style::VERMILLION)
+                    .pos(Pos::new(HPos::Left, VPos::Center)),
+            )))
+            .ctx()?;
+    }
+    Ok(())
+}
 
 fn days(r: &Report) -> impl Fn(f64) -> f64 {
     let d = r.plan.units.tu_days();
@@ -81,7 +157,7 @@ fn kld_axis(
 
 /// Fig. 2: relative-entropy bound per gamma against the surrogate truth and the
 /// truth estimate.
-pub(crate) struct KldFigure<'a>(pub &'a Report);
+pub(crate) struct KldFigure<'a>(pub &'a Report, pub &'a [Switch]);
 
 impl super::Figure for KldFigure<'_> {
     fn stem(&self) -> &'static str {
@@ -91,7 +167,7 @@ impl super::Figure for KldFigure<'_> {
         (800, 560)
     }
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DResult<()> {
-        let r = self.0;
+        let (r, switches) = (self.0, self.1);
         let d = days(r);
         let ng = r.gammas.len();
         let alarm = |v: &crate::verdict::Verdict| min_of(&v.kld_bound) + v.kld_threshold;
@@ -153,10 +229,12 @@ impl super::Figure for KldFigure<'_> {
                 style::pretty_num(1.0 - r.scenario.monitor.false_alarm)
             ),
         ));
+        switch_entries(&mut entries, switches);
         let mut notes = vec![
             "Bound: Euler at nodes (solid), finer integration along P(t) (dashed, same colour)."
                 .to_string(),
         ];
+        switch_note(&mut notes, switches);
         if !any_truth {
             notes.push(
                 "No particle clouds in this run: the non-Gaussian part, hence the truth estimate, is unavailable."
@@ -223,12 +301,13 @@ impl super::Figure for KldFigure<'_> {
         // log axis: a gap in the line, the band still shows it.
         let truth = series(&|v| v.kld_truth_estimate.filter(|t| *t > 0.0));
         style::draw_runs(&mut chart, &truth, style::BLUE.stroke_width(3), false)?;
+        draw_switches(&mut chart, switches, &d, &axis)?;
         style::draw_legend(&legend, &entries, &notes)
     }
 }
 
 /// Fig. 3: keep-out risks over time with the robust bound per gamma.
-pub(crate) struct RiskFigure<'a>(pub &'a Report);
+pub(crate) struct RiskFigure<'a>(pub &'a Report, pub &'a [Switch]);
 
 impl super::Figure for RiskFigure<'_> {
     fn stem(&self) -> &'static str {
@@ -238,7 +317,7 @@ impl super::Figure for RiskFigure<'_> {
         (800, 600)
     }
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DResult<()> {
-        let r = self.0;
+        let (r, switches) = (self.0, self.1);
         let d = days(r);
         let ng = r.gammas.len();
         let tol = r.scenario.risk.tolerance;
@@ -312,6 +391,8 @@ impl super::Figure for RiskFigure<'_> {
              on the exact ball risk (solid) and on the tangent half-space risk (dashed, the paper's).",
             style::pretty_num(r.scenario.chaser.keep_out_km)
         )];
+        switch_entries(&mut entries, switches);
+        switch_note(&mut notes, switches);
         if clamped {
             notes.push(clamp_note(&axis));
         }
@@ -387,13 +468,14 @@ impl super::Figure for RiskFigure<'_> {
                 )
             }))
             .ctx()?;
+        draw_switches(&mut chart, switches, &d, &axis)?;
         style::draw_legend(&legend, &entries, &notes)
     }
 }
 
 /// Fig. 4: lambda* over time per gamma; gaps (and triangles on the top edge) where
 /// no finite minimizer exists.
-pub(crate) struct LambdaFigure<'a>(pub &'a Report);
+pub(crate) struct LambdaFigure<'a>(pub &'a Report, pub &'a [Switch]);
 
 impl super::Figure for LambdaFigure<'_> {
     fn stem(&self) -> &'static str {
@@ -403,7 +485,7 @@ impl super::Figure for LambdaFigure<'_> {
         (800, 520)
     }
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DResult<()> {
-        let r = self.0;
+        let (r, switches) = (self.0, self.1);
         let d = days(r);
         let ng = r.gammas.len();
         // lambda* = 0 (R = 0, e.g. at t = 0: the bound is p itself, approached as
@@ -478,6 +560,8 @@ impl super::Figure for LambdaFigure<'_> {
                     .into(),
             );
         }
+        switch_entries(&mut entries, switches);
+        switch_note(&mut notes, switches);
         let title = format!(
             "Optimal λ* of the robust keep-out bound ({})",
             sigma_text(r)
@@ -511,6 +595,7 @@ impl super::Figure for LambdaFigure<'_> {
                 )
                 .ctx()?;
         }
+        draw_switches(&mut chart, switches, &d, &axis)?;
         style::draw_legend(&legend, &entries, &notes)
     }
 }
