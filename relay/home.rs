@@ -1,6 +1,7 @@
-//! The home side: on the host of guidance and the monitor. It takes the plan from
-//! iceoryx2 and offers it on zenoh (put, and a queryable for a remote relay that
-//! missed it); it stands for every remote shard in this host's iceoryx2 world: a
+//! The home side: on the host of guidance and the monitor. It takes every plan
+//! version from iceoryx2, checked in order (`chain`), and offers each on zenoh (a
+//! put, and a queryable that answers with the versions from the one asked on, for a
+//! remote relay that joined late or missed a put); it stands for every remote shard in this host's iceoryx2 world: a
 //! node `klguard/<run-id>/truth/shard-<i>` (with its claim) while the shard's
 //! liveliness token is on zenoh, publishing the shard's frames on the `shards/`
 //! services as the shard sent them; it forwards the monitor's RUN_OVER.
@@ -13,11 +14,14 @@
 //! the shard's node disappear, which the monitor's watch over that shard sees.
 
 use std::collections::{BTreeMap, HashMap, HashSet};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
 use klguard_ipc::claim::Claim;
-use klguard_ipc::messages::{EndOfStream, ShardSums, SnapshotHeader, SnapshotPoint};
+use klguard_ipc::messages::{
+    EndOfStream, PlanHeader, PlanNode, ShardSums, SnapshotHeader, SnapshotPoint,
+};
 use klguard_ipc::peer::PeerWatch;
 use klguard_ipc::services::{
     leaf, qos, EndPublisher, Event, Events, SnapshotPublisher, Stream, SumsPublisher,
@@ -28,6 +32,7 @@ use zenoh::handlers::FifoChannel;
 use zenoh::sample::SampleKind;
 use zenoh::Wait;
 
+use crate::chain::{self, Chain};
 use crate::log;
 use crate::net::{self, Net};
 use crate::wire::{self, Frame};
@@ -283,22 +288,34 @@ pub fn run(args: Args) -> Result<()> {
     } = session::wait_for_plan(&ep, &events, &plan_sub, args.run_token, args.timeout, |e| {
         log!("plan refused: {e}")
     })?;
-    drop(plan_sub);
-    let plan = Frame::Plan(header, nodes).encode();
     let plan_key = net::plan(&args.run_id);
-    let served = plan.clone();
-    let _plan_q = zs
-        .declare_queryable(&plan_key)
-        .callback(move |q| {
-            let _ = q.reply(q.key_expr().clone(), served.clone()).wait();
-        })
-        .wait()
-        .map_err(|e| anyhow::anyhow!("serve {plan_key}: {e}"))?;
-    zs.put(&plan_key, plan)
-        .congestion_control(net::NO_DROP)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("put {plan_key}: {e}"))?;
-    log!("plan offered on {plan_key} ({} nodes)", header.node_count);
+    let chain = Arc::new(Mutex::new(Chain::new(
+        args.run_id.clone(),
+        Some(identity.token),
+    )));
+    let _plan_q = chain::serve(&zs, &plan_key, Arc::clone(&chain))?;
+    let offer = |h: PlanHeader, nodes: Vec<PlanNode>| -> Result<()> {
+        let new = chain.lock().expect("chain lock").offer(h, nodes);
+        match new {
+            Ok(new) => {
+                for (h, nodes) in new {
+                    let first = h.node_count - nodes.len() as u64;
+                    zs.put(&plan_key, Frame::Plan(h, nodes).encode())
+                        .congestion_control(net::NO_DROP)
+                        .wait()
+                        .map_err(|e| anyhow::anyhow!("put {plan_key}: {e}"))?;
+                    log!(
+                        "plan version {} offered on {plan_key} (nodes {first}..{})",
+                        h.plan_version,
+                        h.node_count
+                    );
+                }
+            }
+            Err(e) => log!("plan version {} refused: {e}", h.plan_version),
+        }
+        Ok(())
+    };
+    offer(header, nodes)?;
 
     let data = zs
         .declare_subscriber(net::all_data(&args.run_id))
@@ -323,6 +340,18 @@ pub fn run(args: Args) -> Result<()> {
     let mut monitor = PeerWatch::new(Role::Monitor);
     let start = Instant::now();
     loop {
+        // Each re-plan guidance publishes, in version order.
+        while let Some(s) = plan_sub
+            .receive()
+            .map_err(|cause| klguard_ipc::IpcError::Receive {
+                service: ep.service(leaf::PLAN),
+                cause,
+            })?
+        {
+            let (h, nodes) = (*s.user_header(), s.payload().to_vec());
+            drop(s);
+            offer(h, nodes)?;
+        }
         while let Ok(Some(s)) = alive.try_recv() {
             let Some(shard) = net::shard_of_key(s.key_expr().as_str()) else {
                 continue;

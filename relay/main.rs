@@ -3,15 +3,18 @@
 //! expressions of the run (see `net`), carrying the contract's messages byte for byte
 //! (see `wire`):
 //!
-//! - `klguard-relay home` runs beside guidance and the monitor: the plan out, each
-//!   remote shard's exact partial sums in (as that shard's stand-in), RUN_OVER out;
+//! - `klguard-relay home` runs beside guidance and the monitor: every plan version
+//!   out (`chain`), each remote shard's exact partial sums in (as that shard's
+//!   stand-in), RUN_OVER out;
 //! - `klguard-relay remote` runs beside the shards of another host: guidance's and
 //!   the monitor's stand-in there.
 //!
 //! Liveliness tokens say which remote shard lives and whether the home is there; a
-//! queryable recovers a plan or shard frames a relay missed. `klguard run --remote-shards`
-//! and `klguard remote` start the relays; they are only started by hand in tests.
+//! queryable recovers plan versions or shard frames a relay missed. `klguard run
+//! --remote-shards` and `klguard remote` start the relays; they are only started by
+//! hand in tests.
 
+mod chain;
 mod home;
 mod net;
 mod remote;

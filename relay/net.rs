@@ -5,7 +5,7 @@
 //!
 //! | key | what | who puts / answers |
 //! |---|---|---|
-//! | `klguard/R/plan` | the plan frame (header + nodes) | the home relay puts it and answers queries (a remote that missed it asks) |
+//! | `klguard/R/plan` | each plan version's frame (header + nodes), in version order | the home relay puts each and answers a query `?from=v` with one bundle of the versions from v on (a remote that joined late or missed a put asks) |
 //! | `klguard/R/control` | the monitor's RUN_OVER | the home relay |
 //! | `klguard/R/shard/<i>/data` | shard i's sums, snapshots, end marker, one frame each | the remote relay of shard i |
 //! | `klguard/R/shard/<i>/cache` | every frame of shard i so far, as one bundle | the remote relay answers queries (the home relay asks on a gap) |

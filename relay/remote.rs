@@ -1,6 +1,9 @@
 //! The remote side: on a host of shards. In this host's iceoryx2 world it stands for
-//! guidance (publishing the plan it got from zenoh: a put, or its answer to a query
-//! repeated until one comes) and for the monitor (taking the shards' sums, snapshots
+//! guidance (publishing each plan version it got from zenoh, checked and in version
+//! order (`chain`): from a put, or from the answer to a query for the versions after
+//! those it has, asked until the first plan comes and then every few seconds, so a
+//! put it missed still arrives; the plan service keeps every version for a late
+//! shard) and for the monitor (taking the shards' sums, snapshots
 //! and end markers, and republishing the home's RUN_OVER); on zenoh it puts each of
 //! its shards' frames on `klguard/<run-id>/shard/<i>/data`, keeps them for the
 //! queryable `.../cache`, and holds the liveliness token `klguard/<run-id>/alive/
@@ -21,6 +24,7 @@ use zenoh::handlers::FifoChannel;
 use zenoh::sample::SampleKind;
 use zenoh::Wait;
 
+use crate::chain::{self, Chain, Version};
 use crate::log;
 use crate::net::{self, Net};
 use crate::wire::{self, Frame};
@@ -35,26 +39,9 @@ pub struct Args {
 /// The frames of each shard so far, shared with the cache queryables.
 type Caches = Arc<Mutex<HashMap<u64, Vec<Vec<u8>>>>>;
 
-fn publish_plan(
-    g: &Endpoint,
-    publisher: &PlanPublisher,
-    h: &klguard_ipc::PlanHeader,
-    nodes: &[klguard_ipc::PlanNode],
-) -> Result<()> {
-    let service = g.service(leaf::PLAN);
-    let mut s =
-        publisher
-            .loan_slice_uninit(nodes.len())
-            .map_err(|cause| klguard_ipc::IpcError::Loan {
-                service: service.clone(),
-                cause,
-            })?;
-    *s.user_header_mut() = *h;
-    s.write_from_fn(|i| nodes[i])
-        .send()
-        .map_err(|cause| klguard_ipc::IpcError::Send { service, cause })?;
-    Ok(())
-}
+/// How often the remote relay asks for plan versions after the first plan: a put
+/// it missed (a broken link) arrives within this.
+const PLAN_RECHECK: Duration = Duration::from_secs(3);
 
 pub fn run(args: Args) -> Result<()> {
     let run = &args.run_id;
@@ -120,6 +107,7 @@ pub fn run(args: Args) -> Result<()> {
         .map(|s| (*s, PeerWatch::instance(Role::Truth, &s.instance()), None))
         .collect();
     let mut plan: Option<(RunIdentity, PlanPublisher)> = None;
+    let mut chain = Chain::new(run.clone(), None);
     let mut plan_query: Option<(
         Instant,
         zenoh::handlers::FifoChannelHandler<zenoh::query::Reply>,
@@ -147,49 +135,66 @@ pub fn run(args: Args) -> Result<()> {
         Ok(())
     };
     loop {
-        // The plan: from a put, or the answer to a query (repeated until one comes).
-        let mut got_plan: Vec<Frame> = Vec::new();
+        // The plan versions: from puts, and answers to queries for those after the
+        // chain's (until the first plan comes, then every PLAN_RECHECK).
+        let mut got: Vec<Version> = Vec::new();
         while let Ok(Some(s)) = plan_sub.try_recv() {
-            got_plan.extend(Frame::decode(&s.payload().to_bytes()).ok());
+            match Frame::decode(&s.payload().to_bytes()) {
+                Ok(Frame::Plan(h, nodes)) => got.push((h, nodes)),
+                Ok(_) => log!("a frame other than a plan on the plan's key ignored"),
+                Err(e) => log!("plan: {e}"),
+            }
         }
-        if plan.is_none() {
-            if let Some((_, q)) = &plan_query {
-                while let Ok(Some(r)) = q.try_recv() {
-                    if let Ok(s) = r.result() {
-                        got_plan.extend(Frame::decode(&s.payload().to_bytes()).ok());
-                    }
+        if let Some((_, q)) = &plan_query {
+            while let Ok(Some(r)) = q.try_recv() {
+                let Ok(s) = r.result() else { continue };
+                match chain::versions_in(&s.payload().to_bytes()) {
+                    Ok(v) => got.extend(v),
+                    Err(e) => log!("plan versions: {e}"),
                 }
             }
-            if plan_query
+        }
+        let every = if plan.is_none() {
+            qos::REANNOUNCE
+        } else {
+            PLAN_RECHECK
+        };
+        if over.is_none()
+            && plan_query
                 .as_ref()
-                .is_none_or(|(t, _)| t.elapsed() >= qos::REANNOUNCE)
-            {
-                let q = zs
-                    .get(net::plan(run))
-                    .timeout(Duration::from_secs(2))
-                    .with(FifoChannel::new(16))
-                    .wait()
-                    .map_err(|e| anyhow::anyhow!("ask for the plan: {e}"))?;
-                plan_query = Some((Instant::now(), q));
-            }
+                .is_none_or(|(t, _)| t.elapsed() >= every)
+        {
+            let q = chain::ask(
+                &zs,
+                &net::plan(run),
+                chain.versions(),
+                Duration::from_secs(2),
+            )?;
+            plan_query = Some((Instant::now(), q));
         }
-        for f in got_plan {
-            let Frame::Plan(h, nodes) = f else { continue };
-            if plan.is_some() {
-                continue;
-            }
-            match validate::check_plan(&h, &nodes, run, None) {
-                Ok(id) => {
-                    let p = g.plan_publisher(nodes.len())?;
-                    publish_plan(&g, &p, &h, &nodes)?;
-                    events.notify(Event::PlanPublished)?;
-                    log!(
-                        "plan received over zenoh and published ({} nodes)",
-                        nodes.len()
-                    );
-                    plan = Some((id, p));
+        for (h, nodes) in got {
+            let version = h.plan_version;
+            let new = match chain.offer(h, nodes) {
+                Ok(new) => new,
+                Err(e) => {
+                    log!("plan version {version} refused: {e}");
+                    continue;
                 }
-                Err(e) => log!("plan refused: {e}"),
+            };
+            for (h, nodes) in new {
+                if plan.is_none() {
+                    let id = chain.identity().expect("the first plan taken").clone();
+                    plan = Some((id, g.plan_publisher(nodes.len())?));
+                }
+                let (_, p) = plan.as_ref().expect("the publisher made");
+                g.send_plan(p, h, &nodes)?;
+                events.notify(Event::PlanPublished)?;
+                log!(
+                    "plan version {} received over zenoh and published (nodes {}..{})",
+                    h.plan_version,
+                    h.node_count - nodes.len() as u64,
+                    h.node_count
+                );
             }
         }
         // The shards' frames, in the order a producer sends them.

@@ -152,7 +152,18 @@ impl Frame {
         }
         match kind {
             PLAN => {
-                let (h, n) = seq::<PlanHeader, PlanNode>(body, |h| h.node_count, "plan")?;
+                // A re-plan's slice holds its nodes f..N-1, fewer than the header's
+                // node_count N: the bytes say how many, at most N.
+                let nodes = |h: &PlanHeader| {
+                    let n = (body.len().saturating_sub(size_of::<PlanHeader>())
+                        / size_of::<PlanNode>()) as u64;
+                    if (1..=h.node_count).contains(&n) {
+                        n
+                    } else {
+                        h.node_count
+                    }
+                };
+                let (h, n) = seq::<PlanHeader, PlanNode>(body, nodes, "plan")?;
                 Ok(Frame::Plan(h, n))
             }
             SUMS => {
@@ -257,6 +268,22 @@ mod tests {
         assert_eq!(plan().encode().len(), 8 + 592 + 3 * 624);
         let enc: Vec<Vec<u8>> = frames.iter().map(Frame::encode).collect();
         assert_eq!(unbundle(&bundle(&enc)).unwrap(), frames);
+    }
+
+    /// A re-plan's slice (nodes f..N-1 of a run of N) crosses as it is; more nodes
+    /// than the run has, or none, do not.
+    #[test]
+    fn a_replan_slice_crosses_and_too_many_nodes_do_not() {
+        let Frame::Plan(mut h, nodes) = plan() else {
+            unreachable!()
+        };
+        h.node_count = 5;
+        h.plan_version = 1;
+        let tail = Frame::Plan(h, nodes.clone());
+        assert_eq!(Frame::decode(&tail.encode()).unwrap(), tail);
+        h.node_count = 2;
+        assert!(Frame::decode(&Frame::Plan(h, nodes).encode()).is_err());
+        assert!(Frame::decode(&Frame::Plan(h, Vec::new()).encode()).is_err());
     }
 
     #[test]
