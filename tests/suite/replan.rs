@@ -16,7 +16,7 @@ use std::time::Duration;
 use klguard::steering::Plan;
 use serde_json::Value;
 
-use crate::harness::Harness;
+use crate::harness::{Domain, Harness};
 use crate::support::*;
 
 #[test]
@@ -336,4 +336,98 @@ fn a_truth_restarted_after_a_replan_takes_up_the_chain_and_changes_nothing() {
         without_timings(&reference),
         "{logs}"
     );
+}
+
+/// Every plan version crosses hosts through the relays, tested on one host: beside
+/// a re-planned run (its own truth, unsharded: a sharded run keeps its first plan) a
+/// home relay, and in a second iceoryx2 domain joined only through zenoh on
+/// 127.0.0.1 a remote relay and a second truth simulator that follows the plan
+/// service there. That truth, a consumer that checks each version, takes up every
+/// version the run flew (report.json's `plan.versions`), in version order and from
+/// the same first nodes, and refuses none; each relay names each version it carried.
+#[test]
+fn every_plan_version_crosses_to_a_second_domain_through_the_relays() {
+    let relay = crate::shards::relay_exe();
+    let sc = replan_scenario_without_knn();
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out");
+    let run = unique_run("rprelay");
+    let (home_domain, far_domain) = (Domain::fresh(), Domain::fresh());
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let targs = ["--threads", "1", "--cloud-points", "0", "--timeout", "500"];
+    let mut h = Harness::new(Duration::from_secs(900));
+    h.in_domain(&home_domain);
+    let home = h.spawn(
+        "relay-home",
+        &relay,
+        &[
+            "home",
+            "--run-id",
+            &run,
+            "--listen",
+            &endpoint,
+            "--timeout",
+            "600",
+        ],
+    );
+    let m = monitor_on(&mut h, &sc, &run, &out, &["--timeout", "500"]);
+    let g = guidance_on(&mut h, &sc, &run, &out, &["--linger", "500"]);
+    let t = truth(&mut h, &run, &targs);
+    h.in_domain(&far_domain);
+    let remote = h.spawn(
+        "relay-remote",
+        &relay,
+        &[
+            "remote",
+            "--run-id",
+            &run,
+            "--shard",
+            "1/2",
+            "--connect",
+            &endpoint,
+            "--timeout",
+            "600",
+        ],
+    );
+    let mut far_args = targs.to_vec();
+    far_args.extend(["--particles", "200"]);
+    let far = truth(&mut h, &run, &far_args);
+    h.wait_all(Duration::from_secs(850));
+    let logs = h.logs();
+    for p in [m, g, t, home, remote, far] {
+        assert_eq!(h.code(p), Some(0), "{}:\n{logs}", h.name(p));
+    }
+    assert_no_panic(&logs);
+    let report = read_json(&out.join("report.json"));
+    assert_eq!(report["summary"]["complete"], true, "{logs}");
+    let versions = report["plan"]["versions"]
+        .as_array()
+        .unwrap_or_else(|| panic!("no re-plan:\n{logs}"));
+    assert!(versions.len() >= 2, "{versions:?}");
+    let far_log = h.log(far);
+    assert!(!far_log.contains("refused"), "{far_log}");
+    let mut at = 0;
+    for v in &versions[1..] {
+        let (version, first) = (v["version"].as_u64().unwrap(), v["first"].as_u64().unwrap());
+        let took =
+            format!("plan version {version} taken up: resuming from node {first} with its gains");
+        let pos = far_log[at..]
+            .find(&took)
+            .unwrap_or_else(|| panic!("the far truth lacks `{took}` after byte {at}:\n{far_log}"));
+        at += pos + took.len();
+        let offered =
+            format!("plan version {version} offered on klguard/{run}/plan (nodes {first}..150)");
+        assert!(h.log(home).contains(&offered), "{}", h.log(home));
+        let published = format!(
+            "plan version {version} received over zenoh and published (nodes {first}..150)"
+        );
+        assert!(h.log(remote).contains(&published), "{}", h.log(remote));
+    }
+    let beyond = format!("plan version {} ", versions.len());
+    assert!(!far_log.contains(&beyond), "{far_log}");
 }

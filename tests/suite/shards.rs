@@ -19,7 +19,7 @@ use crate::support::*;
 /// The relay binary, built beside the others by `cargo test --workspace` because its
 /// package has integration tests of its own (relay/tests/; it is its own package so
 /// that only it compiles zenoh).
-fn relay_exe() -> String {
+pub fn relay_exe() -> String {
     let p = Path::new(LAUNCHER).with_file_name("klguard-relay");
     assert!(
         p.is_file(),
