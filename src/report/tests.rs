@@ -628,14 +628,18 @@ fn the_time_series_mark_each_replan_at_its_first_node() {
         .iter()
         .map(|stem| std::fs::read(figs.join(format!("{stem}.png"))).unwrap())
         .collect();
-    for stem in series.iter().chain(["fig1_orbit"].iter()) {
+    let orbit = std::fs::read_to_string(figs.join("fig1_orbit.svg")).unwrap();
+    for (v, f) in [(1, 40), (2, 80), (3, 120)] {
+        let label = format!("re-plan: version {v} from node {f}");
+        assert!(orbit.contains(&label), "fig1_orbit.svg lacks `{label}`");
+    }
+    for stem in series {
         let svg = std::fs::read_to_string(figs.join(format!("{stem}.svg"))).unwrap();
-        for (v, f) in [(1, 40), (2, 80), (3, 120)] {
-            let label = format!("re-plan: version {v} from node {f}");
-            assert!(svg.contains(&label), "{stem}.svg lacks `{label}`");
-        }
-        if *stem == "fig1_orbit" {
-            continue;
+        let label = "re-plans v1 to v3 from nodes 40, 80, 120";
+        assert!(svg.contains(label), "{stem}.svg lacks `{label}`");
+        for v in 1..=3 {
+            let mark = format!("\n  v{v}\n</text>");
+            assert!(svg.contains(&mark), "{stem}.svg: no v{v} mark");
         }
         let xs = vertical_marks(&svg);
         assert_eq!(xs.len(), 3, "{stem}: {xs:?}");

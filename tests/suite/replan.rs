@@ -234,8 +234,21 @@ fn check_flown_plan(out: &Path, report: &Value, firsts: &[usize]) {
     // Fig. 1 and the time series (Figs. 2 to 4) mark each re-plan's first node.
     let stems = ["fig1_orbit", "fig2_kld", "fig3_risk", "fig4_lambda"];
     let svg = |stem: &str| std::fs::read_to_string(out.join(format!("figures/{stem}.svg")));
+    // Fig. 1 names each re-plan; the time series name them in one legend entry.
+    let nodes_list: Vec<String> = firsts.iter().map(|f| f.to_string()).collect();
+    let series_label = match firsts {
+        [f] => format!("re-plan v1 from node {f}"),
+        _ => format!(
+            "re-plans v1 to v{} from nodes {}",
+            firsts.len(),
+            nodes_list.join(", ")
+        ),
+    };
     let marked = |stem: &str| {
         let svg = svg(stem).unwrap();
+        if stem != "fig1_orbit" {
+            return svg.contains(&series_label);
+        }
         firsts
             .iter()
             .enumerate()

@@ -9,10 +9,11 @@
 //! conjunction) are drawn on the floor, and the figure says so in a note.
 //!
 //! A re-planned run marks each re-plan's first node as Fig. 1 does (a triangle,
-//! labelled with the version, and its legend entry), on the bottom edge with a thin
-//! vertical line across the chart: from there each node is the new version's, its
-//! bound restarted from the relative entropy measured there. A run of one plan draws
-//! no mark, no entry and no note.
+//! labelled with the version), on the bottom edge with a thin vertical line across
+//! the chart: from there each node is the new version's, its bound restarted from the
+//! relative entropy measured there. One legend entry names them all (one per re-plan
+//! would take the chart's height). A run of one plan draws no mark, no entry and no
+//! note.
 
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -32,22 +33,30 @@ pub(crate) struct Switch {
     pub t_tu: f64,
 }
 
-/// Fig. 1's legend entries of the re-plans.
+/// The re-plans' legend entry, with Fig. 1's mark: "re-plan v1 from node 114", or
+/// "re-plans v1 to v2 from nodes 114, 129".
 fn switch_entries(entries: &mut Vec<Entry>, switches: &[Switch]) {
-    for s in switches {
-        entries.push(entry(
-            Mark::Triangle(style::VERMILLION),
-            format!("re-plan: version {} from node {}", s.version, s.first),
-        ));
-    }
+    let label = match switches {
+        [] => return,
+        [s] => format!("re-plan v{} from node {}", s.version, s.first),
+        [a, .., b] => {
+            let nodes: Vec<String> = switches.iter().map(|s| s.first.to_string()).collect();
+            format!(
+                "re-plans v{} to v{} from nodes {}",
+                a.version,
+                b.version,
+                nodes.join(", ")
+            )
+        }
+    };
+    entries.push(entry(Mark::Triangle(style::VERMILLION), label));
 }
 
 /// The note that says what a re-plan's line means (none without re-plans).
 fn switch_note(notes: &mut Vec<String>, switches: &[Switch]) {
     if !switches.is_empty() {
         notes.push(
-            "Thin vertical lines: each re-plan's first node; from there the new plan version, \
-             its bound restarted from the relative entropy measured there."
+            "Vertical lines: re-plans; from each, plan version vN, its bound restarted from the measured R."
                 .into(),
         );
     }
