@@ -15,7 +15,10 @@
 //! itself, then the other leaves in ascending order of their boxes' distance to its
 //! own box, stopping at the first whose box lies no closer than every query's k-th
 //! distance; four queries skip a leaf whose box lies no closer than each one's own
-//! k-th distance. Without AVX2 the same search runs one query at a time.
+//! k-th distance. Without AVX2 the same search runs one query at a time. When only
+//! some of the points are queries, they are cut into leaves of their own (the same
+//! splits) and searched in the tree of all the points, every leaf a candidate, each
+//! query skipping the point of its own index.
 //!
 //! Every squared distance is summed in coordinate order in f64, ((x_0 - y_0)^2 +
 //! (x_1 - y_1)^2) + ..., with no fused multiply-add, in the vector lanes and the
@@ -55,9 +58,22 @@ struct Leaves<const D: usize> {
     len: Vec<u32>,
     /// coords[d][slot]: coordinate d of the point in that slot (infinite for padding).
     coords: [Vec<f64>; D],
-    /// The cloud index of each slot (u32::MAX for padding).
+    /// The cloud index of each slot (u32::MAX for padding), and the same as f64 for
+    /// the vector lanes.
     index: Vec<u32>,
+    findex: Vec<f64>,
     leaf: usize,
+}
+
+/// Which scanned point a query must skip as itself.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Skip {
+    /// None: the target leaf holds no query (another leaf of the same tree).
+    Nothing,
+    /// The point in the query's own slot (the query's own leaf of the same tree).
+    Slot,
+    /// The point of the query's cloud index (a target tree apart from the queries').
+    Index,
 }
 
 fn bounding_box<const D: usize>(points: &[[f64; D]], idx: &[u32]) -> ([f64; D], [f64; D]) {
@@ -122,6 +138,7 @@ impl<const D: usize> Leaves<D> {
             len: Vec::new(),
             coords: std::array::from_fn(|_| Vec::with_capacity(cap)),
             index: Vec::with_capacity(cap),
+            findex: Vec::with_capacity(cap),
             leaf: leaf.max(LANES),
         };
         let mut idx: Vec<u32> = (0..points.len() as u32).collect();
@@ -145,6 +162,7 @@ impl<const D: usize> Leaves<D> {
         for slot in 0..slots {
             let i = idx.get(slot).copied();
             self.index.push(i.unwrap_or(u32::MAX));
+            self.findex.push(f64::from(i.unwrap_or(u32::MAX)));
             for (d, col) in self.coords.iter_mut().enumerate() {
                 col.push(i.map_or(f64::INFINITY, |i| points[i as usize][d]));
             }
@@ -156,11 +174,15 @@ impl<const D: usize> Leaves<D> {
         self.len.push(idx.len() as u32);
     }
 
-    /// The k smallest squared distances of every point of leaf `a` (`out`: one row
-    /// per slot of the leaf).
+    /// The k smallest squared distances, among this tree's points, of every point
+    /// of leaf `a` of the query tree `q` (`out`: one row per slot of that leaf). `q`
+    /// is this tree itself unless `apart` (then a query is found by its cloud index).
+    #[allow(clippy::too_many_arguments)]
     fn leaf_search(
         &self,
+        q: &Leaves<D>,
         a: usize,
+        apart: bool,
         k: usize,
         avx2: bool,
         sc: &mut Scratch,
@@ -172,7 +194,7 @@ impl<const D: usize> Leaves<D> {
                 ($($k:literal)*) => {
                     match k {
                         // SAFETY: `avx2` is true only when the CPU has AVX2.
-                        $($k => return unsafe { self.leaf_lanes::<$k>(a, sc, out) },)*
+                        $($k => return unsafe { self.leaf_lanes::<$k>(q, a, apart, sc, out) },)*
                         _ => {}
                     }
                 };
@@ -180,44 +202,52 @@ impl<const D: usize> Leaves<D> {
             lanes!(1 2 3 4 5 6 7 8 9 10);
         }
         let _ = avx2;
-        self.leaf_scalar(a, k, sc, out);
+        self.leaf_scalar(q, a, apart, k, sc, out);
     }
 
     fn leaves(&self) -> usize {
         self.start.len()
     }
 
-    /// Squared distance between two leaves' boxes (0 if they overlap): never above
-    /// [`Self::point_box`] of a point of `a` to `b`, by the monotonicity of rounding.
-    fn box_box(&self, a: usize, b: usize) -> f64 {
+    /// Squared distance between the box of leaf `a` of `q` and that of this tree's
+    /// leaf `b` (0 if they overlap): never above [`Self::point_box`] of a point of
+    /// `a` to `b`, by the monotonicity of rounding.
+    fn box_box(&self, q: &Leaves<D>, a: usize, b: usize) -> f64 {
         let mut s = 0.0;
         for d in 0..D {
-            let e = (self.lo[b][d] - self.hi[a][d])
-                .max(self.lo[a][d] - self.hi[b][d])
+            let e = (self.lo[b][d] - q.hi[a][d])
+                .max(q.lo[a][d] - self.hi[b][d])
                 .max(0.0);
             s += e * e;
         }
         s
     }
 
-    /// Squared distance from slot `q` to leaf `b`'s box (0 inside).
-    fn point_box(&self, q: usize, b: usize) -> f64 {
+    /// Squared distance from slot `qs` of `q` to leaf `b`'s box (0 inside).
+    fn point_box(&self, q: &Leaves<D>, qs: usize, b: usize) -> f64 {
         let mut s = 0.0;
         for d in 0..D {
-            let x = self.coords[d][q];
+            let x = q.coords[d][qs];
             let e = (self.lo[b][d] - x).max(x - self.hi[b][d]).max(0.0);
             s += e * e;
         }
         s
     }
 
-    /// The other leaves whose box lies closer to leaf `a`'s than `bound`, nearest
-    /// first, into `order`.
-    fn candidates(&self, a: usize, bound: f64, order: &mut Vec<(f64, u32)>) {
+    /// This tree's leaves whose box lies closer to that of leaf `a` of `q` than
+    /// `bound` (but leaf `a` itself unless `apart`), nearest first, into `order`.
+    fn candidates(
+        &self,
+        q: &Leaves<D>,
+        a: usize,
+        apart: bool,
+        bound: f64,
+        order: &mut Vec<(f64, u32)>,
+    ) {
         order.clear();
         for b in 0..self.leaves() {
-            if b != a {
-                let d = self.box_box(a, b);
+            if apart || b != a {
+                let d = self.box_box(q, a, b);
                 if d < bound {
                     order.push((d, b as u32));
                 }
@@ -226,20 +256,32 @@ impl<const D: usize> Leaves<D> {
         order.sort_unstable_by(|x, y| x.0.total_cmp(&y.0));
     }
 
-    /// The k smallest squared distances of every point of leaf `a`, one query at a
-    /// time (`out`: one row per slot of the leaf).
-    fn leaf_scalar(&self, a: usize, k: usize, sc: &mut Scratch, out: &mut [[f64; MAX_K]]) {
-        let s = self.start[a] as usize;
-        let n = self.len[a] as usize;
-        let scan = |q: usize, b: usize, best: &mut [f64; MAX_K]| {
+    /// As [`Self::leaf_search`], one query at a time.
+    fn leaf_scalar(
+        &self,
+        q: &Leaves<D>,
+        a: usize,
+        apart: bool,
+        k: usize,
+        sc: &mut Scratch,
+        out: &mut [[f64; MAX_K]],
+    ) {
+        let s = q.start[a] as usize;
+        let n = q.len[a] as usize;
+        let scan = |qs: usize, b: usize, best: &mut [f64; MAX_K]| {
             let t0 = self.start[b] as usize;
             for t in t0..t0 + self.len[b] as usize {
-                if t == q {
+                let itself = if apart {
+                    self.index[t] == q.index[qs]
+                } else {
+                    t == qs
+                };
+                if itself {
                     continue;
                 }
                 let mut dist = 0.0;
                 for (d, col) in self.coords.iter().enumerate() {
-                    let e = col[t] - col[q];
+                    let e = col[t] - q.coords[d][qs];
                     dist = if d == 0 { e * e } else { dist + e * e };
                 }
                 if dist < best[k - 1] {
@@ -249,16 +291,18 @@ impl<const D: usize> Leaves<D> {
         };
         for (i, best) in out.iter_mut().enumerate().take(n) {
             *best = [f64::INFINITY; MAX_K];
-            scan(s + i, a, best);
+            if !apart {
+                scan(s + i, a, best);
+            }
         }
         let bound = out[..n].iter().map(|b| b[k - 1]).fold(0.0, f64::max);
-        self.candidates(a, bound, &mut sc.order);
+        self.candidates(q, a, apart, bound, &mut sc.order);
         for (i, best) in out.iter_mut().enumerate().take(n) {
             for &(d, b) in &sc.order {
                 if d >= best[k - 1] {
                     break;
                 }
-                if self.point_box(s + i, b as usize) < best[k - 1] {
+                if self.point_box(q, s + i, b as usize) < best[k - 1] {
                     scan(s + i, b as usize, best);
                 }
             }
@@ -273,27 +317,32 @@ impl<const D: usize> Leaves<D> {
     #[target_feature(enable = "avx2")]
     unsafe fn leaf_lanes<const K: usize>(
         &self,
+        q: &Leaves<D>,
         a: usize,
+        apart: bool,
         sc: &mut Scratch,
         out: &mut [[f64; MAX_K]],
     ) {
         use std::arch::x86_64::*;
-        let s = self.start[a] as usize;
-        let n = self.len[a] as usize;
-        let slots = self.slots[a] as usize;
+        let s = q.start[a] as usize;
+        let n = q.len[a] as usize;
+        let slots = q.slots[a] as usize;
         let groups = slots / LANES;
         sc.best.clear();
         sc.best.resize(groups * K * LANES, f64::INFINITY);
         sc.worst.clear();
         sc.worst.resize(slots, f64::INFINITY);
-        for g in 0..groups {
-            // SAFETY: the CPU has AVX2 (this function's contract).
-            unsafe { self.group_scan::<K>(s + LANES * g, a, true, g, sc) };
+        if !apart {
+            for g in 0..groups {
+                // SAFETY: the CPU has AVX2 (this function's contract).
+                unsafe { self.group_scan::<K>(q, s + LANES * g, a, Skip::Slot, g, sc) };
+            }
         }
         let real_max = |w: &[f64]| w[..n].iter().copied().fold(0.0, f64::max);
         let mut bound = real_max(&sc.worst);
         let mut order = std::mem::take(&mut sc.order);
-        self.candidates(a, bound, &mut order);
+        self.candidates(q, a, apart, bound, &mut order);
+        let skip = if apart { Skip::Index } else { Skip::Nothing };
         for &(d, b) in &order {
             if d >= bound {
                 break;
@@ -305,7 +354,7 @@ impl<const D: usize> Leaves<D> {
                 let qs = s + LANES * g;
                 // The four queries' distances to b's box, as `point_box`.
                 let mut bd = _mm256_setzero_pd();
-                for (dim, col) in self.coords.iter().enumerate() {
+                for (dim, col) in q.coords.iter().enumerate() {
                     // SAFETY: qs + LANES <= s + slots <= the column's length.
                     let x = unsafe { _mm256_loadu_pd(col.as_ptr().add(qs)) };
                     let e = _mm256_max_pd(
@@ -318,7 +367,7 @@ impl<const D: usize> Leaves<D> {
                 let w = unsafe { _mm256_loadu_pd(sc.worst.as_ptr().add(LANES * g)) };
                 if _mm256_movemask_pd(_mm256_cmp_pd::<_CMP_LT_OQ>(bd, w)) != 0 {
                     // SAFETY: as above.
-                    unsafe { self.group_scan::<K>(qs, b, false, g, sc) };
+                    unsafe { self.group_scan::<K>(q, qs, b, skip, g, sc) };
                 }
             }
             bound = real_max(&sc.worst);
@@ -332,8 +381,8 @@ impl<const D: usize> Leaves<D> {
         }
     }
 
-    /// Query slots `qs..qs + LANES` (group `g` of their leaf) against the points of
-    /// leaf `b` (`own`: their own leaf, where each query skips itself).
+    /// Query slots `qs..qs + LANES` of `q` (group `g` of their leaf) against the
+    /// points of this tree's leaf `b`, each query skipping itself as `skip` says.
     ///
     /// # Safety
     /// The CPU must have AVX2.
@@ -341,9 +390,10 @@ impl<const D: usize> Leaves<D> {
     #[target_feature(enable = "avx2")]
     unsafe fn group_scan<const K: usize>(
         &self,
+        q: &Leaves<D>,
         qs: usize,
         b: usize,
-        own: bool,
+        skip: Skip,
         g: usize,
         sc: &mut Scratch,
     ) {
@@ -352,7 +402,8 @@ impl<const D: usize> Leaves<D> {
         // padded to multiples of LANES), t is a slot of leaf b, and group g's K
         // vectors lie within `best` (sized groups * K * LANES).
         let qv: [__m256d; D] =
-            std::array::from_fn(|d| unsafe { _mm256_loadu_pd(self.coords[d].as_ptr().add(qs)) });
+            std::array::from_fn(|d| unsafe { _mm256_loadu_pd(q.coords[d].as_ptr().add(qs)) });
+        let qi = unsafe { _mm256_loadu_pd(q.findex.as_ptr().add(qs)) };
         let row = unsafe { sc.best.as_mut_ptr().add(g * K * LANES) };
         let mut best: [__m256d; K] =
             std::array::from_fn(|j| unsafe { _mm256_loadu_pd(row.add(j * LANES)) });
@@ -366,8 +417,15 @@ impl<const D: usize> Leaves<D> {
                 let sq = _mm256_mul_pd(e, e);
                 acc = if d == 0 { sq } else { _mm256_add_pd(acc, sq) };
             }
-            if own && t.wrapping_sub(qs) < LANES {
-                acc = _mm256_blendv_pd(acc, inf, SELF[t - qs]);
+            match skip {
+                Skip::Slot if t.wrapping_sub(qs) < LANES => {
+                    acc = _mm256_blendv_pd(acc, inf, SELF[t - qs]);
+                }
+                Skip::Index => {
+                    let ti = unsafe { _mm256_broadcast_sd(&*self.findex.as_ptr().add(t)) };
+                    acc = _mm256_blendv_pd(acc, inf, _mm256_cmp_pd::<_CMP_EQ_OQ>(ti, qi));
+                }
+                _ => {}
             }
             let mut carry = acc;
             for bj in best.iter_mut() {
@@ -425,6 +483,16 @@ pub fn nearest_sq_distances<const D: usize>(points: &[[f64; D]], k: usize) -> Ve
     nearest_sq_distances_with(points, k, true)
 }
 
+/// As [`nearest_sq_distances`] for the first `queries` points only (one row each),
+/// still among all the other points.
+pub fn nearest_sq_distances_of<const D: usize>(
+    points: &[[f64; D]],
+    queries: usize,
+    k: usize,
+) -> Vec<[f64; MAX_K]> {
+    nearest_of_with_leaf(points, queries, k, true, leaf_size(points.len()))
+}
+
 /// As [`nearest_sq_distances`], choosing the AVX2 lanes (when the CPU has them) or
 /// the scalar search: the same bits either way.
 pub fn nearest_sq_distances_with<const D: usize>(
@@ -441,24 +509,41 @@ fn nearest_with_leaf<const D: usize>(
     avx2: bool,
     leaf: usize,
 ) -> Vec<[f64; MAX_K]> {
+    nearest_of_with_leaf(points, points.len(), k, avx2, leaf)
+}
+
+/// The search of the first `queries` points: in the tree of all the points, its
+/// leaves the query leaves, when they are all queries; else the queries cut into
+/// leaves of their own and each found in the tree of all by its index.
+fn nearest_of_with_leaf<const D: usize>(
+    points: &[[f64; D]],
+    queries: usize,
+    k: usize,
+    avx2: bool,
+    leaf: usize,
+) -> Vec<[f64; MAX_K]> {
     let k = k.clamp(1, MAX_K);
     let avx2 = avx2 && avx2_available();
+    let queries = queries.min(points.len());
     let lv = Leaves::new(points, leaf);
-    let mut rows = vec![[0.0; MAX_K]; lv.index.len()];
-    let mut parts: Vec<(usize, &mut [[f64; MAX_K]])> = Vec::with_capacity(lv.leaves());
+    let apart = queries < points.len();
+    let qv = apart.then(|| Leaves::new(&points[..queries], leaf));
+    let q = qv.as_ref().unwrap_or(&lv);
+    let mut rows = vec![[0.0; MAX_K]; q.index.len()];
+    let mut parts: Vec<(usize, &mut [[f64; MAX_K]])> = Vec::with_capacity(q.leaves());
     let mut rest = rows.as_mut_slice();
-    for a in 0..lv.leaves() {
-        let (head, tail) = rest.split_at_mut(lv.slots[a] as usize);
+    for a in 0..q.leaves() {
+        let (head, tail) = rest.split_at_mut(q.slots[a] as usize);
         parts.push((a, head));
         rest = tail;
     }
     parts
         .into_par_iter()
         .for_each_init(Scratch::default, |sc, (a, out)| {
-            lv.leaf_search(a, k, avx2, sc, out)
+            lv.leaf_search(q, a, apart, k, avx2, sc, out)
         });
-    let mut out = vec![[0.0; MAX_K]; points.len()];
-    for (&i, row) in lv.index.iter().zip(&rows) {
+    let mut out = vec![[0.0; MAX_K]; queries];
+    for (&i, row) in q.index.iter().zip(&rows) {
         if let Some(o) = out.get_mut(i as usize) {
             o[..k].copy_from_slice(&row[..k]);
         }
@@ -526,7 +611,19 @@ mod tests {
             let want = by_kiddo(&c, k);
             assert_eq!(nearest_sq_distances_with(&c, k, true), want, "n {n} k {k}");
             assert_eq!(nearest_sq_distances_with(&c, k, false), want, "n {n} k {k}");
+            // The first points only, each found in the tree of all by its index.
+            for q in [1, n / 4, n - 1] {
+                let leaf = leaf_size(n);
+                for avx2 in [true, false] {
+                    assert_eq!(
+                        nearest_of_with_leaf(&c, q, k, avx2, leaf),
+                        want[..q],
+                        "n {n} k {k} queries {q}"
+                    );
+                }
+            }
         }
+        assert_eq!(nearest_sq_distances_of(&cloud(9, 700), 175, 5).len(), 175);
         let c = cloud(7, 301);
         for k in 1..=MAX_K {
             let want = by_kiddo(&c, k);
@@ -534,6 +631,11 @@ mod tests {
                 assert_eq!(
                     nearest_with_leaf(&c, k, true, leaf),
                     want,
+                    "k {k} leaf {leaf}"
+                );
+                assert_eq!(
+                    nearest_of_with_leaf(&c, 75, k, true, leaf),
+                    want[..75],
                     "k {k} leaf {leaf}"
                 );
             }
@@ -552,6 +654,8 @@ mod tests {
         c.push(c[10]);
         let got = nearest_sq_distances(&c, 4);
         assert_eq!(got, by_kiddo(&c, 4));
+        // A query duplicated among the other points, in a tree apart from the queries.
+        assert_eq!(nearest_sq_distances_of(&c, 50, 4), got[..50]);
         assert_eq!(nearest_sq_distances_with(&c, 4, false), got);
         assert_eq!((got[10][0], got[10][1]), (0.0, 0.0));
     }
@@ -564,7 +668,7 @@ mod tests {
                 .num_threads(t)
                 .build()
                 .unwrap()
-                .install(|| nearest_sq_distances(&c, 5))
+                .install(|| (nearest_sq_distances(&c, 5), nearest_sq_distances_of(&c, 750, 5)))
         };
         assert_eq!(run(1), run(3));
     }
