@@ -12,13 +12,23 @@
 //! Kozachenko–Leonenko k-nearest-neighbour entropy
 //!
 //! ```text
-//! H_hat = psi(M) - psi(k) + ln V_6 + (6/M) sum_i ln r_ik,    V_6 = pi^3 / 6,
+//! H_hat = psi(M) - psi(k) + ln V_6 + (6/Q) sum_{i<Q} ln r_ik,    V_6 = pi^3 / 6,
 //! J_raw = 3 ln(2 pi e) - H_hat,
 //! ```
 //!
-//! r_ik the distance from particle i to its k-th nearest other particle (an exact
-//! k-d tree search, [`super::neighbours`], queried in parallel; the sum runs in
-//! particle order, so the result is the same bits whatever the thread count).
+//! r_ik the distance from particle i to its k-th nearest other particle among all M
+//! (an exact k-d tree search, [`super::neighbours`], queried in parallel; the sum
+//! runs in particle order, so the result is the same bits whatever the thread
+//! count), for the first Q = M / [`QUERY_SHARE`] particles only ([`queries`]). The
+//! particles are independent and exchangeable, so every term ln r_ik has the same
+//! expectation and the mean over the first Q has that of the mean over all M: the
+//! estimate keeps the resolution of M points (and its calibration, below) at a
+//! quarter of the search. Its spread grows: measured on the paper scenario's clouds
+//! at M = 4000 with the twin (40 seeds, every tenth node), by a factor 1.0 to 1.4
+//! beyond node 60, where J is large, and up to 2 before, where it is below 0.01; the
+//! standard error below grows with it, and stays honest (its root mean square
+//! within 15 % of the seeds' spread beyond node 60, against 25 to 30 % low with
+//! every particle a query).
 //!
 //! # Calibration
 //!
@@ -52,8 +62,8 @@
 //! # Standard error
 //!
 //! From [`BLOCKS`] disjoint sub-blocks of consecutive particles, each calibrated on
-//! its own (whitened by its own moments; with the twin, paired with the same block of
-//! the twin): se = sd(block estimates) / sqrt(BLOCKS), with BLOCKS - 1 degrees of
+//! its own (whitened by its own moments, its first [`queries`] the queries; with the
+//! twin, paired with the same block of the twin): se = sd(block estimates) / sqrt(BLOCKS), with BLOCKS - 1 degrees of
 //! freedom. This takes the spread of one M-point estimate as 1/BLOCKS of that of an
 //! M/BLOCKS-point one; measured on Gaussian clouds the product sd * sqrt(M) falls
 //! by about 10% from M = 500 to 4000, so the error is slightly overstated. (A
@@ -79,6 +89,14 @@ pub const MAX_K: usize = 10;
 
 /// Disjoint sub-blocks of the standard error.
 pub const BLOCKS: usize = 8;
+
+/// One particle in QUERY_SHARE is a query of the k-NN sum: the first ones.
+pub const QUERY_SHARE: usize = 4;
+
+/// The queries of a cloud of n particles: its first n / [`QUERY_SHARE`], at least one.
+pub fn queries(n: usize) -> usize {
+    (n / QUERY_SHARE).max(1)
+}
 
 /// Smallest correlation pivot accepted before a covariance counts as singular.
 const MIN_PIVOT: f64 = 1e-6;
@@ -164,7 +182,20 @@ pub fn mean_log_radii<const D: usize>(
     kmax: usize,
     offset: usize,
 ) -> Result<[f64; MAX_K]> {
+    mean_log_radii_of(what, white, white.len(), kmax, offset)
+}
+
+/// As [`mean_log_radii`], the mean over the first `queries` points only (their
+/// radii still among all the points).
+pub fn mean_log_radii_of<const D: usize>(
+    what: &str,
+    white: &[[f64; D]],
+    queries: usize,
+    kmax: usize,
+    offset: usize,
+) -> Result<[f64; MAX_K]> {
     let n = white.len();
+    let q = queries.clamp(1, n.max(1));
     check_k(what, kmax)?;
     if n < kmax + 2 {
         return Err(Error::input(
@@ -174,7 +205,7 @@ pub fn mean_log_radii<const D: usize>(
     }
     // The point itself excluded: entry j is the (j+1)-th nearest other point
     // (duplicates included).
-    let rows: Vec<[f64; MAX_K]> = super::neighbours::nearest_sq_distances(white, kmax)
+    let rows: Vec<[f64; MAX_K]> = super::neighbours::nearest_sq_distances_of(white, q, kmax)
         .into_iter()
         .map(|d2| {
             let mut row = [0.0; MAX_K];
@@ -200,7 +231,7 @@ pub fn mean_log_radii<const D: usize>(
         }
     }
     for s in sum.iter_mut().take(kmax) {
-        *s /= n as f64;
+        *s /= q as f64;
     }
     Ok(sum)
 }
@@ -216,6 +247,35 @@ pub fn raw_from_radii(d: usize, n: usize, mean_ln_r: &[f64; MAX_K], kmax: usize)
     out
 }
 
+/// An error naming a particle whose state repeats another's exactly (a zero k-NN
+/// distance wherever it is a query or a neighbour of one). Sorted by the first
+/// coordinate, ties compared whole: O(n log n), a small part of a search.
+fn check_distinct(what: &str, points: &[Vec6]) -> Result<()> {
+    let mut idx: Vec<u32> = (0..points.len() as u32).collect();
+    let key = |i: u32| &points[i as usize];
+    idx.sort_unstable_by(|&a, &b| {
+        key(a)
+            .iter()
+            .zip(key(b).iter())
+            .map(|(x, y)| x.total_cmp(y))
+            .find(|o| o.is_ne())
+            .unwrap_or(std::cmp::Ordering::Equal)
+    });
+    match idx.windows(2).find(|w| key(w[0]) == key(w[1])) {
+        Some(w) => {
+            let (a, b) = (w[0].min(w[1]), w[0].max(w[1]));
+            Err(Error::input(
+                what,
+                format!(
+                    "particle {b} is duplicated (zero distance to its nearest neighbour, \
+                     particle {a})"
+                ),
+            ))
+        }
+        None => Ok(()),
+    }
+}
+
 fn check_k(what: &str, k: usize) -> Result<()> {
     if (1..=MAX_K).contains(&k) {
         Ok(())
@@ -227,8 +287,9 @@ fn check_k(what: &str, k: usize) -> Result<()> {
     }
 }
 
-/// The uncalibrated estimate J_raw of a cloud for one k; `offset` is the index of
-/// its first particle (for errors).
+/// The uncalibrated estimate J_raw of a cloud for one k, its first
+/// [`queries`] particles the queries; `offset` is the index of its first particle
+/// (for errors).
 pub fn raw_kld<const D: usize>(
     what: &str,
     points: &[SVector<f64, D>],
@@ -237,7 +298,7 @@ pub fn raw_kld<const D: usize>(
 ) -> Result<f64> {
     check_k(what, k)?;
     let white = whiten(what, points)?;
-    let r = mean_log_radii(what, &white, k, offset)?;
+    let r = mean_log_radii_of(what, &white, queries(points.len()), k, offset)?;
     Ok(raw_from_radii(D, points.len(), &r, k)[k - 1])
 }
 
@@ -318,6 +379,17 @@ pub fn non_gaussian(
                 &twin_what,
                 format!("{} particles for the cloud's {m}", t.len()),
             ));
+        }
+    }
+    // Not every particle is a query: a repeated one is found here, not by its radius.
+    // Non-finite states are named first, as the whitening names them.
+    let finite = |c: &[Vec6]| c.iter().all(|p| p.iter().all(|v| v.is_finite()));
+    if finite(cloud) {
+        check_distinct(what, cloud)?;
+    }
+    if let Calibration::Twin(t) = cal {
+        if finite(t) && t != cloud {
+            check_distinct(&twin_what, t)?;
         }
     }
     // The whole cloud and the blocks: independent estimates, computed in parallel.
@@ -538,10 +610,11 @@ mod tests {
         // The cloud: a mildly non-Gaussian map of Gaussian draws Z; the twin: Z itself
         // (mixed the same way). Its estimate agrees with the table's within their
         // errors, with a standard error at least twice smaller (a variance cut by
-        // three quarters; measured 2.4 times smaller here); an identical twin
-        // gives exactly 0.
+        // three quarters); an identical twin gives exactly 0. With a quarter of the
+        // particles as queries, 2000 of them put this bend at 2.6 standard errors
+        // (0.072 +- 0.028), 4000 beyond 3.
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(3);
-        let z: Vec<Vec6> = (0..2000)
+        let z: Vec<Vec6> = (0..4000)
             .map(|_| Vec6::from_fn(|_, _| normal(&mut rng)))
             .collect();
         let bend = |v: &Vec6| {
