@@ -668,7 +668,12 @@ mod tests {
                 .num_threads(t)
                 .build()
                 .unwrap()
-                .install(|| (nearest_sq_distances(&c, 5), nearest_sq_distances_of(&c, 750, 5)))
+                .install(|| {
+                    (
+                        nearest_sq_distances(&c, 5),
+                        nearest_sq_distances_of(&c, 750, 5),
+                    )
+                })
         };
         assert_eq!(run(1), run(3));
     }
