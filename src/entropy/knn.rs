@@ -46,25 +46,25 @@
 //!   shares the particles' random draws (the linearized-dynamics Monte Carlo with the
 //!   same seed, same particle indices): its expectation is b(M, k) as well, and its
 //!   estimator noise is nearly the particles' own, so the difference cancels most of
-//!   it (common random numbers). Measured on the paper scenario at M = 4000 (the
-//!   same run, each calibration): the standard error drops by a median factor of 14
-//!   over the first third of the revolution and of 2.2 over the rest, where the
-//!   clouds differ most; it costs a second estimate and a Monte Carlo of M particles
-//!   under the linearized dynamics. Without a twin, the table.
+//!   it (common random numbers). Measured on the paper scenario at M = 4000, every
+//!   particle a query (the same run, each calibration): the standard error drops by
+//!   a median factor of 14 over the first third of the revolution and of 2.2 over the
+//!   rest, where the clouds differ most; it costs a second estimate and a Monte
+//!   Carlo of M particles under the linearized dynamics. Without a twin, the table.
 //!
 //! The calibration removes the estimator's Gaussian bias; for a non-Gaussian cloud
 //! the estimator keeps a bias of its own, of either sign, which shrinks as M grows
 //! (a k-NN ball of 4000 whitened points has radius about 1: structure finer than
-//! that is smoothed away). Measured at M = 4000: a product of Laplace laws reads
-//! 0.428 for J = 0.434, a product of t_5 laws 0.298 for 0.281; the standard error
-//! does not include this bias.
+//! that is smoothed away). Measured at M = 4000, every particle a query: a product
+//! of Laplace laws reads 0.428 for J = 0.434, a product of t_5 laws 0.298 for 0.281;
+//! the standard error does not include this bias.
 //!
 //! # Standard error
 //!
 //! From [`BLOCKS`] disjoint sub-blocks of consecutive particles, each calibrated on
 //! its own (whitened by its own moments, its first [`queries`] the queries; with the
-//! twin, paired with the same block of the twin): se = sd(block estimates) / sqrt(BLOCKS), with BLOCKS - 1 degrees of
-//! freedom. This takes the spread of one M-point estimate as 1/BLOCKS of that of an
+//! twin, paired with the same block of the twin): se = sd(block estimates) /
+//! sqrt(BLOCKS), with BLOCKS - 1 degrees of freedom. This takes the spread of one M-point estimate as 1/BLOCKS of that of an
 //! M/BLOCKS-point one; measured on Gaussian clouds the product sd * sqrt(M) falls
 //! by about 10% from M = 500 to 4000, so the error is slightly overstated. (A
 //! bootstrap would repeat particles, whose zero distances break the k-NN radii.)
@@ -557,9 +557,9 @@ mod tests {
         );
         // The calibration removes the Gaussian bias only: for a non-Gaussian law the
         // estimator keeps a bias of its own, of either sign, which shrinks as the cloud
-        // grows. Measured (mean of 4 clouds of 4000): Laplace 0.428 (J = 0.434), t_5
-        // 0.298 (J = 0.281); both within 10% of J. For the Laplace product the error
-        // at 1000 particles (0.40) is larger than at 4000.
+        // grows. Measured (mean of 4 clouds of 4000, every particle a query): Laplace
+        // 0.428 (J = 0.434), t_5 0.298 (J = 0.281); both within 10% of J. For the
+        // Laplace product the error at 1000 particles (0.40) is larger than at 4000.
         for (name, coord, want) in [
             (
                 "Laplace",
