@@ -639,6 +639,38 @@ mod tests {
     }
 
     #[test]
+    fn with_a_twin_the_reported_standard_error_matches_the_spread_over_seeds() {
+        // 24 bent clouds of 2000 Gaussian draws, each with its twin (the draws mixed
+        // alone): the root mean square of the reported standard error matches the
+        // replicas' spread within the sampling error of 24 variances and of the
+        // 8-block estimates, a factor 1.6, as for the table above.
+        let bend = |v: &Vec6| {
+            let mut w = *v;
+            w[1] += 0.3 * v[0] * v[0];
+            mix(&w)
+        };
+        let est: Vec<NonGaussian> = (0..24)
+            .map(|s| {
+                let mut rng = Xoshiro256PlusPlus::seed_from_u64(700 + s);
+                let z: Vec<Vec6> = (0..2000)
+                    .map(|_| Vec6::from_fn(|_, _| normal(&mut rng)))
+                    .collect();
+                let x: Vec<Vec6> = z.iter().map(bend).collect();
+                let twin: Vec<Vec6> = z.iter().map(mix).collect();
+                non_gaussian("x", &x, 5, Calibration::Twin(&twin)).unwrap()
+            })
+            .collect();
+        let j: Vec<f64> = est.iter().map(|e| e.kld).collect();
+        let (m, sd) = mean_sd(&j);
+        let rms_se = (est.iter().map(|e| e.se * e.se).sum::<f64>() / est.len() as f64).sqrt();
+        assert!(
+            (0.6..1.6).contains(&(rms_se / sd)),
+            "reported se {rms_se} vs spread {sd} (mean {m})"
+        );
+        assert!(m > 4.0 * sd / (j.len() as f64).sqrt(), "mean {m}, sd {sd}");
+    }
+
+    #[test]
     fn the_estimate_is_the_same_bits_whatever_the_thread_count() {
         let c = cloud(11, 3000, student5);
         let run = |threads| {
