@@ -17,7 +17,7 @@ fn upper(t: f64) -> f64 {
 }
 
 /// Deviates per particle drawn in each block (requested three at a time, as the
-/// Brownian kicks are, so the spare of the odd Box–Muller pair is exercised).
+/// Brownian kicks are).
 const PER_PARTICLE: usize = 30;
 
 /// Streams `blocks` blocks of particles starting at particle 0: for each block its
@@ -94,13 +94,20 @@ impl Marginal {
             ("E z^3".to_string(), e[2] / (15.0 / n).sqrt()),
             ("E z^4 - 3".to_string(), (e[3] - 3.0) / (96.0 / n).sqrt()),
         ];
-        // Tail counts, binomial; a few expected beyond 5.5 and 6, where the normal
-        // approximation overstates the upper tail's rarity (a count of 5 expected
-        // 0.6 is 5.7 SE, Poisson probability 4e-4 — still a warning worth failing).
+        // Tail counts, binomial: by the normal approximation where many are
+        // expected, and where few are (beyond 5 and 6: 9 and 0.03 expected) by
+        // the exact Poisson probability of a count at least as far out, as the
+        // z-score of the same one-sided probability (one count beyond 6 is a
+        // 3 % event, 5.5 SE by the normal approximation).
         for &(t, c) in &self.tails {
             let p = 2.0 * upper(t);
-            let z = (c as f64 - n * p) / (n * p * (1.0 - p)).sqrt();
-            out.push((format!("P(|z| > {t}): {c} vs {:.2}", n * p), z));
+            let lambda = n * p;
+            let z = if lambda > 100.0 {
+                (c as f64 - lambda) / (lambda * (1.0 - p)).sqrt()
+            } else {
+                poisson_score(c, lambda)
+            };
+            out.push((format!("P(|z| > {t}): {c} vs {lambda:.2}"), z));
         }
         // Chi-square over the 34 cells (expected counts >= 500), as a z-score by
         // the Wilson-Hilferty cube-root normal approximation of its law.
@@ -130,6 +137,34 @@ impl Marginal {
     }
 }
 
+/// The z-score with the one-sided probability of a Poisson(lambda) count at least
+/// as far from lambda as `c` (positive above): P(X >= c) or P(X <= c).
+fn poisson_score(c: u64, lambda: f64) -> f64 {
+    // P(X = k) summed up to k = c - 1 (upper side) or c (lower side).
+    let mut term = (-lambda).exp();
+    let mut below = 0.0;
+    for k in 0..c {
+        below += term;
+        term *= lambda / (k + 1) as f64;
+    }
+    let (p, sign) = if c as f64 > lambda {
+        ((1.0 - below).max(f64::MIN_POSITIVE), 1.0)
+    } else {
+        (below + term, -1.0)
+    };
+    // Invert P(Z > z) = p by bisection on [0, 40].
+    let (mut lo, mut hi) = (0.0, 40.0);
+    for _ in 0..100 {
+        let mid = 0.5 * (lo + hi);
+        if upper(mid) > p {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    sign * lo
+}
+
 /// Largest statistic beyond 5 standard errors, if any.
 fn failures(scores: &[(String, f64)]) -> Vec<String> {
     scores
@@ -147,8 +182,8 @@ fn deviates_have_the_moments_tails_and_distribution_of_the_standard_normal() {
     let mut real = Marginal::new();
     // Flawed generators seen through the same statistics: the variance 0.3 % too
     // large, the deviates clipped to [-4.5, 4.5] (as a generator that truncates
-    // its tails), and a Box–Muller that forgets the quadrant (angles in one
-    // quarter-turn: the cosine deviate never negative).
+    // its tails), and every second deviate folded to its absolute value (a sign
+    // bit lost).
     let mut wide = Marginal::new();
     let mut clipped = Marginal::new();
     let mut quarter = Marginal::new();
@@ -158,8 +193,6 @@ fn deviates_have_the_moments_tails_and_distribution_of_the_standard_normal() {
                 real.add(z);
                 wide.add(z * 1.0015);
                 clipped.add(z.clamp(-4.5, 4.5));
-                // The second of each pair is R cos(theta); with theta in one
-                // quadrant it is |R cos|: a folded deviate.
                 quarter.add(if k % 2 == 1 { z.abs() } else { z });
             }
         }
@@ -169,8 +202,9 @@ fn deviates_have_the_moments_tails_and_distribution_of_the_standard_normal() {
         eprintln!("{w}: {z:+.2} SE");
     }
     assert!(failures(&scores).is_empty(), "{:?}", failures(&scores));
-    // The cap of the construction: R <= sqrt(-2 ln 2^-52).
-    assert!(real.max_abs <= (104.0 * std::f64::consts::LN_2).sqrt());
+    // The ziggurat's tail reaches R - ln(2^-52) / R at most.
+    let tail = super::normal::TAIL;
+    assert!(real.max_abs <= tail + 52.0 * std::f64::consts::LN_2 / tail);
     assert!(real.max_abs > 5.0, "the tail beyond 5 was reached");
     for (name, m) in [
         ("wide", &wide),
@@ -213,10 +247,10 @@ fn deviates_are_independent_across_lanes_particles_seeds_and_steps() {
     // (particles i, i + 1) at lags -2 to 2 (a stream shifted against its
     // neighbour's would show at a nonzero lag), the same lane of neighbouring
     // blocks (i, i + 8), the same particle under seeds s and s + 1, and within a
-    // particle's sequence at lags 1 to 3 (the two deviates of one Box–Muller pair,
-    // the axes of one kick, consecutive kicks). Uncorrelated is not independent:
-    // the two deviates of a pair share their radius, so also the correlations of
-    // their squares, within a pair and between consecutive pairs.
+    // particle's sequence at lags 1 to 3 (the axes of one kick, consecutive
+    // kicks). Uncorrelated is not independent: a generator whose consecutive
+    // deviates shared their magnitude would pass those, so also the correlations
+    // of their squares, within a pair of consecutive deviates and between pairs.
     let blocks = 1 << 15;
     let mut lane: [Corr; 5] = Default::default();
     let (mut block, mut seed) = (Corr::default(), Corr::default());
@@ -256,8 +290,8 @@ fn deviates_are_independent_across_lanes_particles_seeds_and_steps() {
                     if k + 3 < rows.len() {
                         let (c, d) = (rows[k + 2][l], rows[k + 3][l]);
                         sq_next.add(square(z), square(c));
-                        // What a Box–Muller reusing U for the next pair would
-                        // give: that pair's angle with this pair's radius.
+                        // A pair sharing this pair's radius (as a Box–Muller
+                        // reusing its uniform would): the next pair's angle.
                         let r2 = z * z + partner * partner;
                         shared_radius.add(square(z), square((r2 * c * c / (c * c + d * d)).sqrt()));
                     }

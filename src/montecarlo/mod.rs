@@ -13,8 +13,8 @@
 //!
 //! - [`rng`]: per-particle random streams, a function of (seed, index) only,
 //!   stepped a block of particles at a time;
-//! - [`normal`]: standard normal deviates from those streams (vectorized
-//!   Box–Muller);
+//! - [`normal`]: standard normal deviates from those streams (a ziggurat
+//!   vectorized over the particles);
 //! - [`sde`]: the stochastic step (half kick, RK4 drift, half kick) on blocks of
 //!   particles laid out to vectorize;
 //! - [`sums`]: exact fixed-point moment sums that shards merge bit-identically;

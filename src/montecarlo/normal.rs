@@ -1,33 +1,44 @@
-//! Standard normal deviates for [`LANES`] particles at once: the Box–Muller
-//! transform of the particles' own xoshiro256++ words ([`super::rng`]), with the
-//! logarithm, sine and cosine written as polynomials so that every line is a loop
-//! over lanes that the compiler vectorizes.
+//! Standard normal deviates for [`LANES`] particles at once: the ziggurat method of
+//! Marsaglia and Tsang ("The ziggurat method for generating random variables",
+//! J. Stat. Softw. 5(8), 2000) on the particles' own xoshiro256++ words
+//! ([`super::rng`]), with the layer index and the uniform from disjoint bits of the
+//! word (Doornik, "An improved ziggurat method to generate normal random samples",
+//! 2005), vectorized over the lanes.
 //!
-//! Box–Muller (Box and Muller, Ann. Math. Statist. 29, 1958): for U uniform on
-//! (0, 1] and Theta uniform on the circle, independent, R = sqrt(-2 ln U) has
-//! P(R > t) = exp(-t^2 / 2), so (R sin Theta, R cos Theta) are two independent
-//! standard normal deviates. Here
+//! The density f(x) = exp(-x^2 / 2) is covered by 256 layers of equal area V: the
+//! base layer (the rectangle [0, x_1] x [0, f(x_1)] plus the tail beyond x_1 = R =
+//! 3.6541528853610088), and rectangles [0, x_i] x [f(x_i), f(x_{i+1})], i = 1..255,
+//! with x_{i+1} = f^-1(V / x_i + f(x_i)) and x_256 = 0; x_0 = V / f(R) is the width
+//! the base layer would have as a rectangle. One deviate from one word w:
 //!
-//! - U = 1 - j 2^-52 from the top 52 bits j of one word (values 2^-52 ... 1, so
-//!   R <= sqrt(104 ln 2) = 8.49; the law of R is exact up to the 2^-52 steps of U,
-//!   and P(|Z| > 8.49) = 2e-17 is all that the cap removes);
-//! - Theta = (pi / 2) (q + g) from a second word: the quadrant q from its top two
-//!   bits, g uniform on [-1/2, 1/2) from the next 52 (the four quadrants' centred
-//!   quarter-turns tile the circle once).
+//! - i = the low 8 bits of w, u = 2 m - 3 uniform on [-1, 1) from the top 52 bits
+//!   (m in [1, 2) in steps of 2^-52), x = u x_i;
+//! - |x| < x_{i+1}: x lies inside the density in every layer's core, accepted (all
+//!   but 1.5 % of the words, a test checks it): a multiply and a compare,
+//!   the two table entries gathered for four lanes per instruction;
+//! - otherwise, lane by lane: in the base layer a deviate of the tail (Marsaglia's
+//!   method: a = ln(U1) / R, b = ln(U2) until -2 b >= a^2, then R - a with the sign
+//!   of u); in the others x with probability (f(x) - f(x_i)) / (f(x_{i+1}) - f(x_i))
+//!   (the wedge test, one more word), else a fresh word and layer.
 //!
-//! Accuracy, all in f64 with only correctly rounded operations (+, x, fma, /,
-//! sqrt) and bit manipulation, so the AVX2 and the portable builds give the same
-//! bits (tests compare with the standard library's `ln`, `sin`, `cos`):
-//! - ln U: U = 2^e m with m in [sqrt(1/2), sqrt(2)), s = (m - 1) / (m + 1),
-//!   ln m = 2 atanh s summed to s^21 (truncation below 3e-19 of ln m), ln 2 split
-//!   in two so e ln 2 is exact: within 2 ulp of the correctly rounded value;
-//! - sin(pi g / 2) and cos(pi g / 2) for |g| <= 1/2: their Taylor series to
-//!   degree 17 and 16 (truncation below 1e-19 and 3e-18): within 2 ulp.
+//! The result is exactly normal up to the 2^-52 granularity of the uniforms (no
+//! cap: the tail reaches R + 36 ln 2 / R). The tables are computed once, with
+//! `libm` (software exp, log and erfc: the same bits on every host), V from R as
+//! R f(R) + the tail's area; the logarithms of the tail are [`ln_unit`].
+//! Every operation is correctly rounded (+, x, /, sqrt, fma) or integer, so the
+//! AVX2 and the portable builds give the same bits.
 //!
-//! Each particle consumes its words in pairs, two deviates per pair, in a fixed
-//! order whatever the dynamics, thread or shard: its k-th deviate is a function of
-//! (seed, particle, k) only. An odd number of deviates leaves the second of the
-//! last pair as a spare, used first by the next call ([`Normals::fill`]).
+//! Each particle draws its deviates from its own stream, one word per deviate plus
+//! the rare words of a rejection taken from the same lane only, in a fixed order
+//! whatever the dynamics, thread or shard: its k-th deviate is a function of
+//! (seed, particle, k) only, and the lanes of a block never share a word.
+//!
+//! `ln_unit`: ln U for U in (0, 1]: U = 2^e m with m in [sqrt(1/2), sqrt(2)),
+//! s = (m - 1) / (m + 1), ln m = 2 atanh s summed to s^21 (truncation below 3e-19 of
+//! ln m), ln 2 split in two so e ln 2 is exact: within 2 ulp of the correctly
+//! rounded value (a test compares it with the standard library's).
+
+use std::sync::LazyLock;
 
 use crate::montecarlo::rng::Streams;
 use crate::montecarlo::sde::LANES;
@@ -58,31 +69,6 @@ const ATANH: [f64; 10] = [
     2.0 / 19.0,
     2.0 / 21.0,
 ];
-/// (-1)^k (pi/2)^(2k+1) / (2k+1)!, k = 0..8: sin(pi g / 2) = g S(g^2).
-const SIN: [f64; 9] = [
-    std::f64::consts::FRAC_PI_2,
-    -0.645_964_097_506_246_3,
-    0.079_692_626_246_167_05,
-    -0.004_681_754_135_318_688,
-    0.000_160_441_184_787_359_83,
-    -3.598_843_235_212_085e-6,
-    5.692_172_921_967_927e-8,
-    -6.688_035_109_811_468e-10,
-    6.066_935_731_106_195_5e-12,
-];
-/// (-1)^k (pi/2)^(2k) / (2k)!, k = 0..8: cos(pi g / 2) = C(g^2).
-const COS: [f64; 9] = [
-    1.0,
-    -1.233_700_550_136_169_7,
-    0.253_669_507_901_048_03,
-    -0.020_863_480_763_352_96,
-    0.000_919_260_274_839_426_6,
-    -2.520_204_237_306_060_7e-5,
-    4.710_874_778_818_172e-7,
-    -6.386_603_083_791_852e-9,
-    6.565_963_114_979_473e-11,
-];
-
 /// sum_k c[k] x^k for 7 or 8 terms (c[7] = 0 for 7) by Estrin's scheme: the
 /// pairs c[2i] + c[2i+1] x, then those pairwise with x^2, then with x^4: Horner's
 /// terms in a dependency chain of depth 3 instead of 8 (the polynomials' latency,
@@ -139,40 +125,76 @@ pub fn ln_unit(u: f64) -> f64 {
     e.mul_add(LN2_HI, e.mul_add(LN2_LO, ln_m))
 }
 
-/// (sin(pi g / 2), cos(pi g / 2)) for |g| <= 1/2.
-#[inline(always)]
-pub fn sin_cos_quarter(g: f64) -> (f64, f64) {
-    let g2 = g * g;
-    (g * poly(&SIN, g2), poly(&COS, g2))
+/// Layers of the ziggurat.
+const LAYERS: usize = 256;
+/// x_1, where the tail begins (Marsaglia and Tsang's value for 256 layers).
+pub const TAIL: f64 = 3.654_152_885_361_008_8;
+
+/// The layers' right edges x_0..x_256 and the density at them.
+#[derive(Debug)]
+pub struct Ziggurat {
+    /// x_i; x_0 = V / f(R) (the base layer), x_256 = 0.
+    pub x: [f64; LAYERS + 1],
+    /// f(x_i) = exp(-x_i^2 / 2); f(x_0) is not used, f(x_256) = 1.
+    pub f: [f64; LAYERS + 1],
+    /// The layers' common area V.
+    pub area: f64,
 }
 
-/// Two independent standard normal deviates from two uniform 64-bit words.
+/// exp(-x^2 / 2).
+fn density(x: f64) -> f64 {
+    libm::exp(-0.5 * x * x)
+}
+
+impl Ziggurat {
+    fn new() -> Self {
+        let r = TAIL;
+        let area = r * density(r)
+            + (0.5 * std::f64::consts::PI).sqrt() * libm::erfc(r / std::f64::consts::SQRT_2);
+        let mut x = [0.0; LAYERS + 1];
+        let mut f = [0.0; LAYERS + 1];
+        x[0] = area / density(r);
+        x[1] = r;
+        for i in 1..LAYERS - 1 {
+            x[i + 1] = libm::sqrt(-2.0 * libm::log(area / x[i] + density(x[i])));
+        }
+        x[LAYERS] = 0.0;
+        for i in 0..=LAYERS {
+            f[i] = density(x[i]);
+        }
+        Ziggurat { x, f, area }
+    }
+}
+
+/// The tables, computed on first use.
+pub static TABLES: LazyLock<Ziggurat> = LazyLock::new(Ziggurat::new);
+
+/// The quick test of one word: (x, accepted).
 #[inline(always)]
-pub fn box_muller(a: u64, b: u64) -> (f64, f64) {
-    // U = 2 - [1, 2) in steps of 2^-52: (0, 1], exact.
-    let u = 2.0 - f64::from_bits((a >> 12) | ONE_BITS);
-    let r = (-2.0 * ln_unit(u)).sqrt();
-    let g = f64::from_bits(((b >> 10) & MANTISSA) | ONE_BITS) - 1.5;
-    let (s, c) = sin_cos_quarter(g);
-    // Rotate (s, c) by q quarter-turns: sin(q pi/2 + phi), cos(q pi/2 + phi) are
-    // (s, c), (c, -s), (-s, -c), (-c, s) for q = 0..3.
-    let q = b >> 62;
-    let (x, y) = if q & 1 == 0 { (s, c) } else { (c, s) };
-    let sign_sin = (q >> 1) << 63;
-    let sign_cos = ((q ^ (q >> 1)) & 1) << 63;
-    (
-        f64::from_bits((r * x).to_bits() ^ sign_sin),
-        f64::from_bits((r * y).to_bits() ^ sign_cos),
-    )
+fn quick(t: &Ziggurat, w: u64) -> (f64, bool) {
+    let i = (w & 0xff) as usize;
+    let m = f64::from_bits((w >> 12) | ONE_BITS);
+    let x = (m + m - 3.0) * t.x[i];
+    (x, x.abs() < t.x[i + 1])
+}
+
+/// A uniform on (0, 1] from the top 52 bits of a word: 2 - [1, 2), exact.
+#[inline(always)]
+fn unit_open(w: u64) -> f64 {
+    2.0 - f64::from_bits((w >> 12) | ONE_BITS)
 }
 
 /// Standard normal deviates of [`LANES`] particles, one per lane per row.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy)]
 pub struct Normals {
     streams: Streams,
-    /// The second deviates of the last pair, when a call used only the first.
-    spare: [f64; LANES],
-    has_spare: bool,
+    tables: &'static Ziggurat,
+}
+
+impl PartialEq for Normals {
+    fn eq(&self, other: &Self) -> bool {
+        self.streams == other.streams
+    }
 }
 
 impl Normals {
@@ -180,16 +202,8 @@ impl Normals {
     pub fn new(seed: u64, first: u64) -> Self {
         Normals {
             streams: Streams::new(seed, first),
-            spare: [0.0; LANES],
-            has_spare: false,
+            tables: &TABLES,
         }
-    }
-
-    /// Two rows of fresh deviates (one Box–Muller pair per lane).
-    pub fn pair(&mut self) -> ([f64; LANES], [f64; LANES]) {
-        let mut rows = [[0.0; LANES]; 2];
-        self.fill(&mut rows);
-        (rows[0], rows[1])
     }
 
     /// Fill `rows` with each lane's next deviates, in the lane's order: `rows[k][l]`
@@ -205,8 +219,7 @@ impl Normals {
         self.fill_portable(rows);
     }
 
-    /// [`Normals::fill`] in the portable build (software fma where the CPU has
-    /// none: slow, for comparisons).
+    /// [`Normals::fill`] in the portable build.
     pub fn fill_portable(&mut self, rows: &mut [[f64; LANES]]) {
         self.fill_with::<false>(rows);
     }
@@ -223,16 +236,74 @@ impl Normals {
         self.fill_with::<true>(rows);
     }
 
+    /// [`Normals::fill`] in one build, for callers that are themselves compiled
+    /// for AVX2 (`AVX2 = true` only there: it uses AVX2 instructions unchecked).
     #[inline(always)]
-    #[allow(clippy::needless_range_loop)] // one line per lane vectorizes
-    fn pair_with<const AVX2: bool>(&mut self) -> ([f64; LANES], [f64; LANES]) {
-        let (a, b) = (self.words::<AVX2>(), self.words::<AVX2>());
-        let mut z1 = [0.0; LANES];
-        let mut z2 = [0.0; LANES];
-        for l in 0..LANES {
-            (z1[l], z2[l]) = box_muller(a[l], b[l]);
+    pub(crate) fn fill_with<const AVX2: bool>(&mut self, rows: &mut [[f64; LANES]]) {
+        for row in rows {
+            self.row::<AVX2>(row);
         }
-        (z1, z2)
+    }
+
+    /// One deviate per lane: the quick test on all lanes, the rest lane by lane.
+    #[inline(always)]
+    fn row<const AVX2: bool>(&mut self, out: &mut [f64; LANES]) {
+        let w = self.words::<AVX2>();
+        let t = self.tables;
+        let mut accepted = 0u32;
+        #[cfg(target_arch = "x86_64")]
+        if AVX2 {
+            // SAFETY: AVX2 = true only in code compiled for and running with AVX2.
+            accepted = unsafe { quick_avx2(t, &w, out) };
+        }
+        if !AVX2 {
+            for (l, (o, &wl)) in out.iter_mut().zip(&w).enumerate() {
+                let (x, ok) = quick(t, wl);
+                *o = x;
+                accepted |= u32::from(ok) << l;
+            }
+        }
+        if accepted != (1 << LANES) - 1 {
+            for (l, o) in out.iter_mut().enumerate() {
+                if accepted & (1 << l) == 0 {
+                    *o = self.rejected(l, w[l]);
+                }
+            }
+        }
+    }
+
+    /// Lane `l`'s deviate when the quick test refused its word `w`: the tail or
+    /// the wedge test, and fresh words of the lane's stream until one is accepted.
+    #[cold]
+    #[inline(never)]
+    fn rejected(&mut self, l: usize, mut w: u64) -> f64 {
+        let t = self.tables;
+        loop {
+            let i = (w & 0xff) as usize;
+            let (x, ok) = quick(t, w);
+            if ok {
+                return x;
+            }
+            if i == 0 {
+                return self.tail(l, x < 0.0);
+            }
+            let v = f64::from_bits((self.streams.next_lane(l) >> 12) | ONE_BITS) - 1.0;
+            if t.f[i] + v * (t.f[i + 1] - t.f[i]) < density(x) {
+                return x;
+            }
+            w = self.streams.next_lane(l);
+        }
+    }
+
+    /// A deviate beyond [`TAIL`] (negative when `negative`), from lane `l`'s words.
+    fn tail(&mut self, l: usize, negative: bool) -> f64 {
+        loop {
+            let a = ln_unit(unit_open(self.streams.next_lane(l))) / TAIL;
+            let b = ln_unit(unit_open(self.streams.next_lane(l)));
+            if -2.0 * b >= a * a {
+                return if negative { a - TAIL } else { TAIL - a };
+            }
+        }
     }
 
     #[inline(always)]
@@ -246,28 +317,42 @@ impl Normals {
         }
         self.streams.next_lanes()
     }
+}
 
-    /// [`Normals::fill`] in one build, for callers that are themselves compiled
-    /// for AVX2 (`AVX2 = true` only there: it uses AVX2 instructions unchecked).
-    #[inline(always)]
-    pub(crate) fn fill_with<const AVX2: bool>(&mut self, rows: &mut [[f64; LANES]]) {
-        let rest = match rows.split_first_mut() {
-            Some((first, tail)) if self.has_spare => {
-                *first = self.spare;
-                self.has_spare = false;
-                tail
-            }
-            _ => rows,
-        };
-        let mut pairs = rest.chunks_exact_mut(2);
-        for p in &mut pairs {
-            (p[0], p[1]) = self.pair_with::<AVX2>();
-        }
-        if let [last] = pairs.into_remainder() {
-            (*last, self.spare) = self.pair_with::<AVX2>();
-            self.has_spare = true;
+/// [`quick`] on all lanes in AVX2 instructions (the table entries gathered four
+/// lanes at a time); returns the accepted lanes as bits.
+///
+/// # Safety
+///
+/// The CPU must have AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn quick_avx2(t: &Ziggurat, w: &[u64; LANES], out: &mut [f64; LANES]) -> u32 {
+    use std::arch::x86_64::*;
+    let mut accepted = 0u32;
+    for h in (0..LANES).step_by(4) {
+        // SAFETY: four u64 / f64 at lane h of arrays of LANES (h + 4 <= LANES); the
+        // gathered indices are below 256, within the tables of 257 entries (the
+        // second gather reads entries 1..=256).
+        unsafe {
+            let wv = _mm256_loadu_si256(w.as_ptr().add(h).cast::<__m256i>());
+            let i = _mm256_and_si256(wv, _mm256_set1_epi64x(0xff));
+            let m = _mm256_castsi256_pd(_mm256_or_si256(
+                _mm256_srli_epi64::<12>(wv),
+                _mm256_set1_epi64x(ONE_BITS as i64),
+            ));
+            let u = _mm256_sub_pd(_mm256_add_pd(m, m), _mm256_set1_pd(3.0));
+            let xi = _mm256_i64gather_pd::<8>(t.x.as_ptr(), i);
+            let next = _mm256_i64gather_pd::<8>(t.x.as_ptr().add(1), i);
+            let x = _mm256_mul_pd(u, xi);
+            let abs = _mm256_andnot_pd(_mm256_set1_pd(-0.0), x);
+            let ok = _mm256_cmp_pd::<_CMP_LT_OQ>(abs, next);
+            _mm256_storeu_pd(out.as_mut_ptr().add(h), x);
+            accepted |= (_mm256_movemask_pd(ok) as u32) << h;
         }
     }
+    accepted
 }
 
 #[cfg(test)]
@@ -315,57 +400,6 @@ mod tests {
     }
 
     #[test]
-    fn sin_and_cos_are_within_two_ulp_of_the_standard_library() {
-        // std's sin and cos at phi = fl(pi g / 2), corrected to first order for the
-        // rounding of phi (delta = pi g / 2 - phi from an fma and the low part of
-        // pi / 2), so the reference is within an ulp of the true values.
-        const FRAC_PI_2_LO: f64 = 6.123_233_995_736_766e-17;
-        let (mut ws, mut wc) = (0.0f64, 0.0f64);
-        for i in -50_000i64..=50_000 {
-            let g = i as f64 / 100_000.0;
-            let (s, c) = sin_cos_quarter(g);
-            let phi = std::f64::consts::FRAC_PI_2 * g;
-            let delta = std::f64::consts::FRAC_PI_2.mul_add(g, -phi) + FRAC_PI_2_LO * g;
-            if g != 0.0 {
-                ws = ws.max(ulps(s, phi.sin() + phi.cos() * delta));
-            }
-            wc = wc.max(ulps(c, phi.cos() - phi.sin() * delta));
-        }
-        assert_eq!(sin_cos_quarter(0.0), (0.0, 1.0));
-        assert!(ws <= 2.0 && wc <= 2.0, "sin {ws} ulp, cos {wc} ulp");
-        eprintln!("sin: worst {ws:.2} ulp, cos: worst {wc:.2} ulp");
-    }
-
-    #[test]
-    fn box_muller_rotates_to_the_right_quadrant() {
-        // Against the textbook formula with std's functions: R = sqrt(-2 ln U),
-        // angle (pi/2)(q + g), for words covering all quadrants and both ends of U.
-        let mut x = 12345u64;
-        for _ in 0..20_000 {
-            x = x
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            let a = x;
-            x = x
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            let b = x;
-            let (z1, z2) = box_muller(a, b);
-            let u = 2.0 - f64::from_bits((a >> 12) | ONE_BITS);
-            let g = f64::from_bits(((b >> 10) & MANTISSA) | ONE_BITS) - 1.5;
-            let theta = std::f64::consts::FRAC_PI_2 * ((b >> 62) as f64 + g);
-            let r = (-2.0 * u.ln()).sqrt();
-            assert!((z1 - r * theta.sin()).abs() < 1e-14 * (1.0 + r), "{a} {b}");
-            assert!((z2 - r * theta.cos()).abs() < 1e-14 * (1.0 + r), "{a} {b}");
-        }
-        // The extremes of U: the largest radius and zero.
-        let (z1, z2) = box_muller(u64::MAX, 0);
-        assert!((z1.hypot(z2) - (104.0 * std::f64::consts::LN_2).sqrt()).abs() < 1e-14);
-        let (z1, z2) = box_muller(0, 1 << 62);
-        assert_eq!(z1.hypot(z2), 0.0);
-    }
-
-    #[test]
     fn estrin_sums_the_same_polynomial_as_horner() {
         // Integer coefficients and argument: every operation is exact, so the
         // schemes must agree to the bit, for each length used.
@@ -382,27 +416,98 @@ mod tests {
     }
 
     #[test]
+    fn the_layers_have_equal_areas_and_close_at_the_top() {
+        // The recursion builds layers 1..254 of area V from R; the top layer
+        // [0, x_255] x [f(x_255), 1] closes with area V only if R is the right
+        // value for 256 layers. The base layer, the rectangle under f(R) plus the
+        // tail, against the tail's area by the trapezoid rule (not libm's erfc).
+        let t = &*TABLES;
+        let v = t.area;
+        for i in 1..LAYERS {
+            let a = t.x[i] * (t.f[i + 1] - t.f[i]);
+            let tol = if i + 1 == LAYERS { 1e-9 } else { 1e-13 };
+            assert!((a - v).abs() < tol * v, "layer {i}: area {a} vs {v}");
+            assert!(t.x[i + 1] < t.x[i], "layer {i}");
+        }
+        let top = t.x[LAYERS - 1] * (1.0 - t.f[LAYERS - 1]) / v - 1.0;
+        eprintln!("top layer: area V (1 {top:+.1e})");
+        assert_eq!((t.x[LAYERS], t.f[LAYERS]), (0.0, 1.0));
+        // Out to R + 12 (the rest is below 1e-40), step 6e-5: error below 1e-12.
+        let n = 200_000;
+        let dx = 12.0 / n as f64;
+        let tail: f64 = (0..=n)
+            .map(|k| {
+                let w = if k == 0 || k == n { 0.5 } else { 1.0 };
+                w * density(TAIL + k as f64 * dx)
+            })
+            .sum::<f64>()
+            * dx;
+        assert!((TAIL * t.f[1] + tail - v).abs() < 1e-9 * v, "base layer");
+        assert!((t.x[0] * t.f[1] - v).abs() < 1e-15 * v);
+        // The share of words the quick test accepts, sum over the layers of
+        // x_{i+1} / x_i / 256, against the share of 2^22 xoshiro words it accepts
+        // (binomial standard error 6e-5).
+        let quick_share: f64 =
+            (0..LAYERS).map(|i| t.x[i + 1] / t.x[i]).sum::<f64>() / LAYERS as f64;
+        let mut words = Streams::new(1, 0);
+        let n = 1u64 << 22;
+        let mut accepted = 0u64;
+        for _ in 0..n / LANES as u64 {
+            for w in words.next_lanes() {
+                accepted += u64::from(quick(t, w).1);
+            }
+        }
+        let share = accepted as f64 / n as f64;
+        let se = (quick_share * (1.0 - quick_share) / n as f64).sqrt();
+        eprintln!("quick test: accepts {quick_share:.5} of the words, {share:.5} sampled");
+        assert!(
+            (share - quick_share).abs() < 5.0 * se,
+            "{share} vs {quick_share}"
+        );
+    }
+
+    #[test]
     fn both_builds_draw_the_same_deviates() {
+        // 96000 deviates: about 1400 go through the wedge or the tail.
         let mut a = Normals::new(11, 0);
         let mut b = a;
-        for _ in 0..2000 {
+        for _ in 0..4000 {
             let (mut x, mut y) = ([[0.0; LANES]; 3], [[0.0; LANES]; 3]);
             a.fill(&mut x);
             b.fill_portable(&mut y);
             assert_eq!(x, y);
         }
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn a_particle_draws_the_same_deviates_in_any_lane() {
+        // Particle 12 in lane 0 of one block and lane 3 of another, over 20000
+        // deviates (about 300 of its own rejections, and its neighbours' at other
+        // rows): the same sequence, so a rejection takes words from its lane only.
+        let (mut a, mut b) = (Normals::new(7, 12), Normals::new(7, 9));
+        let mut other_lanes_differ = 0;
+        for _ in 0..20_000 {
+            let (mut x, mut y) = ([[0.0; LANES]; 1], [[0.0; LANES]; 1]);
+            a.fill(&mut x);
+            b.fill_portable(&mut y);
+            assert_eq!(x[0][0].to_bits(), y[0][3].to_bits());
+            other_lanes_differ += usize::from(x[0][1] != y[0][1]);
+        }
+        // Lane 1 holds particles 13 and 10: different streams.
+        assert!(other_lanes_differ > 19_900);
     }
 
     #[test]
     fn fill_serves_each_lane_its_deviates_in_order_across_calls() {
         // Rows requested 3 at a time (the kicks), 1 at a time and 6 at a time must
-        // all be the one sequence of pairs: z1, z2 of pair 1, z1, z2 of pair 2, ...
-        let mut pairs = Normals::new(3, 40);
+        // all be the one sequence of rows.
+        let mut one = Normals::new(3, 40);
         let mut want = Vec::new();
-        for _ in 0..12 {
-            let (a, b) = pairs.pair();
-            want.push(a);
-            want.push(b);
+        for _ in 0..600 {
+            let mut row = [[0.0; LANES]; 1];
+            one.fill(&mut row);
+            want.push(row[0]);
         }
         for chunk in [3usize, 1, 6] {
             let mut n = Normals::new(3, 40);

@@ -84,6 +84,24 @@ impl Streams {
         out
     }
 
+    /// The next output of lane `l` alone (the other lanes keep their state).
+    #[inline]
+    pub fn next_lane(&mut self, l: usize) -> u64 {
+        let [s0, s1, s2, s3] = &mut self.s;
+        let out = s0[l]
+            .wrapping_add(s3[l])
+            .rotate_left(23)
+            .wrapping_add(s0[l]);
+        let t = s1[l] << 17;
+        s2[l] ^= s0[l];
+        s3[l] ^= s1[l];
+        s1[l] ^= s2[l];
+        s0[l] ^= s3[l];
+        s2[l] ^= t;
+        s3[l] = s3[l].rotate_left(45);
+        out
+    }
+
     /// [`Streams::next_lanes`] in AVX2 instructions, four lanes per instruction (the
     /// compiler keeps the 64-bit rotations of `next_lanes` scalar, AVX2 having no rotate).
     ///
@@ -192,6 +210,35 @@ mod tests {
             let got = next_both(&mut lanes, &mut vector);
             for (l, g) in scalar.iter_mut().enumerate() {
                 assert_eq!(got[l], g.next_u64(), "lane {l}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_lane_stepped_alone_continues_its_own_stream() {
+        // Lanes 2 and 5 stepped alone now and then, all lanes together otherwise:
+        // every lane still yields its particle's sequence (rand_xoshiro's generator
+        // from the same state), the others untouched by a single lane's steps.
+        let seed = 99;
+        let mut lanes = Streams::new(seed, 40);
+        let mut scalar: Vec<Xoshiro256PlusPlus> = (0..LANES as u64)
+            .map(|l| {
+                let mut bytes = [0u8; 32];
+                for (chunk, w) in bytes.chunks_exact_mut(8).zip(particle_state(seed, 40 + l)) {
+                    chunk.copy_from_slice(&w.to_le_bytes());
+                }
+                Xoshiro256PlusPlus::from_seed(bytes)
+            })
+            .collect();
+        for step in 0..500 {
+            if step % 3 == 0 {
+                for l in [2, 5] {
+                    assert_eq!(lanes.next_lane(l), scalar[l].next_u64(), "lane {l} alone");
+                }
+            }
+            let got = lanes.next_lanes();
+            for (l, g) in scalar.iter_mut().enumerate() {
+                assert_eq!(got[l], g.next_u64(), "lane {l} at step {step}");
             }
         }
     }
