@@ -203,7 +203,7 @@ fn deviates_have_the_moments_tails_and_distribution_of_the_standard_normal() {
     }
     assert!(failures(&scores).is_empty(), "{:?}", failures(&scores));
     // The ziggurat's tail reaches R - ln(2^-52) / R at most.
-    let tail = super::normal::TAIL;
+    let tail = super::normal::TABLES.x[1];
     assert!(real.max_abs <= tail + 52.0 * std::f64::consts::LN_2 / tail);
     assert!(real.max_abs > 5.0, "the tail beyond 5 was reached");
     for (name, m) in [

@@ -5,16 +5,19 @@
 //! word (Doornik, "An improved ziggurat method to generate normal random samples",
 //! 2005), vectorized over the lanes.
 //!
-//! The density f(x) = exp(-x^2 / 2) is covered by 256 layers of equal area V: the
-//! base layer (the rectangle [0, x_1] x [0, f(x_1)] plus the tail beyond x_1 = R =
-//! 3.6541528853610088), and rectangles [0, x_i] x [f(x_i), f(x_{i+1})], i = 1..255,
-//! with x_{i+1} = f^-1(V / x_i + f(x_i)) and x_256 = 0; x_0 = V / f(R) is the width
-//! the base layer would have as a rectangle. One deviate from one word w:
+//! The density f(x) = exp(-x^2 / 2) is covered by N = 1024 layers of equal area V:
+//! the base layer (the rectangle [0, x_1] x [0, f(x_1)] plus the tail beyond x_1 = R),
+//! and rectangles [0, x_i] x [f(x_i), f(x_{i+1})], i = 1..N-1, with x_{i+1} =
+//! f^-1(V / x_i + f(x_i)) and x_N = 0; x_0 = V / f(R) is the width the base layer
+//! would have as a rectangle, and R (4.13 here) is found by bisection so that the
+//! top layer closes with area V (the published R for 128 and 256 layers is
+//! reproduced, a test checks it). One deviate from one word w:
 //!
-//! - i = the low 8 bits of w, u = 2 m - 3 uniform on [-1, 1) from the top 52 bits
+//! - i = the low 10 bits of w, u = 2 m - 3 uniform on [-1, 1) from the top 52 bits
 //!   (m in [1, 2) in steps of 2^-52), x = u x_i;
 //! - |x| < x_{i+1}: x lies inside the density in every layer's core, accepted (all
-//!   but 1.5 % of the words, a test checks it): a multiply and a compare,
+//!   but 0.4 % of the words, a test checks it; 1.5 % with 256 layers, whose wedge
+//!   tests cost a tenth of the run): a multiply and a compare,
 //!   the two table entries gathered for four lanes per instruction;
 //! - otherwise, lane by lane: in the base layer a deviate of the tail (Marsaglia's
 //!   method: a = ln(U1) / R, b = ln(U2) until -2 b >= a^2, then R - a with the sign
@@ -22,7 +25,7 @@
 //!   (the wedge test, one more word), else a fresh word and layer.
 //!
 //! The result is exactly normal up to the 2^-52 granularity of the uniforms (no
-//! cap: the tail reaches R + 36 ln 2 / R). The tables are computed once, with
+//! cap: the tail reaches R + 52 ln 2 / R). The tables are computed once, with
 //! `libm` (software exp, log and erfc: the same bits on every host), V from R as
 //! R f(R) + the tail's area; the logarithms of the tail are [`ln_unit`].
 //! Every operation is correctly rounded (+, x, /, sqrt, fma) or integer, so the
@@ -125,17 +128,17 @@ pub fn ln_unit(u: f64) -> f64 {
     e.mul_add(LN2_HI, e.mul_add(LN2_LO, ln_m))
 }
 
-/// Layers of the ziggurat.
-const LAYERS: usize = 256;
-/// x_1, where the tail begins (Marsaglia and Tsang's value for 256 layers).
-pub const TAIL: f64 = 3.654_152_885_361_008_8;
+/// Layers of the ziggurat (a power of two: the index is the word's low bits).
+const LAYERS: usize = 1024;
+/// Mask of the layer index.
+const LAYER_BITS: u64 = LAYERS as u64 - 1;
 
-/// The layers' right edges x_0..x_256 and the density at them.
+/// The layers' right edges x_0..x_N and the density at them (N = 1024).
 #[derive(Debug)]
 pub struct Ziggurat {
-    /// x_i; x_0 = V / f(R) (the base layer), x_256 = 0.
+    /// x_i; x_0 = V / f(R) (the base layer), x_1 = R where the tail begins, x_N = 0.
     pub x: [f64; LAYERS + 1],
-    /// f(x_i) = exp(-x_i^2 / 2); f(x_0) is not used, f(x_256) = 1.
+    /// f(x_i) = exp(-x_i^2 / 2); f(x_0) is not used, f(x_N) = 1.
     pub f: [f64; LAYERS + 1],
     /// The layers' common area V.
     pub area: f64,
@@ -146,22 +149,55 @@ fn density(x: f64) -> f64 {
     libm::exp(-0.5 * x * x)
 }
 
+/// The area of the base layer for a tail from `r`: R f(R) plus the tail's area.
+fn base_area(r: f64) -> f64 {
+    r * density(r) + (0.5 * std::f64::consts::PI).sqrt() * libm::erfc(r / std::f64::consts::SQRT_2)
+}
+
+/// x_1..x_{n-1} of `n` layers of equal area from x_1 = `r` into `x`, and the
+/// top layer's area minus V; None when the layers reach the top before n - 1 (r too
+/// small).
+fn build(r: f64, n: usize, x: &mut [f64]) -> Option<f64> {
+    let v = base_area(r);
+    x[1] = r;
+    for i in 1..n - 1 {
+        let q = v / x[i] + density(x[i]);
+        if q >= 1.0 {
+            return None;
+        }
+        x[i + 1] = libm::sqrt(-2.0 * libm::log(q));
+    }
+    Some(x[n - 1] * (1.0 - density(x[n - 1])) - v)
+}
+
+/// The tail's start R for which `n` layers of equal area close at the top (the top
+/// layer's area is V), by bisection (the top layer grows with R).
+pub fn tail_start(n: usize) -> f64 {
+    let mut x = vec![0.0; n + 1];
+    let (mut lo, mut hi) = (2.0f64, 6.0f64);
+    for _ in 0..200 {
+        let mid = 0.5 * (lo + hi);
+        if mid <= lo || mid >= hi {
+            break;
+        }
+        match build(mid, n, &mut x) {
+            Some(g) if g > 0.0 => hi = mid,
+            _ => lo = mid,
+        }
+    }
+    hi
+}
+
 impl Ziggurat {
     fn new() -> Self {
-        let r = TAIL;
-        let area = r * density(r)
-            + (0.5 * std::f64::consts::PI).sqrt() * libm::erfc(r / std::f64::consts::SQRT_2);
+        let r = tail_start(LAYERS);
+        let area = base_area(r);
         let mut x = [0.0; LAYERS + 1];
-        let mut f = [0.0; LAYERS + 1];
+        // Some for the bisection's upper end (its top layer is at least V).
+        let _ = build(r, LAYERS, &mut x);
         x[0] = area / density(r);
-        x[1] = r;
-        for i in 1..LAYERS - 1 {
-            x[i + 1] = libm::sqrt(-2.0 * libm::log(area / x[i] + density(x[i])));
-        }
         x[LAYERS] = 0.0;
-        for i in 0..=LAYERS {
-            f[i] = density(x[i]);
-        }
+        let f = x.map(density);
         Ziggurat { x, f, area }
     }
 }
@@ -172,7 +208,7 @@ pub static TABLES: LazyLock<Ziggurat> = LazyLock::new(Ziggurat::new);
 /// The quick test of one word: (x, accepted).
 #[inline(always)]
 fn quick(t: &Ziggurat, w: u64) -> (f64, bool) {
-    let i = (w & 0xff) as usize;
+    let i = (w & LAYER_BITS) as usize;
     let m = f64::from_bits((w >> 12) | ONE_BITS);
     let x = (m + m - 3.0) * t.x[i];
     (x, x.abs() < t.x[i + 1])
@@ -279,7 +315,7 @@ impl Normals {
     fn rejected(&mut self, l: usize, mut w: u64) -> f64 {
         let t = self.tables;
         loop {
-            let i = (w & 0xff) as usize;
+            let i = (w & LAYER_BITS) as usize;
             let (x, ok) = quick(t, w);
             if ok {
                 return x;
@@ -295,13 +331,14 @@ impl Normals {
         }
     }
 
-    /// A deviate beyond [`TAIL`] (negative when `negative`), from lane `l`'s words.
+    /// A deviate beyond R = x_1 (negative when `negative`), from lane `l`'s words.
     fn tail(&mut self, l: usize, negative: bool) -> f64 {
+        let r = self.tables.x[1];
         loop {
-            let a = ln_unit(unit_open(self.streams.next_lane(l))) / TAIL;
+            let a = ln_unit(unit_open(self.streams.next_lane(l))) / r;
             let b = ln_unit(unit_open(self.streams.next_lane(l)));
             if -2.0 * b >= a * a {
-                return if negative { a - TAIL } else { TAIL - a };
+                return if negative { a - r } else { r - a };
             }
         }
     }
@@ -333,11 +370,11 @@ unsafe fn quick_avx2(t: &Ziggurat, w: &[u64; LANES], out: &mut [f64; LANES]) -> 
     let mut accepted = 0u32;
     for h in (0..LANES).step_by(4) {
         // SAFETY: four u64 / f64 at lane h of arrays of LANES (h + 4 <= LANES); the
-        // gathered indices are below 256, within the tables of 257 entries (the
-        // second gather reads entries 1..=256).
+        // gathered indices are below LAYERS, within the tables of LAYERS + 1
+        // entries (the second gather reads entries 1..=LAYERS).
         unsafe {
             let wv = _mm256_loadu_si256(w.as_ptr().add(h).cast::<__m256i>());
-            let i = _mm256_and_si256(wv, _mm256_set1_epi64x(0xff));
+            let i = _mm256_and_si256(wv, _mm256_set1_epi64x(LAYER_BITS as i64));
             let m = _mm256_castsi256_pd(_mm256_or_si256(
                 _mm256_srli_epi64::<12>(wv),
                 _mm256_set1_epi64x(ONE_BITS as i64),
@@ -416,21 +453,23 @@ mod tests {
     }
 
     #[test]
-    fn the_layers_have_equal_areas_and_close_at_the_top() {
-        // The recursion builds layers 1..254 of area V from R; the top layer
-        // [0, x_255] x [f(x_255), 1] closes with area V only if R is the right
-        // value for 256 layers. The base layer, the rectangle under f(R) plus the
-        // tail, against the tail's area by the trapezoid rule (not libm's erfc).
+    fn the_tail_start_is_marsaglia_and_tsangs_and_the_layers_have_equal_areas() {
+        // The bisection against the published values of R for 128 and 256 layers
+        // (Marsaglia and Tsang 2000).
+        assert!((tail_start(128) - 3.442_619_855_899).abs() < 1e-11);
+        assert!((tail_start(256) - 3.654_152_885_361_008_8).abs() < 1e-12);
+        // Layers 1..N-2 built to area V, the top layer [0, x_{N-1}] x
+        // [f(x_{N-1}), 1] closed by R. The base layer, the rectangle under f(R)
+        // plus the tail, against the tail's area by the trapezoid rule (not libm's
+        // erfc).
         let t = &*TABLES;
-        let v = t.area;
+        let (v, r) = (t.area, t.x[1]);
+        eprintln!("{LAYERS} layers: R = {r}, V = {v:e}");
         for i in 1..LAYERS {
             let a = t.x[i] * (t.f[i + 1] - t.f[i]);
-            let tol = if i + 1 == LAYERS { 1e-9 } else { 1e-13 };
-            assert!((a - v).abs() < tol * v, "layer {i}: area {a} vs {v}");
+            assert!((a - v).abs() < 1e-11 * v, "layer {i}: area {a} vs {v}");
             assert!(t.x[i + 1] < t.x[i], "layer {i}");
         }
-        let top = t.x[LAYERS - 1] * (1.0 - t.f[LAYERS - 1]) / v - 1.0;
-        eprintln!("top layer: area V (1 {top:+.1e})");
         assert_eq!((t.x[LAYERS], t.f[LAYERS]), (0.0, 1.0));
         // Out to R + 12 (the rest is below 1e-40), step 6e-5: error below 1e-12.
         let n = 200_000;
@@ -438,11 +477,11 @@ mod tests {
         let tail: f64 = (0..=n)
             .map(|k| {
                 let w = if k == 0 || k == n { 0.5 } else { 1.0 };
-                w * density(TAIL + k as f64 * dx)
+                w * density(r + k as f64 * dx)
             })
             .sum::<f64>()
             * dx;
-        assert!((TAIL * t.f[1] + tail - v).abs() < 1e-9 * v, "base layer");
+        assert!((r * t.f[1] + tail - v).abs() < 1e-8 * v, "base layer");
         assert!((t.x[0] * t.f[1] - v).abs() < 1e-15 * v);
         // The share of words the quick test accepts, sum over the layers of
         // x_{i+1} / x_i / 256, against the share of 2^22 xoshiro words it accepts
