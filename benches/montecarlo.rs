@@ -9,12 +9,17 @@
 //! - `million_149_intervals`: the whole revolution at a million particles and the
 //!   scenarios' 4 substeps (ten runs of about 8 s each on two free cores).
 //!
-//! The plan is the open-loop plan of the paper scenario (zero gains): the engine
-//! never skips the feedback, so the cost per particle-substep is that of any plan.
+//! The plan is the open-loop plan of the paper scenario (zero gains): zero outside
+//! the in-plane and out-of-plane blocks, so the step multiplies the gain's two
+//! blocks (10 of 18 entries), as it does for the paper's real plans (planar
+//! reference); it never skips the feedback itself.
 //!
-//! Measured on this 2-core AMD EPYC (2.0 GHz), shared with other jobs (load average
-//! 13 to 17 during the runs, so wall times are inflated several times; CPU times
-//! from `time -v` are the better guide):
+//! Measured on this 2-core AMD EPYC (2.0 GHz), shared with other jobs. With the
+//! ziggurat deviates and the planar feedback: a million particles x 149 x 4 in
+//! 13.8 s CPU, 23 ns per particle-substep (34.4 s wall at load 10), peak RSS 90 MB.
+//! With the earlier Box–Muller step and the full feedback (load average 13 to 17
+//! during the runs, so wall times are inflated several times; CPU times from
+//! `time -v` are the better guide):
 //! - a million particles x 149 x 4: 15.6 s CPU, 26 ns per particle-substep (64.6 s
 //!   wall at load 15, the run getting a quarter of the machine; criterion median
 //!   63.0 s at load 16 to 17); on two free cores about 8 s; peak RSS 97 MB (about

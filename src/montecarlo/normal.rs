@@ -9,7 +9,7 @@
 //! the base layer (the rectangle [0, x_1] x [0, f(x_1)] plus the tail beyond x_1 = R),
 //! and rectangles [0, x_i] x [f(x_i), f(x_{i+1})], i = 1..N-1, with x_{i+1} =
 //! f^-1(V / x_i + f(x_i)) and x_N = 0; x_0 = V / f(R) is the width the base layer
-//! would have as a rectangle, and R (4.13 here) is found by bisection so that the
+//! would have as a rectangle, and R (4.0388 here) is found by bisection so that the
 //! top layer closes with area V (the published R for 128 and 256 layers is
 //! reproduced, a test checks it). One deviate from one word w:
 //!
