@@ -457,7 +457,7 @@ mod tests {
         // The bisection against the published values of R for 128 and 256 layers
         // (Marsaglia and Tsang 2000).
         assert!((tail_start(128) - 3.442_619_855_899).abs() < 1e-11);
-        assert!((tail_start(256) - 3.654_152_885_361_008_8).abs() < 1e-12);
+        assert!((tail_start(256) - 3.654_152_885_361_009).abs() < 1e-12);
         // Layers 1..N-2 built to area V, the top layer [0, x_{N-1}] x
         // [f(x_{N-1}), 1] closed by R. The base layer, the rectangle under f(R)
         // plus the tail, against the tail's area by the trapezoid rule (not libm's
