@@ -147,6 +147,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             stage_seconds: stages,
             complete: verdicts.len() == n,
             missing_shards: vec![],
+            lost_to_backpressure: vec![],
         },
         nodes: verdicts,
         scenario: s,
@@ -156,6 +157,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         run_token: String::new(),
         chaser: chaser.iter().map(|c| [c[0], c[1], c[2]]).collect(),
         plan,
+        versions: Vec::new(),
         snapshots,
     };
     let t = Instant::now();

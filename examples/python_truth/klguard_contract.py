@@ -147,7 +147,7 @@ class NodeStats(_Payload):
 class EndOfStream(_Payload):
     """Sent by a producer after its last ``NodeStats``."""
 
-    TYPE_NAME = "klguard::EndOfStream::v2"
+    TYPE_NAME = "klguard::EndOfStream::v3"
     _fields_ = [
         ("run_id", _arr(u8, RUN_ID_BYTES)),
         ("run_token", u64),
@@ -155,6 +155,9 @@ class EndOfStream(_Payload):
         ("nodes_sent", u64),
         ("status", u64),
         ("elapsed_seconds", f64),
+        ("nodes_undelivered", u64),
+        ("first_undelivered", u64),
+        ("last_undelivered", u64),
     ]
 
 
@@ -332,8 +335,9 @@ class Event:
 class Qos:
     """QoS of every service, as the Rust crate defines it."""
 
-    PLAN_HISTORY = 1
-    PLAN_BUFFER = 1
+    # Every plan version of a run (the first plan and MAX_REPLANS re-plans).
+    PLAN_HISTORY = MAX_REPLANS + 1
+    PLAN_BUFFER = PLAN_HISTORY
     STREAM_DEPTH = 1024
     END_DEPTH = 8
     SNAPSHOT_DEPTH = MAX_SNAPSHOTS

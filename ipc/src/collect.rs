@@ -239,10 +239,17 @@ fn collect_until_end<V>(
         }
         Ok::<(), IpcError>(())
     };
-    loop {
-        if let Some(sig) = crate::stop::requested() {
+    // A stop is the reason the run ends even when a peer, stopped by the same
+    // signal, is seen gone first: looked at before every decision of the round.
+    let stopped = |asm: &Assembler<V>| {
+        crate::stop::requested().map(|sig| {
             let doing = format!("receiving statistics; missing nodes: {}", missing(asm));
-            return Err(crate::stop::failure(sig, &doing));
+            crate::stop::failure(sig, &doing)
+        })
+    };
+    loop {
+        if let Some(f) = stopped(asm) {
+            return Err(f);
         }
         snapshots(asm)?;
         // Which watches the valid data of this round came from.
@@ -380,6 +387,9 @@ fn collect_until_end<V>(
             let _ = events.wait(Duration::from_millis(20));
             continue;
         }
+        if let Some(f) = stopped(asm) {
+            return Err(f);
+        }
         if asm.ended_with_gaps() && restart.iter().all(Option::is_none) {
             let why = match gave_up {
                 Some(p) => format!("producer {p} gave up"),
@@ -388,6 +398,13 @@ fn collect_until_end<V>(
             let mut why = format!("{why} with nodes missing: {}", missing(asm));
             for g in asm.shard_gaps() {
                 why.push_str(&format!("; {}", describe_gap(&g)));
+            }
+            let lost = asm.lost_to_backpressure();
+            if !lost.is_empty() {
+                why.push_str(&format!(
+                    "; lost to back-pressure (sent, never arrived): {}",
+                    ranges(&lost)
+                ));
             }
             return Err(Failure::new(ExitStatus::Incomplete, why));
         }
@@ -398,6 +415,10 @@ fn collect_until_end<V>(
             truth_ever_seen[i] |= truth_alive[i];
             match l {
                 Liveness::Died | Liveness::Exited if restart[i].is_none() => {
+                    // An event sent just before its sender ended (TRUTH_FAILED, then
+                    // the exit) is read before that end is judged, so the reason names
+                    // it.
+                    w.woke(&events.drain()?);
                     let why = match &w.instance {
                         None => format!(
                             "the truth simulator {} without ending its stream; missing nodes: {}",
@@ -445,7 +466,8 @@ fn collect_until_end<V>(
                 return Err(Failure::new(
                     ExitStatus::Timeout,
                     format!(
-                        "awaited plan version {} (a re-plan from node {first}) from                          klguard-guidance for {:.0} s",
+                        "awaited plan version {} (a re-plan from node {first}) from klguard-guidance \
+                         for {:.0} s",
                         asm.versions().current() + 1,
                         stalled.as_secs_f64()
                     ),

@@ -102,6 +102,9 @@ pub struct Evaluator<'a, S: Show> {
     eval: Arc<Monitor>,
     evals: Vec<Arc<Monitor>>,
     versions: PlanVersions,
+    /// The re-plans taken up, in version order (nodes f..N-1 of each): with the
+    /// first plan, the plan flown that figdata.json carries.
+    tails: Vec<Plan>,
     /// The first node of a re-plan now expected, and the reasons of the re-plans
     /// so far.
     due: Option<u64>,
@@ -131,6 +134,7 @@ impl<'a, S: Show> Evaluator<'a, S> {
             knn: Estimates::new(Arc::clone(&eval), knn_on, knn_threads)?,
             evals: vec![Arc::clone(&eval)],
             versions: PlanVersions::new(run.plan.nodes.len() as u64, limit),
+            tails: Vec::new(),
             due: None,
             reasons: Vec::new(),
             eval,
@@ -216,14 +220,17 @@ impl<'a, S: Show> Evaluator<'a, S> {
                     missing_nodes: g.missing,
                 })
                 .collect(),
+            lost_to_backpressure: asm.lost_to_backpressure(),
             stage_seconds,
             complete,
         };
         let report = assemble::assemble(self.run.scenario, self.run.plan, collected);
         let snaps = asm.snapshots().into_iter().map(|(k, p)| (k as usize, p));
         let chaser: Vec<[f64; 3]> = self.run.chaser.iter().map(|c| [c[0], c[1], c[2]]).collect();
-        let mut data = assemble::figure_data(self.run.plan, &chaser, snaps);
+        let (flown, versions) = klguard::report::figdata::flown(self.run.plan, &self.tails)?;
+        let mut data = assemble::figure_data(&flown, &chaser, snaps);
         (data.run_id, data.run_token) = (report.run_id.clone(), report.run_token.clone());
+        data.versions = versions;
         if figures {
             klguard::report::write_all(self.run.out, &report, Some(&data))?;
         } else {
@@ -291,7 +298,9 @@ impl<'a, S: Show> Evaluator<'a, S> {
         self.drain_clouds();
         self.publish_ready();
         let eval = self.evals.get(version).unwrap_or(&self.eval);
-        let v = eval.evaluate(&stats, None);
+        // A stop must not wait for a slow node (the ray rule near a close perilune):
+        // the node is then refused as not evaluated and the run ends with its stop.
+        let v = eval.evaluate_until(&stats, None, &|| crate::stop::requested().is_some());
         self.evaluate_seconds += t.elapsed().as_secs_f64();
         let v = v.map_err(|e| convert::evaluation_refused(stats.k as u64, &e))?;
         Ok(self.knn.start(v, producer, stats.count))
@@ -376,6 +385,7 @@ impl<S: Show> Sink<Verdict> for Evaluator<'_, S> {
             })?
             .versioned(version, reason);
         let _ = self.versions.admit(id.plan_version, first as u64);
+        self.tails.push(tail);
         self.eval = Arc::new(eval);
         self.evals.push(Arc::clone(&self.eval));
         self.knn
@@ -387,6 +397,11 @@ impl<S: Show> Sink<Verdict> for Evaluator<'_, S> {
     }
 
     fn poll(&mut self) -> Option<u64> {
+        // Take the clouds on every turn of the loop, not only with statistics: clouds
+        // a re-plan superseded (whose statistics are never evaluated) would otherwise
+        // fill the subscriber's queue, and the producer's next cloud, the resumed
+        // version's first, would wait for room until its send gives up.
+        self.drain_clouds();
         self.publish_ready();
         self.due.take()
     }
@@ -401,7 +416,7 @@ impl<S: Show> Sink<Verdict> for Evaluator<'_, S> {
 mod tests {
     use super::*;
     use crate::services::{Endpoint, Role};
-    use crate::{RunId, RunToken};
+    use crate::RunToken;
     use klguard::scenario::PaperCase;
 
     #[derive(Default)]
@@ -419,14 +434,7 @@ mod tests {
         }
     }
 
-    fn unique_run(tag: &str) -> RunId {
-        crate::init_iceoryx_logging();
-        let nanos = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .unwrap()
-            .subsec_nanos();
-        RunId::new(&format!("ut-{tag}-{}-{nanos}", std::process::id())).unwrap()
-    }
+    use crate::runid::unique_test_run as unique_run;
 
     /// Each accepted node's verdict is the library's evaluation of the statistics
     /// sent, published on the verdict service and shown in acceptance order; the

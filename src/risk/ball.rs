@@ -102,7 +102,21 @@ fn ladder(n: f64) -> usize {
 
 /// P[||r - center|| <= radius] for r ~ N(mean, cov), with its logarithm.
 pub fn ball_probability(mean: &Vec3, cov: &Mat3, center: &Vec3, radius: f64) -> Result<Risk> {
-    ball_probability_with(mean, cov, center, radius, 1.0)
+    ball_probability_until(mean, cov, center, radius, &|| false)
+}
+
+/// [`ball_probability`], given up ([`Error::Stopped`]) as soon as `stop` says so: the
+/// ray rule asks it after each of its outer rules (at most one rule's inner integrals,
+/// milliseconds, past the request), so a caller that must stop in bounded time can
+/// wait for the answer. The result, when there is one, has the same bits.
+pub fn ball_probability_until(
+    mean: &Vec3,
+    cov: &Mat3,
+    center: &Vec3,
+    radius: f64,
+    stop: &(dyn Fn() -> bool + Sync),
+) -> Result<Risk> {
+    resolved(mean, cov, center, radius, 1.0, stop)
 }
 
 /// The same with the resolution scaled by `resolution` (>= 1; tests use 2 to check
@@ -115,11 +129,23 @@ pub fn ball_probability_with(
     radius: f64,
     resolution: f64,
 ) -> Result<Risk> {
+    resolved(mean, cov, center, radius, resolution, &|| false)
+}
+
+/// The rule that fits the ball at `resolution`, given up when `stop` says so.
+fn resolved(
+    mean: &Vec3,
+    cov: &Mat3,
+    center: &Vec3,
+    radius: f64,
+    resolution: f64,
+    stop: &(dyn Fn() -> bool + Sync),
+) -> Result<Risk> {
     let g = Geometry::new(mean, cov, center, radius)?;
     if g.spherical_fits() {
         spherical(&g, resolution)
     } else {
-        rays::probability(&g, (RAYS_TOL / resolution).max(1e-13))
+        rays::probability_until(&g, (RAYS_TOL / resolution).max(1e-13), stop)
     }
 }
 
@@ -520,17 +546,52 @@ mod tests {
     }
 
     /// The NRHO's perilune geometry (the plan's position covariance 15.6 km x 0.52 km
-    /// x 31 m, a 5 km ball 40 km away, near the needle's axis): the ray rule against
-    /// its own doubled resolution (its stated 1e-9) and against 1e6 seeded samples.
-    #[test]
-    fn a_needle_against_a_small_ball_matches_monte_carlo() {
+    /// x 31 m, a 5 km ball 40 km away, near the needle's axis): (mean, covariance,
+    /// ball centre, radius), in Earth-Moon units.
+    fn perilune_needle() -> (Vec3, Mat3, Vec3, f64) {
         let lu = 384_400.0;
         let r = nalgebra::Rotation3::from_euler_angles(0.4, 0.2, -0.3).into_inner();
         let sig = Vec3::new(15.632, 0.031, 0.521) / lu;
         let cov = r * Mat3::from_diagonal(&sig.component_mul(&sig)) * r.transpose();
         let mean = Vec3::new(0.9, 0.1, -0.02);
         let c = mean + r * Vec3::new(0.999, 0.03, 0.02).normalize() * (40.0 / lu);
-        let rho = 5.0 / lu;
+        (mean, cov, c, 5.0 / lu)
+    }
+
+    /// A stop asked for is honoured at the next outer rule of the ray rule (an
+    /// error naming it, after fewer looks than the whole integral takes), and a stop
+    /// never asked for leaves the result's bits as they are.
+    #[test]
+    fn a_stopped_ray_rule_gives_up_at_its_next_outer_rule() {
+        use std::sync::atomic::{AtomicUsize, Ordering};
+        let (mean, cov, c, rho) = perilune_needle();
+        assert!(!geo(&mean, &cov, &c, rho).spherical_fits());
+        let looks = AtomicUsize::new(0);
+        let never = || {
+            looks.fetch_add(1, Ordering::Relaxed);
+            false
+        };
+        let full = ball_probability_until(&mean, &cov, &c, rho, &never).unwrap();
+        let plain = ball_probability(&mean, &cov, &c, rho).unwrap();
+        assert_eq!(full.p.to_bits(), plain.p.to_bits());
+        assert_eq!(full.ln_p.to_bits(), plain.ln_p.to_bits());
+        let whole = looks.load(Ordering::Relaxed);
+        assert!(whole > 4, "{whole} outer rules");
+        // Asked for after the second rule.
+        let asked = AtomicUsize::new(0);
+        let soon = || asked.fetch_add(1, Ordering::Relaxed) >= 2;
+        let e = ball_probability_until(&mean, &cov, &c, rho, &soon).unwrap_err();
+        assert!(matches!(e, Error::Stopped { .. }), "{e}");
+        assert!(e.to_string().contains("stopped before it finished"), "{e}");
+        // Two looks that said go on, the one that said stop, the one naming why.
+        assert_eq!(asked.load(Ordering::Relaxed), 4);
+    }
+
+    /// The NRHO's perilune geometry ([`perilune_needle`]): the ray rule against
+    /// its own doubled resolution (its stated 1e-9) and against 1e6 seeded samples.
+    #[test]
+    fn a_needle_against_a_small_ball_matches_monte_carlo() {
+        let (mean, cov, c, rho) = perilune_needle();
         assert!(!geo(&mean, &cov, &c, rho).spherical_fits());
         let p = ball_probability(&mean, &cov, &c, rho).unwrap();
         let tight = ball_probability_with(&mean, &cov, &c, rho, 4.0).unwrap();
