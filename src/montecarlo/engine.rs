@@ -338,8 +338,38 @@ impl Block {
                 (h[i][l], lo[i][l]) = split(z);
             }
         }
+        // The violation tests of every lane at once, as `KeepOut::violates_ball` and
+        // `HalfSpace::violates` compute them (the same products and sums in the same
+        // order, so the same bits): ((d0 d0 + d1 d1) + d2 d2 <= r^2, (a0 x0 + a1 x1)
+        // + a2 x2 > b; a test checks them against those functions.
+        let (c, rr) = (&f.keepout.center, f.keepout.radius * f.keepout.radius);
+        let mut ball = [false; LANES];
         for l in 0..LANES {
-            let counted = l < self.real && self.live[l] && in_range[l];
+            let d = [
+                self.x[0][l] - c[0],
+                self.x[1][l] - c[1],
+                self.x[2][l] - c[2],
+            ];
+            ball[l] = d[0] * d[0] + d[1] * d[1] + d[2] * d[2] <= rr;
+        }
+        let mut half = [false; LANES];
+        if let Some(hs) = &f.half {
+            for l in 0..LANES {
+                half[l] =
+                    hs.a[0] * self.x[0][l] + hs.a[1] * self.x[1][l] + hs.a[2] * self.x[2][l] > hs.b;
+            }
+        }
+        let counted: [bool; LANES] =
+            std::array::from_fn(|l| l < self.real && self.live[l] && in_range[l]);
+        for l in 0..LANES {
+            acc.violations_ball += u64::from(counted[l] & ball[l]);
+            acc.violations_halfspace += u64::from(counted[l] & half[l]);
+        }
+        if counted == [true; LANES] {
+            acc.count += LANES as u64;
+            return;
+        }
+        for l in 0..LANES {
             if l < self.real {
                 if !self.live[l] {
                     acc.diverged += 1;
@@ -353,11 +383,8 @@ impl Block {
                     }
                 }
             }
-            if counted {
-                let r = Vec3::new(self.x[0][l], self.x[1][l], self.x[2][l]);
+            if counted[l] {
                 acc.count += 1;
-                acc.violations_ball += u64::from(f.keepout.violates_ball(&r));
-                acc.violations_halfspace += u64::from(f.half.is_some_and(|h| h.violates(&r)));
             } else {
                 for i in 0..6 {
                     h[i][l] = 0.0;
@@ -1001,5 +1028,80 @@ mod tally_tests {
         }
         // The cases exercised: counted, diverged and both kinds of violation.
         assert!(seen.iter().all(|&n| n > 0), "{seen:?}");
+    }
+
+    /// The lane-wise violation tests against `KeepOut::violates_ball` and
+    /// `HalfSpace::violates` on positions within a few ulp of both boundaries
+    /// (the ball's sphere and the tangent plane), where a different order of the
+    /// products or sums would flip some of them.
+    #[test]
+    #[allow(clippy::needless_range_loop)] // lane index into several arrays
+    fn lane_violation_tests_agree_with_the_keepout_functions() {
+        let mut draws = Normals::new(9, 0);
+        let center = [0.98, 0.002, -0.004, 0.0, 0.01, 0.0];
+        let keepout = KeepOut {
+            center: Vec3::new(0.98 + 3e-5, 0.002 - 1e-5, -0.004),
+            radius: 2.9e-5,
+        };
+        let half = keepout.tangent_halfspace(&Vec3::new(center[0], center[1], center[2]));
+        let hs = half.expect("the mean is off the chaser");
+        let f = NodeFrame {
+            k: 0,
+            center,
+            inv_scale: [1e4; 6],
+            keepout,
+            half,
+        };
+        let empty = NodeSums::empty(0, Vec6::from_column_slice(&center), [1e-4; 6]);
+        let (mut agree, mut ties) = (0u64, [0u64; 4]);
+        for trial in 0..4000 {
+            let mut b = Block::new(
+                0,
+                LANES,
+                1,
+                &Vec6::zeros(),
+                &crate::linalg::Mat6::zeros(),
+                false,
+            );
+            let mut z = [[0.0; LANES]; 6];
+            draws.fill(&mut z);
+            for l in 0..LANES {
+                let dir = Vec3::new(z[0][l], z[1][l], z[2][l]).normalize();
+                let ulps = (l as f64) - 3.5 + (trial % 3) as f64;
+                let r = if trial % 2 == 0 {
+                    // On the sphere, scaled by a few ulp either way.
+                    keepout.center + dir * (keepout.radius * (1.0 + ulps * f64::EPSILON))
+                } else {
+                    // On the tangent plane a^T r = b, moved a few ulp along a.
+                    let along = dir - hs.a * hs.a.dot(&dir);
+                    let p = keepout.center - hs.a * keepout.radius + along * 1e-5;
+                    p + hs.a * ((hs.b - hs.a.dot(&p)) + ulps * f64::EPSILON * hs.b.abs())
+                };
+                for i in 0..6 {
+                    b.x[i][l] = if i < 3 { r[i] } else { center[i] };
+                }
+            }
+            let (mut ball, mut plane) = (0, 0);
+            for l in 0..LANES {
+                let r = Vec3::new(b.x[0][l], b.x[1][l], b.x[2][l]);
+                ball += u64::from(keepout.violates_ball(&r));
+                plane += u64::from(hs.violates(&r));
+            }
+            for avx2 in [false, avx2_available()] {
+                let got = tally(&mut [b.clone()], &f, empty, avx2);
+                assert_eq!(got.count, LANES as u64, "trial {trial}");
+                assert_eq!(got.violations_ball, ball, "trial {trial}, avx2 {avx2}");
+                assert_eq!(
+                    got.violations_halfspace, plane,
+                    "trial {trial}, avx2 {avx2}"
+                );
+                agree += 1;
+            }
+            // Both outcomes near each boundary, so the ties are really exercised.
+            let k = 2 * (trial % 2);
+            ties[k] += u64::from(if k == 0 { ball } else { plane } > 0);
+            ties[k + 1] += u64::from(if k == 0 { ball } else { plane } < LANES as u64);
+        }
+        assert!(agree >= 4000 && ties.iter().all(|&n| n > 100), "{ties:?}");
     }
 }

@@ -194,16 +194,22 @@ fn add_split_avx2(sums: &mut NodeSums, s: &SplitBlocks) {
         // SAFETY: as in `load`.
         unsafe { _mm256_storeu_pd(r.as_mut_ptr().add(q), v) }
     }
+    // Both groups of four lanes in one loop: independent accumulators enough to
+    // keep the adders and the multiply-add units busy, where one group's chains
+    // would wait on each previous block's result.
+    const GROUPS: usize = LANES / 4;
     for i in 0..6 {
         let mut out = [[0.0; LANES]; 2];
-        for q in (0..LANES).step_by(4) {
-            let (mut sh, mut sl) = (_mm256_setzero_pd(), _mm256_setzero_pd());
-            for b in 0..LANE_BLOCKS {
-                sh = _mm256_add_pd(sh, load(&s.h[b][i], q));
-                sl = _mm256_add_pd(sl, load(&s.l[b][i], q));
+        let (mut sh, mut sl) = ([_mm256_setzero_pd(); GROUPS], [_mm256_setzero_pd(); GROUPS]);
+        for b in 0..LANE_BLOCKS {
+            for g in 0..GROUPS {
+                sh[g] = _mm256_add_pd(sh[g], load(&s.h[b][i], 4 * g));
+                sl[g] = _mm256_add_pd(sl[g], load(&s.l[b][i], 4 * g));
             }
-            store(sh, &mut out[0], q);
-            store(sl, &mut out[1], q);
+        }
+        for g in 0..GROUPS {
+            store(sh[g], &mut out[0], 4 * g);
+            store(sl[g], &mut out[1], 4 * g);
         }
         sums.sum[i] += (lanes_int(&out[0]) << 24) + lanes_int(&out[1]);
     }
@@ -211,11 +217,12 @@ fn add_split_avx2(sums: &mut NodeSums, s: &SplitBlocks) {
     for i in 0..6 {
         for j in i..6 {
             let mut out = [[0.0; LANES]; 3];
-            for q in (0..LANES).step_by(4) {
-                // h h, h l, l h, l l in four chains (one fma per block each).
-                let mut acc = [_mm256_setzero_pd(); 4];
-                for b in 0..LANE_BLOCKS {
-                    let (h, l) = (&s.h[b], &s.l[b]);
+            // Per group h h, h l, l h, l l in four chains (one fma per block each).
+            let mut acc = [[_mm256_setzero_pd(); 4]; GROUPS];
+            for b in 0..LANE_BLOCKS {
+                let (h, l) = (&s.h[b], &s.l[b]);
+                for (g, acc) in acc.iter_mut().enumerate() {
+                    let q = 4 * g;
                     let (hi, hj, li, lj) = (
                         load(&h[i], q),
                         load(&h[j], q),
@@ -227,6 +234,9 @@ fn add_split_avx2(sums: &mut NodeSums, s: &SplitBlocks) {
                     acc[2] = _mm256_fmadd_pd(li, hj, acc[2]);
                     acc[3] = _mm256_fmadd_pd(li, lj, acc[3]);
                 }
+            }
+            for (g, acc) in acc.iter().enumerate() {
+                let q = 4 * g;
                 // h l + l h: two integers of at most 2^51 each, exact.
                 store(acc[0], &mut out[0], q);
                 store(_mm256_add_pd(acc[1], acc[2]), &mut out[1], q);
