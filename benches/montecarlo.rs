@@ -143,13 +143,43 @@ fn main() {
             .ok()
             .and_then(|v| v.parse().ok())
             .unwrap_or(cfg.substeps);
+        // A digest of every node's exact sums (FNV-1a over their integers), so two
+        // builds can be shown to give the same Monte Carlo bits.
+        let mut digest = 0xcbf2_9ce4_8422_2325u64;
+        let mut eat = |bytes: &[u8]| {
+            for &b in bytes {
+                digest = (digest ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
+            }
+        };
         let t = Instant::now();
-        let ps = once(&plan, &chaser, r_min, &cfg);
+        let summary = run(
+            &plan,
+            &chaser,
+            r_min,
+            &cfg,
+            |r| {
+                let m = &r.sums;
+                for v in [
+                    m.k as u64,
+                    m.count,
+                    m.diverged,
+                    m.violations_ball,
+                    m.violations_halfspace,
+                ] {
+                    eat(&v.to_le_bytes());
+                }
+                for v in m.sum.iter().chain(&m.sum_outer) {
+                    eat(&v.to_le_bytes());
+                }
+            },
+            |_, _| {},
+        )
+        .expect("the one-shot run succeeds");
         let s = t.elapsed().as_secs_f64();
         println!(
-            "{n} particles, 149 intervals x {} substeps: {s:.3} s, {:.1} ns per particle-substep ({} threads)",
+            "{n} particles, 149 intervals x {} substeps: {s:.3} s, {:.1} ns per particle-substep ({} threads); sums digest {digest:016x}",
             cfg.substeps,
-            s * 1e9 / ps as f64,
+            s * 1e9 / summary.particle_substeps as f64,
             rayon::current_num_threads()
         );
         return;
