@@ -86,8 +86,8 @@ fn nrho_end_to_end_shows_the_perilune_pass() {
         }
     }
     // The Gaussian assumption fails first in the perilune pass: the surrogate leaves
-    // its sampling threshold there first (measured: node 44, 0.485 T) and peaks at
-    // perilune (measured 420 nats at node 74).
+    // its sampling threshold there first (measured: node 45, 0.486 T) and peaks at
+    // perilune (measured 418 nats at node 74).
     let beyond = |n: &Value| f(&n["kld_surrogate"]) > f(&n["kld_threshold"]);
     let first = nodes
         .iter()
