@@ -14,12 +14,14 @@
 //! blocks (10 of 18 entries), as it does for the paper's real plans (planar
 //! reference); it never skips the feedback itself.
 //!
-//! Measured on this 2-core AMD EPYC (2.0 GHz), shared with other jobs. With the
-//! ziggurat deviates and the planar feedback: a million particles x 149 x 4 in
-//! 13.8 s CPU, 23 ns per particle-substep (34.4 s wall at load 10), peak RSS 90 MB.
-//! With the earlier Box–Muller step and the full feedback (load average 13 to 17
-//! during the runs, so wall times are inflated several times; CPU times from
-//! `time -v` are the better guide):
+//! Measured on this 2-core AMD EPYC, shared with other jobs. With the ziggurat
+//! deviates (table entries read as aligned pairs), the planar feedback and the
+//! tally's joint lane loops: a million particles x 149 x 4 in 12.7 to 13.5 s CPU,
+//! 21 to 23 ns per particle-substep (15.2 to 19.1 s wall at load 6.8 to 7.4;
+//! criterion 21.9 s at load 6.7 to 8), peak RSS 90 MB; the paper run 69.7 ms at
+//! load 7.4. With the earlier Box–Muller step and the full feedback (load average
+//! 13 to 17 during the runs, so wall times are inflated several times; CPU times
+//! from `time -v` are the better guide):
 //! - a million particles x 149 x 4: 15.6 s CPU, 26 ns per particle-substep (64.6 s
 //!   wall at load 15, the run getting a quarter of the machine; criterion median
 //!   63.0 s at load 16 to 17); on two free cores about 8 s; peak RSS 97 MB (about
@@ -44,8 +46,9 @@
 //!
 //! One-shot mode for wall time and peak memory of a full run:
 //! `KLGUARD_MC_ONESHOT=1000000 /usr/bin/time -v target/release/deps/montecarlo-*`
-//! runs the whole plan once with that many particles and prints the timing
-//! (`KLGUARD_MC_SUBSTEPS=4` sets the step, default 8).
+//! runs the whole plan once with that many particles and prints the timing and a
+//! digest of every node's exact sums, equal for two builds with the same Monte
+//! Carlo bits (`KLGUARD_MC_SUBSTEPS=4` sets the step, default 8).
 
 use std::hint::black_box;
 use std::time::Instant;
