@@ -9,10 +9,17 @@
 //! - `million_149_intervals`: the whole revolution at a million particles and the
 //!   scenarios' 4 substeps (ten runs of about 8 s each on two free cores).
 //!
-//! The plan is the open-loop plan of the paper scenario (zero gains): the engine
-//! never skips the feedback, so the cost per particle-substep is that of any plan.
+//! The plan is the open-loop plan of the paper scenario (zero gains): zero outside
+//! the in-plane and out-of-plane blocks, so the step multiplies the gain's two
+//! blocks (10 of 18 entries), as it does for the paper's real plans (planar
+//! reference); it never skips the feedback itself.
 //!
-//! Measured on this 2-core AMD EPYC (2.0 GHz), shared with other jobs (load average
+//! Measured on this 2-core AMD EPYC, shared with other jobs. With the ziggurat
+//! deviates (table entries read as aligned pairs), the planar feedback and the
+//! tally's joint lane loops: a million particles x 149 x 4 in 12.7 to 13.5 s CPU,
+//! 21 to 23 ns per particle-substep (15.2 to 19.1 s wall at load 6.8 to 7.4;
+//! criterion 21.9 s at load 6.7 to 8), peak RSS 90 MB; the paper run 69.7 ms at
+//! load 7.4. With the earlier Box–Muller step and the full feedback (load average
 //! 13 to 17 during the runs, so wall times are inflated several times; CPU times
 //! from `time -v` are the better guide):
 //! - a million particles x 149 x 4: 15.6 s CPU, 26 ns per particle-substep (64.6 s
@@ -39,8 +46,9 @@
 //!
 //! One-shot mode for wall time and peak memory of a full run:
 //! `KLGUARD_MC_ONESHOT=1000000 /usr/bin/time -v target/release/deps/montecarlo-*`
-//! runs the whole plan once with that many particles and prints the timing
-//! (`KLGUARD_MC_SUBSTEPS=4` sets the step, default 8).
+//! runs the whole plan once with that many particles and prints the timing and a
+//! digest of every node's exact sums, equal for two builds with the same Monte
+//! Carlo bits (`KLGUARD_MC_SUBSTEPS=4` sets the step, default 8).
 
 use std::hint::black_box;
 use std::time::Instant;
@@ -138,13 +146,43 @@ fn main() {
             .ok()
             .and_then(|v| v.parse().ok())
             .unwrap_or(cfg.substeps);
+        // A digest of every node's exact sums (FNV-1a over their integers), so two
+        // builds can be shown to give the same Monte Carlo bits.
+        let mut digest = 0xcbf2_9ce4_8422_2325u64;
+        let mut eat = |bytes: &[u8]| {
+            for &b in bytes {
+                digest = (digest ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
+            }
+        };
         let t = Instant::now();
-        let ps = once(&plan, &chaser, r_min, &cfg);
+        let summary = run(
+            &plan,
+            &chaser,
+            r_min,
+            &cfg,
+            |r| {
+                let m = &r.sums;
+                for v in [
+                    m.k as u64,
+                    m.count,
+                    m.diverged,
+                    m.violations_ball,
+                    m.violations_halfspace,
+                ] {
+                    eat(&v.to_le_bytes());
+                }
+                for v in m.sum.iter().chain(&m.sum_outer) {
+                    eat(&v.to_le_bytes());
+                }
+            },
+            |_, _| {},
+        )
+        .expect("the one-shot run succeeds");
         let s = t.elapsed().as_secs_f64();
         println!(
-            "{n} particles, 149 intervals x {} substeps: {s:.3} s, {:.1} ns per particle-substep ({} threads)",
+            "{n} particles, 149 intervals x {} substeps: {s:.3} s, {:.1} ns per particle-substep ({} threads); sums digest {digest:016x}",
             cfg.substeps,
-            s * 1e9 / ps as f64,
+            s * 1e9 / summary.particle_substeps as f64,
             rayon::current_num_threads()
         );
         return;
