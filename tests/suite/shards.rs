@@ -364,8 +364,27 @@ fn remote_loss_is_named(tag: &str, victim: (&str, &str)) {
     let mut h = Harness::new(Duration::from_secs(150));
     h.in_domain(&domain);
     let l = loopback(&mut h, &run, dir.path(), SLOW);
+    // The remote shard is stopped (SIGSTOP) at its first quarter of the nodes: its
+    // later nodes stay unsent when the victim is killed, however fast it runs beside
+    // a slower home shard.
+    h.wait_until(
+        "the remote shard's first quarter",
+        Duration::from_secs(90),
+        |h| {
+            h.log(l)
+                .lines()
+                .any(|x| x.starts_with("klguard-truth[1]: Monte Carlo ") && x.ends_with("(25 %)"))
+        },
+    );
+    let shard = child_with(h.pid(l), "klguard-truth", "--shard 1/2");
+    signal_grandchild(shard, libc::SIGSTOP);
     wait_rows(&mut h, l, 3, Duration::from_secs(90));
-    kill_grandchild(child_with(h.pid(l), victim.0, victim.1));
+    let killed = child_with(h.pid(l), victim.0, victim.1);
+    kill_grandchild(killed);
+    if killed != shard {
+        // Alive again, behind a relay that is gone.
+        signal_grandchild(shard, libc::SIGCONT);
+    }
     h.wait_all(Duration::from_secs(60));
     let log = h.log(l);
     assert_ne!(h.code(l), Some(0), "{log}");

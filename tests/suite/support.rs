@@ -346,10 +346,15 @@ pub fn children_named(pid: i32, comm: &str) -> Vec<i32> {
 /// SIGKILL a process the harness did not start (a child of one of its children, found
 /// with [`children_named`] while its parent is alive and has not reaped it).
 pub fn kill_grandchild(pid: i32) {
+    signal_grandchild(pid, libc::SIGKILL);
+}
+
+/// Send `sig` to a child of a child of ours (its pid read from /proc).
+pub fn signal_grandchild(pid: i32, sig: i32) {
     // SAFETY: kill(2) with a pid just read from /proc as the child of a live process
     // of ours, which keeps that pid until it reaps the child.
-    let r = unsafe { libc::kill(pid, libc::SIGKILL) };
-    assert_eq!(r, 0, "kill -9 {pid}");
+    let r = unsafe { libc::kill(pid, sig) };
+    assert_eq!(r, 0, "kill -{sig} {pid}");
 }
 
 /// What of run `run` is still in iceoryx2: its nodes (alive or dead) and services,
