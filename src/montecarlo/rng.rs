@@ -66,26 +66,15 @@ impl Streams {
     #[inline(always)]
     #[allow(clippy::needless_range_loop)] // one line per lane vectorizes
     pub fn next_lanes(&mut self) -> [u64; LANES] {
-        let [s0, s1, s2, s3] = &mut self.s;
         let mut out = [0u64; LANES];
         for l in 0..LANES {
-            out[l] = s0[l]
-                .wrapping_add(s3[l])
-                .rotate_left(23)
-                .wrapping_add(s0[l]);
-            let t = s1[l] << 17;
-            s2[l] ^= s0[l];
-            s3[l] ^= s1[l];
-            s1[l] ^= s2[l];
-            s0[l] ^= s3[l];
-            s2[l] ^= t;
-            s3[l] = s3[l].rotate_left(45);
+            out[l] = self.next_lane(l);
         }
         out
     }
 
     /// The next output of lane `l` alone (the other lanes keep their state).
-    #[inline]
+    #[inline(always)]
     pub fn next_lane(&mut self, l: usize) -> u64 {
         let [s0, s1, s2, s3] = &mut self.s;
         let out = s0[l]

@@ -366,12 +366,7 @@ fn every_plan_version_crosses_to_a_second_domain_through_the_relays() {
     let out = dir.path().join("out");
     let run = unique_run("rprelay");
     let (home_domain, far_domain) = (Domain::fresh(), Domain::fresh());
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let endpoint = free_endpoint();
     let targs = ["--threads", "1", "--cloud-points", "0", "--timeout", "500"];
     let mut h = Harness::new(Duration::from_secs(900));
     h.in_domain(&home_domain);

@@ -417,13 +417,7 @@ fn relay(args: &[&str]) -> (Option<i32>, String, Duration) {
 
 #[test]
 fn a_remote_relay_without_its_home_exits_naming_the_endpoint() {
-    // A port nothing listens on: bound and released.
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let endpoint = free_endpoint();
     let run = unique_run("down");
     let (code, err, took) = relay(&[
         "remote",

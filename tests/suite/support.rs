@@ -396,3 +396,14 @@ pub fn run_leftovers(run: &str) -> Vec<String> {
     out.sort();
     out
 }
+
+/// A zenoh TCP endpoint on 127.0.0.1 that nothing listens on: a port bound by the
+/// system and released at once.
+pub fn free_endpoint() -> String {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    format!("tcp/127.0.0.1:{port}")
+}
