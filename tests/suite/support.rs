@@ -40,14 +40,18 @@ pub fn process_scenario() -> PathBuf {
     }
 }
 
-/// [`process_scenario`] without the k-NN estimate (`[monitor] knn_points = 0`), the
-/// one the multi-process tests run unless they test that estimate: the estimate of
-/// 150 clouds of up to 16384 points costs minutes on a loaded two-core machine and is
-/// not what they test.
+/// [`process_scenario`] without the k-NN estimate (`[monitor] knn_points = 0`) and
+/// without the plan's comparison solve at tighter tolerances (`[steering]
+/// p_sensitivity = false`), the one the multi-process tests run unless they test
+/// those: the estimate of 150 clouds costs seconds of CPU per run, the comparison
+/// solve nearly a second on a spatial orbit, and the multi-process tests start over a
+/// hundred runs on a two-core machine; neither is what they test (`orbits::` and
+/// `pipeline::paper_scenario` run both).
 pub fn scenario() -> PathBuf {
     static FILE: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
     FILE.get_or_init(|| {
-        let text = without_knn(&std::fs::read_to_string(process_scenario()).unwrap());
+        let text = std::fs::read_to_string(process_scenario()).unwrap();
+        let text = without_sensitivity_solve(&without_knn(&text));
         let path =
             std::env::temp_dir().join(format!("klguard-suite-{}-no-knn.toml", std::process::id()));
         std::fs::write(&path, text).unwrap();
@@ -60,6 +64,14 @@ pub fn scenario() -> PathBuf {
 pub fn without_knn(text: &str) -> String {
     let text = text.replacen("[monitor]\n", "[monitor]\nknn_points = 0\n", 1);
     assert!(text.contains("knn_points = 0"), "no [monitor] section");
+    text
+}
+
+/// A scenario's `text` without the plan's comparison solve (`[steering]
+/// p_sensitivity = false`; plan.json then says it was skipped).
+pub fn without_sensitivity_solve(text: &str) -> String {
+    let text = text.replacen("[steering]\n", "[steering]\np_sensitivity = false\n", 1);
+    assert!(text.contains("p_sensitivity = false"), "no [steering] section");
     text
 }
 
@@ -247,11 +259,13 @@ pub fn check_complete_report(dir: &Path, run_id: &str) -> Value {
     {
         assert_eq!(f(&n["t_tu"]), f(&p["t_tu"]), "node {i}");
     }
-    // The solver's determinacy record stays in plan.json (the contract's plan header
-    // does not carry it); everything else crossed unchanged.
+    // The solver's determinacy record (or why it was not measured) stays in plan.json
+    // (the contract's plan header does not carry it); everything else crossed
+    // unchanged.
     let mut sdp = plan["sdp"].clone();
     if let Some(o) = sdp.as_object_mut() {
         o.remove("p_sensitivity");
+        o.remove("p_sensitivity_skipped");
     }
     assert_eq!(report["plan"]["sdp"], sdp);
     assert_eq!(report["plan"]["orbit"], plan["orbit"]);
