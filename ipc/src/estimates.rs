@@ -51,14 +51,20 @@ impl StoredCloud {
     }
 }
 
-/// A finished estimate: node, generation, result, when it started and ended.
+/// A finished estimate: node, generation, result, when it started and ended, and
+/// the cloud's buffers handed back for the next clouds.
 type Estimate = (
     usize,
     u64,
     Option<klguard::error::Result<NonGaussian>>,
     Instant,
     Instant,
+    StoredCloud,
 );
+
+/// Most buffers kept for reuse: a cloud copied into a buffer already touched costs
+/// no page faults, and a few cover the clouds in flight at once.
+const SPARE_BUFFERS: usize = 8;
 
 /// Clouds by node, the worker pool, the verdicts waiting for their estimate and those
 /// complete.
@@ -76,6 +82,8 @@ pub struct Estimates {
     ahead_skipped: HashMap<usize, String>,
     /// Nodes already evaluated (a later cloud for them is not kept).
     seen: HashSet<usize>,
+    /// Buffers of estimated clouds, for the next copies.
+    spare: Vec<Vec<Vec6>>,
     queued_points: usize,
     running: usize,
     /// Nodes whose cloud was not estimated, and why.
@@ -120,6 +128,7 @@ impl Estimates {
             ahead: HashMap::new(),
             ahead_skipped: HashMap::new(),
             seen: HashSet::new(),
+            spare: Vec::new(),
             queued_points: 0,
             running: 0,
             skipped: HashMap::new(),
@@ -232,12 +241,19 @@ impl Estimates {
                 self.queued_points
             ));
         }
-        let to_vec = |p: &[CloudPoint]| p.iter().map(|q| Vec6::from(q.x)).collect::<Vec<_>>();
+        let mut to_vec = |p: &[CloudPoint]| {
+            let mut v = self.spare.pop().unwrap_or_default();
+            v.clear();
+            v.extend(p.iter().map(|q| Vec6::from(q.x)));
+            v
+        };
+        let states = to_vec(&points[..n]);
+        let twin = twin.then(|| to_vec(&points[n..]));
         self.queued_points += points.len();
         Ok(StoredCloud {
             producer,
-            states: to_vec(&points[..n]),
-            twin: twin.then(|| to_vec(&points[n..])),
+            states,
+            twin,
         })
     }
 
@@ -294,7 +310,7 @@ impl Estimates {
                         twin: c.twin.as_deref(),
                     };
                     let ng = monitor.non_gaussian(k, &cloud);
-                    let _ = tx.send((k, generation, ng, t, Instant::now()));
+                    let _ = tx.send((k, generation, ng, t, Instant::now(), c));
                 });
             }
             other => {
@@ -335,10 +351,11 @@ impl Estimates {
             } else {
                 self.rx.try_recv().ok()
             };
-            let Some((k, generation, ng, start, end)) = got else {
+            let Some((k, generation, ng, start, end, cloud)) = got else {
                 break;
             };
             self.running -= 1;
+            self.recycle(cloud);
             let (first, last) = self.span.get_or_insert((start, end));
             *first = (*first).min(start);
             *last = (*last).max(end);
@@ -361,6 +378,15 @@ impl Estimates {
             self.order.pop_front();
         }
         ready
+    }
+
+    /// Keep an estimated cloud's buffers for the next copies (a few at most).
+    fn recycle(&mut self, cloud: StoredCloud) {
+        for v in std::iter::once(cloud.states).chain(cloud.twin) {
+            if self.spare.len() < SPARE_BUFFERS {
+                self.spare.push(v);
+            }
+        }
     }
 
     /// `v` as the report gives it: complete, or saying its estimate had not finished.

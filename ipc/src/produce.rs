@@ -34,8 +34,14 @@ pub struct Producer<'a> {
     stats: Option<(StatsPublisher, PortFactory<Svc, NodeStats, ()>)>,
     sums: Option<(SumsPublisher, PortFactory<Svc, ShardSums, ()>)>,
     end: EndPublisher,
-    snapshot: SnapshotPublisher,
-    cloud: Option<CloudPublisher>,
+    /// The snapshot and cloud publishers with their services, opened once (a
+    /// service opened per node costs file-system lookups and a parse of its
+    /// configuration): the service says how many subscribers a send should reach.
+    snapshot: (
+        SnapshotPublisher,
+        PortFactory<Svc, [SnapshotPoint], SnapshotHeader>,
+    ),
+    cloud: Option<(CloudPublisher, PortFactory<Svc, [CloudPoint], CloudHeader>)>,
     sent: u64,
     /// The sends of node data that did not reach every connected subscriber.
     lost: Vec<Lost>,
@@ -74,7 +80,10 @@ impl<'a> Producer<'a> {
             stats: Some((ep.stats_publisher()?, ep.stats_service()?)),
             sums: None,
             end: ep.end_publisher()?,
-            snapshot: ep.snapshot_publisher(snapshot_cap)?,
+            snapshot: (
+                ep.snapshot_publisher(snapshot_cap)?,
+                ep.snapshot_service_of(Stream::Single)?,
+            ),
             cloud: None,
             sent: 0,
             lost: Vec::new(),
@@ -98,7 +107,10 @@ impl<'a> Producer<'a> {
             stats: None,
             sums: Some((ep.sums_publisher()?, ep.sums_service()?)),
             end: ep.end_publisher_of(Stream::Shards)?,
-            snapshot: ep.snapshot_publisher_of(Stream::Shards, snapshot_cap)?,
+            snapshot: (
+                ep.snapshot_publisher_of(Stream::Shards, snapshot_cap)?,
+                ep.snapshot_service_of(Stream::Shards)?,
+            ),
             cloud: None,
             sent: 0,
             lost: Vec::new(),
@@ -162,14 +174,15 @@ impl<'a> Producer<'a> {
     pub fn send_snapshot(&self, k: u64, points: &[[f64; 3]]) -> Result<(), IpcError> {
         let stream = self.stream();
         let service = || self.ep.service(stream.snapshot_leaf());
+        let (publisher, factory) = &self.snapshot;
         let send_once = || {
-            let mut sample = self
-                .snapshot
-                .loan_slice_uninit(points.len())
-                .map_err(|cause| IpcError::Loan {
-                    service: service(),
-                    cause,
-                })?;
+            let mut sample =
+                publisher
+                    .loan_slice_uninit(points.len())
+                    .map_err(|cause| IpcError::Loan {
+                        service: service(),
+                        cause,
+                    })?;
             *sample.user_header_mut() = SnapshotHeader {
                 run_id: self.run.id.to_bytes(),
                 run_token: self.run.token.get(),
@@ -184,27 +197,30 @@ impl<'a> Producer<'a> {
                 cause,
             })
         };
-        send_until_all_have(service, || self.ep.snapshot_subscribers(stream), send_once)
+        let subscribers = || Ok(factory.dynamic_config().number_of_subscribers());
+        send_until_all_have(service, subscribers, send_once)
     }
 
     /// Open the cloud publisher, for clouds of at most `cap` particles (with twins).
     pub fn open_clouds(&mut self, cap: usize) -> Result<(), IpcError> {
-        self.cloud = Some(self.ep.cloud_publisher(2 * cap.max(1))?);
+        let publisher = self.ep.cloud_publisher(2 * cap.max(1))?;
+        self.cloud = Some((publisher, self.ep.cloud_service()?));
         Ok(())
     }
 
     /// The 6-D states of node k's first particles and, when there is one, their twin
     /// cloud (the same length; before node k's statistics). Without
     /// [`Producer::open_clouds`] this is an error. Sent again until every subscriber
-    /// has it (`send_until_all_have`).
-    pub fn send_cloud(
+    /// has it (`send_until_all_have`). The states are written straight into the
+    /// loaned shared memory.
+    pub fn send_cloud<P: Copy + Into<[f64; 6]>>(
         &self,
         k: u64,
-        states: &[[f64; 6]],
-        twin: Option<&[[f64; 6]]>,
+        states: &[P],
+        twin: Option<&[P]>,
     ) -> Result<(), IpcError> {
         let service = || self.ep.service(leaf::CLOUD);
-        let publisher = self
+        let (publisher, factory) = self
             .cloud
             .as_ref()
             .ok_or_else(|| IpcError::NotOpen { service: service() })?;
@@ -229,8 +245,8 @@ impl<'a> Producer<'a> {
             };
             let sample = sample.write_from_fn(|i| CloudPoint {
                 x: match twin {
-                    Some(t) if i >= n => t[i - n],
-                    _ => states[i],
+                    Some(t) if i >= n => t[i - n].into(),
+                    _ => states[i].into(),
                 },
             });
             sample.send().map_err(|cause| IpcError::Send {
@@ -238,7 +254,8 @@ impl<'a> Producer<'a> {
                 cause,
             })
         };
-        send_until_all_have(service, || self.ep.cloud_subscribers(), send_once)
+        let subscribers = || Ok(factory.dynamic_config().number_of_subscribers());
+        send_until_all_have(service, subscribers, send_once)
     }
 
     /// One node's statistics: the identity fields are filled in here. A send that did
@@ -357,9 +374,9 @@ impl<'a> Producer<'a> {
             session::update_connections(self.ep, p, leaf::SHARD_SUMS)?;
         }
         session::update_connections(self.ep, &self.end, leaf::END)?;
-        session::update_connections(self.ep, &self.snapshot, leaf::SNAPSHOT)?;
+        session::update_connections(self.ep, &self.snapshot.0, leaf::SNAPSHOT)?;
         if let Some(c) = &self.cloud {
-            session::update_connections(self.ep, c, leaf::CLOUD)?;
+            session::update_connections(self.ep, &c.0, leaf::CLOUD)?;
         }
         if woke.contains(&Event::StatsSubscribed) {
             self.events.notify(Event::EndOfStream)?;

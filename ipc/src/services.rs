@@ -575,7 +575,7 @@ impl Endpoint {
         self.snapshot_service_of(Stream::Single)
     }
 
-    fn snapshot_service_of(
+    pub(crate) fn snapshot_service_of(
         &self,
         stream: Stream,
     ) -> Result<ps_factory::PortFactory<Svc, [SnapshotPoint], SnapshotHeader>, IpcError> {
@@ -709,22 +709,6 @@ impl Endpoint {
                 service: self.service(leaf::CLOUD),
                 cause,
             })
-    }
-
-    /// Subscribers of a stream's snapshot service now.
-    pub fn snapshot_subscribers(&self, stream: Stream) -> Result<usize, IpcError> {
-        Ok(self
-            .snapshot_service_of(stream)?
-            .dynamic_config()
-            .number_of_subscribers())
-    }
-
-    /// Subscribers of this run's cloud service now.
-    pub fn cloud_subscribers(&self) -> Result<usize, IpcError> {
-        Ok(self
-            .cloud_service()?
-            .dynamic_config()
-            .number_of_subscribers())
     }
 
     /// `events`: the wake-up channel. A dead notifier's cleanup emits PEER_DIED.

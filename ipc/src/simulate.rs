@@ -107,13 +107,11 @@ pub fn publish_node(
         }
     }
     if let Some(cloud) = &rep.cloud {
-        let states: Vec<[f64; 6]> = cloud.states.iter().map(|x| (*x).into()).collect();
-        let twin: Option<Vec<[f64; 6]>> = twins
+        let twin = twins
             .get(k)
             .and_then(|t| t.as_ref())
-            .and_then(|t| cloud.paired(t))
-            .map(|t| t.iter().map(|x| (*x).into()).collect());
-        if let Err(e) = producer.send_cloud(k as u64, &states, twin.as_deref()) {
+            .and_then(|t| cloud.paired(t));
+        if let Err(e) = producer.send_cloud(k as u64, &cloud.states, twin.as_deref()) {
             note(format!("node {k}: particle cloud not delivered: {e}"));
         }
     }
@@ -144,10 +142,13 @@ pub fn publish_node(
 /// later gets only the last ones.
 pub fn wait_for_cloud_subscriber(ep: &Endpoint, wait: Duration) -> Result<bool, IpcError> {
     let t = Instant::now();
-    while ep.cloud_subscribers()? == 0 && t.elapsed() < wait {
+    use iceoryx2::service::port_factory::PortFactory as _;
+    let service = ep.cloud_service()?;
+    let subscribers = || service.dynamic_config().number_of_subscribers();
+    while subscribers() == 0 && t.elapsed() < wait {
         std::thread::sleep(Duration::from_millis(5));
     }
-    Ok(ep.cloud_subscribers()? > 0)
+    Ok(subscribers() > 0)
 }
 
 /// A truth simulator's run: where it publishes and what it simulates.

@@ -4,6 +4,8 @@
 //! law is exactly Gaussian, and their k-NN estimator noise is nearly that of the
 //! nonlinear cloud, so the difference of the two estimates cancels most of it.
 
+use std::borrow::Cow;
+
 use crate::error::Result;
 use crate::linalg::{Vec3, Vec6};
 use crate::montecarlo::engine::{run_schedule, Cloud, McConfig, Segment};
@@ -55,8 +57,12 @@ pub fn twin_clouds_schedule(
 
 impl Cloud {
     /// The twin's states of this cloud's particles, matched by run index (None when
-    /// the twin lacks one of them).
-    pub fn paired(&self, twin: &Cloud) -> Option<Vec<Vec6>> {
+    /// the twin lacks one of them): the twin's own states when both hold the same
+    /// particles (no particle diverged), a copy of the matched ones otherwise.
+    pub fn paired<'a>(&self, twin: &'a Cloud) -> Option<Cow<'a, [Vec6]>> {
+        if self.index == twin.index {
+            return Some(Cow::Borrowed(&twin.states));
+        }
         let mut j = 0;
         let mut out = Vec::with_capacity(self.index.len());
         for &i in &self.index {
@@ -68,7 +74,7 @@ impl Cloud {
             }
             out.push(twin.states[j]);
         }
-        Some(out)
+        Some(Cow::Owned(out))
     }
 }
 
@@ -89,7 +95,11 @@ mod tests {
         let c = cloud(&[0, 1, 3, 4]);
         let t = cloud(&[0, 1, 2, 3, 4, 5]);
         let p = c.paired(&t).unwrap();
-        assert_eq!(p, c.states);
+        assert_eq!(*p, c.states[..]);
+        assert!(matches!(p, Cow::Owned(_)));
+        // The same particles: the twin's states themselves.
+        let p = c.paired(&c).unwrap();
+        assert!(matches!(p, Cow::Borrowed(s) if std::ptr::eq(s, &c.states[..])));
         // The twin lost particle 3: no pairing.
         assert!(c.paired(&cloud(&[0, 1, 2, 4])).is_none());
     }

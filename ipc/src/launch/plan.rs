@@ -102,6 +102,20 @@ fn progress_env() -> Vec<(String, String)> {
     vec![(crate::progress::PROGRESS_ENV.to_string(), "1".to_string())]
 }
 
+/// Guidance's OpenBLAS on one thread from its start, unless the user chose: the
+/// planner sets one thread anyway (its blocks are too small for more), but a
+/// thread pool started at load spins in `sched_yield` for about 0.1 s of CPU
+/// first, beside the plan's own two threads.
+fn blas_env() -> Vec<(String, String)> {
+    match std::env::var_os(OPENBLAS_THREADS_ENV) {
+        Some(_) => Vec::new(),
+        None => vec![(OPENBLAS_THREADS_ENV.to_string(), "1".to_string())],
+    }
+}
+
+/// The variable OpenBLAS reads its thread count from when it loads.
+pub const OPENBLAS_THREADS_ENV: &str = "OPENBLAS_NUM_THREADS";
+
 fn flag(args: &mut Vec<String>, name: &str, value: impl ToString) {
     args.extend([name.to_string(), value.to_string()]);
 }
@@ -324,7 +338,10 @@ pub fn run_children(
         role,
         program: programs.path(name),
         args,
-        env: env.clone(),
+        env: match role {
+            Role::Guidance => [env.clone(), blas_env()].concat(),
+            _ => env.clone(),
+        },
     })
     .collect();
     if let Some(t) = truth {
@@ -515,7 +532,10 @@ mod tests {
         for s in &specs {
             assert_eq!(s.program, Path::new("/opt/kl/bin").join(s.name));
             let progress = (crate::progress::PROGRESS_ENV.to_string(), "1".to_string());
-            assert_eq!(s.env, [progress]);
+            match s.role {
+                Role::Guidance => assert_eq!(s.env, [vec![progress], blas_env()].concat()),
+                _ => assert_eq!(s.env, [progress]),
+            }
         }
         let one = Truth {
             threads: Some(1),
