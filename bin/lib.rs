@@ -23,10 +23,12 @@ pub fn init(name: &'static str) {
     }
 }
 
-/// [`init`] for a process of a run (guidance, truth, monitor): a stop signal ends its
+/// [`init`] for a process of a run (guidance, truth, monitor): freed buffers stay in
+/// the process ([`klguard_ipc::keep_freed_memory`]); a stop signal ends its
 /// waits with the signal's status, and ends it by force if it has not ended
 /// [`klguard_ipc::launch::CHILD_BACKSTOP`] later (`klguard_ipc::stop`).
 pub fn init_run_process(name: &'static str) {
+    klguard_ipc::keep_freed_memory();
     init(name);
     if let Err(e) = klguard_ipc::stop::install(Some(klguard_ipc::launch::CHILD_BACKSTOP)) {
         log!("stop signals not caught: {e}");

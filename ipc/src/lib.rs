@@ -97,6 +97,22 @@ pub fn use_iceoryx_config_from_env() -> Result<(), String> {
         .map_err(|e| format!("iceoryx2 config {text} ({ICEORYX2_CONFIG_ENV}): {e:?}"))
 }
 
+/// Keep freed heap memory in the process instead of handing it back to the system at
+/// once: a run allocates and frees buffers of hundreds of kilobytes at every node
+/// (each node's particle cloud and its copies), and glibc's default thresholds give
+/// their pages back and fault them in again each time. Allocations up to 32 MiB come
+/// from the heap and up to 64 MiB of free heap stays; the peak memory is unchanged.
+/// Call it first thing in `main`; without glibc it does nothing.
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt(3) only sets two of the allocator's tuning parameters; called
+    // before any other thread exists.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 64 << 20);
+    }
+}
+
 /// Quiet iceoryx2's own logger (it warns about the absent config file on every
 /// start): errors only, unless `IOX2_LOG_LEVEL` says otherwise.
 pub fn init_iceoryx_logging() {
