@@ -71,7 +71,10 @@ pub fn without_knn(text: &str) -> String {
 /// p_sensitivity = false`; plan.json then says it was skipped).
 pub fn without_sensitivity_solve(text: &str) -> String {
     let text = text.replacen("[steering]\n", "[steering]\np_sensitivity = false\n", 1);
-    assert!(text.contains("p_sensitivity = false"), "no [steering] section");
+    assert!(
+        text.contains("p_sensitivity = false"),
+        "no [steering] section"
+    );
     text
 }
 
