@@ -23,6 +23,10 @@ use crate::session;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use iceoryx2::service::port_factory::PortFactory as _;
 
+/// A slice service's port factory: its publisher's sends count the subscribers a
+/// send should reach.
+type SliceService<P, H> = PortFactory<Svc, [P], H>;
+
 /// One producer instance of a run.
 pub struct Producer<'a> {
     ep: &'a Endpoint,
@@ -39,9 +43,9 @@ pub struct Producer<'a> {
     /// configuration): the service says how many subscribers a send should reach.
     snapshot: (
         SnapshotPublisher,
-        PortFactory<Svc, [SnapshotPoint], SnapshotHeader>,
+        SliceService<SnapshotPoint, SnapshotHeader>,
     ),
-    cloud: Option<(CloudPublisher, PortFactory<Svc, [CloudPoint], CloudHeader>)>,
+    cloud: Option<(CloudPublisher, SliceService<CloudPoint, CloudHeader>)>,
     sent: u64,
     /// The sends of node data that did not reach every connected subscriber.
     lost: Vec<Lost>,
