@@ -514,7 +514,8 @@ mod tests {
     #[test]
     fn ray_moments_match_brute_force() {
         for d in [
-            0.0, 0.5, 3.0, 3.99, 4.0, 6.0, 8.99, 11.0, 15.99, 16.0, 40.0, 1e3, 1e6,
+            0.0, 0.5, 3.0, 3.99, 4.0, 4.5, 4.99, 5.0, 6.0, 6.99, 7.0, 8.99, 11.0, 15.99, 16.0,
+            40.0, 1e3, 1e6, 9.9e7, 1e8, 1e12,
         ] {
             let got = rays::moments(d);
             // The integrand lives on w < 60 / max(d, 1): 2000 panels of 20 points.

@@ -71,11 +71,23 @@ pub(super) fn moments(d: f64) -> [f64; 3] {
             d if d < 16.0 => 20,
             _ => 12,
         };
-        let mut r = 0.0;
-        for k in (2..=depth).rev() {
-            r = k as f64 / (d + r);
-        }
-        let r2 = r;
+        let r2 = if d < 1e8 {
+            // As a ratio r_n = p_n / q_n with p_n = n q_{n+1}, q_n = d q_{n+1} + p_{n+1}
+            // (r_{depth+1} = 0): products and positive sums, one division at the end,
+            // instead of a chain of dependent divisions (the ray rule's slowest part).
+            // q stays below (d + depth)^depth, at most about 1e96 here.
+            let (mut p, mut q) = (0.0, 1.0);
+            for k in (2..=depth).rev() {
+                (p, q) = (k as f64 * q, d * q + p);
+            }
+            p / q
+        } else {
+            let mut r = 0.0;
+            for k in (2..=depth).rev() {
+                r = k as f64 / (d + r);
+            }
+            r
+        };
         let r1 = 1.0 / (d + r2);
         let k0 = 1.0 / (d + r1);
         [k0, r1 * k0, r2 * r1 * k0]
