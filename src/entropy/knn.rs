@@ -164,14 +164,30 @@ pub fn whiten<const D: usize>(what: &str, points: &[SVector<f64, D>]) -> Result<
     if min_pivot.is_nan() || min_pivot < MIN_PIVOT {
         return Err(pivot_error(min_pivot));
     }
+    let cols: [[f64; D]; D] = std::array::from_fn(|i| std::array::from_fn(|j| l[(j, i)]));
     Ok(points
         .iter()
         .map(|p| {
             let z = (p - mean).component_div(&sd);
-            let y = l.solve_lower_triangular(&z).unwrap_or_else(SVector::zeros);
-            std::array::from_fn(|i| y[i])
+            forward_substitute(&cols, std::array::from_fn(|i| z[i]))
         })
         .collect())
+}
+
+/// L^-1 z for a lower-triangular L given by its columns (`cols[i][j]` = L_ji, nonzero
+/// diagonal), by forward substitution in the order of operations of nalgebra's
+/// `solve_lower_triangular` (each solved coordinate c_i = b_i / L_ii, then
+/// b_j = -c_i L_ji + b_j below it), so with the same bits, unrolled for a fixed D.
+fn forward_substitute<const D: usize>(cols: &[[f64; D]; D], z: [f64; D]) -> [f64; D] {
+    let mut b = z;
+    for i in 0..D {
+        let c = b[i] / cols[i][i];
+        b[i] = c;
+        for j in i + 1..D {
+            b[j] = -c * cols[i][j] + b[j];
+        }
+    }
+    b
 }
 
 /// The mean over the points of ln r_ik for k = 1..=kmax (entries past kmax are 0).
@@ -668,6 +684,55 @@ mod tests {
             "reported se {rms_se} vs spread {sd} (mean {m})"
         );
         assert!(m > 4.0 * sd / (j.len() as f64).sqrt(), "mean {m}, sd {sd}");
+    }
+
+    #[test]
+    fn the_forward_substitution_is_nalgebras_to_the_bit() {
+        // Random well- and ill-conditioned lower-triangular factors and right-hand
+        // sides over many magnitudes: every solution bit for bit that of nalgebra's
+        // generic triangular solve.
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(21);
+        let mut checked = 0;
+        for _ in 0..2000 {
+            let scale = 10f64.powi(rng.random_range(-8..8));
+            let l = SMatrix::<f64, 6, 6>::from_fn(|i, j| match i.cmp(&j) {
+                std::cmp::Ordering::Less => 0.0,
+                std::cmp::Ordering::Equal => 1e-6 + rng.random::<f64>(),
+                std::cmp::Ordering::Greater => normal(&mut rng),
+            });
+            let z = Vec6::from_fn(|_, _| scale * normal(&mut rng));
+            let want = l.solve_lower_triangular(&z).unwrap();
+            let cols: [[f64; 6]; 6] = std::array::from_fn(|i| std::array::from_fn(|j| l[(j, i)]));
+            let got = forward_substitute(&cols, std::array::from_fn(|i| z[i]));
+            for i in 0..6 {
+                assert_eq!(got[i].to_bits(), want[i].to_bits(), "{l} {z}");
+            }
+            checked += 1;
+        }
+        assert_eq!(checked, 2000);
+        // And the whitened clouds themselves, against the same solve applied to the
+        // cloud's own factor: whiten's output for the correlated, badly scaled cloud.
+        let c = cloud(4, 3000, laplace);
+        let w = whiten("c", &c).unwrap();
+        let n = c.len() as f64;
+        let mean = c.iter().fold(Vec6::zeros(), |a, p| a + p) / n;
+        let mut cov = SMatrix::<f64, 6, 6>::zeros();
+        for p in &c {
+            let d = p - mean;
+            cov += d * d.transpose();
+        }
+        cov /= n - 1.0;
+        let sd = Vec6::from_fn(|i, _| cov[(i, i)].sqrt());
+        let corr = SMatrix::<f64, 6, 6>::from_fn(|i, j| cov[(i, j)] / (sd[i] * sd[j]));
+        let l = nalgebra::Cholesky::new(corr).unwrap().l();
+        for (p, y) in c.iter().zip(&w) {
+            let want = l
+                .solve_lower_triangular(&(p - mean).component_div(&sd))
+                .unwrap();
+            for i in 0..6 {
+                assert_eq!(y[i].to_bits(), want[i].to_bits());
+            }
+        }
     }
 
     #[test]

@@ -16,9 +16,11 @@
 //! own box, stopping at the first whose box lies no closer than every query's k-th
 //! distance; four queries skip a leaf whose box lies no closer than each one's own
 //! k-th distance. Without AVX2 the same search runs one query at a time. When only
-//! some of the points are queries, they are cut into leaves of their own (the same
-//! splits) and searched in the tree of all the points, every leaf a candidate, each
-//! query skipping the point of its own index.
+//! some of the points are queries, each subtree holding at most a leaf's count of
+//! them gives one query leaf (its queries, in the same splits continued), searched
+//! in the tree of all the points, every leaf a candidate, each query skipping the
+//! point of its own index. The tree is built on a copy of the points reordered in
+//! place, so that each median selection compares contiguous coordinates.
 //!
 //! Every squared distance is summed in coordinate order in f64, ((x_0 - y_0)^2 +
 //! (x_1 - y_1)^2) + ..., with no fused multiply-add, in the vector lanes and the
@@ -76,11 +78,11 @@ enum Skip {
     Index,
 }
 
-fn bounding_box<const D: usize>(points: &[[f64; D]], idx: &[u32]) -> ([f64; D], [f64; D]) {
+/// The bounding box of a run of points.
+fn bounding_box<const D: usize>(pts: &[[f64; D]]) -> ([f64; D], [f64; D]) {
     let mut lo = [f64::INFINITY; D];
     let mut hi = [f64::NEG_INFINITY; D];
-    for &i in idx {
-        let p = &points[i as usize];
+    for p in pts {
         for d in 0..D {
             lo[d] = lo[d].min(p[d]);
             hi[d] = hi[d].max(p[d]);
@@ -89,31 +91,68 @@ fn bounding_box<const D: usize>(points: &[[f64; D]], idx: &[u32]) -> ([f64; D], 
     (lo, hi)
 }
 
-/// Splits `idx` at the median of its widest coordinate into a first part of `mid`
-/// points (the smaller values) and the rest.
-fn split<const D: usize>(points: &[[f64; D]], idx: &mut [u32], mid: usize) {
-    let (lo, hi) = bounding_box(points, idx);
-    let dim = (0..D)
-        .max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b])))
-        .unwrap_or(0);
-    idx.select_nth_unstable_by(mid, |&a, &b| {
-        points[a as usize][dim].total_cmp(&points[b as usize][dim])
-    });
+/// Working arrays of a tree's construction: the points are reordered in a copy of
+/// their own, their cloud indices beside them, so that the median selections compare
+/// contiguous keys instead of reading the cloud through an index.
+struct Build<const D: usize> {
+    pts: Vec<[f64; D]>,
+    ids: Vec<u32>,
+    /// (coordinate, position in the run) of the run being split.
+    keys: Vec<(f64, u32)>,
+    tmp: Vec<([f64; D], u32)>,
 }
 
-/// Orders a leaf's points by median splits into runs of LANES close points.
-fn lane_order<const D: usize>(points: &[[f64; D]], idx: &mut [u32]) {
-    if idx.len() <= LANES {
-        return;
+impl<const D: usize> Build<D> {
+    fn new(points: &[[f64; D]]) -> Self {
+        Build {
+            pts: points.to_vec(),
+            ids: (0..points.len() as u32).collect(),
+            keys: Vec::with_capacity(points.len()),
+            tmp: Vec::with_capacity(points.len()),
+        }
     }
-    let mid = (idx.len() / 2).div_ceil(LANES) * LANES;
-    if mid >= idx.len() {
-        return;
+
+    /// Reorders the run `s..e` so that its first `mid` points are those of the
+    /// smaller values of its widest coordinate (split at the median).
+    fn split(&mut self, s: usize, e: usize, mid: usize) {
+        let pts = &mut self.pts[s..e];
+        let ids = &mut self.ids[s..e];
+        let (lo, hi) = bounding_box(pts);
+        let dim = (0..D)
+            .max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b])))
+            .unwrap_or(0);
+        self.keys.clear();
+        self.keys
+            .extend(pts.iter().enumerate().map(|(j, p)| (p[dim], j as u32)));
+        self.keys
+            .select_nth_unstable_by(mid, |a, b| a.0.total_cmp(&b.0));
+        self.tmp.clear();
+        self.tmp.extend(
+            self.keys
+                .iter()
+                .map(|&(_, j)| (pts[j as usize], ids[j as usize])),
+        );
+        for ((p, i), &(tp, ti)) in pts.iter_mut().zip(ids.iter_mut()).zip(&self.tmp) {
+            *p = tp;
+            *i = ti;
+        }
     }
-    split(points, idx, mid);
-    let (a, b) = idx.split_at_mut(mid);
-    lane_order(points, a);
-    lane_order(points, b);
+
+    /// Orders the run `s..e` (one leaf) by median splits into runs of LANES close
+    /// points.
+    fn lane_order(&mut self, s: usize, e: usize) {
+        let n = e - s;
+        if n <= LANES {
+            return;
+        }
+        let mid = (n / 2).div_ceil(LANES) * LANES;
+        if mid >= n {
+            return;
+        }
+        self.split(s, e, mid);
+        self.lane_order(s, s + mid);
+        self.lane_order(s + mid, e);
+    }
 }
 
 /// Per query-leaf working arrays, reused from leaf to leaf.
@@ -128,9 +167,8 @@ struct Scratch {
 }
 
 impl<const D: usize> Leaves<D> {
-    fn new(points: &[[f64; D]], leaf: usize) -> Self {
-        let cap = points.len() + points.len() / 4 + LANES;
-        let mut t = Leaves {
+    fn empty(cap: usize, leaf: usize) -> Self {
+        Leaves {
             lo: Vec::new(),
             hi: Vec::new(),
             start: Vec::new(),
@@ -140,38 +178,99 @@ impl<const D: usize> Leaves<D> {
             index: Vec::with_capacity(cap),
             findex: Vec::with_capacity(cap),
             leaf: leaf.max(LANES),
-        };
-        let mut idx: Vec<u32> = (0..points.len() as u32).collect();
-        t.build(points, &mut idx);
-        t
+        }
     }
 
-    fn build(&mut self, points: &[[f64; D]], idx: &mut [u32]) {
-        if idx.len() > self.leaf {
-            let mid = idx.len() / 2;
-            split(points, idx, mid);
-            let (a, b) = idx.split_at_mut(mid);
-            self.build(points, a);
-            self.build(points, b);
+    /// The tree of all `points` and, when only the first `queries` of them are
+    /// queries, their leaves: each the queries of a subtree of the tree with at most
+    /// a leaf's count of them, in the same splits continued.
+    fn new(points: &[[f64; D]], leaf: usize, queries: usize) -> (Self, Option<Self>) {
+        let n = points.len();
+        let mut t = Leaves::empty(n + n / 4 + LANES, leaf);
+        let mut b = Build::new(points);
+        let apart = queries < n;
+        let mut marks = Vec::new();
+        t.build(&mut b, 0, n, apart.then_some(queries as u32), &mut marks);
+        if !apart {
+            return (t, None);
+        }
+        marks.push(t.leaves() as u32);
+        let mut q = Leaves::empty(queries + queries / 4 + LANES * marks.len(), leaf);
+        let mut qb = Build {
+            pts: Vec::with_capacity(q.leaf.max(queries)),
+            ids: Vec::new(),
+            keys: b.keys,
+            tmp: b.tmp,
+        };
+        for w in marks.windows(2) {
+            let s0 = t.start[w[0] as usize] as usize;
+            let s1 = t
+                .start
+                .get(w[1] as usize)
+                .map_or(t.index.len(), |&s| s as usize);
+            qb.pts.clear();
+            qb.ids.clear();
+            for slot in s0..s1 {
+                if (t.index[slot] as usize) < queries {
+                    qb.pts.push(std::array::from_fn(|d| t.coords[d][slot]));
+                    qb.ids.push(t.index[slot]);
+                }
+            }
+            let len = qb.ids.len();
+            if len > 0 {
+                q.push_leaf(&mut qb, 0, len);
+            }
+        }
+        (t, Some(q))
+    }
+
+    /// Cuts the run `s..e` of `b` into leaves. With `queries` (the queries are the
+    /// points of index below it), the first leaf of each subtree holding at most a
+    /// leaf's count of queries is recorded in `marks` (None below such a subtree).
+    fn build(
+        &mut self,
+        b: &mut Build<D>,
+        s: usize,
+        e: usize,
+        mut queries: Option<u32>,
+        marks: &mut Vec<u32>,
+    ) {
+        if let Some(q) = queries {
+            if b.ids[s..e].iter().filter(|&&i| i < q).count() <= self.leaf {
+                marks.push(self.leaves() as u32);
+                queries = None;
+            }
+        }
+        if e - s > self.leaf {
+            let mid = (e - s) / 2;
+            b.split(s, e, mid);
+            self.build(b, s, s + mid, queries, marks);
+            self.build(b, s + mid, e, queries, marks);
             return;
         }
-        lane_order(points, idx);
-        let (lo, hi) = bounding_box(points, idx);
+        self.push_leaf(b, s, e);
+    }
+
+    /// The run `s..e` of `b` as one leaf, in lane order.
+    fn push_leaf(&mut self, b: &mut Build<D>, s: usize, e: usize) {
+        b.lane_order(s, e);
+        let (pts, ids) = (&b.pts[s..e], &b.ids[s..e]);
+        let (lo, hi) = bounding_box(pts);
         let start = self.index.len() as u32;
-        let slots = idx.len().div_ceil(LANES) * LANES;
+        let slots = ids.len().div_ceil(LANES) * LANES;
         for slot in 0..slots {
-            let i = idx.get(slot).copied();
+            let i = ids.get(slot).copied();
             self.index.push(i.unwrap_or(u32::MAX));
             self.findex.push(f64::from(i.unwrap_or(u32::MAX)));
             for (d, col) in self.coords.iter_mut().enumerate() {
-                col.push(i.map_or(f64::INFINITY, |i| points[i as usize][d]));
+                col.push(pts.get(slot).map_or(f64::INFINITY, |p| p[d]));
             }
         }
         self.lo.push(lo);
         self.hi.push(hi);
         self.start.push(start);
         self.slots.push(slots as u32);
-        self.len.push(idx.len() as u32);
+        self.len.push(ids.len() as u32);
     }
 
     /// The k smallest squared distances, among this tree's points, of every point
@@ -525,9 +624,8 @@ fn nearest_of_with_leaf<const D: usize>(
     let k = k.clamp(1, MAX_K);
     let avx2 = avx2 && avx2_available();
     let queries = queries.min(points.len());
-    let lv = Leaves::new(points, leaf);
-    let apart = queries < points.len();
-    let qv = apart.then(|| Leaves::new(&points[..queries], leaf));
+    let (lv, qv) = Leaves::new(points, leaf, queries);
+    let apart = qv.is_some();
     let q = qv.as_ref().unwrap_or(&lv);
     let mut rows = vec![[0.0; MAX_K]; q.index.len()];
     let mut parts: Vec<(usize, &mut [[f64; MAX_K]])> = Vec::with_capacity(q.leaves());
