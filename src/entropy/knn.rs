@@ -178,6 +178,8 @@ pub fn whiten<const D: usize>(what: &str, points: &[SVector<f64, D>]) -> Result<
 /// diagonal), by forward substitution in the order of operations of nalgebra's
 /// `solve_lower_triangular` (each solved coordinate c_i = b_i / L_ii, then
 /// b_j = -c_i L_ji + b_j below it), so with the same bits, unrolled for a fixed D.
+// The update is written with nalgebra's operands in nalgebra's order.
+#[allow(clippy::assign_op_pattern)]
 fn forward_substitute<const D: usize>(cols: &[[f64; D]; D], z: [f64; D]) -> [f64; D] {
     let mut b = z;
     for i in 0..D {
