@@ -19,8 +19,7 @@
 //! some of the points are queries, each subtree holding at most a leaf's count of
 //! them gives one query leaf (its queries, in the same splits continued), searched
 //! in the tree of all the points, every leaf a candidate, each query skipping the
-//! point of its own index. The tree is built on a copy of the points reordered in
-//! place, so that each median selection compares contiguous coordinates.
+//! point of its own index.
 //!
 //! Every squared distance is summed in coordinate order in f64, ((x_0 - y_0)^2 +
 //! (x_1 - y_1)^2) + ..., with no fused multiply-add, in the vector lanes and the
@@ -78,11 +77,12 @@ enum Skip {
     Index,
 }
 
-/// The bounding box of a run of points.
-fn bounding_box<const D: usize>(pts: &[[f64; D]]) -> ([f64; D], [f64; D]) {
+/// The bounding box of the points of indices `ids`.
+fn bounding_box<const D: usize>(points: &[[f64; D]], ids: &[u32]) -> ([f64; D], [f64; D]) {
     let mut lo = [f64::INFINITY; D];
     let mut hi = [f64::NEG_INFINITY; D];
-    for p in pts {
+    for &i in ids {
+        let p = &points[i as usize];
         for d in 0..D {
             lo[d] = lo[d].min(p[d]);
             hi[d] = hi[d].max(p[d]);
@@ -91,51 +91,26 @@ fn bounding_box<const D: usize>(pts: &[[f64; D]]) -> ([f64; D], [f64; D]) {
     (lo, hi)
 }
 
-/// Working arrays of a tree's construction: the points are reordered in a copy of
-/// their own, their cloud indices beside them, so that the median selections compare
-/// contiguous keys instead of reading the cloud through an index.
-struct Build<const D: usize> {
-    pts: Vec<[f64; D]>,
+/// A tree's construction: the cloud and the order of its points, reordered run by
+/// run.
+struct Build<'a, const D: usize> {
+    points: &'a [[f64; D]],
     ids: Vec<u32>,
-    /// (coordinate, position in the run) of the run being split.
-    keys: Vec<(f64, u32)>,
-    tmp: Vec<([f64; D], u32)>,
 }
 
-impl<const D: usize> Build<D> {
-    fn new(points: &[[f64; D]]) -> Self {
-        Build {
-            pts: points.to_vec(),
-            ids: (0..points.len() as u32).collect(),
-            keys: Vec::with_capacity(points.len()),
-            tmp: Vec::with_capacity(points.len()),
-        }
-    }
-
+impl<const D: usize> Build<'_, D> {
     /// Reorders the run `s..e` so that its first `mid` points are those of the
     /// smaller values of its widest coordinate (split at the median).
     fn split(&mut self, s: usize, e: usize, mid: usize) {
-        let pts = &mut self.pts[s..e];
+        let points = self.points;
         let ids = &mut self.ids[s..e];
-        let (lo, hi) = bounding_box(pts);
+        let (lo, hi) = bounding_box(points, ids);
         let dim = (0..D)
             .max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b])))
             .unwrap_or(0);
-        self.keys.clear();
-        self.keys
-            .extend(pts.iter().enumerate().map(|(j, p)| (p[dim], j as u32)));
-        self.keys
-            .select_nth_unstable_by(mid, |a, b| a.0.total_cmp(&b.0));
-        self.tmp.clear();
-        self.tmp.extend(
-            self.keys
-                .iter()
-                .map(|&(_, j)| (pts[j as usize], ids[j as usize])),
-        );
-        for ((p, i), &(tp, ti)) in pts.iter_mut().zip(ids.iter_mut()).zip(&self.tmp) {
-            *p = tp;
-            *i = ti;
-        }
+        ids.select_nth_unstable_by(mid, |&a, &b| {
+            points[a as usize][dim].total_cmp(&points[b as usize][dim])
+        });
     }
 
     /// Orders the run `s..e` (one leaf) by median splits into runs of LANES close
@@ -187,7 +162,10 @@ impl<const D: usize> Leaves<D> {
     fn new(points: &[[f64; D]], leaf: usize, queries: usize) -> (Self, Option<Self>) {
         let n = points.len();
         let mut t = Leaves::empty(n + n / 4 + LANES, leaf);
-        let mut b = Build::new(points);
+        let mut b = Build {
+            points,
+            ids: (0..n as u32).collect(),
+        };
         let apart = queries < n;
         let mut marks = Vec::new();
         t.build(&mut b, 0, n, apart.then_some(queries as u32), &mut marks);
@@ -197,10 +175,8 @@ impl<const D: usize> Leaves<D> {
         marks.push(t.leaves() as u32);
         let mut q = Leaves::empty(queries + queries / 4 + LANES * marks.len(), leaf);
         let mut qb = Build {
-            pts: Vec::with_capacity(q.leaf.max(queries)),
-            ids: Vec::new(),
-            keys: b.keys,
-            tmp: b.tmp,
+            points,
+            ids: Vec::with_capacity(q.leaf.max(queries)),
         };
         for w in marks.windows(2) {
             let s0 = t.start[w[0] as usize] as usize;
@@ -208,14 +184,9 @@ impl<const D: usize> Leaves<D> {
                 .start
                 .get(w[1] as usize)
                 .map_or(t.index.len(), |&s| s as usize);
-            qb.pts.clear();
             qb.ids.clear();
-            for slot in s0..s1 {
-                if (t.index[slot] as usize) < queries {
-                    qb.pts.push(std::array::from_fn(|d| t.coords[d][slot]));
-                    qb.ids.push(t.index[slot]);
-                }
-            }
+            qb.ids
+                .extend(t.index[s0..s1].iter().filter(|&&i| (i as usize) < queries));
             let len = qb.ids.len();
             if len > 0 {
                 q.push_leaf(&mut qb, 0, len);
@@ -229,7 +200,7 @@ impl<const D: usize> Leaves<D> {
     /// leaf's count of queries is recorded in `marks` (None below such a subtree).
     fn build(
         &mut self,
-        b: &mut Build<D>,
+        b: &mut Build<'_, D>,
         s: usize,
         e: usize,
         mut queries: Option<u32>,
@@ -252,10 +223,10 @@ impl<const D: usize> Leaves<D> {
     }
 
     /// The run `s..e` of `b` as one leaf, in lane order.
-    fn push_leaf(&mut self, b: &mut Build<D>, s: usize, e: usize) {
+    fn push_leaf(&mut self, b: &mut Build<'_, D>, s: usize, e: usize) {
         b.lane_order(s, e);
-        let (pts, ids) = (&b.pts[s..e], &b.ids[s..e]);
-        let (lo, hi) = bounding_box(pts);
+        let ids = &b.ids[s..e];
+        let (lo, hi) = bounding_box(b.points, ids);
         let start = self.index.len() as u32;
         let slots = ids.len().div_ceil(LANES) * LANES;
         for slot in 0..slots {
@@ -263,7 +234,7 @@ impl<const D: usize> Leaves<D> {
             self.index.push(i.unwrap_or(u32::MAX));
             self.findex.push(f64::from(i.unwrap_or(u32::MAX)));
             for (d, col) in self.coords.iter_mut().enumerate() {
-                col.push(pts.get(slot).map_or(f64::INFINITY, |p| p[d]));
+                col.push(i.map_or(f64::INFINITY, |i| b.points[i as usize][d]));
             }
         }
         self.lo.push(lo);
