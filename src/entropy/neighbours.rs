@@ -10,16 +10,17 @@
 //!
 //! The queries are answered leaf by leaf, four at a time, one per lane of an AVX2
 //! vector: each target point's distance to the four queries is one vector, and each
-//! lane keeps its k smallest squared distances sorted by a pass of min/max pairs
-//! (no branch, no heap, no allocation per query). A query leaf first searches
-//! itself, then the other leaves in ascending order of their boxes' distance to its
-//! own box, stopping at the first whose box lies no closer than every query's k-th
-//! distance; four queries skip a leaf whose box lies no closer than each one's own
-//! k-th distance. Without AVX2 the same search runs one query at a time. When only
-//! some of the points are queries, each subtree holding at most a leaf's count of
-//! them gives one query leaf (its queries, in the same splits continued), searched
-//! in the tree of all the points, every leaf a candidate, each query skipping the
-//! point of its own index.
+//! lane keeps its k smallest squared distances sorted by a pass of min/max pairs (no
+//! branch, no heap, no allocation per query). A query leaf first searches itself, then
+//! the other leaves in ascending order of their boxes' distance to its own box,
+//! stopping at the first whose box lies no closer than every query's k-th distance;
+//! four queries skip a leaf whose box lies no closer than each one's own k-th distance.
+//! Without AVX2 the same search runs one query at a time. When only some of the points
+//! are queries, each subtree holding at most a leaf's count of them gives one query
+//! leaf (its queries, in the same splits continued), searched in the tree of all the
+//! points, every leaf a candidate, each query skipping the point of its own index. The
+//! leaves of that tree are not put in lane order: their points are only scanned, one at
+//! a time, and the k smallest distances do not depend on the order of the scan.
 //!
 //! Every squared distance is summed in coordinate order in f64, ((x_0 - y_0)^2 +
 //! (x_1 - y_1)^2) + ..., with no fused multiply-add, in the vector lanes and the
@@ -96,6 +97,8 @@ fn bounding_box<const D: usize>(points: &[[f64; D]], ids: &[u32]) -> ([f64; D], 
 struct Build<'a, const D: usize> {
     points: &'a [[f64; D]],
     ids: Vec<u32>,
+    /// Whether the leaves are put in lane order (only query leaves need it).
+    lanes: bool,
 }
 
 impl<const D: usize> Build<'_, D> {
@@ -162,11 +165,12 @@ impl<const D: usize> Leaves<D> {
     fn new(points: &[[f64; D]], leaf: usize, queries: usize) -> (Self, Option<Self>) {
         let n = points.len();
         let mut t = Leaves::empty(n + n / 4 + LANES, leaf);
+        let apart = queries < n;
         let mut b = Build {
             points,
             ids: (0..n as u32).collect(),
+            lanes: !apart,
         };
-        let apart = queries < n;
         let mut marks = Vec::new();
         t.build(&mut b, 0, n, apart.then_some(queries as u32), &mut marks);
         if !apart {
@@ -177,6 +181,7 @@ impl<const D: usize> Leaves<D> {
         let mut qb = Build {
             points,
             ids: Vec::with_capacity(q.leaf.max(queries)),
+            lanes: true,
         };
         for w in marks.windows(2) {
             let s0 = t.start[w[0] as usize] as usize;
@@ -224,7 +229,9 @@ impl<const D: usize> Leaves<D> {
 
     /// The run `s..e` of `b` as one leaf, in lane order.
     fn push_leaf(&mut self, b: &mut Build<'_, D>, s: usize, e: usize) {
-        b.lane_order(s, e);
+        if b.lanes {
+            b.lane_order(s, e);
+        }
         let ids = &b.ids[s..e];
         let (lo, hi) = bounding_box(b.points, ids);
         let start = self.index.len() as u32;
