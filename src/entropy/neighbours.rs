@@ -11,8 +11,9 @@
 //! The queries are answered leaf by leaf, four at a time, one per lane of an AVX2
 //! vector: each target point's distance to the four queries is one vector, and each
 //! lane keeps its k smallest squared distances sorted by a pass of min/max pairs (no
-//! branch, no heap, no allocation per query). A query leaf first searches itself, then
-//! the other leaves in ascending order of their boxes' distance to its own box,
+//! heap, no allocation per query), made only when the point lies below some lane's k-th
+//! distance (else it changes no lane's k smallest). A query leaf first searches itself,
+//! then the other leaves in ascending order of their boxes' distance to its own box,
 //! stopping at the first whose box lies no closer than every query's k-th distance;
 //! four queries skip a leaf whose box lies no closer than each one's own k-th distance.
 //! Without AVX2 the same search runs one query at a time. When only some of the points
@@ -503,6 +504,10 @@ impl<const D: usize> Leaves<D> {
                     acc = _mm256_blendv_pd(acc, inf, _mm256_cmp_pd::<_CMP_EQ_OQ>(ti, qi));
                 }
                 _ => {}
+            }
+            // Nothing to insert unless some lane is below its k-th distance.
+            if _mm256_movemask_pd(_mm256_cmp_pd::<_CMP_LT_OQ>(acc, best[K - 1])) == 0 {
+                continue;
             }
             let mut carry = acc;
             for bj in best.iter_mut() {
