@@ -19,9 +19,10 @@
 //! Without AVX2 the same search runs one query at a time. When only some of the points
 //! are queries, each subtree holding at most a leaf's count of them gives one query
 //! leaf (its queries, in the same splits continued), searched in the tree of all the
-//! points, every leaf a candidate, each query skipping the point of its own index. The
-//! leaves of that tree are not put in lane order: their points are only scanned, one at
-//! a time, and the k smallest distances do not depend on the order of the scan.
+//! points, every leaf a candidate, each query skipping the point of its own index in
+//! the leaves of its subtree (no other leaf holds it). The leaves of that tree are not
+//! put in lane order: their points are only scanned, one at a time, and the k smallest
+//! distances do not depend on the order of the scan.
 //!
 //! Every squared distance is summed in coordinate order in f64, ((x_0 - y_0)^2 +
 //! (x_1 - y_1)^2) + ..., with no fused multiply-add, in the vector lanes and the
@@ -65,6 +66,9 @@ struct Leaves<const D: usize> {
     /// the vector lanes.
     index: Vec<u32>,
     findex: Vec<f64>,
+    /// For each query leaf of a tree apart, the range of the target tree's leaves that
+    /// holds its queries (the only ones where a query must skip itself).
+    home: Vec<[u32; 2]>,
     leaf: usize,
 }
 
@@ -156,6 +160,7 @@ impl<const D: usize> Leaves<D> {
             coords: std::array::from_fn(|_| Vec::with_capacity(cap)),
             index: Vec::with_capacity(cap),
             findex: Vec::with_capacity(cap),
+            home: Vec::new(),
             leaf: leaf.max(LANES),
         }
     }
@@ -196,6 +201,7 @@ impl<const D: usize> Leaves<D> {
             let len = qb.ids.len();
             if len > 0 {
                 q.push_leaf(&mut qb, 0, len);
+                q.home.push([w[0], w[1]]);
             }
         }
         (t, Some(q))
@@ -420,12 +426,17 @@ impl<const D: usize> Leaves<D> {
         let mut bound = real_max(&sc.worst);
         let mut order = std::mem::take(&mut sc.order);
         self.candidates(q, a, apart, bound, &mut order);
-        let skip = if apart { Skip::Index } else { Skip::Nothing };
+        let home = q.home.get(a).map_or(0..0, |h| h[0] as usize..h[1] as usize);
         for &(d, b) in &order {
             if d >= bound {
                 break;
             }
             let b = b as usize;
+            let skip = if apart && home.contains(&b) {
+                Skip::Index
+            } else {
+                Skip::Nothing
+            };
             let lo: [__m256d; D] = std::array::from_fn(|d| _mm256_set1_pd(self.lo[b][d]));
             let hi: [__m256d; D] = std::array::from_fn(|d| _mm256_set1_pd(self.hi[b][d]));
             for g in 0..groups {
