@@ -317,6 +317,9 @@ fn a_truth_restarted_after_a_replan_takes_up_the_chain_and_changes_nothing() {
                 h.log(g).contains("plan version 1 from node")
             });
             h.kill(t);
+            // Restarted once it is gone, as a supervisor would: until then its claim
+            // is a live holder's, and a second truth is refused.
+            h.wait_exit(t, Duration::from_secs(10));
             let t2 = truth(&mut h, &run, &targs);
             h.wait_all(Duration::from_secs(850));
             // It took version 1 up before it simulated anything.
