@@ -11,10 +11,12 @@
 //! H(c, b) = ∫_0^b x^2 e^{-(x - c)^2 / 2} dx,
 //! ```
 //!
-//! and H is closed form (`ln_h`): a difference of two one-sided Gaussian moments, each
-//! e^{-d^2/2} times the moments K_0..K_2 of e^{-d w - w^2/2} on w >= 0 (Mills' ratio
-//! through erfc, or Laplace's continued fraction for d >= 4), taken in logs so that a ball
-//! thousands of sigmas away keeps its log-probability. Where both moments nearly
+//! and H is closed form (`ln_scaled_h`): a difference of two one-sided Gaussian moments,
+//! each e^{-d^2/2} times the moments K_0..K_2 of e^{-d w - w^2/2} on w >= 0 (Mills'
+//! ratio through erfc, or Laplace's continued fraction for d >= 4), formed as the
+//! larger one times one less their ratio (at most 1), its factor e^{-d^2/2} kept as an
+//! exponent and one logarithm taken with the ray's tau^3, so that a ball thousands of
+//! sigmas away keeps its log-probability. Where both moments nearly
 //! cancel (a ray segment short against the Gaussian's scale) H is taken by
 //! Gauss–Legendre instead, which is exact there to rounding.
 //!
@@ -94,48 +96,65 @@ pub(super) fn moments(d: f64) -> [f64; 3] {
     }
 }
 
-/// ln ∫_t^∞ x^2 e^{-(x-c)^2/2} dx for t >= 0 and t >= c (every term positive).
-fn ln_upper(t: f64, c: f64) -> f64 {
+/// ∫_t^∞ x^2 e^{-(x-c)^2/2} dx = e^{-d^2/2} S for t >= 0 and t >= c, d = t - c:
+/// (d^2 / 2, S), every term of S positive.
+fn upper(t: f64, c: f64) -> (f64, f64) {
     let d = t - c;
     let [k0, k1, k2] = moments(d);
-    -0.5 * d * d + (t * t * k0 + 2.0 * t * k1 + k2).ln()
+    (0.5 * d * d, t * t * k0 + 2.0 * t * k1 + k2)
 }
 
-/// ln ∫_{-∞}^t x^2 e^{-(x-c)^2/2} dx for t >= 0 and t <= c.
-fn ln_lower(t: f64, c: f64) -> f64 {
+/// ∫_{-∞}^t x^2 e^{-(x-c)^2/2} dx = e^{-d^2/2} S for t >= 0 and t <= c, d = c - t:
+/// (d^2 / 2, S).
+fn lower(t: f64, c: f64) -> (f64, f64) {
     let d = c - t;
     let [k0, k1, k2] = moments(d);
     // = ∫_0^∞ (t - w)^2 e^{-d w - w^2/2} dw >= 0: at most a mild cancellation.
-    -0.5 * d * d + (t * t * k0 - 2.0 * t * k1 + k2).max(0.0).ln()
+    (0.5 * d * d, (t * t * k0 - 2.0 * t * k1 + k2).max(0.0))
 }
 
-/// ln(e^a + e^b).
-fn ln_add(a: f64, b: f64) -> f64 {
-    let (hi, lo) = if a >= b { (a, b) } else { (b, a) };
-    if hi == f64::NEG_INFINITY {
-        hi
+/// ln(scale x) for positive scale and x, as one logarithm where the product is a
+/// normal number.
+fn ln_scaled(scale: f64, x: f64) -> f64 {
+    let p = scale * x;
+    if p.is_normal() {
+        p.ln()
     } else {
-        hi + (lo - hi).exp().ln_1p()
+        scale.ln() + x.ln()
     }
 }
 
 /// ln H(c, b), H(c, b) = ∫_0^b x^2 e^{-(x - c)^2 / 2} dx, b > 0 (module docs).
 pub(super) fn ln_h(c: f64, b: f64) -> f64 {
-    // minuend - subtrahend, both as logs.
-    let (minuend, sub) = if c <= 0.0 {
-        (ln_upper(0.0, c), ln_upper(b, c))
+    ln_scaled_h(c, b, 1.0)
+}
+
+/// ln(scale H(c, b)) for scale > 0 (the ray's tau^3: one logarithm for both).
+///
+/// H is a minuend less a subtrahend, e^{-a} A - e^{-s} S with a <= s: the ratio
+/// X = e^{a-s} S / A is at most 1 and never overflows, and H = e^{-a} A (1 - X).
+/// The exponent a - s is formed as a product (a difference of squares), which keeps
+/// its digits when both are large.
+fn ln_scaled_h(c: f64, b: f64, scale: f64) -> f64 {
+    let ((a, big_a), x) = if c <= 0.0 {
+        // a = c^2 / 2, s = (b - c)^2 / 2.
+        let (m, s) = (upper(0.0, c), upper(b, c));
+        (m, (-0.5 * b * (b - 2.0 * c)).exp() * (s.1 / m.1))
     } else if c >= b {
-        (ln_lower(b, c), ln_lower(0.0, c))
+        // a = (c - b)^2 / 2, s = c^2 / 2.
+        let (m, s) = (lower(b, c), lower(0.0, c));
+        (m, (-0.5 * b * (2.0 * c - b)).exp() * (s.1 / m.1))
     } else {
-        let total = ((2.0 * PI).sqrt() * (c * c + 1.0)).ln();
-        (total, ln_add(ln_lower(0.0, c), ln_upper(b, c)))
+        // The whole line less both tails.
+        let total = (2.0 * PI).sqrt() * (c * c + 1.0);
+        let (l, u) = (lower(0.0, c), upper(b, c));
+        (
+            (0.0, total),
+            ((-l.0).exp() * l.1 + (-u.0).exp() * u.1) / total,
+        )
     };
-    let gap = sub - minuend;
-    if gap.is_finite() && gap < (1.0f64 - 1e-3).ln() {
-        return minuend + (-gap.exp_m1()).ln();
-    }
-    if minuend.is_finite() && sub == f64::NEG_INFINITY {
-        return minuend;
+    if x < 1.0 - 1e-3 && big_a > 0.0 && big_a.is_finite() {
+        return ln_scaled(scale, big_a * (1.0 - x)) - a;
     }
     // A segment short against the Gaussian's scale: Gauss–Legendre, scaled by the
     // integrand's maximum on [0, b] (at the root of s^2 - c s - 2 = 0, clamped), so
@@ -154,7 +173,7 @@ pub(super) fn ln_h(c: f64, b: f64) -> f64 {
         let s = h * (1.0 + xi);
         sum += wi * (s * s) * (-0.5 * (s - c) * (s - c) - top).exp();
     }
-    top + (h * sum).ln()
+    top + ln_scaled(scale, h * sum)
 }
 
 /// The log-integrand over directions, without the constant factor.
@@ -188,7 +207,7 @@ impl Rays<'_> {
         let s_star = a / q;
         let r = g.m - w * s_star;
         let e = r.dot(&(g.pinv * r)).max(0.0);
-        -0.5 * e + 3.0 * tau.ln() + ln_h(a * tau, g.rho / tau)
+        -0.5 * e + ln_scaled_h(a * tau, g.rho / tau, tau * tau * tau)
     }
 }
 
@@ -345,11 +364,13 @@ fn integrate(
         let dir = e1 * cp + e2 * sp;
         // Counted here, added to the shared count once per inner integral.
         let count = std::cell::Cell::new(0usize);
-        let at = |theta: f64| {
+        // ln f - l0 at theta, with sin(theta).
+        let at_sin = |theta: f64| {
             count.set(count.get() + 1);
             let (st, ct) = theta.sin_cos();
-            rays.ln_f(&(pole * ct + dir * st)) - l0
+            (rays.ln_f(&(pole * ct + dir * st)) - l0, st)
         };
+        let at = |theta: f64| at_sin(theta).0;
         // Bracket the drop to within a factor of two, from the width the pole's
         // Hessian predicts along this azimuth (a few evaluations instead of a
         // doubling from 1e-12).
@@ -375,7 +396,10 @@ fn integrate(
             b *= 4.0;
         }
         breaks.push(PI);
-        let f = |theta: f64| at(theta).exp() * theta.sin();
+        let f = |theta: f64| {
+            let (l, st) = at_sin(theta);
+            l.exp() * st
+        };
         let v = kronrod::integrate(f, &breaks, tol, MAX_RULES).unwrap_or(f64::NAN);
         evals.fetch_add(count.get(), Ordering::Relaxed);
         v
