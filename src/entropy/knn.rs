@@ -266,30 +266,47 @@ pub fn raw_from_radii(d: usize, n: usize, mean_ln_r: &[f64; MAX_K], kmax: usize)
 }
 
 /// An error naming a particle whose state repeats another's exactly (a zero k-NN
-/// distance wherever it is a query or a neighbour of one). Sorted by the first
-/// coordinate, ties compared whole: O(n log n), a small part of a search.
+/// distance wherever it is a query or a neighbour of one), for finite states. Equal
+/// states have equal bit patterns once -0 is read as +0: the particles are sorted by
+/// a 64-bit hash of them, and only those of equal hash are compared whole. O(n log n)
+/// on integer keys, a small part of a search. Of several repeats, the one named is
+/// the repeat of lowest index.
 fn check_distinct(what: &str, points: &[Vec6]) -> Result<()> {
-    let mut idx: Vec<u32> = (0..points.len() as u32).collect();
-    let key = |i: u32| &points[i as usize];
-    idx.sort_unstable_by(|&a, &b| {
-        key(a)
-            .iter()
-            .zip(key(b).iter())
-            .map(|(x, y)| x.total_cmp(y))
-            .find(|o| o.is_ne())
-            .unwrap_or(std::cmp::Ordering::Equal)
-    });
-    match idx.windows(2).find(|w| key(w[0]) == key(w[1])) {
-        Some(w) => {
-            let (a, b) = (w[0].min(w[1]), w[0].max(w[1]));
-            Err(Error::input(
-                what,
-                format!(
-                    "particle {b} is duplicated (zero distance to its nearest neighbour, \
-                     particle {a})"
-                ),
-            ))
+    let hash = |p: &Vec6| {
+        p.iter().fold(0x243f_6a88_85a3_08d3_u64, |h, &v| {
+            // + 0.0 turns -0 into +0, which compares equal to it.
+            (h.rotate_left(23) ^ (v + 0.0).to_bits()).wrapping_mul(0x9e37_79b9_7f4a_7c15)
+        })
+    };
+    let mut keys: Vec<(u64, u32)> = points
+        .iter()
+        .enumerate()
+        .map(|(i, p)| (hash(p), i as u32))
+        .collect();
+    keys.sort_unstable();
+    // (repeat, first): the pair with the lowest repeat index, within each run of equal
+    // hashes (a run holds the equal states, and rarely others by a collision).
+    let mut found: Option<(u32, u32)> = None;
+    for run in keys.chunk_by(|x, y| x.0 == y.0).filter(|r| r.len() > 1) {
+        for (j, &(_, b)) in run.iter().enumerate() {
+            for &(_, a) in &run[..j] {
+                if points[a as usize] == points[b as usize] {
+                    let pair = (a.max(b), a.min(b));
+                    if found.is_none_or(|f| pair < f) {
+                        found = Some(pair);
+                    }
+                }
+            }
         }
+    }
+    match found {
+        Some((b, a)) => Err(Error::input(
+            what,
+            format!(
+                "particle {b} is duplicated (zero distance to its nearest neighbour, \
+                 particle {a})"
+            ),
+        )),
         None => Ok(()),
     }
 }
@@ -780,7 +797,26 @@ mod tests {
         dup[301] = dup[300];
         let e = err(&dup, Calibration::Table);
         assert!(
-            e.contains("duplicated") && (e.contains("particle 300") || e.contains("particle 301")),
+            e.contains("duplicated") && e.contains("particle 301") && e.contains("particle 300"),
+            "{e}"
+        );
+        // Of several repeats the lowest is named; -0 repeats +0.
+        let mut dups = good.clone();
+        dups[390] = dups[12];
+        dups[200] = dups[3];
+        dups[350] = dups[3];
+        dups[120][4] = 0.0;
+        dups[77] = dups[120];
+        dups[77][4] = -0.0;
+        let e = err(&dups, Calibration::Table);
+        assert!(
+            e.contains("particle 120 is duplicated") && e.contains("particle 77)"),
+            "{e}"
+        );
+        dups[120] = good[120];
+        let e = err(&dups, Calibration::Table);
+        assert!(
+            e.contains("particle 200 is duplicated") && e.contains("particle 3)"),
             "{e}"
         );
         let mut flat = good.clone();
