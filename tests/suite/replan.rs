@@ -284,7 +284,7 @@ fn replan_scenario_without_knn() -> std::path::PathBuf {
     let text = std::fs::read_to_string(repo().join("scenarios/paper-replan.toml")).unwrap();
     let text = text.replacen("[monitor]\n", "[monitor]\nknn_points = 0\n", 1);
     assert!(text.contains("knn_points = 0"));
-    let path = std::env::temp_dir().join(format!(
+    let path = std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!(
         "klguard-suite-{}-replan-no-knn.toml",
         std::process::id()
     ));

@@ -52,8 +52,10 @@ pub fn scenario() -> PathBuf {
     FILE.get_or_init(|| {
         let text = std::fs::read_to_string(process_scenario()).unwrap();
         let text = without_sensitivity_solve(&without_knn(&text));
-        let path =
-            std::env::temp_dir().join(format!("klguard-suite-{}-no-knn.toml", std::process::id()));
+        // In cargo's scratch directory for integration tests (target/tmp), not the
+        // system's: the file outlives the test process.
+        let path = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
+            .join(format!("klguard-suite-{}-no-knn.toml", std::process::id()));
         std::fs::write(&path, text).unwrap();
         path
     })
