@@ -284,19 +284,18 @@ fn check_distinct(what: &str, points: &[Vec6]) -> Result<()> {
         .map(|(i, p)| (hash(p), i as u32))
         .collect();
     keys.sort_unstable();
-    // (repeat, first): the pair with the lowest repeat index, within each run of equal
-    // hashes (a run holds the equal states, and rarely others by a collision).
+    // (repeat, first): the lowest repeat index of each run of equal hashes (a run holds
+    // the equal states, and rarely others by a collision; its indices ascend), with
+    // the first state it repeats, and the lowest of those over the runs.
     let mut found: Option<(u32, u32)> = None;
     for run in keys.chunk_by(|x, y| x.0 == y.0).filter(|r| r.len() > 1) {
-        for (j, &(_, b)) in run.iter().enumerate() {
-            for &(_, a) in &run[..j] {
-                if points[a as usize] == points[b as usize] {
-                    let pair = (a.max(b), a.min(b));
-                    if found.is_none_or(|f| pair < f) {
-                        found = Some(pair);
-                    }
-                }
-            }
+        let same = |&(_, a): &(u64, u32), b: u32| points[a as usize] == points[b as usize];
+        let first =
+            run.iter().enumerate().skip(1).find_map(|(j, &(_, b))| {
+                run[..j].iter().find(|e| same(e, b)).map(|&(_, a)| (b, a))
+            });
+        if let Some(pair) = first.filter(|p| found.is_none_or(|f| *p < f)) {
+            found = Some(pair);
         }
     }
     match found {
