@@ -282,14 +282,7 @@ fn check_flown_plan(out: &Path, report: &Value, firsts: &[usize]) {
 /// seed alone.
 fn replan_scenario_without_knn() -> std::path::PathBuf {
     let text = std::fs::read_to_string(repo().join("scenarios/paper-replan.toml")).unwrap();
-    let text = text.replacen("[monitor]\n", "[monitor]\nknn_points = 0\n", 1);
-    assert!(text.contains("knn_points = 0"));
-    let path = std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!(
-        "klguard-suite-{}-replan-no-knn.toml",
-        std::process::id()
-    ));
-    std::fs::write(&path, text).unwrap();
-    path
+    scratch_scenario("replan-no-knn", &without_knn(&text))
 }
 
 /// A truth that joins after a re-plan (here, one restarted once guidance published

@@ -51,15 +51,19 @@ pub fn scenario() -> PathBuf {
     static FILE: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
     FILE.get_or_init(|| {
         let text = std::fs::read_to_string(process_scenario()).unwrap();
-        let text = without_sensitivity_solve(&without_knn(&text));
-        // In cargo's scratch directory for integration tests (target/tmp), not the
-        // system's: the file outlives the test process.
-        let path = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
-            .join(format!("klguard-suite-{}-no-knn.toml", std::process::id()));
-        std::fs::write(&path, text).unwrap();
-        path
+        scratch_scenario("no-knn", &without_sensitivity_solve(&without_knn(&text)))
     })
     .clone()
+}
+
+/// A scenario `text` as a file of this test process, named by `name`: in cargo's
+/// scratch directory for integration tests (target/tmp), not the system's, because
+/// the file outlives the process.
+pub fn scratch_scenario(name: &str, text: &str) -> PathBuf {
+    let path = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("klguard-suite-{}-{name}.toml", std::process::id()));
+    std::fs::write(&path, text).unwrap();
+    path
 }
 
 /// A scenario's `text` with the k-NN estimate off (`[monitor] knn_points = 0`).
