@@ -358,6 +358,13 @@ fn a_failed_run_leaves_no_earlier_report_and_two_runs_files_are_not_mixed() {
 
     let first_token = read_json(&out.join("plan.json"))["settings"]["run_token"].clone();
     assert!(first_token.is_string(), "{first_token}");
+    // Age every output of the first run: one left behind is then told by its time from
+    // one the second run wrote, whichever it is.
+    let aged = std::time::UNIX_EPOCH + Duration::from_secs(86_400);
+    for name in files_in(&out) {
+        let f = std::fs::File::open(out.join(&name)).unwrap();
+        f.set_modified(aged).unwrap();
+    }
     // A second run into `out`, stopped while it plans.
     let run = unique_run("second");
     let l = launch(&mut h, None, &run, &out, &fast);
@@ -371,25 +378,34 @@ fn a_failed_run_leaves_no_earlier_report_and_two_runs_files_are_not_mixed() {
         "{}",
         h.logs()
     );
+    // On a loaded machine the plan can be written before the stop arrives, and the
+    // monitor then writes its partial report: whatever is there is the second run's.
     let left = files_in(&out);
-    for stale in ["report.json", "nodes.csv", "figdata.json", "figures"] {
-        assert!(
-            !left.contains(&stale.to_string()),
-            "{stale} of the first run left: {left:?}"
-        );
+    for name in &left {
+        let modified = std::fs::metadata(out.join(name))
+            .unwrap()
+            .modified()
+            .unwrap();
+        assert_ne!(modified, aged, "{name} of the first run left: {left:?}");
     }
-    // On a loaded machine the plan can be written before the stop arrives: then the
-    // plan files are the second run's own, never the first's.
-    if left.contains(&"plan.json".to_string()) {
-        let token = &read_json(&out.join("plan.json"))["settings"]["run_token"];
-        assert_ne!(
-            token, &first_token,
-            "plan.json of the first run left: {left:?}"
-        );
-    } else {
-        assert!(
-            !left.contains(&"plan.bin".to_string()),
-            "plan.bin of the first run left: {left:?}"
+    for (file, token) in [
+        ("plan.json", &["settings", "run_token"][..]),
+        ("report.json", &["run_token"][..]),
+        ("figdata.json", &["run_token"][..]),
+    ] {
+        if left.contains(&file.to_string()) {
+            let json = read_json(&out.join(file));
+            let t = token.iter().fold(&json, |v, k| &v[*k]);
+            assert!(t.is_string() && t != &first_token, "{file}: token {t}");
+        }
+    }
+    if left.contains(&"report.json".to_string()) {
+        let report = read_json(&out.join("report.json"));
+        assert_eq!(report["run_id"], run.as_str(), "{}", report["summary"]);
+        assert_eq!(
+            report["summary"]["complete"], false,
+            "{}",
+            report["summary"]
         );
     }
     assert_eq!(temporaries(&out), Vec::<String>::new());
