@@ -365,9 +365,10 @@ fn a_failed_run_leaves_no_earlier_report_and_two_runs_files_are_not_mixed() {
         let f = std::fs::File::open(out.join(&name)).unwrap();
         f.set_modified(aged).unwrap();
     }
-    // A second run into `out`, stopped while it plans.
+    // A second run into `out`, stopped while it plans (slow, so that a late stop
+    // still finds it running).
     let run = unique_run("second");
-    let l = launch(&mut h, None, &run, &out, &fast);
+    let l = launch(&mut h, None, &run, &out, &SLOW);
     h.wait_line(l, "guidance planning", Duration::from_secs(30), |s| {
         s.starts_with("klguard-guidance:") && s.contains("planning")
     });
