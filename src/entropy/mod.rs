@@ -12,4 +12,5 @@ pub mod gaussian;
 pub mod knn;
 pub mod knn_table;
 pub mod neighbours;
+pub mod scan;
 pub mod special;

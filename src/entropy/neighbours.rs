@@ -573,21 +573,33 @@ fn avx2_available() -> bool {
 /// points, ascending (entries past k are 0). A duplicated point has a zero first
 /// distance. `points` must be finite and more than k.
 pub fn nearest_sq_distances<const D: usize>(points: &[[f64; D]], k: usize) -> Vec<[f64; MAX_K]> {
-    nearest_sq_distances_with(points, k, true)
+    nearest_sq_distances_of(points, points.len(), k)
 }
 
+/// Most points for which the screened scan of [`super::scan`] is used instead of the
+/// tree. Measured (6-D Gaussian clouds, k = 5, one core, the first quarter the
+/// queries): the scan takes 0.55 to 0.65 of the tree's time at 500 and 4000 points
+/// and 1.2 to 1.3 times it at 16384, where the tree's pruning starts to pay.
+pub const SCAN_MAX: usize = 8192;
+
 /// As [`nearest_sq_distances`] for the first `queries` points only (one row each),
-/// still among all the other points.
+/// still among all the other points: by the screened scan up to [`SCAN_MAX`] points
+/// (when the CPU has AVX2 and FMA), else by the tree; the same bits either way.
 pub fn nearest_sq_distances_of<const D: usize>(
     points: &[[f64; D]],
     queries: usize,
     k: usize,
 ) -> Vec<[f64; MAX_K]> {
+    if points.len() <= SCAN_MAX {
+        if let Some(rows) = super::scan::nearest_sq_distances_of(points, queries, k) {
+            return rows;
+        }
+    }
     nearest_of_with_leaf(points, queries, k, true, leaf_size(points.len()))
 }
 
-/// As [`nearest_sq_distances`], choosing the AVX2 lanes (when the CPU has them) or
-/// the scalar search: the same bits either way.
+/// The tree's search of every point, choosing the AVX2 lanes (when the CPU has them)
+/// or the scalar search: the same bits either way.
 pub fn nearest_sq_distances_with<const D: usize>(
     points: &[[f64; D]],
     k: usize,
@@ -735,6 +747,66 @@ mod tests {
         }
     }
 
+    /// The screened scan, which must exist on the CPUs the tests run on.
+    fn by_scan(points: &[[f64; 6]], queries: usize, k: usize) -> Vec<[f64; MAX_K]> {
+        if !super::super::scan::available() {
+            return nearest_of_with_leaf(points, queries, k, false, 13);
+        }
+        super::super::scan::nearest_sq_distances_of(points, queries, k)
+            .expect("finite clouds of moderate norm are scanned")
+    }
+
+    #[test]
+    fn the_screened_scan_gives_kiddos_bits() {
+        // Heavy-tailed clouds (coordinates up to about 100, so the f32 screen's
+        // allowance is large for some points and tiny for others), every k, query
+        // subsets, sizes not multiples of the eight lanes or the segments.
+        for (seed, n, k) in [
+            (11, 9, 1),
+            (12, 33, 5),
+            (13, 500, 5),
+            (14, 4001, 7),
+            (15, 1500, 10),
+        ] {
+            let c = cloud(seed, n);
+            let want = by_kiddo(&c, k);
+            for q in [1, n / 4, n] {
+                assert_eq!(by_scan(&c, q, k), want[..q], "n {n} k {k} queries {q}");
+            }
+        }
+        let c = cloud(16, 301);
+        for k in 1..=MAX_K {
+            assert_eq!(by_scan(&c, 301, k), by_kiddo(&c, k), "k {k}");
+        }
+        // Whitened Gaussian-like points with near ties: each point has a twin moved
+        // by one f32 ulp-sized step, far below the screen's resolution, so the screen
+        // alone cannot order them and the exact pass must.
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(17);
+        let mut c: Vec<[f64; 6]> = (0..2000)
+            .map(|_| std::array::from_fn(|_| rng.random::<f64>() * 4.0 - 2.0))
+            .collect();
+        for i in 0..500 {
+            let mut p = c[i];
+            p[i % 6] += 1e-7 * (1.0 + (i % 3) as f64);
+            c.push(p);
+        }
+        assert_eq!(by_scan(&c, 800, 5), by_kiddo(&c, 5)[..800]);
+        // Far from the origin: a large common offset makes the expanded form's
+        // cancellation large, which the allowance must cover.
+        let far: Vec<[f64; 6]> = cloud(18, 700)
+            .iter()
+            .map(|p| std::array::from_fn(|d| p[d] + 1e4 * (d as f64 - 2.5)))
+            .collect();
+        assert_eq!(by_scan(&far, 700, 5), by_kiddo(&far, 5));
+        // Beyond the screen's range of norms the scan declines and the tree answers.
+        let huge: Vec<[f64; 6]> = cloud(19, 50)
+            .iter()
+            .map(|p| std::array::from_fn(|d| p[d] * 1e14))
+            .collect();
+        assert!(super::super::scan::nearest_sq_distances_of(&huge, 50, 3).is_none());
+        assert_eq!(nearest_sq_distances(&huge, 3), by_kiddo(&huge, 3));
+    }
+
     #[test]
     fn duplicates_and_ties_are_kept() {
         // Points on an integer lattice: many equal distances; one point repeated
@@ -764,6 +836,7 @@ mod tests {
                     (
                         nearest_sq_distances(&c, 5),
                         nearest_sq_distances_of(&c, 750, 5),
+                        nearest_sq_distances_with(&c, 5, true),
                     )
                 })
         };

@@ -1,0 +1,402 @@
+//! Exact k-nearest-neighbour distances of the first points of a cloud among all its
+//! points by a screened linear scan (the radii r_ik of the Kozachenko–Leonenko
+//! estimate, [`super::knn`]), for the cloud sizes where it beats the k-d tree of
+//! [`super::neighbours`].
+//!
+//! Why a scan: in six dimensions the k-NN ball of a few thousand whitened points has
+//! a radius of about one standard deviation, so a k-d tree's query still measures
+//! nearly half of the cloud, and building the tree costs as much again. The scan
+//! measures every point, but cheaply: a screen in f32, eight points per AVX2 vector,
+//! of the squared distance in its expanded form
+//!
+//!   |x - y|^2 = |x|^2 + (|y|^2 - 2 x . y),
+//!
+//! six fused multiply-adds per eight points, with |x|^2 moved into the threshold. A
+//! point passes the screen when that value is within a proven bound of the query's
+//! current k-th distance; only then is its distance measured exactly, in f64, summed
+//! in coordinate order with no fused multiply-add (the same bits as the tree and as
+//! kiddo's), and kept among the query's k smallest. The bound: rounding x and y to
+//! f32 moves |x - y|^2 by at most 4.02 u (|x|^2 + |y|^2), and the rounded |y|^2 and the
+//! chain of D fused multiply-adds by at most u (1 + 2 D) (|x|^2 + |y|^2) and a few u
+//! more (u = 2^-24, each rounding's error at most u times its result, whose size is at
+//! most |x|^2 + 2 |y|^2); the screen allows 64 u (|x|^2 + max |y|^2), more than twice
+//! their sum for D = 6, and rounds its threshold up. So no point strictly closer than
+//! the k-th is ever screened out, and the result is the k smallest distances exactly,
+//! whatever the order of the scan and the thread count.
+
+use rayon::prelude::*;
+
+use super::knn::MAX_K;
+
+/// Points per screening vector (f32 lanes of AVX2).
+const LANES: usize = 8;
+
+/// Queries per parallel task.
+const CHUNK: usize = 32;
+
+/// The screen's error allowance, in units of 2^-24 times |x|^2 + max |y|^2.
+const SLACK: f64 = 64.0;
+
+/// Largest squared norm of a point the f32 screen accepts (far below f32's range, so
+/// that no product or sum overflows); beyond it the caller's other search applies.
+const MAX_NORM2: f64 = 1e30;
+
+/// Whether the screened scan can run here (x86-64 with AVX2, FMA and POPCNT).
+pub fn available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma")
+            && std::arch::is_x86_feature_detected!("popcnt")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// The cloud laid out for the screen: per block of eight points, their rounded |y|^2
+/// then -2 y_d for each coordinate (f32), padded with points at infinity.
+struct Screen {
+    data: Vec<f32>,
+    /// max |y|^2 over the points (f64).
+    max_norm2: f64,
+}
+
+impl Screen {
+    fn new<const D: usize>(points: &[[f64; D]]) -> Option<Self> {
+        let n = points.len();
+        let nb = n.div_ceil(LANES);
+        let stride = (D + 1) * LANES;
+        let mut data = vec![0.0f32; nb * stride];
+        let mut max_norm2: f64 = 0.0;
+        for (b, chunk) in data.chunks_exact_mut(stride).enumerate() {
+            for l in 0..LANES {
+                let j = b * LANES + l;
+                let Some(p) = points.get(j) else {
+                    // Padding: an infinite norm never passes a finite threshold, and
+                    // an infinite threshold is only used before k points were seen.
+                    chunk[l] = f32::INFINITY;
+                    continue;
+                };
+                let mut s = 0.0f64;
+                let mut s_exact = 0.0f64;
+                for d in 0..D {
+                    let r = p[d] as f32;
+                    s += f64::from(r) * f64::from(r);
+                    s_exact += p[d] * p[d];
+                    chunk[(d + 1) * LANES + l] = -2.0 * r;
+                }
+                chunk[l] = s as f32;
+                max_norm2 = max_norm2.max(s_exact.max(s));
+            }
+        }
+        (max_norm2 <= MAX_NORM2).then_some(Screen { data, max_norm2 })
+    }
+}
+
+/// The smallest f32 no smaller than `v`.
+fn f32_up(v: f64) -> f32 {
+    let f = v as f32;
+    if f64::from(f) < v {
+        f.next_up()
+    } else {
+        f
+    }
+}
+
+/// For each of the first `queries` points, its `k` (1..=MAX_K) smallest squared
+/// distances to the other points, ascending (entries past k are 0); `None` when the
+/// CPU lacks AVX2, FMA or POPCNT, or a point's squared norm exceeds 1e30 (the screen's
+/// range). `points` must be finite and more than k.
+pub fn nearest_sq_distances_of<const D: usize>(
+    points: &[[f64; D]],
+    queries: usize,
+    k: usize,
+) -> Option<Vec<[f64; MAX_K]>> {
+    if !available() {
+        return None;
+    }
+    let k = k.clamp(1, MAX_K);
+    let queries = queries.min(points.len());
+    if points[..queries]
+        .iter()
+        .any(|p| p.iter().map(|c| c * c).sum::<f64>() > MAX_NORM2)
+    {
+        return None;
+    }
+    let screen = Screen::new(points)?;
+    let mut out = vec![[0.0; MAX_K]; queries];
+    out.par_chunks_mut(CHUNK).enumerate().for_each(|(c, rows)| {
+        #[cfg(target_arch = "x86_64")]
+        {
+            macro_rules! ks {
+                ($($k:literal)*) => {
+                    match k {
+                        // SAFETY: `available()` checked AVX2, FMA and POPCNT above.
+                        $($k => unsafe { scan_chunk::<D, $k>(&screen, points, c * CHUNK, rows) },)*
+                        _ => unreachable!("k is clamped to 1..=MAX_K"),
+                    }
+                };
+            }
+            ks!(1 2 3 4 5 6 7 8 9 10);
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = (c, rows);
+    });
+    Some(out)
+}
+
+/// The exact squared distance, summed in coordinate order without fused
+/// multiply-add (the tree's and kiddo's bits).
+#[inline(always)]
+fn exact<const D: usize>(a: &[f64; D], b: &[f64; D]) -> f64 {
+    let mut dist = 0.0;
+    for d in 0..D {
+        let e = b[d] - a[d];
+        dist = if d == 0 { e * e } else { dist + e * e };
+    }
+    dist
+}
+
+/// Most blocks of a segment: 64 blocks of eight 6-D points are 14 KB, so that a
+/// segment stays in the L1 cache while every query of a chunk screens it.
+const SEGMENT: usize = 64;
+
+/// One query's state across the segments of its chunk.
+#[derive(Clone, Copy)]
+struct Query<const D: usize, const K: usize> {
+    /// The point rounded to f32.
+    x: [f32; D],
+    /// |x|^2 of the rounded point and the screen's allowance.
+    x2: f64,
+    allowance: f64,
+    /// The k smallest distances so far, ascending, and the screen threshold they
+    /// imply.
+    best: [f64; K],
+    thr: f32,
+}
+
+/// The segments' lengths in blocks: one, one, two, four, ... up to SEGMENT. A point
+/// of a segment starting m points into the scan passes with a chance of about k / m,
+/// so each segment while they double measures about k points.
+fn next_segment(len: usize) -> usize {
+    (len * 2).min(SEGMENT)
+}
+
+/// The k smallest distances of the points from `first` (one per row of `rows`, at
+/// most CHUNK) among the others: the chunk's queries screen each segment in turn,
+/// two at a time sharing its loads, each writing one mask byte per block (no branch),
+/// then each measures exactly the points its masks name and lowers its threshold.
+///
+/// # Safety
+/// The CPU must have AVX2, FMA and POPCNT.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma,popcnt")]
+unsafe fn scan_chunk<const D: usize, const K: usize>(
+    screen: &Screen,
+    points: &[[f64; D]],
+    first: usize,
+    rows: &mut [[f64; MAX_K]],
+) {
+    let nq = rows.len().min(CHUNK);
+    let mut qs = [Query::<D, K> {
+        x: [0.0; D],
+        x2: 0.0,
+        allowance: 0.0,
+        best: [f64::INFINITY; K],
+        thr: f32::INFINITY,
+    }; CHUNK];
+    for (q, st) in qs.iter_mut().enumerate().take(nq) {
+        let mut x2_exact = 0.0f64;
+        for (r, &c) in st.x.iter_mut().zip(&points[first + q]) {
+            *r = c as f32;
+            st.x2 += f64::from(*r) * f64::from(*r);
+            x2_exact += c * c;
+        }
+        st.allowance = SLACK * f64::powi(2.0, -24) * (st.x2.max(x2_exact) + screen.max_norm2);
+    }
+    let mut masks = [[0u8; SEGMENT]; CHUNK];
+    let mut found = [0u32; SEGMENT * LANES];
+    let stride = (D + 1) * LANES;
+    let nb = screen.data.len() / stride;
+    let n = points.len();
+    let mut s0 = 0;
+    let mut len = 1;
+    while s0 < nb {
+        let s1 = (s0 + len).min(nb);
+        let mut q = 0;
+        while q < nq {
+            if q + 1 < nq {
+                let (a, b) = masks.split_at_mut(q + 1);
+                // SAFETY: the caller's CPU features; s0..s1 within the blocks.
+                unsafe {
+                    screen_segment::<D, K, 2>(
+                        screen,
+                        s0,
+                        s1,
+                        [&qs[q], &qs[q + 1]],
+                        [&mut a[q], &mut b[0]],
+                    )
+                };
+                q += 2;
+            } else {
+                // SAFETY: as above.
+                unsafe { screen_segment::<D, K, 1>(screen, s0, s1, [&qs[q]], [&mut masks[q]]) };
+                q += 1;
+            }
+        }
+        for (q, st) in qs.iter_mut().enumerate().take(nq) {
+            let i = first + q;
+            let x = &points[i];
+            let mut nf = 0;
+            let blocks = s1 - s0;
+            for w in 0..blocks.div_ceil(8) {
+                // Eight blocks' masks as one word; bytes past the segment's end are
+                // left from an earlier segment and cleared.
+                let mut word =
+                    u64::from_le_bytes(masks[q][8 * w..8 * w + 8].try_into().unwrap_or([0; 8]));
+                if 8 * w + 8 > blocks {
+                    word &= u64::MAX >> (8 * (8 * w + 8 - blocks));
+                }
+                while word != 0 {
+                    let t = word.trailing_zeros() as usize;
+                    word &= word - 1;
+                    let j = (s0 + 8 * w + t / 8) * LANES + t % 8;
+                    if j == i || j >= n {
+                        continue;
+                    }
+                    // SAFETY: at most LANES entries per block of the segment.
+                    unsafe { *found.get_unchecked_mut(nf) = j as u32 };
+                    nf += 1;
+                }
+            }
+            // Measured apart from the bit loop, so that the distances overlap; the
+            // insertion has no branch (a distance no smaller than the k-th leaves
+            // the list unchanged).
+            for &j in &found[..nf] {
+                let mut carry = exact(x, &points[j as usize]);
+                for v in st.best.iter_mut() {
+                    let lo = v.min(carry);
+                    carry = v.max(carry);
+                    *v = lo;
+                }
+            }
+            let kth = st.best[K - 1];
+            if nf > 0 && kth.is_finite() {
+                st.thr = f32_up(kth - st.x2 + st.allowance);
+            }
+        }
+        s0 = s1;
+        len = next_segment(len);
+    }
+    for (row, st) in rows.iter_mut().zip(&qs) {
+        row[..K].copy_from_slice(&st.best);
+    }
+}
+
+/// Screens blocks s0..s1 for Q queries: masks[q][b - s0] has bit l set when point l of
+/// block b may lie within query q's threshold.
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA; s0 <= s1 <= the screen's blocks and s1 - s0 <=
+/// SEGMENT.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn screen_segment<const D: usize, const K: usize, const Q: usize>(
+    screen: &Screen,
+    s0: usize,
+    s1: usize,
+    qs: [&Query<D, K>; Q],
+    mut masks: [&mut [u8; SEGMENT]; Q],
+) {
+    use std::arch::x86_64::*;
+    let xv: [[__m256; D]; Q] =
+        std::array::from_fn(|q| std::array::from_fn(|d| _mm256_set1_ps(qs[q].x[d])));
+    let thr: [__m256; Q] = std::array::from_fn(|q| _mm256_set1_ps(qs[q].thr));
+    let stride = (D + 1) * LANES;
+    let data = screen.data.as_ptr();
+    for b in s0..s1 {
+        // SAFETY: b < the screen's blocks, each (D + 1) * LANES f32.
+        let base = unsafe { data.add(b * stride) };
+        let m0 = unsafe { _mm256_loadu_ps(base) };
+        let mut acc = [m0; Q];
+        for d in 0..D {
+            let m = unsafe { _mm256_loadu_ps(base.add((d + 1) * LANES)) };
+            for (a, x) in acc.iter_mut().zip(&xv) {
+                *a = _mm256_fmadd_ps(x[d], m, *a);
+            }
+        }
+        for ((a, t), mask) in acc.iter().zip(&thr).zip(masks.iter_mut()) {
+            let m = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LE_OQ>(*a, *t)) as u8;
+            // SAFETY: b - s0 < s1 - s0 <= SEGMENT.
+            unsafe { *mask.get_unchecked_mut(b - s0) = m };
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The screen's value for one pair, as the vector lanes compute it: the
+    /// rounded |y|^2, then one fused multiply-add per coordinate.
+    fn screened(x: &[f64; 6], y: &[f64; 6]) -> (f64, f64) {
+        let mut y2 = 0.0f64;
+        let mut x2 = 0.0f64;
+        for d in 0..6 {
+            let r = y[d] as f32;
+            y2 += f64::from(r) * f64::from(r);
+            x2 += f64::from(x[d] as f32) * f64::from(x[d] as f32);
+        }
+        let mut acc = y2 as f32;
+        for d in 0..6 {
+            acc = (x[d] as f32).mul_add(-2.0 * (y[d] as f32), acc);
+        }
+        (f64::from(acc), x2)
+    }
+
+    #[test]
+    fn the_screen_error_is_within_half_its_allowance() {
+        // Random pairs at every scale of norm and separation, including nearly equal
+        // points far from the origin (the worst cancellation of the expanded form).
+        let mut state = 0x9e3779b97f4a7c15u64;
+        let mut unit = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        let mut worst = 0.0f64;
+        for t in 0..200_000i32 {
+            let scale = 10f64.powi(t % 13 - 6);
+            let offset = 10f64.powi(t % 7 - 2) * unit();
+            let x: [f64; 6] = std::array::from_fn(|_| offset + scale * unit());
+            let near = 10f64.powi(-(t % 9));
+            let y: [f64; 6] = std::array::from_fn(|d| x[d] + near * scale * unit());
+            let (acc, x2r) = screened(&x, &y);
+            let exact_d2: f64 = (0..6).map(|d| (x[d] - y[d]) * (x[d] - y[d])).sum();
+            let x2: f64 = x.iter().map(|c| c * c).sum();
+            let y2: f64 = y.iter().map(|c| c * c).sum();
+            let allowance = SLACK * f64::powi(2.0, -24) * (x2.max(x2r) + y2);
+            let err = (acc + x2r - exact_d2).abs();
+            worst = worst.max(err / allowance);
+            assert!(
+                err <= 0.5 * allowance,
+                "pair {t}: error {err:e}, allowance {allowance:e}"
+            );
+        }
+        // The bound is not vacuous: the worst pair uses a sizeable part of it.
+        assert!(worst > 0.02, "worst ratio {worst}");
+    }
+
+    #[test]
+    fn f32_up_is_an_upper_bound() {
+        for v in [0.1, 1.0 / 3.0, 1e-30, -0.7, 12345.678, 1.0] {
+            let f = f32_up(v);
+            assert!(f64::from(f) >= v);
+            assert!(f64::from(f.next_down()) < v);
+        }
+    }
+}
