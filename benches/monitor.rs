@@ -16,7 +16,8 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use klguard::dynamics::Cr3bp;
 use klguard::entropy::bound::rk4_drift;
 use klguard::entropy::knn::{non_gaussian, whiten, Calibration};
-use klguard::entropy::neighbours::nearest_sq_distances;
+use klguard::entropy::neighbours::{nearest_sq_distances, tree_nearest_sq_distances_of};
+use klguard::entropy::scan;
 use klguard::linalg::{Mat36, Mat6, Vec3, Vec6};
 use klguard::montecarlo::NodeStats;
 use klguard::scenario::Scenario;
@@ -153,6 +154,14 @@ fn benches(c: &mut Criterion) {
         let white = whiten("c", &cloud).unwrap();
         g.bench_function(format!("neighbours_{m}"), |b| {
             b.iter(|| nearest_sq_distances(black_box(&white), 5))
+        });
+        // The two exact searches the estimate chooses between, the first quarter
+        // of the cloud the queries (as the estimate takes them).
+        g.bench_function(format!("tree_quarter_{m}"), |b| {
+            b.iter(|| tree_nearest_sq_distances_of(black_box(&white), m / 4, 5))
+        });
+        g.bench_function(format!("scan_quarter_{m}"), |b| {
+            b.iter(|| scan::nearest_sq_distances_of(black_box(&white), m / 4, 5))
         });
         let block = whiten("c", &cloud[..m / 8]).unwrap();
         g.bench_function(format!("neighbours_block_of_{m}"), |b| {

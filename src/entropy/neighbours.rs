@@ -577,9 +577,9 @@ pub fn nearest_sq_distances<const D: usize>(points: &[[f64; D]], k: usize) -> Ve
 }
 
 /// Most points for which the screened scan of [`super::scan`] is used instead of the
-/// tree. Measured (6-D Gaussian clouds, k = 5, one core, the first quarter the
-/// queries): the scan takes 0.55 to 0.65 of the tree's time at 500 and 4000 points
-/// and 1.2 to 1.3 times it at 16384, where the tree's pruning starts to pay.
+/// tree. Measured (6-D Gaussian clouds, k = 5, the first quarter the queries, one
+/// thread): the scan takes 0.52 of the tree's time at 500 points, 0.64 at 4000, 1.2
+/// times it at 16384 and 1.75 at 32768, where the tree's pruning pays.
 pub const SCAN_MAX: usize = 8192;
 
 /// As [`nearest_sq_distances`] for the first `queries` points only (one row each),
@@ -595,6 +595,16 @@ pub fn nearest_sq_distances_of<const D: usize>(
             return rows;
         }
     }
+    tree_nearest_sq_distances_of(points, queries, k)
+}
+
+/// As [`nearest_sq_distances_of`], always by the tree (AVX2 lanes when the CPU has
+/// them).
+pub fn tree_nearest_sq_distances_of<const D: usize>(
+    points: &[[f64; D]],
+    queries: usize,
+    k: usize,
+) -> Vec<[f64; MAX_K]> {
     nearest_of_with_leaf(points, queries, k, true, leaf_size(points.len()))
 }
 

@@ -12,17 +12,30 @@
 //!   |x - y|^2 = |x|^2 + (|y|^2 - 2 x . y),
 //!
 //! six fused multiply-adds per eight points, with |x|^2 moved into the threshold. A
-//! point passes the screen when that value is within a proven bound of the query's
-//! current k-th distance; only then is its distance measured exactly, in f64, summed
-//! in coordinate order with no fused multiply-add (the same bits as the tree and as
-//! kiddo's), and kept among the query's k smallest. The bound: rounding x and y to
-//! f32 moves |x - y|^2 by at most 4.02 u (|x|^2 + |y|^2), and the rounded |y|^2 and the
-//! chain of D fused multiply-adds by at most u (1 + 2 D) (|x|^2 + |y|^2) and a few u
-//! more (u = 2^-24, each rounding's error at most u times its result, whose size is at
-//! most |x|^2 + 2 |y|^2); the screen allows 64 u (|x|^2 + max |y|^2), more than twice
-//! their sum for D = 6, and rounds its threshold up. So no point strictly closer than
-//! the k-th is ever screened out, and the result is the k smallest distances exactly,
-//! whatever the order of the scan and the thread count.
+//! point passes the screen when that value is within a proven allowance of the
+//! query's current bound on its k-th distance; only then is its distance measured
+//! exactly, in f64, summed in coordinate order with no fused multiply-add (the same
+//! bits as the tree and as kiddo's), and kept among the query's k smallest.
+//!
+//! The allowance: rounding x and y to f32 moves |x - y|^2 by at most
+//! 4.02 u (|x|^2 + |y|^2); the rounded |y|^2 adds u |y|^2 and each of the chain's D
+//! fused multiply-adds at most u times its result, itself at most |x|^2 + 2 |y|^2
+//! (u = 2^-24). The screen allows (8 D + 16) u (|x|^2 + max |y|^2), more than twice
+//! their sum (4.02 + 1 + 2 D), and rounds its thresholds up; a test checks the error
+//! over adversarial pairs against half of it.
+//!
+//! The first bound comes from a seed: the first 512 points are screened once, each
+//! lane keeping its two smallest values (sixteen distinct points, at most one the
+//! query itself), so k other points have a screen value no larger than the
+//! (k + 1)-th of the sixteen, m, and an exact distance no larger than m + |x|^2 plus
+//! the allowance; every point closer than that has a screen value below m plus twice
+//! the allowance. Then the whole cloud is screened, 512 points at a time (14 KB, which
+//! stay in the L1 cache while all the queries of a task screen them), each query
+//! writing one mask byte per eight points (no branch), then measuring the points its
+//! masks name and lowering its bound to its k-th distance so far. So no point strictly
+//! closer than the k-th is ever screened out, and the result is the k smallest
+//! distances exactly, whatever the order of the scan and the thread count. On
+//! Gaussian clouds a query measures about 5 points at 500, 18 at 4000, 26 at 16384.
 
 use rayon::prelude::*;
 
@@ -34,8 +47,11 @@ const LANES: usize = 8;
 /// Queries per parallel task.
 const CHUNK: usize = 32;
 
-/// The screen's error allowance, in units of 2^-24 times |x|^2 + max |y|^2.
-const SLACK: f64 = 64.0;
+/// The screen's error allowance for D coordinates, in units of 2^-24 times
+/// |x|^2 + max |y|^2.
+const fn slack(d: usize) -> f64 {
+    (8 * d + 16) as f64
+}
 
 /// Largest squared norm of a point the f32 screen accepts (far below f32's range, so
 /// that no product or sum overflows); beyond it the caller's other search applies.
@@ -159,8 +175,9 @@ fn exact<const D: usize>(a: &[f64; D], b: &[f64; D]) -> f64 {
     dist
 }
 
-/// Most blocks of a segment: 64 blocks of eight 6-D points are 14 KB, so that a
-/// segment stays in the L1 cache while every query of a chunk screens it.
+/// Most blocks of a segment (and the seed's blocks): 64 blocks of eight 6-D points
+/// are 14 KB, so that a segment stays in the L1 cache while every query of a chunk
+/// screens it.
 const SEGMENT: usize = 64;
 
 /// One query's state across the segments of its chunk.
@@ -177,11 +194,11 @@ struct Query<const D: usize, const K: usize> {
     thr: f32,
 }
 
-/// The segments' lengths in blocks: one, one, two, four, ... up to SEGMENT. A point
-/// of a segment starting m points into the scan passes with a chance of about k / m,
-/// so each segment while they double measures about k points.
-fn next_segment(len: usize) -> usize {
-    (len * 2).min(SEGMENT)
+/// One query's seed: per lane, the two smallest screen values of the first segment.
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+struct Seed {
+    low: [std::arch::x86_64::__m256; 2],
 }
 
 /// The k smallest distances of the points from `first` (one per row of `rows`, at
@@ -214,17 +231,38 @@ unsafe fn scan_chunk<const D: usize, const K: usize>(
             st.x2 += f64::from(*r) * f64::from(*r);
             x2_exact += c * c;
         }
-        st.allowance = SLACK * f64::powi(2.0, -24) * (st.x2.max(x2_exact) + screen.max_norm2);
+        st.allowance = slack(D) * f64::powi(2.0, -24) * (st.x2.max(x2_exact) + screen.max_norm2);
     }
-    let mut masks = [[0u8; SEGMENT]; CHUNK];
-    let mut found = [0u32; SEGMENT * LANES];
+    // The seed: the first segment's two smallest screen values per lane are 16
+    // distinct points (or padding); at most one is the query itself, so k of the
+    // others have a screen value no larger than the (k + 1)-th of the 16, and so an
+    // exact distance no larger than it plus |x|^2 plus the allowance. Every point
+    // closer than that has a screen value below it plus twice the allowance.
     let stride = (D + 1) * LANES;
     let nb = screen.data.len() / stride;
     let n = points.len();
+    let seed_end = nb.min(SEGMENT);
+    let mut q = 0;
+    while q < nq {
+        if q + 1 < nq {
+            // SAFETY: the caller's CPU features; 0..seed_end within the blocks.
+            let seeds = unsafe { seed_segment::<D, K, 2>(screen, seed_end, [&qs[q], &qs[q + 1]]) };
+            for (st, seed) in qs[q..q + 2].iter_mut().zip(&seeds) {
+                st.thr = seed_threshold(seed, K, st.allowance);
+            }
+            q += 2;
+        } else {
+            // SAFETY: as above.
+            let seeds = unsafe { seed_segment::<D, K, 1>(screen, seed_end, [&qs[q]]) };
+            qs[q].thr = seed_threshold(&seeds[0], K, qs[q].allowance);
+            q += 1;
+        }
+    }
+    let mut masks = [[0u8; SEGMENT]; CHUNK];
+    let mut found = [0u32; SEGMENT * LANES];
     let mut s0 = 0;
-    let mut len = 1;
     while s0 < nb {
-        let s1 = (s0 + len).min(nb);
+        let s1 = (s0 + SEGMENT).min(nb);
         let mut q = 0;
         while q < nq {
             if q + 1 < nq {
@@ -284,15 +322,85 @@ unsafe fn scan_chunk<const D: usize, const K: usize>(
             }
             let kth = st.best[K - 1];
             if nf > 0 && kth.is_finite() {
-                st.thr = f32_up(kth - st.x2 + st.allowance);
+                st.thr = st.thr.min(f32_up(kth - st.x2 + st.allowance));
             }
         }
         s0 = s1;
-        len = next_segment(len);
     }
     for (row, st) in rows.iter_mut().zip(&qs) {
         row[..K].copy_from_slice(&st.best);
     }
+}
+
+/// The screen threshold a seed implies for k neighbours: the (k + 1)-th smallest of
+/// its 16 values plus twice the allowance, rounded up (infinite while fewer than
+/// k + 1 of them are points).
+#[cfg(target_arch = "x86_64")]
+fn seed_threshold(seed: &Seed, k: usize, allowance: f64) -> f32 {
+    let mut v = [0.0f32; 2 * LANES];
+    // SAFETY: two vectors of eight f32 are sixteen f32.
+    unsafe {
+        use std::arch::x86_64::_mm256_storeu_ps;
+        _mm256_storeu_ps(v.as_mut_ptr(), seed.low[0]);
+        _mm256_storeu_ps(v.as_mut_ptr().add(LANES), seed.low[1]);
+    }
+    // The (k + 1)-th smallest by k + 1 steps of selection (no NaN among them).
+    let want = k.min(2 * LANES - 1);
+    for i in 0..=want {
+        let mut at = i;
+        for j in i + 1..v.len() {
+            if v[j] < v[at] {
+                at = j;
+            }
+        }
+        v.swap(i, at);
+    }
+    let m = v[want];
+    if m.is_finite() {
+        f32_up(f64::from(m) + 2.0 * allowance)
+    } else {
+        f32::INFINITY
+    }
+}
+
+/// The seeds of Q queries from blocks 0..end: per lane the two smallest screen
+/// values (the query itself included).
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA; end <= the screen's blocks.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn seed_segment<const D: usize, const K: usize, const Q: usize>(
+    screen: &Screen,
+    end: usize,
+    qs: [&Query<D, K>; Q],
+) -> [Seed; Q] {
+    use std::arch::x86_64::*;
+    let xv: [[__m256; D]; Q] =
+        std::array::from_fn(|q| std::array::from_fn(|d| _mm256_set1_ps(qs[q].x[d])));
+    let inf = _mm256_set1_ps(f32::INFINITY);
+    let mut low = [[inf; 2]; Q];
+    let stride = (D + 1) * LANES;
+    let data = screen.data.as_ptr();
+    for b in 0..end {
+        // SAFETY: b < the screen's blocks, each (D + 1) * LANES f32.
+        let base = unsafe { data.add(b * stride) };
+        let m0 = unsafe { _mm256_loadu_ps(base) };
+        let mut acc = [m0; Q];
+        for d in 0..D {
+            let m = unsafe { _mm256_loadu_ps(base.add((d + 1) * LANES)) };
+            for (a, x) in acc.iter_mut().zip(&xv) {
+                *a = _mm256_fmadd_ps(x[d], m, *a);
+            }
+        }
+        for (a, l) in acc.iter().zip(low.iter_mut()) {
+            let first = _mm256_min_ps(l[0], *a);
+            l[1] = _mm256_min_ps(l[1], _mm256_max_ps(l[0], *a));
+            l[0] = first;
+        }
+    }
+    low.map(|low| Seed { low })
 }
 
 /// Screens blocks s0..s1 for Q queries: masks[q][b - s0] has bit l set when point l of
@@ -379,7 +487,7 @@ mod tests {
             let exact_d2: f64 = (0..6).map(|d| (x[d] - y[d]) * (x[d] - y[d])).sum();
             let x2: f64 = x.iter().map(|c| c * c).sum();
             let y2: f64 = y.iter().map(|c| c * c).sum();
-            let allowance = SLACK * f64::powi(2.0, -24) * (x2.max(x2r) + y2);
+            let allowance = slack(6) * f64::powi(2.0, -24) * (x2.max(x2r) + y2);
             let err = (acc + x2r - exact_d2).abs();
             worst = worst.max(err / allowance);
             assert!(
