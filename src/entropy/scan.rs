@@ -332,6 +332,31 @@ unsafe fn scan_chunk<const D: usize, const K: usize>(
     }
 }
 
+/// The screen values of one block of eight points for Q queries: the rounded |y|^2,
+/// then one fused multiply-add per coordinate.
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA; `base` points to a block of (D + 1) * LANES f32.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn screen_block<const D: usize, const Q: usize>(
+    base: *const f32,
+    xv: &[[std::arch::x86_64::__m256; D]; Q],
+) -> [std::arch::x86_64::__m256; Q] {
+    use std::arch::x86_64::*;
+    // SAFETY: the block holds D + 1 vectors.
+    let m0 = unsafe { _mm256_loadu_ps(base) };
+    let mut acc = [m0; Q];
+    for d in 0..D {
+        let m = unsafe { _mm256_loadu_ps(base.add((d + 1) * LANES)) };
+        for (a, x) in acc.iter_mut().zip(xv) {
+            *a = _mm256_fmadd_ps(x[d], m, *a);
+        }
+    }
+    acc
+}
+
 /// The screen threshold a seed implies for k neighbours: the (k + 1)-th smallest of
 /// its 16 values plus twice the allowance, rounded up (infinite while fewer than
 /// k + 1 of them are points).
@@ -385,15 +410,7 @@ unsafe fn seed_segment<const D: usize, const K: usize, const Q: usize>(
     let data = screen.data.as_ptr();
     for b in 0..end {
         // SAFETY: b < the screen's blocks, each (D + 1) * LANES f32.
-        let base = unsafe { data.add(b * stride) };
-        let m0 = unsafe { _mm256_loadu_ps(base) };
-        let mut acc = [m0; Q];
-        for d in 0..D {
-            let m = unsafe { _mm256_loadu_ps(base.add((d + 1) * LANES)) };
-            for (a, x) in acc.iter_mut().zip(&xv) {
-                *a = _mm256_fmadd_ps(x[d], m, *a);
-            }
-        }
+        let acc = unsafe { screen_block::<D, Q>(data.add(b * stride), &xv) };
         for (a, l) in acc.iter().zip(low.iter_mut()) {
             let first = _mm256_min_ps(l[0], *a);
             l[1] = _mm256_min_ps(l[1], _mm256_max_ps(l[0], *a));
@@ -427,15 +444,7 @@ unsafe fn screen_segment<const D: usize, const K: usize, const Q: usize>(
     let data = screen.data.as_ptr();
     for b in s0..s1 {
         // SAFETY: b < the screen's blocks, each (D + 1) * LANES f32.
-        let base = unsafe { data.add(b * stride) };
-        let m0 = unsafe { _mm256_loadu_ps(base) };
-        let mut acc = [m0; Q];
-        for d in 0..D {
-            let m = unsafe { _mm256_loadu_ps(base.add((d + 1) * LANES)) };
-            for (a, x) in acc.iter_mut().zip(&xv) {
-                *a = _mm256_fmadd_ps(x[d], m, *a);
-            }
-        }
+        let acc = unsafe { screen_block::<D, Q>(data.add(b * stride), &xv) };
         for ((a, t), mask) in acc.iter().zip(&thr).zip(masks.iter_mut()) {
             let m = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LE_OQ>(*a, *t)) as u8;
             // SAFETY: b - s0 < s1 - s0 <= SEGMENT.
