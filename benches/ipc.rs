@@ -10,7 +10,8 @@
 //! - `throughput/notified`: the same with a notification per message (what truth does).
 //!
 //! - `pipeline/paper_4000`: the whole paper scenario through `klguard run` (three
-//!   processes: plan, Monte Carlo of 4000 particles, monitor, report), wall time.
+//!   processes: plan, Monte Carlo of 4000 particles, monitor with the k-NN estimate
+//!   of every node, report), wall time; `pipeline/paper_16384` the same with 16384.
 //!
 //! Run briefly: `cargo bench --bench ipc -- --warm-up-time 1 --measurement-time 3`.
 
@@ -220,18 +221,25 @@ fn pipeline(c: &mut Criterion) {
         "/../scenarios/paper-sigma5e-6.toml"
     );
     let dir = std::env::temp_dir().join(format!("klguard-bench-{}", std::process::id()));
-    g.bench_function("paper_4000", |b| {
-        b.iter(|| {
-            let st = std::process::Command::new(env!("CARGO_BIN_EXE_klguard"))
-                .args(["run", "--scenario", scenario, "--out"])
-                .arg(&dir)
-                .args(["--timeout", "60"])
-                .stderr(std::process::Stdio::null())
-                .status()
-                .unwrap();
-            assert!(st.success());
-        })
-    });
+    // One whole run, its particle count given or the scenario's.
+    let run = |particles: Option<&str>| {
+        let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_klguard"));
+        cmd.args(["run", "--scenario", scenario]);
+        if let Some(n) = particles {
+            cmd.args(["--particles", n]);
+        }
+        let st = cmd
+            .arg("--out")
+            .arg(&dir)
+            .args(["--timeout", "120"])
+            .stderr(std::process::Stdio::null())
+            .status()
+            .unwrap();
+        assert!(st.success());
+    };
+    g.bench_function("paper_4000", |b| b.iter(|| run(None)));
+    // The same with 16384 particles, all of them in each node's k-NN estimate.
+    g.bench_function("paper_16384", |b| b.iter(|| run(Some("16384"))));
     g.finish();
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -1,5 +1,8 @@
 //! Exact k-nearest-neighbour distances of every point of a cloud among the others
-//! (the radii r_ik of the Kozachenko–Leonenko estimate, [`super::knn`]).
+//! (the radii r_ik of the Kozachenko–Leonenko estimate, [`super::knn`]). Up to
+//! [`SCAN_MAX`] points [`nearest_sq_distances_of`] hands the search to the screened
+//! scan of [`super::scan`], which is faster there; beyond, and on CPUs without AVX2
+//! and FMA, it is the k-d tree of this module, with the same bits.
 //!
 //! The cloud is cut into leaves by a k-d tree (each split at the median of the
 //! coordinate of widest extent, down to [`leaf_size`] points; within a leaf the same
