@@ -202,9 +202,10 @@ struct Seed {
 }
 
 /// The k smallest distances of the points from `first` (one per row of `rows`, at
-/// most CHUNK) among the others: the chunk's queries screen each segment in turn,
-/// two at a time sharing its loads, each writing one mask byte per block (no branch),
-/// then each measures exactly the points its masks name and lowers its threshold.
+/// most CHUNK) among the others: each query's threshold first from its seed, then the
+/// chunk's queries screen each segment in turn, two at a time sharing its loads, each
+/// writing one mask byte per block (no branch), then each measures exactly the points
+/// its masks name and lowers its threshold.
 ///
 /// # Safety
 /// The CPU must have AVX2, FMA and POPCNT.
