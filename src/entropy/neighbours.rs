@@ -1,8 +1,8 @@
 //! Exact k-nearest-neighbour distances of every point of a cloud among the others
 //! (the radii r_ik of the Kozachenko–Leonenko estimate, [`super::knn`]). Up to
 //! [`SCAN_MAX`] points [`nearest_sq_distances_of`] hands the search to the screened
-//! scan of [`super::scan`], which is faster there; beyond, and on CPUs without AVX2
-//! and FMA, it is the k-d tree of this module, with the same bits.
+//! scan of [`super::scan`], which is faster there; beyond, and on CPUs without AVX2,
+//! FMA or POPCNT, it is the k-d tree of this module, with the same bits.
 //!
 //! The cloud is cut into leaves by a k-d tree (each split at the median of the
 //! coordinate of widest extent, down to [`leaf_size`] points; within a leaf the same
@@ -587,7 +587,8 @@ pub const SCAN_MAX: usize = 8192;
 
 /// As [`nearest_sq_distances`] for the first `queries` points only (one row each),
 /// still among all the other points: by the screened scan up to [`SCAN_MAX`] points
-/// (when the CPU has AVX2 and FMA), else by the tree; the same bits either way.
+/// (when the CPU has AVX2, FMA and POPCNT), else by the tree; the same bits either
+/// way.
 pub fn nearest_sq_distances_of<const D: usize>(
     points: &[[f64; D]],
     queries: usize,
@@ -760,7 +761,7 @@ mod tests {
         }
     }
 
-    /// The screened scan, which must exist on the CPUs the tests run on.
+    /// The screened scan (the scalar tree on a CPU that cannot run it).
     fn by_scan(points: &[[f64; 6]], queries: usize, k: usize) -> Vec<[f64; MAX_K]> {
         if !super::super::scan::available() {
             return nearest_of_with_leaf(points, queries, k, false, 13);

@@ -135,12 +135,8 @@ pub fn nearest_sq_distances_of<const D: usize>(
     }
     let k = k.clamp(1, MAX_K);
     let queries = queries.min(points.len());
-    if points[..queries]
-        .iter()
-        .any(|p| p.iter().map(|c| c * c).sum::<f64>() > MAX_NORM2)
-    {
-        return None;
-    }
+    // The queries are points of the cloud: the screen's check of every norm covers
+    // them.
     let screen = Screen::new(points)?;
     let mut out = vec![[0.0; MAX_K]; queries];
     out.par_chunks_mut(CHUNK).enumerate().for_each(|(c, rows)| {
