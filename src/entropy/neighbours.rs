@@ -1,8 +1,8 @@
 //! Exact k-nearest-neighbour distances of every point of a cloud among the others
 //! (the radii r_ik of the Kozachenko–Leonenko estimate, [`super::knn`]). Up to
 //! [`SCAN_MAX`] points [`nearest_sq_distances_of`] hands the search to the screened
-//! scan of [`super::scan`], which is faster there; beyond, and on CPUs without AVX2,
-//! FMA or POPCNT, it is the k-d tree of this module, with the same bits.
+//! scans of [`super::scan`], which are faster there; beyond, and on CPUs without
+//! AVX2, FMA or POPCNT, it is the k-d tree of this module, with the same bits.
 //!
 //! The cloud is cut into leaves by a k-d tree (each split at the median of the
 //! coordinate of widest extent, down to [`leaf_size`] points; within a leaf the same
@@ -579,27 +579,35 @@ pub fn nearest_sq_distances<const D: usize>(points: &[[f64; D]], k: usize) -> Ve
     nearest_sq_distances_of(points, points.len(), k)
 }
 
-/// Most points for which the screened scan of [`super::scan`] is used instead of the
-/// tree. Measured (6-D Gaussian clouds, k = 5, the first quarter the queries, one
-/// thread): the scan takes 0.52 of the tree's time at 500 points, 0.64 at 4000, 1.2
-/// times it at 16384 and 1.75 at 32768, where the tree's pruning pays.
-pub const SCAN_MAX: usize = 8192;
+/// Fewest points for which the pruned scan of [`super::scan`] is used instead of the
+/// plain one, and most points for which either is used instead of the tree.
+/// Measured (6-D Gaussian clouds, k = 5, the first quarter the queries, one thread,
+/// the best of three): the pruned scan takes 1.76 times the plain scan's time at 500
+/// points, 1.06 at 2000, 0.88 at 4000, 0.45 at 16384 and 0.16 at 131072, and 0.53,
+/// 0.47 and 0.59 of the tree's at 4000, 16384 and 131072; the plain scan takes 0.5
+/// of the tree's time at 500 points.
+pub const PRUNED_MIN: usize = 3000;
+/// See [`PRUNED_MIN`]: beyond, the tree (not measured there).
+pub const SCAN_MAX: usize = 131_072;
 
 /// As [`nearest_sq_distances`] for the first `queries` points only (one row each),
-/// still among all the other points: by the screened scan up to [`SCAN_MAX`] points
-/// (when the CPU has AVX2, FMA and POPCNT), else by the tree; the same bits either
-/// way.
+/// still among all the other points: by the screened scan (plain below
+/// [`PRUNED_MIN`] points, pruned by cells from there up to [`SCAN_MAX`]) when the
+/// CPU has AVX2, FMA and POPCNT, else by the tree; the same bits either way.
 pub fn nearest_sq_distances_of<const D: usize>(
     points: &[[f64; D]],
     queries: usize,
     k: usize,
 ) -> Vec<[f64; MAX_K]> {
-    if points.len() <= SCAN_MAX {
-        if let Some(rows) = super::scan::nearest_sq_distances_of(points, queries, k) {
-            return rows;
-        }
-    }
-    tree_nearest_sq_distances_of(points, queries, k)
+    let n = points.len();
+    let scanned = if n < PRUNED_MIN {
+        super::scan::nearest_sq_distances_of(points, queries, k)
+    } else if n <= SCAN_MAX {
+        super::scan::pruned_nearest_sq_distances_of(points, queries, k)
+    } else {
+        None
+    };
+    scanned.unwrap_or_else(|| tree_nearest_sq_distances_of(points, queries, k))
 }
 
 /// As [`nearest_sq_distances_of`], always by the tree (AVX2 lanes when the CPU has
@@ -761,13 +769,18 @@ mod tests {
         }
     }
 
-    /// The screened scan (the scalar tree on a CPU that cannot run it).
+    /// The plain and the pruned screened scan, which must agree (the scalar tree on a
+    /// CPU that cannot run them).
     fn by_scan(points: &[[f64; 6]], queries: usize, k: usize) -> Vec<[f64; MAX_K]> {
         if !super::super::scan::available() {
             return nearest_of_with_leaf(points, queries, k, false, 13);
         }
-        super::super::scan::nearest_sq_distances_of(points, queries, k)
-            .expect("finite clouds of moderate norm are scanned")
+        let plain = super::super::scan::nearest_sq_distances_of(points, queries, k)
+            .expect("finite clouds of moderate norm are scanned");
+        let pruned = super::super::scan::pruned_nearest_sq_distances_of(points, queries, k)
+            .expect("finite clouds of moderate norm are scanned");
+        assert!(plain == pruned, "plain and pruned scans differ (k {k})");
+        plain
     }
 
     #[test]
@@ -791,6 +804,14 @@ mod tests {
         let c = cloud(16, 301);
         for k in 1..=MAX_K {
             assert_eq!(by_scan(&c, 301, k), by_kiddo(&c, k), "k {k}");
+        }
+        // Clouds of many cells for the pruned scan, below and above its threshold
+        // in `nearest_sq_distances_of`: every k, and a short last cell.
+        let c = cloud(20, 9001);
+        for k in [1, 5, 10] {
+            let want = by_kiddo(&c, k);
+            assert_eq!(by_scan(&c, 2250, k), want[..2250], "k {k}");
+            assert_eq!(nearest_sq_distances_of(&c, 2250, k), want[..2250], "k {k}");
         }
         // Whitened Gaussian-like points with near ties: each point has a twin moved
         // by one f32 ulp-sized step, far below the screen's resolution, so the screen
@@ -834,6 +855,21 @@ mod tests {
         assert_eq!(got, by_kiddo(&c, 4));
         // A query duplicated among the other points, in a tree apart from the queries.
         assert_eq!(nearest_sq_distances_of(&c, 50, 4), got[..50]);
+        if super::super::scan::available() {
+            // The pruned scan on a lattice of many cells: boxes touching the query
+            // (distance 0) and ties across cells.
+            let lattice: Vec<[f64; 6]> = (0..5000)
+                .map(|i| std::array::from_fn(|d| ((i * (d + 3) + i / 13 * d) % 11) as f64))
+                .collect();
+            assert_eq!(
+                super::super::scan::pruned_nearest_sq_distances_of(&lattice, 1250, 4),
+                Some(by_kiddo(&lattice, 4)[..1250].to_vec())
+            );
+            assert_eq!(
+                super::super::scan::pruned_nearest_sq_distances_of(&c, 50, 4),
+                Some(got[..50].to_vec())
+            );
+        }
         assert_eq!(nearest_sq_distances_with(&c, 4, false), got);
         assert_eq!((got[10][0], got[10][1]), (0.0, 0.0));
     }
@@ -851,6 +887,7 @@ mod tests {
                         nearest_sq_distances(&c, 5),
                         nearest_sq_distances_of(&c, 750, 5),
                         nearest_sq_distances_with(&c, 5, true),
+                        super::super::scan::pruned_nearest_sq_distances_of(&c, 750, 5),
                     )
                 })
         };

@@ -36,6 +36,23 @@
 //! closer than the k-th is ever screened out, and the result is the k smallest
 //! distances exactly, whatever the order of the scan and the thread count. On
 //! Gaussian clouds a query measures about 5 points at 500, 18 at 4000, 26 at 16384.
+//!
+//! From a few thousand points on, the pruned scan screens only the part of the cloud
+//! that can hold a query's neighbours. The cloud is cut into cells of 128 to 256
+//! points by k-d splits (at the median of the coordinates in turn, at a multiple of
+//! eight points, so that a cell is whole blocks), each with its bounding box. A query
+//! screens its own cell first, with the seed taken from that cell, which gives it k
+//! neighbours and a k-th distance; then, nearest first (in three groups by the
+//! distance from the query to the box), every cell whose box is no farther than the
+//! current k-th distance, screened and measured as above, the k-th distance falling
+//! as it goes. A box is skipped only when its distance exceeds the k-th by a relative
+//! 1e-12, far beyond the rounding of either, so no point that could be among the k
+//! nearest is left out, and the result is the same bits as the plain scan's. The
+//! queries are taken in cell order, so that a task's queries find the same cells in
+//! the cache. In six dimensions the k-NN ball is wide (about one standard deviation of
+//! the whitened cloud), and the cells must be large for the screen to stay efficient:
+//! on Gaussian clouds a query screens 42 % of the cloud at 4000 points, 16 % at
+//! 16384 and 3 % at 131072.
 
 use rayon::prelude::*;
 
@@ -75,6 +92,9 @@ pub fn available() -> bool {
 /// then -2 y_d for each coordinate (f32), padded with points at infinity.
 struct Screen {
     data: Vec<f32>,
+    /// Blocks holding points (the data holds one cell's worth of padding beyond,
+    /// for the pruned scan's fixed-length screens).
+    blocks: usize,
     /// max |y|^2 over the points (f64).
     max_norm2: f64,
 }
@@ -82,7 +102,8 @@ struct Screen {
 impl Screen {
     fn new<const D: usize>(points: &[[f64; D]]) -> Option<Self> {
         let n = points.len();
-        let nb = n.div_ceil(LANES);
+        let blocks = n.div_ceil(LANES);
+        let nb = blocks + CELL / LANES;
         let stride = (D + 1) * LANES;
         let mut data = vec![0.0f32; nb * stride];
         let mut max_norm2: f64 = 0.0;
@@ -107,7 +128,11 @@ impl Screen {
                 max_norm2 = max_norm2.max(s_exact.max(s));
             }
         }
-        (max_norm2 <= MAX_NORM2).then_some(Screen { data, max_norm2 })
+        (max_norm2 <= MAX_NORM2).then_some(Screen {
+            data,
+            blocks,
+            max_norm2,
+        })
     }
 }
 
@@ -121,6 +146,35 @@ fn f32_up(v: f64) -> f32 {
     }
 }
 
+// `with_k` names every k up to MAX_K.
+const _: () = assert!(MAX_K == 10);
+
+/// The clamped k (1..=MAX_K) and number of queries (at most `n`), or `None` when the
+/// CPU cannot run the scans.
+fn scan_args(n: usize, queries: usize, k: usize) -> Option<(usize, usize)> {
+    available().then(|| (k.clamp(1, MAX_K), queries.min(n)))
+}
+
+/// `kernel::<D, K>(args)` with the run-time `k` (1..=MAX_K) as the constant K.
+#[cfg(target_arch = "x86_64")]
+macro_rules! with_k {
+    ($k:expr, $kernel:ident::<$d:ident>($($arg:expr),* $(,)?)) => {
+        match $k {
+            1 => $kernel::<$d, 1>($($arg),*),
+            2 => $kernel::<$d, 2>($($arg),*),
+            3 => $kernel::<$d, 3>($($arg),*),
+            4 => $kernel::<$d, 4>($($arg),*),
+            5 => $kernel::<$d, 5>($($arg),*),
+            6 => $kernel::<$d, 6>($($arg),*),
+            7 => $kernel::<$d, 7>($($arg),*),
+            8 => $kernel::<$d, 8>($($arg),*),
+            9 => $kernel::<$d, 9>($($arg),*),
+            10 => $kernel::<$d, 10>($($arg),*),
+            _ => unreachable!("k is clamped to 1..=MAX_K"),
+        }
+    };
+}
+
 /// For each of the first `queries` points, its `k` (1..=MAX_K) smallest squared
 /// distances to the other points, ascending (entries past k are 0); `None` when the
 /// CPU lacks AVX2, FMA or POPCNT, or a point's squared norm exceeds 1e30 (the screen's
@@ -130,11 +184,7 @@ pub fn nearest_sq_distances_of<const D: usize>(
     queries: usize,
     k: usize,
 ) -> Option<Vec<[f64; MAX_K]>> {
-    if !available() {
-        return None;
-    }
-    let k = k.clamp(1, MAX_K);
-    let queries = queries.min(points.len());
+    let (k, queries) = scan_args(points.len(), queries, k)?;
     // The queries are points of the cloud: the screen's check of every norm covers
     // them.
     let screen = Screen::new(points)?;
@@ -142,21 +192,229 @@ pub fn nearest_sq_distances_of<const D: usize>(
     out.par_chunks_mut(CHUNK).enumerate().for_each(|(c, rows)| {
         #[cfg(target_arch = "x86_64")]
         {
-            macro_rules! ks {
-                ($($k:literal)*) => {
-                    match k {
-                        // SAFETY: `available()` checked AVX2, FMA and POPCNT above.
-                        $($k => unsafe { scan_chunk::<D, $k>(&screen, points, c * CHUNK, rows) },)*
-                        _ => unreachable!("k is clamped to 1..=MAX_K"),
-                    }
-                };
-            }
-            ks!(1 2 3 4 5 6 7 8 9 10);
+            // SAFETY: `scan_args` checked AVX2, FMA and POPCNT.
+            unsafe { with_k!(k, scan_chunk::<D>(&screen, points, c * CHUNK, rows)) };
         }
         #[cfg(not(target_arch = "x86_64"))]
         let _ = (c, rows);
     });
     Some(out)
+}
+
+/// Most points of a cell of the pruned scan; a cell holds at least half as many
+/// (or the whole cloud).
+const CELL: usize = 256;
+
+/// The cloud cut into cells for the pruned scan by k-d splits (each at the median of
+/// a coordinate, the coordinates in turn, rounded to a multiple of eight points, until
+/// a cell holds at most [`CELL`]), its points in cell order, with each cell's bounding
+/// box.
+struct Cells<const D: usize> {
+    points: Vec<[f64; D]>,
+    /// The original index of each point.
+    index: Vec<u32>,
+    /// Cell c holds points start[c]..start[c + 1]; every start but the end is a
+    /// multiple of eight, so cells are whole blocks of the screen.
+    start: Vec<usize>,
+    /// The boxes by coordinate: cell c spans lo[d][c]..=hi[d][c].
+    lo: [Vec<f64>; D],
+    hi: [Vec<f64>; D],
+}
+
+impl<const D: usize> Cells<D> {
+    fn new(points: &[[f64; D]]) -> Self {
+        let mut index: Vec<u32> = (0..points.len() as u32).collect();
+        let mut start = vec![0];
+        let mut keys = vec![(0.0, 0); points.len()];
+        split(points, &mut index, &mut keys, 0, 0, &mut start);
+        let ordered: Vec<[f64; D]> = index.iter().map(|&i| points[i as usize]).collect();
+        let nc = start.len() - 1;
+        let mut lo: [Vec<f64>; D] = std::array::from_fn(|_| vec![f64::INFINITY; nc]);
+        let mut hi: [Vec<f64>; D] = std::array::from_fn(|_| vec![f64::NEG_INFINITY; nc]);
+        for c in 0..nc {
+            for p in &ordered[start[c]..start[c + 1]] {
+                for d in 0..D {
+                    lo[d][c] = lo[d][c].min(p[d]);
+                    hi[d][c] = hi[d][c].max(p[d]);
+                }
+            }
+        }
+        Cells {
+            points: ordered,
+            index,
+            start,
+            lo,
+            hi,
+        }
+    }
+
+    /// The cell of point `p` (in cell order).
+    fn cell_of(&self, p: usize) -> usize {
+        self.start.partition_point(|&s| s <= p) - 1
+    }
+
+    /// The screen's blocks of cell `c`.
+    fn blocks(&self, c: usize) -> (usize, usize) {
+        (self.start[c] / LANES, self.start[c + 1].div_ceil(LANES))
+    }
+}
+
+/// Cuts `idx` (the points from `offset` on, in cell order; `keys` a scratch of the
+/// same length) into cells, the splits' coordinates cycling with `depth`, appending
+/// each cell's end to `start`.
+fn split<const D: usize>(
+    points: &[[f64; D]],
+    idx: &mut [u32],
+    keys: &mut [(f64, u32)],
+    offset: usize,
+    depth: usize,
+    start: &mut Vec<usize>,
+) {
+    if idx.len() <= CELL {
+        start.push(offset + idx.len());
+        return;
+    }
+    let d = depth % D;
+    // More than CELL points: both halves keep at least CELL / 2. The median is
+    // selected among (coordinate, index) pairs in a contiguous scratch: through
+    // the indices, the selection's scattered reads took twice as long.
+    let m = LANES * (idx.len() / (2 * LANES));
+    for (k, &i) in keys.iter_mut().zip(idx.iter()) {
+        *k = (points[i as usize][d], i);
+    }
+    keys.select_nth_unstable_by(m, |a, b| a.0.total_cmp(&b.0));
+    for (i, k) in idx.iter_mut().zip(keys.iter()) {
+        *i = k.1;
+    }
+    let (left, right) = idx.split_at_mut(m);
+    let (kl, kr) = keys.split_at_mut(m);
+    split(points, left, kl, offset, depth + 1, start);
+    split(points, right, kr, offset + m, depth + 1, start);
+}
+
+/// As [`nearest_sq_distances_of`], by the pruned scan (module docs): the cloud cut
+/// into cells of at most 256 points; each query screens its own cell first (its seed
+/// and first neighbours), then the other cells nearest first, up to the first box
+/// farther than its k-th distance so far. The same bits as the plain scan and the
+/// tree.
+pub fn pruned_nearest_sq_distances_of<const D: usize>(
+    points: &[[f64; D]],
+    queries: usize,
+    k: usize,
+) -> Option<Vec<[f64; MAX_K]>> {
+    let (k, queries) = scan_args(points.len(), queries, k)?;
+    let cells = Cells::new(points);
+    // The same norms as the points': the screen's check covers the queries.
+    let screen = Screen::new(&cells.points)?;
+    // The queries in cell order, so that a task's queries share cells in the cache.
+    let at: Vec<u32> = (0..cells.index.len() as u32)
+        .filter(|&p| (cells.index[p as usize] as usize) < queries)
+        .collect();
+    let parts: Vec<Vec<(u32, [f64; MAX_K])>> = at
+        .par_chunks(CHUNK)
+        .map(|ps| {
+            #[cfg(target_arch = "x86_64")]
+            {
+                // SAFETY: `scan_args` checked AVX2, FMA and POPCNT.
+                unsafe { with_k!(k, pruned_chunk::<D>(&screen, &cells, ps)) }
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            {
+                let _ = ps;
+                Vec::new()
+            }
+        })
+        .collect();
+    let mut out = vec![[0.0; MAX_K]; queries];
+    for (i, row) in parts.into_iter().flatten() {
+        out[i as usize] = row;
+    }
+    Some(out)
+}
+
+/// The rows of the queries at cell-order positions `ps`, with their original
+/// indices.
+///
+/// # Safety
+/// The CPU must have AVX2, FMA and POPCNT.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma,popcnt")]
+unsafe fn pruned_chunk<const D: usize, const K: usize>(
+    screen: &Screen,
+    cells: &Cells<D>,
+    ps: &[u32],
+) -> Vec<(u32, [f64; MAX_K])> {
+    let nc = cells.start.len() - 1;
+    let mut lb = vec![0.0f64; nc];
+    let mut groups = [
+        vec![(0.0f64, 0u32); nc],
+        vec![(0.0, 0); nc],
+        vec![(0.0, 0); nc],
+    ];
+    let mut mask = [0u8; SEGMENT];
+    let mut found = [0u32; SEGMENT * LANES];
+    let mut out = Vec::with_capacity(ps.len());
+    // A box is skipped only when its distance exceeds the k-th by more than the
+    // rounding of both (a few ulp): no point that could enter the k smallest is.
+    let reach = |kth: f64| kth * (1.0 + 1e-12);
+    for &p in ps {
+        let p = p as usize;
+        let x = cells.points[p];
+        let mut st = Query::<D, K>::new(&x, screen);
+        let own = cells.cell_of(p);
+        let (b0, b1) = cells.blocks(own);
+        // SAFETY: the caller's CPU features; the cell's blocks are the screen's, at
+        // most CELL / LANES <= SEGMENT of them.
+        unsafe {
+            let seed = seed_segment::<D, K, 1>(screen, b0, b0 + CELL / LANES, [&st]);
+            st.thr = seed_threshold::<K>(&seed[0], st.allowance);
+            screen_cell::<D, K>(screen, b0, &st, &mut mask);
+        }
+        measure(&mut st, &mask, b0, b1, &cells.points, p, &mut found);
+        for (c, l) in lb.iter_mut().enumerate() {
+            let mut s = 0.0;
+            for (d, xd) in x.iter().enumerate() {
+                let (a, b) = (cells.lo[d][c] - xd, xd - cells.hi[d][c]);
+                let t = if a > b { a } else { b };
+                let t = if t > 0.0 { t } else { 0.0 };
+                s += t * t;
+            }
+            *l = s;
+        }
+        let r = reach(st.best[K - 1]);
+        // The nearer boxes first (in three groups by distance, cheaper than a
+        // sort), so that the k-th distance falls early and the farther are skipped.
+        let (mut n0, mut n1, mut n2) = (0usize, 0usize, 0usize);
+        for (c, &l) in lb.iter().enumerate() {
+            let keep = c != own && l <= r;
+            let (far, farther) = (l > 0.25 * r, l > 0.5 * r);
+            // SAFETY: each count is at most c < nc, the groups' length.
+            unsafe {
+                *groups[0].get_unchecked_mut(n0) = (l, c as u32);
+                *groups[1].get_unchecked_mut(n1) = (l, c as u32);
+                *groups[2].get_unchecked_mut(n2) = (l, c as u32);
+            }
+            n0 += usize::from(keep && !far);
+            n1 += usize::from(keep && far && !farther);
+            n2 += usize::from(keep && farther);
+        }
+        let count = [n0, n1, n2];
+        for (group, &n) in groups.iter().zip(&count) {
+            for &(l, c) in &group[..n] {
+                if l > reach(st.best[K - 1]) {
+                    continue;
+                }
+                let (b0, b1) = cells.blocks(c as usize);
+                // SAFETY: as above (the screen holds a cell of padding beyond).
+                unsafe { screen_cell::<D, K>(screen, b0, &st, &mut mask) };
+                measure(&mut st, &mask, b0, b1, &cells.points, p, &mut found);
+            }
+        }
+        let mut row = [0.0; MAX_K];
+        row[..K].copy_from_slice(&st.best);
+        out.push((cells.index[p], row));
+    }
+    out
 }
 
 /// The exact squared distance, summed in coordinate order without fused
@@ -190,6 +448,27 @@ struct Query<const D: usize, const K: usize> {
     thr: f32,
 }
 
+impl<const D: usize, const K: usize> Query<D, K> {
+    /// The query at `point`, with no neighbour yet.
+    fn new(point: &[f64; D], screen: &Screen) -> Self {
+        let mut st = Query {
+            x: [0.0; D],
+            x2: 0.0,
+            allowance: 0.0,
+            best: [f64::INFINITY; K],
+            thr: f32::INFINITY,
+        };
+        let mut x2_exact = 0.0f64;
+        for (r, &c) in st.x.iter_mut().zip(point) {
+            *r = c as f32;
+            st.x2 += f64::from(*r) * f64::from(*r);
+            x2_exact += c * c;
+        }
+        st.allowance = slack(D) * f64::powi(2.0, -24) * (st.x2.max(x2_exact) + screen.max_norm2);
+        st
+    }
+}
+
 /// One query's seed: per lane, the two smallest screen values of the first segment.
 #[cfg(target_arch = "x86_64")]
 #[derive(Clone, Copy)]
@@ -214,44 +493,31 @@ unsafe fn scan_chunk<const D: usize, const K: usize>(
     rows: &mut [[f64; MAX_K]],
 ) {
     let nq = rows.len().min(CHUNK);
-    let mut qs = [Query::<D, K> {
-        x: [0.0; D],
-        x2: 0.0,
-        allowance: 0.0,
-        best: [f64::INFINITY; K],
-        thr: f32::INFINITY,
-    }; CHUNK];
+    let mut qs = [Query::<D, K>::new(&[0.0; D], screen); CHUNK];
     for (q, st) in qs.iter_mut().enumerate().take(nq) {
-        let mut x2_exact = 0.0f64;
-        for (r, &c) in st.x.iter_mut().zip(&points[first + q]) {
-            *r = c as f32;
-            st.x2 += f64::from(*r) * f64::from(*r);
-            x2_exact += c * c;
-        }
-        st.allowance = slack(D) * f64::powi(2.0, -24) * (st.x2.max(x2_exact) + screen.max_norm2);
+        *st = Query::new(&points[first + q], screen);
     }
     // The seed: the first segment's two smallest screen values per lane are 16
     // distinct points (or padding); at most one is the query itself, so k of the
     // others have a screen value no larger than the (k + 1)-th of the 16, and so an
     // exact distance no larger than it plus |x|^2 plus the allowance. Every point
     // closer than that has a screen value below it plus twice the allowance.
-    let stride = (D + 1) * LANES;
-    let nb = screen.data.len() / stride;
-    let n = points.len();
+    let nb = screen.blocks;
     let seed_end = nb.min(SEGMENT);
     let mut q = 0;
     while q < nq {
         if q + 1 < nq {
             // SAFETY: the caller's CPU features; 0..seed_end within the blocks.
-            let seeds = unsafe { seed_segment::<D, K, 2>(screen, seed_end, [&qs[q], &qs[q + 1]]) };
+            let seeds =
+                unsafe { seed_segment::<D, K, 2>(screen, 0, seed_end, [&qs[q], &qs[q + 1]]) };
             for (st, seed) in qs[q..q + 2].iter_mut().zip(&seeds) {
-                st.thr = seed_threshold(seed, K, st.allowance);
+                st.thr = seed_threshold::<K>(seed, st.allowance);
             }
             q += 2;
         } else {
             // SAFETY: as above.
-            let seeds = unsafe { seed_segment::<D, K, 1>(screen, seed_end, [&qs[q]]) };
-            qs[q].thr = seed_threshold(&seeds[0], K, qs[q].allowance);
+            let seeds = unsafe { seed_segment::<D, K, 1>(screen, 0, seed_end, [&qs[q]]) };
+            qs[q].thr = seed_threshold::<K>(&seeds[0], qs[q].allowance);
             q += 1;
         }
     }
@@ -282,50 +548,92 @@ unsafe fn scan_chunk<const D: usize, const K: usize>(
             }
         }
         for (q, st) in qs.iter_mut().enumerate().take(nq) {
-            let i = first + q;
-            let x = &points[i];
-            let mut nf = 0;
-            let blocks = s1 - s0;
-            for w in 0..blocks.div_ceil(8) {
-                // Eight blocks' masks as one word; bytes past the segment's end are
-                // left from an earlier segment and cleared.
-                let mut word =
-                    u64::from_le_bytes(masks[q][8 * w..8 * w + 8].try_into().unwrap_or([0; 8]));
-                if 8 * w + 8 > blocks {
-                    word &= u64::MAX >> (8 * (8 * w + 8 - blocks));
-                }
-                while word != 0 {
-                    let t = word.trailing_zeros() as usize;
-                    word &= word - 1;
-                    let j = (s0 + 8 * w + t / 8) * LANES + t % 8;
-                    if j == i || j >= n {
-                        continue;
-                    }
-                    // SAFETY: at most LANES entries per block of the segment.
-                    unsafe { *found.get_unchecked_mut(nf) = j as u32 };
-                    nf += 1;
-                }
-            }
-            // Measured apart from the bit loop, so that the distances overlap; the
-            // insertion has no branch (a distance no smaller than the k-th leaves
-            // the list unchanged).
-            for &j in &found[..nf] {
-                let mut carry = exact(x, &points[j as usize]);
-                for v in st.best.iter_mut() {
-                    let lo = v.min(carry);
-                    carry = v.max(carry);
-                    *v = lo;
-                }
-            }
-            let kth = st.best[K - 1];
-            if nf > 0 && kth.is_finite() {
-                st.thr = st.thr.min(f32_up(kth - st.x2 + st.allowance));
-            }
+            measure(st, &masks[q], s0, s1, points, first + q, &mut found);
         }
         s0 = s1;
     }
     for (row, st) in rows.iter_mut().zip(&qs) {
         row[..K].copy_from_slice(&st.best);
+    }
+}
+
+/// Measures exactly the points of blocks s0..s1 that a query's masks name (not the
+/// query itself, at `own`, nor the padding), keeps them among its k smallest and
+/// lowers its threshold to what its k-th distance now implies.
+#[inline(always)]
+fn measure<const D: usize, const K: usize>(
+    st: &mut Query<D, K>,
+    mask: &[u8; SEGMENT],
+    s0: usize,
+    s1: usize,
+    points: &[[f64; D]],
+    own: usize,
+    found: &mut [u32; SEGMENT * LANES],
+) {
+    let x = &points[own];
+    let n = points.len();
+    let mut nf = 0;
+    let blocks = s1 - s0;
+    for w in 0..blocks.div_ceil(8) {
+        // Eight blocks' masks as one word; bytes past the segment's end are left
+        // from an earlier segment and cleared.
+        let mut word = u64::from_le_bytes(mask[8 * w..8 * w + 8].try_into().unwrap_or([0; 8]));
+        if 8 * w + 8 > blocks {
+            word &= u64::MAX >> (8 * (8 * w + 8 - blocks));
+        }
+        while word != 0 {
+            let t = word.trailing_zeros() as usize;
+            word &= word - 1;
+            let j = (s0 + 8 * w + t / 8) * LANES + t % 8;
+            if j == own || j >= n {
+                continue;
+            }
+            // SAFETY: at most LANES entries per block of the segment.
+            unsafe { *found.get_unchecked_mut(nf) = j as u32 };
+            nf += 1;
+        }
+    }
+    // Measured apart from the bit loop, so that the distances overlap; the
+    // insertion has no branch (a distance no smaller than the k-th leaves the list
+    // unchanged).
+    for &j in &found[..nf] {
+        let mut carry = exact(x, &points[j as usize]);
+        for v in st.best.iter_mut() {
+            let lo = v.min(carry);
+            carry = v.max(carry);
+            *v = lo;
+        }
+    }
+    let kth = st.best[K - 1];
+    if nf > 0 && kth.is_finite() {
+        st.thr = st.thr.min(f32_up(kth - st.x2 + st.allowance));
+    }
+}
+
+/// Screens the CELL / LANES blocks from b0 for one query (a cell and, past a short
+/// cell, blocks its masks' reader ignores).
+///
+/// # Safety
+/// The CPU must have AVX2 and FMA; b0 + CELL / LANES <= the screen's data blocks.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn screen_cell<const D: usize, const K: usize>(
+    screen: &Screen,
+    b0: usize,
+    q: &Query<D, K>,
+    mask: &mut [u8; SEGMENT],
+) {
+    use std::arch::x86_64::*;
+    let xv: [[__m256; D]; 1] = [std::array::from_fn(|d| _mm256_set1_ps(q.x[d]))];
+    let thr = _mm256_set1_ps(q.thr);
+    let stride = (D + 1) * LANES;
+    // SAFETY: the caller's bound on b0.
+    let base = unsafe { screen.data.as_ptr().add(b0 * stride) };
+    for (b, m) in mask.iter_mut().take(CELL / LANES).enumerate() {
+        // SAFETY: as above.
+        let acc = unsafe { screen_block::<D, 1>(base.add(b * stride), &xv) };
+        *m = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LE_OQ>(acc[0], thr)) as u8;
     }
 }
 
@@ -358,7 +666,7 @@ unsafe fn screen_block<const D: usize, const Q: usize>(
 /// its 16 values plus twice the allowance, rounded up (infinite while fewer than
 /// k + 1 of them are points).
 #[cfg(target_arch = "x86_64")]
-fn seed_threshold(seed: &Seed, k: usize, allowance: f64) -> f32 {
+fn seed_threshold<const K: usize>(seed: &Seed, allowance: f64) -> f32 {
     let mut v = [0.0f32; 2 * LANES];
     // SAFETY: two vectors of eight f32 are sixteen f32.
     unsafe {
@@ -366,18 +674,19 @@ fn seed_threshold(seed: &Seed, k: usize, allowance: f64) -> f32 {
         _mm256_storeu_ps(v.as_mut_ptr(), seed.low[0]);
         _mm256_storeu_ps(v.as_mut_ptr().add(LANES), seed.low[1]);
     }
-    // The (k + 1)-th smallest by k + 1 steps of selection (no NaN among them).
-    let want = k.min(2 * LANES - 1);
-    for i in 0..=want {
-        let mut at = i;
-        for j in i + 1..v.len() {
-            if v[j] < v[at] {
-                at = j;
-            }
+    // The (k + 1)-th smallest: each value carried through an ascending list of
+    // k + 1 by a minimum and a maximum per entry (no branch; no NaN among them).
+    let want = K.min(2 * LANES - 1);
+    let mut low = [f32::INFINITY; MAX_K + 1];
+    for &x in &v {
+        let mut carry = x;
+        for l in low.iter_mut().take(want + 1) {
+            let (a, b) = if carry < *l { (carry, *l) } else { (*l, carry) };
+            *l = a;
+            carry = b;
         }
-        v.swap(i, at);
     }
-    let m = v[want];
+    let m = low[want];
     if m.is_finite() {
         f32_up(f64::from(m) + 2.0 * allowance)
     } else {
@@ -385,16 +694,17 @@ fn seed_threshold(seed: &Seed, k: usize, allowance: f64) -> f32 {
     }
 }
 
-/// The seeds of Q queries from blocks 0..end: per lane the two smallest screen
+/// The seeds of Q queries from blocks start..end: per lane the two smallest screen
 /// values (the query itself included).
 ///
 /// # Safety
-/// The CPU must have AVX2 and FMA; end <= the screen's blocks.
+/// The CPU must have AVX2 and FMA; start <= end <= the screen's blocks.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline]
 unsafe fn seed_segment<const D: usize, const K: usize, const Q: usize>(
     screen: &Screen,
+    start: usize,
     end: usize,
     qs: [&Query<D, K>; Q],
 ) -> [Seed; Q] {
@@ -405,7 +715,7 @@ unsafe fn seed_segment<const D: usize, const K: usize, const Q: usize>(
     let mut low = [[inf; 2]; Q];
     let stride = (D + 1) * LANES;
     let data = screen.data.as_ptr();
-    for b in 0..end {
+    for b in start..end {
         // SAFETY: b < the screen's blocks, each (D + 1) * LANES f32.
         let acc = unsafe { screen_block::<D, Q>(data.add(b * stride), &xv) };
         for (a, l) in acc.iter().zip(low.iter_mut()) {
