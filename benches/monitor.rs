@@ -155,13 +155,16 @@ fn benches(c: &mut Criterion) {
         g.bench_function(format!("neighbours_{m}"), |b| {
             b.iter(|| nearest_sq_distances(black_box(&white), 5))
         });
-        // The two exact searches the estimate chooses between, the first quarter
+        // The three exact searches the estimate chooses between, the first quarter
         // of the cloud the queries (as the estimate takes them).
         g.bench_function(format!("tree_quarter_{m}"), |b| {
             b.iter(|| tree_nearest_sq_distances_of(black_box(&white), m / 4, 5))
         });
         g.bench_function(format!("scan_quarter_{m}"), |b| {
             b.iter(|| scan::nearest_sq_distances_of(black_box(&white), m / 4, 5))
+        });
+        g.bench_function(format!("pruned_quarter_{m}"), |b| {
+            b.iter(|| scan::pruned_nearest_sq_distances_of(black_box(&white), m / 4, 5))
         });
         let block = whiten("c", &cloud[..m / 8]).unwrap();
         g.bench_function(format!("neighbours_block_of_{m}"), |b| {
