@@ -839,6 +839,7 @@ mod tests {
             .map(|p| std::array::from_fn(|d| p[d] * 1e14))
             .collect();
         assert!(super::super::scan::nearest_sq_distances_of(&huge, 50, 3).is_none());
+        assert!(super::super::scan::pruned_nearest_sq_distances_of(&huge, 50, 3).is_none());
         assert_eq!(nearest_sq_distances(&huge, 3), by_kiddo(&huge, 3));
     }
 
