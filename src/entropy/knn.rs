@@ -17,9 +17,9 @@
 //! ```
 //!
 //! r_ik the distance from particle i to its k-th nearest other particle among all M
-//! (an exact k-d tree search, [`super::neighbours`], queried in parallel; the sum
-//! runs in particle order, so the result is the same bits whatever the thread
-//! count), for the first Q = M / [`QUERY_SHARE`] particles only ([`queries`]). The
+//! (an exact search, [`super::neighbours`]: a screened scan or a k-d tree, queried
+//! in parallel; the sum runs in particle order, so the result is the same bits
+//! whatever the thread count), for the first Q = M / [`QUERY_SHARE`] particles only ([`queries`]). The
 //! particles are independent and exchangeable, so every term ln r_ik has the same
 //! expectation and the mean over the first Q has that of the mean over all M: the
 //! estimate keeps the resolution of M points (and its calibration, below) at a
