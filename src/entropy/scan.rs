@@ -363,12 +363,12 @@ unsafe fn pruned_chunk<const D: usize, const K: usize>(
         let mut st = Query::<D, K>::new(&x, screen);
         let own = cells.cell_of(p);
         let (b0, b1) = cells.blocks(own);
-        // SAFETY: the caller's CPU features; the cell's blocks are the screen's, at
-        // most CELL / LANES <= SEGMENT of them.
+        // SAFETY: the caller's CPU features; the CELL / LANES <= SEGMENT blocks from
+        // a cell's first are within the screen's data (a cell of padding beyond).
         unsafe {
             let seed = seed_segment::<D, K, 1>(screen, b0, b0 + CELL / LANES, [&st]);
             st.thr = seed_threshold::<K>(&seed[0], st.allowance);
-            screen_cell::<D, K>(screen, b0, &st, &mut mask);
+            screen_segment::<D, K, 1>(screen, b0, b0 + CELL / LANES, [&st], [&mut mask]);
         }
         measure(&mut st, &mask, b0, b1, &cells.points, p, &mut found);
         for (c, l) in lb.iter_mut().enumerate() {
@@ -405,8 +405,10 @@ unsafe fn pruned_chunk<const D: usize, const K: usize>(
                     continue;
                 }
                 let (b0, b1) = cells.blocks(c as usize);
-                // SAFETY: as above (the screen holds a cell of padding beyond).
-                unsafe { screen_cell::<D, K>(screen, b0, &st, &mut mask) };
+                // SAFETY: as above.
+                unsafe {
+                    screen_segment::<D, K, 1>(screen, b0, b0 + CELL / LANES, [&st], [&mut mask])
+                };
                 measure(&mut st, &mask, b0, b1, &cells.points, p, &mut found);
             }
         }
@@ -610,33 +612,6 @@ fn measure<const D: usize, const K: usize>(
     }
 }
 
-/// Screens the CELL / LANES blocks from b0 for one query (a cell and, past a short
-/// cell, blocks its masks' reader ignores).
-///
-/// # Safety
-/// The CPU must have AVX2 and FMA; b0 + CELL / LANES <= the screen's data blocks.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-unsafe fn screen_cell<const D: usize, const K: usize>(
-    screen: &Screen,
-    b0: usize,
-    q: &Query<D, K>,
-    mask: &mut [u8; SEGMENT],
-) {
-    use std::arch::x86_64::*;
-    let xv: [[__m256; D]; 1] = [std::array::from_fn(|d| _mm256_set1_ps(q.x[d]))];
-    let thr = _mm256_set1_ps(q.thr);
-    let stride = (D + 1) * LANES;
-    // SAFETY: the caller's bound on b0.
-    let base = unsafe { screen.data.as_ptr().add(b0 * stride) };
-    for (b, m) in mask.iter_mut().take(CELL / LANES).enumerate() {
-        // SAFETY: as above.
-        let acc = unsafe { screen_block::<D, 1>(base.add(b * stride), &xv) };
-        *m = _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LE_OQ>(acc[0], thr)) as u8;
-    }
-}
-
 /// The screen values of one block of eight points for Q queries: the rounded |y|^2,
 /// then one fused multiply-add per coordinate.
 ///
@@ -698,7 +673,8 @@ fn seed_threshold<const K: usize>(seed: &Seed, allowance: f64) -> f32 {
 /// values (the query itself included).
 ///
 /// # Safety
-/// The CPU must have AVX2 and FMA; start <= end <= the screen's blocks.
+/// The CPU must have AVX2 and FMA; start <= end <= the screen's data blocks (its
+/// points' and the padding beyond them).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[inline]
@@ -731,7 +707,7 @@ unsafe fn seed_segment<const D: usize, const K: usize, const Q: usize>(
 /// block b may lie within query q's threshold.
 ///
 /// # Safety
-/// The CPU must have AVX2 and FMA; s0 <= s1 <= the screen's blocks and s1 - s0 <=
+/// The CPU must have AVX2 and FMA; s0 <= s1 <= the screen's data blocks and s1 - s0 <=
 /// SEGMENT.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
