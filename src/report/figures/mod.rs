@@ -18,6 +18,7 @@ use std::path::{Path, PathBuf};
 
 use plotters::coord::Shift;
 use plotters::prelude::*;
+use rayon::prelude::*;
 
 pub use style::{load_font, DEFAULT_FONT, FONT_PACKAGE};
 
@@ -58,38 +59,69 @@ fn fig_err(path: &Path, e: impl std::fmt::Display) -> Error {
     )
 }
 
-/// Draw `fig` as DIR/<stem>.png and DIR/<stem>.svg. Each is drawn into a hidden
-/// temporary file beside its place and renamed into it when complete, so a failed
-/// drawing leaves neither a truncated figure nor a temporary file.
-fn write_both<F: Figure>(fig: &F, dir: &Path) -> Result<Vec<PathBuf>> {
-    let png = dir.join(format!("{}.png", fig.stem()));
-    let svg = dir.join(format!("{}.svg", fig.stem()));
-    for path in [&png, &svg] {
-        let tmp = tempfile::Builder::new()
-            .prefix(&format!(".{}-", fig.stem()))
-            .suffix(&format!(
-                ".{}",
-                path.extension().and_then(|e| e.to_str()).unwrap_or("")
-            ))
-            .tempfile_in(dir)
-            .map_err(|e| fig_err(path, e))?;
-        if path == &png {
+/// The two files of every figure.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Format {
+    Png,
+    Svg,
+}
+
+/// Draw `fig` as DIR/<stem>.<format>, into a hidden temporary file beside its place
+/// that is renamed into it when complete, so a failed drawing leaves neither a
+/// truncated figure nor a temporary file.
+fn write_one<F: Figure>(fig: &F, format: Format, dir: &Path) -> Result<PathBuf> {
+    let ext = match format {
+        Format::Png => "png",
+        Format::Svg => "svg",
+    };
+    let path = dir.join(format!("{}.{ext}", fig.stem()));
+    let tmp = tempfile::Builder::new()
+        .prefix(&format!(".{}-", fig.stem()))
+        .suffix(&format!(".{ext}"))
+        .tempfile_in(dir)
+        .map_err(|e| fig_err(&path, e))?;
+    match format {
+        Format::Png => {
             let root = BitMapBackend::new(tmp.path(), fig.size()).into_drawing_area();
-            fig.draw(&root).map_err(|e| fig_err(path, e))?;
-            root.present().map_err(|e| fig_err(path, e))?;
-        } else {
-            let root = SVGBackend::new(tmp.path(), fig.size()).into_drawing_area();
-            fig.draw(&root).map_err(|e| fig_err(path, e))?;
-            root.present().map_err(|e| fig_err(path, e))?;
+            fig.draw(&root).map_err(|e| fig_err(&path, e))?;
+            root.present().map_err(|e| fig_err(&path, e))?;
         }
-        tmp.persist(path).map_err(|e| fig_err(path, e))?;
+        Format::Svg => {
+            let root = SVGBackend::new(tmp.path(), fig.size()).into_drawing_area();
+            fig.draw(&root).map_err(|e| fig_err(&path, e))?;
+            root.present().map_err(|e| fig_err(&path, e))?;
+        }
     }
-    Ok(vec![png, svg])
+    tmp.persist(&path).map_err(|e| fig_err(&path, e))?;
+    Ok(path)
+}
+
+/// A figure of a run.
+enum Job<'a> {
+    Orbit(orbit::OrbitFigure<'a>),
+    Kld(series::KldFigure<'a>),
+    Risk(series::RiskFigure<'a>),
+    Lambda(series::LambdaFigure<'a>),
+    Bound(bound::BoundFigure<'a>),
+}
+
+impl Job<'_> {
+    fn write(&self, format: Format, dir: &Path) -> Result<PathBuf> {
+        match self {
+            Job::Orbit(f) => write_one(f, format, dir),
+            Job::Kld(f) => write_one(f, format, dir),
+            Job::Risk(f) => write_one(f, format, dir),
+            Job::Lambda(f) => write_one(f, format, dir),
+            Job::Bound(f) => write_one(f, format, dir),
+        }
+    }
 }
 
 /// Draw every figure of a run into DIR/figures/ and return the files written.
 /// Without `data` (no figdata.json) the orbit figure is left out; the others need
-/// only the report. A report with no nodes draws only the B(λ) figure.
+/// only the report. A report with no nodes draws only the B(λ) figure. The files are
+/// independent and drawn in parallel, as the last step of a run; the list returned,
+/// and the error of a failed drawing, are those of the serial order.
 pub fn draw_all(
     report: &Report,
     data: Option<&FigureData>,
@@ -105,19 +137,27 @@ pub fn draw_all(
             format!("cannot create directory: {e}"),
         )
     })?;
-    let mut files = Vec::new();
+    let mut jobs = Vec::new();
     if let Some(d) = data {
         d.validate()?;
-        files.extend(write_both(&orbit::OrbitFigure { report, data: d }, &out)?);
+        jobs.push(Job::Orbit(orbit::OrbitFigure { report, data: d }));
     }
+    let sw = switches(report, data);
     if !report.nodes.is_empty() {
-        let sw = switches(report, data);
-        files.extend(write_both(&series::KldFigure(report, &sw), &out)?);
-        files.extend(write_both(&series::RiskFigure(report, &sw), &out)?);
-        files.extend(write_both(&series::LambdaFigure(report, &sw), &out)?);
+        jobs.push(Job::Kld(series::KldFigure(report, &sw)));
+        jobs.push(Job::Risk(series::RiskFigure(report, &sw)));
+        jobs.push(Job::Lambda(series::LambdaFigure(report, &sw)));
     }
-    files.extend(write_both(&bound::BoundFigure(report), &out)?);
-    Ok(files)
+    jobs.push(Job::Bound(bound::BoundFigure(report)));
+    let files: Vec<(&Job, Format)> = jobs
+        .iter()
+        .flat_map(|j| [(j, Format::Png), (j, Format::Svg)])
+        .collect();
+    let written: Vec<Result<PathBuf>> = files
+        .par_iter()
+        .map(|(job, format)| job.write(*format, &out))
+        .collect();
+    written.into_iter().collect()
 }
 
 /// Each re-plan's first node with its time, for the time series: figdata.json's
