@@ -267,10 +267,12 @@ pub fn raw_from_radii(d: usize, n: usize, mean_ln_r: &[f64; MAX_K], kmax: usize)
 
 /// An error naming a particle whose state repeats another's exactly (a zero k-NN
 /// distance wherever it is a query or a neighbour of one), for finite states. Equal
-/// states have equal bit patterns once -0 is read as +0: the particles are sorted by
-/// a 64-bit hash of them, and only those of equal hash are compared whole. O(n log n)
-/// on integer keys, a small part of a search. Of several repeats, the one named is
-/// the repeat of lowest index.
+/// states have equal bit patterns once -0 is read as +0: the particles go, in index
+/// order, into an open-addressing table keyed by a 64-bit hash of those bits, and a
+/// particle is compared whole only with the earlier ones of equal hash. O(n), a small
+/// part of a search (a sort of the hashes took a tenth of it). The first particle
+/// that finds its state already in the table is the repeat of lowest index; it is
+/// named with the first particle of that state.
 fn check_distinct(what: &str, points: &[Vec6]) -> Result<()> {
     let hash = |p: &Vec6| {
         p.iter().fold(0x243f_6a88_85a3_08d3_u64, |h, &v| {
@@ -278,36 +280,37 @@ fn check_distinct(what: &str, points: &[Vec6]) -> Result<()> {
             (h.rotate_left(23) ^ (v + 0.0).to_bits()).wrapping_mul(0x9e37_79b9_7f4a_7c15)
         })
     };
-    let mut keys: Vec<(u64, u32)> = points
-        .iter()
-        .enumerate()
-        .map(|(i, p)| (hash(p), i as u32))
-        .collect();
-    keys.sort_unstable();
-    // (repeat, first): the lowest repeat index of each run of equal hashes (a run holds
-    // the equal states, and rarely others by a collision; its indices ascend), with
-    // the first state it repeats, and the lowest of those over the runs.
-    let mut found: Option<(u32, u32)> = None;
-    for run in keys.chunk_by(|x, y| x.0 == y.0).filter(|r| r.len() > 1) {
-        let same = |&(_, a): &(u64, u32), b: u32| points[a as usize] == points[b as usize];
-        let first =
-            run.iter().enumerate().skip(1).find_map(|(j, &(_, b))| {
-                run[..j].iter().find(|e| same(e, b)).map(|&(_, a)| (b, a))
-            });
-        if let Some(pair) = first.filter(|p| found.is_none_or(|f| *p < f)) {
-            found = Some(pair);
+    // At most half full, so a probe sequence is short; the top bits of the
+    // multiplicative hash pick the slot.
+    let bits = (2 * points.len())
+        .max(16)
+        .next_power_of_two()
+        .trailing_zeros();
+    let mask = (1usize << bits) - 1;
+    const EMPTY: u32 = u32::MAX;
+    let mut table = vec![(0u64, EMPTY); mask + 1];
+    for (i, p) in points.iter().enumerate() {
+        let h = hash(p);
+        let mut slot = (h >> (64 - bits)) as usize;
+        loop {
+            let (hs, a) = table[slot];
+            if a == EMPTY {
+                table[slot] = (h, i as u32);
+                break;
+            }
+            if hs == h && points[a as usize] == *p {
+                return Err(Error::input(
+                    what,
+                    format!(
+                        "particle {i} is duplicated (zero distance to its nearest neighbour, \
+                         particle {a})"
+                    ),
+                ));
+            }
+            slot = (slot + 1) & mask;
         }
     }
-    match found {
-        Some((b, a)) => Err(Error::input(
-            what,
-            format!(
-                "particle {b} is duplicated (zero distance to its nearest neighbour, \
-                 particle {a})"
-            ),
-        )),
-        None => Ok(()),
-    }
+    Ok(())
 }
 
 fn check_k(what: &str, k: usize) -> Result<()> {
@@ -475,6 +478,44 @@ mod tests {
     use rand::{RngExt, SeedableRng};
     use rand_distr::{Distribution, StandardNormal};
     use rand_xoshiro::Xoshiro256PlusPlus;
+
+    /// The duplicate check against the pairwise definition: on clouds drawn from a
+    /// few lattice values (many repeats, zeros of either sign), the repeat of lowest
+    /// index and the first particle of its state, or none.
+    #[test]
+    fn duplicates_are_found_as_the_pairwise_comparison_finds_them() {
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(41);
+        for trial in 0..200 {
+            let n = rng.random_range(2..400);
+            let levels = rng.random_range(2..7);
+            let pts: Vec<Vec6> = (0..n)
+                .map(|_| {
+                    Vec6::from_fn(|_, _| {
+                        let v = f64::from(rng.random_range(0..levels)) - 1.0;
+                        if v == 0.0 && rng.random_range(0..2) == 1 {
+                            -0.0
+                        } else {
+                            v
+                        }
+                    })
+                })
+                .collect();
+            let expected = (1..n).find_map(|b| (0..b).find(|&a| pts[a] == pts[b]).map(|a| (b, a)));
+            let got = check_distinct("cloud", &pts);
+            match expected {
+                None => assert!(got.is_ok(), "trial {trial}: {got:?}"),
+                Some((b, a)) => {
+                    let e = got.expect_err("a repeat").to_string();
+                    let want = format!("particle {b} is duplicated");
+                    let first = format!("particle {a})");
+                    assert!(
+                        e.contains(&want) && e.contains(&first),
+                        "trial {trial}: {e}"
+                    );
+                }
+            }
+        }
+    }
 
     /// A fixed, badly scaled, correlated linear map (position ~1e-3, velocity ~1e-5):
     /// whitening must undo it.
