@@ -1,8 +1,9 @@
-//! klguard-guidance: plans the run through the library, writes
-//! DIR/plan.json and DIR/plan.bin (and each re-plan's `DIR/plan-v<v>.json` and
-//! `DIR/plan-v<v>.bin`), publishes the plan on `klguard/<run-id>/plan` and
-//! keeps it available to late joiners until the monitor announces the end of the run,
-//! the monitor is gone, or `--linger` passes.
+//! klguard-guidance: plans the run through the library, publishes the plan on
+//! `klguard/<run-id>/plan` as soon as it is solved, writes DIR/plan.json and
+//! DIR/plan.bin once the SDP's comparison solve (its determinacy, in plan.json only)
+//! has ended (and each re-plan's `DIR/plan-v<v>.json` and `DIR/plan-v<v>.bin`), and
+//! keeps the plan available to late joiners until the monitor announces the end of
+//! the run, the monitor is gone, or `--linger` passes.
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -99,10 +100,11 @@ fn publish_and_serve(
     let t0 = Instant::now();
     progress("solve", format_args!("start"));
     let to_plan = scenario.clone();
-    let planned =
-        klguard_ipc::stop::unless_stopped("planning", move || klguard_cli::plan(&to_plan))?;
+    let planned = klguard_ipc::stop::unless_stopped("planning", move || {
+        klguard_cli::plan_deferred(&to_plan)
+    })?;
     progress("solve", format_args!("end"));
-    let planned = planned?;
+    let (mut planned, comparison) = planned?;
     let plan_seconds = t0.elapsed().as_secs_f64();
     log!(
         "plan: SDP status {}, {} iterations, {plan_seconds:.3} s",
@@ -124,7 +126,6 @@ fn publish_and_serve(
         sugg.substeps,
         args.truth_threads.map(|t| t as u64),
     );
-    planned.write_run(&args.out, Some(&settings))?;
     let chaser: Vec<[f64; 6]> = planned.plan.chaser.iter().map(|&c| c.into()).collect();
     let (header, nodes) =
         convert::plan_to_messages(&run, scenario, &planned.plan, &chaser, sugg, plan_seconds)?;
@@ -137,6 +138,12 @@ fn publish_and_serve(
         nodes.len()
     );
     events.notify(Event::PlanPublished)?;
+    // The plan went out before its comparison solve ended (the run need not wait for
+    // it): plan.json waits for its measure.
+    if let Some(c) = comparison {
+        record_sensitivity(&mut planned, c);
+    }
+    planned.write_run(&args.out, Some(&settings))?;
     // With `[replan]`, the monitor's verdicts may ask for a re-plan (ipc/README.md
     // section 13): read them while serving the plan.
     let mut replanner = Replanner::new(ep, scenario, &planned.reference, &run, sugg)?;
@@ -201,4 +208,25 @@ fn publish_and_serve(
         ),
     }
     Ok(())
+}
+
+/// Wait for the comparison solve and record its measure on `planned`; a stop
+/// meanwhile gives it up, and plan.json then says why it has none.
+fn record_sensitivity(
+    planned: &mut klguard::steering::planner::Planned,
+    mut comparison: klguard::steering::sdp::Comparison,
+) {
+    loop {
+        match planned.attach_within(comparison, Some(Duration::from_millis(50))) {
+            None => return,
+            Some(left) => comparison = left,
+        }
+        if let Some(sig) = klguard_ipc::stop::requested() {
+            planned.skip_sensitivity(&format!(
+                "the run was stopped (signal {sig}) before the comparison solve at {:e} ended",
+                comparison.tolerance()
+            ));
+            return;
+        }
+    }
 }

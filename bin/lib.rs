@@ -100,9 +100,24 @@ pub fn main_with(body: impl FnOnce() -> anyhow::Result<()>) -> ! {
 pub fn plan(
     s: &klguard::scenario::Scenario,
 ) -> anyhow::Result<klguard::steering::planner::Planned> {
-    let planned = klguard::preflight::plan_run(s)?;
+    let (mut planned, comparison) = plan_deferred(s)?;
+    if let Some(c) = comparison {
+        planned.attach_within(c, None);
+    }
+    Ok(planned)
+}
+
+/// [`plan`] without waiting for the SDP's comparison solve
+/// (`klguard::preflight::plan_run_deferred`).
+pub fn plan_deferred(
+    s: &klguard::scenario::Scenario,
+) -> anyhow::Result<(
+    klguard::steering::planner::Planned,
+    Option<klguard::steering::sdp::Comparison>,
+)> {
+    let (planned, comparison) = klguard::preflight::plan_run_deferred(s)?;
     if let Some(r) = &planned.robust {
         log!("robust plan: {}", r.summary());
     }
-    Ok(planned)
+    Ok((planned, comparison))
 }

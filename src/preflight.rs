@@ -18,8 +18,8 @@ use crate::error::{Error, Result};
 use crate::linalg::{Mat3, Vec3};
 use crate::risk::ball::ball_probability;
 use crate::scenario::{num, Scenario};
-use crate::steering::planner::{plan_scenario, Planned};
-use crate::steering::sdp::SdpOptions;
+use crate::steering::planner::{plan_scenario_deferred, Planned};
+use crate::steering::sdp::{Comparison, SdpOptions};
 use crate::steering::Plan;
 use crate::verdict::FINE_SUBSTEPS;
 use rayon::prelude::*;
@@ -62,6 +62,17 @@ fn meminfo_available(text: &str) -> Option<f64> {
 /// correction or an integration fails; a scenario or robust failure names its own
 /// field, node and smallest reachable bound.
 pub fn plan_run(s: &Scenario) -> Result<Planned> {
+    let (mut planned, comparison) = plan_run_deferred(s)?;
+    if let Some(c) = comparison {
+        planned.attach_within(c, None);
+    }
+    Ok(planned)
+}
+
+/// [`plan_run`] without waiting for the SDP's comparison solve (for a Gaussian plan;
+/// [`plan_scenario_deferred`]): the checked plan, and the comparison to record on it
+/// with [`Planned::attach_within`] once the plan is on its way.
+pub fn plan_run_deferred(s: &Scenario) -> Result<(Planned, Option<Comparison>)> {
     let measure = s.steering.p_sensitivity.unwrap_or(true);
     let options = SdpOptions {
         sensitivity_tolerance: SdpOptions::default()
@@ -69,7 +80,7 @@ pub fn plan_run(s: &Scenario) -> Result<Planned> {
             .filter(|_| measure),
         ..SdpOptions::default()
     };
-    let mut planned = plan_scenario(s, &options).map_err(|e| match e {
+    let (mut planned, comparison) = plan_scenario_deferred(s, &options).map_err(|e| match e {
         Error::Solver(_) => e.context(format!(
             "the steering targets (steering.target_sigma_pos_km = {}, \
              steering.target_sigma_vel_km_s = {}, with noise.sigma_km_s32 = {}) \
@@ -93,7 +104,7 @@ pub fn plan_run(s: &Scenario) -> Result<Planned> {
         planned.solution.summary.p_sensitivity_skipped = why;
     }
     check_plan(&planned.plan, s, &planned.plan.chaser_positions())?;
-    Ok(planned)
+    Ok((planned, comparison))
 }
 
 /// Check `plan` (made from `scenario`) against what the monitor will compute from

@@ -25,6 +25,32 @@ pub struct Planned {
 }
 
 impl Planned {
+    /// Record the measure of `comparison` (the one [`plan_scenario_deferred`] left
+    /// running) on the solution and the plan, waiting at most `timeout` (None: as
+    /// long as it takes); gives the comparison back, nothing recorded, if it is still
+    /// running.
+    pub fn attach_within(
+        &mut self,
+        comparison: sdp::Comparison,
+        timeout: Option<std::time::Duration>,
+    ) -> Option<sdp::Comparison> {
+        let left = comparison.attach_within(&mut self.solution, timeout);
+        if left.is_none() {
+            self.plan.sdp.p_sensitivity = self.solution.summary.p_sensitivity.clone();
+            self.plan.sdp.p_sensitivity_skipped =
+                self.solution.summary.p_sensitivity_skipped.clone();
+        }
+        left
+    }
+
+    /// Record why the plan has no `p_sensitivity` (the comparison was given up).
+    pub fn skip_sensitivity(&mut self, why: &str) {
+        self.plan.sdp.p_sensitivity = None;
+        self.plan.sdp.p_sensitivity_skipped = Some(why.to_string());
+        self.solution.summary.p_sensitivity = None;
+        self.solution.summary.p_sensitivity_skipped = Some(why.to_string());
+    }
+
     /// DIR/plan.json ([`PlanFile::to_json`]: the klguard that made it, the plan, the
     /// robust iterations when there are) and DIR/plan.bin (the plan alone,
     /// [`Plan::to_bincode`]), each written atomically.
@@ -86,6 +112,30 @@ impl PlanFile<'_> {
         serde_json::to_vec_pretty(&file)
             .map_err(|e| crate::error::Error::input("plan (JSON)", e.to_string()))
     }
+}
+
+/// [`plan_scenario`] without waiting for the SDP's comparison solve
+/// ([`sdp::solve_deferred`]): for a Gaussian plan, the plan as soon as it is solved
+/// (no `p_sensitivity` yet) and the comparison still running, for
+/// [`Planned::attach_within`]. A robust plan measures its accepted iterate as
+/// [`plan_scenario`] does, and no comparison is left.
+pub fn plan_scenario_deferred(
+    scenario: &Scenario,
+    options: &SdpOptions,
+) -> Result<(Planned, Option<sdp::Comparison>)> {
+    if RobustSettings::from_scenario(scenario).is_some() {
+        return plan_scenario(scenario, options).map(|p| (p, None));
+    }
+    let r = reference(scenario)?;
+    let (solution, comparison) =
+        sdp::solve_deferred(&r.intervals, &scenario.p0(), &scenario.pn(), options)?;
+    let planned = Planned {
+        plan: assemble_plan(&r, &solution),
+        reference: r,
+        solution,
+        robust: None,
+    };
+    Ok((planned, comparison))
 }
 
 /// Plan a scenario as it asks: the Gaussian plan, or the robust one when its

@@ -279,31 +279,123 @@ pub fn solve(
     pn: &Mat6,
     options: &SdpOptions,
 ) -> Result<SdpSolution> {
-    let Some(other) = options.sensitivity_tolerance else {
-        return solve_with_settings(intervals, p0, pn, options, options.settings());
-    };
-    let compared_options = compared_options(options, other);
-    let (main, compared) = rayon::join(
-        || solve_with_settings(intervals, p0, pn, options, options.settings()),
-        || {
-            solve_with_settings(
-                intervals,
-                p0,
-                pn,
-                &compared_options,
-                compared_options.settings(),
-            )
-        },
-    );
-    let mut main = main?;
-    match compared {
-        Ok(c) => attach_sensitivity(&mut main, &c, intervals, p0, options, other),
-        Err(e) => {
-            main.summary.p_sensitivity_skipped =
-                Some(format!("the comparison solve at {other:e} failed: {e}"))
-        }
+    let (mut main, compared) = solve_deferred(intervals, p0, pn, options)?;
+    if let Some(c) = compared {
+        c.attach(&mut main);
     }
     Ok(main)
+}
+
+/// [`solve`] without waiting for the comparison solve: the solution as soon as it
+/// is there (no `p_sensitivity` yet) and, with `options.sensitivity_tolerance`, the
+/// comparison still running on a thread of its own, for [`Comparison::attach`] once
+/// the solution has been put to use. The comparison starts first and the two run in
+/// parallel, as in [`solve`]; the solution and the measure are the same.
+pub fn solve_deferred(
+    intervals: &[FohInterval],
+    p0: &Mat6,
+    pn: &Mat6,
+    options: &SdpOptions,
+) -> Result<(SdpSolution, Option<Comparison>)> {
+    let Some(other) = options.sensitivity_tolerance else {
+        return solve_with_settings(intervals, p0, pn, options, options.settings())
+            .map(|s| (s, None));
+    };
+    let compared_options = compared_options(options, other);
+    let (tx, rx) = std::sync::mpsc::channel();
+    let (iv, a, b) = (intervals.to_vec(), *p0, *pn);
+    let spawned = std::thread::Builder::new()
+        .name("comparison".into())
+        .spawn(move || {
+            let _ = tx.send(solve_with_settings(
+                &iv,
+                &a,
+                &b,
+                &compared_options,
+                compared_options.settings(),
+            ));
+        });
+    let main = solve_with_settings(intervals, p0, pn, options, options.settings())?;
+    let comparison = Comparison {
+        result: match spawned {
+            Ok(_) => Pending::Running(rx),
+            Err(e) => Pending::NotStarted(e.to_string()),
+        },
+        p0: *p0,
+        horizon: intervals.iter().map(|iv| iv.dt).sum(),
+        options: options.clone(),
+        other,
+    };
+    Ok((main, Some(comparison)))
+}
+
+/// The comparison solve of [`solve_deferred`], at `options.sensitivity_tolerance`.
+#[derive(Debug)]
+pub struct Comparison {
+    result: Pending,
+    p0: Mat6,
+    horizon: f64,
+    options: SdpOptions,
+    other: f64,
+}
+
+#[derive(Debug)]
+enum Pending {
+    Running(std::sync::mpsc::Receiver<Result<SdpSolution>>),
+    /// The thread could not be started (why).
+    NotStarted(String),
+}
+
+impl Comparison {
+    /// Wait for the comparison and record its measure on `main` (or, if it failed,
+    /// why there is none in `p_sensitivity_skipped`).
+    pub fn attach(self, main: &mut SdpSolution) {
+        let _ = self.attach_within(main, None);
+    }
+
+    /// As [`Comparison::attach`], waiting at most `timeout` (None: as long as it
+    /// takes); gives the comparison back, `main` untouched, if it is still running.
+    pub fn attach_within(
+        self,
+        main: &mut SdpSolution,
+        timeout: Option<std::time::Duration>,
+    ) -> Option<Self> {
+        use std::sync::mpsc::RecvTimeoutError;
+        let got = match &self.result {
+            Pending::NotStarted(why) => Err(format!("its thread did not start: {why}")),
+            Pending::Running(rx) => {
+                let r = match timeout {
+                    Some(t) => rx.recv_timeout(t),
+                    None => rx.recv().map_err(|_| RecvTimeoutError::Disconnected),
+                };
+                match r {
+                    Ok(Ok(c)) => Ok(c),
+                    Ok(Err(e)) => Err(e.to_string()),
+                    Err(RecvTimeoutError::Timeout) => return Some(self),
+                    Err(RecvTimeoutError::Disconnected) => {
+                        Err("its thread ended without a result".to_string())
+                    }
+                }
+            }
+        };
+        match got {
+            Ok(c) => {
+                attach_sensitivity(main, &c, self.horizon, &self.p0, &self.options, self.other)
+            }
+            Err(e) => {
+                main.summary.p_sensitivity_skipped = Some(format!(
+                    "the comparison solve at {:e} failed: {e}",
+                    self.other
+                ))
+            }
+        }
+        None
+    }
+
+    /// The comparison's tolerance.
+    pub fn tolerance(&self) -> f64 {
+        self.other
+    }
 }
 
 fn compared_options(options: &SdpOptions, other: f64) -> SdpOptions {
@@ -318,12 +410,11 @@ fn compared_options(options: &SdpOptions, other: f64) -> SdpOptions {
 fn attach_sensitivity(
     main: &mut SdpSolution,
     compared: &SdpSolution,
-    intervals: &[FohInterval],
+    horizon: f64,
     p0: &Mat6,
     options: &SdpOptions,
     other: f64,
 ) {
-    let horizon: f64 = intervals.iter().map(|iv| iv.dt).sum();
     let diag = Scaling::from_boundary(p0, horizon);
     main.summary.p_sensitivity = Some(sensitivity::measure(
         main,
@@ -352,7 +443,8 @@ pub fn measure_sensitivity(
     };
     let co = compared_options(options, other);
     if let Ok(c) = solve_full(intervals, p0, pn, constraints, &co, co.settings()) {
-        attach_sensitivity(sol, &c, intervals, p0, options, other);
+        let horizon = intervals.iter().map(|iv| iv.dt).sum();
+        attach_sensitivity(sol, &c, horizon, p0, options, other);
     }
 }
 

@@ -569,6 +569,37 @@ fn plan_carries_its_measured_p_sensitivity() {
 }
 
 #[test]
+fn a_deferred_comparison_gives_the_plan_and_the_measure_of_the_joined_solve() {
+    // The solution comes without its measure, and the measure attached later is the
+    // joined solve's: the same solves, bit for bit.
+    let (ivs, p0, pn) = uneven_hill();
+    let joined = solve(&ivs, &p0, &pn, &SdpOptions::default()).unwrap();
+    let (mut first, comparison) = solve_deferred(&ivs, &p0, &pn, &SdpOptions::default()).unwrap();
+    assert!(first.summary.p_sensitivity.is_none());
+    assert_eq!((&first.p, &first.gains), (&joined.p, &joined.gains));
+    let mut c = comparison.expect("a comparison at 1e-10");
+    assert_eq!(c.tolerance(), 1e-10);
+    let mut polls = 0;
+    while let Some(left) = c.attach_within(&mut first, Some(std::time::Duration::ZERO)) {
+        assert!(first.summary.p_sensitivity.is_none());
+        c = left;
+        polls += 1;
+        std::thread::sleep(std::time::Duration::from_millis(1));
+        assert!(polls < 60_000, "the comparison never ended");
+    }
+    // Wall-clock times aside, the summaries agree.
+    first.summary.solve_seconds = joined.summary.solve_seconds;
+    assert_eq!(first.summary, joined.summary);
+    assert!(first.summary.p_sensitivity.is_some());
+    // Without a comparison tolerance nothing is left running.
+    let none = SdpOptions {
+        sensitivity_tolerance: None,
+        ..SdpOptions::default()
+    };
+    assert!(solve_deferred(&ivs, &p0, &pn, &none).unwrap().1.is_none());
+}
+
+#[test]
 fn bad_inputs_are_named() {
     let ivs: Vec<FohInterval> = (0..3).map(|_| double_integrator(0.1, 0.1)).collect();
     let good = diag([1.0; 3], [1.0; 3]);
