@@ -1,11 +1,13 @@
 //! Planner speed: orbit correction + FOH discretization + covariance-steering
-//! SDP of the paper scenario, each phase alone, and the SDP with the two choices that
-//! matter for speed undone (full 9x9 cones; no iterative refinement).
+//! SDP of the paper scenario, each phase alone, the solve a run waits for before it
+//! publishes the plan (its own, with the comparison solve beside it), and the SDP
+//! with the two choices that matter for speed undone (full 9x9 cones; no iterative
+//! refinement).
 //!
 //! The 9:2 NRHO (150 Sundman nodes, coupled 9x9 cones, the bridge scaling) has its
 //! own group: what `klguard plan` computes (the plan with its 1e-10 sensitivity solve
-//! beside it, then the preflight: the bound at every gamma and the keep-out ball at
-//! every node), and each phase alone.
+//! beside it, then the preflight, the bound at every gamma and the keep-out ball at
+//! every node, while the sensitivity solve goes on), and each phase alone.
 //!
 //! Run briefly: `cargo bench --bench planner -- --warm-up-time 1 --measurement-time 3`
 //! (the NRHO alone: `cargo bench --bench planner -- nrho`).
@@ -49,6 +51,21 @@ fn planner(c: &mut Criterion) {
     g.bench_function("plan (orbit + FOH + SDP)", |b| {
         b.iter(|| plan(black_box(&s)).expect("plan"))
     });
+    // What a run waits for before it publishes the plan: the plan's own solve, with
+    // the comparison solve started beside it (that one ends untimed, before the next).
+    g.bench_function("sdp, until the plan (the comparison beside it)", |b| {
+        b.iter_custom(|iters| {
+            let mut spent = std::time::Duration::ZERO;
+            for _ in 0..iters {
+                let t = std::time::Instant::now();
+                let (mut sol, comparison) =
+                    sdp::solve_deferred(black_box(&r.intervals), &p0, &pn, &opts).expect("sdp");
+                spent += t.elapsed();
+                comparison.expect("a comparison").attach(&mut sol);
+            }
+            spent
+        })
+    });
     let full = SdpOptions {
         decouple: false,
         ..SdpOptions::default()
@@ -88,10 +105,7 @@ fn nrho(c: &mut Criterion) {
     let mut g = c.benchmark_group("planner-nrho");
     g.sample_size(10);
     g.bench_function("klguard plan (plan + sensitivity + preflight)", |b| {
-        b.iter(|| {
-            let p = plan_scenario(black_box(&s), &SdpOptions::default()).expect("plan");
-            check_plan(&p.plan, &s, &p.plan.chaser_positions()).expect("preflight");
-        })
+        b.iter(|| klguard::preflight::plan_run(black_box(&s)).expect("plan"))
     });
     g.bench_function("reference (orbit + Sundman nodes + FOH)", |b| {
         b.iter(|| reference(black_box(&s)).expect("reference"))
