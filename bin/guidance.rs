@@ -141,7 +141,9 @@ fn publish_and_serve(
     // The plan went out before its comparison solve ended (the run need not wait for
     // it): plan.json waits for its measure.
     if let Some(c) = comparison {
-        record_sensitivity(&mut planned, c);
+        planned.attach_unless_stopped(c, Duration::from_millis(50), || {
+            klguard_ipc::stop::requested().map(|sig| format!("the run was stopped (signal {sig})"))
+        });
     }
     planned.write_run(&args.out, Some(&settings))?;
     // With `[replan]`, the monitor's verdicts may ask for a re-plan (ipc/README.md
@@ -208,25 +210,4 @@ fn publish_and_serve(
         ),
     }
     Ok(())
-}
-
-/// Wait for the comparison solve and record its measure on `planned`; a stop
-/// meanwhile gives it up, and plan.json then says why it has none.
-fn record_sensitivity(
-    planned: &mut klguard::steering::planner::Planned,
-    mut comparison: klguard::steering::sdp::Comparison,
-) {
-    loop {
-        match planned.attach_within(comparison, Some(Duration::from_millis(50))) {
-            None => return,
-            Some(left) => comparison = left,
-        }
-        if let Some(sig) = klguard_ipc::stop::requested() {
-            planned.skip_sensitivity(&format!(
-                "the run was stopped (signal {sig}) before the comparison solve at {:e} ended",
-                comparison.tolerance()
-            ));
-            return;
-        }
-    }
 }

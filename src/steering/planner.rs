@@ -43,6 +43,31 @@ impl Planned {
         left
     }
 
+    /// Wait for `comparison` and record its measure, looking every `period` whether
+    /// `stopped` gives a reason to stop: then the comparison is given up and the plan
+    /// says why it has no `p_sensitivity` (`"<reason> before the comparison solve at
+    /// <tolerance> ended"`).
+    pub fn attach_unless_stopped(
+        &mut self,
+        mut comparison: sdp::Comparison,
+        period: std::time::Duration,
+        stopped: impl Fn() -> Option<String>,
+    ) {
+        loop {
+            if let Some(why) = stopped() {
+                self.skip_sensitivity(&format!(
+                    "{why} before the comparison solve at {:e} ended",
+                    comparison.tolerance()
+                ));
+                return;
+            }
+            match self.attach_within(comparison, Some(period)) {
+                None => return,
+                Some(left) => comparison = left,
+            }
+        }
+    }
+
     /// Record why the plan has no `p_sensitivity` (the comparison was given up).
     pub fn skip_sensitivity(&mut self, why: &str) {
         self.plan.sdp.p_sensitivity = None;
@@ -222,6 +247,36 @@ mod tests {
     const PAPER_1E6: &str = include_str!("../../scenarios/paper-sigma1e-6.toml");
     const NRHO: &str = include_str!("../../scenarios/nrho-9-2-south.toml");
     const HALO: &str = include_str!("../../scenarios/halo-l2-south.toml");
+
+    /// A deferred plan is the plan (bit for bit), and its measure, once attached, is
+    /// the joined solve's; a stop before the comparison ends leaves the plan with the
+    /// reason instead, on the plan and the solution alike.
+    #[test]
+    fn a_deferred_plan_gets_its_measure_or_the_reason_it_has_none() {
+        let s = Scenario::from_toml(PAPER_5E6, "paper").unwrap();
+        let joined = plan_scenario(&s, &SdpOptions::default()).unwrap();
+        let (mut planned, c) = plan_scenario_deferred(&s, &SdpOptions::default()).unwrap();
+        assert!(planned.plan.sdp.p_sensitivity.is_none());
+        assert_eq!(planned.plan.nodes, joined.plan.nodes);
+        let period = std::time::Duration::from_millis(5);
+        planned.attach_unless_stopped(c.expect("a comparison"), period, || None);
+        let mut sdp = planned.plan.sdp.clone();
+        sdp.solve_seconds = joined.plan.sdp.solve_seconds;
+        assert_eq!(sdp, joined.plan.sdp);
+        assert!(sdp.p_sensitivity.is_some());
+        assert_eq!(planned.solution.summary.p_sensitivity, sdp.p_sensitivity);
+
+        let (mut stopped, c) = plan_scenario_deferred(&s, &SdpOptions::default()).unwrap();
+        stopped.attach_unless_stopped(c.expect("a comparison"), period, || {
+            Some("the run was stopped (signal 15)".into())
+        });
+        let why = "the run was stopped (signal 15) before the comparison solve at 1e-10 ended";
+        for sd in [&stopped.plan.sdp, &stopped.solution.summary] {
+            assert!(sd.p_sensitivity.is_none());
+            assert_eq!(sd.p_sensitivity_skipped.as_deref(), Some(why));
+        }
+        assert_eq!(stopped.plan.nodes, joined.plan.nodes);
+    }
 
     fn check_paper_plan(text: &str) -> Plan {
         let s = Scenario::from_toml(text, "paper").unwrap();
