@@ -140,56 +140,53 @@ impl PlanFile<'_> {
 }
 
 /// [`plan_scenario`] without waiting for the SDP's comparison solve
-/// ([`sdp::solve_deferred`]): for a Gaussian plan, the plan as soon as it is solved
-/// (no `p_sensitivity` yet) and the comparison still running, for
-/// [`Planned::attach_within`]. A robust plan measures its accepted iterate as
-/// [`plan_scenario`] does, and no comparison is left.
+/// ([`sdp::solve_deferred`], [`sdp::start_comparison`]): the plan as soon as it is
+/// solved (no `p_sensitivity` yet) and the comparison of the plan kept (the Gaussian
+/// one or the accepted robust iterate) still running, for [`Planned::attach_within`].
 pub fn plan_scenario_deferred(
     scenario: &Scenario,
     options: &SdpOptions,
 ) -> Result<(Planned, Option<sdp::Comparison>)> {
-    if RobustSettings::from_scenario(scenario).is_some() {
-        return plan_scenario(scenario, options).map(|p| (p, None));
-    }
     let r = reference(scenario)?;
-    let (solution, comparison) =
-        sdp::solve_deferred(&r.intervals, &scenario.p0(), &scenario.pn(), options)?;
-    let planned = Planned {
-        plan: assemble_plan(&r, &solution),
-        reference: r,
-        solution,
-        robust: None,
-    };
-    Ok((planned, comparison))
-}
-
-/// Plan a scenario as it asks: the Gaussian plan, or the robust one when its
-/// `[robust]` section is present and enabled.
-pub fn plan_scenario(scenario: &Scenario, options: &SdpOptions) -> Result<Planned> {
-    let (plan, reference, solution) = plan_with(scenario, options)?;
+    let (p0, pn) = (scenario.p0(), scenario.pn());
+    let (solution, comparison) = sdp::solve_deferred(&r.intervals, &p0, &pn, options)?;
     let Some(set) = RobustSettings::from_scenario(scenario) else {
-        return Ok(Planned {
-            plan,
-            reference,
+        let planned = Planned {
+            plan: assemble_plan(&r, &solution),
+            reference: r,
             solution,
             robust: None,
-        });
+        };
+        return Ok((planned, comparison));
     };
     let rs = robust::plan_robust(
-        &reference,
-        &scenario.p0(),
-        &scenario.pn(),
+        &r,
+        &p0,
+        &pn,
         scenario.keep_out_lu(),
         solution,
+        comparison,
         &set,
         options,
     )?;
-    Ok(Planned {
-        plan: assemble_plan(&reference, &rs.solution),
-        reference,
+    let planned = Planned {
+        plan: assemble_plan(&r, &rs.solution),
+        reference: r,
         solution: rs.solution,
         robust: Some(rs.report),
-    })
+    };
+    Ok((planned, rs.comparison))
+}
+
+/// Plan a scenario as it asks: the Gaussian plan, or the robust one when its
+/// `[robust]` section is present and enabled (with the determinacy of the plan kept,
+/// when `options` ask for it).
+pub fn plan_scenario(scenario: &Scenario, options: &SdpOptions) -> Result<Planned> {
+    let (mut planned, comparison) = plan_scenario_deferred(scenario, options)?;
+    if let Some(c) = comparison {
+        planned.attach_within(c, None);
+    }
+    Ok(planned)
 }
 
 /// Plan a scenario with the default SDP options: the corrected orbit, the FOH

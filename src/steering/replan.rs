@@ -140,9 +140,9 @@ pub fn replan(
     let r0 = offset_relative_entropy(&m.mean, &m.cov, &mu)? + m.nongaussian.unwrap_or(0.0);
     let t = tail(r, m.k);
     let pn = scenario.pn();
-    let gaussian = sdp::solve(&t.intervals, &initial, &pn, options)?;
-    let (solution, robust) = match RobustSettings::from_scenario(scenario) {
-        None => (gaussian, None),
+    let (gaussian, comparison) = sdp::solve_deferred(&t.intervals, &initial, &pn, options)?;
+    let (mut solution, comparison, robust) = match RobustSettings::from_scenario(scenario) {
+        None => (gaussian, comparison, None),
         Some(mut set) => {
             set.r0 = r0;
             if let RobustNodes::Range([a, b]) = set.nodes {
@@ -156,12 +156,16 @@ pub fn replan(
                 &pn,
                 scenario.keep_out_lu(),
                 gaussian,
+                comparison,
                 &set,
                 options,
             )?;
-            (rs.solution, Some(rs.report))
+            (rs.solution, rs.comparison, Some(rs.report))
         }
     };
+    if let Some(c) = comparison {
+        c.attach(&mut solution);
+    }
     let mut plan = assemble_plan(&t, &solution);
     for node in &mut plan.nodes {
         node.k += m.k;

@@ -191,10 +191,13 @@ impl RobustSettings {
 }
 
 /// A robust plan: the SDP solution of the last accepted iteration and the report.
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub struct RobustSolution {
     pub solution: SdpSolution,
     pub report: RobustReport,
+    /// The kept plan's comparison solve, still running (with a sensitivity
+    /// tolerance): [`sdp::Comparison::attach`] records its measure on `solution`.
+    pub comparison: Option<sdp::Comparison>,
 }
 
 /// What one plan gives at the constrained nodes (and everywhere).
@@ -348,16 +351,10 @@ impl Planner<'_> {
     }
 
     /// The kept plan's determinacy, by the same problem solved at the tighter
-    /// tolerance (the iterations themselves are not measured: only the one kept is).
-    fn measure(&self, rows: &[CovConstraint], sol: &mut SdpSolution) {
-        sdp::measure_sensitivity(
-            &self.r.intervals,
-            &self.p0,
-            &self.pn,
-            rows,
-            sol,
-            self.options,
-        );
+    /// tolerance (the iterations themselves are not measured: only the one kept is),
+    /// started and left running.
+    fn measure(&self, rows: &[CovConstraint]) -> Option<sdp::Comparison> {
+        sdp::start_comparison(&self.r.intervals, &self.p0, &self.pn, rows, self.options)
     }
 
     /// Drop the entries of a row's matrices that join two of the dynamics' blocks
@@ -558,13 +555,16 @@ fn window(encounters: &[Encounter], p: &[Mat6], sigma: f64) -> Vec<usize> {
 }
 
 /// Plan `r` robustly between `p0` and `pn`, starting from the Gaussian solution
-/// `gaussian` of the same problem.
+/// `gaussian` of the same problem (with its comparison solve, if one runs: the kept
+/// plan's, should the Gaussian plan be kept).
+#[allow(clippy::too_many_arguments)]
 pub fn plan_robust(
     r: &Reference,
     p0: &Mat6,
     pn: &Mat6,
     keep_out: f64,
     gaussian: SdpSolution,
+    gaussian_comparison: Option<sdp::Comparison>,
     set: &RobustSettings,
     options: &SdpOptions,
 ) -> Result<RobustSolution> {
@@ -690,6 +690,7 @@ pub fn plan_robust(
         return Ok(RobustSolution {
             solution: gaussian,
             report: rep,
+            comparison: gaussian_comparison,
         });
     }
     if set.constraint == RobustConstraint::Halfspace {
@@ -746,11 +747,10 @@ pub fn plan_robust(
                 ),
             };
             let rep = report(iterations, stop, &sol, &ev_new)?;
-            let mut sol = sol;
-            planner.measure(&used, &mut sol);
             return Ok(RobustSolution {
                 solution: sol,
                 report: rep,
+                comparison: planner.measure(&used),
             });
         }
         energy_prev = energy;
@@ -758,8 +758,8 @@ pub fn plan_robust(
         ev = ev_new;
     }
     match best {
-        Some((mut sol, it, used)) => {
-            planner.measure(&used, &mut sol);
+        Some((sol, it, used)) => {
+            let comparison = planner.measure(&used);
             let ev_best = planner.evaluate(&sol.p)?;
             let stop = StopReason::IterationLimit {
                 iterations: set.max_iterations,
@@ -774,6 +774,7 @@ pub fn plan_robust(
             Ok(RobustSolution {
                 solution: sol,
                 report: rep,
+                comparison,
             })
         }
         None => {

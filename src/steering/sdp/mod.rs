@@ -297,26 +297,38 @@ pub fn solve_deferred(
     pn: &Mat6,
     options: &SdpOptions,
 ) -> Result<(SdpSolution, Option<Comparison>)> {
-    let Some(other) = options.sensitivity_tolerance else {
-        return solve_with_settings(intervals, p0, pn, options, options.settings())
-            .map(|s| (s, None));
-    };
+    let comparison = start_comparison(intervals, p0, pn, &[], options);
+    let main = solve_with_settings(intervals, p0, pn, options, options.settings())?;
+    Ok((main, comparison))
+}
+
+/// Start the comparison solve of the problem of [`solve_constrained`] with
+/// `constraints` at `options.sensitivity_tolerance` (None without one) on a thread of
+/// its own, for [`Comparison::attach`] to the solution at `options`' tolerance.
+pub fn start_comparison(
+    intervals: &[FohInterval],
+    p0: &Mat6,
+    pn: &Mat6,
+    constraints: &[CovConstraint],
+    options: &SdpOptions,
+) -> Option<Comparison> {
+    let other = options.sensitivity_tolerance?;
     let compared_options = compared_options(options, other);
     let (tx, rx) = std::sync::mpsc::channel();
-    let (iv, a, b) = (intervals.to_vec(), *p0, *pn);
+    let (iv, a, b, rows) = (intervals.to_vec(), *p0, *pn, constraints.to_vec());
     let spawned = std::thread::Builder::new()
         .name("comparison".into())
         .spawn(move || {
-            let _ = tx.send(solve_with_settings(
+            let _ = tx.send(solve_full(
                 &iv,
                 &a,
                 &b,
+                &rows,
                 &compared_options,
                 compared_options.settings(),
             ));
         });
-    let main = solve_with_settings(intervals, p0, pn, options, options.settings())?;
-    let comparison = Comparison {
+    Some(Comparison {
         result: match spawned {
             Ok(_) => Pending::Running(rx),
             Err(e) => Pending::NotStarted(e.to_string()),
@@ -325,11 +337,11 @@ pub fn solve_deferred(
         horizon: intervals.iter().map(|iv| iv.dt).sum(),
         options: options.clone(),
         other,
-    };
-    Ok((main, Some(comparison)))
+    })
 }
 
-/// The comparison solve of [`solve_deferred`], at `options.sensitivity_tolerance`.
+/// The comparison solve of [`solve_deferred`] or [`start_comparison`], at
+/// `options.sensitivity_tolerance`.
 #[derive(Debug)]
 pub struct Comparison {
     result: Pending,
@@ -427,9 +439,8 @@ fn attach_sensitivity(
 
 /// Measure the [`PSensitivity`](crate::steering::PSensitivity) of `sol`, the solution
 /// of [`solve_constrained`] with `constraints`, by solving the same problem again at
-/// `options.sensitivity_tolerance` (nothing when that is `None`; left `None` if that
-/// solve fails: it never fails the plan). For a plan chosen among several solves (the
-/// robust iterations), once, for the one kept.
+/// `options.sensitivity_tolerance` (nothing when that is `None`; if that solve fails,
+/// `p_sensitivity_skipped` says why: it never fails the plan).
 pub fn measure_sensitivity(
     intervals: &[FohInterval],
     p0: &Mat6,
@@ -438,13 +449,8 @@ pub fn measure_sensitivity(
     sol: &mut SdpSolution,
     options: &SdpOptions,
 ) {
-    let Some(other) = options.sensitivity_tolerance else {
-        return;
-    };
-    let co = compared_options(options, other);
-    if let Ok(c) = solve_full(intervals, p0, pn, constraints, &co, co.settings()) {
-        let horizon = intervals.iter().map(|iv| iv.dt).sum();
-        attach_sensitivity(sol, &c, horizon, p0, options, other);
+    if let Some(c) = start_comparison(intervals, p0, pn, constraints, options) {
+        c.attach(sol);
     }
 }
 
