@@ -503,12 +503,23 @@ fn collect_until_end<V>(
             };
             return Err(Failure::new(ExitStatus::Timeout, silence.message()));
         }
-        let wait = (limits.timeout - total)
-            .min(limits.stall - stalled)
-            .min(qos::LIVENESS_PERIOD);
+        let wait = next_wait(&limits, total, stalled, waiting_for_replan);
         let woke = events.wait(wait)?;
         watches.iter_mut().for_each(|w| w.woke(&woke));
     }
+}
+
+/// How long the collection may sleep before its next look: up to the run's limit, the
+/// stall limit (which does not apply while a re-plan is awaited, so past it the wait
+/// is not zero) and a liveness period.
+fn next_wait(limits: &Limits, total: Duration, stalled: Duration, replan: bool) -> Duration {
+    let left = limits.timeout.saturating_sub(total);
+    let stall_left = if replan {
+        left
+    } else {
+        limits.stall.saturating_sub(stalled)
+    };
+    left.min(stall_left).min(qos::LIVENESS_PERIOD)
 }
 
 /// Offer one statistics message; `got` records that valid data came (watch 0).
@@ -750,6 +761,29 @@ pub fn ranges(ks: &[usize]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_wait_for_a_replan_outlasts_the_stall_limit() {
+        let limits = Limits {
+            timeout: Duration::from_secs(30),
+            stall: Duration::from_secs(2),
+            restart_grace: Duration::ZERO,
+        };
+        let s = Duration::from_secs;
+        // Past the stall limit while a re-plan is awaited: a liveness period, not a
+        // panic or a busy loop.
+        assert_eq!(next_wait(&limits, s(5), s(4), true), qos::LIVENESS_PERIOD);
+        assert_eq!(
+            next_wait(&limits, Duration::from_millis(29_990), s(4), true),
+            Duration::from_millis(10).min(qos::LIVENESS_PERIOD)
+        );
+        // Otherwise the stall limit shortens the wait, and nothing is negative.
+        assert_eq!(
+            next_wait(&limits, s(1), Duration::from_millis(1_995), false),
+            Duration::from_millis(5).min(qos::LIVENESS_PERIOD)
+        );
+        assert_eq!(next_wait(&limits, s(31), s(3), false), Duration::ZERO);
+    }
 
     #[test]
     fn ranges_are_compact() {
