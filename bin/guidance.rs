@@ -1,9 +1,9 @@
-//! klguard-guidance: plans the run through the library, publishes the plan on
-//! `klguard/<run-id>/plan` as soon as it is solved, writes DIR/plan.json and
-//! DIR/plan.bin once the SDP's comparison solve (its determinacy, in plan.json only)
-//! has ended (and each re-plan's `DIR/plan-v<v>.json` and `DIR/plan-v<v>.bin`), and
-//! keeps the plan available to late joiners until the monitor announces the end of
-//! the run, the monitor is gone, or `--linger` passes.
+//! klguard-guidance: plans the run through the library, writes DIR/plan.json and
+//! DIR/plan.bin and publishes the plan on `klguard/<run-id>/plan` as soon as it is
+//! solved, writes plan.json again once the SDP's comparison solve (its determinacy,
+//! in plan.json only) has ended (and each re-plan's `DIR/plan-v<v>.json` and
+//! `DIR/plan-v<v>.bin`), and keeps the plan available to late joiners until the
+//! monitor announces the end of the run, the monitor is gone, or `--linger` passes.
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -126,6 +126,13 @@ fn publish_and_serve(
         sugg.substeps,
         args.truth_threads.map(|t| t as u64),
     );
+    // plan.json before the plan goes out, for whoever reads it once the plan has
+    // arrived; while the comparison solve runs it says so, and it is written again
+    // with the measure.
+    if let Some(c) = &comparison {
+        planned.mark_sensitivity_pending(c);
+    }
+    planned.write_run(&args.out, Some(&settings))?;
     let chaser: Vec<[f64; 6]> = planned.plan.chaser.iter().map(|&c| c.into()).collect();
     let (header, nodes) =
         convert::plan_to_messages(&run, scenario, &planned.plan, &chaser, sugg, plan_seconds)?;
@@ -138,17 +145,18 @@ fn publish_and_serve(
         nodes.len()
     );
     events.notify(Event::PlanPublished)?;
+    // With `[replan]`, the monitor's verdicts may ask for a re-plan (ipc/README.md
+    // section 13): read them while serving the plan (subscribed at once, so that no
+    // verdict sent meanwhile is missed).
+    let mut replanner = Replanner::new(ep, scenario, &planned.reference, &run, sugg)?;
     // The plan went out before its comparison solve ended (the run need not wait for
-    // it): plan.json waits for its measure.
+    // it): plan.json gets the measure.
     if let Some(c) = comparison {
         planned.attach_unless_stopped(c, Duration::from_millis(50), || {
             klguard_ipc::stop::requested().map(|sig| format!("the run was stopped (signal {sig})"))
         });
+        planned.write_run(&args.out, Some(&settings))?;
     }
-    planned.write_run(&args.out, Some(&settings))?;
-    // With `[replan]`, the monitor's verdicts may ask for a re-plan (ipc/README.md
-    // section 13): read them while serving the plan.
-    let mut replanner = Replanner::new(ep, scenario, &planned.reference, &run, sugg)?;
 
     let end = session::wait_for_run_over(
         ep,

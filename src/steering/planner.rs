@@ -68,6 +68,17 @@ impl Planned {
         }
     }
 
+    /// Say on the plan (not on the solution) that its `comparison` is still running,
+    /// for a plan.json written meanwhile; [`Planned::attach_within`] and
+    /// [`Planned::skip_sensitivity`] replace it.
+    pub fn mark_sensitivity_pending(&mut self, comparison: &sdp::Comparison) {
+        self.plan.sdp.p_sensitivity = None;
+        self.plan.sdp.p_sensitivity_skipped = Some(format!(
+            "pending: the comparison solve at {:e} had not ended when this was written",
+            comparison.tolerance()
+        ));
+    }
+
     /// Record why the plan has no `p_sensitivity` (the comparison was given up).
     pub fn skip_sensitivity(&mut self, why: &str) {
         self.plan.sdp.p_sensitivity = None;
@@ -255,8 +266,20 @@ mod tests {
         let (mut planned, c) = plan_scenario_deferred(&s, &SdpOptions::default()).unwrap();
         assert!(planned.plan.sdp.p_sensitivity.is_none());
         assert_eq!(planned.plan.nodes, joined.plan.nodes);
+        let c = c.expect("a comparison");
+        planned.mark_sensitivity_pending(&c);
+        let pending = planned
+            .plan
+            .sdp
+            .p_sensitivity_skipped
+            .clone()
+            .unwrap_or_default();
+        assert!(
+            pending.starts_with("pending: the comparison solve at 1e-10"),
+            "{pending}"
+        );
         let period = std::time::Duration::from_millis(5);
-        planned.attach_unless_stopped(c.expect("a comparison"), period, || None);
+        planned.attach_unless_stopped(c, period, || None);
         let mut sdp = planned.plan.sdp.clone();
         sdp.solve_seconds = joined.plan.sdp.solve_seconds;
         assert_eq!(sdp, joined.plan.sdp);
@@ -264,9 +287,9 @@ mod tests {
         assert_eq!(planned.solution.summary.p_sensitivity, sdp.p_sensitivity);
 
         let (mut stopped, c) = plan_scenario_deferred(&s, &SdpOptions::default()).unwrap();
-        stopped.attach_unless_stopped(c.expect("a comparison"), period, || {
-            Some("the run was stopped (signal 15)".into())
-        });
+        let c = c.expect("a comparison");
+        stopped.mark_sensitivity_pending(&c);
+        stopped.attach_unless_stopped(c, period, || Some("the run was stopped (signal 15)".into()));
         let why = "the run was stopped (signal 15) before the comparison solve at 1e-10 ended";
         for sd in [&stopped.plan.sdp, &stopped.solution.summary] {
             assert!(sd.p_sensitivity.is_none());
