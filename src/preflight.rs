@@ -99,9 +99,7 @@ pub fn plan_run_deferred(s: &Scenario) -> Result<(Planned, Option<Comparison>)> 
         )),
     })?;
     if !measure {
-        let why = Some("steering.p_sensitivity = false".to_string());
-        planned.plan.sdp.p_sensitivity_skipped = why.clone();
-        planned.solution.summary.p_sensitivity_skipped = why;
+        planned.skip_sensitivity("steering.p_sensitivity = false");
     }
     check_plan(&planned.plan, s, &planned.plan.chaser_positions())?;
     Ok((planned, comparison))

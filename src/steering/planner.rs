@@ -36,9 +36,7 @@ impl Planned {
     ) -> Option<sdp::Comparison> {
         let left = comparison.attach_within(&mut self.solution, timeout);
         if left.is_none() {
-            self.plan.sdp.p_sensitivity = self.solution.summary.p_sensitivity.clone();
-            self.plan.sdp.p_sensitivity_skipped =
-                self.solution.summary.p_sensitivity_skipped.clone();
+            self.sensitivity_to_plan();
         }
         left
     }
@@ -81,10 +79,16 @@ impl Planned {
 
     /// Record why the plan has no `p_sensitivity` (the comparison was given up).
     pub fn skip_sensitivity(&mut self, why: &str) {
-        self.plan.sdp.p_sensitivity = None;
-        self.plan.sdp.p_sensitivity_skipped = Some(why.to_string());
         self.solution.summary.p_sensitivity = None;
         self.solution.summary.p_sensitivity_skipped = Some(why.to_string());
+        self.sensitivity_to_plan();
+    }
+
+    /// The solution's measure (or why it has none) on the plan as well.
+    fn sensitivity_to_plan(&mut self) {
+        let sd = &self.solution.summary;
+        self.plan.sdp.p_sensitivity = sd.p_sensitivity.clone();
+        self.plan.sdp.p_sensitivity_skipped = sd.p_sensitivity_skipped.clone();
     }
 
     /// DIR/plan.json ([`PlanFile::to_json`]: the klguard that made it, the plan, the

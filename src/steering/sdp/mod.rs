@@ -437,23 +437,6 @@ fn attach_sensitivity(
     ));
 }
 
-/// Measure the [`PSensitivity`](crate::steering::PSensitivity) of `sol`, the solution
-/// of [`solve_constrained`] with `constraints`, by solving the same problem again at
-/// `options.sensitivity_tolerance` (nothing when that is `None`; if that solve fails,
-/// `p_sensitivity_skipped` says why: it never fails the plan).
-pub fn measure_sensitivity(
-    intervals: &[FohInterval],
-    p0: &Mat6,
-    pn: &Mat6,
-    constraints: &[CovConstraint],
-    sol: &mut SdpSolution,
-    options: &SdpOptions,
-) {
-    if let Some(c) = start_comparison(intervals, p0, pn, constraints, options) {
-        c.attach(sol);
-    }
-}
-
 /// [`solve`] with explicit clarabel settings (start from [`SdpOptions::settings`]);
 /// `options` still supplies the scaling and the decoupling.
 pub fn solve_with_settings(
