@@ -160,6 +160,13 @@ pub trait Sink<V> {
     fn settled(&mut self) -> bool {
         true
     }
+    /// The stream is complete but the sink is not settled: wait up to `timeout` for
+    /// its next result and hand on what is ready. Returns false, at once, for a sink
+    /// whose results do not come on their own (the loop then waits for events).
+    fn await_result(&mut self, timeout: Duration) -> bool {
+        let _ = timeout;
+        false
+    }
 }
 
 /// Wait before `Complete` for the end marker that follows the last node.
@@ -376,8 +383,12 @@ fn collect_until_end<V>(
             }
         }
         if asm.complete() && !sink.settled() {
-            // A result not handed on yet may still ask for a re-plan.
-            let _ = events.wait(Duration::from_millis(20));
+            // A result not handed on yet may still ask for a re-plan. Woken by the
+            // result itself where the sink can be, so the last one costs no poll
+            // period; events still get their turn every 20 ms.
+            if !sink.await_result(Duration::from_millis(20)) {
+                let _ = events.wait(Duration::from_millis(20));
+            }
             continue;
         }
         if asm.complete() {

@@ -22,7 +22,7 @@
 
 use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 use std::sync::{mpsc, Arc};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use klguard::entropy::knn::NonGaussian;
 use klguard::linalg::Vec6;
@@ -345,11 +345,30 @@ impl Estimates {
     /// Attach the finished estimates, and hand out the complete verdicts that are next
     /// in acceptance order. `block`: first wait until every estimate has finished.
     pub fn poll(&mut self, block: bool) -> Vec<Verdict> {
+        self.poll_until(block.then_some(None))
+    }
+
+    /// [`Estimates::poll`] that first waits up to `timeout` for the next estimate to
+    /// finish (not at all when none is running).
+    pub fn poll_within(&mut self, timeout: Duration) -> Vec<Verdict> {
+        self.poll_until(Some(Some(Instant::now() + timeout)))
+    }
+
+    /// `wait`: None takes only what has finished; Some(None) waits for every running
+    /// estimate; Some(Some(t)) waits until t for the first one.
+    fn poll_until(&mut self, mut wait: Option<Option<Instant>>) -> Vec<Verdict> {
         loop {
-            let got = if block && self.running > 0 {
-                self.rx.recv().ok()
-            } else {
-                self.rx.try_recv().ok()
+            let got = match wait {
+                Some(_) if self.running == 0 => self.rx.try_recv().ok(),
+                Some(None) => self.rx.recv().ok(),
+                Some(Some(until)) => {
+                    // One estimate waited for; the rest only if already there.
+                    wait = None;
+                    self.rx
+                        .recv_timeout(until.saturating_duration_since(Instant::now()))
+                        .ok()
+                }
+                None => self.rx.try_recv().ok(),
             };
             let Some((k, generation, ng, start, end, cloud)) = got else {
                 break;
@@ -569,6 +588,31 @@ mod tests {
         e.store(1, 7, 256, false, &c1);
         assert_eq!(e.queued_points, 0);
         assert!(e.poll(true).is_empty());
+    }
+
+    /// The collect loop's wait: one running estimate is waited for and its verdict
+    /// handed out; with none running the call returns at once, whatever its timeout.
+    #[test]
+    fn poll_within_waits_for_a_running_estimate_and_not_for_none() {
+        let (eval, plan) = setup();
+        let mut e = Estimates::new(Arc::clone(&eval), true, Some(1)).unwrap();
+        e.store(1, 7, 256, false, &cloud(&plan, 1));
+        let v1 = e.start(verdict(&eval, &plan, 1), 7, 1000);
+        assert_eq!(v1.kld_nongaussian_error, None);
+        e.accepted(1);
+        assert!(!e.settled());
+        let out = e.poll_within(Duration::from_secs(600));
+        assert_eq!(out.iter().map(|v| v.k).collect::<Vec<_>>(), [1]);
+        assert!(
+            out[0].kld_nongaussian.is_some() != out[0].kld_nongaussian_error.is_some(),
+            "{:?}",
+            out[0]
+        );
+        assert!(e.settled());
+        // Nothing running: no wait (a hang would take the whole timeout).
+        let t = Instant::now();
+        assert!(e.poll_within(Duration::from_secs(600)).is_empty());
+        assert!(t.elapsed() < Duration::from_secs(60));
     }
 
     /// A cloud of the next plan version that comes before its plan is held, not

@@ -14,7 +14,7 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use klguard::linalg::Vec3;
 use klguard::report::{assemble, Report};
@@ -431,6 +431,13 @@ impl<S: Show> Sink<Verdict> for Evaluator<'_, S> {
     fn settled(&mut self) -> bool {
         self.publish_ready();
         self.knn.settled()
+    }
+
+    fn await_result(&mut self, timeout: Duration) -> bool {
+        for v in self.knn.poll_within(timeout) {
+            self.publish(&v);
+        }
+        true
     }
 }
 
