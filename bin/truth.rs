@@ -7,7 +7,7 @@
 //! Before each node's statistics it publishes the node's particle cloud on
 //! `klguard/<run-id>/cloud`: the 6-D states of the first `--cloud-points` particles
 //! by index and their Gaussian twin (the same particles' random draws through the
-//! linearized dynamics, a Monte Carlo of those particles run first), the input of the
+//! linearized dynamics, a Monte Carlo of those particles run beside the run), the input of the
 //! monitor's estimate of the non-Gaussian part. Clouds are too large to keep a run's
 //! worth in shared memory, so it waits up to `--cloud-wait` for the monitor to
 //! subscribe before it starts.
@@ -22,7 +22,7 @@
 //! Unsharded, it takes up each re-plan guidance publishes (`klguard_ipc::simulate`):
 //! the same particles resume from the re-plan's first node with its gains.
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use anyhow::Result;
 use clap::Parser;
@@ -101,6 +101,9 @@ fn run(args: Args) -> Result<()> {
 fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
     let plan_sub = ep.plan_subscriber()?;
     let control = ep.control_subscriber()?;
+    // The normal deviates' tables, built while the plan is being solved rather than
+    // when the Monte Carlo starts (a few milliseconds of libm).
+    std::sync::LazyLock::force(&klguard::montecarlo::normal::TABLES);
     let received =
         session::wait_for_plan(ep, events, &plan_sub, args.run_token, args.timeout, |e| {
             log!("plan refused: {e}")
@@ -151,19 +154,7 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
             .num_threads(threads)
             .build()?,
     );
-    let twins = if mc.cloud_cap > 0 && !args.no_twin {
-        let t = Instant::now();
-        let twins = pool
-            .install(|| klguard::montecarlo::twin_clouds(&plan, &positions, h.keep_out_lu, &mc))?;
-        log!(
-            "Gaussian twin of the first {} particles: {:.3} s",
-            mc.cloud_cap,
-            t.elapsed().as_secs_f64()
-        );
-        twins
-    } else {
-        Vec::new()
-    };
+    let twin = mc.cloud_cap > 0 && !args.no_twin;
     if mc.cloud_cap > 0 && !simulate::wait_for_cloud_subscriber(ep, args.cloud_wait)? {
         log!(
             "no subscriber to klguard/{}/cloud after {:.1} s: a monitor that joins later gets only the last clouds",
@@ -198,7 +189,7 @@ fn work(args: &Args, ep: &Endpoint, events: &Events) -> Result<()> {
     Ok(simulate::serve(
         &sim,
         plan,
-        twins,
+        twin,
         follower,
         &mut producer,
         progress,

@@ -87,7 +87,8 @@ pub fn config(h: &PlanHeader, o: &Options) -> Result<(McConfig, Option<String>),
 }
 
 /// Publish node report `rep` of run `id` through `producer`: its snapshot, its cloud
-/// with the twin of the same particles (from `twins`, by node, when they pair), then
+/// with the twin of the same particles (`twin`, the node's twin cloud, when they
+/// pair), then
 /// its statistics of `particles`, or as `shard` its partial sums. A delivery that
 /// fails is told to `note`, never fatal: the consumer names what it lacks.
 pub fn publish_node(
@@ -96,7 +97,7 @@ pub fn publish_node(
     shard: Option<ShardOf>,
     particles: u64,
     rep: &NodeReport,
-    twins: &[Option<Cloud>],
+    twin: Option<&Cloud>,
     note: &mut dyn FnMut(String),
 ) {
     let k = rep.stats.k;
@@ -107,10 +108,7 @@ pub fn publish_node(
         }
     }
     if let Some(cloud) = &rep.cloud {
-        let twin = twins
-            .get(k)
-            .and_then(|t| t.as_ref())
-            .and_then(|t| cloud.paired(t));
+        let twin = twin.and_then(|t| cloud.paired(t));
         if let Err(e) = producer.send_cloud(k as u64, &cloud.states, twin.as_deref()) {
             note(format!("node {k}: particle cloud not delivered: {e}"));
         }
@@ -171,8 +169,8 @@ pub struct Simulation<'a> {
     pub timeout: Duration,
 }
 
-/// Run the Monte Carlo of `plan` (its Gaussian `twins` by node, none when empty) and
-/// publish each node through `producer`, then the end of the stream, and keep the
+/// Run the Monte Carlo of `plan` (with its Gaussian twin when `twin`, run beside it)
+/// and publish each node through `producer`, then the end of the stream, and keep the
 /// history for a late monitor until the run is over. With a `follower`, each plan
 /// version that comes is taken up, until then or meanwhile (module docs).
 /// `progress(done, total)` is called from the Monte Carlo's thread, at every 5 % of
@@ -181,7 +179,7 @@ pub struct Simulation<'a> {
 pub fn serve(
     sim: &Simulation,
     plan: Plan,
-    mut twins: Vec<Option<Cloud>>,
+    twin: bool,
     mut follower: Option<PlanFollower>,
     producer: &mut Producer,
     progress: fn(usize, usize),
@@ -211,28 +209,12 @@ pub fn serve(
             }
             report_from = from;
             joined = false;
-            if !twins.is_empty() {
-                let segments = segments_of(&plans);
-                let (positions, keep_out, mc) = (sim.positions, sim.keep_out, sim.mc);
-                twins = sim
-                    .pool
-                    .install(|| {
-                        klguard::montecarlo::twin_clouds_schedule(
-                            &segments,
-                            report_from,
-                            positions,
-                            keep_out,
-                            mc,
-                        )
-                    })
-                    .map_err(library_failure)?;
-            }
         }
         let (outcome, replans) = run_segments(
             sim,
             &plans,
             report_from,
-            &twins,
+            twin,
             producer,
             follower.as_mut(),
             progress,
@@ -347,7 +329,9 @@ fn segments_of(plans: &[Plan]) -> Vec<Segment<'_>> {
 }
 
 /// Run the Monte Carlo of `plans` from node `report_from` on a thread of its own
-/// and publish its nodes as they come, each under the version that owns it; returns
+/// (and with `twin` its Gaussian twin on another, both on the run's pool, so the
+/// first clouds go out without waiting for the whole twin) and publish its nodes as
+/// they come, each under the version that owns it; returns
 /// its outcome (None: the monitor ended the run) and the re-plans taken up meanwhile,
 /// oldest first (then the nodes from the first one's first node are not published).
 #[allow(clippy::too_many_arguments)]
@@ -355,7 +339,7 @@ fn run_segments(
     sim: &Simulation,
     plans: &[Plan],
     report_from: usize,
-    twins: &[Option<Cloud>],
+    twin: bool,
     producer: &mut Producer,
     mut follower: Option<&mut PlanFollower>,
     progress: fn(usize, usize),
@@ -368,6 +352,30 @@ fn run_segments(
     // early (a stop signal, a lost monitor): the caller then drops the run's ports
     // and the process exits without waiting for it.
     let outcome = (|| -> Result<Option<McSummary>, Failure> {
+        let (twin_tx, twin_rx) = mpsc::channel();
+        let mut twin_worker = twin.then(|| {
+            let plans = plans.to_vec();
+            let (positions, keep_out) = (sim.positions.to_vec(), sim.keep_out);
+            let mc = sim.mc.clone();
+            let pool = Arc::clone(&sim.pool);
+            std::thread::spawn(move || {
+                let t = Instant::now();
+                let segments = segments_of(&plans);
+                pool.install(|| {
+                    klguard::montecarlo::twin_clouds_each(
+                        &segments,
+                        report_from,
+                        &positions,
+                        keep_out,
+                        &mc,
+                        |k, cloud| {
+                            let _ = twin_tx.send((k, cloud));
+                        },
+                    )
+                })
+                .map(|()| t.elapsed())
+            })
+        });
         let plans = plans.to_vec();
         let (positions, keep_out) = (sim.positions.to_vec(), sim.keep_out);
         let mc_run = sim.mc.clone();
@@ -398,6 +406,28 @@ fn run_segments(
                 )
             })
         });
+        // The twin's outcome once its clouds have ended: its failure is the run's.
+        let twin_end = |worker: &mut Option<std::thread::JoinHandle<_>>| match worker
+            .take()
+            .map(std::thread::JoinHandle::join)
+        {
+            None => Ok(()),
+            Some(Ok(Ok(elapsed))) => {
+                note(&format!(
+                    "Gaussian twin of the first {} particles: {:.3} s",
+                    sim.mc.cloud_cap.min(sim.mc.particles),
+                    Duration::as_secs_f64(&elapsed)
+                ));
+                Ok(())
+            }
+            Some(Ok(Err(e))) => Err(library_failure(e)),
+            Some(Err(_)) => Err(Failure::new(
+                ExitStatus::Failure,
+                "the Gaussian twin's thread panicked",
+            )),
+        };
+        // The twin's next cloud, held when it belongs to a later node than asked.
+        let mut twin_held: Option<(usize, Option<Cloud>)> = None;
         // Publish from this thread (iceoryx2 ports stay on the thread that made them);
         // the channel closes when the worker returns.
         let mut wait = session::WorkerWait::new(sim.monitor_seen, sim.timeout);
@@ -425,13 +455,55 @@ fn run_segments(
                     ..sim.identity.clone()
                 });
             }
+            // The twin's cloud of node k (both runs report their nodes in order).
+            let twin_cloud = loop {
+                if twin_worker.is_none() {
+                    break None;
+                }
+                let (j, cloud) = match twin_held.take() {
+                    Some(held) => held,
+                    None => match wait.next(
+                        sim.ep,
+                        sim.control,
+                        sim.identity,
+                        &twin_rx,
+                        producer.sent(),
+                    )? {
+                        Next::Item(item) => item,
+                        Next::Done => {
+                            twin_end(&mut twin_worker)?;
+                            break None;
+                        }
+                        Next::RunOver => return Ok(None),
+                    },
+                };
+                match j.cmp(&k) {
+                    std::cmp::Ordering::Less => {}
+                    std::cmp::Ordering::Equal => break cloud,
+                    std::cmp::Ordering::Greater => {
+                        twin_held = Some((j, cloud));
+                        break None;
+                    }
+                }
+            };
             let n = sim.mc.particles as u64;
             let tell = &mut |what: String| note(&what);
-            publish_node(producer, sim.identity, sim.shard, n, &rep, twins, tell);
+            publish_node(
+                producer,
+                sim.identity,
+                sim.shard,
+                n,
+                &rep,
+                twin_cloud.as_ref(),
+                tell,
+            );
         }
         let summary = worker
             .join()
             .map_err(|_| Failure::new(ExitStatus::Failure, "the Monte Carlo thread panicked"))?;
+        // The twin ends with its run (its last clouds, if any, are not needed).
+        drop(twin_rx);
+        twin_end(&mut twin_worker)?;
         summary.map(Some).map_err(library_failure)
     })();
     (outcome, replans)

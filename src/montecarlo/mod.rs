@@ -68,7 +68,7 @@ pub use engine::{
 pub use sde::Dynamics;
 pub use stats::NodeStats;
 pub use sums::NodeSums;
-pub use twin::{twin_clouds, twin_clouds_schedule};
+pub use twin::{twin_clouds, twin_clouds_each, twin_clouds_schedule};
 
 #[cfg(test)]
 mod deviate_tests;

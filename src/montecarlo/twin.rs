@@ -33,26 +33,41 @@ pub fn twin_clouds_schedule(
     r_min: f64,
     cfg: &McConfig,
 ) -> Result<Vec<Option<Cloud>>> {
+    let n = segments.first().map_or(0, |s| s.plan.nodes.len());
+    let mut twins = vec![None; n];
+    twin_clouds_each(segments, report_from, chaser, r_min, cfg, |k, cloud| {
+        if let Some(t) = twins.get_mut(k) {
+            *t = cloud;
+        }
+    })?;
+    Ok(twins)
+}
+
+/// [`twin_clouds_schedule`] handed out node by node as the twin's Monte Carlo
+/// reaches them, in node order: `on_node(k, cloud)`, so the twin can run beside the
+/// run it pairs with instead of before it.
+pub fn twin_clouds_each(
+    segments: &[Segment],
+    report_from: usize,
+    chaser: &[Vec3],
+    r_min: f64,
+    cfg: &McConfig,
+    mut on_node: impl FnMut(usize, Option<Cloud>),
+) -> Result<()> {
     let mut lin = cfg.clone();
     lin.dynamics = Dynamics::Linearized;
     lin.shard = 0..cfg.cloud_cap.min(cfg.particles);
     lin.snapshot_nodes.clear();
-    let n = segments.first().map_or(0, |s| s.plan.nodes.len());
-    let mut twins = vec![None; n];
     run_schedule(
         segments,
         report_from,
         chaser,
         r_min,
         &lin,
-        |node| {
-            if let Some(t) = twins.get_mut(node.stats.k) {
-                *t = node.cloud;
-            }
-        },
+        |node| on_node(node.stats.k, node.cloud),
         |_, _| {},
     )?;
-    Ok(twins)
+    Ok(())
 }
 
 impl Cloud {
