@@ -399,26 +399,44 @@ impl Block {
 /// out-of-range particles), with AVX2 when the CPU has it (exact integer sums:
 /// the same either way).
 #[inline]
-fn tally(chunk: &mut [Block], f: &NodeFrame, empty: NodeSums, avx2: bool) -> NodeSums {
+fn tally(
+    chunk: &mut [Block],
+    f: &NodeFrame,
+    empty: NodeSums,
+    avx2: bool,
+    split: &mut SplitBlocks,
+) -> NodeSums {
     #[cfg(target_arch = "x86_64")]
     if avx2 {
         // SAFETY: `avx2` is set only when the running CPU reports AVX2 and FMA.
-        return unsafe { tally_avx2(chunk, f, empty) };
+        return unsafe { tally_avx2(chunk, f, empty, split) };
     }
     let _ = avx2;
-    tally_body::<false>(chunk, f, empty)
+    tally_body::<false>(chunk, f, empty, split)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-fn tally_avx2(chunk: &mut [Block], f: &NodeFrame, empty: NodeSums) -> NodeSums {
-    tally_body::<true>(chunk, f, empty)
+fn tally_avx2(
+    chunk: &mut [Block],
+    f: &NodeFrame,
+    empty: NodeSums,
+    split: &mut SplitBlocks,
+) -> NodeSums {
+    tally_body::<true>(chunk, f, empty, split)
 }
 
+/// `split` is scratch: every entry the sums read is written first (the counted
+/// lanes' deviations, zeros elsewhere), so it is reused from task to task rather
+/// than zeroed for each chunk.
 #[inline(always)]
-fn tally_body<const AVX2: bool>(chunk: &mut [Block], f: &NodeFrame, empty: NodeSums) -> NodeSums {
+fn tally_body<const AVX2: bool>(
+    chunk: &mut [Block],
+    f: &NodeFrame,
+    empty: NodeSums,
+    split: &mut SplitBlocks,
+) -> NodeSums {
     let mut acc = empty;
-    let mut split = SplitBlocks::default();
     for part in chunk.chunks_mut(LANE_BLOCKS) {
         for (b, blk) in part.iter_mut().enumerate() {
             blk.deviations(f, &mut acc, &mut split.h[b], &mut split.l[b]);
@@ -428,7 +446,7 @@ fn tally_body<const AVX2: bool>(chunk: &mut [Block], f: &NodeFrame, empty: NodeS
             split.h[b] = [[0.0; LANES]; 6];
             split.l[b] = [[0.0; LANES]; 6];
         }
-        add_split(&mut acc, &split, AVX2);
+        add_split(&mut acc, split, AVX2);
     }
     acc
 }
@@ -818,7 +836,9 @@ pub(super) fn run_with(
     let (f0, empty0) = frame(node_at(segments, 0), 0, chaser, r_min);
     let sums0 = blocks
         .par_chunks_mut(CHUNK_BLOCKS)
-        .map(|chunk| tally(chunk, &f0, empty0, avx2))
+        .map_init(SplitBlocks::default, |split, chunk| {
+            tally(chunk, &f0, empty0, avx2, split)
+        })
         .reduce(
             || empty0,
             |mut a, b| {
@@ -863,9 +883,9 @@ pub(super) fn run_with(
         let (f, empty) = frame(node_at(segments, k + 1), k + 1, chaser, r_min);
         let sums = blocks
             .par_chunks_mut(CHUNK_BLOCKS)
-            .map(|chunk| {
+            .map_init(SplitBlocks::default, |split, chunk| {
                 advance(chunk, &iv);
-                tally(chunk, &f, empty, avx2)
+                tally(chunk, &f, empty, avx2, split)
             })
             .reduce(
                 || empty,
@@ -935,6 +955,16 @@ mod tally_tests {
     /// block and accumulated over all the blocks (the lanes flushing every
     /// `LANE_BLOCKS`), including runs of blocks at the edge of the range, where the
     /// lane sums reach their largest.
+    /// Scratch for the tally holding NaN everywhere: a sum that read an entry the
+    /// tally did not write first would be NaN, not the expected integers.
+    fn dirty() -> SplitBlocks {
+        let mut s = SplitBlocks::default();
+        for block in s.h.iter_mut().chain(s.l.iter_mut()) {
+            *block = [[f64::NAN; LANES]; 6];
+        }
+        s
+    }
+
     #[test]
     #[allow(clippy::needless_range_loop)] // lane index into several arrays
     fn block_tally_equals_particle_by_particle_sums() {
@@ -1013,7 +1043,7 @@ mod tally_tests {
             all.push(b.clone());
             for avx2 in [false, avx2_available()] {
                 let mut c = [b.clone()];
-                let got = tally(&mut c, &f, empty, avx2);
+                let got = tally(&mut c, &f, empty, avx2, &mut dirty());
                 assert_eq!(got, want, "trial {trial}, avx2 {avx2}");
                 assert_eq!(c[0].live, want_live, "trial {trial}");
             }
@@ -1023,7 +1053,7 @@ mod tally_tests {
             seen[3] += want.violations_halfspace;
         }
         for avx2 in [false, avx2_available()] {
-            let got = tally(&mut all.clone(), &f, empty, avx2);
+            let got = tally(&mut all.clone(), &f, empty, avx2, &mut dirty());
             assert_eq!(got, running_want, "all blocks in one chunk, avx2 {avx2}");
         }
         // The cases exercised: counted, diverged and both kinds of violation.
@@ -1088,7 +1118,7 @@ mod tally_tests {
                 plane += u64::from(hs.violates(&r));
             }
             for avx2 in [false, avx2_available()] {
-                let got = tally(&mut [b.clone()], &f, empty, avx2);
+                let got = tally(&mut [b.clone()], &f, empty, avx2, &mut dirty());
                 assert_eq!(got.count, LANES as u64, "trial {trial}");
                 assert_eq!(got.violations_ball, ball, "trial {trial}, avx2 {avx2}");
                 assert_eq!(
