@@ -125,6 +125,13 @@ fn a_tight_margin_triggers_a_replan_that_the_report_follows() {
     // monitor takes clouds on every turn of its loop, so the superseded version's
     // clouds never fill its queue ahead of the resumed version's first one.
     assert!(!log.contains("particle cloud not delivered"), "{log}");
+    // Each version's run had its Gaussian twin beside it (the resumed ones included).
+    assert_eq!(
+        log.matches("Gaussian twin of the first 4000 particles")
+            .count(),
+        firsts.len() + 1,
+        "{log}"
+    );
     for (k, n) in nodes.iter().enumerate() {
         let why = n["kld_nongaussian_error"].as_str().unwrap_or_default();
         assert!(!why.contains("no particle cloud"), "node {k}: {why}");
