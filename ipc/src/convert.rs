@@ -385,6 +385,7 @@ pub fn verdict_from_message(m: &msg::Verdict) -> Verdict {
         kld_truth_estimate: opt(m.kld_truth_estimate),
         kld_truth_estimate_se: opt(m.kld_truth_estimate_se),
         kld_nongaussian_error: None,
+        kld_nongaussian_calibration: None,
         risk_nominal_halfspace: m.risk_nominal_halfspace,
         risk_nominal_ball: m.risk_nominal_ball,
         risk_surrogate_ball: m.risk_surrogate_ball,

@@ -356,6 +356,16 @@ pub enum CalibrationKind {
     Twin,
 }
 
+impl CalibrationKind {
+    /// The name reports give it: `table` or `twin`.
+    pub fn name(self) -> &'static str {
+        match self {
+            CalibrationKind::Table => "table",
+            CalibrationKind::Twin => "twin",
+        }
+    }
+}
+
 /// The estimate of J = KL(pi || N_pi) for one cloud.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct NonGaussian {

@@ -187,6 +187,7 @@ pub(crate) fn paper_run() -> (Report, FigureData) {
             kld_truth_estimate: ng.map(|j| sur + j),
             kld_truth_estimate_se: truth_se,
             kld_nongaussian_error: None,
+            kld_nongaussian_calibration: ng.map(|_| "twin".to_string()),
             risk_nominal_halfspace: hs,
             risk_nominal_ball: nominal,
             risk_surrogate_ball: surrogate,

@@ -107,9 +107,9 @@ fn nodes_csv_has_the_documented_columns_and_round_trips() {
     let lines: Vec<&str> = text.lines().collect();
     assert_eq!(lines.len(), report.nodes.len() + 1);
     // k, t_tu, t_days + 2 per-gamma KLD blocks + 3 KLD scalars + 4 non-Gaussian
-    // numbers and its error text + 4 risks + the CI's 2 + 4 per-gamma risk blocks +
-    // flags + the plan version and the re-plan's reason.
-    let ncol = 3 + 2 * ng + 3 + 5 + 4 + 2 + 4 * ng + 1 + 2;
+    // numbers, its error text and its calibration + 4 risks + the CI's 2 + 4
+    // per-gamma risk blocks + flags + the plan version and the re-plan's reason.
+    let ncol = 3 + 2 * ng + 3 + 6 + 4 + 2 + 4 * ng + 1 + 2;
     assert_eq!(columns(&report.gammas).len(), ncol);
     for (i, l) in lines.iter().enumerate() {
         assert_eq!(l.split(',').count(), ncol, "line {}", i + 1);
@@ -126,6 +126,7 @@ fn nodes_csv_has_the_documented_columns_and_round_trips() {
         "lambda_star_halfspace_g5",
         "kld_nongaussian",
         "kld_truth_estimate_se",
+        "kld_nongaussian_calibration",
         "risk_empirical_ci_high",
         "plan_version",
         "replan",

@@ -434,6 +434,13 @@ verdict_fields! {
         /// Why the non-Gaussian part is unavailable although a cloud came.
         #[serde(default)]
         pub kld_nongaussian_error: Option<String>,
+        /// How the non-Gaussian part's estimator bias was removed: `twin` (by the
+        /// cloud's Gaussian twin, the same random draws through the linearized
+        /// dynamics) or `table` (by the measured bias of exactly Gaussian clouds: no
+        /// twin came, or it lacked some of the cloud's particles); None where the
+        /// part is unavailable.
+        #[serde(default)]
+        pub kld_nongaussian_calibration: Option<String>,
         /// Nominal risk of the tangent half-space under the reference.
         pub risk_nominal_halfspace: f64,
         /// Nominal risk of the keep-out ball (exact Gaussian ball probability).
@@ -527,6 +534,7 @@ mod tests {
             kld_truth_estimate: None,
             kld_truth_estimate_se: None,
             kld_nongaussian_error: Some("cloud at node 3: particle 7, is \"duplicated\"".into()),
+            kld_nongaussian_calibration: Some("table".into()),
             risk_nominal_halfspace: 1e-5,
             risk_nominal_ball: 1e-6,
             risk_surrogate_ball: 2e-6,

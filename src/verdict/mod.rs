@@ -488,6 +488,7 @@ impl Monitor {
             kld_truth_estimate: None,
             kld_truth_estimate_se: None,
             kld_nongaussian_error: None,
+            kld_nongaussian_calibration: None,
             risk_nominal_halfspace: nd.nominal_halfspace.p,
             risk_nominal_ball: nominal,
             risk_surrogate_ball: surrogate_ball.p,
@@ -549,6 +550,7 @@ impl Monitor {
         v.kld_truth_estimate = truth.map(|t| t.0);
         v.kld_truth_estimate_se = truth.map(|t| t.1);
         v.kld_nongaussian_error = ng_error;
+        v.kld_nongaussian_calibration = ng.map(|j| j.kind.name().to_string());
         Ok(())
     }
 
@@ -779,6 +781,7 @@ mod tests {
             assert!((v.kld_truth_estimate_se.unwrap() - se.hypot(sd)).abs() < 1e-15);
             assert!(!v.flags.contains(&Flag::TruthEstimateExceedsBound), "{v:?}");
             assert_eq!(v.kld_nongaussian_error, None);
+            assert_eq!(v.kld_nongaussian_calibration.as_deref(), Some("table"));
             if k == 0 {
                 assert!(v.flags.contains(&Flag::BoundNearlyTight));
             }
@@ -804,6 +807,22 @@ mod tests {
         assert!(v.kld_nongaussian.unwrap() > 0.3, "{v:?}");
         assert!(v.flags.contains(&Flag::TruthEstimateExceedsBound), "{v:?}");
         assert!(v.flags.contains(&Flag::BoundNearlyTight), "{v:?}");
+        // With a twin of the same size the twin calibrates it, and says so.
+        let tw = draw_cloud(&plan, k, 2000, 5, gauss);
+        let with_twin = m
+            .evaluate(
+                &st,
+                Some(NodeCloud {
+                    states: &xs,
+                    twin: Some(&tw),
+                }),
+            )
+            .unwrap();
+        assert!(with_twin.kld_nongaussian.is_some(), "{with_twin:?}");
+        assert_eq!(
+            with_twin.kld_nongaussian_calibration.as_deref(),
+            Some("twin")
+        );
         // The same verdict in two steps (the estimate made elsewhere, then attached),
         // as the monitor process does; attaching nothing takes the estimate away again.
         let nc = NodeCloud {
@@ -822,9 +841,10 @@ mod tests {
             (
                 v.kld_nongaussian,
                 v.kld_truth_estimate,
-                v.kld_nongaussian_error.clone()
+                v.kld_nongaussian_error.clone(),
+                v.kld_nongaussian_calibration.clone()
             ),
-            (None, None, None)
+            (None, None, None, None)
         );
         assert!(!v.flags.contains(&Flag::TruthEstimateExceedsBound));
         assert!(!v.flags.contains(&Flag::BoundNearlyTight));
@@ -840,7 +860,10 @@ mod tests {
                 }),
             )
             .unwrap();
-        assert_eq!(v.kld_nongaussian, None);
+        assert_eq!(
+            (v.kld_nongaussian, v.kld_nongaussian_calibration.clone()),
+            (None, None)
+        );
         let e = v.kld_nongaussian_error.unwrap();
         assert!(e.contains("node 20") && e.contains("particle 33"), "{e}");
         let v = m

@@ -39,6 +39,8 @@ pub fn check_paper_nongaussian(report: &Value) {
         let (t, tse) = (f(&n["kld_truth_estimate"]), f(&n["kld_truth_estimate_se"]));
         assert!((t - (f(&n["kld_surrogate"]) + j)).abs() < 1e-12, "node {k}");
         assert!(tse >= se, "node {k}: {tse} < {se}");
+        // klguard-truth sends every cloud with its twin, which calibrates it.
+        assert_eq!(n["kld_nongaussian_calibration"], "twin", "node {k}");
     }
     // Node 0: the cloud is the initial Gaussian draw and its twin the same draw, so
     // the twin calibration gives exactly 0 (the twin travelled with the cloud).
@@ -82,6 +84,7 @@ fn a_truth_without_clouds_gives_null_never_zero() {
             "kld_nongaussian_se",
             "kld_truth_estimate",
             "kld_truth_estimate_se",
+            "kld_nongaussian_calibration",
         ] {
             assert!(n[key].is_null(), "node {}: {key} = {}", n["k"], n[key]);
         }

@@ -265,6 +265,15 @@ fn python_truth_replaces_klguard_truth_on_the_paper_scenario() {
             "python truth: node {k}: no non-Gaussian estimate ({})",
             report_py["nodes"][k]["kld_nongaussian_error"]
         );
+        // Each report says which calibration it applied.
+        assert_eq!(
+            report_py["nodes"][k]["kld_nongaussian_calibration"], "table",
+            "node {k}"
+        );
+        assert_eq!(
+            report_rs["nodes"][k]["kld_nongaussian_calibration"], "twin",
+            "node {k}"
+        );
     }
     let k_peak = (0..nodes)
         .max_by(|&a, &b| ng(&report_rs, a).0.total_cmp(&ng(&report_rs, b).0))
