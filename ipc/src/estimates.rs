@@ -66,6 +66,16 @@ type Estimate = (
 /// no page faults, and a few cover the clouds in flight at once.
 const SPARE_BUFFERS: usize = 8;
 
+/// How long [`Estimates::poll`] and [`Estimates::poll_within`] wait for running
+/// estimates before they take what has finished.
+#[derive(Clone, Copy)]
+enum Wait {
+    No,
+    All,
+    /// For the first one to finish, at most this long.
+    First(Duration),
+}
+
 /// Clouds by node, the worker pool, the verdicts waiting for their estimate and those
 /// complete.
 pub struct Estimates {
@@ -345,30 +355,26 @@ impl Estimates {
     /// Attach the finished estimates, and hand out the complete verdicts that are next
     /// in acceptance order. `block`: first wait until every estimate has finished.
     pub fn poll(&mut self, block: bool) -> Vec<Verdict> {
-        self.poll_until(block.then_some(None))
+        self.poll_with(if block { Wait::All } else { Wait::No })
     }
 
     /// [`Estimates::poll`] that first waits up to `timeout` for the next estimate to
     /// finish (not at all when none is running).
     pub fn poll_within(&mut self, timeout: Duration) -> Vec<Verdict> {
-        self.poll_until(Some(Some(Instant::now() + timeout)))
+        self.poll_with(Wait::First(timeout))
     }
 
-    /// `wait`: None takes only what has finished; Some(None) waits for every running
-    /// estimate; Some(Some(t)) waits until t for the first one.
-    fn poll_until(&mut self, mut wait: Option<Option<Instant>>) -> Vec<Verdict> {
+    fn poll_with(&mut self, mut wait: Wait) -> Vec<Verdict> {
         loop {
             let got = match wait {
-                Some(_) if self.running == 0 => self.rx.try_recv().ok(),
-                Some(None) => self.rx.recv().ok(),
-                Some(Some(until)) => {
+                _ if self.running == 0 => self.rx.try_recv().ok(),
+                Wait::No => self.rx.try_recv().ok(),
+                Wait::All => self.rx.recv().ok(),
+                Wait::First(timeout) => {
                     // One estimate waited for; the rest only if already there.
-                    wait = None;
-                    self.rx
-                        .recv_timeout(until.saturating_duration_since(Instant::now()))
-                        .ok()
+                    wait = Wait::No;
+                    self.rx.recv_timeout(timeout).ok()
                 }
-                None => self.rx.try_recv().ok(),
             };
             let Some((k, generation, ng, start, end, cloud)) = got else {
                 break;

@@ -328,6 +328,23 @@ fn segments_of(plans: &[Plan]) -> Vec<Segment<'_>> {
         .collect()
 }
 
+/// `f` of the schedule of `plans`, the chaser's positions, the keep-out radius and
+/// the run's configuration, on a thread of its own inside the run's pool.
+fn on_pool<T: Send + 'static>(
+    sim: &Simulation,
+    plans: &[Plan],
+    f: impl FnOnce(&[Segment], &[Vec3], f64, &McConfig) -> T + Send + 'static,
+) -> std::thread::JoinHandle<T> {
+    let plans = plans.to_vec();
+    let (positions, keep_out) = (sim.positions.to_vec(), sim.keep_out);
+    let mc = sim.mc.clone();
+    let pool = Arc::clone(&sim.pool);
+    std::thread::spawn(move || {
+        let segments = segments_of(&plans);
+        pool.install(|| f(&segments, &positions, keep_out, &mc))
+    })
+}
+
 /// Run the Monte Carlo of `plans` from node `report_from` on a thread of its own
 /// (and with `twin` its Gaussian twin on another, both on the run's pool, so the
 /// first clouds go out without waiting for the whole twin) and publish its nodes as
@@ -354,33 +371,22 @@ fn run_segments(
     let outcome = (|| -> Result<Option<McSummary>, Failure> {
         let (twin_tx, twin_rx) = mpsc::channel();
         let mut twin_worker = twin.then(|| {
-            let plans = plans.to_vec();
-            let (positions, keep_out) = (sim.positions.to_vec(), sim.keep_out);
-            let mc = sim.mc.clone();
-            let pool = Arc::clone(&sim.pool);
-            std::thread::spawn(move || {
+            on_pool(sim, plans, move |segments, positions, keep_out, mc| {
                 let t = Instant::now();
-                let segments = segments_of(&plans);
-                pool.install(|| {
-                    klguard::montecarlo::twin_clouds_each(
-                        &segments,
-                        report_from,
-                        &positions,
-                        keep_out,
-                        &mc,
-                        |k, cloud| {
-                            let _ = twin_tx.send((k, cloud));
-                        },
-                    )
-                })
+                klguard::montecarlo::twin_clouds_each(
+                    segments,
+                    report_from,
+                    positions,
+                    keep_out,
+                    mc,
+                    |k, cloud| {
+                        let _ = twin_tx.send((k, cloud));
+                    },
+                )
                 .map(|()| t.elapsed())
             })
         });
-        let plans = plans.to_vec();
-        let (positions, keep_out) = (sim.positions.to_vec(), sim.keep_out);
-        let mc_run = sim.mc.clone();
-        let pool = Arc::clone(&sim.pool);
-        let worker = std::thread::spawn(move || {
+        let worker = on_pool(sim, plans, move |segments, positions, keep_out, mc| {
             let mut last = (Instant::now(), 0usize);
             let on_progress = |done: usize, total: usize| {
                 let step = done * 20 / total.max(1);
@@ -390,21 +396,18 @@ fn run_segments(
                     progress(done, total);
                 }
             };
-            let segments = segments_of(&plans);
-            pool.install(|| {
-                let on_node = |rep| {
-                    let _ = tx.send(rep);
-                };
-                klguard::montecarlo::run_schedule(
-                    &segments,
-                    report_from,
-                    &positions,
-                    keep_out,
-                    &mc_run,
-                    on_node,
-                    on_progress,
-                )
-            })
+            let on_node = |rep| {
+                let _ = tx.send(rep);
+            };
+            klguard::montecarlo::run_schedule(
+                segments,
+                report_from,
+                positions,
+                keep_out,
+                mc,
+                on_node,
+                on_progress,
+            )
         });
         // The twin's outcome once its clouds have ended: its failure is the run's.
         let twin_end = |worker: &mut Option<std::thread::JoinHandle<_>>| match worker
