@@ -7,8 +7,8 @@
 //! Before each node's statistics it publishes the node's particle cloud on
 //! `klguard/<run-id>/cloud`: the 6-D states of the first `--cloud-points` particles
 //! by index and their Gaussian twin (the same particles' random draws through the
-//! linearized dynamics, a Monte Carlo of those particles run beside the run), the input of the
-//! monitor's estimate of the non-Gaussian part. Clouds are too large to keep a run's
+//! linearized dynamics, a Monte Carlo of those particles that runs beside the run's
+//! own), the input of the monitor's estimate of the non-Gaussian part. Clouds are too large to keep a run's
 //! worth in shared memory, so it waits up to `--cloud-wait` for the monitor to
 //! subscribe before it starts.
 //!
