@@ -212,6 +212,20 @@ pub fn mean_log_radii_of<const D: usize>(
     kmax: usize,
     offset: usize,
 ) -> Result<[f64; MAX_K]> {
+    mean_log_radii_from(what, white, queries, kmax, offset, 0)
+}
+
+/// [`mean_log_radii_of`] for k = from + 1..=kmax only (the entries before are 0):
+/// the estimate needs only its own k, and the logarithms are most of the cost
+/// after the search. Each entry is the same sum in the same order, so the same bits.
+fn mean_log_radii_from<const D: usize>(
+    what: &str,
+    white: &[[f64; D]],
+    queries: usize,
+    kmax: usize,
+    offset: usize,
+    from: usize,
+) -> Result<[f64; MAX_K]> {
     let n = white.len();
     let q = queries.clamp(1, n.max(1));
     check_k(what, kmax)?;
@@ -223,19 +237,13 @@ pub fn mean_log_radii_of<const D: usize>(
     }
     // The point itself excluded: entry j is the (j+1)-th nearest other point
     // (duplicates included).
-    let rows: Vec<[f64; MAX_K]> = super::neighbours::nearest_sq_distances_of(white, q, kmax)
-        .into_iter()
-        .map(|d2| {
-            let mut row = [0.0; MAX_K];
-            for (r, &d) in row.iter_mut().zip(&d2).take(kmax) {
-                *r = 0.5 * d.ln();
-            }
-            row
-        })
-        .collect();
     let mut sum = [0.0; MAX_K];
-    for (i, row) in rows.iter().enumerate() {
-        if !row[0].is_finite() {
+    for (i, d2) in super::neighbours::nearest_sq_distances_of(white, q, kmax)
+        .iter()
+        .enumerate()
+    {
+        // ln of the nearest distance is finite exactly when 0 < d2 < inf.
+        if !(d2[0] > 0.0 && d2[0].is_finite()) {
             return Err(Error::input(
                 what,
                 format!(
@@ -244,8 +252,8 @@ pub fn mean_log_radii_of<const D: usize>(
                 ),
             ));
         }
-        for j in 0..kmax {
-            sum[j] += row[j];
+        for j in from..kmax {
+            sum[j] += 0.5 * d2[j].ln();
         }
     }
     for s in sum.iter_mut().take(kmax) {
@@ -335,7 +343,7 @@ pub fn raw_kld<const D: usize>(
 ) -> Result<f64> {
     check_k(what, k)?;
     let white = whiten(what, points)?;
-    let r = mean_log_radii_of(what, &white, queries(points.len()), k, offset)?;
+    let r = mean_log_radii_from(what, &white, queries(points.len()), k, offset, k - 1)?;
     Ok(raw_from_radii(D, points.len(), &r, k)[k - 1])
 }
 
@@ -802,6 +810,35 @@ mod tests {
                 assert_eq!(y[i].to_bits(), want[i].to_bits());
             }
         }
+    }
+
+    #[test]
+    fn the_radius_of_one_k_alone_is_the_all_k_mean_to_the_bit() {
+        // The scan (4000 points) and the tree (16384), the first quarter the queries:
+        // the k-th mean taken alone equals the k-th of all k's means, bit for bit, and
+        // the earlier entries are left 0.
+        for n in [4000, 16384] {
+            let white = whiten("c", &cloud(91, n, laplace)).unwrap();
+            let q = queries(n);
+            let all = mean_log_radii_of("c", &white, q, 5, 0).unwrap();
+            for k in 1..=5 {
+                let alone = mean_log_radii_from("c", &white, q, k, 0, k - 1).unwrap();
+                assert_eq!(alone[k - 1].to_bits(), all[k - 1].to_bits(), "n {n}, k {k}");
+                assert!(alone[..k - 1].iter().all(|&r| r == 0.0));
+            }
+        }
+        // A repeated query point is named alike by both.
+        let mut pts = cloud(92, 400, normal);
+        pts[7] = pts[3];
+        let white = whiten("c", &pts).unwrap();
+        let e1 = mean_log_radii_of("c", &white, 100, 5, 10)
+            .unwrap_err()
+            .to_string();
+        let e2 = mean_log_radii_from("c", &white, 100, 5, 10, 4)
+            .unwrap_err()
+            .to_string();
+        assert_eq!(e1, e2);
+        assert!(e1.contains("particle 13 is duplicated"), "{e1}");
     }
 
     #[test]
