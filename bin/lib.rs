@@ -100,11 +100,8 @@ pub fn main_with(body: impl FnOnce() -> anyhow::Result<()>) -> ! {
 pub fn plan(
     s: &klguard::scenario::Scenario,
 ) -> anyhow::Result<klguard::steering::planner::Planned> {
-    let (mut planned, comparison) = plan_deferred(s)?;
-    if let Some(c) = comparison {
-        planned.attach_within(c, None);
-    }
-    Ok(planned)
+    let (planned, comparison) = plan_deferred(s)?;
+    Ok(planned.joined(comparison))
 }
 
 /// [`plan`] without waiting for the SDP's comparison solve

@@ -62,11 +62,8 @@ fn meminfo_available(text: &str) -> Option<f64> {
 /// correction or an integration fails; a scenario or robust failure names its own
 /// field, node and smallest reachable bound.
 pub fn plan_run(s: &Scenario) -> Result<Planned> {
-    let (mut planned, comparison) = plan_run_deferred(s)?;
-    if let Some(c) = comparison {
-        planned.attach_within(c, None);
-    }
-    Ok(planned)
+    let (planned, comparison) = plan_run_deferred(s)?;
+    Ok(planned.joined(comparison))
 }
 
 /// [`plan_run`] without waiting for the SDP's comparison solve (for a Gaussian plan;

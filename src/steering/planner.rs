@@ -41,6 +41,15 @@ impl Planned {
         left
     }
 
+    /// The plan with the measure of its `comparison` recorded, however long that
+    /// takes: a deferred plan joined ([`plan_scenario`] of [`plan_scenario_deferred`]).
+    pub fn joined(mut self, comparison: Option<sdp::Comparison>) -> Self {
+        if let Some(c) = comparison {
+            self.attach_within(c, None);
+        }
+        self
+    }
+
     /// Wait for `comparison` and record its measure, looking every `period` whether
     /// `stopped` gives a reason to stop: then the comparison is given up and the plan
     /// says why it has no `p_sensitivity` (`"<reason> before the comparison solve at
@@ -197,11 +206,8 @@ pub fn plan_scenario_deferred(
 /// `[robust]` section is present and enabled (with the determinacy of the plan kept,
 /// when `options` ask for it).
 pub fn plan_scenario(scenario: &Scenario, options: &SdpOptions) -> Result<Planned> {
-    let (mut planned, comparison) = plan_scenario_deferred(scenario, options)?;
-    if let Some(c) = comparison {
-        planned.attach_within(c, None);
-    }
-    Ok(planned)
+    let (planned, comparison) = plan_scenario_deferred(scenario, options)?;
+    Ok(planned.joined(comparison))
 }
 
 /// Plan a scenario with the default SDP options: the corrected orbit, the FOH
