@@ -7,8 +7,14 @@
 //! - `million_9_intervals`: a million particles over the first 9 intervals, the
 //!   per-particle-substep cost at scale (a full run is 149/9 times this).
 //! - `million_149_intervals`: the whole revolution at a million particles and the
-//!   scenarios' 4 substeps (ten runs of about 8 s each on two free cores).
+//!   2 substeps of `scenarios/paper-scale.toml`, the scenario for runs of that size
+//!   (ten runs of about 4 s each on two free cores; with the bridge areas, 2
+//!   substeps are as converged at a million particles as 4 were without them:
+//!   `src/montecarlo/sde.rs`).
 //!
+//! The step draws six deviates per particle-substep (three increments, three
+//! bridge areas), so the cost per particle-substep is higher than with three; the
+//! figures below that predate the areas are per substep of three deviates.
 //! The plan is the open-loop plan of the paper scenario (zero gains): zero outside
 //! the in-plane and out-of-plane blocks, so the step multiplies the gain's two
 //! blocks (10 of 18 entries), as it does for the paper's real plans (planar
@@ -48,7 +54,7 @@
 //! `KLGUARD_MC_ONESHOT=1000000 /usr/bin/time -v target/release/deps/montecarlo-*`
 //! runs the whole plan once with that many particles and prints the timing and a
 //! digest of every node's exact sums, equal for two builds with the same Monte
-//! Carlo bits (`KLGUARD_MC_SUBSTEPS=4` sets the step, default 8).
+//! Carlo bits (`KLGUARD_MC_SUBSTEPS=2` sets the step, default 8).
 
 use std::hint::black_box;
 use std::time::Instant;
@@ -61,6 +67,7 @@ use klguard::scenario::Scenario;
 use klguard::steering::Plan;
 
 const PAPER: &str = include_str!("../scenarios/paper-sigma5e-6.toml");
+const SCALE: &str = include_str!("../scenarios/paper-scale.toml");
 
 fn setup() -> (Plan, Vec<Vec3>, f64) {
     let sc = Scenario::from_toml(PAPER, "paper").expect("the paper scenario parses");
@@ -120,16 +127,20 @@ fn bench(c: &mut Criterion) {
     });
     g.finish();
 
-    // The whole revolution at a million particles and the scenarios' step: ten
-    // runs of several seconds each (`--bench montecarlo million_149` alone).
+    // The whole revolution at a million particles and the scale scenario's step:
+    // ten runs of several seconds each (`--bench montecarlo million_149` alone).
+    let scale_substeps = Scenario::from_toml(SCALE, "paper-scale")
+        .expect("the scale scenario parses")
+        .montecarlo
+        .substeps;
     let mut g = c.benchmark_group("million_149_intervals");
     g.sample_size(10);
     let mut cfg = McConfig::new(1_000_000, 20261213);
-    cfg.substeps = scenario_substeps;
+    cfg.substeps = scale_substeps;
     g.throughput(Throughput::Elements(
-        (1_000_000 * 149 * scenario_substeps) as u64,
+        (1_000_000 * 149 * scale_substeps) as u64,
     ));
-    g.bench_function(format!("substeps_{scenario_substeps}"), |b| {
+    g.bench_function(format!("substeps_{scale_substeps}"), |b| {
         b.iter(|| once(&plan, &chaser, r_min, &cfg))
     });
     g.finish();

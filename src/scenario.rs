@@ -54,10 +54,10 @@ pub const MAX_NAME_CHARS: usize = 128;
 
 /// Memory estimates of [`Scenario::memory_estimate`] (measured peaks, rounded up:
 /// `klguard plan` grew by 97 KB per node from 1500 to 6000 nodes (155 to 592 MB); the
-/// Monte Carlo took 88.6 MB at 1e6 particles; one substep's RK4 stages are 4 x 312
-/// bytes).
+/// Monte Carlo took 123 MB at 1e6 particles, two random streams each; one substep's
+/// RK4 stages are 4 x 312 bytes).
 pub const PLAN_BYTES_PER_NODE: f64 = 100_000.0;
-pub const MC_BYTES_PER_PARTICLE: f64 = 100.0;
+pub const MC_BYTES_PER_PARTICLE: f64 = 130.0;
 pub const MC_BYTES_PER_SUBSTEP: f64 = 1_250.0;
 
 /// Check a particle count (from a scenario or a command line): `field` names it.

@@ -26,7 +26,11 @@
 //!   whatever the dynamics: its first six place it in N(mu0, P0) (through the
 //!   Cholesky factor of P0), then three per substep (`brownian_refine` times
 //!   three), for the velocity axes in order; `normal::Normals::new(seed, i)`
-//!   regenerates particle i's deviates in its lane 0.
+//!   regenerates particle i's deviates in its lane 0. The bridge areas of the
+//!   substeps ([`super::sde`]) come from a second stream of the particle, that of
+//!   particle i in a run seeded `rng::area_seed(seed)`: three per substep
+//!   (`brownian_refine` times three), so the increments are the same with or
+//!   without them.
 //! - Snapshots: positions of the in-range particles among the shard's first
 //!   `snapshot_cap` particles, at the nodes listed in `snapshot_nodes`.
 //! - Clouds: the 6-D states of the in-range particles among the shard's first
@@ -36,9 +40,11 @@
 //!   0..cloud_cap alone suffices) are the same random draws through the linearized dynamics: an exactly
 //!   Gaussian twin cloud (common random numbers, particle by particle).
 //! - `brownian_refine` = r draws each substep's increment as the sum of r
-//!   independent N(0, h/r) increments: a run with s substeps and r = 2 follows
-//!   exactly the Brownian paths of a run with 2s substeps and r = 1 (convergence
-//!   check). Production runs use r = 1.
+//!   independent N(0, h/r) increments dW_m, and its bridge area as the sum of
+//!   theirs plus (h/r) sum_m ((r + 1)/2 - m) dW_m (the area of the path they
+//!   make): a run with s substeps and r = 2 follows exactly the Brownian paths of
+//!   a run with 2s substeps and r = 1 (convergence check). Production runs use
+//!   r = 1.
 //! - Re-plans ([`run_schedule`]): a run may follow one plan up to node f and a
 //!   re-plan of nodes f..N-1 from there on (`steering::replan`). The particles and
 //!   their streams are the same whatever the gains (the k-th deviate is a function
@@ -57,6 +63,7 @@ use crate::dynamics::Cr3bp;
 use crate::error::{Error, Result};
 use crate::linalg::{Vec3, Vec6};
 use crate::montecarlo::normal::Normals;
+use crate::montecarlo::rng::area_seed;
 use crate::montecarlo::sde::{interval_stages, substep, Dynamics, Feedback, Soa, Stage, LANES};
 use crate::montecarlo::sums::{
     add_split, split, NodeSums, SplitBlocks, LANE_BLOCKS, MAX_PARTICLES, Z_LIMIT,
@@ -194,6 +201,8 @@ pub struct McSummary {
 struct Block {
     x: Soa,
     normals: Normals,
+    /// The lanes' second streams: the deviates of the Brownian bridges' areas.
+    areas: Normals,
     live: [bool; LANES],
     died: [u32; LANES],
     /// Run index of lane 0.
@@ -216,6 +225,10 @@ struct Interval<'a> {
     stages: &'a [[Stage; 4]],
     h: f64,
     kick: f64,
+    /// sigma_n sqrt(h_r^3 / 12), h_r = h / refine: the scale of a bridge's area.
+    area: f64,
+    /// sigma_n h_r^(3/2): the weight of the refined increments in a substep's area.
+    cross: f64,
     refine: usize,
     dynamics: Dynamics,
     /// The gain entries the step multiplies (the same bits either way).
@@ -269,6 +282,7 @@ impl Block {
         Block {
             x,
             normals,
+            areas: Normals::new(area_seed(seed), first as u64),
             live: std::array::from_fn(|l| l < real),
             died: [u32::MAX; LANES],
             first,
@@ -283,20 +297,45 @@ impl Block {
     #[allow(clippy::needless_range_loop)] // lane index into several arrays
     fn substep<const AVX2: bool>(&mut self, st: &[Stage; 4], iv: &Interval) {
         let mut z = [[0.0; LANES]; 3];
+        let mut za = [[0.0; LANES]; 3];
         self.draw::<AVX2>(&mut z);
-        for _ in 1..iv.refine {
-            let mut more = [[0.0; LANES]; 3];
-            self.draw::<AVX2>(&mut more);
+        self.areas.fill_with::<AVX2>(&mut za);
+        let mut kick = [[0.0; LANES]; 3];
+        let mut area = [[0.0; LANES]; 3];
+        if iv.refine > 1 {
+            // r increments of length h_r make one of length h: its area is the sum of
+            // theirs plus h_r ((r + 1) / 2 - m) dW_m for the m-th (module docs).
+            let r = iv.refine as f64;
+            let mut w = [[0.0; LANES]; 3];
             for a in 0..3 {
                 for l in 0..LANES {
-                    z[a][l] += more[a][l];
+                    w[a][l] = 0.5 * (r - 1.0) * z[a][l];
+                }
+            }
+            for m in 2..=iv.refine {
+                let mut more = [[0.0; LANES]; 3];
+                let mut more_a = [[0.0; LANES]; 3];
+                self.draw::<AVX2>(&mut more);
+                self.areas.fill_with::<AVX2>(&mut more_a);
+                let c = 0.5 * (r + 1.0) - m as f64;
+                for a in 0..3 {
+                    for l in 0..LANES {
+                        z[a][l] += more[a][l];
+                        za[a][l] += more_a[a][l];
+                        w[a][l] += c * more[a][l];
+                    }
+                }
+            }
+            for a in 0..3 {
+                for l in 0..LANES {
+                    area[a][l] = iv.cross * w[a][l];
                 }
             }
         }
-        let mut kick = [[0.0; LANES]; 3];
         for a in 0..3 {
             for l in 0..LANES {
                 kick[a][l] = iv.kick * z[a][l];
+                area[a][l] = iv.area.mul_add(za[a][l], area[a][l]);
             }
         }
         substep(
@@ -306,6 +345,7 @@ impl Block {
             st,
             iv.h,
             &kick,
+            &area,
             &mut self.x,
         );
     }
@@ -857,6 +897,7 @@ pub(super) fn run_with(
             None => (&plan.nodes[k], &plan.nodes[k + 1]),
         };
         let h = (b.t - a.t) / cfg.substeps as f64;
+        let hr = h / cfg.brownian_refine as f64;
         interval_stages(
             &model,
             &a.mean,
@@ -869,7 +910,9 @@ pub(super) fn run_with(
         let iv = Interval {
             stages: &stages,
             h,
-            kick: 0.5 * plan.sigma_n * (h / cfg.brownian_refine as f64).sqrt(),
+            kick: 0.5 * plan.sigma_n * hr.sqrt(),
+            area: plan.sigma_n * (hr * hr * hr / 12.0).sqrt(),
+            cross: plan.sigma_n * hr * hr.sqrt(),
             refine: cfg.brownian_refine,
             dynamics: cfg.dynamics,
             feedback: if planar {

@@ -40,6 +40,17 @@ pub fn particle_state(seed: u64, index: u64) -> [u64; 4] {
     })
 }
 
+/// The seed of a run's second streams, which draw the Brownian bridges' areas
+/// (`super::sde`): particle i's second stream is that of particle i in a run
+/// seeded `area_seed(seed)`: another seed for every seed (the mixer is a
+/// bijection), so the two streams are as independent as those of two runs.
+pub fn area_seed(seed: u64) -> u64 {
+    mix64(seed ^ AREA_DOMAIN)
+}
+
+/// Separates the area streams' seeds from the runs' own (an arbitrary odd constant).
+const AREA_DOMAIN: u64 = 0x6a09_e667_f3bc_c909;
+
 /// The xoshiro256++ generators of [`LANES`] particles, stepped together.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Streams {

@@ -9,30 +9,47 @@
 //!    integrated alongside by the same RK4 (the augmented system (x, mu)), so every
 //!    stage sees the reference's own stage value and the gain interpolated linearly
 //!    in time to the stage time,
-//! 3. half kick with the same increment.
+//! 3. half kick with the same increment,
+//! 4. the bridge area: r += sigma_n I and v += C sigma_n I, with
+//!    I = int_0^h (W(s) - W(0)) ds - h dW / 2 ~ N(0, h^3 / 12 I3), independent of dW
+//!    (the area of the Brownian bridge), and C = dv'/dv the drift's linear velocity
+//!    terms at mid-substep: the Coriolis terms and the gain's velocity columns.
 //!
-//! Why this scheme: the noise is additive, so the splitting treats it exactly and
-//! the only stochastic error is the missing integral of W over the step, O(h^1.5)
-//! locally: strong order 1 (Euler-Maruyama's order for additive noise), with the
-//! drift at order 4 and one Gaussian per axis and step. An order-1.5 scheme would
-//! need a second Gaussian per axis for the integral of W; the convergence
-//! measurement (`examples/mc_step_check.rs`: real plan, nonlinear dynamics, same
-//! Brownian paths, paper scenario sigma = 5e-6) shows the extra draws would buy
-//! nothing: halving the step moves every node's moments by at most, in standard
-//! errors at N = 4000 (means, covariances),
+//! Why this scheme: the noise is additive, so the kicks place dW exactly, and what
+//! steps 1 to 3 miss of the exact solution to O(h^1.5) locally is the path of W
+//! inside the substep: they move the particle as if the velocity jumped by
+//! sigma_n dW / 2 at its start, while it carries sigma_n (W(s) - W(0)) at time s.
+//! The difference integrates to sigma_n I in the position and, through the
+//! velocity terms of the drift, to C sigma_n I in the velocity (the position's
+//! share enters the velocity only at O(h^2.5)). Step 4 adds both, which leaves a
+//! local error of O(h^2) in mean square: strong order 1.5 for two Gaussians per
+//! axis and substep, the drift at order 4. Without step 4 the scheme has strong
+//! order 1 (Euler-Maruyama's for additive noise). On the real plan, against 16
+//! substeps on the same paths and areas, the particles' states are off by
+//! 9.3e-5 planned standard deviations (root mean square, worst node) at 2
+//! substeps and 2.3e-5 at 4, a factor of 4 per halving (the test
+//! `the_step_converges_pathwise_faster_than_first_order`); without step 4 the
+//! error is 2.7e-3 at 4 substeps and halves per halving. Step 4 costs 3 more
+//! deviates (from a second stream per particle, so the increments dW are those of
+//! a run without it) and 12 multiply-adds per substep. The convergence measurement
+//! (`examples/mc_step_check.rs`: real plan, nonlinear dynamics, same Brownian paths
+//! and areas, paper scenario sigma = 5e-6): halving the step moves every node's
+//! moments by at most, in standard errors (means, covariances),
 //!
 //! ```text
-//! substeps   1 -> 2    2 -> 4    4 -> 8    8 -> 16
-//! N = 4000   1.8, 5.9  2.0, 3.6  0.5, 1.0  0.3, 0.4   (% of SE)
-//! N = 64000  1.9, 8.7  1.1, 3.2  0.4, 1.3  0.3, 0.5
+//! substeps   1 -> 2       2 -> 4       4 -> 8
+//! N = 4000   0.08, 1.4    0.03, 0.34   0.00, 0.09   (% of SE)
+//! N = 64000  0.39, 5.3    0.02, 1.4    0.01, 0.33
 //! ```
 //!
-//! The scenarios use 4 substeps per interval (h = 6.3e-3 TU; the test
+//! (strong order 1 without the areas: 2.0, 3.6 at 2 -> 4 and 0.5, 1.0 at 4 -> 8
+//! for N = 4000). The covariances' change grows as sqrt(N) from 4000 to 64000
+//! particles: a bias of the scheme, second order in h (a quarter per halving),
+//! so about 5 % of a standard error at N = 1e6 for 2 substeps and 1.3 % for 4.
+//! The paper scenarios keep 4 substeps (h = 6.3e-3 TU; the test
 //! `halving_the_scenario_step_changes_the_moments_far_less_than_sampling_error`
-//! asserts it). The standard error shrinks as 1/sqrt(N) but the change, mostly the
-//! particles' own pathwise error, barely grows with N (4 -> 8: 2.1 % at N = 256000),
-//! so 4 substeps stay under about 5 % of a standard error up to a million particles
-//! (16 % if all of the change at N = 4000 were a bias, which the larger runs rule out).
+//! asserts it); `scenarios/paper-scale.toml`, made for a million particles and
+//! more, takes 2.
 //!
 //! Layout: particles in blocks of [`LANES`], structure of arrays (`[component][lane]`),
 //! so each line of the drift is a loop over lanes that the compiler vectorizes
@@ -296,10 +313,13 @@ fn rk4<const LIN: bool, const PLANAR: bool>(mu: f64, st: &[Stage; 4], h: f64, x:
     }
 }
 
-/// One substep: half kick, RK4 drift, half kick. `kick[a][l]` = sigma_n dW_a / 2.
-/// `feedback` [`Feedback::Planar`] only for stages where [`Feedback::for_stages`]
-/// gives it (the linearized drift always multiplies the whole gain).
+/// One substep: half kick, RK4 drift, half kick, then the bridge area's correction.
+/// `kick[a][l]` = sigma_n dW_a / 2, `area[a][l]` = sigma_n I_a with I the
+/// Brownian bridge's area over the substep (module docs). `feedback`
+/// [`Feedback::Planar`] only for stages where [`Feedback::for_stages`] gives it (the
+/// linearized drift always multiplies the whole gain).
 #[inline(always)]
+#[allow(clippy::too_many_arguments)] // the step's inputs, each used once
 pub fn substep(
     dynamics: Dynamics,
     feedback: Feedback,
@@ -307,6 +327,7 @@ pub fn substep(
     st: &[Stage; 4],
     h: f64,
     kick: &[[f64; LANES]; 3],
+    area: &[[f64; LANES]; 3],
     x: &mut Soa,
 ) {
     for a in 0..3 {
@@ -322,6 +343,24 @@ pub fn substep(
     for a in 0..3 {
         for l in 0..LANES {
             x[3 + a][l] += kick[a][l];
+        }
+    }
+    // The velocity's share of the area enters through the drift's linear velocity
+    // terms at mid-substep (Coriolis and the gain's velocity columns: the last three
+    // columns of `kc`, for either dynamics).
+    let c = &st[1].kc;
+    for i in 0..3 {
+        for l in 0..LANES {
+            let mut v = x[3 + i][l];
+            for j in 0..3 {
+                v = c[i][3 + j].mul_add(area[j][l], v);
+            }
+            x[3 + i][l] = v;
+        }
+    }
+    for i in 0..3 {
+        for l in 0..LANES {
+            x[i][l] += area[i][l];
         }
     }
 }
@@ -425,6 +464,7 @@ mod tests {
                     s,
                     h,
                     &kick,
+                    &kick,
                     &mut full,
                 );
                 substep(
@@ -433,6 +473,7 @@ mod tests {
                     model.mu,
                     s,
                     h,
+                    &kick,
                     &kick,
                     &mut planar,
                 );
@@ -524,6 +565,7 @@ mod tests {
                 model.mu,
                 s,
                 h,
+                &[[0.0; LANES]; 3],
                 &[[0.0; LANES]; 3],
                 &mut x,
             );

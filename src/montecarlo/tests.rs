@@ -245,7 +245,8 @@ fn halving_the_scenario_step_changes_the_moments_far_less_than_sampling_error() 
     let (plan, c, r_min, substeps) = real_plan();
     let ((zm, zc), f) = halving_change(4000, 7, *substeps);
     // "Far less": under 5 % of a standard error at every node (measured at 4 -> 8
-    // substeps: 0.5 % for the means, 1.0 % for the covariances; see the scenario files).
+    // substeps: 0.00 % for the means, 0.09 % for the covariances; see the scenario
+    // files).
     eprintln!(
         "halving {substeps} -> {}: means {zm} SE, cov {zc} SE",
         2 * substeps
@@ -254,14 +255,16 @@ fn halving_the_scenario_step_changes_the_moments_far_less_than_sampling_error() 
         zm < 0.05 && zc < 0.05,
         "step halving moved means by {zm} SE, covariances by {zc} SE"
     );
-    // The comparison sees the step error: one halving coarser it is larger (first
-    // order in h; measured 2.0 % and 3.6 % at 2 -> 4 substeps).
+    // The comparison sees the step error: one halving coarser the covariances'
+    // change is larger by more than first order in h would make it (measured
+    // 0.34 % at 2 -> 4 substeps, 3.8 times the 4 -> 8 change; the means' change is
+    // at the rounding level at 4 -> 8).
     let ((cm, cc), _) = halving_change(4000, 7, substeps / 2);
     eprintln!(
         "halving {} -> {substeps}: means {cm} SE, cov {cc} SE",
         substeps / 2
     );
-    assert!(cm > 1.5 * zm && cc > 1.5 * zc, "{cm} {cc} vs {zm} {zc}");
+    assert!(cm > zm && cc > 2.5 * zc, "{cm} {cc} vs {zm} {zc}");
     // And the check can fail: different seeds differ by order one standard error.
     let mut other = McConfig::new(4000, 8);
     other.substeps = 2 * substeps;
@@ -278,10 +281,58 @@ fn halving_the_scenario_step_changes_the_moments_far_less_than_sampling_error() 
     );
 }
 
+#[test]
+fn the_step_converges_pathwise_faster_than_first_order() {
+    // Strong order, on the real plan with the nonlinear dynamics: the same
+    // Brownian paths and bridge areas at 2, 4 and 16 substeps (increments and areas
+    // of the finest run composed into the coarser ones), each particle's state
+    // against its 16-substep state, in planned standard deviations. First order
+    // would halve the error per halving of the step; the bridge areas make it 1.5
+    // or better (measured: a factor of about 4, the drift's RK4 and the noise's
+    // second-order terms left).
+    let (plan, c, r_min, _) = real_plan();
+    let n = 256usize;
+    let clouds = |s: usize| {
+        let mut cfg = McConfig::new(n, 11);
+        cfg.substeps = s;
+        cfg.brownian_refine = 16 / s;
+        cfg.cloud_cap = n;
+        let (out, _) = collect_with(plan, c, *r_min, &cfg);
+        out.into_iter()
+            .map(|r| r.cloud.expect("clouds asked for").states)
+            .collect::<Vec<_>>()
+    };
+    let (c2, c4, c16) = (clouds(2), clouds(4), clouds(16));
+    let rms = |a: &[Vec<crate::linalg::Vec6>]| {
+        let mut worst = 0.0f64;
+        for (k, (x, y)) in a.iter().zip(&c16).enumerate() {
+            assert_eq!(x.len(), n);
+            let sd: [f64; 6] = std::array::from_fn(|i| plan.nodes[k].cov[(i, i)].sqrt());
+            let ss: f64 = x
+                .iter()
+                .zip(y)
+                .map(|(p, q)| (0..6).map(|i| ((p[i] - q[i]) / sd[i]).powi(2)).sum::<f64>())
+                .sum();
+            worst = worst.max((ss / (6 * n) as f64).sqrt());
+        }
+        worst
+    };
+    let (e2, e4) = (rms(&c2), rms(&c4));
+    eprintln!(
+        "pathwise rms against 16 substeps: {e2:e} (2), {e4:e} (4), ratio {}",
+        e2 / e4
+    );
+    assert!(e2 / e4 > 2.5, "the error fell by {} per halving", e2 / e4);
+    // Small in absolute terms too: the 4-substep paths within 1e-4 of a standard
+    // deviation of the 16-substep ones.
+    assert!(e4 < 1e-4, "{e4}");
+}
+
 /// The covariance the discrete scheme itself propagates under the linearized
-/// dynamics: per substep d' = R (d + g/2) + g/2, R the RK4 propagator of
+/// dynamics: per substep d' = R (d + g/2) + g/2 + [a; C a], R the RK4 propagator of
 /// d' = (A(mu(t)) + B K(t)) d with the reference's and the gain's stage values,
-/// cov g = Q h.
+/// cov g = Q h, a the bridge area (cov sigma_n^2 h^3 / 12 I3, independent of g) and
+/// C the drift's velocity terms at mid-substep.
 fn scheme_covariance(plan: &Plan, substeps: usize) -> Vec<Mat6> {
     let model = Cr3bp::new(plan.mu);
     let mut q = Mat6::zeros();
@@ -313,7 +364,18 @@ fn scheme_covariance(plan: &Plan, substeps: usize) -> Vec<Mat6> {
             let k4 = a[3] * (i6 + k3 * h);
             let r = i6 + (k1 + (k2 + k3) * 2.0 + k4) * (h / 6.0);
             let rp = r + i6;
-            p = r * p * r.transpose() + rp * q * rp.transpose() * (h / 4.0);
+            // [a; C a] = E a, E = [I3; C].
+            let mut e = crate::linalg::Mat63::zeros();
+            for i in 0..3 {
+                e[(i, i)] = 1.0;
+                for j in 0..3 {
+                    e[(3 + i, j)] = s[1].kc[i][3 + j];
+                }
+            }
+            let area = plan.sigma_n * plan.sigma_n * h * h * h / 12.0;
+            p = r * p * r.transpose()
+                + rp * q * rp.transpose() * (h / 4.0)
+                + e * e.transpose() * area;
         }
         out.push(p);
     }
