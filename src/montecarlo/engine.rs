@@ -66,7 +66,8 @@ use crate::montecarlo::normal::Normals;
 use crate::montecarlo::rng::area_seed;
 use crate::montecarlo::sde::{interval_stages, substep, Dynamics, Feedback, Soa, Stage, LANES};
 use crate::montecarlo::sums::{
-    add_split, split, NodeSums, SplitBlocks, LANE_BLOCKS, MAX_PARTICLES, Z_LIMIT,
+    add_split, split, split_small, widen, NodeSums, SplitBlocks, LANE_BLOCKS, MAX_PARTICLES,
+    SMALL_Z, Z_LIMIT,
 };
 use crate::montecarlo::NodeStats;
 use crate::risk::keepout::{HalfSpace, KeepOut};
@@ -358,8 +359,10 @@ impl Block {
 
     /// The block's part of a node's tally: counts and violations into `acc`,
     /// out-of-range particles retired, and the split fixed-point deviations of the
-    /// counted lanes into `h`, `lo` (zero for the others) for [`add_split`]. By
-    /// component over the lanes, so the arithmetic vectorizes.
+    /// counted lanes into `h`, `lo` (zero for the others) for [`add_split`], or
+    /// split by [`split_small`] when every lane's deviations are below
+    /// [`SMALL_Z`] (the return value). By component over the lanes, so the
+    /// arithmetic vectorizes.
     #[inline(always)]
     #[allow(clippy::needless_range_loop)] // lane index into several arrays
     fn deviations(
@@ -368,14 +371,27 @@ impl Block {
         acc: &mut NodeSums,
         h: &mut [[f64; LANES]; 6],
         lo: &mut [[f64; LANES]; 6],
-    ) {
+        q: &mut [[f64; LANES]; 6],
+    ) -> bool {
         let mut in_range = [true; LANES];
+        let mut z = [[0.0; LANES]; 6];
+        let mut small = [true; LANES];
         for i in 0..6 {
             for l in 0..LANES {
-                let z = (self.x[i][l] - f.center[i]) * f.inv_scale[i];
+                z[i][l] = (self.x[i][l] - f.center[i]) * f.inv_scale[i];
                 // False for NaN too: a non-finite deviation is out of range.
-                in_range[l] &= z.abs() < Z_LIMIT;
-                (h[i][l], lo[i][l]) = split(z);
+                in_range[l] &= z[i][l].abs() < Z_LIMIT;
+                small[l] &= z[i][l].abs() < SMALL_Z;
+            }
+        }
+        let small = small == [true; LANES];
+        for i in 0..6 {
+            for l in 0..LANES {
+                if small {
+                    (q[i][l], h[i][l], lo[i][l]) = split_small(z[i][l]);
+                } else {
+                    (h[i][l], lo[i][l]) = split(z[i][l]);
+                }
             }
         }
         // The violation tests of every lane at once, as `KeepOut::violates_ball` and
@@ -407,7 +423,7 @@ impl Block {
         }
         if counted == [true; LANES] {
             acc.count += LANES as u64;
-            return;
+            return small;
         }
         for l in 0..LANES {
             if l < self.real {
@@ -429,9 +445,11 @@ impl Block {
                 for i in 0..6 {
                     h[i][l] = 0.0;
                     lo[i][l] = 0.0;
+                    q[i][l] = 0.0;
                 }
             }
         }
+        small
     }
 }
 
@@ -478,15 +496,31 @@ fn tally_body<const AVX2: bool>(
 ) -> NodeSums {
     let mut acc = empty;
     for part in chunk.chunks_mut(LANE_BLOCKS) {
+        let mut small = [true; LANE_BLOCKS];
         for (b, blk) in part.iter_mut().enumerate() {
-            blk.deviations(f, &mut acc, &mut split.h[b], &mut split.l[b]);
+            small[b] = blk.deviations(
+                f,
+                &mut acc,
+                &mut split.h[b],
+                &mut split.l[b],
+                &mut split.q[b],
+            );
         }
         // A short last batch: the blocks it lacks count nothing.
         for b in part.len()..LANE_BLOCKS {
             split.h[b] = [[0.0; LANES]; 6];
             split.l[b] = [[0.0; LANES]; 6];
+            split.q[b] = [[0.0; LANES]; 6];
         }
-        add_split(&mut acc, split, AVX2);
+        let all_small = small == [true; LANE_BLOCKS];
+        if !all_small {
+            // Rare (a particle beyond SMALL_Z sigmas in the batch): the small
+            // blocks take the general split, the same integers.
+            for (b, _) in small.iter().enumerate().filter(|(_, &s)| s) {
+                widen(&split.q[b], &mut split.h[b], &mut split.l[b]);
+            }
+        }
+        add_split(&mut acc, split, all_small, AVX2);
     }
     acc
 }
@@ -1002,7 +1036,7 @@ mod tally_tests {
     /// tally did not write first would be NaN, not the expected integers.
     fn dirty() -> SplitBlocks {
         let mut s = SplitBlocks::default();
-        for block in s.h.iter_mut().chain(s.l.iter_mut()) {
+        for block in s.h.iter_mut().chain(s.l.iter_mut()).chain(s.q.iter_mut()) {
             *block = [[f64::NAN; LANES]; 6];
         }
         s
@@ -1029,6 +1063,7 @@ mod tally_tests {
         let mut seen = [0u64; 4];
         let mut running_want = empty;
         let mut all = Vec::new();
+        let (mut narrow_want, mut narrow) = (empty, Vec::new());
         for trial in 0..200 {
             let real = if trial % 5 == 0 { 3 + trial % 5 } else { LANES };
             let mut b = Block::new(
@@ -1039,8 +1074,14 @@ mod tally_tests {
                 &crate::linalg::Mat6::zeros(),
                 false,
             );
-            // Wide deviations (up to ~1e5 sigma) so the products use the high bits.
-            let wide = if trial % 3 == 0 { 1e5 } else { 3.0 };
+            // Wide deviations (up to ~1e5 sigma) so the products use the high bits;
+            // narrow ones (below SMALL_Z sigmas in every lane) for the short path.
+            let wide = match trial % 3 {
+                0 => 1e5,
+                1 => 3.0,
+                _ => 0.5,
+            };
+            let narrow_only = trial % 3 == 2 && trial % 7 != 1 && !(100..140).contains(&trial);
             let mut z = [[0.0; LANES]; 6];
             draws.fill(&mut z);
             for i in 0..6 {
@@ -1084,6 +1125,10 @@ mod tally_tests {
             }
             running_want.absorb(&want);
             all.push(b.clone());
+            if narrow_only {
+                narrow_want.absorb(&want);
+                narrow.push(b.clone());
+            }
             for avx2 in [false, avx2_available()] {
                 let mut c = [b.clone()];
                 let got = tally(&mut c, &f, empty, avx2, &mut dirty());
@@ -1098,6 +1143,10 @@ mod tally_tests {
         for avx2 in [false, avx2_available()] {
             let got = tally(&mut all.clone(), &f, empty, avx2, &mut dirty());
             assert_eq!(got, running_want, "all blocks in one chunk, avx2 {avx2}");
+            // Batches of narrow blocks only: the short path throughout.
+            assert!(narrow.len() >= 2 * LANE_BLOCKS, "{}", narrow.len());
+            let got = tally(&mut narrow.clone(), &f, empty, avx2, &mut dirty());
+            assert_eq!(got, narrow_want, "narrow blocks in one chunk, avx2 {avx2}");
         }
         // The cases exercised: counted, diverged and both kinds of violation.
         assert!(seen.iter().all(|&n| n > 0), "{seen:?}");

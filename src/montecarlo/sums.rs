@@ -17,7 +17,11 @@
 //! h h, h l + l h, l l is an integer of at most 2^48 held exactly in an f64, and
 //! sums of 16 of them per lane stay below 2^53, still exact: fused multiply-adds
 //! over all lanes at once, the integer sums assembled once per 16 blocks (the same
-//! integers as adding particle by particle, tested).
+//! integers as adding particle by particle, tested). Batches whose deviations
+//! are all below [`SMALL_Z`] sigmas, nearly all of them, take a shorter path
+//! ([`add_split`] with `small`): there |q| < 2^31, split as q = h 2^16 + l
+//! (|h|, |l| <= 2^15), and q q^T = (q h^T) 2^16 + q l^T has two products of at
+//! most 2^46 per entry instead of four, the same integers.
 //!
 //! Covariance from the sums: cov_z = (S2/n - m m^T) n/(n-1). The subtraction loses
 //! about |m|^2 / var relative digits; with the mean within a few planned sigmas of
@@ -87,6 +91,35 @@ pub fn split(z: f64) -> (f64, f64) {
 /// 2^24, the weight of the high half of a split deviation.
 const HALF: f64 = (1u64 << 24) as f64;
 
+/// |z| (in planned sigmas) below which a deviation takes [`split_small`]: then
+/// |q| < 2^31.
+pub const SMALL_Z: f64 = 8.0;
+
+/// 2^16, the weight of the high half of a small split deviation.
+const SMALL_HALF: f64 = (1u64 << 16) as f64;
+
+/// round(z 2^28) = q as an exactly representable f64, with its split
+/// q = h 2^16 + l, h = round(q 2^-16), |l| <= 2^15; for |z| < [`SMALL_Z`].
+#[inline(always)]
+pub fn split_small(z: f64) -> (f64, f64, f64) {
+    let q = (z * ONE + ROUND_SHIFT) - ROUND_SHIFT;
+    let h = (q * (1.0 / SMALL_HALF) + ROUND_SHIFT) - ROUND_SHIFT;
+    (q, h, (-h).mul_add(SMALL_HALF, q))
+}
+
+/// Replace a block's small split ([`split_small`], `q` its deviations) by the
+/// general one ([`split`]) of the same integers.
+#[inline]
+pub fn widen(q: &[[f64; LANES]; 6], h: &mut [[f64; LANES]; 6], l: &mut [[f64; LANES]; 6]) {
+    for i in 0..6 {
+        for k in 0..LANES {
+            let hi = (q[i][k] * (1.0 / HALF) + ROUND_SHIFT) - ROUND_SHIFT;
+            h[i][k] = hi;
+            l[i][k] = (-hi).mul_add(HALF, q[i][k]);
+        }
+    }
+}
+
 /// Blocks whose products one lane accumulates exactly: per block and lane |h h|
 /// and |h l + l h| are at most 2^48 (|h l| and |l h| 2^47), so 16 blocks keep
 /// every partial sum within 2^52 (integers up to 2^53 are exact in f64).
@@ -100,6 +133,9 @@ pub const LANE_BLOCKS: usize = 16;
 pub struct SplitBlocks {
     pub h: [[[f64; LANES]; 6]; LANE_BLOCKS],
     pub l: [[[f64; LANES]; 6]; LANE_BLOCKS],
+    /// The deviations q themselves, for [`add_split`] with `small` (then h and l are
+    /// their small split).
+    pub q: [[[f64; LANES]; 6]; LANE_BLOCKS],
 }
 
 impl Default for SplitBlocks {
@@ -107,6 +143,7 @@ impl Default for SplitBlocks {
         SplitBlocks {
             h: [[[0.0; LANES]; 6]; LANE_BLOCKS],
             l: [[[0.0; LANES]; 6]; LANE_BLOCKS],
+            q: [[[0.0; LANES]; 6]; LANE_BLOCKS],
         }
     }
 }
@@ -129,16 +166,27 @@ fn lanes_int(v: &[f64; LANES]) -> i128 {
 /// exactly (every operand and partial result is an integer below 2^53), one
 /// entry of the packed triangle at a time over all the blocks, then become the
 /// integer sums; with AVX2 and FMA when `avx2` (the same integers either way).
+/// `small`: every block is split by [`split_small`] instead of [`split`].
 #[inline]
-pub fn add_split(sums: &mut NodeSums, s: &SplitBlocks, avx2: bool) {
+pub fn add_split(sums: &mut NodeSums, s: &SplitBlocks, small: bool, avx2: bool) {
     #[cfg(target_arch = "x86_64")]
     if avx2 {
         // SAFETY: `avx2` is set only when the running CPU reports AVX2 and FMA.
-        unsafe { add_split_avx2(sums, s) };
+        unsafe {
+            if small {
+                add_split_small_avx2(sums, s)
+            } else {
+                add_split_avx2(sums, s)
+            }
+        };
         return;
     }
     let _ = avx2;
-    add_split_portable(sums, s);
+    if small {
+        add_split_small_portable(sums, s);
+    } else {
+        add_split_portable(sums, s);
+    }
 }
 
 /// The exact products lane by lane, a short dependency chain per block.
@@ -177,23 +225,36 @@ fn add_split_portable(sums: &mut NodeSums, s: &SplitBlocks) {
 
 /// [`add_split_portable`] in AVX2 instructions: the compiler, left to itself, keeps
 /// the lane accumulators of the block loop in scalar registers.
+/// Four lanes of a row (a [f64; LANES]) at a time, for the AVX2 sums.
+#[cfg(target_arch = "x86_64")]
+mod lanes4 {
+    use super::LANES;
+    use std::arch::x86_64::*;
+
+    /// Lanes `q..q + 4` of row `r`.
+    #[inline(always)]
+    pub fn load(r: &[f64; LANES], q: usize) -> __m256d {
+        assert!(q + 4 <= LANES);
+        // SAFETY: four f64 at q..q + 4 of an array of LANES (checked above);
+        // unaligned loads need no alignment.
+        unsafe { _mm256_loadu_pd(r.as_ptr().add(q)) }
+    }
+
+    /// Store `v` into lanes `q..q + 4` of row `r`.
+    #[inline(always)]
+    pub fn store(v: __m256d, r: &mut [f64; LANES], q: usize) {
+        assert!(q + 4 <= LANES);
+        // SAFETY: as in `load`.
+        unsafe { _mm256_storeu_pd(r.as_mut_ptr().add(q), v) }
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 fn add_split_avx2(sums: &mut NodeSums, s: &SplitBlocks) {
     use std::arch::x86_64::*;
     const _: () = assert!(LANES.is_multiple_of(4));
-    // Four lanes of row `r` (a [f64; LANES]) starting at lane `q`.
-    #[inline(always)]
-    fn load(r: &[f64; LANES], q: usize) -> __m256d {
-        debug_assert!(q + 4 <= LANES);
-        // SAFETY: four f64 at q..q + 4 of an array of LANES (q + 4 <= LANES).
-        unsafe { _mm256_loadu_pd(r.as_ptr().add(q)) }
-    }
-    #[inline(always)]
-    fn store(v: __m256d, r: &mut [f64; LANES], q: usize) {
-        // SAFETY: as in `load`.
-        unsafe { _mm256_storeu_pd(r.as_mut_ptr().add(q), v) }
-    }
+    use lanes4::{load, store};
     // Both groups of four lanes in one loop: independent accumulators enough to
     // keep the adders and the multiply-add units busy, where one group's chains
     // would wait on each previous block's result.
@@ -244,6 +305,81 @@ fn add_split_avx2(sums: &mut NodeSums, s: &SplitBlocks) {
             }
             sums.sum_outer[p] +=
                 (lanes_int(&out[0]) << 48) + (lanes_int(&out[1]) << 24) + lanes_int(&out[2]);
+            p += 1;
+        }
+    }
+}
+
+/// The sums of blocks split by [`split_small`] (`s.q` the deviations, `s.h` and
+/// `s.l` their halves at 2^16; `small` in [`add_split`]): per entry the sums of
+/// q_i h_j and q_i l_j, each product at most 2^46 and the sums of 16 blocks below
+/// 2^50, exact.
+#[inline(always)]
+#[allow(clippy::needless_range_loop)] // lane index into several arrays
+fn add_split_small_portable(sums: &mut NodeSums, s: &SplitBlocks) {
+    for i in 0..6 {
+        let mut sq = [0.0; LANES];
+        for b in 0..LANE_BLOCKS {
+            for k in 0..LANES {
+                sq[k] += s.q[b][i][k];
+            }
+        }
+        sums.sum[i] += lanes_int(&sq);
+    }
+    let mut p = 0;
+    for i in 0..6 {
+        for j in i..6 {
+            let mut acc = [[0.0; LANES]; 2];
+            for b in 0..LANE_BLOCKS {
+                for k in 0..LANES {
+                    acc[0][k] = s.q[b][i][k].mul_add(s.h[b][j][k], acc[0][k]);
+                    acc[1][k] = s.q[b][i][k].mul_add(s.l[b][j][k], acc[1][k]);
+                }
+            }
+            sums.sum_outer[p] += (lanes_int(&acc[0]) << 16) + lanes_int(&acc[1]);
+            p += 1;
+        }
+    }
+}
+
+/// [`add_split_small_portable`] in AVX2 instructions.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn add_split_small_avx2(sums: &mut NodeSums, s: &SplitBlocks) {
+    use lanes4::{load, store};
+    use std::arch::x86_64::*;
+    const GROUPS: usize = LANES / 4;
+    for i in 0..6 {
+        let mut out = [0.0; LANES];
+        let mut sq = [_mm256_setzero_pd(); GROUPS];
+        for b in 0..LANE_BLOCKS {
+            for (g, v) in sq.iter_mut().enumerate() {
+                *v = _mm256_add_pd(*v, load(&s.q[b][i], 4 * g));
+            }
+        }
+        for (g, v) in sq.iter().enumerate() {
+            store(*v, &mut out, 4 * g);
+        }
+        sums.sum[i] += lanes_int(&out);
+    }
+    let mut p = 0;
+    for i in 0..6 {
+        for j in i..6 {
+            let mut out = [[0.0; LANES]; 2];
+            let mut acc = [[_mm256_setzero_pd(); 2]; GROUPS];
+            for b in 0..LANE_BLOCKS {
+                for (g, acc) in acc.iter_mut().enumerate() {
+                    let k = 4 * g;
+                    let qi = load(&s.q[b][i], k);
+                    acc[0] = _mm256_fmadd_pd(qi, load(&s.h[b][j], k), acc[0]);
+                    acc[1] = _mm256_fmadd_pd(qi, load(&s.l[b][j], k), acc[1]);
+                }
+            }
+            for (g, acc) in acc.iter().enumerate() {
+                store(acc[0], &mut out[0], 4 * g);
+                store(acc[1], &mut out[1], 4 * g);
+            }
+            sums.sum_outer[p] += (lanes_int(&out[0]) << 16) + lanes_int(&out[1]);
             p += 1;
         }
     }
