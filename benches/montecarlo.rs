@@ -2,8 +2,9 @@
 //!
 //! - `paper_4000`: the paper's run, 4000 particles over the 149 intervals of the
 //!   150-node plan, nonlinear dynamics, at the scenario's step (4 RK4 substeps per
-//!   interval: halving it moves every node's moments by about 1 % of their standard
-//!   error at N = 4000 on the real plan, `examples/mc_step_check.rs`) and at 8.
+//!   interval: halving it moves every node's moments by at most 0.09 % of their
+//!   standard error at N = 4000 on the real plan, `examples/mc_step_check.rs`) and
+//!   at 8.
 //! - `million_9_intervals`: a million particles over the first 9 intervals, the
 //!   per-particle-substep cost at scale (a full run is 149/9 times this).
 //! - `million_149_intervals`: the whole revolution at a million particles and the
