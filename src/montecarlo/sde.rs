@@ -29,7 +29,8 @@
 //! 9.3e-5 planned standard deviations (root mean square, worst node) at 2
 //! substeps and 2.3e-5 at 4, a factor of 4 per halving (the test
 //! `the_step_converges_pathwise_faster_than_first_order`); without step 4 the
-//! error is 2.7e-3 at 4 substeps and halves per halving. Step 4 costs 3 more
+//! error is 2.7e-3 at 4 substeps and halves per halving
+//! (`examples/mc_strong_order.rs`, against 32 substeps). Step 4 costs 3 more
 //! deviates (from a second stream per particle, so the increments dW are those of
 //! a run without it) and 12 multiply-adds per substep. The convergence measurement
 //! (`examples/mc_step_check.rs`: real plan, nonlinear dynamics, same Brownian paths
@@ -46,10 +47,10 @@
 //! for N = 4000). The covariances' change grows as sqrt(N) from 4000 to 64000
 //! particles: a bias of the scheme, second order in h (a quarter per halving),
 //! so about 5 % of a standard error at N = 1e6 for 2 substeps and 1.3 % for 4.
-//! The paper scenarios keep 4 substeps (h = 6.3e-3 TU; the test
+//! The paper scenarios take 4 substeps (h = 6.3e-3 TU; the test
 //! `halving_the_scenario_step_changes_the_moments_far_less_than_sampling_error`
-//! asserts it); `scenarios/paper-scale.toml`, made for a million particles and
-//! more, takes 2.
+//! asserts it); `scenarios/paper-scale.toml`, made for a million particles,
+//! takes 2.
 //!
 //! Layout: particles in blocks of [`LANES`], structure of arrays (`[component][lane]`),
 //! so each line of the drift is a loop over lanes that the compiler vectorizes
