@@ -374,23 +374,24 @@ impl Block {
         q: &mut [[f64; LANES]; 6],
     ) -> bool {
         let mut in_range = [true; LANES];
-        let mut z = [[0.0; LANES]; 6];
         let mut small = [true; LANES];
+        // The small split first (nearly every block), the general one again for
+        // the rest.
         for i in 0..6 {
             for l in 0..LANES {
-                z[i][l] = (self.x[i][l] - f.center[i]) * f.inv_scale[i];
+                let z = (self.x[i][l] - f.center[i]) * f.inv_scale[i];
                 // False for NaN too: a non-finite deviation is out of range.
-                in_range[l] &= z[i][l].abs() < Z_LIMIT;
-                small[l] &= z[i][l].abs() < SMALL_Z;
+                in_range[l] &= z.abs() < Z_LIMIT;
+                small[l] &= z.abs() < SMALL_Z;
+                (q[i][l], h[i][l], lo[i][l]) = split_small(z);
             }
         }
         let small = small == [true; LANES];
-        for i in 0..6 {
-            for l in 0..LANES {
-                if small {
-                    (q[i][l], h[i][l], lo[i][l]) = split_small(z[i][l]);
-                } else {
-                    (h[i][l], lo[i][l]) = split(z[i][l]);
+        if !small {
+            for i in 0..6 {
+                for l in 0..LANES {
+                    let z = (self.x[i][l] - f.center[i]) * f.inv_scale[i];
+                    (h[i][l], lo[i][l]) = split(z);
                 }
             }
         }
