@@ -84,8 +84,15 @@ pub fn fixed(z: f64) -> i64 {
 pub fn split(z: f64) -> (f64, f64) {
     // Adding 1.5 * 2^52 rounds to an integer (ties to even), as in `fixed`.
     let q = (z * ONE + ROUND_SHIFT) - ROUND_SHIFT;
-    let h = (q * (1.0 / HALF) + ROUND_SHIFT) - ROUND_SHIFT;
-    (h, (-h).mul_add(HALF, q))
+    halves(q, HALF)
+}
+
+/// q = h w + l with h = round(q / w) (ties to even) and |l| <= w / 2, both exact,
+/// for an integer-valued q below 2^52 and w a power of two.
+#[inline(always)]
+fn halves(q: f64, w: f64) -> (f64, f64) {
+    let h = (q * (1.0 / w) + ROUND_SHIFT) - ROUND_SHIFT;
+    (h, (-h).mul_add(w, q))
 }
 
 /// 2^24, the weight of the high half of a split deviation.
@@ -103,8 +110,8 @@ const SMALL_HALF: f64 = (1u64 << 16) as f64;
 #[inline(always)]
 pub fn split_small(z: f64) -> (f64, f64, f64) {
     let q = (z * ONE + ROUND_SHIFT) - ROUND_SHIFT;
-    let h = (q * (1.0 / SMALL_HALF) + ROUND_SHIFT) - ROUND_SHIFT;
-    (q, h, (-h).mul_add(SMALL_HALF, q))
+    let (h, l) = halves(q, SMALL_HALF);
+    (q, h, l)
 }
 
 /// Replace a block's small split ([`split_small`], `q` its deviations) by the
@@ -113,9 +120,7 @@ pub fn split_small(z: f64) -> (f64, f64, f64) {
 pub fn widen(q: &[[f64; LANES]; 6], h: &mut [[f64; LANES]; 6], l: &mut [[f64; LANES]; 6]) {
     for i in 0..6 {
         for k in 0..LANES {
-            let hi = (q[i][k] * (1.0 / HALF) + ROUND_SHIFT) - ROUND_SHIFT;
-            h[i][k] = hi;
-            l[i][k] = (-hi).mul_add(HALF, q[i][k]);
+            (h[i][k], l[i][k]) = halves(q[i][k], HALF);
         }
     }
 }
