@@ -8,10 +8,11 @@
 //! - `million_9_intervals`: a million particles over the first 9 intervals, the
 //!   per-particle-substep cost at scale (a full run is 149/9 times this).
 //! - `million_149_intervals`: the whole revolution at a million particles and the
-//!   2 substeps of `scenarios/paper-scale.toml`, the scenario for runs of that size
-//!   (ten runs of about 4 s each on two free cores; with the bridge areas, 2
-//!   substeps are as converged at a million particles as 4 were without them:
-//!   `src/montecarlo/sde.rs`).
+//!   one substep of `scenarios/paper-scale.toml`, the scenario for runs of that size
+//!   (ten runs of about 3.5 s each on two free cores; with the noise terms beyond
+//!   the kicks, one substep is more converged at a million particles than 4 were
+//!   with the kicks alone: `src/montecarlo/sde.rs`). On 2026-12-18 at 05:34 (load
+//!   1.4 to 1.7): 3.50 s [3.44, 3.56].
 //!
 //! The step draws six deviates per particle-substep (three increments, three
 //! bridge areas), so the cost per particle-substep is higher than with three; the

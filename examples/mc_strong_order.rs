@@ -1,10 +1,11 @@
 //! The strong (pathwise) error of the Monte Carlo's step with and without the
-//! Brownian bridges' areas, measured independently of the engine: each particle
-//! integrated one at a time (nalgebra, the same kick-drift-kick RK4 as
-//! `src/montecarlo/sde.rs`, step 4 of its scheme optional) along a Brownian path
-//! drawn at 64 increments per interval, the coarser steps taking its increments'
-//! sums and its exact areas; against 32 substeps with the areas, on the real plans of
-//! both paper scenarios. Prints per configuration the largest change of the nodes'
+//! noise terms beyond its kicks, measured independently of the engine: each
+//! particle integrated one at a time (nalgebra, the same kick-drift-kick RK4 as
+//! `src/montecarlo/sde.rs`; its step 4 left out, with the bridge area's
+//! first-order terms only, or whole, written here from the model's Jacobian)
+//! along a Brownian path drawn at 64 increments per interval, the coarser steps
+//! taking its increments' sums and its exact areas; against 32 substeps of the
+//! whole step, on the real plans of both paper scenarios. Prints per configuration the largest change of the nodes'
 //! means and covariances (in standard errors of N particles) and the particles'
 //! root-mean-square error (in planned standard deviations, worst node). `QUIET=1`
 //! turns the noise off (the drift's own error, means in standard errors of 1e6).
@@ -12,7 +13,7 @@
 //! `cargo run --release --example mc_strong_order [-- N]` (default N = 2000)
 
 use klguard::dynamics::Cr3bp;
-use klguard::linalg::{Mat36, Vec3, Vec6};
+use klguard::linalg::{Mat36, Mat6, Vec3, Vec6};
 use klguard::scenario::Scenario;
 use klguard::steering::planner::plan_with;
 use klguard::steering::sdp::SdpOptions;
@@ -58,15 +59,8 @@ fn main() {
             plan.sigma_n
         };
         let l0 = plan.nodes[0].cov.cholesky().unwrap().l();
-        // configs: (substeps, order15)
-        let cfgs: [(usize, bool); 6] = [
-            (32, true),
-            (4, false),
-            (8, false),
-            (2, true),
-            (4, true),
-            (2, false),
-        ];
+        // configs: (substeps, step 4: 0 none, 1 the area's first-order terms, 2 whole)
+        let cfgs: [(usize, u8); 7] = [(32, 2), (4, 0), (2, 1), (4, 1), (1, 2), (2, 2), (4, 2)];
         let nn = plan.nodes.len();
         // per config, per node: sum x, sum xx^T
         let mut sums = vec![vec![(Vec6::zeros(), klguard::linalg::Mat6::zeros()); nn]; cfgs.len()];
@@ -131,23 +125,24 @@ fn main() {
                         for i in 0..3 {
                             x[3 + i] += 0.5 * sig * dw[i];
                         }
-                        if o15 {
+                        if o15 > 0 {
+                            // A at mid-substep: the Jacobian at the reference plus
+                            // the gain; A' from the gain's rate (linear in time).
+                            let mut a6 = model.jacobian(&m2);
+                            let mut rate = Mat6::zeros();
                             let kv = gk(tm);
-                            let sa = area * sig;
-                            let cv = Vec3::new(
-                                2.0 * sa[1]
-                                    + kv[(0, 3)] * sa[0]
-                                    + kv[(0, 4)] * sa[1]
-                                    + kv[(0, 5)] * sa[2],
-                                -2.0 * sa[0]
-                                    + kv[(1, 3)] * sa[0]
-                                    + kv[(1, 4)] * sa[1]
-                                    + kv[(1, 5)] * sa[2],
-                                kv[(2, 3)] * sa[0] + kv[(2, 4)] * sa[1] + kv[(2, 5)] * sa[2],
-                            );
-                            for i in 0..3 {
-                                x[i] += sa[i];
-                                x[3 + i] += cv[i];
+                            for r in 0..3 {
+                                for c in 0..6 {
+                                    a6[(3 + r, c)] += kv[(r, c)];
+                                    rate[(3 + r, c)] = (b.gain[(r, c)] - a.gain[(r, c)]) / dt;
+                                }
+                            }
+                            let g = |v: Vec3| Vec6::new(0.0, 0.0, 0.0, v[0], v[1], v[2]);
+                            let (ga, gw) = (g(area * sig), g(dw * sig));
+                            *x += a6 * ga;
+                            if o15 > 1 {
+                                *x += a6 * (a6 * ga) * (0.5 * h)
+                                    + (rate - a6 * a6) * gw * (h * h / 12.0);
                             }
                         }
                     }
@@ -193,8 +188,8 @@ fn main() {
                 String::new()
             };
             println!(
-                "{name} s={s} order {}: against 32 substeps of order 1.5, means {:.2} %, cov {:.2} % of SE (N = {n}){quiet}; paths {:.2e} sd (rms)",
-                if o15 { "1.5" } else { "1" },
+                "{name} s={s} {}: against 32 substeps of the whole step, means {:.2} %, cov {:.2} % of SE (N = {n}){quiet}; paths {:.2e} sd (rms)",
+                ["kicks only", "with the area", "whole step"][o15 as usize],
                 100.0 * zm,
                 100.0 * zc,
                 pe

@@ -64,7 +64,7 @@ use crate::error::{Error, Result};
 use crate::linalg::{Vec3, Vec6};
 use crate::montecarlo::normal::Normals;
 use crate::montecarlo::rng::area_seed;
-use crate::montecarlo::sde::{interval_stages, substep, Dynamics, Feedback, Soa, Stage, LANES};
+use crate::montecarlo::sde::{interval_stages, substep, Dynamics, Feedback, Soa, Substep, LANES};
 use crate::montecarlo::sums::{
     add_split, split, split_small, widen, NodeSums, SplitBlocks, LANE_BLOCKS, MAX_PARTICLES,
     SMALL_Z, Z_LIMIT,
@@ -223,7 +223,7 @@ struct NodeFrame {
 
 /// The interval being integrated.
 struct Interval<'a> {
-    stages: &'a [[Stage; 4]],
+    stages: &'a [Substep],
     h: f64,
     kick: f64,
     /// sigma_n sqrt(h_r^3 / 12), h_r = h / refine: the scale of a bridge's area.
@@ -296,7 +296,7 @@ impl Block {
     /// does not depend on its neighbours (or on the dynamics).
     #[inline(always)]
     #[allow(clippy::needless_range_loop)] // lane index into several arrays
-    fn substep<const AVX2: bool>(&mut self, st: &[Stage; 4], iv: &Interval) {
+    fn substep<const AVX2: bool>(&mut self, st: &Substep, iv: &Interval) {
         let mut z = [[0.0; LANES]; 3];
         let mut za = [[0.0; LANES]; 3];
         self.draw::<AVX2>(&mut z);
@@ -923,7 +923,7 @@ pub(super) fn run_with(
         );
     emit(0, sums0, &blocks)?;
 
-    let mut stages: Vec<[Stage; 4]> = Vec::with_capacity(cfg.substeps);
+    let mut stages: Vec<Substep> = Vec::with_capacity(cfg.substeps);
     for k in 0..n_nodes - 1 {
         // The interval's plan is the one in force at its start: a re-plan from node
         // k + 1 takes over only after the particles reach that node.

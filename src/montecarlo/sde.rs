@@ -10,47 +10,81 @@
 //!    stage sees the reference's own stage value and the gain interpolated linearly
 //!    in time to the stage time,
 //! 3. half kick with the same increment,
-//! 4. the bridge area: r += sigma_n I and v += C sigma_n I, with
-//!    I = int_0^h (W(s) - W(0)) ds - h dW / 2 ~ N(0, h^3 / 12 I3), independent of dW
-//!    (the area of the Brownian bridge), and C = dv'/dv the drift's linear velocity
-//!    terms at mid-substep: the Coriolis terms and the gain's velocity columns.
+//! 4. the noise terms the kicks miss, linear in dW and in the bridge area
+//!    I = int_0^h (W(s) - W(0)) ds - h dW / 2 ~ N(0, h^3 / 12 I3), independent of
+//!    dW (the area of the Brownian bridge):
 //!
-//! Why this scheme: the noise is additive, so the kicks place dW exactly, and what
-//! steps 1 to 3 miss of the exact solution to O(h^1.5) locally is the path of W
-//! inside the substep: they move the particle as if the velocity jumped by
-//! sigma_n dW / 2 at its start, while it carries sigma_n (W(s) - W(0)) at time s.
-//! The difference integrates to sigma_n I in the position and, through the
-//! velocity terms of the drift, to C sigma_n I in the velocity (the position's
-//! share enters the velocity only at O(h^2.5)). Step 4 adds both, which leaves a
-//! local error of O(h^2) in mean square: strong order 1.5 for two Gaussians per
-//! axis and substep, the drift at order 4. Without step 4 the scheme has strong
-//! order 1 (Euler-Maruyama's for additive noise). On the real plan, against 16
-//! substeps on the same paths and areas, the particles' states are off by
-//! 9.3e-5 planned standard deviations (root mean square, worst node) at 2
-//! substeps and 2.3e-5 at 4, a factor of 4 per halving (the test
-//! `the_step_converges_pathwise_faster_than_first_order`); without step 4 the
-//! error is 2.7e-3 at 4 substeps and halves per halving
-//! (`examples/mc_strong_order.rs`, against 32 substeps). Step 4 costs 3 more
+//!    ```text
+//!    r += (I3 + h/2 C) sigma_n I - h^2/12 C sigma_n dW
+//!    v += (C + h/2 M) sigma_n I + h^2/12 (K_v' - M) sigma_n dW
+//!    ```
+//!
+//!    with, at the reference at mid-substep, C = dv'/dv (the Coriolis terms and
+//!    the gain's velocity columns K_v), M = A_vr + C^2 (A_vr = dv'/dr: the gravity
+//!    gradient with the centrifugal terms, plus the gain's position columns), and
+//!    K_v' the rate of the gain's velocity columns (the gain is linear in time over
+//!    an interval). [`Substep::noise`] holds these coefficients.
+//!
+//! Why this scheme. The noise is additive, so the kicks place dW exactly, and what
+//! steps 1 to 3 miss is how the noise spreads inside the substep. For the
+//! linearized dynamics d' = A(t) d + G w the exact noise of a substep is
+//! int_0^h Phi(h, s) G dW(s), Phi(h, s) = I + int_s^h A + (int_s^h A)^2 / 2 + ...
+//! With A(t) = A + A' (t - h/2) about mid-substep, its terms are stochastic
+//! integrals of dW(s) against polynomials in s; the step draws two Gaussians per
+//! axis, dW = int dW(s) and I = int (h/2 - s) dW(s) (orthogonal), so each term is
+//! replaced by its projection on them:
+//!
+//! ```text
+//! int (h - s) dW(s)                    = h/2 dW + I               (exact)
+//! int (h - s)^2 / 2 dW(s)              = h^2/6 dW + h/2 I + e     (var e = h^5/720)
+//! int (h^2/4 - (s - h/2)^2) / 2 dW(s)  = h^2/12 dW + e'           (the A' term)
+//! ```
+//!
+//! The kicks around the RK4 step give (R_h + I) G dW / 2, R_h the RK4 propagator
+//! (the particle's own, through the nonlinear drift), whose expansion is
+//! (I + h/2 A + h^2/4 A^2 + ...) G dW, so their dW terms are right at first order and h^2/12 A^2
+//! too large at second; step 4 adds the difference, (h^2/12)(A' - A^2) G dW, and
+//! the I terms, (A + h/2 A^2) G I, which is the displayed formula (A G = [sigma_n I3;
+//! sigma_n C], A^2 G = [sigma_n C; sigma_n M], A' G = [0; sigma_n K_v']). The
+//! covariance a substep adds is then right to O(h^4) locally, weak order 3 for the
+//! second moments where the kicks alone have order 2: against the closed-loop
+//! Lyapunov ODE on the real plan, linearized, the scheme's covariance is off by
+//! 7.7e-3, 9.5e-4 and 1.2e-4 standard errors of a million-particle run at 1, 2
+//! and 4 substeps (8 times less per halving; without the second-order terms 0.30,
+//! 0.076 and 0.019; the test
+//! `the_scheme_covariance_converges_at_third_order`). Pathwise the step has
+//! strong order 1.5: the I term is O(h^1.5) and what is left is O(h^2) in mean
+//! square per substep; without I the scheme has strong order 1 (Euler-Maruyama's
+//! for additive noise). On the real plan, against 16 substeps on the same paths
+//! and areas, the particles' states are off by 2.6e-5 planned standard
+//! deviations (root mean square, worst node) at 2 substeps and 6.7e-6 at 4
+//! (the test `the_step_converges_pathwise_faster_than_first_order`); without the
+//! areas the error is 2.7e-3 at 4 substeps and halves per halving
+//! (`examples/mc_strong_order.rs`, against 32 substeps). The nonlinear part of
+//! A along a particle's path (A at the particle rather than at the reference)
+//! enters step 4 at O(h^2 |x - mu|), far below both. Step 4 costs 3 more
 //! deviates (from a second stream per particle, so the increments dW are those of
-//! a run without it) and 12 multiply-adds per substep. The convergence measurement
-//! (`examples/mc_step_check.rs`: real plan, nonlinear dynamics, same Brownian paths
-//! and areas, paper scenario sigma = 5e-6): halving the step moves every node's
-//! moments by at most, in standard errors (means, covariances),
+//! a run without it) and 36 multiply-adds per substep. The convergence
+//! measurement (`examples/mc_step_check.rs`: real plan, nonlinear dynamics, same
+//! Brownian paths and areas, paper scenario sigma = 5e-6): halving the step moves
+//! every node's moments by at most, in standard errors (means, covariances),
 //!
 //! ```text
 //! substeps   1 -> 2       2 -> 4       4 -> 8
-//! N = 4000   0.08, 1.4    0.03, 0.34   0.00, 0.09   (% of SE)
-//! N = 64000  0.39, 5.3    0.02, 1.4    0.01, 0.33
+//! N = 4000   0.09, 0.05   0.01, 0.01   0.00, 0.00   (% of SE)
+//! N = 64000  0.41, 0.19   0.03, 0.02   0.00, 0.00
 //! ```
 //!
-//! (strong order 1 without the areas: 2.0, 3.6 at 2 -> 4 and 0.5, 1.0 at 4 -> 8
-//! for N = 4000). The covariances' change grows as sqrt(N) from 4000 to 64000
-//! particles: a bias of the scheme, second order in h (a quarter per halving),
-//! so about 5 % of a standard error at N = 1e6 for 2 substeps and 1.3 % for 4.
+//! (with the bridge area's first-order terms only, 1 -> 2 gave 0.39, 5.3 and
+//! 2 -> 4 0.02, 1.4 at N = 64000; with the kicks only, 2 -> 4 gave 2.0, 3.6 at
+//! N = 4000). Both changes grow as sqrt(N) from 4000 to 64000 particles (a bias
+//! of the step), so about 1.6 % and 0.8 % of a standard error at N = 1e6 for one
+//! substep; the drift's own truncation error, without the noise, is 1.75 % of a
+//! million-particle standard error in the means at one substep and 0.11 % at 2.
 //! The paper scenarios take 4 substeps (h = 6.3e-3 TU; the test
 //! `halving_the_scenario_step_changes_the_moments_far_less_than_sampling_error`
 //! asserts it); `scenarios/paper-scale.toml`, made for a million particles,
-//! takes 2.
+//! takes one.
 //!
 //! Layout: particles in blocks of [`LANES`], structure of arrays (`[component][lane]`),
 //! so each line of the drift is a loop over lanes that the compiler vectorizes
@@ -82,6 +116,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::dynamics::Cr3bp;
 use crate::linalg::{Mat36, Vec3, Vec6};
+#[cfg(test)]
+use crate::linalg::{Mat6, Mat63};
 
 /// Particles per block.
 pub const LANES: usize = 8;
@@ -119,10 +155,10 @@ pub(crate) const IN_BLOCK: [[bool; 6]; 3] = {
 
 impl Feedback {
     /// [`Feedback::Planar`] when every stage's gain is zero outside the two blocks.
-    pub fn for_stages(stages: &[[Stage; 4]]) -> Self {
-        let planar = stages
+    pub fn for_stages(steps: &[Substep]) -> Self {
+        let planar = steps
             .iter()
-            .flatten()
+            .flat_map(|s| &s.stages)
             .all(|s| (0..3).all(|i| (0..6).all(|j| IN_BLOCK[i][j] || s.k[i][j] == 0.0)));
         if planar {
             Feedback::Planar
@@ -175,8 +211,50 @@ impl Stage {
     }
 }
 
-/// Fill `out` with the stages of one interval [t0, t1] split into `substeps` RK4
-/// steps, starting the reference from `mean0`; returns the reference at t1.
+/// One substep of an interval: its four RK4 stages and the linear map of its
+/// noise beyond the two half kicks (module docs, step 4).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Substep {
+    /// The RK4 stages: start, two at mid-substep, end.
+    pub stages: [Stage; 4],
+    /// Row i: the increment of state component i per unit of the bridge area
+    /// sigma_n I (columns 0 to 2) and of the half kick sigma_n dW / 2 (columns 3
+    /// to 5): `[I + h/2 C, -h^2/6 C; C + h/2 M, h^2/6 (K_v' - M)]`, M = A_vr + C^2,
+    /// at mid-substep.
+    pub noise: [[f64; 6]; 6],
+}
+
+impl Substep {
+    /// The noise map of a substep of length `h` with these stages, the gain's
+    /// velocity columns changing at the rate `kv_rate` (per unit time).
+    fn new(stages: [Stage; 4], h: f64, kv_rate: &[[f64; 3]; 3]) -> Self {
+        let mid = &stages[1];
+        let c: [[f64; 3]; 3] = std::array::from_fn(|i| std::array::from_fn(|j| mid.kc[i][3 + j]));
+        // M = A_vr + C^2, A_vr the gravity gradient (centrifugal included) plus the
+        // gain's position columns.
+        let m: [[f64; 3]; 3] = std::array::from_fn(|i| {
+            std::array::from_fn(|j| {
+                mid.gg[i][j] + mid.k[i][j] + (0..3).map(|l| c[i][l] * c[l][j]).sum::<f64>()
+            })
+        });
+        let (h2, h26) = (0.5 * h, h * h / 6.0);
+        let mut noise = [[0.0; 6]; 6];
+        for i in 0..3 {
+            for j in 0..3 {
+                let id = if i == j { 1.0 } else { 0.0 };
+                noise[i][j] = id + h2 * c[i][j];
+                noise[i][3 + j] = -h26 * c[i][j];
+                noise[3 + i][j] = c[i][j] + h2 * m[i][j];
+                noise[3 + i][3 + j] = h26 * (kv_rate[i][j] - m[i][j]);
+            }
+        }
+        Substep { stages, noise }
+    }
+}
+
+/// Fill `out` with the substeps of one interval [t0, t1] split into `substeps` RK4
+/// steps of length `h`, starting the reference from `mean0`; returns the reference
+/// at t1.
 pub fn interval_stages(
     model: &Cr3bp,
     mean0: &Vec6,
@@ -184,12 +262,16 @@ pub fn interval_stages(
     gain1: &Mat36,
     substeps: usize,
     h: f64,
-    out: &mut Vec<[Stage; 4]>,
+    out: &mut Vec<Substep>,
 ) -> Vec6 {
     out.clear();
     let mut m = *mean0;
     let n = substeps as f64;
     let stage = |x: &Vec6, theta: f64| Stage::new(model, x, &(gain0 + (gain1 - gain0) * theta));
+    // The gain is linear in time over the interval (length n h).
+    let kv_rate: [[f64; 3]; 3] = std::array::from_fn(|i| {
+        std::array::from_fn(|j| (gain1[(i, 3 + j)] - gain0[(i, 3 + j)]) / (n * h))
+    });
     for j in 0..substeps {
         let jf = j as f64;
         let k1 = model.drift(&m);
@@ -199,12 +281,13 @@ pub fn interval_stages(
         let k3 = model.drift(&m3);
         let m4 = m + k3 * h;
         let k4 = model.drift(&m4);
-        out.push([
+        let stages = [
             stage(&m, jf / n),
             stage(&m2, (jf + 0.5) / n),
             stage(&m3, (jf + 0.5) / n),
             stage(&m4, (jf + 1.0) / n),
-        ]);
+        ];
+        out.push(Substep::new(stages, h, &kv_rate));
         m += (k1 + (k2 + k3) * 2.0 + k4) * (h / 6.0);
     }
     m
@@ -314,8 +397,8 @@ fn rk4<const LIN: bool, const PLANAR: bool>(mu: f64, st: &[Stage; 4], h: f64, x:
     }
 }
 
-/// One substep: half kick, RK4 drift, half kick, then the bridge area's correction.
-/// `kick[a][l]` = sigma_n dW_a / 2, `area[a][l]` = sigma_n I_a with I the
+/// One substep: half kick, RK4 drift, half kick, then the noise terms beyond the
+/// kicks. `kick[a][l]` = sigma_n dW_a / 2, `area[a][l]` = sigma_n I_a with I the
 /// Brownian bridge's area over the substep (module docs). `feedback`
 /// [`Feedback::Planar`] only for stages where [`Feedback::for_stages`] gives it (the
 /// linearized drift always multiplies the whole gain).
@@ -325,12 +408,13 @@ pub fn substep(
     dynamics: Dynamics,
     feedback: Feedback,
     mu: f64,
-    st: &[Stage; 4],
+    sub: &Substep,
     h: f64,
     kick: &[[f64; LANES]; 3],
     area: &[[f64; LANES]; 3],
     x: &mut Soa,
 ) {
+    let st = &sub.stages;
     for a in 0..3 {
         for l in 0..LANES {
             x[3 + a][l] += kick[a][l];
@@ -346,22 +430,20 @@ pub fn substep(
             x[3 + a][l] += kick[a][l];
         }
     }
-    // The velocity's share of the area enters through the drift's linear velocity
-    // terms at mid-substep (Coriolis and the gain's velocity columns: the last three
-    // columns of `kc`, for either dynamics).
-    let c = &st[1].kc;
-    for i in 0..3 {
-        for l in 0..LANES {
-            let mut v = x[3 + i][l];
-            for j in 0..3 {
-                v = c[i][3 + j].mul_add(area[j][l], v);
+    // Lanes innermost, so each line is one vector fma per group of lanes.
+    let nz = &sub.noise;
+    for j in 0..3 {
+        for i in 0..6 {
+            for l in 0..LANES {
+                x[i][l] = nz[i][j].mul_add(area[j][l], x[i][l]);
             }
-            x[3 + i][l] = v;
         }
     }
-    for i in 0..3 {
-        for l in 0..LANES {
-            x[i][l] += area[i][l];
+    for j in 0..3 {
+        for i in 0..6 {
+            for l in 0..LANES {
+                x[i][l] = nz[i][3 + j].mul_add(kick[j][l], x[i][l]);
+            }
         }
     }
 }
@@ -499,8 +581,85 @@ mod tests {
         assert!(finite > 20_000 && odd > 1000, "{finite} finite, {odd} not");
         // Any nonzero coupling entry at any stage takes the full product.
         let mut coupled = st.clone();
-        coupled[1][2].k[2][3] = 1e-300;
+        coupled[1].stages[2].k[2][3] = 1e-300;
         assert_eq!(Feedback::for_stages(&coupled), Feedback::Full);
+    }
+
+    #[test]
+    #[allow(clippy::needless_range_loop)] // lane index into several arrays
+    fn the_linearized_substep_is_the_documented_linear_map_of_its_noise() {
+        // Independent check of the noise terms: with the linearized drift a
+        // substep is linear in the deviation from the reference, so from the
+        // reference itself a kick g = [0; sigma dW] (lanes 0 to 2, one axis each)
+        // and an area a (lanes 3 to 5) must come out as
+        // (R + I) g / 2 + (h^2/12)(A' - A^2) G dW and (E + (h/2) A E) a, E = A [0; I3],
+        // with R the RK4 propagator and A, A' built here from the model's Jacobian.
+        let model = Cr3bp::new(0.012151);
+        let m = Vec6::new(0.81, 0.02, 0.01, 0.01, 0.5, -0.02);
+        let g0 = Mat36::from_fn(|i, j| 0.4 * ((i * 7 + j * 3) % 5) as f64 - 0.8);
+        let g1 = Mat36::from_fn(|i, j| 0.3 * ((i * 5 + j * 2) % 7) as f64 - 0.9);
+        let h = 0.025;
+        let mut st = Vec::new();
+        let end = interval_stages(&model, &m, &g0, &g1, 1, h, &mut st);
+        let eps = 1e-6;
+        let mut kick = [[0.0; LANES]; 3];
+        let mut area = [[0.0; LANES]; 3];
+        for a in 0..3 {
+            kick[a][a] = 0.5 * eps;
+            area[a][3 + a] = eps;
+        }
+        let mut x = block_of(&m);
+        substep(
+            Dynamics::Linearized,
+            Feedback::Full,
+            model.mu,
+            &st[0],
+            h,
+            &kick,
+            &area,
+            &mut x,
+        );
+        let a: [Mat6; 4] = std::array::from_fn(|j| {
+            let s = &st[0].stages[j];
+            let mut a = model.jacobian(&Vec6::from_column_slice(&s.m));
+            for r in 0..3 {
+                for c in 0..6 {
+                    a[(3 + r, c)] += s.k[r][c];
+                }
+            }
+            a
+        });
+        let i6 = Mat6::identity();
+        let k2 = a[1] * (i6 + a[0] * (0.5 * h));
+        let k3 = a[2] * (i6 + k2 * (0.5 * h));
+        let k4 = a[3] * (i6 + k3 * h);
+        let r = i6 + (a[0] + (k2 + k3) * 2.0 + k4) * (h / 6.0);
+        let g3 = Mat63::from_fn(|i, j| if i == 3 + j { 1.0 } else { 0.0 });
+        let rate = (a[3] - a[0]) / h;
+        let second = (rate - a[1] * a[1]) * g3 * (h * h / 12.0);
+        let wg = (r + i6) * g3 * 0.5 + second;
+        let e = a[1] * g3;
+        let wa = e + a[1] * e * (0.5 * h);
+        for c in 0..3 {
+            for (lane, col, part) in [
+                (c, wg.column(c) * eps, second.column(c) * eps),
+                (
+                    3 + c,
+                    wa.column(c) * eps,
+                    (a[1] * e).column(c) * (0.5 * h * eps),
+                ),
+            ] {
+                let got = Vec6::from_fn(|i, _| x[i][lane] - end[i]);
+                let tol = 1e-9 * col.norm();
+                assert!((got - col).norm() < tol, "lane {lane}: {got} against {col}");
+                // The test sees the second-order terms: leaving them out misses.
+                assert!(part.norm() > 100.0 * tol, "lane {lane}: {}", part.norm());
+            }
+        }
+        // The noiseless lanes stay on the reference.
+        for i in 0..6 {
+            assert!((x[i][7] - end[i]).abs() < 1e-15);
+        }
     }
 
     #[test]
@@ -515,7 +674,7 @@ mod tests {
         let z = Mat36::zeros();
         let mut st = Vec::new();
         interval_stages(&model, &m, &z, &z, 1, 0.01, &mut st);
-        let s = st[0][0];
+        let s = st[0].stages[0];
         let mut out = [[0.0; LANES]; 6];
         drift::<false, false>(model.mu, &s, &block_of(&x), &mut out);
         let f = model.drift(&x);
@@ -538,7 +697,7 @@ mod tests {
         interval_stages(&model, &m, &g, &g, 1, 0.01, &mut st);
         let mut with = [[0.0; LANES]; 6];
         let mut without = [[0.0; LANES]; 6];
-        drift::<false, false>(model.mu, &st[0][0], &block_of(&(m + dx)), &mut with);
+        drift::<false, false>(model.mu, &st[0].stages[0], &block_of(&(m + dx)), &mut with);
         let s0 = Stage::new(&model, &m, &Mat36::zeros());
         drift::<false, false>(model.mu, &s0, &block_of(&(m + dx)), &mut without);
         let u = g * dx;

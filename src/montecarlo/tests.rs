@@ -329,17 +329,20 @@ fn the_step_converges_pathwise_faster_than_first_order() {
 }
 
 /// The covariance the discrete scheme itself propagates under the linearized
-/// dynamics: per substep d' = R (d + g/2) + g/2 + [a; C a], R the RK4 propagator of
+/// dynamics, built from the model's Jacobian: per substep
+/// d' = R (d + g/2) + g/2 + W_g g + W_a a, R the RK4 propagator of
 /// d' = (A(mu(t)) + B K(t)) d with the reference's and the gain's stage values,
-/// cov g = Q h, a the bridge area (cov sigma_n^2 h^3 / 12 I3, independent of g) and
-/// C the drift's velocity terms at mid-substep.
+/// g = [0; sigma_n dW] (cov Q h), a = sigma_n I the bridge area (cov
+/// sigma_n^2 h^3 / 12 I3, independent of g), and with A the mid-substep matrix,
+/// A' its rate and E = A [0; I3]: W_a = E + (h/2) A E, W_g = (h^2/12)(A' - A^2).
 fn scheme_covariance(plan: &Plan, substeps: usize) -> Vec<Mat6> {
     let model = Cr3bp::new(plan.mu);
-    let mut q = Mat6::zeros();
-    for i in 3..6 {
-        q[(i, i)] = plan.sigma_n * plan.sigma_n;
-    }
     let i6 = Mat6::identity();
+    let mut g3 = crate::linalg::Mat63::zeros();
+    for i in 0..3 {
+        g3[(3 + i, i)] = 1.0;
+    }
+    let s2 = plan.sigma_n * plan.sigma_n;
     let mut p = plan.nodes[0].cov;
     let mut out = vec![p];
     let mut st = Vec::new();
@@ -348,7 +351,8 @@ fn scheme_covariance(plan: &Plan, substeps: usize) -> Vec<Mat6> {
         interval_stages(
             &model, &w[0].mean, &w[0].gain, &w[1].gain, substeps, h, &mut st,
         );
-        for s in &st {
+        for sub in &st {
+            let s = &sub.stages;
             let a: [Mat6; 4] = std::array::from_fn(|j| {
                 let mut a = model.jacobian(&crate::linalg::Vec6::from_column_slice(&s[j].m));
                 for r in 0..3 {
@@ -363,19 +367,15 @@ fn scheme_covariance(plan: &Plan, substeps: usize) -> Vec<Mat6> {
             let k3 = a[2] * (i6 + k2 * (0.5 * h));
             let k4 = a[3] * (i6 + k3 * h);
             let r = i6 + (k1 + (k2 + k3) * 2.0 + k4) * (h / 6.0);
-            let rp = r + i6;
-            // [a; C a] = E a, E = [I3; C].
-            let mut e = crate::linalg::Mat63::zeros();
-            for i in 0..3 {
-                e[(i, i)] = 1.0;
-                for j in 0..3 {
-                    e[(3 + i, j)] = s[1].kc[i][3 + j];
-                }
-            }
-            let area = plan.sigma_n * plan.sigma_n * h * h * h / 12.0;
+            // The gain is linear in time, so A' = (A(end) - A(start)) / h in the
+            // rows that matter here (those of B K, applied to g).
+            let rate = (a[3] - a[0]) / h;
+            let e = a[1] * g3;
+            let wg = (r + i6) * g3 * 0.5 + (rate - a[1] * a[1]) * g3 * (h * h / 12.0);
+            let wa = e + a[1] * e * (0.5 * h);
             p = r * p * r.transpose()
-                + rp * q * rp.transpose() * (h / 4.0)
-                + e * e.transpose() * area;
+                + wg * wg.transpose() * (s2 * h)
+                + wa * wa.transpose() * (s2 * h * h * h / 12.0);
         }
         out.push(p);
     }
@@ -698,4 +698,22 @@ fn a_linearized_run_with_the_same_seed_is_the_twin_cloud() {
     for (k, ratio) in ratios {
         assert!((8.0..12.5).contains(&ratio), "node {k}: gap ratio {ratio}");
     }
+}
+
+#[test]
+fn the_scheme_covariance_converges_at_third_order() {
+    // The covariance the scheme propagates (linearized dynamics, real plan)
+    // against the closed-loop Lyapunov ODE, in Wishart standard errors of a
+    // million-particle run: the second-order noise terms make the error fall 8
+    // times per halving (third order; 4 times without them, second order).
+    let (plan, _, _, _) = real_plan();
+    let causal = closed_loop::covariances(plan, 64).unwrap();
+    let e: Vec<f64> = [1, 2, 4]
+        .iter()
+        .map(|&s| max_cov_se(plan, &scheme_covariance(plan, s), &causal, 1e6))
+        .collect();
+    eprintln!("scheme vs closed-loop ODE, SE at N = 1e6: {e:?}");
+    assert!(e[0] / e[1] > 6.5 && e[1] / e[2] > 6.5, "{e:?}");
+    // Small at one substep already: below 2 % of a million-particle standard error.
+    assert!(e[0] < 0.02, "{e:?}");
 }
