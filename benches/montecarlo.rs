@@ -12,7 +12,8 @@
 //!   (ten runs of about 3.5 s each on two free cores; with the noise terms beyond
 //!   the kicks, one substep is more converged at a million particles than 4 were
 //!   with the kicks alone: `src/montecarlo/sde.rs`). On 2026-12-18 at 05:34 (load
-//!   1.4 to 1.7): 3.50 s [3.44, 3.56].
+//!   1.4 to 1.7): 3.50 s [3.44, 3.56]; at 05:56, in a slower half hour, 4.43 s
+//!   [4.21, 4.66].
 //!
 //! The step draws six deviates per particle-substep (three increments, three
 //! bridge areas), so the cost per particle-substep is higher than with three; the
