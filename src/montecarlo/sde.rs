@@ -448,6 +448,51 @@ pub fn substep(
     }
 }
 
+/// The linear maps of one substep under the linearized dynamics, built from the
+/// model's Jacobian (not from the stages' precomputed terms), for the tests: a
+/// deviation d from the reference becomes r d + wg sigma_n dW + wa sigma_n I.
+#[cfg(test)]
+pub(crate) struct LinearMaps {
+    /// The RK4 propagator.
+    pub r: Mat6,
+    /// A at mid-substep (Jacobian plus the gain).
+    pub a_mid: Mat6,
+    /// The map of the increment: (r + I) G / 2 + (h^2/12)(A' - A^2) G.
+    pub wg: Mat63,
+    /// The map of the area: A G + (h/2) A^2 G.
+    pub wa: Mat63,
+}
+
+#[cfg(test)]
+pub(crate) fn linear_maps(model: &Cr3bp, sub: &Substep, h: f64) -> LinearMaps {
+    let a: [Mat6; 4] = std::array::from_fn(|j| {
+        let s = &sub.stages[j];
+        let mut a = model.jacobian(&Vec6::from_column_slice(&s.m));
+        for r in 0..3 {
+            for c in 0..6 {
+                a[(3 + r, c)] += s.k[r][c];
+            }
+        }
+        a
+    });
+    let i6 = Mat6::identity();
+    let k2 = a[1] * (i6 + a[0] * (0.5 * h));
+    let k3 = a[2] * (i6 + k2 * (0.5 * h));
+    let k4 = a[3] * (i6 + k3 * h);
+    let r = i6 + (a[0] + (k2 + k3) * 2.0 + k4) * (h / 6.0);
+    let g = Mat63::from_fn(|i, j| if i == 3 + j { 1.0 } else { 0.0 });
+    // The gain is linear in time, so A' = (A(end) - A(start)) / h in the rows
+    // that matter here (those of B K, applied to G).
+    let rate = (a[3] - a[0]) / h;
+    let e = a[1] * g;
+    LinearMaps {
+        r,
+        a_mid: a[1],
+        wg: (r + i6) * g * 0.5 + (rate - a[1] * a[1]) * g * (h * h / 12.0),
+        wa: e + a[1] * e * (0.5 * h),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -619,35 +664,15 @@ mod tests {
             &area,
             &mut x,
         );
-        let a: [Mat6; 4] = std::array::from_fn(|j| {
-            let s = &st[0].stages[j];
-            let mut a = model.jacobian(&Vec6::from_column_slice(&s.m));
-            for r in 0..3 {
-                for c in 0..6 {
-                    a[(3 + r, c)] += s.k[r][c];
-                }
-            }
-            a
-        });
-        let i6 = Mat6::identity();
-        let k2 = a[1] * (i6 + a[0] * (0.5 * h));
-        let k3 = a[2] * (i6 + k2 * (0.5 * h));
-        let k4 = a[3] * (i6 + k3 * h);
-        let r = i6 + (a[0] + (k2 + k3) * 2.0 + k4) * (h / 6.0);
+        let lm = linear_maps(&model, &st[0], h);
         let g3 = Mat63::from_fn(|i, j| if i == 3 + j { 1.0 } else { 0.0 });
-        let rate = (a[3] - a[0]) / h;
-        let second = (rate - a[1] * a[1]) * g3 * (h * h / 12.0);
-        let wg = (r + i6) * g3 * 0.5 + second;
-        let e = a[1] * g3;
-        let wa = e + a[1] * e * (0.5 * h);
+        let second = lm.wg - (lm.r + Mat6::identity()) * g3 * 0.5;
+        let area_second = lm.wa - lm.a_mid * g3;
+        let (wg, wa) = (lm.wg, lm.wa);
         for c in 0..3 {
             for (lane, col, part) in [
                 (c, wg.column(c) * eps, second.column(c) * eps),
-                (
-                    3 + c,
-                    wa.column(c) * eps,
-                    (a[1] * e).column(c) * (0.5 * h * eps),
-                ),
+                (3 + c, wa.column(c) * eps, area_second.column(c) * eps),
             ] {
                 let got = Vec6::from_fn(|i, _| x[i][lane] - end[i]);
                 let tol = 1e-9 * col.norm();

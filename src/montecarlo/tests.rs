@@ -4,7 +4,7 @@
 
 use super::engine::{merge_shards, run, McConfig, NodeReport};
 use super::openloop::OpenLoop;
-use super::sde::{interval_stages, Dynamics};
+use super::sde::{interval_stages, linear_maps, Dynamics};
 use super::NodeSums;
 use crate::dynamics::Cr3bp;
 use crate::linalg::{Mat36, Mat6, Vec3};
@@ -329,19 +329,11 @@ fn the_step_converges_pathwise_faster_than_first_order() {
 }
 
 /// The covariance the discrete scheme itself propagates under the linearized
-/// dynamics, built from the model's Jacobian: per substep
-/// d' = R (d + g/2) + g/2 + W_g g + W_a a, R the RK4 propagator of
-/// d' = (A(mu(t)) + B K(t)) d with the reference's and the gain's stage values,
-/// g = [0; sigma_n dW] (cov Q h), a = sigma_n I the bridge area (cov
-/// sigma_n^2 h^3 / 12 I3, independent of g), and with A the mid-substep matrix,
-/// A' its rate and E = A [0; I3]: W_a = E + (h/2) A E, W_g = (h^2/12)(A' - A^2).
+/// dynamics, built from the model's Jacobian ([`super::sde::linear_maps`]): per
+/// substep d' = R d + W_g g + W_a a, g = sigma_n dW (cov sigma_n^2 h I3) and
+/// a = sigma_n I the bridge area (cov sigma_n^2 h^3 / 12 I3, independent of g).
 fn scheme_covariance(plan: &Plan, substeps: usize) -> Vec<Mat6> {
     let model = Cr3bp::new(plan.mu);
-    let i6 = Mat6::identity();
-    let mut g3 = crate::linalg::Mat63::zeros();
-    for i in 0..3 {
-        g3[(3 + i, i)] = 1.0;
-    }
     let s2 = plan.sigma_n * plan.sigma_n;
     let mut p = plan.nodes[0].cov;
     let mut out = vec![p];
@@ -352,30 +344,10 @@ fn scheme_covariance(plan: &Plan, substeps: usize) -> Vec<Mat6> {
             &model, &w[0].mean, &w[0].gain, &w[1].gain, substeps, h, &mut st,
         );
         for sub in &st {
-            let s = &sub.stages;
-            let a: [Mat6; 4] = std::array::from_fn(|j| {
-                let mut a = model.jacobian(&crate::linalg::Vec6::from_column_slice(&s[j].m));
-                for r in 0..3 {
-                    for c in 0..6 {
-                        a[(3 + r, c)] += s[j].k[r][c];
-                    }
-                }
-                a
-            });
-            let k1 = a[0];
-            let k2 = a[1] * (i6 + k1 * (0.5 * h));
-            let k3 = a[2] * (i6 + k2 * (0.5 * h));
-            let k4 = a[3] * (i6 + k3 * h);
-            let r = i6 + (k1 + (k2 + k3) * 2.0 + k4) * (h / 6.0);
-            // The gain is linear in time, so A' = (A(end) - A(start)) / h in the
-            // rows that matter here (those of B K, applied to g).
-            let rate = (a[3] - a[0]) / h;
-            let e = a[1] * g3;
-            let wg = (r + i6) * g3 * 0.5 + (rate - a[1] * a[1]) * g3 * (h * h / 12.0);
-            let wa = e + a[1] * e * (0.5 * h);
-            p = r * p * r.transpose()
-                + wg * wg.transpose() * (s2 * h)
-                + wa * wa.transpose() * (s2 * h * h * h / 12.0);
+            let m = linear_maps(&model, sub, h);
+            p = m.r * p * m.r.transpose()
+                + m.wg * m.wg.transpose() * (s2 * h)
+                + m.wa * m.wa.transpose() * (s2 * h * h * h / 12.0);
         }
         out.push(p);
     }
