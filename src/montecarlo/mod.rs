@@ -15,8 +15,9 @@
 //!   stepped a block of particles at a time;
 //! - [`normal`]: standard normal deviates from those streams (a ziggurat
 //!   vectorized over the particles);
-//! - [`sde`]: the stochastic step (half kick, RK4 drift, half kick) on blocks of
-//!   particles laid out to vectorize;
+//! - [`sde`]: the stochastic step (half kick, RK4 drift, half kick, then the
+//!   noise terms the kicks miss: the bridge area and the second-order terms) on
+//!   blocks of particles laid out to vectorize;
 //! - [`sums`]: exact fixed-point moment sums that shards merge bit-identically;
 //! - [`engine`]: the run, streaming each node's statistics as particles reach it;
 //! - [`openloop`]: a zero-gain plan with the linearized covariance propagated by
