@@ -183,7 +183,8 @@ pub struct Stage {
     pub km: [f64; 3],
     /// Acceleration of the reference (linearized dynamics only).
     pub am: [f64; 3],
-    /// Gravity gradient at the reference, incl. centrifugal (linearized only).
+    /// Gravity gradient at the reference, incl. centrifugal (the linearized drift,
+    /// and [`Substep::noise`] for either dynamics).
     pub gg: [[f64; 3]; 3],
 }
 
